@@ -1,0 +1,459 @@
+#!/usr/bin/env python3
+"""Independent IPOPT reference for the trajectory optimiser of the `worker` crate.
+
+The same NLP as the Rust side (issue 2), transcribed afresh with CasADi and solved
+by IPOPT: exact Hessian (CasADi's default), MUMPS, one thread. It is used to
+cross-check J and T of `worker solve` and to time the Rust SQP against IPOPT on
+the same cases, the same K and the same initial guess. Not part of CI.
+
+Setup (once; tests/.venv is gitignored):
+
+    python3 -m venv tests/.venv
+    tests/.venv/bin/pip install -r tests/requirements-reference.txt
+
+Usage (from the repository root; the worker binary is found at
+target/release/worker, else target/debug/worker, or given with --worker PATH):
+
+    tests/.venv/bin/python tests/ipopt_reference.py check-example
+    tests/.venv/bin/python tests/ipopt_reference.py crosscheck --n 30 --seed 1 --objective qoc
+    tests/.venv/bin/python tests/ipopt_reference.py crosscheck --n 30 --seed 1 --objective toc
+    tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective qoc
+    tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective toc
+
+The NLP (paper eq. 2, Tables 2 and 3):
+  * state [x, vx, z, vz, theta], control [F, omega],
+    xdot = [vx, F/m sin(theta) - beta vx, vz, F/m cos(theta) - g - beta vz, omega].
+  * Hermite-Simpson, separated form: K nodes, 2K-1 uniformly spaced points
+    (node k = point 2k, midpoint of interval k = point 2k+1), h = T/(K-1).
+    Decision vector: [x, vx, z, vz, theta, F, omega] at every point, then T.
+    Per interval: x_m - (x_k + x_k1)/2 - h/8 (f_k - f_k1) = 0 and
+    x_k1 - x_k - h/6 (f_k + 4 f_m + f_k1) = 0. x(point 0) = x0, x(last) = target;
+    x0 and target are NLP parameters, so each solver is built once and reused.
+  * Bounds at every point: 0 <= F <= F_max, |omega| <= omega_max,
+    |theta| <= theta_max; 0.1 <= T <= 20 s.
+  * Running costs by Simpson quadrature, sum_k h/6 (L_k + 4 L_m + L_k1).
+  * QOC: J = int F^2 + omega^2. TOC: stage 1 J = T from the initial guess, then
+    stage 2 J = T + 0.1 int omega^2, warm started from stage 1's primal solution
+    only (no multipliers: IPOPT re-initialises them, as for a cold start). The
+    TOC figures are stage 2's J and T; its time is the sum of both stages.
+  * Initial guess: states linear from x0 to target over the points, F = m g,
+    omega = 0, T0 = 1 + 0.15 |pos0 - pos_f| + 0.1 |vel0 - vel_f|, clamped into the
+    bounds.
+
+Timing: IPOPT's own wall time (CasADi stat t_wall_total, nlpsol construction
+excluded); the worker's figure is the solve_ms it reports per case. Function
+evaluations run in CasADi's SX virtual machine (no JIT code generation).
+"""
+
+import os
+
+# Must be set before CasADi loads MUMPS / BLAS so that IPOPT runs on one thread.
+os.environ["OMP_NUM_THREADS"] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import casadi as ca  # noqa: E402
+import numpy as np  # noqa: E402
+
+# Table 2 of the paper.
+MASS = 0.38905
+GRAVITY = 9.81
+BETA = 0.5
+THETA_MAX = math.pi / 4
+F_MAX = 9.1
+OMEGA_MAX = 35.0
+T_MIN, T_MAX = 0.1, 20.0
+ALPHA = 0.1
+
+# Table 3 of the paper: [x, vx, z, vz, theta].
+STATE_SPACE_LOW = np.array([-10.0, -5.0, -10.0, -5.0, -math.pi / 4])
+STATE_SPACE_HIGH = -STATE_SPACE_LOW
+
+NX, NU = 5, 2
+NW_POINT = NX + NU
+
+IPOPT_OPTIONS = {
+    "ipopt.tol": 1e-8,
+    "ipopt.print_level": 0,
+    "ipopt.max_iter": 3000,
+    "ipopt.linear_solver": "mumps",
+    "ipopt.sb": "yes",
+    "print_time": False,
+    "record_time": True,
+}
+
+# Paper example and its reference optimum (shared/FACTS.md).
+EXAMPLE_X0 = [-5.0, 2.0, 0.0, 2.0, 0.0]
+EXAMPLE_QOC_J, EXAMPLE_QOC_T, EXAMPLE_TOC_T = 30.343, 1.993, 1.659
+
+
+def dynamics(s, u):
+    x, vx, z, vz, theta = ca.vertsplit(s)
+    thrust, omega = ca.vertsplit(u)
+    return ca.vertcat(
+        vx,
+        thrust / MASS * ca.sin(theta) - BETA * vx,
+        vz,
+        thrust / MASS * ca.cos(theta) - GRAVITY - BETA * vz,
+        omega,
+    )
+
+
+class Transcription:
+    """Hermite-Simpson NLP for K nodes with x0 and target as parameters p = [x0, target]."""
+
+    def __init__(self, nodes):
+        if nodes < 2:
+            raise ValueError(f"--nodes: must be at least 2, got {nodes}")
+        self.nodes = nodes
+        self.points = 2 * nodes - 1
+        self.nw = NW_POINT * self.points + 1
+        w = ca.SX.sym("w", self.nw)
+        p = ca.SX.sym("p", 2 * NX)
+        big_t = w[-1]
+        h = big_t / (nodes - 1)
+        states = [w[NW_POINT * j : NW_POINT * j + NX] for j in range(self.points)]
+        controls = [w[NW_POINT * j + NX : NW_POINT * (j + 1)] for j in range(self.points)]
+        flows = [dynamics(s, u) for s, u in zip(states, controls)]
+
+        constraints = [states[0] - p[:NX]]
+        for k in range(nodes - 1):
+            a, m, b = 2 * k, 2 * k + 1, 2 * k + 2
+            constraints.append(
+                states[m] - (states[a] + states[b]) / 2 - h / 8 * (flows[a] - flows[b])
+            )
+            constraints.append(
+                states[b] - states[a] - h / 6 * (flows[a] + 4 * flows[m] + flows[b])
+            )
+        constraints.append(states[-1] - p[NX:])
+        g = ca.vertcat(*constraints)
+
+        def simpson(integrand):
+            return sum(
+                h / 6 * (integrand[2 * k] + 4 * integrand[2 * k + 1] + integrand[2 * k + 2])
+                for k in range(nodes - 1)
+            )
+
+        omega_sq = [u[1] ** 2 for u in controls]
+        control_sq = [u[0] ** 2 + u[1] ** 2 for u in controls]
+        self.costs = {
+            "qoc": simpson(control_sq),
+            "toc1": big_t,
+            "toc2": big_t + ALPHA * simpson(omega_sq),
+        }
+        self.solvers = {
+            name: ca.nlpsol(f"hs_{name}", "ipopt", {"x": w, "p": p, "f": f, "g": g}, IPOPT_OPTIONS)
+            for name, f in self.costs.items()
+        }
+        # Used to re-evaluate the worker's trajectories in this transcription.
+        self.evaluate = ca.Function(
+            "evaluate", [w, p], [g, self.costs["qoc"], self.costs["toc2"]]
+        )
+        self.ng = g.shape[0]
+
+        lower = np.full(self.nw, -np.inf)
+        upper = np.full(self.nw, np.inf)
+        for j in range(self.points):
+            base = NW_POINT * j
+            lower[base + 4], upper[base + 4] = -THETA_MAX, THETA_MAX
+            lower[base + 5], upper[base + 5] = 0.0, F_MAX
+            lower[base + 6], upper[base + 6] = -OMEGA_MAX, OMEGA_MAX
+        lower[-1], upper[-1] = T_MIN, T_MAX
+        self.lbw, self.ubw = lower, upper
+
+    def initial_guess(self, x0, target):
+        x0, target = np.asarray(x0, float), np.asarray(target, float)
+        w = np.empty(self.nw)
+        for j in range(self.points):
+            frac = j / (self.points - 1)
+            base = NW_POINT * j
+            w[base : base + NX] = x0 + frac * (target - x0)
+            w[base + 5] = MASS * GRAVITY
+            w[base + 6] = 0.0
+        dpos = math.hypot(x0[0] - target[0], x0[2] - target[2])
+        dvel = math.hypot(x0[1] - target[1], x0[3] - target[3])
+        w[-1] = 1.0 + 0.15 * dpos + 0.1 * dvel
+        return np.clip(w, self.lbw, self.ubw)
+
+    def pack(self, x, u, big_t):
+        """Decision vector from per-point states, controls and T (as the worker prints them)."""
+        x, u = np.asarray(x, float), np.asarray(u, float)
+        if x.shape != (self.points, NX) or u.shape != (self.points, NU):
+            raise ValueError(
+                f"worker trajectory: expected x {self.points}x{NX} and u {self.points}x{NU}, "
+                f"got x {x.shape} and u {u.shape} (is --nodes the same on both sides?)"
+            )
+        return np.concatenate([np.hstack([x, u]).ravel(), [big_t]])
+
+    def _run(self, name, w0, p):
+        solver = self.solvers[name]
+        sol = solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
+        stats = solver.stats()
+        return np.array(sol["x"]).ravel(), float(sol["f"]), stats
+
+    def solve(self, objective, x0, target):
+        p = np.concatenate([x0, target])
+        w0 = self.initial_guess(x0, target)
+        stages = ["qoc"] if objective == "qoc" else ["toc1", "toc2"]
+        total_s, iterations, stage_status = 0.0, 0, []
+        w = w0
+        for name in stages:
+            w, cost, stats = self._run(name, w, p)
+            total_s += stats["t_wall_total"]
+            iterations += stats["iter_count"]
+            stage_status.append(stats["return_status"])
+        return {
+            "status": "converged" if stage_status[-1] == "Solve_Succeeded" else stage_status[-1],
+            "stages": stage_status,
+            "J": cost,
+            "T": float(w[-1]),
+            "iterations": iterations,
+            "solve_ms": 1e3 * total_s,
+            "w": w,
+        }
+
+
+# ---------------------------------------------------------------- worker side
+
+
+def find_worker(explicit):
+    if explicit:
+        path = Path(explicit)
+        if not path.is_file():
+            sys.exit(f"--worker: no such file {path}")
+        return path
+    root = Path(__file__).resolve().parent.parent
+    for profile in ("release", "debug"):
+        path = root / "target" / profile / "worker"
+        if path.is_file():
+            if profile == "debug":
+                print(f"note: using the debug build {path}; its timings are not representative",
+                      file=sys.stderr)
+            return path
+    sys.exit("no worker binary in target/release or target/debug; build it or pass --worker PATH")
+
+
+def worker_sample(worker, n, seed):
+    proc = subprocess.run(
+        [str(worker), "sample", "--n", str(n), "--seed", str(seed)],
+        capture_output=True, text=True,
+    )
+    if proc.returncode != 0:
+        sys.exit(f"worker sample failed ({proc.returncode}):\n{proc.stderr}")
+    try:
+        cases = np.asarray(json.loads(proc.stdout), float)
+    except (json.JSONDecodeError, ValueError) as e:
+        sys.exit(f"worker sample: stdout is not a JSON list of states ({e}): {proc.stdout[:200]!r}")
+    if cases.shape != (n, NX):
+        sys.exit(f"worker sample: expected {n} states of {NX} values, got shape {cases.shape}")
+    outside = ~np.all((cases >= STATE_SPACE_LOW) & (cases <= STATE_SPACE_HIGH), axis=1)
+    if outside.any():
+        sys.exit(f"worker sample: states outside Table 3: {cases[outside].tolist()}")
+    return cases
+
+
+def worker_solve(worker, objective, cases, nodes, target):
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(cases.tolist(), f)
+        path = f.name
+    try:
+        proc = subprocess.run(
+            [str(worker), "solve", "--objective", objective, "--cases", path, "--json",
+             "--nodes", str(nodes), "--target", ",".join(repr(float(v)) for v in target)],
+            capture_output=True, text=True,
+        )
+    finally:
+        os.unlink(path)
+    if proc.returncode != 0:
+        sys.exit(f"worker solve failed ({proc.returncode}):\n{proc.stderr}")
+    try:
+        rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    except json.JSONDecodeError as e:
+        sys.exit(f"worker solve: a line of stdout is not JSON ({e})")
+    if len(rows) != len(cases):
+        sys.exit(f"worker solve: expected {len(cases)} JSON lines, got {len(rows)}")
+    for i, (row, x0) in enumerate(zip(rows, cases)):
+        missing = {"x0", "status", "J", "T", "iterations", "solve_ms", "x", "u"} - row.keys()
+        if missing:
+            sys.exit(f"worker solve: line {i} lacks fields {sorted(missing)}")
+        if not np.allclose(row["x0"], x0, rtol=0, atol=1e-12):
+            sys.exit(f"worker solve: line {i} has x0 {row['x0']}, expected {x0.tolist()} "
+                     "(output not in input order?)")
+    return rows
+
+
+def worker_consistency(tr, objective, row, target):
+    """Max collocation/boundary/time-grid defect of the worker's trajectory, and its J re-evaluated here."""
+    if row["J"] is None or row["T"] is None:
+        return math.nan, math.nan
+    w = tr.pack(row["x"], row["u"], row["T"])
+    g, j_qoc, j_toc = tr.evaluate(w, np.concatenate([row["x0"], target]))
+    defect = float(np.max(np.abs(np.array(g))))
+    # The time grid must be the uniform one of the transcription, t_j = j T / (2K - 2).
+    grid = np.linspace(0.0, row["T"], tr.points)
+    if len(row["t"]) != tr.points:
+        raise ValueError(f"worker trajectory: expected {tr.points} times, got {len(row['t'])}")
+    defect = max(defect, float(np.max(np.abs(np.asarray(row["t"], float) - grid))))
+    return defect, float(j_qoc if objective == "qoc" else j_toc)
+
+
+# ---------------------------------------------------------------- modes
+
+
+def percentile(values, q):
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def fmt(v, spec):
+    return format(v, spec) if v is not None and not (isinstance(v, float) and math.isnan(v)) else "-"
+
+
+def cmd_check_example(args):
+    tr = Transcription(args.nodes)
+    target = np.zeros(NX)
+    qoc = tr.solve("qoc", np.array(EXAMPLE_X0), target)
+    toc = tr.solve("toc", np.array(EXAMPLE_X0), target)
+    print(f"example x0 = {EXAMPLE_X0}, target 0, K = {args.nodes}")
+    print(f"QOC: status {qoc['status']}, J = {qoc['J']:.4f} (expected {EXAMPLE_QOC_J}), "
+          f"T = {qoc['T']:.4f} s (expected {EXAMPLE_QOC_T}), {qoc['iterations']} iterations, "
+          f"{qoc['solve_ms']:.1f} ms")
+    print(f"TOC: status {toc['status']} (stages {toc['stages']}), J = {toc['J']:.4f}, "
+          f"T = {toc['T']:.4f} s (expected {EXAMPLE_TOC_T}), {toc['iterations']} iterations, "
+          f"{toc['solve_ms']:.1f} ms")
+    ok = (
+        qoc["status"] == "converged" and toc["status"] == "converged"
+        and abs(qoc["J"] - EXAMPLE_QOC_J) <= 1e-3 * EXAMPLE_QOC_J
+        and abs(qoc["T"] - EXAMPLE_QOC_T) <= 1e-3
+        and abs(toc["T"] - EXAMPLE_TOC_T) <= 1e-3
+    )
+    if args.nodes == 30:
+        print("matches the reference optimum" if ok else "DOES NOT match the reference optimum")
+        return 0 if ok else 1
+    return 0
+
+
+def cmd_crosscheck(args):
+    worker = find_worker(args.worker)
+    tr = Transcription(args.nodes)
+    target = np.asarray(args.target, float)
+    cases = worker_sample(worker, args.n, args.seed)
+    rows = worker_solve(worker, args.objective, cases, args.nodes, target)
+
+    print(f"crosscheck {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
+          f"worker {worker}")
+    print(f"{'case':>4} {'x0 [x, vx, z, vz, theta]':>38} | {'J worker':>10} {'J ipopt':>10} "
+          f"{'|dJ|/J':>9} | {'T worker':>8} {'T ipopt':>8} {'|dT|':>9} | {'status worker':>16} "
+          f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9}")
+    rel_dj, abs_dt, both, different, reeval_err, defects = [], [], 0, [], [], []
+    for i, (x0, row) in enumerate(zip(cases, rows)):
+        ref = tr.solve(args.objective, x0, target)
+        defect, j_re = worker_consistency(tr, args.objective, row, target)
+        w_ok = row["status"] == "converged"
+        r_ok = ref["status"] == "converged"
+        dj = dt = math.nan
+        if row["J"] is not None and row["T"] is not None:
+            dj = abs(row["J"] - ref["J"]) / abs(ref["J"])
+            dt = abs(row["T"] - ref["T"])
+        if w_ok and r_ok:
+            both += 1
+            rel_dj.append(dj)
+            abs_dt.append(dt)
+            defects.append(defect)
+            reeval_err.append(abs(j_re - row["J"]) / abs(row["J"]))
+            if dj > args.optimum_tol:
+                different.append((i, row["J"], ref["J"]))
+        x0s = "[" + ", ".join(f"{v:6.2f}" for v in x0) + "]"
+        print(f"{i:>4} {x0s:>38} | {fmt(row['J'], '10.4f')} {ref['J']:10.4f} {fmt(dj, '9.2e')} | "
+              f"{fmt(row['T'], '8.4f')} {ref['T']:8.4f} {fmt(dt, '9.2e')} | {row['status']:>16} "
+              f"{ref['status']:>16} | {fmt(defect, '8.1e')} {fmt(j_re, '9.4f')}")
+
+    w_conv = sum(r["status"] == "converged" for r in rows)
+    print()
+    print(f"summary {args.objective}: worker converged {w_conv}/{args.n}, both converged {both}/{args.n}")
+    if both:
+        print(f"  |dJ|/J over both-converged: max {max(rel_dj):.3e}, median {statistics.median(rel_dj):.3e}")
+        print(f"  |dT| (s) over both-converged: max {max(abs_dt):.3e}, median {statistics.median(abs_dt):.3e}")
+        print(f"  worker trajectory in this transcription: max defect {max(defects):.3e}, "
+              f"max |J reported - J re-evaluated|/J {max(reeval_err):.3e}")
+    print(f"  different local optima (|dJ|/J > {args.optimum_tol:g}): {len(different)}"
+          + "".join(f"\n    case {i}: J worker {a:.6f}, J ipopt {b:.6f} "
+                    f"({'worker lower' if a < b else 'ipopt lower'})" for i, a, b in different))
+    return 0
+
+
+def timing_line(name, times, converged, n):
+    return (f"{name:<8} converged {converged:>4}/{n} ({100 * converged / n:5.1f}%)  "
+            f"median {statistics.median(times):8.2f} ms  p90 {percentile(times, 90):8.2f} ms  "
+            f"max {max(times):8.2f} ms")
+
+
+def cmd_bench(args):
+    worker = find_worker(args.worker)
+    tr = Transcription(args.nodes)
+    target = np.asarray(args.target, float)
+    cases = worker_sample(worker, args.n, args.seed)
+    rows = worker_solve(worker, args.objective, cases, args.nodes, target)
+    refs = [tr.solve(args.objective, x0, target) for x0 in cases]
+
+    w_ms = [float(r["solve_ms"]) for r in rows]
+    r_ms = [r["solve_ms"] for r in refs]
+    w_conv = sum(r["status"] == "converged" for r in rows)
+    r_conv = sum(r["status"] == "converged" for r in refs)
+    print(f"bench {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
+          f"one thread each, worker {worker}")
+    print(timing_line("worker", w_ms, w_conv, args.n))
+    if all("attempts" in r for r in rows):
+        first = sum(r["status"] == "converged" and r["attempts"] == 1 for r in rows)
+        print(f"         converged on the first try {first}/{args.n} ({100 * first / args.n:.1f}%)")
+    print(timing_line("ipopt", r_ms, r_conv, args.n))
+    print(f"speed ratio ipopt/worker: median {statistics.median(r_ms) / statistics.median(w_ms):.2f}x, "
+          f"p90 {percentile(r_ms, 90) / percentile(w_ms, 90):.2f}x, "
+          f"max {max(r_ms) / max(w_ms):.2f}x")
+    print(f"mean iterations: worker {statistics.mean(r['iterations'] for r in rows):.1f}, "
+          f"ipopt {statistics.mean(r['iterations'] for r in refs):.1f}")
+    return 0
+
+
+def parse_state(text):
+    values = [float(v) for v in text.split(",")]
+    if len(values) != NX:
+        raise argparse.ArgumentTypeError(f"expected {NX} comma-separated values, got {len(values)}")
+    return values
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="mode", required=True)
+
+    def common(p, with_worker):
+        p.add_argument("--nodes", type=int, default=30, help="Hermite-Simpson nodes K (default 30)")
+        if with_worker:
+            p.add_argument("--n", type=int, required=True, help="number of sampled cases")
+            p.add_argument("--seed", type=int, required=True, help="seed for `worker sample`")
+            p.add_argument("--objective", choices=["qoc", "toc"], required=True)
+            p.add_argument("--target", type=parse_state, default=[0.0] * NX,
+                           help="target state x,vx,z,vz,theta (default 0), passed to the worker too")
+            p.add_argument("--worker", help="path to the worker binary")
+
+    common(sub.add_parser("check-example", help="solve the paper's example"), False)
+    cc = sub.add_parser("crosscheck", help="compare J and T with `worker solve` case by case")
+    common(cc, True)
+    cc.add_argument("--optimum-tol", type=float, default=1e-4,
+                    help="|dJ|/J above which two converged solutions count as different local optima")
+    common(sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases"), True)
+    args = parser.parse_args()
+    if getattr(args, "n", 1) < 1:
+        parser.error(f"--n: must be at least 1, got {args.n}")
+    modes = {"check-example": cmd_check_example, "crosscheck": cmd_crosscheck, "bench": cmd_bench}
+    return modes[args.mode](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
