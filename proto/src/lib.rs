@@ -1,0 +1,44 @@
+//! Generated gRPC types for the coordinator ⇄ worker/trainer protocol (`proto/fleet.proto`).
+
+use tonic::metadata::AsciiMetadataValue;
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+/// Version of `fleet.proto` this build speaks; peers with another are refused at registration.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+pub mod v1 {
+    tonic::include_proto!("fleet.v1");
+}
+
+/// Client-side auth: sends the fleet's shared token as `authorization: Bearer <token>`.
+#[derive(Debug, Clone, Default)]
+pub struct BearerToken(Option<AsciiMetadataValue>);
+
+impl BearerToken {
+    /// `None` when the coordinator runs without a token. Fails for a token that cannot be a
+    /// header value (not visible ASCII).
+    pub fn new(token: Option<&str>) -> Result<Self, tonic::metadata::errors::InvalidMetadataValue> {
+        token
+            .map(|t| format!("Bearer {t}").parse())
+            .transpose()
+            .map(Self)
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// A fleet client that authenticates every call.
+pub type FleetClient = v1::fleet_client::FleetClient<InterceptedService<Channel, BearerToken>>;
+
+pub fn client(channel: Channel, token: BearerToken) -> FleetClient {
+    v1::fleet_client::FleetClient::with_interceptor(channel, token)
+}

@@ -1,0 +1,235 @@
+//! The paper's two optimal control problems and how they are solved.
+//!
+//! * QOC: `J = ∫ (F² + ω²) dt`.
+//! * TOC: stage 1 `J = T`, then stage 2 `J = T + α ∫ ω² dt` (α = 0.1) started from stage 1,
+//!   the paper's continuation: pure time-optimal trajectories chatter, and the regularised
+//!   problem converges far more reliably from a near time-optimal start.
+//!
+//! Both are transcribed by [`HermiteSimpson`] and solved by [`crate::sqp`]. A failed solve
+//! climbs a ladder of other initial guesses; a failure after the ladder is returned as a
+//! [`Solution`] with its status, never a panic.
+
+use crate::dynamics::{NX, NXU, QuadcopterParams, State};
+use crate::sqp::{self, Convexification, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+use std::time::Instant;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// Quadratic control: `∫ (F² + ω²) dt`.
+    Qoc,
+    /// Regularised time optimal: `T + α ∫ ω² dt`.
+    Toc,
+}
+
+impl fmt::Display for Objective {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Objective::Qoc => "qoc",
+            Objective::Toc => "toc",
+        })
+    }
+}
+
+impl FromStr for Objective {
+    type Err = crate::WorkerError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "qoc" => Ok(Objective::Qoc),
+            "toc" => Ok(Objective::Toc),
+            other => Err(crate::WorkerError::invalid(
+                "objective",
+                format!("unknown objective {other:?}; expected \"qoc\" or \"toc\""),
+            )),
+        }
+    }
+}
+
+/// Outcome of one trajectory optimisation, shared with [`SqpStatus`].
+pub type SolveStatus = SqpStatus;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OcpSettings {
+    /// Hermite–Simpson nodes K (2K−1 grid points). The paper: 30.
+    pub nodes: usize,
+    pub params: QuadcopterParams,
+    /// Weight α of `∫ω²` in the regularised time-optimal objective. The paper: 0.1.
+    pub toc_alpha: f64,
+    pub final_time: FinalTimeBounds,
+    /// Settings of every final solve.
+    pub sqp: SqpSettings,
+    /// Settings of TOC's stage 1, which only has to produce a starting point.
+    pub toc_stage1: SqpSettings,
+    /// Try the other initial guesses of the ladder when the first fails.
+    pub retry_ladder: bool,
+}
+
+impl Default for OcpSettings {
+    fn default() -> Self {
+        Self {
+            nodes: 30,
+            params: QuadcopterParams::default(),
+            toc_alpha: 0.1,
+            final_time: FinalTimeBounds::default(),
+            sqp: SqpSettings::default(),
+            toc_stage1: SqpSettings::builder()
+                .max_iterations(60)
+                .tol_feasibility(1e-6)
+                .tol_stationarity(1e-4)
+                .tol_complementarity(1e-4)
+                .build(),
+            retry_ladder: true,
+        }
+    }
+}
+
+/// An optimal (or, with a failed status, last-iterate) trajectory on the 2K−1 grid points.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Solution {
+    pub objective: Objective,
+    pub x0: State,
+    pub target: State,
+    pub status: SolveStatus,
+    /// J of the objective (for TOC the regularised one), in its own units (N²·s or s).
+    pub cost: f64,
+    /// T, s.
+    pub final_time: f64,
+    /// SQP iterations over all stages and ladder rungs.
+    pub iterations: usize,
+    /// Ladder rungs tried; 1 means the first guess succeeded.
+    pub attempts: usize,
+    pub solve_ms: f64,
+    pub kkt: KktResiduals,
+    pub t: Vec<f64>,
+    pub x: Vec<State>,
+    pub u: Vec<[f64; 2]>,
+}
+
+impl Solution {
+    pub fn converged(&self) -> bool {
+        self.status == SolveStatus::Converged
+    }
+}
+
+/// The straight-line initial guess: states linear from x0 to the target over the grid,
+/// hover thrust, no pitch rate, and a final time growing with the distance to cover,
+/// `T0 = (1 + 0.15‖Δ(x, z)‖ + 0.1‖Δ(vx, vz)‖) · time_scale` seconds.
+pub fn initial_guess(nlp: &HermiteSimpson, time_scale: f64) -> Vec<f64> {
+    let (x0, xf) = (nlp.x0, nlp.target);
+    let d_pos = ((xf[0] - x0[0]).powi(2) + (xf[2] - x0[2]).powi(2)).sqrt();
+    let d_vel = ((xf[1] - x0[1]).powi(2) + (xf[3] - x0[3]).powi(2)).sqrt();
+    let t0 = (1.0 + 0.15 * d_pos + 0.1 * d_vel) * time_scale;
+    let points = nlp.points();
+    let mut z = vec![0.0; nlp.num_variables()];
+    for j in 0..points {
+        let s = j as f64 / (points - 1) as f64;
+        for r in 0..NX {
+            z[NXU * j + r] = x0[r] + s * (xf[r] - x0[r]);
+        }
+        z[NXU * j + NX] = nlp.params.hover_thrust();
+        z[NXU * j + NX + 1] = 0.0;
+    }
+    z[nlp.time_index()] = t0;
+    z
+}
+
+/// One rung of the retry ladder.
+#[derive(Debug, Clone, Copy)]
+struct Rung {
+    time_scale: f64,
+    convexification: Convexification,
+}
+
+const LADDER: [Rung; 5] = [
+    Rung { time_scale: 1.0, convexification: Convexification::Mirror },
+    Rung { time_scale: 1.6, convexification: Convexification::Mirror },
+    Rung { time_scale: 0.6, convexification: Convexification::Mirror },
+    Rung { time_scale: 1.0, convexification: Convexification::Project },
+    Rung { time_scale: 2.5, convexification: Convexification::Project },
+];
+
+fn transcription(objective_weights: CostWeights, x0: &State, target: &State, settings: &OcpSettings) -> HermiteSimpson {
+    HermiteSimpson::new(settings.params, settings.nodes, *x0, *target, objective_weights, settings.final_time)
+}
+
+/// The cost weights of an objective's final stage.
+pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights {
+    match objective {
+        Objective::Qoc => CostWeights { time: 0.0, thrust_sq: 1.0, pitch_rate_sq: 1.0 },
+        Objective::Toc => CostWeights { time: 1.0, thrust_sq: 0.0, pitch_rate_sq: settings.toc_alpha },
+    }
+}
+
+/// Solve one optimal control problem from `x0` to `target`.
+pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
+    let start = Instant::now();
+    let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
+    let rungs = if settings.retry_ladder { &LADDER[..] } else { &LADDER[..1] };
+    let mut iterations = 0;
+    let mut last: Option<SqpResult> = None;
+    let mut attempts = 0;
+    for rung in rungs {
+        attempts += 1;
+        let mut sqp_settings = settings.sqp;
+        sqp_settings.convexification = rung.convexification;
+        let guess = initial_guess(&nlp, rung.time_scale);
+        let result = match objective {
+            Objective::Qoc => sqp::solve(&nlp, &guess, &sqp_settings),
+            Objective::Toc => {
+                let stage1 = transcription(CostWeights { time: 1.0, thrust_sq: 0.0, pitch_rate_sq: 0.0 }, x0, target, settings);
+                let mut stage1_settings = settings.toc_stage1;
+                stage1_settings.convexification = rung.convexification;
+                let first = sqp::solve(&stage1, &guess, &stage1_settings);
+                iterations += first.iterations;
+                tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
+                // Stage 1's multipliers only help when it converged; its iterate helps whenever
+                // it is near feasible.
+                if first.status == SqpStatus::Converged {
+                    sqp::solve_warm(&nlp, &first.z, Some(&first.lambda), &sqp_settings)
+                } else if first.z.iter().all(|v| v.is_finite()) && first.residuals.feasibility < 1e-2 {
+                    sqp::solve(&nlp, &first.z, &sqp_settings)
+                } else {
+                    sqp::solve(&nlp, &guess, &sqp_settings)
+                }
+            }
+        };
+        iterations += result.iterations;
+        tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
+        let done = result.status == SqpStatus::Converged;
+        last = Some(result);
+        if done {
+            break;
+        }
+    }
+    let result = last.expect("the ladder has at least one rung");
+    let mut solution = to_solution(objective, &nlp, &result);
+    solution.iterations = iterations;
+    solution.attempts = attempts;
+    solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
+    solution
+}
+
+fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -> Solution {
+    let z = &result.z;
+    let final_time = z[nlp.time_index()];
+    let points = nlp.points();
+    Solution {
+        objective,
+        x0: nlp.x0,
+        target: nlp.target,
+        status: result.status,
+        cost: if result.status == SqpStatus::Converged { result.objective } else { f64::NAN },
+        final_time,
+        iterations: result.iterations,
+        attempts: 1,
+        solve_ms: result.solve_ms,
+        kkt: result.residuals,
+        t: nlp.grid(final_time),
+        x: (0..points).map(|j| nlp.state(z, j)).collect(),
+        u: (0..points).map(|j| nlp.control(z, j)).collect(),
+    }
+}

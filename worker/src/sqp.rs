@@ -1,0 +1,1052 @@
+//! A sparse SQP method for `min f(z) s.t. c(z) = 0, l ≤ z ≤ u`, with clarabel solving each QP.
+//!
+//! Nothing here knows about quadcopters: a problem implements [`Nlp`].
+//!
+//! * Exact second derivatives, given as a sum of small dense blocks ([`HessianLayout`]).
+//!   Each block is made positive definite on its own (eigenvalue projection or mirroring,
+//!   as acados does); a sum of positive definite blocks is positive definite, so clarabel
+//!   always receives a convex QP, and variables shared by several blocks (a free final
+//!   time, say) keep their cross curvature.
+//! * Globalisation by an augmented-Lagrangian merit function searched jointly in the
+//!   primal and multiplier steps (as SNOPT does); being smooth, it does not reject the
+//!   full Newton steps near a solution that an ℓ1 merit can (the Maratos effect).
+//! * The QP's sparsity never changes, so one clarabel solver is built per NLP and its
+//!   data are overwritten in place each iteration, reusing its symbolic factorisation.
+//!   QP tolerances tighten with the KKT residual: rough early, exact at the end.
+//! * Termination on scaled KKT residuals ([`SqpSettings`] documents the tolerances).
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
+    SupportedConeT,
+};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// A smooth nonlinear program with simple bounds and equality constraints.
+pub trait Nlp {
+    /// Number of variables n.
+    fn num_variables(&self) -> usize;
+    /// Number of equality constraints m.
+    fn num_constraints(&self) -> usize;
+    /// Simple bounds; ±∞ where a variable is free on that side.
+    fn bounds(&self, lower: &mut [f64], upper: &mut [f64]);
+    fn objective(&self, z: &[f64]) -> f64;
+    fn gradient(&self, z: &[f64], grad: &mut [f64]);
+    fn constraints(&self, z: &[f64], c: &mut [f64]);
+    /// Structural nonzeros `(row, column)` of ∂c/∂z; fixed, without duplicates.
+    fn jacobian_pattern(&self) -> Vec<(usize, usize)>;
+    /// Values of ∂c/∂z in the order of [`Nlp::jacobian_pattern`].
+    fn jacobian_values(&self, z: &[f64], values: &mut [f64]);
+    /// How the Hessian of the Lagrangian splits into dense blocks.
+    fn hessian_layout(&self) -> HessianLayout;
+    /// `∇²(σ f + λᵀ c)` as the blocks of [`Nlp::hessian_layout`]; `blocks[k]` is the full
+    /// (symmetric, row-major) square of block `k`. The Hessian is the sum of the blocks.
+    fn hessian_values(&self, z: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]);
+}
+
+/// The Lagrangian Hessian as `Σ_k E_kᵀ B_k E_k`: block `k` is dense over the variables
+/// `blocks[k]`. Blocks may share variables; their contributions add.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HessianLayout {
+    pub blocks: Vec<Vec<usize>>,
+}
+
+/// How an indefinite Hessian block is made positive definite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Convexification {
+    /// Eigenvalues below the floor are raised to it.
+    Project,
+    /// Eigenvalues are replaced by their absolute values, then floored.
+    Mirror,
+}
+
+/// Solver settings. [`Default`] gives the documented defaults; [`SqpSettings::builder`]
+/// changes a few of them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SqpSettings {
+    /// Iteration cap (QP solves).
+    pub max_iterations: usize,
+    /// Infinity norm of the equality residual c(z), in the constraints' own units. Default 1e-9.
+    pub tol_feasibility: f64,
+    /// Infinity norm of ∇f + Jᵀλ + ν, divided by max(1, ‖∇f‖∞). Default 1e-6.
+    pub tol_stationarity: f64,
+    /// Largest bound complementarity product ν_i·(distance to bound i). Default 1e-6.
+    pub tol_complementarity: f64,
+    pub convexification: Convexification,
+    /// Floor of the eigenvalues of every Hessian block after convexification. Default 1e-7.
+    pub min_curvature: f64,
+    /// Armijo sufficient-decrease fraction of the merit line search. Default 1e-4.
+    pub armijo: f64,
+    /// Smallest step length tried before declaring a line-search failure. Default 1e-10.
+    pub min_step: f64,
+    /// Loosest and tightest QP tolerances; in between, 1e-2 × the current KKT residual.
+    pub qp_tol_loose: f64,
+    pub qp_tol_tight: f64,
+    /// Interior-point iteration cap of each QP.
+    pub qp_max_iterations: u32,
+    /// Smallest and largest weight ρ of the ρJᵀJ term that makes the exact Hessian
+    /// positive definite when the reduced Hessian is. Defaults 1e-2 and 1e4.
+    pub augmentation_initial: f64,
+    pub augmentation_max: f64,
+    /// First and largest multiple δ of the identity added when ρJᵀJ alone does not make the
+    /// Hessian positive definite. Defaults 1e-4 and 1e2.
+    pub regularization_initial: f64,
+    pub regularization_max: f64,
+    /// Floor of the merit function's penalty ρ, relative to max(1, |f|). Default 1.
+    pub merit_penalty_min: f64,
+    /// Price of constraint violation in elastic mode, relative to max(1, ‖λ‖∞, ‖∇f‖∞). Default 100.
+    pub elastic_weight: f64,
+}
+
+impl Default for SqpSettings {
+    fn default() -> Self {
+        Self {
+            max_iterations: 200,
+            tol_feasibility: 1e-9,
+            tol_stationarity: 1e-6,
+            tol_complementarity: 1e-6,
+            convexification: Convexification::Mirror,
+            min_curvature: 1e-7,
+            armijo: 1e-4,
+            min_step: 1e-10,
+            qp_tol_loose: 1e-5,
+            qp_tol_tight: 1e-10,
+            qp_max_iterations: 100,
+            elastic_weight: 100.0,
+            augmentation_initial: 1e-2,
+            augmentation_max: 1e4,
+            regularization_initial: 1e-4,
+            regularization_max: 1e2,
+            merit_penalty_min: 1.0,
+        }
+    }
+}
+
+impl SqpSettings {
+    pub fn builder() -> SqpSettingsBuilder {
+        SqpSettingsBuilder(Self::default())
+    }
+}
+
+/// Builder over [`SqpSettings::default`].
+#[derive(Debug, Clone, Copy)]
+pub struct SqpSettingsBuilder(SqpSettings);
+
+impl SqpSettingsBuilder {
+    pub fn max_iterations(mut self, v: usize) -> Self {
+        self.0.max_iterations = v;
+        self
+    }
+    pub fn tol_feasibility(mut self, v: f64) -> Self {
+        self.0.tol_feasibility = v;
+        self
+    }
+    pub fn tol_stationarity(mut self, v: f64) -> Self {
+        self.0.tol_stationarity = v;
+        self
+    }
+    pub fn tol_complementarity(mut self, v: f64) -> Self {
+        self.0.tol_complementarity = v;
+        self
+    }
+    pub fn convexification(mut self, v: Convexification) -> Self {
+        self.0.convexification = v;
+        self
+    }
+    pub fn min_curvature(mut self, v: f64) -> Self {
+        self.0.min_curvature = v;
+        self
+    }
+    pub fn build(self) -> SqpSettings {
+        self.0
+    }
+}
+
+/// Why the solver stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SqpStatus {
+    Converged,
+    IterationLimit,
+    /// The linearised constraints had no solution within the bounds.
+    Infeasible,
+    /// clarabel failed on a QP for a numerical reason.
+    QpFailure,
+    /// No step along the search direction decreased the merit function.
+    LineSearchFailure,
+}
+
+/// Scaled KKT residuals at a point, as compared with the tolerances of [`SqpSettings`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct KktResiduals {
+    pub feasibility: f64,
+    pub stationarity: f64,
+    pub complementarity: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SqpResult {
+    pub status: SqpStatus,
+    pub z: Vec<f64>,
+    /// Multipliers of c(z) = 0 in the convention L = f + λᵀc.
+    pub lambda: Vec<f64>,
+    /// Bound multipliers, ν = ν_upper − ν_lower (positive at an active upper bound).
+    pub bound_multipliers: Vec<f64>,
+    pub objective: f64,
+    pub iterations: usize,
+    pub residuals: KktResiduals,
+    pub solve_ms: f64,
+}
+
+/// One problem's QP in clarabel form, kept across iterations so that only values change.
+///
+/// In elastic mode (used once a linearisation turns out infeasible, as SNOPT does) the
+/// equalities become `J d + c = p − n` with `p, n ≥ 0` charged `weight · Σ(p + n)`, which
+/// always has a solution and drives the constraint violation down.
+struct QpWorkspace {
+    solver: DefaultSolver<f64>,
+    n: usize,
+    m: usize,
+    elastic: bool,
+    /// P's values: the Hessian's (same pattern on the first n columns), then the elastic diagonal.
+    p_values: Vec<f64>,
+    a_values: Vec<f64>,
+    /// Position in A's values of each Jacobian entry.
+    jac_map: Vec<usize>,
+    q: Vec<f64>,
+    b: Vec<f64>,
+    /// Variable of each upper-bound row, then of each lower-bound row.
+    upper_rows: Vec<usize>,
+    lower_rows: Vec<usize>,
+}
+
+/// Solve `nlp` from the starting point `z0` (projected into the bounds).
+pub fn solve(nlp: &dyn Nlp, z0: &[f64], settings: &SqpSettings) -> SqpResult {
+    solve_warm(nlp, z0, None, settings)
+}
+
+/// As [`solve`], with optional starting multipliers for c(z) = 0 (e.g. from a related solve).
+pub fn solve_warm(
+    nlp: &dyn Nlp,
+    z0: &[f64],
+    lambda0: Option<&[f64]>,
+    settings: &SqpSettings,
+) -> SqpResult {
+    let start = Instant::now();
+    let n = nlp.num_variables();
+    let m = nlp.num_constraints();
+    let mut lower = vec![0.0; n];
+    let mut upper = vec![0.0; n];
+    nlp.bounds(&mut lower, &mut upper);
+
+    let mut z: Vec<f64> = (0..n).map(|i| z0[i].clamp(lower[i], upper[i])).collect();
+    let mut lambda = lambda0.map_or_else(|| vec![0.0; m], <[f64]>::to_vec);
+    let mut nu = vec![0.0; n];
+
+    let layout = nlp.hessian_layout();
+    let shared = shared_variables(&layout, n);
+    let jac_pattern = nlp.jacobian_pattern();
+    let mut blocks: Vec<Vec<f64>> = layout.blocks.iter().map(|b| vec![0.0; b.len() * b.len()]).collect();
+    let mut jac = vec![0.0; jac_pattern.len()];
+    let mut grad = vec![0.0; n];
+    let mut c = vec![0.0; m];
+
+    let mut f = nlp.objective(&z);
+    nlp.gradient(&z, &mut grad);
+    nlp.constraints(&z, &mut c);
+    nlp.jacobian_values(&z, &mut jac);
+
+    let mut hessian = Hessian::new(n, &layout, &jac_pattern);
+    let mut rho_augmentation = settings.augmentation_initial;
+    let mut delta = 0.0;
+    let mut q = vec![0.0; n];
+    let Some(mut qp) = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, settings, false) else {
+        return finish(SqpStatus::QpFailure, z, lambda, nu, f, 0, KktResiduals::default(), start);
+    };
+    // Built the first time a linearisation is infeasible, then kept.
+    let mut elastic_qp: Option<QpWorkspace> = None;
+
+    let mut rho = 0.0_f64;
+    let mut residuals = kkt_residuals(&grad, &jac_pattern, &jac, &c, &lambda, &nu, &z, &lower, &upper);
+    let mut trial_z = vec![0.0; n];
+    let mut trial_c = vec![0.0; m];
+    for iteration in 0..settings.max_iterations {
+        nlp.hessian_values(&z, 1.0, &lambda, &mut blocks);
+        // Exact Hessian plus ρJᵀJ plus δI, with ρ raised to its cap and then δ raised (the
+        // inertia correction of IPOPT) until a Cholesky factorisation succeeds; convexified
+        // blocks only when even the largest δ fails. Both start the next iteration lower.
+        let mut exact = true;
+        loop {
+            hessian.assemble(&blocks, &jac, rho_augmentation, settings.min_curvature + delta);
+            if hessian.is_positive_definite() {
+                break;
+            }
+            if rho_augmentation < settings.augmentation_max {
+                rho_augmentation = (10.0 * rho_augmentation).min(settings.augmentation_max);
+            } else if delta < settings.regularization_max {
+                delta = if delta == 0.0 { settings.regularization_initial } else { 10.0 * delta };
+            } else {
+                exact = false;
+                for (block, shared) in blocks.iter_mut().zip(&shared) {
+                    convexify(block, shared.len(), shared, settings.convexification, settings.min_curvature);
+                }
+                hessian.assemble(&blocks, &jac, rho_augmentation, settings.min_curvature);
+                break;
+            }
+        }
+        rho_augmentation = (0.5 * rho_augmentation).max(settings.augmentation_initial);
+        delta = if delta > settings.regularization_initial { delta / 3.0 } else { 0.0 };
+        let kkt = residuals.feasibility.max(residuals.stationarity).max(residuals.complementarity);
+        let qp_tol = (1e-2 * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
+        // ½ρ‖Jd + c‖² vanishes on the QP's feasible set, so adding it changes neither the
+        // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
+        q.copy_from_slice(&grad);
+        for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
+            q[col] += hessian.rho * v * c[row];
+        }
+        let step = match qp.solve(&hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, 0.0, settings) {
+            Ok(step) => step,
+            Err(SqpStatus::Infeasible) => {
+                if elastic_qp.is_none() {
+                    elastic_qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, settings, true);
+                }
+                let weight = settings.elastic_weight * norm_inf(&lambda).max(norm_inf(&grad)).max(1.0);
+                let solved = elastic_qp.as_mut().map(|qp| {
+                    qp.solve(&hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, weight, settings)
+                });
+                match solved {
+                    Some(Ok(step)) => step,
+                    Some(Err(status)) => return finish(status, z, lambda, nu, f, iteration, residuals, start),
+                    None => return finish(SqpStatus::QpFailure, z, lambda, nu, f, iteration, residuals, start),
+                }
+            }
+            Err(status) => {
+                return finish(status, z, lambda, nu, f, iteration, residuals, start);
+            }
+        };
+
+        // Merit φ(z, λ) = f + λᵀc + ρ/2 ‖c‖², searched along (d, λ_qp − λ). Its slope is
+        // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −c except after an elastic step.
+        let d = &step.d;
+        let mut jd = vec![0.0; m];
+        if step.elastic {
+            for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
+                jd[row] += v * d[col];
+            }
+        } else {
+            for (jd, c) in jd.iter_mut().zip(&c) {
+                *jd = -c;
+            }
+        }
+        let c_sq: f64 = c.iter().map(|v| v * v).sum();
+        let c_jd = dot(&c, &jd);
+        let slope_without_rho = dot(&grad, d)
+            + dot(&lambda, &jd)
+            + c.iter().zip(&step.lambda).zip(&lambda).map(|((c, lq), l)| (lq - l) * c).sum::<f64>();
+        let curvature = hessian.quadratic_form(d).max(0.0);
+        // The smallest ρ that makes (d, λ_qp − λ) a descent direction, doubled; ρ may fall by
+        // half an iteration, since a ρ kept at its largest past value makes the merit all
+        // about feasibility and the steps tiny.
+        let needed = if c_jd < 0.0 { 2.0 * (slope_without_rho + 0.5 * curvature) / -c_jd } else { 0.0 };
+        rho = needed.max(0.5 * rho).max(settings.merit_penalty_min * f.abs().max(1.0));
+        let slope = slope_without_rho + rho * c_jd;
+        let merit0 = f + dot(&lambda, &c) + 0.5 * rho * c_sq;
+
+        let mut alpha = 1.0;
+        let accepted = loop {
+            for i in 0..n {
+                trial_z[i] = (z[i] + alpha * d[i]).clamp(lower[i], upper[i]);
+            }
+            let trial_f = nlp.objective(&trial_z);
+            nlp.constraints(&trial_z, &mut trial_c);
+            let trial_lambda_dot_c: f64 = trial_c
+                .iter()
+                .zip(lambda.iter().zip(&step.lambda))
+                .map(|(c, (l, lq))| (l + alpha * (lq - l)) * c)
+                .sum();
+            let trial_c_sq: f64 = trial_c.iter().map(|v| v * v).sum();
+            let merit = trial_f + trial_lambda_dot_c + 0.5 * rho * trial_c_sq;
+            if merit.is_finite() && merit <= merit0 + settings.armijo * alpha * slope.min(0.0) {
+                break Some(trial_f);
+            }
+            alpha *= 0.5;
+            if alpha < settings.min_step {
+                break None;
+            }
+        };
+        let Some(trial_f) = accepted else {
+            return finish(SqpStatus::LineSearchFailure, z, lambda, nu, f, iteration + 1, residuals, start);
+        };
+
+        tracing::trace!(
+            iteration,
+            qp_iterations = qp.solver.info.iterations,
+            qp_ms = qp.solver.info.solve_time * 1e3,
+            alpha,
+            rho,
+            exact,
+            elastic = step.elastic,
+            feasibility = residuals.feasibility,
+            stationarity = residuals.stationarity,
+            "sqp step"
+        );
+        std::mem::swap(&mut z, &mut trial_z);
+        std::mem::swap(&mut c, &mut trial_c);
+        f = trial_f;
+        for (l, lq) in lambda.iter_mut().zip(&step.lambda) {
+            *l += alpha * (lq - *l);
+        }
+        for (v, vq) in nu.iter_mut().zip(&step.nu) {
+            *v += alpha * (vq - *v);
+        }
+        nlp.gradient(&z, &mut grad);
+        nlp.jacobian_values(&z, &mut jac);
+        residuals = kkt_residuals(&grad, &jac_pattern, &jac, &c, &lambda, &nu, &z, &lower, &upper);
+        if residuals.feasibility <= settings.tol_feasibility
+            && residuals.stationarity <= settings.tol_stationarity
+            && residuals.complementarity <= settings.tol_complementarity
+        {
+            return finish(SqpStatus::Converged, z, lambda, nu, f, iteration + 1, residuals, start);
+        }
+    }
+    finish(SqpStatus::IterationLimit, z, lambda, nu, f, settings.max_iterations, residuals, start)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    status: SqpStatus,
+    z: Vec<f64>,
+    lambda: Vec<f64>,
+    bound_multipliers: Vec<f64>,
+    objective: f64,
+    iterations: usize,
+    residuals: KktResiduals,
+    start: Instant,
+) -> SqpResult {
+    SqpResult {
+        status,
+        z,
+        lambda,
+        bound_multipliers,
+        objective,
+        iterations,
+        residuals,
+        solve_ms: start.elapsed().as_secs_f64() * 1e3,
+    }
+}
+
+/// For each block, which of its variables appear in other blocks too.
+fn shared_variables(layout: &HessianLayout, n: usize) -> Vec<Vec<bool>> {
+    let mut count = vec![0usize; n];
+    for vars in &layout.blocks {
+        for &v in vars {
+            count[v] += 1;
+        }
+    }
+    layout.blocks.iter().map(|vars| vars.iter().map(|&v| count[v] > 1).collect()).collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(a, b)| a * b).sum()
+}
+
+fn norm_inf(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+/// Residuals of the first-order conditions at (z, λ, ν).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn kkt_residuals(
+    grad: &[f64],
+    jac_pattern: &[(usize, usize)],
+    jac: &[f64],
+    c: &[f64],
+    lambda: &[f64],
+    nu: &[f64],
+    z: &[f64],
+    lower: &[f64],
+    upper: &[f64],
+) -> KktResiduals {
+    let mut r: Vec<f64> = grad.iter().zip(nu).map(|(g, v)| g + v).collect();
+    for (&(row, col), v) in jac_pattern.iter().zip(jac) {
+        r[col] += v * lambda[row];
+    }
+    let complementarity = (0..z.len())
+        .map(|i| {
+            if nu[i] > 0.0 {
+                nu[i] * (upper[i] - z[i]).min(1e20)
+            } else {
+                -nu[i] * (z[i] - lower[i]).min(1e20)
+            }
+        })
+        .fold(0.0, f64::max);
+    KktResiduals {
+        feasibility: norm_inf(c),
+        stationarity: norm_inf(&r) / norm_inf(grad).max(1.0),
+        complementarity,
+    }
+}
+
+/// Make the dense symmetric `k × k` block positive semidefinite in place.
+///
+/// `shared[r]` marks local variables that other blocks use too (a free final time, say).
+/// The private part is split into the connected components of its nonzero pattern, and
+/// each component's eigenvalues are projected or mirrored to at least `floor` (the
+/// quadcopter's blocks are mostly zero, and small components decompose cheaply). The
+/// shared part is then handled through the Schur complement: cross curvature along
+/// well-curved private directions is kept and paid for on the shared diagonal (the
+/// smallest change that keeps the block semidefinite), and cross terms along directions
+/// with too little curvature ([`SCHUR_CURVATURE_RATIO`]) are dropped, since keeping them would
+/// need an unbounded shared curvature.
+pub fn convexify(block: &mut [f64], k: usize, shared: &[bool], how: Convexification, floor: f64) {
+    let fix = |lambda: f64| match how {
+        Convexification::Project => lambda.max(floor),
+        Convexification::Mirror => lambda.abs().max(floor),
+    };
+    let shared_vars: Vec<usize> = (0..k).filter(|&r| shared[r]).collect();
+    let ns = shared_vars.len();
+    let mut schur = vec![0.0; ns * ns];
+    let mut component = vec![usize::MAX; k];
+    let mut members = Vec::with_capacity(k);
+    for seed in 0..k {
+        if shared[seed] || component[seed] != usize::MAX {
+            continue;
+        }
+        members.clear();
+        members.push(seed);
+        component[seed] = seed;
+        let mut head = 0;
+        while head < members.len() {
+            let r = members[head];
+            head += 1;
+            for s in 0..k {
+                if !shared[s] && component[s] == usize::MAX && block[r * k + s] != 0.0 {
+                    component[s] = seed;
+                    members.push(s);
+                }
+            }
+        }
+        let size = members.len();
+        let (values, vectors) = if size == 1 {
+            let i = members[0];
+            (nalgebra::DVector::from_element(1, block[i * k + i]), nalgebra::DMatrix::from_element(1, 1, 1.0))
+        } else {
+            let sub = nalgebra::DMatrix::from_fn(size, size, |r, s| block[members[r] * k + members[s]]);
+            let eig = sub.symmetric_eigen();
+            (eig.eigenvalues, eig.eigenvectors)
+        };
+        let fixed = values.map(fix);
+        let scale = fixed.max();
+        for r in 0..size {
+            for s in 0..size {
+                block[members[r] * k + members[s]] =
+                    (0..size).map(|e| vectors[(r, e)] * fixed[e] * vectors[(s, e)]).sum();
+            }
+        }
+        for e in 0..size {
+            // a = vᵀC: the cross curvature between eigen-direction e and each shared variable.
+            let a: Vec<f64> = shared_vars
+                .iter()
+                .map(|&t| (0..size).map(|r| vectors[(r, e)] * block[members[r] * k + t]).sum())
+                .collect();
+            if a.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            if fixed[e] >= SCHUR_CURVATURE_RATIO * scale && fixed[e] > floor {
+                for (i, ai) in a.iter().enumerate() {
+                    for (j, aj) in a.iter().enumerate() {
+                        schur[i * ns + j] += ai * aj / fixed[e];
+                    }
+                }
+            } else {
+                for (i, &t) in shared_vars.iter().enumerate() {
+                    for r in 0..size {
+                        let v = block[members[r] * k + t] - vectors[(r, e)] * a[i];
+                        block[members[r] * k + t] = v;
+                        block[t * k + members[r]] = v;
+                    }
+                }
+            }
+        }
+    }
+    if ns == 0 {
+        return;
+    }
+    // The shared diagonal block must dominate the Schur term: D' = S + fix(D − S).
+    let gap = nalgebra::DMatrix::from_fn(ns, ns, |i, j| block[shared_vars[i] * k + shared_vars[j]] - schur[i * ns + j]);
+    let eig = gap.symmetric_eigen();
+    let needs_change = eig.eigenvalues.iter().any(|&l| l < floor);
+    if needs_change {
+        let fixed = eig.eigenvalues.map(|l| l.max(floor));
+        for i in 0..ns {
+            for j in 0..ns {
+                let g: f64 = (0..ns).map(|e| eig.eigenvectors[(i, e)] * fixed[e] * eig.eigenvectors[(j, e)]).sum();
+                block[shared_vars[i] * k + shared_vars[j]] = schur[i * ns + j] + g;
+            }
+        }
+    }
+}
+
+/// Cross terms with shared variables are kept only along private directions whose
+/// curvature is at least this fraction of the block's largest.
+const SCHUR_CURVATURE_RATIO: f64 = 1e-3;
+
+struct QpStep {
+    d: Vec<f64>,
+    lambda: Vec<f64>,
+    nu: Vec<f64>,
+    /// Whether the step came from the elastic QP (and so may not satisfy J d = −c).
+    elastic: bool,
+}
+
+impl QpWorkspace {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        n: usize,
+        m: usize,
+        hessian: &Hessian,
+        jac_pattern: &[(usize, usize)],
+        lower: &[f64],
+        upper: &[f64],
+        settings: &SqpSettings,
+        elastic: bool,
+    ) -> Option<Self> {
+        let vars = if elastic { n + 2 * m } else { n };
+        // P: the Hessian's pattern, then the elastic variables' diagonal in columns n.. .
+        let elastic_vars = n..vars;
+        let mut p_entries = hessian.pattern.entries();
+        p_entries.extend(elastic_vars.clone().map(|v| (v, v)));
+        let p = csc_from_entries(vars, vars, &mut p_entries);
+
+        // A: the Jacobian (with −I, +I on the elastic variables), then +I rows for finite
+        // upper bounds, −I rows for finite lower bounds, −I rows for p, n ≥ 0.
+        let upper_rows: Vec<usize> = (0..n).filter(|&i| upper[i].is_finite()).collect();
+        let mut lower_rows: Vec<usize> = (0..n).filter(|&i| lower[i].is_finite()).collect();
+        lower_rows.extend(elastic_vars.clone());
+        let rows = m + upper_rows.len() + lower_rows.len();
+        let mut a_entries: Vec<(usize, usize)> = jac_pattern.to_vec();
+        if elastic {
+            a_entries.extend((0..m).flat_map(|r| [(r, n + r), (r, n + m + r)]));
+        }
+        a_entries.extend(upper_rows.iter().enumerate().map(|(k, &i)| (m + k, i)));
+        a_entries.extend(lower_rows.iter().enumerate().map(|(k, &i)| (m + upper_rows.len() + k, i)));
+        let a = csc_from_entries(rows, vars, &mut a_entries);
+        let jac_map: Vec<usize> = jac_pattern.iter().map(|&(r, c)| a.position(r, c)).collect();
+        let mut a_values = vec![0.0; a.nnz()];
+        if elastic {
+            for r in 0..m {
+                a_values[a.position(r, n + r)] = -1.0;
+                a_values[a.position(r, n + m + r)] = 1.0;
+            }
+        }
+        for (k, &i) in upper_rows.iter().enumerate() {
+            a_values[a.position(m + k, i)] = 1.0;
+        }
+        for (k, &i) in lower_rows.iter().enumerate() {
+            a_values[a.position(m + upper_rows.len() + k, i)] = -1.0;
+        }
+
+        let cones = [SupportedConeT::ZeroConeT(m), SupportedConeT::NonnegativeConeT(rows - m)];
+        // Placeholder values only fix the structure: the first iteration overwrites them all.
+        // A unit diagonal in P and a Jacobian of ones keep the initial equilibration sane.
+        let mut p_init = p.to_clarabel(vec![0.0; p.nnz()]);
+        for col in 0..vars {
+            for idx in p_init.colptr[col]..p_init.colptr[col + 1] {
+                if p_init.rowval[idx] == col {
+                    p_init.nzval[idx] = 1.0;
+                }
+            }
+        }
+        let mut a_init_values = a_values.clone();
+        for &k in &jac_map {
+            a_init_values[k] = 1.0;
+        }
+        let a_init = a.to_clarabel(a_init_values);
+        let solver = DefaultSolver::new(
+            &p_init,
+            &vec![0.0; vars],
+            &a_init,
+            &vec![0.0; rows],
+            &cones,
+            qp_settings(settings, settings.qp_tol_loose),
+        )
+        .ok()?;
+        Some(Self {
+            solver,
+            n,
+            m,
+            elastic,
+            p_values: vec![0.0; p.nnz()],
+            a_values,
+            jac_map,
+            q: vec![0.0; vars],
+            b: vec![0.0; rows],
+            upper_rows,
+            lower_rows,
+        })
+    }
+
+    /// Solve the QP `min ½dᵀPd + gradᵀd` at `z`. `elastic_weight` is the price of constraint
+    /// violation in elastic mode.
+    #[allow(clippy::too_many_arguments)]
+    fn solve(
+        &mut self,
+        hessian: &Hessian,
+        jac: &[f64],
+        grad: &[f64],
+        c: &[f64],
+        z: &[f64],
+        lower: &[f64],
+        upper: &[f64],
+        tol: f64,
+        elastic_weight: f64,
+        settings: &SqpSettings,
+    ) -> Result<QpStep, SqpStatus> {
+        let (n, m) = (self.n, self.m);
+        let base = hessian.values.len();
+        self.p_values[..base].copy_from_slice(&hessian.values);
+        self.p_values[base..].fill(settings.min_curvature);
+        for (&pos, v) in self.jac_map.iter().zip(jac) {
+            self.a_values[pos] = *v;
+        }
+        self.q[..n].copy_from_slice(grad);
+        self.q[n..].fill(elastic_weight);
+        for (b, c) in self.b.iter_mut().zip(c) {
+            *b = -c;
+        }
+        for (k, &i) in self.upper_rows.iter().enumerate() {
+            self.b[m + k] = upper[i] - z[i];
+        }
+        let offset = m + self.upper_rows.len();
+        for (k, &i) in self.lower_rows.iter().enumerate() {
+            self.b[offset + k] = if i < n { z[i] - lower[i] } else { 0.0 };
+        }
+        let updated = self
+            .solver
+            .update_P(&self.p_values)
+            .and_then(|_| self.solver.update_A(&self.a_values))
+            .and_then(|_| self.solver.update_q(&self.q))
+            .and_then(|_| self.solver.update_b(&self.b));
+        if updated.is_err() || self.solver.update_settings(qp_settings(settings, tol)).is_err() {
+            return Err(SqpStatus::QpFailure);
+        }
+        self.solver.solve();
+        match self.solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                return Err(SqpStatus::Infeasible);
+            }
+            _ => return Err(SqpStatus::QpFailure),
+        }
+        let sol = &self.solver.solution;
+        let mut nu = vec![0.0; n];
+        for (k, &i) in self.upper_rows.iter().enumerate() {
+            nu[i] += sol.z[m + k];
+        }
+        for (k, &i) in self.lower_rows.iter().enumerate() {
+            if i < n {
+                nu[i] -= sol.z[offset + k];
+            }
+        }
+        Ok(QpStep {
+            d: sol.x[..n].to_vec(),
+            lambda: sol.z[..m].to_vec(),
+            nu,
+            elastic: self.elastic,
+        })
+    }
+}
+
+fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
+    DefaultSettingsBuilder::default()
+        .verbose(false)
+        .presolve_enable(false)
+        .input_sparse_dropzeros(false)
+        .max_iter(settings.qp_max_iterations)
+        .tol_gap_abs(tol)
+        .tol_gap_rel(tol)
+        .tol_feas(tol)
+        .tol_ktratio(tol.max(1e-8))
+        .build()
+        .expect("QP settings are valid by construction")
+}
+
+/// The QP's P: the Lagrangian Hessian blocks plus ρJᵀJ plus a small diagonal, in clarabel's
+/// upper-triangular CSC, with a profile Cholesky factorisation to test definiteness.
+struct Hessian {
+    pattern: CscPattern,
+    /// For block k, local upper-triangle entry (r, s), r ≤ s, in row-major order: its position.
+    block_map: Vec<Vec<usize>>,
+    /// Pairs of Jacobian entries in one row, (entry a, entry b, position of their product).
+    jtj: Vec<(usize, usize, usize)>,
+    diagonal: Vec<usize>,
+    values: Vec<f64>,
+    rho: f64,
+    /// Row i of the lower-triangular profile holds columns first[i]..=i at offset[i].
+    first: Vec<usize>,
+    offset: Vec<usize>,
+    factor: Vec<f64>,
+}
+
+impl Hessian {
+    fn new(n: usize, layout: &HessianLayout, jac_pattern: &[(usize, usize)]) -> Self {
+        let mut entries: Vec<(usize, usize)> = (0..n).map(|i| (i, i)).collect();
+        for block in &layout.blocks {
+            for (r, &vr) in block.iter().enumerate() {
+                for &vs in &block[r..] {
+                    entries.push((vr.min(vs), vr.max(vs)));
+                }
+            }
+        }
+        let mut rows: Vec<Vec<(usize, usize)>> = Vec::new();
+        for (k, &(row, col)) in jac_pattern.iter().enumerate() {
+            if rows.len() <= row {
+                rows.resize(row + 1, Vec::new());
+            }
+            rows[row].push((k, col));
+        }
+        for row in &rows {
+            for (i, &(_, a)) in row.iter().enumerate() {
+                for &(_, b) in &row[i..] {
+                    entries.push((a.min(b), a.max(b)));
+                }
+            }
+        }
+        let pattern = csc_from_entries(n, n, &mut entries);
+        let block_map = layout
+            .blocks
+            .iter()
+            .map(|block| {
+                let mut map = Vec::new();
+                for (r, &vr) in block.iter().enumerate() {
+                    for &vs in &block[r..] {
+                        map.push(pattern.position(vr.min(vs), vr.max(vs)));
+                    }
+                }
+                map
+            })
+            .collect();
+        let mut jtj = Vec::new();
+        for row in &rows {
+            for (i, &(ka, a)) in row.iter().enumerate() {
+                for &(kb, b) in &row[i..] {
+                    jtj.push((ka, kb, pattern.position(a.min(b), a.max(b))));
+                }
+            }
+        }
+        let diagonal = (0..n).map(|i| pattern.position(i, i)).collect();
+        // Column j of the upper triangle is row j of the lower one; its first row index
+        // is where that row's profile starts.
+        let first: Vec<usize> = (0..n).map(|j| pattern.rowval[pattern.colptr[j]]).collect();
+        let mut offset = Vec::with_capacity(n + 1);
+        offset.push(0);
+        for (j, &f) in first.iter().enumerate() {
+            offset.push(offset[j] + (j - f + 1));
+        }
+        let factor = vec![0.0; offset[n]];
+        let values = vec![0.0; pattern.nnz()];
+        Self { pattern, block_map, jtj, diagonal, values, rho: 0.0, first, offset, factor }
+    }
+
+    fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, floor: f64) {
+        self.rho = rho;
+        self.values.fill(0.0);
+        for (block, map) in blocks.iter().zip(&self.block_map) {
+            let k = (block.len() as f64).sqrt() as usize;
+            let mut e = 0;
+            for r in 0..k {
+                for s in r..k {
+                    self.values[map[e]] += block[r * k + s];
+                    e += 1;
+                }
+            }
+        }
+        for &(a, b, pos) in &self.jtj {
+            // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
+            self.values[pos] += rho * jac[a] * jac[b];
+        }
+        for &pos in &self.diagonal {
+            self.values[pos] += floor;
+        }
+    }
+
+    /// Profile Cholesky: succeeds exactly when P is positive definite (to rounding).
+    fn is_positive_definite(&mut self) -> bool {
+        let n = self.first.len();
+        self.factor.fill(0.0);
+        for j in 0..n {
+            for idx in self.pattern.colptr[j]..self.pattern.colptr[j + 1] {
+                let i = self.pattern.rowval[idx];
+                self.factor[self.offset[j] + (i - self.first[j])] = self.values[idx];
+            }
+        }
+        for i in 0..n {
+            let (fi, oi) = (self.first[i], self.offset[i]);
+            for j in fi..=i {
+                let (fj, oj) = (self.first[j], self.offset[j]);
+                let start = fi.max(fj);
+                let mut sum = self.factor[oi + (j - fi)];
+                for k in start..j {
+                    sum -= self.factor[oi + (k - fi)] * self.factor[oj + (k - fj)];
+                }
+                if j < i {
+                    self.factor[oi + (j - fi)] = sum / self.factor[oj + (j - fj)];
+                } else if sum > 0.0 && sum.is_finite() {
+                    self.factor[oi + (i - fi)] = sum.sqrt();
+                } else {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// dᵀPd.
+    fn quadratic_form(&self, d: &[f64]) -> f64 {
+        let mut total = 0.0;
+        for j in 0..self.first.len() {
+            for idx in self.pattern.colptr[j]..self.pattern.colptr[j + 1] {
+                let i = self.pattern.rowval[idx];
+                let v = self.values[idx] * d[i] * d[j];
+                total += if i == j { v } else { 2.0 * v };
+            }
+        }
+        total
+    }
+}
+
+/// A sparsity pattern in compressed-column form, before values are attached.
+struct CscPattern {
+    rows: usize,
+    cols: usize,
+    colptr: Vec<usize>,
+    rowval: Vec<usize>,
+}
+
+fn csc_from_entries(rows: usize, cols: usize, entries: &mut Vec<(usize, usize)>) -> CscPattern {
+    entries.sort_unstable_by_key(|&(r, c)| (c, r));
+    entries.dedup();
+    let mut colptr = vec![0; cols + 1];
+    for &(_, c) in entries.iter() {
+        colptr[c + 1] += 1;
+    }
+    for c in 0..cols {
+        colptr[c + 1] += colptr[c];
+    }
+    CscPattern {
+        rows,
+        cols,
+        colptr,
+        rowval: entries.iter().map(|&(r, _)| r).collect(),
+    }
+}
+
+impl CscPattern {
+    fn entries(&self) -> Vec<(usize, usize)> {
+        (0..self.cols)
+            .flat_map(|c| self.rowval[self.colptr[c]..self.colptr[c + 1]].iter().map(move |&r| (r, c)))
+            .collect()
+    }
+
+    fn nnz(&self) -> usize {
+        self.rowval.len()
+    }
+
+    fn position(&self, row: usize, col: usize) -> usize {
+        let range = self.colptr[col]..self.colptr[col + 1];
+        let offset = self.rowval[range.clone()]
+            .binary_search(&row)
+            .expect("entry belongs to the pattern");
+        range.start + offset
+    }
+
+    fn to_clarabel(&self, values: Vec<f64>) -> CscMatrix<f64> {
+        CscMatrix::new(self.rows, self.cols, self.colptr.clone(), self.rowval.clone(), values)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hock–Schittkowski problem 71-like test with only equalities and bounds:
+    /// min (z0 − 1)² + (z1 − 2)² + z0 z1 s.t. z0² + z1² = 4, 0 ≤ z ≤ 10 ... kept small and generic.
+    struct Circle;
+
+    impl Nlp for Circle {
+        fn num_variables(&self) -> usize {
+            2
+        }
+        fn num_constraints(&self) -> usize {
+            1
+        }
+        fn bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
+            lower.copy_from_slice(&[0.0, f64::NEG_INFINITY]);
+            upper.copy_from_slice(&[10.0, f64::INFINITY]);
+        }
+        fn objective(&self, z: &[f64]) -> f64 {
+            // Rosenbrock-like valley: nonconvex Lagrangian along the circle.
+            (z[0] - 3.0).powi(2) + 10.0 * (z[1] - z[0] * z[0]).powi(2)
+        }
+        fn gradient(&self, z: &[f64], g: &mut [f64]) {
+            let r = z[1] - z[0] * z[0];
+            g[0] = 2.0 * (z[0] - 3.0) - 40.0 * z[0] * r;
+            g[1] = 20.0 * r;
+        }
+        fn constraints(&self, z: &[f64], c: &mut [f64]) {
+            c[0] = z[0] * z[0] + z[1] * z[1] - 4.0;
+        }
+        fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+            vec![(0, 0), (0, 1)]
+        }
+        fn jacobian_values(&self, z: &[f64], v: &mut [f64]) {
+            v[0] = 2.0 * z[0];
+            v[1] = 2.0 * z[1];
+        }
+        fn hessian_layout(&self) -> HessianLayout {
+            HessianLayout { blocks: vec![vec![0, 1]] }
+        }
+        fn hessian_values(&self, z: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]) {
+            let r = z[1] - z[0] * z[0];
+            let b = &mut blocks[0];
+            b[0] = sigma * (2.0 - 40.0 * r + 80.0 * z[0] * z[0]) + 2.0 * lambda[0];
+            b[1] = sigma * (-40.0 * z[0]);
+            b[2] = b[1];
+            b[3] = sigma * 20.0 + 2.0 * lambda[0];
+        }
+    }
+
+    #[test]
+    fn converges_on_a_small_nonconvex_problem_from_a_poor_start() {
+        let result = solve(&Circle, &[9.0, -7.0], &SqpSettings::default());
+        assert_eq!(result.status, SqpStatus::Converged, "{result:?}");
+        let z = &result.z;
+        assert!((z[0] * z[0] + z[1] * z[1] - 4.0).abs() < 1e-9);
+        assert!(result.residuals.stationarity < 1e-6);
+        // Stationarity of the Lagrangian holds with the reported multiplier.
+        let mut g = [0.0; 2];
+        Circle.gradient(z, &mut g);
+        let l = result.lambda[0];
+        assert!((g[0] + 2.0 * z[0] * l + result.bound_multipliers[0]).abs() < 1e-5);
+        assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-5);
+    }
+
+    #[test]
+    fn convexify_gives_positive_definite_blocks_and_keeps_definite_ones() {
+        for how in [Convexification::Project, Convexification::Mirror] {
+            let mut b = vec![0.0, 3.0, 0.0, 3.0, 1.0, 0.0, 0.0, 0.0, -2.0];
+            convexify(&mut b, 3, &[false; 3], how, 1e-6);
+            let m = nalgebra::DMatrix::from_row_slice(3, 3, &b);
+            let min = m.symmetric_eigen().eigenvalues.min();
+            assert!(min >= 1e-6 - 1e-12, "{how:?}: {min}");
+            let mut pd = vec![2.0, 0.5, 0.5, 1.0];
+            let before = pd.clone();
+            convexify(&mut pd, 2, &[false; 2], how, 1e-6);
+            for (a, b) in pd.iter().zip(&before) {
+                assert!((a - b).abs() < 1e-12);
+            }
+        }
+    }
+}
