@@ -41,7 +41,9 @@ The NLP (paper eq. 2, Tables 2 and 3):
     bounds.
 
 Timing: IPOPT's own wall time (CasADi stat t_wall_total, nlpsol construction
-excluded); the worker's figure is the solve_ms it reports per case. Function
+excluded); the worker's figure is the solve_ms it reports per case (ladder
+retries included). bench alternates chunks of cases between the two so that
+load from other processes on a shared machine falls on both alike. Function
 evaluations run in CasADi's SX virtual machine (no JIT code generation).
 """
 
@@ -312,7 +314,9 @@ def percentile(values, q):
 
 
 def fmt(v, spec):
-    return format(v, spec) if v is not None and not (isinstance(v, float) and math.isnan(v)) else "-"
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-".rjust(int(spec.split(".")[0]))
+    return format(v, spec)
 
 
 def cmd_check_example(args):
@@ -348,8 +352,10 @@ def cmd_crosscheck(args):
 
     print(f"crosscheck {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
           f"worker {worker}")
+    print("dJ/J = (J worker - J ipopt) / J ipopt, dT = T worker - T ipopt (s); defect w = max collocation, "
+          "boundary and time-grid residual of the worker's trajectory in this transcription")
     print(f"{'case':>4} {'x0 [x, vx, z, vz, theta]':>38} | {'J worker':>10} {'J ipopt':>10} "
-          f"{'|dJ|/J':>9} | {'T worker':>8} {'T ipopt':>8} {'|dT|':>9} | {'status worker':>16} "
+          f"{'dJ/J':>9} | {'T worker':>8} {'T ipopt':>8} {'dT':>9} | {'status worker':>16} "
           f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9}")
     rel_dj, abs_dt, both, different, reeval_err, defects = [], [], 0, [], [], []
     for i, (x0, row) in enumerate(zip(cases, rows)):
@@ -359,19 +365,19 @@ def cmd_crosscheck(args):
         r_ok = ref["status"] == "converged"
         dj = dt = math.nan
         if row["J"] is not None and row["T"] is not None:
-            dj = abs(row["J"] - ref["J"]) / abs(ref["J"])
-            dt = abs(row["T"] - ref["T"])
+            dj = (row["J"] - ref["J"]) / abs(ref["J"])
+            dt = row["T"] - ref["T"]
         if w_ok and r_ok:
             both += 1
-            rel_dj.append(dj)
-            abs_dt.append(dt)
+            rel_dj.append(abs(dj))
+            abs_dt.append(abs(dt))
             defects.append(defect)
             reeval_err.append(abs(j_re - row["J"]) / abs(row["J"]))
-            if dj > args.optimum_tol:
+            if abs(dj) > args.optimum_tol:
                 different.append((i, row["J"], ref["J"]))
         x0s = "[" + ", ".join(f"{v:6.2f}" for v in x0) + "]"
-        print(f"{i:>4} {x0s:>38} | {fmt(row['J'], '10.4f')} {ref['J']:10.4f} {fmt(dj, '9.2e')} | "
-              f"{fmt(row['T'], '8.4f')} {ref['T']:8.4f} {fmt(dt, '9.2e')} | {row['status']:>16} "
+        print(f"{i:>4} {x0s:>38} | {fmt(row['J'], '10.4f')} {ref['J']:10.4f} {fmt(dj, '9.1e')} | "
+              f"{fmt(row['T'], '8.4f')} {ref['T']:8.4f} {fmt(dt, '9.1e')} | {row['status']:>16} "
               f"{ref['status']:>16} | {fmt(defect, '8.1e')} {fmt(j_re, '9.4f')}")
 
     w_conv = sum(r["status"] == "converged" for r in rows)
@@ -399,15 +405,20 @@ def cmd_bench(args):
     tr = Transcription(args.nodes)
     target = np.asarray(args.target, float)
     cases = worker_sample(worker, args.n, args.seed)
-    rows = worker_solve(worker, args.objective, cases, args.nodes, target)
-    refs = [tr.solve(args.objective, x0, target) for x0 in cases]
+    # Alternate chunks between the two solvers so that load from other processes on
+    # this shared machine falls on both sides alike.
+    rows, refs = [], []
+    for start in range(0, args.n, args.chunk):
+        chunk = cases[start : start + args.chunk]
+        rows += worker_solve(worker, args.objective, chunk, args.nodes, target)
+        refs += [tr.solve(args.objective, x0, target) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
     r_ms = [r["solve_ms"] for r in refs]
     w_conv = sum(r["status"] == "converged" for r in rows)
     r_conv = sum(r["status"] == "converged" for r in refs)
     print(f"bench {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
-          f"one thread each, worker {worker}")
+          f"one thread each, alternating in chunks of {args.chunk}, worker {worker}")
     print(timing_line("worker", w_ms, w_conv, args.n))
     if all("attempts" in r for r in rows):
         first = sum(r["status"] == "converged" and r["attempts"] == 1 for r in rows)
@@ -416,6 +427,11 @@ def cmd_bench(args):
     print(f"speed ratio ipopt/worker: median {statistics.median(r_ms) / statistics.median(w_ms):.2f}x, "
           f"p90 {percentile(r_ms, 90) / percentile(w_ms, 90):.2f}x, "
           f"max {max(r_ms) / max(w_ms):.2f}x")
+    for name, results in (("worker", rows), ("ipopt", refs)):
+        for i, r in enumerate(results):
+            if r["status"] != "converged":
+                print(f"  not converged, {name}: case {i} x0 {np.round(cases[i], 4).tolist()} "
+                      f"status {r['status']}" + (f" stages {r['stages']}" if "stages" in r else ""))
     print(f"mean iterations: worker {statistics.mean(r['iterations'] for r in rows):.1f}, "
           f"ipopt {statistics.mean(r['iterations'] for r in refs):.1f}")
     return 0
@@ -447,10 +463,15 @@ def main():
     common(cc, True)
     cc.add_argument("--optimum-tol", type=float, default=1e-4,
                     help="|dJ|/J above which two converged solutions count as different local optima")
-    common(sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases"), True)
+    bench = sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases")
+    common(bench, True)
+    bench.add_argument("--chunk", type=int, default=10,
+                       help="cases per alternation between worker and IPOPT (default 10)")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")
+    if getattr(args, "chunk", 1) < 1:
+        parser.error(f"--chunk: must be at least 1, got {args.chunk}")
     modes = {"check-example": cmd_check_example, "crosscheck": cmd_crosscheck, "bench": cmd_bench}
     return modes[args.mode](args)
 
