@@ -3,6 +3,7 @@
 //! [`dynamics`] → [`transcription`] (Hermite–Simpson NLP) → [`sqp`] (our SQP over clarabel)
 //! → [`ocp`] (the QOC and TOC problems, continuation and retry ladder).
 
+pub mod cli;
 pub mod dynamics;
 pub mod error;
 pub mod ocp;

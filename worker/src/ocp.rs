@@ -77,10 +77,10 @@ impl Default for OcpSettings {
             final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
             toc_stage1: SqpSettings::builder()
-                .max_iterations(60)
-                .tol_feasibility(1e-6)
-                .tol_stationarity(1e-4)
-                .tol_complementarity(1e-4)
+                .max_iterations(30)
+                .tol_feasibility(1e-5)
+                .tol_stationarity(1e-3)
+                .tol_complementarity(1e-3)
                 .build(),
             retry_ladder: true,
         }
@@ -107,6 +107,10 @@ pub struct Solution {
     pub t: Vec<f64>,
     pub x: Vec<State>,
     pub u: Vec<[f64; 2]>,
+    /// Multipliers of the final NLP's constraints (L = J + λᵀc, rows as in
+    /// [`HermiteSimpson`]): costate estimates, e.g. λ(T) = those of the terminal condition.
+    #[serde(skip)]
+    pub multipliers: Vec<f64>,
 }
 
 impl Solution {
@@ -137,30 +141,78 @@ pub fn initial_guess(nlp: &HermiteSimpson, time_scale: f64) -> Vec<f64> {
     z
 }
 
+/// Where a rung of the retry ladder starts from.
+#[derive(Debug, Clone, Copy)]
+enum Start {
+    /// [`initial_guess`] with this final-time scale.
+    StraightLine(f64),
+    /// TOC only: the QOC solution of the same problem, smooth and feasible.
+    QocSolution,
+}
+
 /// One rung of the retry ladder.
 #[derive(Debug, Clone, Copy)]
 struct Rung {
-    time_scale: f64,
+    start: Start,
     convexification: Convexification,
 }
 
-const LADDER: [Rung; 5] = [
-    Rung { time_scale: 1.0, convexification: Convexification::Mirror },
-    Rung { time_scale: 1.6, convexification: Convexification::Mirror },
-    Rung { time_scale: 0.6, convexification: Convexification::Mirror },
-    Rung { time_scale: 1.0, convexification: Convexification::Project },
-    Rung { time_scale: 2.5, convexification: Convexification::Project },
+const LADDER: [Rung; 6] = [
+    Rung {
+        start: Start::StraightLine(1.0),
+        convexification: Convexification::Mirror,
+    },
+    Rung {
+        start: Start::QocSolution,
+        convexification: Convexification::Mirror,
+    },
+    Rung {
+        start: Start::StraightLine(1.6),
+        convexification: Convexification::Mirror,
+    },
+    Rung {
+        start: Start::StraightLine(0.6),
+        convexification: Convexification::Mirror,
+    },
+    Rung {
+        start: Start::StraightLine(1.0),
+        convexification: Convexification::Project,
+    },
+    Rung {
+        start: Start::StraightLine(2.5),
+        convexification: Convexification::Project,
+    },
 ];
 
-fn transcription(objective_weights: CostWeights, x0: &State, target: &State, settings: &OcpSettings) -> HermiteSimpson {
-    HermiteSimpson::new(settings.params, settings.nodes, *x0, *target, objective_weights, settings.final_time)
+fn transcription(
+    objective_weights: CostWeights,
+    x0: &State,
+    target: &State,
+    settings: &OcpSettings,
+) -> HermiteSimpson {
+    HermiteSimpson::new(
+        settings.params,
+        settings.nodes,
+        *x0,
+        *target,
+        objective_weights,
+        settings.final_time,
+    )
 }
 
 /// The cost weights of an objective's final stage.
 pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights {
     match objective {
-        Objective::Qoc => CostWeights { time: 0.0, thrust_sq: 1.0, pitch_rate_sq: 1.0 },
-        Objective::Toc => CostWeights { time: 1.0, thrust_sq: 0.0, pitch_rate_sq: settings.toc_alpha },
+        Objective::Qoc => CostWeights {
+            time: 0.0,
+            thrust_sq: 1.0,
+            pitch_rate_sq: 1.0,
+        },
+        Objective::Toc => CostWeights {
+            time: 1.0,
+            thrust_sq: 0.0,
+            pitch_rate_sq: settings.toc_alpha,
+        },
     }
 }
 
@@ -168,35 +220,79 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
-    let rungs = if settings.retry_ladder { &LADDER[..] } else { &LADDER[..1] };
+    let rungs = if settings.retry_ladder {
+        &LADDER[..]
+    } else {
+        &LADDER[..1]
+    };
     let mut iterations = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     for rung in rungs {
-        attempts += 1;
         let mut sqp_settings = settings.sqp;
         sqp_settings.convexification = rung.convexification;
-        let guess = initial_guess(&nlp, rung.time_scale);
-        let result = match objective {
-            Objective::Qoc => sqp::solve(&nlp, &guess, &sqp_settings),
-            Objective::Toc => {
-                let stage1 = transcription(CostWeights { time: 1.0, thrust_sq: 0.0, pitch_rate_sq: 0.0 }, x0, target, settings);
+        let result = match (objective, rung.start) {
+            (Objective::Qoc, Start::QocSolution) => continue,
+            (Objective::Qoc, Start::StraightLine(scale)) => {
+                sqp::solve(&nlp, &initial_guess(&nlp, scale), &sqp_settings)
+            }
+            (Objective::Toc, Start::QocSolution) => {
+                let qoc_settings = OcpSettings {
+                    retry_ladder: false,
+                    ..*settings
+                };
+                let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
+                iterations += qoc.iterations;
+                if !qoc.converged() {
+                    continue;
+                }
+                let qoc_nlp =
+                    transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
+                let z = qoc_nlp.pack(&qoc.x, &qoc.u, qoc.final_time);
+                sqp::solve(
+                    &nlp,
+                    &z,
+                    &SqpSettings {
+                        trust_radius_initial: 1.0,
+                        ..sqp_settings
+                    },
+                )
+            }
+            (Objective::Toc, Start::StraightLine(scale)) => {
+                let guess = initial_guess(&nlp, scale);
+                let stage1 = transcription(
+                    CostWeights {
+                        time: 1.0,
+                        thrust_sq: 0.0,
+                        pitch_rate_sq: 0.0,
+                    },
+                    x0,
+                    target,
+                    settings,
+                );
                 let mut stage1_settings = settings.toc_stage1;
                 stage1_settings.convexification = rung.convexification;
                 let first = sqp::solve(&stage1, &guess, &stage1_settings);
                 iterations += first.iterations;
                 tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
-                // Stage 1's multipliers only help when it converged; its iterate helps whenever
-                // it is near feasible.
+                // Stage 1's iterate helps whenever it is near feasible, and then needs no
+                // trust region; its multipliers only help when it converged.
+                let near =
+                    first.z.iter().all(|v| v.is_finite()) && first.residuals.feasibility < 1e-2;
+                let warm = SqpSettings {
+                    trust_radius_initial: 1.0,
+                    ..sqp_settings
+                };
                 if first.status == SqpStatus::Converged {
-                    sqp::solve_warm(&nlp, &first.z, Some(&first.lambda), &sqp_settings)
-                } else if first.z.iter().all(|v| v.is_finite()) && first.residuals.feasibility < 1e-2 {
-                    sqp::solve(&nlp, &first.z, &sqp_settings)
+                    sqp::solve_warm(&nlp, &first.z, Some(&first.lambda), &warm)
+                } else if near {
+                    sqp::solve(&nlp, &first.z, &warm)
                 } else {
                     sqp::solve(&nlp, &guess, &sqp_settings)
                 }
             }
         };
+        attempts += 1;
         iterations += result.iterations;
         tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
         let done = result.status == SqpStatus::Converged;
@@ -222,7 +318,11 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
         x0: nlp.x0,
         target: nlp.target,
         status: result.status,
-        cost: if result.status == SqpStatus::Converged { result.objective } else { f64::NAN },
+        cost: if result.status == SqpStatus::Converged {
+            result.objective
+        } else {
+            f64::NAN
+        },
         final_time,
         iterations: result.iterations,
         attempts: 1,
@@ -231,5 +331,6 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
         t: nlp.grid(final_time),
         x: (0..points).map(|j| nlp.state(z, j)).collect(),
         u: (0..points).map(|j| nlp.control(z, j)).collect(),
+        multipliers: result.lambda.clone(),
     }
 }

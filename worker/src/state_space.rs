@@ -95,7 +95,11 @@ mod tests {
             let mean = a.iter().map(|x| x[i]).sum::<f64>() / a.len() as f64;
             let mid = 0.5 * (space.lower[i] + space.upper[i]);
             let se = (space.upper[i] - space.lower[i]) / (12.0f64 * 1000.0).sqrt();
-            assert!((mean - mid).abs() < 4.0 * se, "{} mean {mean}", STATE_NAMES[i]);
+            assert!(
+                (mean - mid).abs() < 4.0 * se,
+                "{} mean {mean}",
+                STATE_NAMES[i]
+            );
         }
     }
 
@@ -114,7 +118,8 @@ mod tests {
         assert_eq!(format!("{:.12?}", x), PINNED_SEED0);
     }
 
-    const PINNED_SEED0: &str = "PIN";
+    const PINNED_SEED0: &str =
+        "[4.181508308531, -0.340782777104, 3.982864853495, -4.398288343658, 0.595505723218]";
 
     #[test]
     fn invalid_bounds_name_the_variable() {

@@ -41,7 +41,10 @@ pub struct FinalTimeBounds {
 
 impl Default for FinalTimeBounds {
     fn default() -> Self {
-        Self { min: 0.1, max: 20.0 }
+        Self {
+            min: 0.2,
+            max: 10.0,
+        }
     }
 }
 
@@ -118,16 +121,32 @@ impl HermiteSimpson {
         [z[o], z[o + 1]]
     }
 
+    /// The decision vector of a trajectory on this grid.
+    pub fn pack(&self, x: &[State], u: &[[f64; 2]], t_final: f64) -> Vec<f64> {
+        let mut z = vec![0.0; self.time_index() + 1];
+        for (j, (x, u)) in x.iter().zip(u).enumerate() {
+            z[NXU * j..NXU * j + NX].copy_from_slice(x);
+            z[NXU * j + NX..NXU * (j + 1)].copy_from_slice(u);
+        }
+        z[self.time_index()] = t_final;
+        z
+    }
+
     /// Time of each grid point for final time `t_final`.
     pub fn grid(&self, t_final: f64) -> Vec<f64> {
         let last = (self.points() - 1) as f64;
-        (0..self.points()).map(|j| t_final * j as f64 / last).collect()
+        (0..self.points())
+            .map(|j| t_final * j as f64 / last)
+            .collect()
     }
 
     /// Running cost integrand at a point and its gradient in (F, ω).
     fn running_cost(&self, u: &[f64; 2]) -> (f64, [f64; 2]) {
         let (a, b) = (self.cost.thrust_sq, self.cost.pitch_rate_sq);
-        (a * u[0] * u[0] + b * u[1] * u[1], [2.0 * a * u[0], 2.0 * b * u[1]])
+        (
+            a * u[0] * u[0] + b * u[1] * u[1],
+            [2.0 * a * u[0], 2.0 * b * u[1]],
+        )
     }
 
     fn interval_points(k: usize) -> [usize; 3] {
@@ -219,7 +238,11 @@ impl Nlp for HermiteSimpson {
             for blk in 0..2 {
                 let base = 2 * NX * k + NX * blk;
                 for p in Self::interval_points(k) {
-                    pattern.extend(DEFECT_BLOCK_PATTERN.iter().map(|&(r, c)| (base + r, NXU * p + c)));
+                    pattern.extend(
+                        DEFECT_BLOCK_PATTERN
+                            .iter()
+                            .map(|&(r, c)| (base + r, NXU * p + c)),
+                    );
                 }
                 pattern.extend((0..NX).map(|r| (base + r, ti)));
             }
@@ -251,7 +274,12 @@ impl Nlp for HermiteSimpson {
                     }
                 }
                 for r in 0..NX {
-                    values[v] = coef.iter().zip(&fs).map(|(&(_, b), f)| b * f[r]).sum::<f64>() / intervals;
+                    values[v] = coef
+                        .iter()
+                        .zip(&fs)
+                        .map(|(&(_, b), f)| b * f[r])
+                        .sum::<f64>()
+                        / intervals;
                     v += 1;
                 }
             }
@@ -334,7 +362,13 @@ mod tests {
     /// A generic point with every quantity nonzero and no symmetry.
     fn point(nlp: &HermiteSimpson) -> Vec<f64> {
         (0..nlp.num_variables())
-            .map(|i| if i == nlp.time_index() { 1.7 } else { ((i as f64) * 0.7311).sin() * 2.0 + 0.5 })
+            .map(|i| {
+                if i == nlp.time_index() {
+                    1.7
+                } else {
+                    ((i as f64) * 0.7311).sin() * 2.0 + 0.5
+                }
+            })
             .collect()
     }
 
@@ -349,7 +383,11 @@ mod tests {
             zp[i] += 1e-6;
             zm[i] -= 1e-6;
             let fd = (nlp.objective(&zp) - nlp.objective(&zm)) / 2e-6;
-            assert!((fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()), "var {i}: {} vs {fd}", g[i]);
+            assert!(
+                (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "var {i}: {} vs {fd}",
+                g[i]
+            );
         }
     }
 
@@ -376,7 +414,10 @@ mod tests {
             for row in 0..m {
                 let fd = (cp[row] - cm[row]) / 2e-6;
                 let an = dense[row * n + col];
-                assert!((fd - an).abs() < 1e-6 * (1.0 + fd.abs()), "({row},{col}): {an} vs {fd}");
+                assert!(
+                    (fd - an).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "({row},{col}): {an} vs {fd}"
+                );
             }
         }
     }
@@ -389,7 +430,11 @@ mod tests {
         let lambda: Vec<f64> = (0..m).map(|i| ((i as f64) * 1.37).cos()).collect();
         let sigma = 0.8;
         let layout = nlp.hessian_layout();
-        let mut blocks: Vec<Vec<f64>> = layout.blocks.iter().map(|b| vec![0.0; b.len() * b.len()]).collect();
+        let mut blocks: Vec<Vec<f64>> = layout
+            .blocks
+            .iter()
+            .map(|b| vec![0.0; b.len() * b.len()])
+            .collect();
         nlp.hessian_values(&z, sigma, &lambda, &mut blocks);
         let mut dense = vec![0.0; n * n];
         for (block, vars) in blocks.iter().zip(&layout.blocks) {
@@ -421,7 +466,10 @@ mod tests {
             for row in 0..n {
                 let fd = (gp[row] - gm[row]) / 2e-6;
                 let an = dense[row * n + col];
-                assert!((fd - an).abs() < 1e-5 * (1.0 + fd.abs()), "({row},{col}): {an} vs {fd}");
+                assert!(
+                    (fd - an).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "({row},{col}): {an} vs {fd}"
+                );
             }
         }
     }

@@ -1,0 +1,291 @@
+//! The `worker solve`, `worker bench` and `worker sample` commands, as library functions.
+
+use crate::WorkerError;
+use crate::dynamics::{NX, State};
+use crate::ocp::{self, Objective, OcpSettings, Solution};
+use crate::state_space::{STATE_NAMES, StateSpace};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
+
+/// Parse `x,vx,z,vz,theta`; `field` names the flag in errors.
+pub fn parse_state(text: &str, field: &str) -> Result<State, WorkerError> {
+    let values: Vec<&str> = text.split(',').map(str::trim).collect();
+    if values.len() != NX {
+        return Err(WorkerError::invalid(
+            field,
+            format!(
+                "expected {NX} comma-separated numbers x,vx,z,vz,theta, got {}",
+                values.len()
+            ),
+        ));
+    }
+    let mut x = [0.0; NX];
+    for (i, v) in values.iter().enumerate() {
+        x[i] = v.parse::<f64>().map_err(|_| {
+            WorkerError::invalid(
+                format!("{field}.{}", STATE_NAMES[i]),
+                format!("{v:?} is not a number"),
+            )
+        })?;
+    }
+    check_state(&x, field)?;
+    Ok(x)
+}
+
+fn check_state(x: &State, field: &str) -> Result<(), WorkerError> {
+    for (i, v) in x.iter().enumerate() {
+        if !v.is_finite() {
+            return Err(WorkerError::invalid(
+                format!("{field}.{}", STATE_NAMES[i]),
+                "must be a finite number",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// One initial state to solve from, with the caller's id if it gave one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Case {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub id: Option<serde_json::Value>,
+    pub x0: State,
+}
+
+/// Read a cases file: a JSON list of 5-vectors, or `{"cases": [{"id": .., "x0": [..]}]}`.
+pub fn read_cases(path: &str) -> Result<Vec<Case>, WorkerError> {
+    let text = std::fs::read_to_string(path).map_err(|source| WorkerError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|source| WorkerError::Json {
+            path: path.into(),
+            expected: "a cases file",
+            source,
+        })?;
+    let (items, wrapped) = match &value {
+        serde_json::Value::Array(items) => (items.as_slice(), false),
+        serde_json::Value::Object(map) => match map.get("cases") {
+            Some(serde_json::Value::Array(items)) => (items.as_slice(), true),
+            _ => {
+                return Err(WorkerError::invalid(
+                    "cases",
+                    format!("{path}: expected a list under \"cases\""),
+                ));
+            }
+        },
+        _ => {
+            return Err(WorkerError::invalid(
+                "cases",
+                format!("{path}: expected a JSON list of states"),
+            ));
+        }
+    };
+    items
+        .iter()
+        .enumerate()
+        .map(|(i, item)| {
+            let field = format!("cases[{i}]");
+            let (id, x0) = if wrapped {
+                let x0 = item
+                    .get("x0")
+                    .ok_or_else(|| WorkerError::invalid(&field, "missing \"x0\""))?;
+                (item.get("id").cloned(), x0)
+            } else {
+                (None, item)
+            };
+            let x0: Vec<f64> = serde_json::from_value(x0.clone()).map_err(|_| {
+                WorkerError::invalid(format!("{field}.x0"), "expected a list of 5 numbers")
+            })?;
+            let x0: State = x0.try_into().map_err(|v: Vec<f64>| {
+                WorkerError::invalid(
+                    format!("{field}.x0"),
+                    format!("expected 5 numbers, got {}", v.len()),
+                )
+            })?;
+            check_state(&x0, &format!("{field}.x0"))?;
+            Ok(Case { id, x0 })
+        })
+        .collect()
+}
+
+/// What `worker solve --json` prints for one case: the solution and its inputs.
+#[derive(Debug, Serialize)]
+pub struct CaseResult<'a> {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub id: Option<&'a serde_json::Value>,
+    pub x0: State,
+    pub target: State,
+    pub objective: Objective,
+    pub status: ocp::SolveStatus,
+    #[serde(rename = "J")]
+    pub cost: f64,
+    #[serde(rename = "T")]
+    pub final_time: f64,
+    pub iterations: usize,
+    pub attempts: usize,
+    pub solve_ms: f64,
+    pub kkt: crate::sqp::KktResiduals,
+    pub t: &'a [f64],
+    pub x: &'a [State],
+    pub u: &'a [[f64; 2]],
+}
+
+impl<'a> CaseResult<'a> {
+    pub fn new(case: &'a Case, s: &'a Solution) -> Self {
+        Self {
+            id: case.id.as_ref(),
+            x0: s.x0,
+            target: s.target,
+            objective: s.objective,
+            status: s.status,
+            cost: s.cost,
+            final_time: s.final_time,
+            iterations: s.iterations,
+            attempts: s.attempts,
+            solve_ms: s.solve_ms,
+            kkt: s.kkt,
+            t: &s.t,
+            x: &s.x,
+            u: &s.u,
+        }
+    }
+}
+
+/// Solve every case on `threads` threads and hand each solution to `emit` in input order,
+/// as soon as it and all before it are done (so memory stays bounded by the threads' lag).
+pub fn solve_cases(
+    objective: Objective,
+    cases: &[Case],
+    target: &State,
+    settings: &OcpSettings,
+    threads: usize,
+    mut emit: impl FnMut(&Case, &Solution) -> Result<(), WorkerError>,
+) -> Result<(), WorkerError> {
+    let next = AtomicUsize::new(0);
+    let (tx, rx) = mpsc::sync_channel::<(usize, Solution)>(4 * threads.max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            let tx = tx.clone();
+            let next = &next;
+            scope.spawn(move || {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= cases.len() {
+                        break;
+                    }
+                    let s = ocp::solve(objective, &cases[i].x0, target, settings);
+                    if tx.send((i, s)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let mut pending = BTreeMap::new();
+        let mut expected = 0;
+        for (i, s) in rx {
+            pending.insert(i, s);
+            while let Some(s) = pending.remove(&expected) {
+                emit(&cases[expected], &s)?;
+                expected += 1;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Write one human-readable line per solution.
+pub fn write_summary_line(out: &mut impl Write, s: &Solution) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{} x0={:?} status={:?} J={:.6} T={:.6} s iterations={} attempts={} {:.1} ms",
+        s.objective, s.x0, s.status, s.cost, s.final_time, s.iterations, s.attempts, s.solve_ms
+    )
+}
+
+/// Statistics of `worker bench`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub objective: Objective,
+    pub n: usize,
+    pub seed: u64,
+    pub nodes: usize,
+    /// Fraction converged on the first initial guess.
+    pub converged_first_try: f64,
+    /// Fraction converged after the retry ladder.
+    pub converged: f64,
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub max_ms: f64,
+    pub mean_iterations: f64,
+    /// Trajectories per second on one thread, over the whole run.
+    pub rate_per_s: f64,
+}
+
+/// Solve `n` uniform samples one after another on this thread.
+pub fn bench(objective: Objective, n: usize, seed: u64, settings: &OcpSettings) -> BenchReport {
+    let started = std::time::Instant::now();
+    let states = StateSpace::paper().sample(seed, n);
+    let mut ms = Vec::with_capacity(n);
+    let (mut first, mut any, mut iterations) = (0usize, 0usize, 0usize);
+    for x0 in &states {
+        let s = ocp::solve(objective, x0, &[0.0; NX], settings);
+        ms.push(s.solve_ms);
+        iterations += s.iterations;
+        if s.converged() {
+            any += 1;
+            if s.attempts == 1 {
+                first += 1;
+            }
+        }
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    ms.sort_by(f64::total_cmp);
+    let quantile = |q: f64| {
+        if ms.is_empty() {
+            f64::NAN
+        } else {
+            ms[((ms.len() - 1) as f64 * q).round() as usize]
+        }
+    };
+    let n_f = n.max(1) as f64;
+    BenchReport {
+        objective,
+        n,
+        seed,
+        nodes: settings.nodes,
+        converged_first_try: first as f64 / n_f,
+        converged: any as f64 / n_f,
+        median_ms: quantile(0.5),
+        p90_ms: quantile(0.9),
+        max_ms: quantile(1.0),
+        mean_iterations: iterations as f64 / n_f,
+        rate_per_s: n as f64 / elapsed,
+    }
+}
+
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "objective {}  n {}  seed {}  K {}",
+            self.objective, self.n, self.seed, self.nodes
+        )?;
+        writeln!(
+            f,
+            "converged: {:.1}% first try, {:.1}% after the ladder",
+            100.0 * self.converged_first_try,
+            100.0 * self.converged
+        )?;
+        writeln!(
+            f,
+            "ms per trajectory: median {:.2}  p90 {:.2}  max {:.2}   ({:.1} SQP iterations on average, {:.1} trajectories/s on one thread)",
+            self.median_ms, self.p90_ms, self.max_ms, self.mean_iterations, self.rate_per_s
+        )
+    }
+}

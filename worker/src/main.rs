@@ -1,0 +1,145 @@
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use std::io::Write;
+use worker::cli::{self, CaseResult};
+use worker::ocp::{Objective, OcpSettings};
+
+/// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Solve optimal control problems and print the trajectories.
+    Solve {
+        #[arg(long, value_parser = parse_objective)]
+        objective: Objective,
+        /// Initial state x,vx,z,vz,theta (m, m/s, m, m/s, rad).
+        #[arg(
+            long,
+            conflicts_with = "cases",
+            required_unless_present = "cases",
+            allow_hyphen_values = true
+        )]
+        x0: Option<String>,
+        /// JSON file: a list of 5-vectors, or {"cases": [{"id": .., "x0": [..]}]}.
+        #[arg(long)]
+        cases: Option<String>,
+        /// Target state x,vx,z,vz,theta.
+        #[arg(long, default_value = "0,0,0,0,0", allow_hyphen_values = true)]
+        target: String,
+        /// Hermite-Simpson nodes K (2K-1 grid points).
+        #[arg(long, default_value_t = 30)]
+        nodes: usize,
+        /// One JSON object per case per line, in input order.
+        #[arg(long)]
+        json: bool,
+        /// Solver threads (cases are solved in parallel, printed in input order).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Solve N uniform samples on one thread and print convergence and timing.
+    Bench {
+        #[arg(long, value_parser = parse_objective)]
+        objective: Objective,
+        #[arg(long, default_value_t = 1000)]
+        n: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 30)]
+        nodes: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print N initial states drawn uniformly from the paper's state space, as JSON.
+    Sample {
+        #[arg(long)]
+        n: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn parse_objective(s: &str) -> Result<Objective, String> {
+    s.parse().map_err(|e: worker::WorkerError| e.to_string())
+}
+
+fn settings(nodes: usize) -> anyhow::Result<OcpSettings> {
+    anyhow::ensure!(
+        nodes >= 3,
+        "invalid --nodes: Hermite-Simpson needs at least 3 nodes, got {nodes}"
+    );
+    Ok(OcpSettings {
+        nodes,
+        ..OcpSettings::default()
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Solve {
+            objective,
+            x0,
+            cases,
+            target,
+            nodes,
+            json,
+            threads,
+        } => {
+            let settings = settings(nodes)?;
+            let target = cli::parse_state(&target, "--target")?;
+            let cases = match (x0, cases) {
+                (Some(x0), _) => vec![cli::Case {
+                    id: None,
+                    x0: cli::parse_state(&x0, "--x0")?,
+                }],
+                (None, Some(path)) => cli::read_cases(&path)?,
+                (None, None) => unreachable!("clap requires --x0 or --cases"),
+            };
+            anyhow::ensure!(threads >= 1, "invalid --threads: must be at least 1");
+            let stdout = std::io::stdout();
+            let mut out = std::io::BufWriter::new(stdout.lock());
+            cli::solve_cases(objective, &cases, &target, &settings, threads, |case, s| {
+                let written = if json {
+                    serde_json::to_writer(&mut out, &CaseResult::new(case, s))
+                        .map_err(std::io::Error::other)
+                        .and_then(|_| writeln!(out))
+                } else {
+                    cli::write_summary_line(&mut out, s)
+                };
+                written.map_err(|source| worker::WorkerError::Io {
+                    path: "stdout".into(),
+                    source,
+                })
+            })?;
+            out.flush().context("writing stdout")?;
+        }
+        Command::Bench {
+            objective,
+            n,
+            seed,
+            nodes,
+            json,
+        } => {
+            let report = cli::bench(objective, n, seed, &settings(nodes)?);
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                print!("{report}");
+            }
+        }
+        Command::Sample { n, seed } => {
+            let states = worker::state_space::StateSpace::paper().sample(seed, n);
+            println!("{}", serde_json::to_string(&states)?);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,307 @@
+//! Properties of solved trajectories: KKT conditions, defects, bounds, re-integration,
+//! symmetry, bang-bang structure and Pontryagin's free-final-time condition.
+
+use ode_solvers::{Dopri5, System, Vector5};
+use worker::dynamics::{NX, QuadcopterParams, State};
+use worker::ocp::{self, Objective, OcpSettings, Solution};
+use worker::sqp::Nlp;
+use worker::state_space::StateSpace;
+use worker::transcription::HermiteSimpson;
+
+const PAPER_X0: State = [-5.0, 2.0, 0.0, 2.0, 0.0];
+const ORIGIN: State = [0.0; NX];
+
+fn settings() -> OcpSettings {
+    OcpSettings::default()
+}
+
+fn nlp_for(objective: Objective, x0: &State, target: &State) -> HermiteSimpson {
+    let s = settings();
+    HermiteSimpson::new(
+        s.params,
+        s.nodes,
+        *x0,
+        *target,
+        ocp::cost_weights(objective, &s),
+        s.final_time,
+    )
+}
+
+fn decision_vector(nlp: &HermiteSimpson, s: &Solution) -> Vec<f64> {
+    nlp.pack(&s.x, &s.u, s.final_time)
+}
+
+/// A few random problems of each objective, shared by the property tests below.
+fn solved(objective: Objective, count: usize, seed: u64) -> Vec<Solution> {
+    StateSpace::paper()
+        .sample(seed, count)
+        .iter()
+        .map(|x0| ocp::solve(objective, x0, &ORIGIN, &settings()))
+        .collect()
+}
+
+#[test]
+fn paper_example_matches_the_reference_optimum() {
+    let qoc = ocp::solve(Objective::Qoc, &PAPER_X0, &ORIGIN, &settings());
+    assert!(qoc.converged(), "{:?}", qoc.status);
+    assert!((qoc.cost - 30.343).abs() < 2e-3, "QOC J = {}", qoc.cost);
+    assert!(
+        (qoc.final_time - 1.993).abs() < 2e-3,
+        "QOC T = {}",
+        qoc.final_time
+    );
+    let toc = ocp::solve(Objective::Toc, &PAPER_X0, &ORIGIN, &settings());
+    assert!(toc.converged(), "{:?}", toc.status);
+    assert!(
+        (toc.final_time - 1.659).abs() < 2e-3,
+        "TOC T = {}",
+        toc.final_time
+    );
+}
+
+#[test]
+fn converged_solutions_satisfy_kkt_defects_and_bounds() {
+    let p = QuadcopterParams::default();
+    for objective in [Objective::Qoc, Objective::Toc] {
+        for s in solved(objective, 6, 11) {
+            assert!(s.converged(), "{objective} from {:?}: {:?}", s.x0, s.status);
+            let tol = settings().sqp;
+            assert!(s.kkt.feasibility <= tol.tol_feasibility);
+            assert!(s.kkt.stationarity <= tol.tol_stationarity);
+            assert!(s.kkt.complementarity <= tol.tol_complementarity);
+            let nlp = nlp_for(objective, &s.x0, &ORIGIN);
+            let z = decision_vector(&nlp, &s);
+            let mut c = vec![0.0; nlp.num_constraints()];
+            nlp.constraints(&z, &mut c);
+            let worst = c.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(worst <= 1e-8, "{objective}: defect {worst:e}");
+            for (x, u) in s.x.iter().zip(&s.u) {
+                assert!(x[4].abs() <= p.theta_max + 1e-12);
+                assert!((0.0..=p.thrust_max).contains(&u[0]));
+                assert!(u[1].abs() <= p.omega_max);
+            }
+            assert!(
+                s.final_time >= settings().final_time.min
+                    && s.final_time <= settings().final_time.max
+            );
+        }
+    }
+}
+
+/// The flight of the solved controls over one interval, where Hermite–Simpson's control is
+/// the quadratic through the node, midpoint and node values.
+struct IntervalFlight {
+    params: QuadcopterParams,
+    start: f64,
+    h: f64,
+    u: [[f64; 2]; 3],
+}
+
+impl System<f64, Vector5<f64>> for IntervalFlight {
+    fn system(&self, t: f64, y: &Vector5<f64>, dy: &mut Vector5<f64>) {
+        let tau = (t - self.start) / self.h;
+        // Lagrange basis on τ = 0, ½, 1.
+        let l = [
+            2.0 * (tau - 0.5) * (tau - 1.0),
+            -4.0 * tau * (tau - 1.0),
+            2.0 * tau * (tau - 0.5),
+        ];
+        let u = [0, 1].map(|c| (0..3).map(|p| l[p] * self.u[p][c]).sum::<f64>());
+        let f = self.params.f(&[y[0], y[1], y[2], y[3], y[4]], &u);
+        for i in 0..NX {
+            dy[i] = f[i];
+        }
+    }
+}
+
+/// Re-fly the solved controls, interval by interval (the control is smooth inside each),
+/// with an adaptive 5th-order Dormand–Prince method at 1e-11 tolerances; returns the miss
+/// distance from the target, max norm (m, m/s, rad).
+fn reintegration_miss(s: &Solution) -> f64 {
+    let params = QuadcopterParams::default();
+    let intervals = (s.t.len() - 1) / 2;
+    let h = s.final_time / intervals as f64;
+    let mut y = Vector5::from_column_slice(&s.x0);
+    for k in 0..intervals {
+        let flight = IntervalFlight {
+            params,
+            start: k as f64 * h,
+            h,
+            u: [s.u[2 * k], s.u[2 * k + 1], s.u[2 * k + 2]],
+        };
+        let mut stepper = Dopri5::new(flight, k as f64 * h, (k + 1) as f64 * h, h, y, 1e-11, 1e-11);
+        stepper.integrate().expect("integration succeeds");
+        y = *stepper.y_out().last().unwrap();
+    }
+    (0..NX).fold(0.0f64, |m, i| m.max((y[i] - s.target[i]).abs()))
+}
+
+/// The re-flown controls land within 0.1 of the target at K = 30 (measured: 1e-6 to 5e-2,
+/// the largest where thrust saturates and the quadratic control cannot follow the
+/// corner), and the miss shrinks by at least 3× when K doubles: the transcription
+/// converges to the continuous dynamics (O(h⁴) where smooth, O(h²) at corners).
+#[test]
+fn reintegrated_controls_reach_the_target() {
+    for x0 in StateSpace::paper().sample(23, 4) {
+        let coarse = ocp::solve(Objective::Qoc, &x0, &ORIGIN, &settings());
+        let fine = ocp::solve(
+            Objective::Qoc,
+            &x0,
+            &ORIGIN,
+            &OcpSettings {
+                nodes: 60,
+                ..settings()
+            },
+        );
+        assert!(coarse.converged() && fine.converged());
+        let (a, b) = (reintegration_miss(&coarse), reintegration_miss(&fine));
+        assert!(a < 0.1, "from {x0:?}: missed the target by {a:e}");
+        assert!(
+            b <= a / 3.0 || b < 1e-6,
+            "from {x0:?}: K=30 miss {a:e}, K=60 miss {b:e}"
+        );
+    }
+}
+
+fn mirror(x: &State) -> State {
+    [-x[0], -x[1], x[2], x[3], -x[4]]
+}
+
+#[test]
+fn mirrored_initial_state_gives_the_mirrored_trajectory_and_the_same_cost() {
+    for objective in [Objective::Qoc, Objective::Toc] {
+        let x0 = [3.2, -1.4, -2.5, 0.8, 0.3];
+        let a = ocp::solve(objective, &x0, &ORIGIN, &settings());
+        let b = ocp::solve(objective, &mirror(&x0), &ORIGIN, &settings());
+        assert!(a.converged() && b.converged());
+        assert!(
+            (a.cost - b.cost).abs() <= 1e-6 * a.cost.abs(),
+            "{objective}: {} vs {}",
+            a.cost,
+            b.cost
+        );
+        assert!((a.final_time - b.final_time).abs() <= 1e-6);
+        for j in 0..a.x.len() {
+            let m = mirror(&a.x[j]);
+            for i in 0..NX {
+                assert!(
+                    (m[i] - b.x[j][i]).abs() < 1e-4,
+                    "{objective}: point {j} state {i}"
+                );
+            }
+            assert!((a.u[j][0] - b.u[j][0]).abs() < 1e-3);
+            assert!((a.u[j][1] + b.u[j][1]).abs() < 1e-3);
+        }
+    }
+}
+
+#[test]
+fn time_optimal_thrust_is_bang_bang() {
+    let fmax = QuadcopterParams::default().thrust_max;
+    for s in solved(Objective::Toc, 4, 31) {
+        assert!(s.converged());
+        let at_bound =
+            s.u.iter()
+                .filter(|u| u[0] < 1e-3 * fmax || u[0] > (1.0 - 1e-3) * fmax)
+                .count();
+        // Only the grid points next to a switch may take intermediate values.
+        assert!(
+            at_bound as f64 >= 0.85 * s.u.len() as f64,
+            "from {:?}: {at_bound}/{} at a bound",
+            s.x0,
+            s.u.len()
+        );
+    }
+}
+
+/// H = L + λᵀf at the first and last grid points, with the costates taken from the
+/// multipliers of the boundary conditions (λ(0) = −ν₀, λ(T) = ν_T for L = J + νᵀc), in
+/// units of the running cost L there.
+fn boundary_hamiltonians(objective: Objective, s: &Solution, nodes: usize) -> [f64; 2] {
+    let params = QuadcopterParams::default();
+    let c = OcpSettings {
+        nodes,
+        ..settings()
+    };
+    let nlp = HermiteSimpson::new(
+        c.params,
+        nodes,
+        s.x0,
+        s.target,
+        ocp::cost_weights(objective, &c),
+        c.final_time,
+    );
+    let z = decision_vector(&nlp, s);
+    let (first, last) = nlp.boundary_rows();
+    let w = ocp::cost_weights(objective, &c);
+    let end = nlp.points() - 1;
+    [(0, first, -1.0), (end, last, 1.0)].map(|(point, row, sign)| {
+        let (x, u) = (nlp.state(&z, point), nlp.control(&z, point));
+        let f = params.f(&x, &u);
+        let l = w.time + w.thrust_sq * u[0] * u[0] + w.pitch_rate_sq * u[1] * u[1];
+        let costate_term: f64 = (0..NX).map(|i| sign * s.multipliers[row + i] * f[i]).sum();
+        (l + costate_term) / l
+    })
+}
+
+/// With a free final time and autonomous dynamics, Pontryagin's principle makes the
+/// Hamiltonian vanish along the optimal trajectory. The NLP only enforces its average
+/// (stationarity in T), so H at the two ends is an independent check; it holds to
+/// discretisation accuracy: under 10% of L at K = 30 and at K = 60 (the boundary-multiplier
+/// costate estimate is first order in h; measured 0.002% to 5%), and on average it shrinks
+/// when K doubles.
+#[test]
+fn hamiltonian_vanishes_at_both_ends() {
+    for objective in [Objective::Qoc, Objective::Toc] {
+        let (mut coarse_sum, mut fine_sum) = (0.0, 0.0);
+        for x0 in StateSpace::paper().sample(47, 3) {
+            let coarse = ocp::solve(objective, &x0, &ORIGIN, &settings());
+            let fine = ocp::solve(
+                objective,
+                &x0,
+                &ORIGIN,
+                &OcpSettings {
+                    nodes: 60,
+                    ..settings()
+                },
+            );
+            assert!(coarse.converged() && fine.converged());
+            let a = boundary_hamiltonians(objective, &coarse, 30);
+            let b = boundary_hamiltonians(objective, &fine, 60);
+            for end in 0..2 {
+                assert!(
+                    a[end].abs() < 0.1,
+                    "{objective} from {x0:?}: H/L = {} at K=30",
+                    a[end]
+                );
+                assert!(
+                    b[end].abs() < 0.1,
+                    "{objective} from {x0:?}: H/L = {} at K=60",
+                    b[end]
+                );
+                coarse_sum += a[end].abs();
+                fine_sum += b[end].abs();
+            }
+        }
+        assert!(
+            fine_sum < coarse_sum,
+            "{objective}: mean |H/L| {} at K=30, {} at K=60",
+            coarse_sum / 6.0,
+            fine_sum / 6.0
+        );
+    }
+}
+
+#[test]
+fn an_unreachable_target_is_a_failed_status_not_a_panic() {
+    // 500 m away with at most 10 s and 9.1 N: no trajectory exists.
+    let s = ocp::solve(
+        Objective::Qoc,
+        &PAPER_X0,
+        &[500.0, 0.0, 0.0, 0.0, 0.0],
+        &settings(),
+    );
+    assert!(!s.converged());
+    assert!(s.cost.is_nan());
+    assert_eq!(s.x.len(), 2 * settings().nodes - 1);
+}
