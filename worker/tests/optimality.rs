@@ -182,12 +182,8 @@ fn mirrored_initial_state_gives_the_mirrored_trajectory_and_the_same_cost() {
         );
         assert!((a.final_time - b.final_time).abs() <= 1e-6);
         for j in 0..a.x.len() {
-            let m = mirror(&a.x[j]);
-            for i in 0..NX {
-                assert!(
-                    (m[i] - b.x[j][i]).abs() < 1e-4,
-                    "{objective}: point {j} state {i}"
-                );
+            for (i, (m, v)) in mirror(&a.x[j]).iter().zip(&b.x[j]).enumerate() {
+                assert!((m - v).abs() < 1e-4, "{objective}: point {j} state {i}");
             }
             assert!((a.u[j][0] - b.u[j][0]).abs() < 1e-3);
             assert!((a.u[j][1] + b.u[j][1]).abs() < 1e-3);
