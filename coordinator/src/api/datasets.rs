@@ -1,0 +1,88 @@
+//! `/api/v1/datasets`: create, list, inspect, cancel, and the sealed shards.
+
+use super::AppState;
+use crate::dataset::{self, DatasetSpec};
+use crate::{Error, Result, shard};
+use axum::Json;
+use axum::Router;
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::{get, post};
+use tokio_util::io::ReaderStream;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/", post(create).get(list))
+        .route("/{id}", get(show))
+        .route("/{id}/cancel", post(cancel))
+        .route("/{id}/shards", get(shards))
+        .route("/{id}/shards/{index}/{kind}", get(download))
+}
+
+/// Path ids are parsed by hand so a malformed one is a 404 in our JSON shape, not axum's
+/// plain-text rejection.
+fn id(raw: &str, what: &str) -> Result<i64> {
+    raw.parse()
+        .map_err(|_| Error::NotFound(format!("{what} {raw:?}")))
+}
+
+async fn create(State(c): State<AppState>, body: Bytes) -> Result<impl IntoResponse> {
+    let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
+    let id = dataset::create(&c.db, &spec).await?;
+    tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, "dataset created");
+    Ok((StatusCode::CREATED, Json(dataset::view(&c.db, id).await?)))
+}
+
+async fn list(State(c): State<AppState>) -> Result<impl IntoResponse> {
+    Ok(Json(dataset::list(&c.db).await?))
+}
+
+async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
+    Ok(Json(dataset::view(&c.db, id(&raw, "dataset")?).await?))
+}
+
+async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
+    let id = id(&raw, "dataset")?;
+    dataset::cancel(&c.db, id).await?;
+    Ok(Json(dataset::view(&c.db, id).await?))
+}
+
+async fn shards(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
+    Ok(Json(shard::list(&c, id(&raw, "dataset")?).await?))
+}
+
+async fn download(
+    State(c): State<AppState>,
+    Path((raw_id, raw_index, kind)): Path<(String, String, String)>,
+) -> Result<impl IntoResponse> {
+    let (dataset_id, index) = (id(&raw_id, "dataset")?, id(&raw_index, "shard")?);
+    let path = shard::sealed_file(&c, dataset_id, index, &kind).await?;
+    let file = tokio::fs::File::open(&path)
+        .await
+        .map_err(|e| Error::io(&path, e))?;
+    let len = file
+        .metadata()
+        .await
+        .map_err(|e| Error::io(&path, e))?
+        .len();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                "application/vnd.apache.parquet".to_owned(),
+            ),
+            (header::CONTENT_LENGTH, len.to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
+        ],
+        Body::from_stream(ReaderStream::new(file)),
+    ))
+}

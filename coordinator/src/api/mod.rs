@@ -1,0 +1,35 @@
+//! The REST API under `/api/v1`, one router per resource over the shared [`Coordinator`],
+//! plus `/metrics`.
+
+mod datasets;
+mod workers;
+
+use crate::{Coordinator, auth};
+use axum::Router;
+use axum::http::header;
+use axum::response::IntoResponse;
+use axum::routing::get;
+use std::sync::Arc;
+
+pub type AppState = Arc<Coordinator>;
+
+pub fn router(c: Arc<Coordinator>) -> Router {
+    let api = Router::new()
+        .nest("/datasets", datasets::router())
+        .nest("/workers", workers::router());
+    Router::new()
+        .nest("/api/v1", api)
+        .route("/metrics", get(metrics))
+        .layer(axum::middleware::from_fn_with_state(
+            c.auth.clone(),
+            auth::require_token,
+        ))
+        .with_state(c)
+}
+
+async fn metrics(
+    axum::extract::State(c): axum::extract::State<AppState>,
+) -> crate::Result<impl IntoResponse> {
+    let text = crate::metrics::render(&c).await?;
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text))
+}

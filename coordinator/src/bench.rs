@@ -1,0 +1,220 @@
+//! `coordinator bench-ingest`: an in-process coordinator on loopback and N simulated workers
+//! that lease jobs and submit pre-solved (synthetic, well-formed) results over gRPC as fast
+//! as they can. Prints trajectories recorded per second, and when the last shard sealed.
+
+use crate::config::Config;
+use crate::dataset::{self, DatasetSpec};
+use crate::{Coordinator, Error, Result};
+use clap::Args;
+use fleet_proto::v1::{
+    self, LeaseRequest, RegisterRequest, SolveStatus, SubmitRequest, TrajectoryResult,
+};
+use fleet_proto::{BearerToken, PROTOCOL_VERSION};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Concurrent simulated workers, each with its own connection.
+    #[arg(long, default_value_t = 40)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 100_000)]
+    pub trajectories: u64,
+    #[arg(long, default_value_t = 30)]
+    pub nodes: u32,
+    #[arg(long, default_value_t = 8)]
+    pub job_size: u64,
+    #[arg(long, default_value_t = 1000)]
+    pub shard_size: u64,
+    /// Jobs each simulated worker asks for per lease call.
+    #[arg(long, default_value_t = 2)]
+    pub jobs_per_lease: u32,
+    /// Data directory; by default a fresh one under the system temp directory, removed afterwards.
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+}
+
+const TOKEN: &str = "bench-token";
+
+pub async fn run(args: BenchArgs) -> Result<()> {
+    let temporary = args.data_dir.is_none();
+    let data_dir = args.data_dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("coordinator-bench-{}", std::process::id()))
+    });
+    let config = Config {
+        data_dir: data_dir.clone(),
+        http_addr: "127.0.0.1:0".parse().expect("literal address"),
+        grpc_addr: "127.0.0.1:0".parse().expect("literal address"),
+        token: Some(TOKEN.to_owned()),
+        auth_reads: false,
+        lease_timeout: Duration::from_secs(600),
+        worker_timeout: Duration::from_secs(60),
+        poll_interval: Duration::from_secs(1),
+        max_attempts: 3,
+        max_trajectories: u64::MAX,
+    };
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(crate::serve(
+        config,
+        move |c, addresses| {
+            let _ = ready_tx.send((c, addresses));
+        },
+        async move {
+            let _ = stop_rx.await;
+        },
+    ));
+    let (c, addresses) = ready_rx
+        .await
+        .map_err(|_| Error::Internal("the coordinator did not start".into()))?;
+    let spec = DatasetSpec::from_json(
+        serde_json::json!({
+            "objective": "qoc", "trajectories": args.trajectories, "nodes": args.nodes, "seed": 1,
+            "job_size": args.job_size, "shard_size": args.shard_size,
+        })
+        .to_string()
+        .as_bytes(),
+        u64::MAX,
+    )?;
+    let created = Instant::now();
+    let dataset_id = dataset::create(&c.db, &spec).await?;
+    println!(
+        "created dataset {dataset_id}: {} trajectories, K={}, job size {}, in {:.2} s",
+        args.trajectories,
+        args.nodes,
+        args.job_size,
+        created.elapsed().as_secs_f64()
+    );
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", addresses.grpc))
+        .map_err(|e| Error::Internal(e.to_string()))?;
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for i in 0..args.workers {
+        let channel = channel
+            .connect()
+            .await
+            .map_err(|e| Error::Internal(format!("connecting simulated worker {i}: {e}")))?;
+        tasks.push(tokio::spawn(simulated_worker(
+            c.clone(),
+            channel,
+            dataset_id,
+            spec.points(),
+            args.jobs_per_lease,
+        )));
+    }
+    for task in tasks {
+        task.await.map_err(|e| Error::Internal(e.to_string()))??;
+    }
+    let recorded = start.elapsed().as_secs_f64();
+    loop {
+        let view = dataset::view(&c.db, dataset_id).await?;
+        if view.state == "completed" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let sealed = start.elapsed().as_secs_f64();
+    let m = args.trajectories as f64;
+    println!(
+        "ingest: {} trajectories from {} simulated workers recorded in {recorded:.2} s = {:.0} trajectories/s; \
+         all {} shards sealed after {sealed:.2} s = {:.0} trajectories/s",
+        args.trajectories,
+        args.workers,
+        m / recorded,
+        spec.shards(),
+        m / sealed
+    );
+    let _ = stop_tx.send(());
+    server.await.map_err(|e| Error::Internal(e.to_string()))??;
+    if temporary {
+        std::fs::remove_dir_all(&data_dir).map_err(|e| Error::io(&data_dir, e))?;
+    }
+    Ok(())
+}
+
+async fn simulated_worker(
+    c: Arc<Coordinator>,
+    channel: tonic::transport::Channel,
+    dataset_id: i64,
+    points: usize,
+    jobs_per_lease: u32,
+) -> Result<()> {
+    let token = BearerToken::new(Some(TOKEN)).map_err(|e| Error::Internal(e.to_string()))?;
+    let mut client = fleet_proto::client(channel, token);
+    let rpc = |e: tonic::Status| Error::Internal(format!("rpc: {e}"));
+    let worker_id = client
+        .register(RegisterRequest {
+            version: Some(v1::Version {
+                protocol: PROTOCOL_VERSION,
+            }),
+            host: "bench".into(),
+            threads: 1,
+        })
+        .await
+        .map_err(rpc)?
+        .into_inner()
+        .worker_id;
+    loop {
+        let jobs = client
+            .lease(LeaseRequest {
+                worker_id,
+                max_jobs: jobs_per_lease,
+            })
+            .await
+            .map_err(rpc)?
+            .into_inner()
+            .jobs;
+        if jobs.is_empty() {
+            let p = dataset::view(&c.db, dataset_id).await?.progress;
+            if p.done + p.failed == p.total {
+                return Ok(());
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            continue;
+        }
+        for job in jobs {
+            let results = job
+                .initial_states
+                .iter()
+                .map(|s| presolved(s, &job.target, points))
+                .collect();
+            client
+                .submit(SubmitRequest {
+                    worker_id,
+                    job_id: job.job_id,
+                    lease_id: job.lease_id,
+                    results,
+                })
+                .await
+                .map_err(rpc)?;
+        }
+    }
+}
+
+/// A well-formed converged result: states straight from x0 to the target over T = 2 s at
+/// hover thrust. Its numbers are not optimal; only their shape and size matter here.
+fn presolved(state: &v1::InitialState, target: &[f64], points: usize) -> TrajectoryResult {
+    let final_time = 2.0;
+    let mut t = Vec::with_capacity(points);
+    let mut x = Vec::with_capacity(points * 5);
+    let mut u = Vec::with_capacity(points * 2);
+    for j in 0..points {
+        let s = j as f64 / (points - 1) as f64;
+        t.push(s * final_time);
+        x.extend(state.x0.iter().zip(target).map(|(a, b)| a + s * (b - a)));
+        u.extend([0.38905 * 9.81, 0.0]);
+    }
+    TrajectoryResult {
+        trajectory_id: state.trajectory_id,
+        status: SolveStatus::Converged as i32,
+        cost: 30.0,
+        final_time,
+        iterations: 12,
+        attempts: 1,
+        solve_ms: 10.0,
+        t,
+        x,
+        u,
+    }
+}

@@ -1,0 +1,154 @@
+//! The generation fleet's coordinator: owns the job queue (SQLite), the results (Parquet
+//! shards) and the APIs (REST for people, gRPC for workers). Workers are stateless; all
+//! state lives here and survives restarts.
+
+pub mod api;
+pub mod auth;
+pub mod bench;
+pub mod cli;
+pub mod config;
+pub mod dataset;
+pub mod db;
+pub mod error;
+pub mod grpc;
+pub mod ingest;
+pub mod lease;
+pub mod metrics;
+pub mod queue;
+pub mod shard;
+
+pub use config::Config;
+pub use error::{Error, Result};
+
+use dataset::DatasetSpec;
+use db::Db;
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, RwLock};
+
+/// The shared state behind both APIs.
+pub struct Coordinator {
+    pub db: Db,
+    pub config: Config,
+    pub auth: auth::Auth,
+    /// When this process started; workers get one full timeout from here to reconnect.
+    pub started_at_ms: i64,
+    /// Specs never change after creation, so they are cached on first use.
+    specs: RwLock<HashMap<i64, Arc<DatasetSpec>>>,
+    ingest: ingest::Ingest,
+    sealer: shard::Sealer,
+}
+
+impl Coordinator {
+    /// Opens the database and starts the background tasks (ingest writer, sealer, lease
+    /// sweeper); shards left complete but unsealed by a crash are sealed now.
+    pub async fn open(config: Config) -> Result<Arc<Self>> {
+        std::fs::create_dir_all(&config.data_dir).map_err(|e| Error::io(&config.data_dir, e))?;
+        let db = Db::open(&config.data_dir.join("coordinator.db")).await?;
+        let (ingest, ingest_rx) = ingest::Ingest::channel();
+        let (sealer, sealer_rx) = shard::Sealer::channel();
+        let c = Arc::new(Self {
+            db,
+            auth: auth::Auth::new(config.token.clone(), config.auth_reads),
+            config,
+            started_at_ms: db::now_ms(),
+            specs: RwLock::default(),
+            ingest,
+            sealer,
+        });
+        tokio::spawn(ingest::run_writer(c.clone(), ingest_rx));
+        tokio::spawn(shard::run_sealer(c.clone(), sealer_rx));
+        tokio::spawn(lease::run_sweeper(c.clone()));
+        c.seal_completed(&shard::unsealed_complete(&c).await?);
+        Ok(c)
+    }
+
+    pub async fn spec(&self, dataset_id: i64) -> Result<Arc<DatasetSpec>> {
+        if let Some(spec) = self.specs.read().expect("spec cache lock").get(&dataset_id) {
+            return Ok(spec.clone());
+        }
+        let text: Option<String> = sqlx::query_scalar("SELECT spec FROM datasets WHERE id = ?")
+            .bind(dataset_id)
+            .fetch_optional(&self.db.read)
+            .await?;
+        let text = text.ok_or_else(|| Error::NotFound(format!("dataset {dataset_id}")))?;
+        let spec = Arc::new(dataset::stored_spec(&text)?);
+        self.specs
+            .write()
+            .expect("spec cache lock")
+            .insert(dataset_id, spec.clone());
+        Ok(spec)
+    }
+
+    pub(crate) fn seal_completed(&self, shards: &[(i64, i64)]) {
+        for &(dataset_id, index) in shards {
+            self.sealer.seal(dataset_id, index);
+        }
+    }
+}
+
+/// Where a running coordinator listens.
+#[derive(Debug, Clone, Copy)]
+pub struct Addresses {
+    pub http: SocketAddr,
+    pub grpc: SocketAddr,
+}
+
+/// Binds both listeners, opens the coordinator, reports the addresses through
+/// `on_ready`, and serves until `shutdown` resolves.
+pub async fn serve(
+    config: Config,
+    on_ready: impl FnOnce(Arc<Coordinator>, Addresses),
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let http = tokio::net::TcpListener::bind(config.http_addr)
+        .await
+        .map_err(|e| Error::io(config.http_addr.to_string(), e))?;
+    let grpc = tokio::net::TcpListener::bind(config.grpc_addr)
+        .await
+        .map_err(|e| Error::io(config.grpc_addr.to_string(), e))?;
+    let addresses = Addresses {
+        http: http
+            .local_addr()
+            .map_err(|e| Error::io("http listener", e))?,
+        grpc: grpc
+            .local_addr()
+            .map_err(|e| Error::io("grpc listener", e))?,
+    };
+    if config.token.is_none() {
+        tracing::warn!(
+            "no token configured: the REST and gRPC APIs are open to anyone who can reach them"
+        );
+    }
+    let c = Coordinator::open(config).await?;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    });
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|stop| *stop).await;
+    };
+    let auth = c.auth.clone();
+    let service = fleet_proto::v1::fleet_server::FleetServer::with_interceptor(
+        grpc::FleetService {
+            coordinator: c.clone(),
+        },
+        move |request| auth.check_grpc(request),
+    );
+    let grpc_server = tonic::transport::Server::builder()
+        .add_service(service)
+        .serve_with_incoming_shutdown(
+            tonic::transport::server::TcpIncoming::from(grpc),
+            stopped(stop_rx.clone()),
+        );
+    let http_server =
+        axum::serve(http, api::router(c.clone())).with_graceful_shutdown(stopped(stop_rx));
+    tracing::info!(http = %addresses.http, grpc = %addresses.grpc, "coordinator listening");
+    on_ready(c, addresses);
+    let (grpc_result, http_result) = tokio::join!(grpc_server, http_server);
+    grpc_result.map_err(|e| Error::Internal(format!("gRPC server: {e}")))?;
+    http_result.map_err(|e| Error::io("http server", e))?;
+    Ok(())
+}

@@ -1,0 +1,283 @@
+//! The job queue: registration, pull-mode leasing (each poll is the worker's heartbeat),
+//! hand-backs and failure reports. Every mutation is one transaction on the single writer
+//! connection, so a job's state changes are totally ordered.
+
+use crate::db::{now_ms, value_rows};
+use crate::{Coordinator, Error, Result};
+use fleet_proto::v1;
+use sqlx::AssertSqlSafe;
+use sqlx::{Sqlite, Transaction};
+use worker::ocp::Objective;
+
+/// Cap on jobs per lease call, so one greedy worker cannot drain the queue.
+pub const MAX_JOBS_PER_LEASE: u32 = 64;
+
+/// The status recorded for the trajectories of a job that ran out of attempts.
+pub const JOB_FAILED: &str = "job_failed";
+
+pub async fn register(c: &Coordinator, host: &str, threads: u32) -> Result<i64> {
+    let now = now_ms();
+    let id = sqlx::query_scalar(
+        "INSERT INTO workers (host, threads, state, registered_at, last_poll_at) VALUES (?, ?, 'alive', ?, ?) RETURNING id",
+    )
+    .bind(host)
+    .bind(threads as i64)
+    .bind(now)
+    .bind(now)
+    .fetch_one(&c.db.write)
+    .await?;
+    Ok(id)
+}
+
+/// A worker id as the wire carries it; ids are SQLite rowids, so anything above i64 is unknown.
+fn worker_key(worker_id: u64) -> Result<i64> {
+    i64::try_from(worker_id).map_err(|_| Error::NotFound(format!("worker {worker_id}")))
+}
+
+fn job_key(job_id: u64) -> Result<i64> {
+    i64::try_from(job_id).map_err(|_| Error::NotFound(format!("job {job_id}")))
+}
+
+/// Refuses workers that are unknown or were declared lost or gone: they must register
+/// again, since their leases were already released.
+async fn check_alive(tx: &mut Transaction<'_, Sqlite>, worker_id: i64) -> Result<()> {
+    let state: Option<String> = sqlx::query_scalar("SELECT state FROM workers WHERE id = ?")
+        .bind(worker_id)
+        .fetch_optional(&mut **tx)
+        .await?;
+    match state.as_deref() {
+        None => Err(Error::NotFound(format!("worker {worker_id}"))),
+        Some("alive") => Ok(()),
+        Some(s) => Err(Error::Conflict(format!(
+            "worker {worker_id} is {s} and its leases were released; register again"
+        ))),
+    }
+}
+
+pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec<v1::Job>> {
+    let worker_id = worker_key(worker_id)?;
+    let now = now_ms();
+    let expires = now + c.config.lease_timeout.as_millis() as i64;
+    let mut tx = c.db.write.begin().await?;
+    check_alive(&mut tx, worker_id).await?;
+    sqlx::query("UPDATE workers SET last_poll_at = ? WHERE id = ?")
+        .bind(now)
+        .bind(worker_id)
+        .execute(&mut *tx)
+        .await?;
+    let leased: Vec<(i64, i64, i64, i64, i64)> = if max_jobs == 0 {
+        Vec::new()
+    } else {
+        sqlx::query_as(
+            "UPDATE jobs SET state = 'leased', lease_id = lease_id + 1, worker_id = ?, lease_expires_at = ? \
+             WHERE id IN (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT ?) \
+             RETURNING id, lease_id, dataset_id, first_trajectory, trajectories",
+        )
+        .bind(worker_id)
+        .bind(expires)
+        .bind(max_jobs.min(MAX_JOBS_PER_LEASE) as i64)
+        .fetch_all(&mut *tx)
+        .await?
+    };
+    let mut jobs = Vec::with_capacity(leased.len());
+    for (job_id, lease_id, dataset_id, first, count) in leased {
+        let spec = c.spec(dataset_id).await?;
+        let states: Vec<(i64, f64, f64, f64, f64, f64)> = sqlx::query_as(
+            "SELECT id, x, vx, z, vz, theta FROM initial_states WHERE dataset_id = ? AND id >= ? AND id < ? ORDER BY id",
+        )
+        .bind(dataset_id)
+        .bind(first)
+        .bind(first + count)
+        .fetch_all(&mut *tx)
+        .await?;
+        jobs.push(v1::Job {
+            job_id: job_id as u64,
+            lease_id: lease_id as u64,
+            dataset_id: dataset_id as u64,
+            objective: match spec.objective {
+                Objective::Qoc => v1::Objective::Qoc,
+                Objective::Toc => v1::Objective::Toc,
+            } as i32,
+            nodes: spec.nodes,
+            target: spec.target.to_vec(),
+            initial_states: states
+                .into_iter()
+                .map(|(id, x, vx, z, vz, theta)| v1::InitialState {
+                    trajectory_id: id as u64,
+                    x0: vec![x, vx, z, vz, theta],
+                })
+                .collect(),
+            lease_expires_unix_ms: expires,
+        });
+    }
+    tx.commit().await?;
+    Ok(jobs)
+}
+
+/// Hands leases back without using up attempts. Leases that are stale (the job moved on)
+/// are skipped, not errors: the hand-back races with expiry by nature.
+pub async fn release(
+    c: &Coordinator,
+    worker_id: u64,
+    leases: &[v1::JobLease],
+    leaving: bool,
+) -> Result<u32> {
+    let worker_id = worker_key(worker_id)?;
+    let mut tx = c.db.write.begin().await?;
+    check_alive(&mut tx, worker_id).await?;
+    let mut released = 0;
+    for lease in leases {
+        let (Ok(job_id), Ok(lease_id)) = (job_key(lease.job_id), i64::try_from(lease.lease_id))
+        else {
+            continue;
+        };
+        released += sqlx::query(
+            "UPDATE jobs SET state = 'queued', worker_id = NULL, lease_expires_at = NULL \
+             WHERE id = ? AND lease_id = ? AND worker_id = ? AND state = 'leased'",
+        )
+        .bind(job_id)
+        .bind(lease_id)
+        .bind(worker_id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected() as u32;
+    }
+    if leaving {
+        released += release_worker(&mut tx, worker_id, "left").await?;
+    }
+    tx.commit().await?;
+    Ok(released)
+}
+
+/// Marks a worker lost or left and returns all its leases to the queue at once; a job
+/// lost with its worker keeps its attempt budget.
+pub async fn release_worker(
+    tx: &mut Transaction<'_, Sqlite>,
+    worker_id: i64,
+    state: &str,
+) -> Result<u32> {
+    sqlx::query("UPDATE workers SET state = ? WHERE id = ?")
+        .bind(state)
+        .bind(worker_id)
+        .execute(&mut **tx)
+        .await?;
+    let released = sqlx::query(
+        "UPDATE jobs SET state = 'queued', worker_id = NULL, lease_expires_at = NULL WHERE worker_id = ? AND state = 'leased'",
+    )
+    .bind(worker_id)
+    .execute(&mut **tx)
+    .await?
+    .rows_affected();
+    Ok(released as u32)
+}
+
+pub struct FailureOutcome {
+    pub job_failed: bool,
+    pub attempts: u32,
+}
+
+/// A failure report counts against the job's attempts; a stale one (the job was re-leased
+/// or finished meanwhile) is refused and changes nothing.
+pub async fn report_failure(
+    c: &Coordinator,
+    worker_id: u64,
+    job_id: u64,
+    lease_id: u64,
+    reason: &str,
+) -> Result<FailureOutcome> {
+    let worker_id = worker_key(worker_id)?;
+    let job_id = job_key(job_id)?;
+    let mut tx = c.db.write.begin().await?;
+    check_alive(&mut tx, worker_id).await?;
+    let job: Option<(String, i64, Option<i64>)> =
+        sqlx::query_as("SELECT state, lease_id, worker_id FROM jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+    let Some((state, current_lease, holder)) = job else {
+        return Err(Error::NotFound(format!("job {job_id}")));
+    };
+    if state != "leased" || current_lease as u64 != lease_id || holder != Some(worker_id) {
+        return Err(Error::Conflict(format!(
+            "lease {lease_id} of job {job_id} is not current (job is {state}, lease {current_lease})"
+        )));
+    }
+    let reason: String = reason.chars().take(1000).collect();
+    let failed = add_attempts(c, &mut tx, &[job_id], &reason).await?;
+    let attempts: i64 = sqlx::query_scalar("SELECT attempts FROM jobs WHERE id = ?")
+        .bind(job_id)
+        .fetch_one(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    c.seal_completed(&failed);
+    Ok(FailureOutcome {
+        job_failed: !failed.is_empty(),
+        attempts: attempts as u32,
+    })
+}
+
+/// Counts one failed attempt for each leased job: back to the queue, or, with the budget
+/// spent, failed with every trajectory recorded as [`JOB_FAILED`]. Returns the shards
+/// (dataset, index) this completed.
+pub async fn add_attempts(
+    c: &Coordinator,
+    tx: &mut Transaction<'_, Sqlite>,
+    job_ids: &[i64],
+    reason: &str,
+) -> Result<Vec<(i64, i64)>> {
+    let now = now_ms();
+    let mut completed = Vec::new();
+    for &job_id in job_ids {
+        let (state, dataset_id, shard, first, count): (String, i64, i64, i64, i64) = sqlx::query_as(
+            "UPDATE jobs SET attempts = attempts + 1, last_error = ?, worker_id = NULL, lease_expires_at = NULL, \
+             state = CASE WHEN attempts + 1 >= ? THEN 'failed' ELSE 'queued' END \
+             WHERE id = ? RETURNING state, dataset_id, shard, first_trajectory, trajectories",
+        )
+        .bind(reason)
+        .bind(c.config.max_attempts as i64)
+        .bind(job_id)
+        .fetch_one(&mut **tx)
+        .await?;
+        if state != "failed" {
+            continue;
+        }
+        tracing::warn!(
+            job_id,
+            dataset_id,
+            reason,
+            "job failed after its last attempt"
+        );
+        let sql = format!(
+            "INSERT INTO results (dataset_id, trajectory_id, status, iterations, attempts, done_at) VALUES {}",
+            value_rows(count as usize, 6)
+        );
+        let mut q = sqlx::query(AssertSqlSafe(sql));
+        for id in first..first + count {
+            q = q
+                .bind(dataset_id)
+                .bind(id)
+                .bind(JOB_FAILED)
+                .bind(0)
+                .bind(0)
+                .bind(now);
+        }
+        q.execute(&mut **tx).await?;
+        sqlx::query("UPDATE datasets SET failed = failed + ? WHERE id = ?")
+            .bind(count)
+            .bind(dataset_id)
+            .execute(&mut **tx)
+            .await?;
+        let remaining: i64 = sqlx::query_scalar(
+            "UPDATE shards SET remaining = remaining - ? WHERE dataset_id = ? AND idx = ? RETURNING remaining",
+        )
+        .bind(count)
+        .bind(dataset_id)
+        .bind(shard)
+        .fetch_one(&mut **tx)
+        .await?;
+        if remaining == 0 {
+            completed.push((dataset_id, shard));
+        }
+    }
+    Ok(completed)
+}

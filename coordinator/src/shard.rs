@@ -1,0 +1,497 @@
+//! Shards: contiguous runs of a dataset's trajectories. Converged grids are appended to a
+//! per-shard staging file as they arrive (in any order); when every trajectory of the
+//! shard is done or failed, the shard is sealed into two Parquet files (see
+//! docs/CONTRACTS.md) ordered by trajectory, written to `*.tmp`, fsynced and renamed.
+
+use crate::db::now_ms;
+use crate::{Coordinator, Error, Result};
+use arrow_array::{ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, LazyLock};
+use tokio::sync::mpsc;
+use worker::dynamics::{NU, NX};
+
+/// Values per grid point in a staging record: t, the five states, the two controls.
+const POINT_VALUES: usize = 1 + NX + NU;
+
+/// Rows per Parquet row group, which bounds the writer's memory whatever the shard size.
+const ROW_GROUP_ROWS: usize = 64 * 1024;
+
+pub fn dataset_dir(data_dir: &Path, dataset_id: i64) -> PathBuf {
+    data_dir.join("datasets").join(dataset_id.to_string())
+}
+
+/// `kind` is `points` or `trajectories`.
+pub fn shard_path(data_dir: &Path, dataset_id: i64, index: i64, kind: &str) -> PathBuf {
+    dataset_dir(data_dir, dataset_id).join(format!("shard-{index:05}.{kind}.parquet"))
+}
+
+fn staging_path(data_dir: &Path, dataset_id: i64, index: i64) -> PathBuf {
+    dataset_dir(data_dir, dataset_id).join(format!("shard-{index:05}.staging"))
+}
+
+/// A converged grid as staged: per point, `POINT_VALUES` little-endian f64.
+pub fn encode_grid(t: &[f64], x: &[f64], u: &[f64]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(t.len() * POINT_VALUES * 8);
+    for (j, tj) in t.iter().enumerate() {
+        let values = std::iter::once(tj)
+            .chain(&x[NX * j..NX * (j + 1)])
+            .chain(&u[NU * j..NU * (j + 1)]);
+        for v in values {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    bytes
+}
+
+/// Open staging files of the shards being filled, owned by the ingest writer.
+#[derive(Default)]
+pub struct StagingFiles {
+    open: HashMap<(i64, i64), (File, u64)>,
+    dirty: Vec<(i64, i64)>,
+}
+
+/// Enough open files for the shards a queue drained in order keeps in flight.
+const MAX_OPEN_STAGING: usize = 32;
+
+impl StagingFiles {
+    /// Appends a record; returns its offset.
+    pub fn append(
+        &mut self,
+        data_dir: &Path,
+        dataset_id: i64,
+        index: i64,
+        record: &[u8],
+    ) -> Result<i64> {
+        let key = (dataset_id, index);
+        if !self.open.contains_key(&key) {
+            if self.open.len() >= MAX_OPEN_STAGING {
+                self.sync()?;
+                self.open.clear();
+            }
+            let path = staging_path(data_dir, dataset_id, index);
+            let dir = dataset_dir(data_dir, dataset_id);
+            std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            let file = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .map_err(|e| Error::io(&path, e))?;
+            // Bytes of a batch whose commit never happened may sit at the end: they are
+            // simply never referenced.
+            let len = file.metadata().map_err(|e| Error::io(&path, e))?.len();
+            self.open.insert(key, (file, len));
+        }
+        let (file, len) = self.open.get_mut(&key).expect("inserted above");
+        file.write_all(record)
+            .map_err(|e| Error::io(staging_path(data_dir, dataset_id, index), e))?;
+        let offset = *len;
+        *len += record.len() as u64;
+        if !self.dirty.contains(&key) {
+            self.dirty.push(key);
+        }
+        Ok(offset as i64)
+    }
+
+    pub fn sync(&mut self) -> Result<()> {
+        for key in self.dirty.drain(..) {
+            if let Some((file, _)) = self.open.get(&key) {
+                file.sync_data()
+                    .map_err(|e| Error::Internal(format!("fsync of staging file {key:?}: {e}")))?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn close(&mut self, dataset_id: i64, index: i64) {
+        self.open.remove(&(dataset_id, index));
+    }
+}
+
+/// Hands completed shards to the sealing task.
+#[derive(Debug, Clone)]
+pub struct Sealer {
+    queue: mpsc::UnboundedSender<(i64, i64)>,
+}
+
+impl Sealer {
+    pub fn channel() -> (Self, mpsc::UnboundedReceiver<(i64, i64)>) {
+        let (queue, rx) = mpsc::unbounded_channel();
+        (Self { queue }, rx)
+    }
+
+    pub fn seal(&self, dataset_id: i64, index: i64) {
+        // Only fails once the sealing task is gone at shutdown; start-up reseals.
+        let _ = self.queue.send((dataset_id, index));
+    }
+}
+
+pub async fn run_sealer(c: Arc<Coordinator>, mut rx: mpsc::UnboundedReceiver<(i64, i64)>) {
+    while let Some((dataset_id, index)) = rx.recv().await {
+        if let Err(e) = seal(&c, dataset_id, index).await {
+            tracing::error!(dataset_id, index, error = %e, "sealing a shard failed; it is retried at the next start");
+        }
+    }
+}
+
+/// Shards whose trajectories are all recorded but that were not sealed before the last
+/// shutdown or crash.
+pub async fn unsealed_complete(c: &Coordinator) -> Result<Vec<(i64, i64)>> {
+    Ok(sqlx::query_as(
+        "SELECT s.dataset_id, s.idx FROM shards s JOIN datasets d ON d.id = s.dataset_id \
+         WHERE s.remaining = 0 AND s.sealed_at IS NULL AND d.state = 'running' ORDER BY s.dataset_id, s.idx",
+    )
+    .fetch_all(&c.db.read)
+    .await?)
+}
+
+/// One trajectory of a shard as the sealing reads it back.
+#[derive(sqlx::FromRow)]
+struct Row {
+    trajectory_id: i64,
+    x: f64,
+    vx: f64,
+    z: f64,
+    vz: f64,
+    theta: f64,
+    status: String,
+    cost: Option<f64>,
+    final_time: Option<f64>,
+    iterations: i64,
+    attempts: i64,
+    solve_ms: Option<f64>,
+    staging_offset: Option<i64>,
+}
+
+impl Row {
+    fn x0(&self, k: usize) -> f64 {
+        [self.x, self.vx, self.z, self.vz, self.theta][k]
+    }
+}
+
+pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
+    let shard: Option<(i64, i64, i64, Option<i64>, String)> = sqlx::query_as(
+        "SELECT s.first_trajectory, s.trajectories, s.remaining, s.sealed_at, d.state FROM shards s \
+         JOIN datasets d ON d.id = s.dataset_id WHERE s.dataset_id = ? AND s.idx = ?",
+    )
+    .bind(dataset_id)
+    .bind(index)
+    .fetch_optional(&c.db.read)
+    .await?;
+    let Some((first, count, remaining, sealed_at, state)) = shard else {
+        return Err(Error::NotFound(format!(
+            "shard {index} of dataset {dataset_id}"
+        )));
+    };
+    if remaining > 0 || sealed_at.is_some() || state == "cancelled" {
+        return Ok(());
+    }
+    let spec = c.spec(dataset_id).await?;
+    let rows: Vec<Row> = sqlx::query_as(
+        "SELECT r.trajectory_id, i.x, i.vx, i.z, i.vz, i.theta, r.status, r.cost, r.final_time, r.iterations, \
+         r.attempts, r.solve_ms, r.staging_offset FROM results r JOIN initial_states i \
+         ON i.dataset_id = r.dataset_id AND i.id = r.trajectory_id \
+         WHERE r.dataset_id = ? AND r.trajectory_id >= ? AND r.trajectory_id < ? ORDER BY r.trajectory_id",
+    )
+    .bind(dataset_id)
+    .bind(first)
+    .bind(first + count)
+    .fetch_all(&c.db.read)
+    .await?;
+    if rows.len() as i64 != count {
+        return Err(Error::Internal(format!(
+            "shard {index} of dataset {dataset_id} has {} of {count} results",
+            rows.len()
+        )));
+    }
+    let data_dir = c.config.data_dir.clone();
+    let points = spec.points();
+    let written = tokio::task::spawn_blocking(move || {
+        write_shard(&data_dir, dataset_id, index, points, &rows)
+    })
+    .await
+    .map_err(|e| Error::Internal(format!("sealing task: {e}")))??;
+    let mut tx = c.db.write.begin().await?;
+    sqlx::query(
+        "UPDATE shards SET sealed_at = ?, points_rows = ?, points_bytes = ?, trajectories_bytes = ? \
+         WHERE dataset_id = ? AND idx = ?",
+    )
+    .bind(now_ms())
+    .bind(written.points_rows)
+    .bind(written.points_bytes)
+    .bind(written.trajectories_bytes)
+    .bind(dataset_id)
+    .bind(index)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query(
+        "UPDATE datasets SET state = 'completed', finished_at = ? WHERE id = ? AND state = 'running' \
+         AND NOT EXISTS (SELECT 1 FROM shards WHERE dataset_id = ? AND sealed_at IS NULL)",
+    )
+    .bind(now_ms())
+    .bind(dataset_id)
+    .bind(dataset_id)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    let staging = staging_path(&c.config.data_dir, dataset_id, index);
+    if let Err(e) = std::fs::remove_file(&staging)
+        && e.kind() != std::io::ErrorKind::NotFound
+    {
+        tracing::warn!(path = %staging.display(), error = %e, "could not remove a sealed shard's staging file");
+    }
+    tracing::info!(
+        dataset_id,
+        index,
+        rows = written.points_rows,
+        "shard sealed"
+    );
+    Ok(())
+}
+
+struct Written {
+    points_rows: i64,
+    points_bytes: i64,
+    trajectories_bytes: i64,
+}
+
+pub static POINTS_SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
+    let mut fields = vec![
+        Field::new("trajectory_id", DataType::Int64, false),
+        Field::new("point", DataType::Int32, false),
+        Field::new("t", DataType::Float64, false),
+    ];
+    for name in ["x", "vx", "z", "vz", "theta", "thrust", "pitch_rate"] {
+        fields.push(Field::new(name, DataType::Float64, false));
+    }
+    Arc::new(Schema::new(fields))
+});
+
+pub static TRAJECTORIES_SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
+    let mut fields = vec![Field::new("trajectory_id", DataType::Int64, false)];
+    for name in ["x0_x", "x0_vx", "x0_z", "x0_vz", "x0_theta"] {
+        fields.push(Field::new(name, DataType::Float64, false));
+    }
+    fields.extend([
+        Field::new("status", DataType::Utf8, false),
+        Field::new("cost", DataType::Float64, false),
+        Field::new("final_time", DataType::Float64, false),
+        Field::new("iterations", DataType::Int32, false),
+        Field::new("attempts", DataType::Int32, false),
+        Field::new("solve_ms", DataType::Float64, false),
+    ]);
+    Arc::new(Schema::new(fields))
+});
+
+fn properties() -> WriterProperties {
+    WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
+        .build()
+}
+
+fn write_shard(
+    data_dir: &Path,
+    dataset_id: i64,
+    index: i64,
+    points: usize,
+    rows: &[Row],
+) -> Result<Written> {
+    let staging_file = staging_path(data_dir, dataset_id, index);
+    let staging = match File::open(&staging_file) {
+        Ok(f) => Some(f),
+        // A shard with no converged trajectory never created one.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(Error::io(&staging_file, e)),
+    };
+    let points_path = shard_path(data_dir, dataset_id, index, "points");
+    let points_rows = write_atomically(&points_path, &POINTS_SCHEMA, |writer| {
+        let mut written = 0;
+        let per_batch = (ROW_GROUP_ROWS / points).max(1);
+        let mut record = vec![0u8; points * POINT_VALUES * 8];
+        for chunk in rows.chunks(per_batch) {
+            let mut columns: Vec<Vec<f64>> = (0..POINT_VALUES)
+                .map(|_| Vec::with_capacity(chunk.len() * points))
+                .collect();
+            let (mut ids, mut point) = (Vec::new(), Vec::new());
+            for row in chunk {
+                let Some(offset) = row.staging_offset else {
+                    continue;
+                };
+                let file = staging
+                    .as_ref()
+                    .ok_or_else(|| Error::io(&staging_file, std::io::ErrorKind::NotFound.into()))?;
+                file.read_exact_at(&mut record, offset as u64)
+                    .map_err(|e| Error::io(&staging_file, e))?;
+                for (j, values) in record.chunks_exact(POINT_VALUES * 8).enumerate() {
+                    ids.push(row.trajectory_id);
+                    point.push(j as i32);
+                    for (k, v) in values.chunks_exact(8).enumerate() {
+                        columns[k].push(f64::from_le_bytes(v.try_into().expect("8 bytes")));
+                    }
+                }
+            }
+            if ids.is_empty() {
+                continue;
+            }
+            written += ids.len();
+            let mut arrays: Vec<ArrayRef> = vec![
+                Arc::new(Int64Array::from(ids)),
+                Arc::new(Int32Array::from(point)),
+            ];
+            arrays.extend(
+                columns
+                    .into_iter()
+                    .map(|c| Arc::new(Float64Array::from(c)) as ArrayRef),
+            );
+            writer.write(&RecordBatch::try_new(POINTS_SCHEMA.clone(), arrays)?)?;
+        }
+        Ok(written)
+    })?;
+    let trajectories_path = shard_path(data_dir, dataset_id, index, "trajectories");
+    write_atomically(&trajectories_path, &TRAJECTORIES_SCHEMA, |writer| {
+        let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
+        let mut arrays: Vec<ArrayRef> = vec![Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| r.trajectory_id),
+        ))];
+        for k in 0..NX {
+            arrays.push(Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| r.x0(k)),
+            )));
+        }
+        arrays.extend([
+            Arc::new(StringArray::from_iter_values(
+                rows.iter().map(|r| r.status.as_str()),
+            )) as ArrayRef,
+            Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| nan(r.cost)),
+            )),
+            Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| nan(r.final_time)),
+            )),
+            Arc::new(Int32Array::from_iter_values(
+                rows.iter().map(|r| r.iterations as i32),
+            )),
+            Arc::new(Int32Array::from_iter_values(
+                rows.iter().map(|r| r.attempts as i32),
+            )),
+            Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| nan(r.solve_ms)),
+            )),
+        ]);
+        writer.write(&RecordBatch::try_new(TRAJECTORIES_SCHEMA.clone(), arrays)?)?;
+        Ok(rows.len())
+    })?;
+    let size = |p: &Path| {
+        std::fs::metadata(p)
+            .map(|m| m.len() as i64)
+            .map_err(|e| Error::io(p, e))
+    };
+    Ok(Written {
+        points_rows: points_rows as i64,
+        points_bytes: size(&points_path)?,
+        trajectories_bytes: size(&trajectories_path)?,
+    })
+}
+
+/// Writes `path` through `*.tmp`, fsync and rename, so readers only ever see whole files.
+fn write_atomically(
+    path: &Path,
+    schema: &SchemaRef,
+    fill: impl FnOnce(&mut ArrowWriter<&File>) -> Result<usize>,
+) -> Result<usize> {
+    let tmp = path.with_extension("parquet.tmp");
+    let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let mut writer = ArrowWriter::try_new(&file, schema.clone(), Some(properties()))?;
+    let rows = fill(&mut writer)?;
+    writer.close()?;
+    file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
+    let dir = path
+        .parent()
+        .expect("shard files live in a dataset directory");
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| Error::io(dir, e))?;
+    Ok(rows)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ShardView {
+    pub index: i64,
+    pub first_trajectory: i64,
+    pub trajectories: i64,
+    pub points_rows: i64,
+    pub points_bytes: i64,
+    pub trajectories_bytes: i64,
+    pub sealed_at_ms: i64,
+    pub points_url: String,
+    pub trajectories_url: String,
+}
+
+/// The sealed shards of a dataset (unsealed ones are never listed or served).
+pub async fn list(c: &Coordinator, dataset_id: i64) -> Result<Vec<ShardView>> {
+    c.spec(dataset_id).await?;
+    let rows: Vec<(i64, i64, i64, i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT idx, first_trajectory, trajectories, points_rows, points_bytes, trajectories_bytes, sealed_at \
+         FROM shards WHERE dataset_id = ? AND sealed_at IS NOT NULL ORDER BY idx",
+    )
+    .bind(dataset_id)
+    .fetch_all(&c.db.read)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(
+            |(index, first, count, points_rows, points_bytes, trajectories_bytes, sealed_at)| {
+                let url =
+                    |kind: &str| format!("/api/v1/datasets/{dataset_id}/shards/{index}/{kind}");
+                ShardView {
+                    index,
+                    first_trajectory: first,
+                    trajectories: count,
+                    points_rows,
+                    points_bytes,
+                    trajectories_bytes,
+                    sealed_at_ms: sealed_at,
+                    points_url: url("points"),
+                    trajectories_url: url("trajectories"),
+                }
+            },
+        )
+        .collect())
+}
+
+/// The path of a sealed shard file, for download.
+pub async fn sealed_file(
+    c: &Coordinator,
+    dataset_id: i64,
+    index: i64,
+    kind: &str,
+) -> Result<PathBuf> {
+    if !matches!(kind, "points" | "trajectories") {
+        return Err(Error::NotFound(format!(
+            "shard file kind {kind:?} (points or trajectories)"
+        )));
+    }
+    let sealed: Option<Option<i64>> =
+        sqlx::query_scalar("SELECT sealed_at FROM shards WHERE dataset_id = ? AND idx = ?")
+            .bind(dataset_id)
+            .bind(index)
+            .fetch_optional(&c.db.read)
+            .await?;
+    match sealed {
+        Some(Some(_)) => Ok(shard_path(&c.config.data_dir, dataset_id, index, kind)),
+        _ => Err(Error::NotFound(format!(
+            "sealed shard {index} of dataset {dataset_id}"
+        ))),
+    }
+}
