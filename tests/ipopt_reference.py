@@ -95,6 +95,9 @@ IPOPT_OPTIONS = {
 EXAMPLE_X0 = [-5.0, 2.0, 0.0, 2.0, 0.0]
 EXAMPLE_QOC_J, EXAMPLE_QOC_T, EXAMPLE_TOC_T = 30.343, 1.993, 1.659
 
+# Relative change of J within which IPOPT restarted at a worker solution "stays there".
+RESTART_TOL = 1e-6
+
 
 def dynamics(s, u):
     x, vx, z, vz, theta = ca.vertsplit(s)
@@ -150,10 +153,11 @@ class Transcription:
             "toc1": big_t,
             "toc2": big_t + ALPHA * simpson(omega_sq),
         }
+        self._nlp = {name: {"x": w, "p": p, "f": f, "g": g} for name, f in self.costs.items()}
         self.solvers = {
-            name: ca.nlpsol(f"hs_{name}", "ipopt", {"x": w, "p": p, "f": f, "g": g}, IPOPT_OPTIONS)
-            for name, f in self.costs.items()
+            name: ca.nlpsol(f"hs_{name}", "ipopt", nlp, IPOPT_OPTIONS) for name, nlp in self._nlp.items()
         }
+        self._restart = {}
         # Used to re-evaluate the worker's trajectories in this transcription.
         self.evaluate = ca.Function(
             "evaluate", [w, p], [g, self.costs["qoc"], self.costs["toc2"]]
@@ -199,6 +203,26 @@ class Transcription:
         sol = solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0)
         stats = solver.stats()
         return np.array(sol["x"]).ravel(), float(sol["f"]), stats
+
+    def resolve_from(self, objective, w0, x0, target):
+        """IPOPT on the final stage of `objective`, started at `w0` and barely moved off it.
+
+        IPOPT's default start pushes variables 1% of their range off active bounds, which
+        can carry a bang-bang solution into another basin; with a tiny push and barrier
+        parameter, a local optimum stays put and a point short of one moves away.
+        """
+        name = "qoc" if objective == "qoc" else "toc2"
+        if name not in self._restart:
+            options = dict(IPOPT_OPTIONS, **{"ipopt.bound_push": 1e-10, "ipopt.bound_frac": 1e-10,
+                                             "ipopt.mu_init": 1e-7})
+            self._restart[name] = ca.nlpsol(f"hs_{name}_restart", "ipopt", self._nlp[name], options)
+        solver = self._restart[name]
+        sol = solver(x0=w0, p=np.concatenate([x0, target]), lbx=self.lbw, ubx=self.ubw,
+                     lbg=0.0, ubg=0.0)
+        stats, cost = solver.stats(), float(sol["f"])
+        status = stats["return_status"]
+        return {"status": "converged" if status == "Solve_Succeeded" else status, "J": cost,
+                "iterations": stats["iter_count"]}
 
     def solve(self, objective, x0, target):
         p = np.concatenate([x0, target])
@@ -353,17 +377,28 @@ def cmd_crosscheck(args):
     print(f"crosscheck {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
           f"worker {worker}")
     print("dJ/J = (J worker - J ipopt) / J ipopt, dT = T worker - T ipopt (s); defect w = max collocation, "
-          "boundary and time-grid residual of the worker's trajectory in this transcription")
+          "boundary and time-grid residual of the worker's trajectory in this transcription;\n"
+          "restart = IPOPT started at the worker's converged solution: 'stays' if it converges with "
+          f"|dJ|/J <= {RESTART_TOL:g}, else the J it moves to")
     print(f"{'case':>4} {'x0 [x, vx, z, vz, theta]':>38} | {'J worker':>10} {'J ipopt':>10} "
           f"{'dJ/J':>9} | {'T worker':>8} {'T ipopt':>8} {'dT':>9} | {'status worker':>16} "
-          f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9}")
+          f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9} {'restart':>9}")
     rel_dj, abs_dt, both, different, reeval_err, defects = [], [], 0, [], [], []
+    restarted, stayed = 0, 0
     for i, (x0, row) in enumerate(zip(cases, rows)):
         ref = tr.solve(args.objective, x0, target)
         defect, j_re = worker_consistency(tr, args.objective, row, target)
         w_ok = row["status"] == "converged"
         r_ok = ref["status"] == "converged"
         dj = dt = math.nan
+        restart = None
+        if w_ok:
+            # A genuine local optimum keeps IPOPT where it starts; a point short of one does not.
+            restart = tr.resolve_from(args.objective, tr.pack(row["x"], row["u"], row["T"]), x0, target)
+            restart["stays"] = (restart["status"] == "converged"
+                                and abs(restart["J"] - row["J"]) <= RESTART_TOL * abs(row["J"]))
+            restarted += 1
+            stayed += restart["stays"]
         if row["J"] is not None and row["T"] is not None:
             dj = (row["J"] - ref["J"]) / abs(ref["J"])
             dt = row["T"] - ref["T"]
@@ -374,11 +409,12 @@ def cmd_crosscheck(args):
             defects.append(defect)
             reeval_err.append(abs(j_re - row["J"]) / abs(row["J"]))
             if abs(dj) > args.optimum_tol:
-                different.append((i, row["J"], ref["J"]))
+                different.append((i, row["J"], ref["J"], restart))
         x0s = "[" + ", ".join(f"{v:6.2f}" for v in x0) + "]"
         print(f"{i:>4} {x0s:>38} | {fmt(row['J'], '10.4f')} {ref['J']:10.4f} {fmt(dj, '9.1e')} | "
               f"{fmt(row['T'], '8.4f')} {ref['T']:8.4f} {fmt(dt, '9.1e')} | {row['status']:>16} "
-              f"{ref['status']:>16} | {fmt(defect, '8.1e')} {fmt(j_re, '9.4f')}")
+              f"{ref['status']:>16} | {fmt(defect, '8.1e')} {fmt(j_re, '9.4f')} "
+              f"{'-' if restart is None else 'stays' if restart['stays'] else format(restart['J'], '.4f'):>9}")
 
     w_conv = sum(r["status"] == "converged" for r in rows)
     print()
@@ -388,9 +424,12 @@ def cmd_crosscheck(args):
         print(f"  |dT| (s) over both-converged: max {max(abs_dt):.3e}, median {statistics.median(abs_dt):.3e}")
         print(f"  worker trajectory in this transcription: max defect {max(defects):.3e}, "
               f"max |J reported - J re-evaluated|/J {max(reeval_err):.3e}")
+    print(f"  worker solutions IPOPT stays at when restarted there: {stayed}/{restarted}")
     print(f"  different local optima (|dJ|/J > {args.optimum_tol:g}): {len(different)}"
           + "".join(f"\n    case {i}: J worker {a:.6f}, J ipopt {b:.6f} "
-                    f"({'worker lower' if a < b else 'ipopt lower'})" for i, a, b in different))
+                    f"({'worker lower' if a < b else 'ipopt lower'}); IPOPT restarted at the worker's: "
+                    f"{c['status']}, J {c['J']:.6f}, {c['iterations']} iterations"
+                    for i, a, b, c in different))
     return 0
 
 
