@@ -40,6 +40,12 @@ The NLP (paper eq. 2, Tables 2 and 3):
     omega = 0, T0 = 1 + 0.15 |pos0 - pos_f| + 0.1 |vel0 - vel_f|, clamped into the
     bounds.
 
+crosscheck also re-evaluates each worker trajectory in this transcription (its
+collocation, boundary and time-grid residuals and its J), and restarts IPOPT at each
+converged worker solution with a tiny bound push: a genuine local optimum keeps IPOPT
+there, which tells a different local optimum from a point the worker stopped short of.
+IPOPT counts as converged only on Solve_Succeeded (not Solved_To_Acceptable_Level).
+
 Timing: IPOPT's own wall time (CasADi stat t_wall_total, nlpsol construction
 excluded); the worker's figure is the solve_ms it reports per case (ladder
 retries included). bench alternates chunks of cases between the two so that
