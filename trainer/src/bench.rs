@@ -1,0 +1,63 @@
+//! Training throughput: one timed epoch of Adam minibatch steps on synthetic pairs, through
+//! the same [`Stepper`] the training loop uses. `bench/keras_reference.py` times the same
+//! network, data size and batch in Keras 3 for comparison.
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+use rand_chacha::ChaCha8Rng;
+use rand_core::{RngCore, SeedableRng};
+use serde::Serialize;
+
+use crate::dataset::{INPUTS, OUTPUTS};
+use crate::error::Result;
+use crate::mlp::{Mlp, MlpSpec};
+use crate::preprocessing::Pairs;
+use crate::training::Stepper;
+
+/// Minibatches run before timing, so one-off allocation and kernel set-up are not counted.
+const WARMUP_BATCHES: usize = 20;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchResult {
+    pub spec: MlpSpec,
+    pub samples: usize,
+    pub batch_size: usize,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+}
+
+pub fn throughput(
+    spec: &MlpSpec,
+    samples: usize,
+    batch_size: usize,
+    device: &Device,
+) -> Result<BenchResult> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut uniform = || (rng.next_u32() >> 8) as f32 / (1 << 24) as f32 * 2.0 - 1.0;
+    let inputs: Vec<f32> = (0..samples * INPUTS).map(|_| uniform()).collect();
+    let targets: Vec<f32> = (0..samples * OUTPUTS).map(|_| 0.9 * uniform()).collect();
+    let order: Vec<u32> = (0..samples as u32).collect();
+    let pairs = Pairs {
+        inputs: &inputs,
+        targets: &targets,
+        rows: &order,
+    };
+
+    let autodiff = device.clone().autodiff();
+    let mut stepper = Stepper::new(Mlp::init(spec, 0, &autodiff)?, 1e-7, &autodiff);
+    let warmup = &order[..(WARMUP_BATCHES * batch_size).min(samples)];
+    stepper.epoch(&pairs, warmup, batch_size, 1e-4, |_, _| {});
+
+    let started = Instant::now();
+    // `epoch` reads its mean loss back at the end, so the device has finished when it returns.
+    stepper.epoch(&pairs, &order, batch_size, 1e-4, |_, _| {});
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(BenchResult {
+        spec: *spec,
+        samples,
+        batch_size,
+        seconds,
+        samples_per_second: samples as f64 / seconds,
+    })
+}

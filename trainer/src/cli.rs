@@ -1,0 +1,242 @@
+//! `trainer train` (one cell on local shards, with a progress bar) and `trainer bench`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::backend::Backend;
+use crate::bench::throughput;
+use crate::dataset::{Dataset, SplitSpec};
+use crate::error::Result;
+use crate::export;
+use crate::lr_finder::LrFinderSettings;
+use crate::mlp::{Activation, MlpSpec};
+use crate::preprocessing::PreparedDataset;
+use crate::training::{LearningRate, TrainEvent, TrainSettings, train_cell};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "trainer",
+    version,
+    about = "Trains MLP state-feedback policies on trajectory shards"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Train one network on a directory of sealed shards and export it.
+    Train(TrainArgs),
+    /// Print training throughput (samples/s) for the 100-3 and 1000-10 networks.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Directory holding shard-*.points.parquet and shard-*.trajectories.parquet.
+    #[arg(long)]
+    pub shards: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    pub units: usize,
+    #[arg(long, default_value_t = 3)]
+    pub layers: usize,
+    /// relu or softplus.
+    #[arg(long, default_value = "relu")]
+    pub activation: Activation,
+    /// Epoch cap (early stopping usually ends the run first).
+    #[arg(long, default_value_t = 100)]
+    pub epochs: usize,
+    /// Output directory for model.safetensors, model.json, model.bpk, training.json
+    /// [default: model-<units>-<layers>-<activation>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Initial learning rate; without it the range test picks one.
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
+    #[arg(long, default_value_t = 512)]
+    pub batch_size: usize,
+    /// Seed of initialisation and shuffling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Seed of the train / validation / test split.
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    /// flex (CPU) or wgpu (GPU; needs a build with `--features wgpu`).
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Samples in the timed epoch of the 100-3 network.
+    #[arg(long, default_value_t = 1 << 20)]
+    pub small_samples: usize,
+    /// Samples in the timed epoch of the 1000-10 network.
+    #[arg(long, default_value_t = 100 * 512)]
+    pub large_samples: usize,
+    #[arg(long, default_value_t = 512)]
+    pub batch_size: usize,
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Train(args) => train(args),
+        Command::Bench(args) => bench(args),
+    }
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    let spec = MlpSpec {
+        units: args.units,
+        layers: args.layers,
+        activation: args.activation,
+    };
+    spec.validate()?;
+    let settings = TrainSettings {
+        batch_size: args.batch_size,
+        max_epochs: args.epochs,
+        learning_rate: match args.learning_rate {
+            Some(lr) => LearningRate::Fixed(lr),
+            None => LearningRate::Find(LrFinderSettings::default()),
+        },
+        seed: args.seed,
+        ..TrainSettings::default()
+    };
+    settings.validate()?;
+    let device = args.backend.device()?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("model-{spec}")));
+
+    let spinner =
+        ProgressBar::new_spinner().with_message(format!("reading {}", args.shards.display()));
+    spinner.enable_steady_tick(Duration::from_millis(120));
+    let split = SplitSpec {
+        seed: args.split_seed,
+        ..SplitSpec::default()
+    };
+    let dataset = Dataset::from_shards(&args.shards, &split)?;
+    spinner.finish_and_clear();
+    let s = dataset.summary();
+    println!(
+        "{} shards, {} trajectories: {} converged, {} excluded {:?}",
+        s.shards,
+        s.trajectories,
+        s.converged,
+        s.failed(),
+        s.excluded
+    );
+    println!(
+        "pairs: train {} ({} trajectories), validation {} ({}), test {} ({})",
+        s.train.pairs,
+        s.train.trajectories,
+        s.validation.pairs,
+        s.validation.trajectories,
+        s.test.pairs,
+        s.test.trajectories
+    );
+    let data = PreparedDataset::new(dataset)?;
+    println!(
+        "network {spec}: {} parameters, backend {}",
+        spec.parameters(),
+        args.backend
+    );
+
+    let bar = ProgressBar::hidden();
+    let trained = train_cell(&data, &spec, &settings, &device, |event| match event {
+        TrainEvent::LrFinderStep { step, steps } => {
+            if step == 1 {
+                restart(&bar, steps, "range test".into());
+            }
+            bar.set_position(step as u64);
+        }
+        TrainEvent::LrFound(finding) => bar.println(format!(
+            "range test: steepest descent at {:.2e}, initial learning rate {:.0e}",
+            finding.steepest_lr, finding.suggested_lr
+        )),
+        TrainEvent::Batch {
+            epoch,
+            batch,
+            batches,
+        } => {
+            if batch == 1 {
+                restart(&bar, batches, format!("epoch {epoch}"));
+            }
+            bar.set_position(batch as u64);
+        }
+        TrainEvent::Epoch(m) => bar.println(format!(
+            "epoch {:>3}  train {:.3e}  validation {:.3e}{}  lr {:.1e}  {:.1}s",
+            m.epoch,
+            m.train_loss,
+            m.validation_loss,
+            if m.improved { " *" } else { "  " },
+            m.learning_rate,
+            m.seconds
+        )),
+    })?;
+    bar.finish_and_clear();
+
+    let t = &trained.test;
+    println!(
+        "stopped: {:?} after {} epochs; best epoch {}",
+        trained.stop_reason,
+        trained.history.len(),
+        trained.best_epoch
+    );
+    println!(
+        "test MAE ({} pairs): normalised {:.4} | thrust {:.4} N | pitch rate {:.4} rad/s | constant predictor {:.4}",
+        t.pairs, t.mae_normalised, t.mae_physical[0], t.mae_physical[1], t.constant_mae_normalised
+    );
+    let files = export::save(&trained, &out)?;
+    println!(
+        "wrote {}, {}, {}, {}",
+        files.safetensors.display(),
+        files.card.display(),
+        files.record.display(),
+        files.report.display()
+    );
+    Ok(())
+}
+
+fn restart(bar: &ProgressBar, len: usize, message: String) {
+    if bar.is_hidden() {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        bar.set_style(
+            ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {per_sec} {eta}")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+    }
+    bar.reset();
+    bar.set_length(len as u64);
+    bar.set_message(message);
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    let device = args.backend.device()?;
+    println!(
+        "backend {}, batch {}, {} CPU threads available",
+        args.backend,
+        args.batch_size,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    for (units, layers, samples) in [(100, 3, args.small_samples), (1000, 10, args.large_samples)] {
+        let spec = MlpSpec {
+            units,
+            layers,
+            activation: Activation::Relu,
+        };
+        let r = throughput(&spec, samples, args.batch_size, &device)?;
+        println!(
+            "{units}-{layers}: {:.0} samples/s ({} samples in {:.2} s)",
+            r.samples_per_second, r.samples, r.seconds
+        );
+    }
+    Ok(())
+}

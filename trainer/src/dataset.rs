@@ -1,0 +1,662 @@
+//! State→control pairs from a directory of sealed shards (schema in docs/CONTRACTS.md), split
+//! by trajectory into train / validation / test.
+//!
+//! The pairs live in one flat `f32` buffer sized exactly from the Parquet footers, filled batch
+//! by batch as the files stream in: the paper's 11.8M pairs take about 330 MB and are never
+//! copied. Subsets are lists of trajectories (contiguous row ranges), so a trajectory can only
+//! ever belong to one of them.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float64Type, Int32Type, Int64Type};
+use arrow_array::{Array, RecordBatch};
+use arrow_schema::{DataType, Schema};
+use parquet::arrow::ProjectionMask;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rand_chacha::ChaCha8Rng;
+use rand_core::{RngCore, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainerError};
+
+/// Network inputs: the state, in the order of the points table.
+pub const STATE_COLUMNS: [&str; INPUTS] = ["x", "vx", "z", "vz", "theta"];
+/// Network outputs: u1 = thrust (N), u2 = pitch rate (rad/s).
+pub const CONTROL_COLUMNS: [&str; OUTPUTS] = ["thrust", "pitch_rate"];
+pub const INPUTS: usize = 5;
+pub const OUTPUTS: usize = 2;
+
+const POINTS_SUFFIX: &str = ".points.parquet";
+const TRAJECTORIES_SUFFIX: &str = ".trajectories.parquet";
+const CONVERGED: &str = "converged";
+const BATCH_ROWS: usize = 8192;
+
+const POINTS_SCHEMA: [(&str, DataType); 10] = [
+    ("trajectory_id", DataType::Int64),
+    ("point", DataType::Int32),
+    ("t", DataType::Float64),
+    ("x", DataType::Float64),
+    ("vx", DataType::Float64),
+    ("z", DataType::Float64),
+    ("vz", DataType::Float64),
+    ("theta", DataType::Float64),
+    ("thrust", DataType::Float64),
+    ("pitch_rate", DataType::Float64),
+];
+
+const TRAJECTORIES_SCHEMA: [(&str, DataType); 12] = [
+    ("trajectory_id", DataType::Int64),
+    ("x0_x", DataType::Float64),
+    ("x0_vx", DataType::Float64),
+    ("x0_z", DataType::Float64),
+    ("x0_vz", DataType::Float64),
+    ("x0_theta", DataType::Float64),
+    ("status", DataType::Utf8),
+    ("cost", DataType::Float64),
+    ("final_time", DataType::Float64),
+    ("iterations", DataType::Int32),
+    ("attempts", DataType::Int32),
+    ("solve_ms", DataType::Float64),
+];
+
+/// How converged trajectories are divided: `test_fraction` of them are held out, then
+/// `validation_fraction` of the rest track training (the paper: 10% and 10%).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplitSpec {
+    pub test_fraction: f64,
+    pub validation_fraction: f64,
+    pub seed: u64,
+}
+
+impl Default for SplitSpec {
+    fn default() -> Self {
+        Self {
+            test_fraction: 0.1,
+            validation_fraction: 0.1,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Subset {
+    Train,
+    Validation,
+    Test,
+}
+
+/// The rows of one trajectory in the pair buffers.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TrajectoryRows {
+    pub id: i64,
+    pub start: usize,
+    pub len: usize,
+    pub subset: Subset,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SubsetSummary {
+    pub trajectories: usize,
+    pub pairs: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DatasetSummary {
+    pub shards: usize,
+    /// Trajectory rows in the shards, converged or not.
+    pub trajectories: usize,
+    pub converged: usize,
+    /// Trajectories left out because they did not converge, by status.
+    pub excluded: BTreeMap<String, usize>,
+    pub train: SubsetSummary,
+    pub validation: SubsetSummary,
+    pub test: SubsetSummary,
+}
+
+/// All pairs of the converged trajectories: row `r` is `inputs[5r..5r+5]` → `targets[2r..2r+2]`.
+pub struct Dataset {
+    inputs: Vec<f32>,
+    targets: Vec<f32>,
+    trajectories: Vec<TrajectoryRows>,
+    summary: DatasetSummary,
+}
+
+impl Dataset {
+    /// Reads every sealed shard pair in `dir` (unsealed `*.tmp` files are ignored).
+    pub fn from_shards(dir: &Path, split: &SplitSpec) -> Result<Self> {
+        split.validate()?;
+        let shards = list_shards(dir)?;
+        if shards.is_empty() {
+            return Err(TrainerError::Dataset(format!(
+                "{}: no sealed shards (*{POINTS_SUFFIX} with *{TRAJECTORIES_SUFFIX})",
+                dir.display()
+            )));
+        }
+
+        let mut statuses: HashMap<i64, (String, usize)> = HashMap::new();
+        for (index, shard) in shards.iter().enumerate() {
+            for (id, status) in read_statuses(&shard.trajectories)? {
+                if let Some((_, first)) = statuses.insert(id, (status, index)) {
+                    return Err(TrainerError::Shard {
+                        path: shard.trajectories.clone(),
+                        reason: format!(
+                            "trajectory {id} is also listed in {}",
+                            shards[first].trajectories.display()
+                        ),
+                    });
+                }
+            }
+        }
+        let mut excluded = BTreeMap::new();
+        let mut converged = Vec::new();
+        for (id, (status, _)) in &statuses {
+            if status == CONVERGED {
+                converged.push(*id);
+            } else {
+                *excluded.entry(status.clone()).or_insert(0) += 1;
+            }
+        }
+        let subsets = split.assign(converged)?;
+
+        let mut rows = 0usize;
+        let mut readers = Vec::with_capacity(shards.len());
+        for shard in &shards {
+            let builder = open(&shard.points)?;
+            verify_schema(&shard.points, builder.schema(), &POINTS_SCHEMA)?;
+            rows +=
+                usize::try_from(builder.metadata().file_metadata().num_rows()).map_err(|_| {
+                    TrainerError::Shard {
+                        path: shard.points.clone(),
+                        reason: "negative row count in footer".into(),
+                    }
+                })?;
+            readers.push(builder);
+        }
+        if rows > u32::MAX as usize {
+            return Err(TrainerError::Dataset(format!(
+                "{rows} pairs exceed the {} a training index can address",
+                u32::MAX
+            )));
+        }
+
+        let mut sink = PairSink {
+            inputs: Vec::with_capacity(rows * INPUTS),
+            targets: Vec::with_capacity(rows * OUTPUTS),
+            trajectories: Vec::with_capacity(subsets.len()),
+            subsets: &subsets,
+            statuses: &statuses,
+            finished: HashSet::with_capacity(subsets.len()),
+            next_point: 0,
+        };
+        for (shard, builder) in shards.iter().zip(readers) {
+            sink.read(&shard.points, builder)?;
+        }
+        let PairSink {
+            inputs,
+            targets,
+            trajectories,
+            mut finished,
+            ..
+        } = sink;
+        finished.extend(trajectories.last().map(|t| t.id));
+        if let Some(missing) = subsets.keys().find(|id| !finished.contains(id)) {
+            return Err(TrainerError::Dataset(format!(
+                "trajectory {missing} is converged but has no points in any shard"
+            )));
+        }
+
+        let mut summary = DatasetSummary {
+            shards: shards.len(),
+            trajectories: statuses.len(),
+            converged: subsets.len(),
+            excluded,
+            train: SubsetSummary::default(),
+            validation: SubsetSummary::default(),
+            test: SubsetSummary::default(),
+        };
+        for t in &trajectories {
+            let s = summary.subset_mut(t.subset);
+            s.trajectories += 1;
+            s.pairs += t.len;
+        }
+        Ok(Self {
+            inputs,
+            targets,
+            trajectories,
+            summary,
+        })
+    }
+
+    pub fn summary(&self) -> &DatasetSummary {
+        &self.summary
+    }
+
+    pub fn trajectories(&self) -> &[TrajectoryRows] {
+        &self.trajectories
+    }
+
+    pub fn inputs(&self) -> &[f32] {
+        &self.inputs
+    }
+
+    pub fn targets(&self) -> &[f32] {
+        &self.targets
+    }
+
+    pub(crate) fn buffers_mut(&mut self) -> (&mut [f32], &mut [f32]) {
+        (&mut self.inputs, &mut self.targets)
+    }
+
+    /// Row indices of a subset, ascending.
+    pub fn rows(&self, subset: Subset) -> Vec<u32> {
+        let mut rows = Vec::with_capacity(self.summary.subset(subset).pairs);
+        for t in self.trajectories.iter().filter(|t| t.subset == subset) {
+            // `from_shards` bounds the row count by u32::MAX.
+            rows.extend(t.start as u32..(t.start + t.len) as u32);
+        }
+        rows
+    }
+
+    pub fn trajectory_ids(&self, subset: Subset) -> Vec<i64> {
+        self.trajectories
+            .iter()
+            .filter(|t| t.subset == subset)
+            .map(|t| t.id)
+            .collect()
+    }
+}
+
+impl std::fmt::Debug for Dataset {
+    // The buffers run to hundreds of megabytes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Dataset")
+            .field("summary", &self.summary)
+            .finish_non_exhaustive()
+    }
+}
+
+impl DatasetSummary {
+    pub fn subset(&self, subset: Subset) -> &SubsetSummary {
+        match subset {
+            Subset::Train => &self.train,
+            Subset::Validation => &self.validation,
+            Subset::Test => &self.test,
+        }
+    }
+
+    fn subset_mut(&mut self, subset: Subset) -> &mut SubsetSummary {
+        match subset {
+            Subset::Train => &mut self.train,
+            Subset::Validation => &mut self.validation,
+            Subset::Test => &mut self.test,
+        }
+    }
+
+    pub fn failed(&self) -> usize {
+        self.excluded.values().sum()
+    }
+}
+
+impl SplitSpec {
+    fn validate(&self) -> Result<()> {
+        for (field, value) in [
+            ("test_fraction", self.test_fraction),
+            ("validation_fraction", self.validation_fraction),
+        ] {
+            if !(value > 0.0 && value < 1.0) {
+                return Err(TrainerError::setting(
+                    field,
+                    format!("{value} is not strictly between 0 and 1"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Deterministic in the seed and the set of ids, whatever order the shards list them in.
+    fn assign(&self, mut ids: Vec<i64>) -> Result<HashMap<i64, Subset>> {
+        ids.sort_unstable();
+        shuffle(&mut ids, &mut ChaCha8Rng::seed_from_u64(self.seed));
+        let n = ids.len();
+        let test = ((n as f64 * self.test_fraction).round() as usize).max(1);
+        let validation =
+            ((n.saturating_sub(test) as f64 * self.validation_fraction).round() as usize).max(1);
+        if n < test + validation + 1 {
+            return Err(TrainerError::Dataset(format!(
+                "{n} converged trajectories cannot be split into train, validation and test"
+            )));
+        }
+        Ok(ids
+            .iter()
+            .enumerate()
+            .map(|(i, id)| {
+                let subset = if i < test {
+                    Subset::Test
+                } else if i < test + validation {
+                    Subset::Validation
+                } else {
+                    Subset::Train
+                };
+                (*id, subset)
+            })
+            .collect())
+    }
+}
+
+/// Fisher–Yates with a multiply-shift bound: the bias is below n / 2^64 and, unlike rejection
+/// sampling, the stream consumed is the same on every platform.
+pub(crate) fn shuffle<T>(items: &mut [T], rng: &mut impl RngCore) {
+    for i in (1..items.len()).rev() {
+        let j = ((rng.next_u64() as u128 * (i as u128 + 1)) >> 64) as usize;
+        items.swap(i, j);
+    }
+}
+
+struct ShardFiles {
+    points: PathBuf,
+    trajectories: PathBuf,
+}
+
+fn list_shards(dir: &Path) -> Result<Vec<ShardFiles>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| TrainerError::io(dir, e))?;
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| TrainerError::io(dir, e))?;
+        if let Some(name) = entry.file_name().to_str() {
+            names.push(name.to_owned());
+        }
+    }
+    names.sort();
+    let mut shards = Vec::new();
+    for name in &names {
+        if let Some(stem) = name.strip_suffix(POINTS_SUFFIX) {
+            let trajectories = format!("{stem}{TRAJECTORIES_SUFFIX}");
+            if !names.contains(&trajectories) {
+                return Err(TrainerError::Shard {
+                    path: dir.join(name),
+                    reason: format!("its companion {trajectories} is missing"),
+                });
+            }
+            shards.push(ShardFiles {
+                points: dir.join(name),
+                trajectories: dir.join(trajectories),
+            });
+        } else if let Some(stem) = name.strip_suffix(TRAJECTORIES_SUFFIX)
+            && !names.contains(&format!("{stem}{POINTS_SUFFIX}"))
+        {
+            return Err(TrainerError::Shard {
+                path: dir.join(name),
+                reason: format!("its companion {stem}{POINTS_SUFFIX} is missing"),
+            });
+        }
+    }
+    Ok(shards)
+}
+
+fn open(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
+    let file = File::open(path).map_err(|e| TrainerError::io(path, e))?;
+    ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| TrainerError::Parquet {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+fn verify_schema(path: &Path, schema: &Schema, expected: &[(&str, DataType)]) -> Result<()> {
+    for (name, data_type) in expected {
+        let field = schema
+            .field_with_name(name)
+            .map_err(|_| TrainerError::Schema {
+                path: path.to_owned(),
+                column: (*name).into(),
+                reason: "missing (required by docs/CONTRACTS.md)".into(),
+            })?;
+        let matches = match data_type {
+            DataType::Utf8 => matches!(
+                field.data_type(),
+                DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View
+            ),
+            other => field.data_type() == other,
+        };
+        if !matches {
+            return Err(TrainerError::Schema {
+                path: path.to_owned(),
+                column: (*name).into(),
+                reason: format!("has type {}, expected {data_type}", field.data_type()),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Streams the named columns of a verified file in record batches.
+fn batches(
+    path: &Path,
+    builder: ParquetRecordBatchReaderBuilder<File>,
+    columns: &[&str],
+) -> Result<impl Iterator<Item = Result<RecordBatch>>> {
+    let mask = ProjectionMask::columns(builder.parquet_schema(), columns.iter().copied());
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(BATCH_ROWS)
+        .build()
+        .map_err(|source| TrainerError::Parquet {
+            path: path.to_owned(),
+            source,
+        })?;
+    let path = path.to_owned();
+    Ok(reader.map(move |batch| {
+        batch.map_err(|source| TrainerError::Arrow {
+            path: path.clone(),
+            source,
+        })
+    }))
+}
+
+fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a dyn Array> {
+    let array = batch
+        .column_by_name(name)
+        .ok_or_else(|| TrainerError::Schema {
+            path: path.to_owned(),
+            column: name.into(),
+            reason: "missing from record batch".into(),
+        })?;
+    if array.null_count() > 0 {
+        return Err(TrainerError::Schema {
+            path: path.to_owned(),
+            column: name.into(),
+            reason: format!("has {} null values", array.null_count()),
+        });
+    }
+    Ok(array.as_ref())
+}
+
+fn wrong_type(path: &Path, name: &str) -> TrainerError {
+    TrainerError::Schema {
+        path: path.to_owned(),
+        column: name.into(),
+        reason: "changed type between record batches".into(),
+    }
+}
+
+fn f64_column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a [f64]> {
+    Ok(column(path, batch, name)?
+        .as_primitive_opt::<Float64Type>()
+        .ok_or_else(|| wrong_type(path, name))?
+        .values())
+}
+
+fn read_statuses(path: &Path) -> Result<Vec<(i64, String)>> {
+    let builder = open(path)?;
+    verify_schema(path, builder.schema(), &TRAJECTORIES_SCHEMA)?;
+    let mut out = Vec::new();
+    for batch in batches(path, builder, &["trajectory_id", "status"])? {
+        let batch = batch?;
+        let ids = column(path, &batch, "trajectory_id")?
+            .as_primitive_opt::<Int64Type>()
+            .ok_or_else(|| wrong_type(path, "trajectory_id"))?;
+        let status = column(path, &batch, "status")?;
+        let strings: Box<dyn Iterator<Item = Option<&str>>> = match status.data_type() {
+            DataType::Utf8 => Box::new(status.as_string::<i32>().iter()),
+            DataType::LargeUtf8 => Box::new(status.as_string::<i64>().iter()),
+            DataType::Utf8View => Box::new(status.as_string_view().iter()),
+            _ => return Err(wrong_type(path, "status")),
+        };
+        for (id, status) in ids.values().iter().zip(strings) {
+            // `column` has rejected nulls.
+            out.push((*id, status.unwrap_or_default().to_owned()));
+        }
+    }
+    Ok(out)
+}
+
+/// Appends the points of one file after another, checking the contract's ordering as it goes.
+struct PairSink<'a> {
+    inputs: Vec<f32>,
+    targets: Vec<f32>,
+    trajectories: Vec<TrajectoryRows>,
+    subsets: &'a HashMap<i64, Subset>,
+    statuses: &'a HashMap<i64, (String, usize)>,
+    finished: HashSet<i64>,
+    next_point: i32,
+}
+
+impl PairSink<'_> {
+    fn read(&mut self, path: &Path, builder: ParquetRecordBatchReaderBuilder<File>) -> Result<()> {
+        let mut wanted = vec!["trajectory_id", "point"];
+        wanted.extend(STATE_COLUMNS);
+        wanted.extend(CONTROL_COLUMNS);
+        let bad = |reason: String| TrainerError::Shard {
+            path: path.to_owned(),
+            reason,
+        };
+        for batch in batches(path, builder, &wanted)? {
+            let batch = batch?;
+            let ids = column(path, &batch, "trajectory_id")?
+                .as_primitive_opt::<Int64Type>()
+                .ok_or_else(|| wrong_type(path, "trajectory_id"))?
+                .values();
+            let points = column(path, &batch, "point")?
+                .as_primitive_opt::<Int32Type>()
+                .ok_or_else(|| wrong_type(path, "point"))?
+                .values();
+            let mut states = Vec::with_capacity(INPUTS);
+            for name in STATE_COLUMNS {
+                states.push(f64_column(path, &batch, name)?);
+            }
+            let mut controls = Vec::with_capacity(OUTPUTS);
+            for name in CONTROL_COLUMNS {
+                controls.push(f64_column(path, &batch, name)?);
+            }
+            for row in 0..batch.num_rows() {
+                let (id, point) = (ids[row], points[row]);
+                let current = self.trajectories.last().map(|t| t.id);
+                if current != Some(id) {
+                    if let Some(done) = current {
+                        self.finished.insert(done);
+                    }
+                    let subset = *self.subsets.get(&id).ok_or_else(|| {
+                        bad(match self.statuses.get(&id) {
+                            Some((status, _)) => {
+                                format!("points for trajectory {id} whose status is {status}")
+                            }
+                            None => format!(
+                                "points for trajectory {id}, absent from the trajectory tables"
+                            ),
+                        })
+                    })?;
+                    if self.finished.contains(&id) {
+                        return Err(bad(format!(
+                            "points of trajectory {id} are not contiguous (rows must be ordered by trajectory_id, point)"
+                        )));
+                    }
+                    self.trajectories.push(TrajectoryRows {
+                        id,
+                        start: self.targets.len() / OUTPUTS,
+                        len: 0,
+                        subset,
+                    });
+                    self.next_point = 0;
+                }
+                if point != self.next_point {
+                    return Err(bad(format!(
+                        "trajectory {id}: point {point} where {} was expected",
+                        self.next_point
+                    )));
+                }
+                self.next_point += 1;
+                for (name, values) in STATE_COLUMNS.iter().zip(&states) {
+                    self.inputs
+                        .push(finite(values[row], name, id, point).map_err(&bad)?);
+                }
+                for (name, values) in CONTROL_COLUMNS.iter().zip(&controls) {
+                    self.targets
+                        .push(finite(values[row], name, id, point).map_err(&bad)?);
+                }
+                if let Some(t) = self.trajectories.last_mut() {
+                    t.len += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn finite(value: f64, column: &str, id: i64, point: i32) -> Result<f32, String> {
+    let narrowed = value as f32;
+    if narrowed.is_finite() {
+        Ok(narrowed)
+    } else {
+        Err(format!(
+            "trajectory {id} point {point}: {column} = {value} is not a finite f32"
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_deterministic_disjoint_and_sized() {
+        let spec = SplitSpec {
+            seed: 7,
+            ..SplitSpec::default()
+        };
+        let ids: Vec<i64> = (0..1000).collect();
+        let a = spec.assign(ids.clone()).unwrap();
+        let mut reversed = ids.clone();
+        reversed.reverse();
+        assert_eq!(a, spec.assign(reversed).unwrap());
+        let count = |s| a.values().filter(|v| **v == s).count();
+        assert_eq!(count(Subset::Test), 100);
+        assert_eq!(count(Subset::Validation), 90);
+        assert_eq!(count(Subset::Train), 810);
+        let other = SplitSpec { seed: 8, ..spec };
+        assert_ne!(a, other.assign(ids).unwrap());
+    }
+
+    #[test]
+    fn split_refuses_too_few_trajectories_and_bad_fractions() {
+        assert!(SplitSpec::default().assign(vec![1, 2]).is_err());
+        assert!(SplitSpec::default().assign(vec![1, 2, 3]).is_ok());
+        let bad = SplitSpec {
+            test_fraction: 1.0,
+            ..SplitSpec::default()
+        };
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("test_fraction"), "{err}");
+    }
+
+    #[test]
+    fn shuffle_is_a_permutation() {
+        let mut v: Vec<u32> = (0..500).collect();
+        shuffle(&mut v, &mut ChaCha8Rng::seed_from_u64(1));
+        assert_ne!(v, (0..500).collect::<Vec<_>>());
+        v.sort_unstable();
+        assert_eq!(v, (0..500).collect::<Vec<_>>());
+    }
+}

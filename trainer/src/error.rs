@@ -1,0 +1,66 @@
+use std::path::PathBuf;
+
+/// Everything the trainer library can fail with; each variant names the file, field or
+/// setting at fault so a bad shard or flag is diagnosable from the message alone.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainerError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a readable Parquet file: {source}")]
+    Parquet {
+        path: PathBuf,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}: reading record batch: {source}")]
+    Arrow {
+        path: PathBuf,
+        #[source]
+        source: arrow_schema::ArrowError,
+    },
+    #[error("{path}: column `{column}`: {reason}")]
+    Schema {
+        path: PathBuf,
+        column: String,
+        reason: String,
+    },
+    #[error("{path}: {reason}")]
+    Shard { path: PathBuf, reason: String },
+    #[error("dataset: {0}")]
+    Dataset(String),
+    #[error("invalid setting `{field}`: {reason}")]
+    Setting { field: &'static str, reason: String },
+    #[error("training diverged: {0}")]
+    Diverged(String),
+    #[error("{path}: model export: {reason}")]
+    Export { path: PathBuf, reason: String },
+}
+
+pub type Result<T, E = TrainerError> = std::result::Result<T, E>;
+
+impl TrainerError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn setting(field: &'static str, reason: impl Into<String>) -> Self {
+        Self::Setting {
+            field,
+            reason: reason.into(),
+        }
+    }
+
+    pub(crate) fn export(path: impl Into<PathBuf>, reason: impl ToString) -> Self {
+        Self::Export {
+            path: path.into(),
+            reason: reason.to_string(),
+        }
+    }
+}

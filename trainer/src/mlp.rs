@@ -1,0 +1,321 @@
+//! The policy network: state (5) → `layers` × `units` hidden (ReLU or softplus) → control (2)
+//! through tanh, with Xavier-uniform weights and zero biases (Keras' defaults, as in the paper).
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::activation::{relu, softplus, tanh};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use rand_core::{RngCore, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{INPUTS, OUTPUTS};
+use crate::error::{Result, TrainerError};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Relu,
+    Softplus,
+}
+
+impl fmt::Display for Activation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Relu => "relu",
+            Self::Softplus => "softplus",
+        })
+    }
+}
+
+impl FromStr for Activation {
+    type Err = TrainerError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "relu" => Ok(Self::Relu),
+            "softplus" => Ok(Self::Softplus),
+            other => Err(TrainerError::setting(
+                "activation",
+                format!("`{other}` is not one of relu, softplus"),
+            )),
+        }
+    }
+}
+
+/// One cell of a sweep grid: `<units>-<layers>` in the paper's tables.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct MlpSpec {
+    pub units: usize,
+    pub layers: usize,
+    pub activation: Activation,
+}
+
+impl MlpSpec {
+    pub fn validate(&self) -> Result<()> {
+        if self.units == 0 {
+            return Err(TrainerError::setting("units", "must be at least 1"));
+        }
+        if self.layers == 0 {
+            return Err(TrainerError::setting("layers", "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// Widths of every layer, input to output.
+    pub fn widths(&self) -> Vec<usize> {
+        let mut widths = vec![INPUTS];
+        widths.extend(std::iter::repeat_n(self.units, self.layers));
+        widths.push(OUTPUTS);
+        widths
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.widths().windows(2).map(|w| (w[0] + 1) * w[1]).sum()
+    }
+}
+
+impl fmt::Display for MlpSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}-{}-{}", self.units, self.layers, self.activation)
+    }
+}
+
+/// Weights of one dense layer as plain row-major data: `weight` is `[inputs, outputs]`
+/// (`y = x W + b`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DenseLayer {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+#[derive(Module, Debug)]
+pub struct Mlp {
+    hidden: Vec<Linear>,
+    output: Linear,
+    #[module(skip)]
+    activation: Activation,
+}
+
+impl Mlp {
+    /// Xavier-uniform weights drawn from a seeded ChaCha8 stream, so the initial network is a
+    /// function of the seed alone (burn's device RNG is shared by every thread of the process).
+    pub fn init(spec: &MlpSpec, seed: u64, device: &Device) -> Result<Self> {
+        spec.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let layers = spec
+            .widths()
+            .windows(2)
+            .map(|w| {
+                let (inputs, outputs) = (w[0], w[1]);
+                let limit = (6.0 / (inputs + outputs) as f64).sqrt();
+                let weight = (0..inputs * outputs)
+                    .map(|_| ((unit_interval(&mut rng) * 2.0 - 1.0) * limit) as f32)
+                    .collect();
+                DenseLayer {
+                    inputs,
+                    outputs,
+                    weight,
+                    bias: vec![0.0; outputs],
+                }
+            })
+            .collect();
+        Self::from_layers(layers, spec.activation, device)
+    }
+
+    /// Rebuilds a network from exported layers (input layer first).
+    pub fn from_layers(
+        layers: Vec<DenseLayer>,
+        activation: Activation,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut previous = INPUTS;
+        for (i, l) in layers.iter().enumerate() {
+            if l.inputs != previous
+                || l.weight.len() != l.inputs * l.outputs
+                || l.bias.len() != l.outputs
+            {
+                return Err(TrainerError::setting(
+                    "layers",
+                    format!(
+                        "layer {i}: {}×{} weight with {} values and {} biases does not follow a {previous}-wide layer",
+                        l.inputs,
+                        l.outputs,
+                        l.weight.len(),
+                        l.bias.len()
+                    ),
+                ));
+            }
+            previous = l.outputs;
+        }
+        if layers.len() < 2 || previous != OUTPUTS {
+            return Err(TrainerError::setting(
+                "layers",
+                format!("need at least one hidden layer and {OUTPUTS} outputs"),
+            ));
+        }
+        let mut linears: Vec<Linear> = layers
+            .into_iter()
+            .map(|l| Linear {
+                weight: Param::from_tensor(Tensor::from_data(
+                    TensorData::new(l.weight, [l.inputs, l.outputs]),
+                    device,
+                )),
+                bias: Some(Param::from_tensor(Tensor::from_data(
+                    TensorData::new(l.bias, [l.outputs]),
+                    device,
+                ))),
+            })
+            .collect();
+        let output = linears.pop().expect("checked above: at least two layers");
+        Ok(Self {
+            hidden: linears,
+            output,
+            activation,
+        })
+    }
+
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    pub fn spec(&self) -> MlpSpec {
+        MlpSpec {
+            units: self.output.weight.dims()[0],
+            layers: self.hidden.len(),
+            activation: self.activation,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let mut x = x;
+        for layer in &self.hidden {
+            x = layer.forward(x);
+            x = match self.activation {
+                Activation::Relu => relu(x),
+                Activation::Softplus => softplus(x, 1.0),
+            };
+        }
+        tanh(self.output.forward(x))
+    }
+
+    /// Forward pass over row-major `inputs` (×5) in chunks, on the model's own device.
+    pub fn predict(&self, inputs: &[f32]) -> Vec<f32> {
+        const CHUNK_ROWS: usize = 16_384;
+        let device = self.output.weight.val().device();
+        let mut out = Vec::with_capacity(inputs.len() / INPUTS * OUTPUTS);
+        for chunk in inputs.chunks(CHUNK_ROWS * INPUTS) {
+            let x = Tensor::from_data(
+                TensorData::new(chunk.to_vec(), [chunk.len() / INPUTS, INPUTS]),
+                &device,
+            );
+            let y = self.forward(x).into_data();
+            out.extend(y.iter::<f32>());
+        }
+        out
+    }
+
+    /// The weights as plain data, input layer first.
+    pub fn layers(&self) -> Vec<DenseLayer> {
+        self.hidden
+            .iter()
+            .chain(std::iter::once(&self.output))
+            .map(|l| {
+                let [inputs, outputs] = l.weight.dims();
+                DenseLayer {
+                    inputs,
+                    outputs,
+                    weight: l.weight.val().into_data().iter::<f32>().collect(),
+                    bias: match &l.bias {
+                        Some(b) => b.val().into_data().iter::<f32>().collect(),
+                        None => vec![0.0; outputs],
+                    },
+                }
+            })
+            .collect()
+    }
+}
+
+/// Uniform in [0, 1) from the top 53 bits.
+fn unit_interval(rng: &mut impl RngCore) -> f64 {
+    (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn xavier_uniform_bounds_zero_bias_and_shapes() {
+        let spec = MlpSpec {
+            units: 64,
+            layers: 2,
+            activation: Activation::Relu,
+        };
+        let mlp = Mlp::init(&spec, 3, &Device::flex()).unwrap();
+        let layers = mlp.layers();
+        assert_eq!(layers.len(), 3);
+        assert_eq!(spec.parameters(), 6 * 64 + 65 * 64 + 65 * 2);
+        for l in &layers {
+            let limit = (6.0 / (l.inputs + l.outputs) as f32).sqrt();
+            assert!(l.weight.iter().all(|w| w.abs() <= limit));
+            let max = l.weight.iter().fold(0.0f32, |m, w| m.max(w.abs()));
+            assert!(
+                max > 0.9 * limit,
+                "{max} vs {limit}: not spread over the range"
+            );
+            assert!(l.bias.iter().all(|b| *b == 0.0));
+        }
+        assert_eq!(mlp.spec(), spec);
+        let again = Mlp::init(&spec, 3, &Device::flex()).unwrap();
+        assert_eq!(again.layers(), layers);
+        assert_ne!(
+            Mlp::init(&spec, 4, &Device::flex()).unwrap().layers(),
+            layers
+        );
+    }
+
+    #[test]
+    fn outputs_are_bounded_by_tanh_for_both_activations() {
+        for activation in [Activation::Relu, Activation::Softplus] {
+            let spec = MlpSpec {
+                units: 16,
+                layers: 3,
+                activation,
+            };
+            let mlp = Mlp::init(&spec, 1, &Device::flex()).unwrap();
+            let inputs: Vec<f32> = (0..500).map(|i| (i as f32 * 0.37).sin() * 50.0).collect();
+            let out = mlp.predict(&inputs);
+            assert_eq!(out.len(), 200);
+            assert!(out.iter().all(|v| v.abs() <= 1.0 && v.is_finite()));
+        }
+    }
+
+    #[test]
+    fn bad_specs_and_layers_are_refused() {
+        assert!("tanh".parse::<Activation>().is_err());
+        let spec = MlpSpec {
+            units: 0,
+            layers: 2,
+            activation: Activation::Relu,
+        };
+        assert!(
+            Mlp::init(&spec, 0, &Device::flex())
+                .unwrap_err()
+                .to_string()
+                .contains("units")
+        );
+        let wrong = vec![DenseLayer {
+            inputs: INPUTS,
+            outputs: OUTPUTS,
+            weight: vec![0.0; 3],
+            bias: vec![0.0; OUTPUTS],
+        }];
+        assert!(Mlp::from_layers(wrong, Activation::Relu, &Device::flex()).is_err());
+    }
+}

@@ -1,0 +1,516 @@
+//! The paper's training procedure for one grid cell: Adam on squared error, minibatches of
+//! 512 reshuffled every epoch, learning rate from the range test, halved after 3 epochs without
+//! validation improvement, early stopping after 5, best-validation parameters kept.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use rand_core::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{DatasetSummary, INPUTS, OUTPUTS, Subset, shuffle};
+use crate::error::{Result, TrainerError};
+use crate::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
+use crate::metrics::{TestMetrics, mse, test_metrics};
+use crate::mlp::{Mlp, MlpSpec};
+use crate::preprocessing::{Pairs, PreparedDataset, Preprocessing};
+
+/// ChaCha8 streams of one seed: independent draws for each random choice of a run.
+const INIT_STREAM: u64 = 0;
+const SHUFFLE_STREAM: u64 = 1;
+const LR_FINDER_STREAM: u64 = 2;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LearningRate {
+    /// Run the range test first and start from its suggestion.
+    Find(LrFinderSettings),
+    Fixed(f64),
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSettings {
+    pub batch_size: usize,
+    pub max_epochs: usize,
+    pub early_stopping_patience: usize,
+    pub plateau_patience: usize,
+    pub plateau_factor: f64,
+    pub learning_rate: LearningRate,
+    /// Adam's ε; Keras' default, since the paper trained with Keras.
+    pub adam_epsilon: f32,
+    pub seed: u64,
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self {
+            batch_size: 512,
+            max_epochs: 100,
+            early_stopping_patience: 5,
+            plateau_patience: 3,
+            plateau_factor: 0.5,
+            learning_rate: LearningRate::Find(LrFinderSettings::default()),
+            adam_epsilon: 1e-7,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainSettings {
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 {
+            return Err(TrainerError::setting("batch_size", "must be at least 1"));
+        }
+        if self.max_epochs == 0 {
+            return Err(TrainerError::setting("max_epochs", "must be at least 1"));
+        }
+        if self.early_stopping_patience == 0 || self.plateau_patience == 0 {
+            return Err(TrainerError::setting(
+                "patience",
+                "early-stopping and plateau patience must be at least 1 epoch",
+            ));
+        }
+        if !(self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
+            return Err(TrainerError::setting(
+                "plateau_factor",
+                format!("{} is not strictly between 0 and 1", self.plateau_factor),
+            ));
+        }
+        if let LearningRate::Fixed(lr) = self.learning_rate
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            return Err(TrainerError::setting(
+                "learning_rate",
+                format!("{lr} is not a positive finite number"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    /// 1-based.
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub validation_loss: f64,
+    pub learning_rate: f64,
+    pub seconds: f64,
+    pub improved: bool,
+}
+
+/// What a caller sees while a cell trains: per-epoch metrics for the coordinator, per-batch
+/// progress for a terminal.
+#[derive(Debug)]
+pub enum TrainEvent<'a> {
+    LrFinderStep {
+        step: usize,
+        steps: usize,
+    },
+    LrFound(&'a LrFinding),
+    Batch {
+        epoch: usize,
+        batch: usize,
+        batches: usize,
+    },
+    Epoch(&'a EpochMetrics),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    EarlyStopping,
+    EpochCap,
+    /// The training loss became non-finite; the best epoch before it is kept.
+    Diverged,
+}
+
+#[derive(Debug)]
+pub struct TrainedModel {
+    pub spec: MlpSpec,
+    /// Best-validation parameters, on the plain (non-autodiff) device.
+    pub model: Mlp,
+    pub preprocessing: Preprocessing,
+    pub settings: TrainSettings,
+    pub dataset: DatasetSummary,
+    pub lr_finder: Option<LrFinding>,
+    pub initial_learning_rate: f64,
+    pub history: Vec<EpochMetrics>,
+    pub best_epoch: usize,
+    pub stop_reason: StopReason,
+    pub test: TestMetrics,
+}
+
+/// Early stopping and the plateau schedule, which watch the same validation loss.
+#[derive(Clone, Debug)]
+pub struct Plateau {
+    best: f64,
+    epochs_without_improvement: usize,
+    epochs_since_reduction: usize,
+    learning_rate: f64,
+    stop_patience: usize,
+    reduce_patience: usize,
+    factor: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Verdict {
+    pub improved: bool,
+    /// The rate for the next epoch.
+    pub learning_rate: f64,
+    pub stop: bool,
+}
+
+impl Plateau {
+    pub fn new(
+        learning_rate: f64,
+        stop_patience: usize,
+        reduce_patience: usize,
+        factor: f64,
+    ) -> Self {
+        Self {
+            best: f64::INFINITY,
+            epochs_without_improvement: 0,
+            epochs_since_reduction: 0,
+            learning_rate,
+            stop_patience,
+            reduce_patience,
+            factor,
+        }
+    }
+
+    /// As Keras' `EarlyStopping` and `ReduceLROnPlateau` (min_delta 0, cooldown 0): a strictly
+    /// lower loss is an improvement; the rate is cut each time `reduce_patience` epochs pass
+    /// without one; training stops once `stop_patience` epochs have.
+    pub fn observe(&mut self, validation_loss: f64) -> Verdict {
+        let improved = validation_loss < self.best;
+        if improved {
+            self.best = validation_loss;
+            self.epochs_without_improvement = 0;
+            self.epochs_since_reduction = 0;
+        } else {
+            self.epochs_without_improvement += 1;
+            self.epochs_since_reduction += 1;
+            if self.epochs_since_reduction >= self.reduce_patience {
+                self.learning_rate *= self.factor;
+                self.epochs_since_reduction = 0;
+            }
+        }
+        Verdict {
+            improved,
+            learning_rate: self.learning_rate,
+            stop: self.epochs_without_improvement >= self.stop_patience,
+        }
+    }
+}
+
+/// The model being optimised with its Adam state and reusable minibatch buffers.
+pub struct Stepper {
+    model: Option<Mlp>,
+    optimizer: ModuleOptimizer,
+    device: Device,
+    inputs: Vec<f32>,
+    targets: Vec<f32>,
+}
+
+impl Stepper {
+    /// `model` must live on an autodiff device.
+    pub fn new(model: Mlp, adam_epsilon: f32, device: &Device) -> Self {
+        let optimizer = AdamConfig::new().with_epsilon(adam_epsilon).init();
+        Self {
+            model: Some(model),
+            optimizer,
+            device: device.clone(),
+            inputs: Vec::new(),
+            targets: Vec::new(),
+        }
+    }
+
+    /// One Adam update on `rows` of `pairs`; returns the minibatch loss, still on the device
+    /// so that a caller that does not need it now does not synchronise.
+    pub fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
+        pairs.gather(rows, &mut self.inputs, &mut self.targets);
+        let n = rows.len();
+        let x = Tensor::<2>::from_data(
+            TensorData::new(self.inputs.clone(), [n, INPUTS]),
+            &self.device,
+        );
+        let y = Tensor::<2>::from_data(
+            TensorData::new(self.targets.clone(), [n, OUTPUTS]),
+            &self.device,
+        );
+        let model = self
+            .model
+            .take()
+            .expect("the model is put back after every step");
+        let loss = (model.forward(x) - y).square().mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        self.model = Some(self.optimizer.step(learning_rate, model, grads));
+        loss.detach()
+    }
+
+    /// One pass over `order` in minibatches of `batch_size`; returns the mean minibatch loss.
+    pub fn epoch(
+        &mut self,
+        pairs: &Pairs<'_>,
+        order: &[u32],
+        batch_size: usize,
+        learning_rate: f64,
+        mut on_batch: impl FnMut(usize, usize),
+    ) -> f64 {
+        let batches = order.len().div_ceil(batch_size);
+        let mut sum: Option<Tensor<1>> = None;
+        for (i, rows) in order.chunks(batch_size).enumerate() {
+            let loss = self.step(pairs, rows, learning_rate);
+            sum = Some(match sum {
+                Some(s) => s + loss,
+                None => loss,
+            });
+            on_batch(i + 1, batches);
+        }
+        sum.map_or(f64::NAN, |s| {
+            f64::from(s.into_scalar::<f32>()) / batches as f64
+        })
+    }
+
+    pub fn model(&self) -> &Mlp {
+        self.model
+            .as_ref()
+            .expect("the model is put back after every step")
+    }
+}
+
+/// Trains one grid cell on a prepared dataset and evaluates it on the test subset.
+///
+/// `device` is the plain device (`Device::flex()`, `Device::wgpu(..)`); autodiff is layered on
+/// it here. `on_event` sees the range test, every minibatch and every epoch.
+pub fn train_cell(
+    data: &PreparedDataset,
+    spec: &MlpSpec,
+    settings: &TrainSettings,
+    device: &Device,
+    mut on_event: impl FnMut(TrainEvent<'_>),
+) -> Result<TrainedModel> {
+    settings.validate()?;
+    spec.validate()?;
+    let train = data.pairs(Subset::Train);
+    let validation = data.pairs(Subset::Validation);
+    let autodiff = device.clone().autodiff();
+    let initial = Mlp::init(spec, seed_stream(settings.seed, INIT_STREAM), &autodiff)?;
+
+    let (lr_finder, initial_learning_rate) = match &settings.learning_rate {
+        LearningRate::Fixed(lr) => (None, *lr),
+        LearningRate::Find(finder) => {
+            let finding = find_learning_rate(
+                initial.clone(),
+                &train,
+                finder,
+                settings,
+                &autodiff,
+                &mut on_event,
+            )?;
+            on_event(TrainEvent::LrFound(&finding));
+            let lr = finding.suggested_lr;
+            (Some(finding), lr)
+        }
+    };
+
+    let mut stepper = Stepper::new(initial, settings.adam_epsilon, &autodiff);
+    let mut plateau = Plateau::new(
+        initial_learning_rate,
+        settings.early_stopping_patience,
+        settings.plateau_patience,
+        settings.plateau_factor,
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(settings.seed, SHUFFLE_STREAM));
+    let mut order = train.rows.to_vec();
+    let mut learning_rate = initial_learning_rate;
+    let mut history = Vec::new();
+    let mut best: Option<(usize, Mlp)> = None;
+    let mut stop_reason = StopReason::EpochCap;
+    for epoch in 1..=settings.max_epochs {
+        let started = Instant::now();
+        shuffle(&mut order, &mut rng);
+        let train_loss = stepper.epoch(
+            &train,
+            &order,
+            settings.batch_size,
+            learning_rate,
+            |batch, batches| {
+                on_event(TrainEvent::Batch {
+                    epoch,
+                    batch,
+                    batches,
+                })
+            },
+        );
+        if !train_loss.is_finite() {
+            stop_reason = StopReason::Diverged;
+            break;
+        }
+        let snapshot = stepper.model().valid();
+        let validation_loss = mse(&snapshot, &validation);
+        let verdict = plateau.observe(validation_loss);
+        let metrics = EpochMetrics {
+            epoch,
+            train_loss,
+            validation_loss,
+            learning_rate,
+            seconds: started.elapsed().as_secs_f64(),
+            improved: verdict.improved,
+        };
+        on_event(TrainEvent::Epoch(&metrics));
+        history.push(metrics);
+        if verdict.improved {
+            best = Some((epoch, snapshot));
+        }
+        if verdict.stop {
+            stop_reason = StopReason::EarlyStopping;
+            break;
+        }
+        learning_rate = verdict.learning_rate;
+    }
+    let (best_epoch, model) = best.ok_or_else(|| {
+        TrainerError::Diverged(format!(
+            "no epoch of {spec} reached a finite validation loss (initial learning rate {initial_learning_rate:e})"
+        ))
+    })?;
+    let test = test_metrics(&model, data);
+    Ok(TrainedModel {
+        spec: *spec,
+        model,
+        preprocessing: data.preprocessing().clone(),
+        settings: settings.clone(),
+        dataset: data.dataset().summary().clone(),
+        lr_finder,
+        initial_learning_rate,
+        history,
+        best_epoch,
+        stop_reason,
+        test,
+    })
+}
+
+fn find_learning_rate(
+    model: Mlp,
+    train: &Pairs<'_>,
+    finder: &LrFinderSettings,
+    settings: &TrainSettings,
+    autodiff: &Device,
+    on_event: &mut impl FnMut(TrainEvent<'_>),
+) -> Result<LrFinding> {
+    let batches = train.len().div_ceil(settings.batch_size);
+    let mut sweep = LrSweep::new(finder.clone(), batches.max(finder.min_steps))?;
+    let mut stepper = Stepper::new(model, settings.adam_epsilon, autodiff);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(settings.seed, LR_FINDER_STREAM));
+    let mut order = train.rows.to_vec();
+    let mut step = 0;
+    'sweep: loop {
+        shuffle(&mut order, &mut rng);
+        for rows in order.chunks(settings.batch_size) {
+            let loss = stepper
+                .step(train, rows, sweep.lr(step))
+                .into_scalar::<f32>();
+            step += 1;
+            on_event(TrainEvent::LrFinderStep {
+                step,
+                steps: sweep.steps(),
+            });
+            if !sweep.record(f64::from(loss)) {
+                break 'sweep;
+            }
+        }
+    }
+    sweep.finish()
+}
+
+/// Distinct, reproducible seeds for the independent random choices of one run.
+fn seed_stream(seed: u64, stream: u64) -> u64 {
+    // SplitMix64 finaliser: neighbouring (seed, stream) pairs give unrelated seeds.
+    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(losses: &[f64]) -> Vec<Verdict> {
+        let mut p = Plateau::new(1e-3, 5, 3, 0.5);
+        losses.iter().map(|l| p.observe(*l)).collect()
+    }
+
+    #[test]
+    fn plateau_halves_after_three_flat_epochs_and_stops_after_five() {
+        let v = run(&[1.0, 0.9, 0.95, 0.91, 0.92, 0.93, 0.94]);
+        let lrs: Vec<f64> = v.iter().map(|v| v.learning_rate).collect();
+        assert_eq!(lrs, [1e-3, 1e-3, 1e-3, 1e-3, 5e-4, 5e-4, 5e-4]);
+        let stops: Vec<bool> = v.iter().map(|v| v.stop).collect();
+        assert_eq!(stops, [false, false, false, false, false, false, true]);
+        assert!(v[0].improved && v[1].improved && !v[2].improved);
+    }
+
+    #[test]
+    fn improvement_resets_both_counters() {
+        // Two flat epochs, an improvement, then three flat: one halving, no stop.
+        let v = run(&[1.0, 1.0, 1.0, 0.5, 0.6, 0.6, 0.6, 0.4]);
+        assert_eq!(v[6].learning_rate, 5e-4);
+        assert_eq!(v[5].learning_rate, 1e-3);
+        assert!(v.iter().all(|v| !v.stop));
+        assert!(v[7].improved);
+    }
+
+    #[test]
+    fn long_plateau_halves_repeatedly_until_stopped() {
+        let mut p = Plateau::new(1.0, 10, 3, 0.5);
+        p.observe(1.0);
+        let v: Vec<Verdict> = (0..10).map(|_| p.observe(2.0)).collect();
+        assert_eq!(v[2].learning_rate, 0.5);
+        assert_eq!(v[5].learning_rate, 0.25);
+        assert_eq!(v[8].learning_rate, 0.125);
+        assert!(!v[8].stop && v[9].stop);
+    }
+
+    #[test]
+    fn nan_validation_loss_is_never_an_improvement() {
+        let v = run(&[1.0, f64::NAN]);
+        assert!(!v[1].improved);
+    }
+
+    #[test]
+    fn settings_are_validated_by_field() {
+        let bad = TrainSettings {
+            learning_rate: LearningRate::Fixed(-1.0),
+            ..TrainSettings::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("learning_rate")
+        );
+        let bad = TrainSettings {
+            plateau_factor: 1.5,
+            ..TrainSettings::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("plateau_factor")
+        );
+        assert!(TrainSettings::default().validate().is_ok());
+    }
+
+    #[test]
+    fn seed_streams_differ() {
+        assert_ne!(seed_stream(0, 0), seed_stream(0, 1));
+        assert_ne!(seed_stream(1, 0), seed_stream(0, 1));
+        assert_eq!(seed_stream(5, 2), seed_stream(5, 2));
+    }
+}
