@@ -6,6 +6,7 @@
 pub mod cli;
 pub mod dynamics;
 pub mod error;
+pub mod fleet;
 pub mod ocp;
 pub mod sqp;
 pub mod state_space;

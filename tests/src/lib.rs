@@ -1,0 +1,505 @@
+//! Harness for the system tests: builds and spawns the real `coordinator` and `worker`
+//! binaries on loopback with ephemeral ports and temporary data directories, and talks to
+//! them over REST and gRPC like any client would.
+
+use arrow_array::RecordBatch;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde_json::Value;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// Paths of the freshly built binaries, built once per test process.
+pub struct Binaries {
+    pub coordinator: PathBuf,
+    pub worker: PathBuf,
+}
+
+/// `cargo test` builds other packages' binaries only for their own integration tests, so
+/// the harness asks cargo itself (a no-op when up to date), in the profile the tests were
+/// built with and honouring `CARGO_TARGET_DIR`, and takes the paths from its JSON output.
+pub fn binaries() -> &'static Binaries {
+    static BINARIES: OnceLock<Binaries> = OnceLock::new();
+    BINARIES.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_owned());
+        let workspace = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("tests/ lies in the workspace");
+        let release = std::env::current_exe()
+            .ok()
+            .and_then(|p| {
+                p.parent()
+                    .and_then(Path::parent)
+                    .map(|d| d.ends_with("release"))
+            })
+            .unwrap_or(false);
+        let mut command = Command::new(cargo);
+        command
+            .current_dir(workspace)
+            .args([
+                "build",
+                "-p",
+                "coordinator",
+                "-p",
+                "worker",
+                "--bins",
+                "--message-format=json-render-diagnostics",
+            ])
+            .stderr(Stdio::inherit());
+        if release {
+            command.arg("--release");
+        }
+        let output = command.output().expect("cargo runs");
+        assert!(
+            output.status.success(),
+            "building the coordinator and worker binaries failed"
+        );
+        let mut found = (None, None);
+        for line in String::from_utf8_lossy(&output.stdout).lines() {
+            let Ok(message) = serde_json::from_str::<Value>(line) else {
+                continue;
+            };
+            let (Some(name), Some(exe)) = (
+                message.pointer("/target/name").and_then(Value::as_str),
+                message.get("executable").and_then(Value::as_str),
+            ) else {
+                continue;
+            };
+            match name {
+                "coordinator" => found.0 = Some(PathBuf::from(exe)),
+                "worker" => found.1 = Some(PathBuf::from(exe)),
+                _ => {}
+            }
+        }
+        Binaries {
+            coordinator: found.0.expect("cargo reported the coordinator executable"),
+            worker: found.1.expect("cargo reported the worker executable"),
+        }
+    })
+}
+
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("an ephemeral port is available")
+}
+
+/// Polls `condition` every 50 ms until it holds; panics with `what` after `timeout`.
+pub fn wait_until(timeout: Duration, what: &str, mut condition: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !condition() {
+        assert!(
+            start.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A child process killed when dropped, so a failing test leaves nothing running.
+pub struct Process(pub Child);
+
+impl Process {
+    /// SIGKILL, the crash the fleet has to survive.
+    pub fn kill9(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+
+    /// SIGTERM, the polite stop; returns whether it exited successfully in time.
+    pub fn terminate(&mut self, timeout: Duration) -> bool {
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.0.id().to_string())
+            .status();
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if let Ok(Some(status)) = self.0.try_wait() {
+                return status.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.0.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+pub struct Coordinator {
+    pub process: Process,
+    pub http: String,
+    pub grpc: String,
+    pub data_dir: PathBuf,
+    pub token: Option<String>,
+    http_port: u16,
+    grpc_port: u16,
+    extra: Vec<String>,
+}
+
+/// Lease and liveness timings short enough for tests to see expiries in seconds.
+pub const FAST_TIMINGS: [&str; 6] = [
+    "--poll-interval-ms",
+    "200",
+    "--worker-timeout-s",
+    "2",
+    "--lease-timeout-s",
+    "30",
+];
+
+impl Coordinator {
+    /// Starts `coordinator serve` on fresh loopback ports and waits until it answers.
+    pub fn start(data_dir: &Path, token: Option<&str>, extra: &[&str]) -> Self {
+        let mut c = Self {
+            process: Process(Command::new("true").spawn().expect("true runs")),
+            http: String::new(),
+            grpc: String::new(),
+            data_dir: data_dir.to_owned(),
+            token: token.map(str::to_owned),
+            http_port: free_port(),
+            grpc_port: free_port(),
+            extra: extra.iter().map(|s| s.to_string()).collect(),
+        };
+        c.http = format!("http://127.0.0.1:{}", c.http_port);
+        c.grpc = format!("http://127.0.0.1:{}", c.grpc_port);
+        c.restart();
+        c
+    }
+
+    /// (Re)starts the process on the same ports and data directory.
+    pub fn restart(&mut self) {
+        let mut command = Command::new(&binaries().coordinator);
+        command
+            .arg("serve")
+            .arg("--data-dir")
+            .arg(&self.data_dir)
+            .arg("--http-addr")
+            .arg(format!("127.0.0.1:{}", self.http_port))
+            .arg("--grpc-addr")
+            .arg(format!("127.0.0.1:{}", self.grpc_port))
+            .args(&self.extra)
+            .env_remove("COORDINATOR_TOKEN")
+            .env_remove("COORDINATOR_TOKEN_FILE")
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null());
+        if let Some(token) = &self.token {
+            command.env("COORDINATOR_TOKEN", token);
+        }
+        self.process = Process(command.spawn().expect("the coordinator starts"));
+        // Any HTTP answer will do: with closed reads it is a 401.
+        let agent: ureq::Agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .build()
+            .into();
+        let url = format!("{}/metrics", self.http);
+        wait_until(Duration::from_secs(20), "the coordinator to answer", || {
+            agent.get(&url).call().is_ok()
+        });
+    }
+
+    /// Writes the token to a file for workers' `--token-file`.
+    pub fn token_file(&self) -> Option<PathBuf> {
+        self.token.as_ref().map(|t| {
+            let path = self.data_dir.with_extension("token");
+            std::fs::write(&path, t).expect("token file is writable");
+            path
+        })
+    }
+
+    /// `(status, JSON body)` of a request; `token` None sends no Authorization header.
+    pub fn request(
+        &self,
+        method: &str,
+        path: &str,
+        body: Option<&str>,
+        token: Option<&str>,
+    ) -> (u16, Value) {
+        let agent: ureq::Agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .build()
+            .into();
+        let url = format!("{}{path}", self.http);
+        let auth = token.map(|t| format!("Bearer {t}"));
+        let response = match method {
+            "GET" => {
+                let mut r = agent.get(&url);
+                if let Some(a) = &auth {
+                    r = r.header("Authorization", a);
+                }
+                r.call()
+            }
+            "POST" => {
+                let mut r = agent.post(&url).header("Content-Type", "application/json");
+                if let Some(a) = &auth {
+                    r = r.header("Authorization", a);
+                }
+                r.send(body.unwrap_or(""))
+            }
+            other => panic!("unsupported method {other}"),
+        }
+        .expect("the coordinator answers");
+        let status = response.status().as_u16();
+        let text = response.into_body().read_to_string().unwrap_or_default();
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(Value::String(text)),
+        )
+    }
+
+    pub fn get(&self, path: &str) -> Value {
+        let (status, body) = self.request("GET", path, None, self.token.as_deref());
+        assert_eq!(status, 200, "GET {path}: {body}");
+        body
+    }
+
+    /// Creates a dataset; returns its id.
+    pub fn create_dataset(&self, spec: &Value) -> i64 {
+        let (status, body) = self.request(
+            "POST",
+            "/api/v1/datasets",
+            Some(&spec.to_string()),
+            self.token.as_deref(),
+        );
+        assert_eq!(status, 201, "creating {spec}: {body}");
+        body["id"].as_i64().expect("the id is a number")
+    }
+
+    pub fn progress(&self, id: i64) -> Value {
+        self.get(&format!("/api/v1/datasets/{id}"))
+    }
+
+    /// Downloads a shard file to `dir`; returns its path.
+    pub fn download(&self, url_path: &str, dir: &Path) -> PathBuf {
+        let mut r = ureq::get(&format!("{}{url_path}", self.http));
+        if let Some(t) = &self.token {
+            r = r.header("Authorization", &format!("Bearer {t}"));
+        }
+        let bytes = r
+            .call()
+            .expect("the shard downloads")
+            .into_body()
+            .with_config()
+            .limit(1 << 30)
+            .read_to_vec()
+            .expect("the shard body reads");
+        let path = dir.join(url_path.trim_start_matches('/').replace('/', "_"));
+        std::fs::write(&path, bytes).expect("the download is writable");
+        path
+    }
+
+    pub fn spawn_worker(&self, threads: usize) -> Process {
+        let mut command = Command::new(&binaries().worker);
+        command
+            .arg("--coordinator")
+            .arg(&self.grpc)
+            .arg("--threads")
+            .arg(threads.to_string())
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null());
+        if let Some(path) = self.token_file() {
+            command.arg("--token-file").arg(path);
+        }
+        Process(command.spawn().expect("the worker starts"))
+    }
+}
+
+/// All record batches of a Parquet file, and its schema as written.
+pub fn read_parquet(path: &Path) -> (arrow_schema::SchemaRef, Vec<RecordBatch>) {
+    let file = std::fs::File::open(path).expect("the shard opens");
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).expect("the shard is Parquet");
+    let schema = builder.schema().clone();
+    let batches = builder
+        .build()
+        .expect("the shard reads")
+        .collect::<Result<Vec<_>, _>>()
+        .expect("every batch decodes");
+    (schema, batches)
+}
+
+pub fn temp_dir() -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix("fleet-test-")
+        .tempdir()
+        .expect("a temp dir")
+}
+
+/// Column names and types of the two shard files, as docs/CONTRACTS.md declares them.
+pub const POINTS_COLUMNS: [(&str, arrow_schema::DataType); 10] = {
+    use arrow_schema::DataType::{Float64, Int32, Int64};
+    [
+        ("trajectory_id", Int64),
+        ("point", Int32),
+        ("t", Float64),
+        ("x", Float64),
+        ("vx", Float64),
+        ("z", Float64),
+        ("vz", Float64),
+        ("theta", Float64),
+        ("thrust", Float64),
+        ("pitch_rate", Float64),
+    ]
+};
+
+pub const TRAJECTORIES_COLUMNS: [(&str, arrow_schema::DataType); 12] = {
+    use arrow_schema::DataType::{Float64, Int32, Int64, Utf8};
+    [
+        ("trajectory_id", Int64),
+        ("x0_x", Float64),
+        ("x0_vx", Float64),
+        ("x0_z", Float64),
+        ("x0_vz", Float64),
+        ("x0_theta", Float64),
+        ("status", Utf8),
+        ("cost", Float64),
+        ("final_time", Float64),
+        ("iterations", Int32),
+        ("attempts", Int32),
+        ("solve_ms", Float64),
+    ]
+};
+
+fn assert_schema(
+    schema: &arrow_schema::Schema,
+    expected: &[(&str, arrow_schema::DataType)],
+    path: &Path,
+) {
+    let actual: Vec<(&str, &arrow_schema::DataType)> = schema
+        .fields()
+        .iter()
+        .map(|f| (f.name().as_str(), f.data_type()))
+        .collect();
+    let expected: Vec<(&str, &arrow_schema::DataType)> =
+        expected.iter().map(|(n, t)| (*n, t)).collect();
+    assert_eq!(actual, expected, "schema of {}", path.display());
+}
+
+fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
+    batch
+        .column_by_name(name)
+        .unwrap_or_else(|| panic!("column {name}"))
+        .as_any()
+        .downcast_ref::<T>()
+        .unwrap_or_else(|| panic!("column {name} has the declared type"))
+}
+
+/// Checks a finished dataset end to end through the public API: every initial state of
+/// the seed's sample appears in the shards exactly once, with the declared schema, and
+/// every converged trajectory has its complete grid. Returns the number converged.
+pub fn verify_dataset(
+    c: &Coordinator,
+    id: i64,
+    seed: u64,
+    trajectories: usize,
+    nodes: usize,
+) -> usize {
+    use arrow_array::{Float64Array, Int32Array, Int64Array, StringArray};
+    let view = c.progress(id);
+    assert_eq!(view["state"], "completed", "{view}");
+    let p = &view["progress"];
+    assert_eq!(p["queued"], 0, "{view}");
+    assert_eq!(p["leased"], 0, "{view}");
+    let done = p["done"].as_u64().expect("done") as usize;
+    assert_eq!(
+        done + p["failed"].as_u64().expect("failed") as usize,
+        trajectories,
+        "{view}"
+    );
+
+    let expected_x0 = worker::state_space::StateSpace::paper().sample(seed, trajectories);
+    let points = 2 * nodes - 1;
+    let dir = temp_dir();
+    let shards = c.get(&format!("/api/v1/datasets/{id}/shards"));
+    let shards = shards.as_array().expect("a list of shards");
+    assert_eq!(
+        shards.len() as u64,
+        p["shards_total"].as_u64().expect("shards_total")
+    );
+    let mut seen = vec![0u32; trajectories];
+    let mut converged = Vec::new();
+    for shard in shards {
+        let path = c.download(shard["trajectories_url"].as_str().expect("url"), dir.path());
+        let (schema, batches) = read_parquet(&path);
+        assert_schema(&schema, &TRAJECTORIES_COLUMNS, &path);
+        for batch in &batches {
+            let ids = column::<Int64Array>(batch, "trajectory_id");
+            let status = column::<StringArray>(batch, "status");
+            let x0: Vec<&Float64Array> = ["x0_x", "x0_vx", "x0_z", "x0_vz", "x0_theta"]
+                .iter()
+                .map(|n| column::<Float64Array>(batch, n))
+                .collect();
+            for row in 0..batch.num_rows() {
+                let tid = ids.value(row) as usize;
+                assert!(tid < trajectories, "trajectory id {tid} out of range");
+                seen[tid] += 1;
+                let x: Vec<f64> = x0.iter().map(|c| c.value(row)).collect();
+                assert_eq!(x, expected_x0[tid], "x0 of trajectory {tid}");
+                if status.value(row) == "converged" {
+                    converged.push(tid);
+                }
+            }
+        }
+        let path = c.download(shard["points_url"].as_str().expect("url"), dir.path());
+        let (schema, batches) = read_parquet(&path);
+        assert_schema(&schema, &POINTS_COLUMNS, &path);
+        let mut rows: Vec<(usize, i32, [f64; 5])> = Vec::new();
+        for batch in &batches {
+            let ids = column::<Int64Array>(batch, "trajectory_id");
+            let point = column::<Int32Array>(batch, "point");
+            let x: Vec<&Float64Array> = ["x", "vx", "z", "vz", "theta"]
+                .iter()
+                .map(|n| column::<Float64Array>(batch, n))
+                .collect();
+            for row in 0..batch.num_rows() {
+                let state = [0, 1, 2, 3, 4].map(|k| x[k].value(row));
+                rows.push((ids.value(row) as usize, point.value(row), state));
+            }
+        }
+        assert_eq!(
+            shard["points_rows"].as_u64(),
+            Some(rows.len() as u64),
+            "points_rows of {}",
+            path.display()
+        );
+        for grid in rows.chunks(points) {
+            let tid = grid[0].0;
+            assert!(
+                converged.contains(&tid),
+                "points for a trajectory not converged: {tid}"
+            );
+            for (j, (id, point, _)) in grid.iter().enumerate() {
+                assert_eq!(
+                    (*id, *point),
+                    (tid, j as i32),
+                    "grid of trajectory {tid} is ordered and complete"
+                );
+            }
+            let start_error = grid[0]
+                .2
+                .iter()
+                .zip(&expected_x0[tid])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                start_error < 1e-6,
+                "trajectory {tid} starts {start_error} away from x0"
+            );
+        }
+        assert_eq!(rows.len() % points, 0, "whole grids only");
+    }
+    assert!(
+        seen.iter().all(|&n| n == 1),
+        "every initial state exactly once"
+    );
+    assert_eq!(converged.len(), done);
+    done
+}

@@ -1,0 +1,597 @@
+//! Fleet mode: `worker --coordinator http://HOST:PORT [--threads N] [--token-file F]`.
+//!
+//! The worker keeps no state of its own. It registers, then polls the coordinator for
+//! jobs (each poll is also its heartbeat), solves their trajectories on N solver threads
+//! (one trajectory per thread, off the async runtime), and submits each job when all its
+//! trajectories are solved. While the coordinator is away it retries with backoff and
+//! keeps solved jobs to submit later; on SIGTERM or ctrl-c it submits what is finished,
+//! hands the rest back and exits.
+
+use crate::dynamics::{NX, State};
+use crate::ocp::{self, Objective, OcpSettings, SolveStatus};
+use clap::Args;
+use fleet_proto::v1::{
+    self, FailureReport, JobLease, LeaseRequest, RegisterRequest, ReleaseRequest, SubmitRequest,
+};
+use fleet_proto::{BearerToken, FleetClient, PROTOCOL_VERSION};
+use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, mpsc as std_mpsc};
+use std::time::Duration;
+use thiserror::Error;
+use tokio::sync::{mpsc, watch};
+use tonic::Code;
+
+#[derive(Debug, Clone, Args)]
+pub struct FleetArgs {
+    /// The coordinator's gRPC URL, e.g. http://coordinator:50051.
+    #[arg(long, env = "WORKER_COORDINATOR")]
+    pub coordinator: String,
+    /// Solver threads; by default one per available core.
+    #[arg(long, env = "WORKER_THREADS")]
+    pub threads: Option<usize>,
+    /// File holding the fleet's shared token.
+    #[arg(long, env = "WORKER_TOKEN_FILE")]
+    pub token_file: Option<PathBuf>,
+    /// Name reported to the coordinator; by default this machine's host name.
+    #[arg(long, env = "WORKER_HOST")]
+    pub host: Option<String>,
+}
+
+#[derive(Debug, Error)]
+pub enum FleetError {
+    #[error("invalid {field}: {reason}")]
+    Invalid { field: String, reason: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The coordinator refused this worker for good (wrong token, protocol mismatch).
+    #[error("the coordinator refused this worker: {0}")]
+    Refused(String),
+}
+
+fn invalid(field: &str, reason: impl std::fmt::Display) -> FleetError {
+    FleetError::Invalid {
+        field: field.to_owned(),
+        reason: reason.to_string(),
+    }
+}
+
+/// First and longest wait between attempts to reach an absent coordinator.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+pub fn run(args: FleetArgs) -> Result<(), FleetError> {
+    let threads = match args.threads {
+        Some(0) => return Err(invalid("threads", "must be at least 1")),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let token = args
+        .token_file
+        .as_ref()
+        .map(|path| {
+            std::fs::read_to_string(path)
+                .map(|t| t.trim().to_owned())
+                .map_err(|source| FleetError::Io {
+                    path: path.display().to_string(),
+                    source,
+                })
+        })
+        .transpose()?;
+    let bearer = BearerToken::new(token.as_deref())
+        .map_err(|_| invalid("token-file", "the token must be visible ASCII"))?;
+    let endpoint = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
+        .map_err(|e| {
+            invalid(
+                "coordinator",
+                format!("{:?} is not a URL: {e}", args.coordinator),
+            )
+        })?
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(Duration::from_secs(60));
+    let host = args.host.unwrap_or_else(host_name);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|source| FleetError::Io {
+            path: "tokio runtime".into(),
+            source,
+        })?;
+    runtime.block_on(async move {
+        // Lazily connected: the channel reconnects by itself whenever a call finds it down.
+        let client = fleet_proto::client(endpoint.connect_lazy(), bearer);
+        Worker::new(client, host, threads).run().await
+    })
+}
+
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_owned())
+        .ok()
+        .filter(|h| !h.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown".to_owned())
+}
+
+/// One trajectory for a solver thread.
+struct Task {
+    job_id: u64,
+    slot: usize,
+    trajectory_id: u64,
+    objective: Objective,
+    x0: State,
+    target: State,
+    nodes: usize,
+}
+
+struct Solved {
+    job_id: u64,
+    slot: usize,
+    result: Result<v1::TrajectoryResult, String>,
+}
+
+/// A leased job being solved.
+struct InFlight {
+    job: v1::Job,
+    results: Vec<Option<v1::TrajectoryResult>>,
+}
+
+/// A finished job waiting to be sent.
+enum Outgoing {
+    Results(SubmitRequest),
+    Failure {
+        job_id: u64,
+        lease_id: u64,
+        reason: String,
+    },
+}
+
+/// Why a session with the coordinator ended.
+enum End {
+    Shutdown,
+    /// The coordinator is unreachable or forgot us: register again after a pause.
+    Reconnect(String),
+}
+
+struct Worker {
+    client: FleetClient,
+    host: String,
+    threads: usize,
+    worker_id: u64,
+    tasks: std_mpsc::Sender<Task>,
+    solved: mpsc::UnboundedReceiver<Solved>,
+    /// Tells solver threads to skip queued trajectories: they are handed back instead.
+    abandon: Arc<AtomicBool>,
+    in_flight: HashMap<u64, InFlight>,
+    /// Finished jobs whose submission has not gone through yet.
+    unsent: Vec<Outgoing>,
+    stop: watch::Receiver<bool>,
+}
+
+impl Worker {
+    fn new(client: FleetClient, host: String, threads: usize) -> Self {
+        let (tasks, task_rx) = std_mpsc::channel::<Task>();
+        let (solved_tx, solved) = mpsc::unbounded_channel();
+        let abandon = Arc::new(AtomicBool::new(false));
+        let task_rx = Arc::new(Mutex::new(task_rx));
+        for _ in 0..threads {
+            let (task_rx, solved_tx, abandon) =
+                (task_rx.clone(), solved_tx.clone(), abandon.clone());
+            std::thread::spawn(move || solver_thread(&task_rx, &solved_tx, &abandon));
+        }
+        let (stop_tx, stop) = watch::channel(false);
+        tokio::spawn(async move {
+            shutdown_signal().await;
+            let _ = stop_tx.send(true);
+        });
+        Self {
+            client,
+            host,
+            threads,
+            worker_id: 0,
+            tasks,
+            solved,
+            abandon,
+            in_flight: HashMap::new(),
+            unsent: Vec::new(),
+            stop,
+        }
+    }
+
+    async fn run(mut self) -> Result<(), FleetError> {
+        let mut backoff = BACKOFF_MIN;
+        loop {
+            match self.session(&mut backoff).await? {
+                End::Shutdown => return self.leave().await,
+                End::Reconnect(why) => {
+                    tracing::warn!(
+                        reason = why,
+                        retry_in_ms = backoff.as_millis() as u64,
+                        "coordinator unavailable"
+                    );
+                    let mut stop = self.stop.clone();
+                    tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = stop.wait_for(|s| *s) => return self.leave().await,
+                    }
+                    backoff = (backoff * 2).min(BACKOFF_MAX);
+                }
+            }
+        }
+    }
+
+    /// Registers and works until shutdown or until the coordinator is lost.
+    async fn session(&mut self, backoff: &mut Duration) -> Result<End, FleetError> {
+        let registered = self
+            .client
+            .register(RegisterRequest {
+                version: Some(v1::Version {
+                    protocol: PROTOCOL_VERSION,
+                }),
+                host: self.host.clone(),
+                threads: self.threads as u32,
+            })
+            .await;
+        let reply = match registered {
+            Ok(r) => r.into_inner(),
+            Err(status) => return classify(status),
+        };
+        *backoff = BACKOFF_MIN;
+        self.worker_id = reply.worker_id;
+        tracing::info!(
+            worker_id = self.worker_id,
+            threads = self.threads,
+            "registered with the coordinator"
+        );
+        let mut poll_interval = Duration::from_millis(reply.poll_interval_ms.max(1).into());
+        if let Err(end) = self.flush_unsent().await {
+            return end;
+        }
+        let mut tick = tokio::time::interval(poll_interval);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut stop = self.stop.clone();
+        loop {
+            tokio::select! {
+                _ = stop.wait_for(|s| *s) => return Ok(End::Shutdown),
+                Some(solved) = self.solved.recv() => {
+                    if let Some(outgoing) = self.record(solved) {
+                        self.unsent.push(outgoing);
+                        if let Err(end) = self.flush_unsent().await {
+                            return end;
+                        }
+                        // A job finished, so there is room: ask for more right away.
+                        if let Err(end) = self.poll(&mut poll_interval).await {
+                            return end;
+                        }
+                    }
+                }
+                _ = tick.tick() => {
+                    let before = poll_interval;
+                    if let Err(end) = self.poll(&mut poll_interval).await {
+                        return end;
+                    }
+                    if poll_interval != before {
+                        tick = tokio::time::interval(poll_interval);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Leases enough jobs to keep every thread busy with one job queued behind, or just
+    /// sends the heartbeat when there is no room.
+    async fn poll(&mut self, poll_interval: &mut Duration) -> Result<(), Result<End, FleetError>> {
+        let want = (self.threads + 1).saturating_sub(self.in_flight.len());
+        let reply = self
+            .client
+            .lease(LeaseRequest {
+                worker_id: self.worker_id,
+                max_jobs: want as u32,
+            })
+            .await
+            .map_err(classify)?
+            .into_inner();
+        *poll_interval = Duration::from_millis(reply.poll_interval_ms.max(1).into());
+        for job in reply.jobs {
+            self.start(job).await?;
+        }
+        Ok(())
+    }
+
+    /// Queues a job's trajectories for the solver threads, or reports it failed if it
+    /// cannot be solved as sent.
+    async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, FleetError>> {
+        let objective = match v1::Objective::try_from(job.objective) {
+            Ok(v1::Objective::Qoc) => Objective::Qoc,
+            Ok(v1::Objective::Toc) => Objective::Toc,
+            _ => {
+                return self
+                    .report_failure(
+                        job.job_id,
+                        job.lease_id,
+                        format!("unknown objective {}", job.objective),
+                    )
+                    .await;
+            }
+        };
+        let Ok(target) = State::try_from(job.target.as_slice()) else {
+            return self
+                .report_failure(
+                    job.job_id,
+                    job.lease_id,
+                    format!("target has {} values, not {NX}", job.target.len()),
+                )
+                .await;
+        };
+        let mut tasks = Vec::with_capacity(job.initial_states.len());
+        for (slot, s) in job.initial_states.iter().enumerate() {
+            let Ok(x0) = State::try_from(s.x0.as_slice()) else {
+                let reason = format!(
+                    "x0 of trajectory {} has {} values, not {NX}",
+                    s.trajectory_id,
+                    s.x0.len()
+                );
+                return self.report_failure(job.job_id, job.lease_id, reason).await;
+            };
+            tasks.push(Task {
+                job_id: job.job_id,
+                slot,
+                trajectory_id: s.trajectory_id,
+                objective,
+                x0,
+                target,
+                nodes: job.nodes as usize,
+            });
+        }
+        self.in_flight.insert(
+            job.job_id,
+            InFlight {
+                results: vec![None; job.initial_states.len()],
+                job,
+            },
+        );
+        for task in tasks {
+            // The solver threads live as long as the worker; a send cannot fail before then.
+            let _ = self.tasks.send(task);
+        }
+        Ok(())
+    }
+
+    /// Stores a solved trajectory; returns what to send once the job is complete.
+    fn record(&mut self, solved: Solved) -> Option<Outgoing> {
+        let entry = self.in_flight.get_mut(&solved.job_id)?;
+        match solved.result {
+            Ok(result) => entry.results[solved.slot] = Some(result),
+            Err(reason) => {
+                // One trajectory the worker cannot solve fails the whole job.
+                let entry = self.in_flight.remove(&solved.job_id)?;
+                return Some(Outgoing::Failure {
+                    job_id: entry.job.job_id,
+                    lease_id: entry.job.lease_id,
+                    reason,
+                });
+            }
+        }
+        if entry.results.iter().any(Option::is_none) {
+            return None;
+        }
+        let entry = self.in_flight.remove(&solved.job_id)?;
+        Some(Outgoing::Results(SubmitRequest {
+            worker_id: self.worker_id,
+            job_id: entry.job.job_id,
+            lease_id: entry.job.lease_id,
+            results: entry.results.into_iter().flatten().collect(),
+        }))
+    }
+
+    async fn report_failure(
+        &mut self,
+        job_id: u64,
+        lease_id: u64,
+        reason: String,
+    ) -> Result<(), Result<End, FleetError>> {
+        tracing::error!(job_id, reason, "reporting a failed job");
+        let reported = self
+            .client
+            .report_failure(FailureReport {
+                worker_id: self.worker_id,
+                job_id,
+                lease_id,
+                reason,
+            })
+            .await;
+        match reported {
+            Ok(_) => Ok(()),
+            // The lease moved on (expired, or the job finished elsewhere): the report is moot.
+            Err(status) if matches!(status.code(), Code::FailedPrecondition | Code::NotFound) => {
+                Ok(())
+            }
+            Err(status) => Err(classify(status)),
+        }
+    }
+
+    /// Sends finished jobs. With the coordinator unreachable they stay for the next session.
+    async fn flush_unsent(&mut self) -> Result<(), Result<End, FleetError>> {
+        while let Some(outgoing) = self.unsent.pop() {
+            let sent = match &outgoing {
+                Outgoing::Results(request) => {
+                    let (job_id, lease_id) = (request.job_id, request.lease_id);
+                    let mut request = request.clone();
+                    request.worker_id = self.worker_id;
+                    match self.client.submit(request).await {
+                        Ok(_) => Ok(()),
+                        Err(status) if status.code() == Code::InvalidArgument => {
+                            // The coordinator rejects what we computed: a failed attempt.
+                            let reason = format!("submission rejected: {}", status.message());
+                            self.report_failure(job_id, lease_id, reason).await
+                        }
+                        // The job is gone (its dataset was removed); nothing to keep.
+                        Err(status) if status.code() == Code::NotFound => Ok(()),
+                        Err(status) => Err(classify(status)),
+                    }
+                }
+                Outgoing::Failure {
+                    job_id,
+                    lease_id,
+                    reason,
+                } => {
+                    self.report_failure(*job_id, *lease_id, reason.clone())
+                        .await
+                }
+            };
+            if let Err(end) = sent {
+                self.unsent.push(outgoing);
+                return Err(end);
+            }
+        }
+        Ok(())
+    }
+
+    /// Submits what is finished, hands back the rest, and says goodbye.
+    async fn leave(mut self) -> Result<(), FleetError> {
+        self.abandon.store(true, Ordering::SeqCst);
+        while let Ok(solved) = self.solved.try_recv() {
+            if let Some(outgoing) = self.record(solved) {
+                self.unsent.push(outgoing);
+            }
+        }
+        if self.flush_unsent().await.is_err() {
+            tracing::warn!(
+                jobs = self.unsent.len(),
+                "could not submit finished jobs before leaving"
+            );
+        }
+        let leases = self
+            .in_flight
+            .values()
+            .map(|f| JobLease {
+                job_id: f.job.job_id,
+                lease_id: f.job.lease_id,
+            })
+            .collect::<Vec<_>>();
+        let released = self
+            .client
+            .release(ReleaseRequest {
+                worker_id: self.worker_id,
+                leases,
+                leaving: true,
+            })
+            .await;
+        match released {
+            Ok(r) => tracing::info!(
+                released = r.into_inner().released,
+                "handed back unfinished jobs; exiting"
+            ),
+            Err(e) => tracing::warn!(error = %e, "could not hand back leases; they will expire"),
+        }
+        Ok(())
+    }
+}
+
+/// What a failed call means for the session.
+fn classify(status: tonic::Status) -> Result<End, FleetError> {
+    match status.code() {
+        Code::Unauthenticated | Code::PermissionDenied => {
+            Err(FleetError::Refused(status.message().to_owned()))
+        }
+        Code::FailedPrecondition if status.message().contains("protocol") => {
+            Err(FleetError::Refused(status.message().to_owned()))
+        }
+        _ => Ok(End::Reconnect(format!(
+            "{:?}: {}",
+            status.code(),
+            status.message()
+        ))),
+    }
+}
+
+fn solver_thread(
+    tasks: &Mutex<std_mpsc::Receiver<Task>>,
+    solved: &mpsc::UnboundedSender<Solved>,
+    abandon: &AtomicBool,
+) {
+    loop {
+        let task = match tasks.lock().map(|rx| rx.recv()) {
+            Ok(Ok(task)) => task,
+            _ => return,
+        };
+        if abandon.load(Ordering::SeqCst) {
+            continue;
+        }
+        let settings = OcpSettings {
+            nodes: task.nodes,
+            ..OcpSettings::default()
+        };
+        // `solve` does not panic for finite input; should it anyway, the job is reported
+        // failed instead of silently losing a solver thread.
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            ocp::solve(task.objective, &task.x0, &task.target, &settings)
+        }));
+        let result = match outcome {
+            Ok(solution) => Ok(to_result(task.trajectory_id, &solution)),
+            Err(_) => Err(format!("the solver panicked on x0 {:?}", task.x0)),
+        };
+        if solved
+            .send(Solved {
+                job_id: task.job_id,
+                slot: task.slot,
+                result,
+            })
+            .is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// The wire form of a solution; only a converged one carries its grid.
+fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult {
+    let converged = s.status == SolveStatus::Converged;
+    let status = match s.status {
+        SolveStatus::Converged => v1::SolveStatus::Converged,
+        SolveStatus::IterationLimit => v1::SolveStatus::IterationLimit,
+        SolveStatus::Infeasible => v1::SolveStatus::Infeasible,
+        SolveStatus::QpFailure => v1::SolveStatus::QpFailure,
+        SolveStatus::LineSearchFailure => v1::SolveStatus::LineSearchFailure,
+    };
+    v1::TrajectoryResult {
+        trajectory_id,
+        status: status as i32,
+        cost: s.cost,
+        final_time: s.final_time,
+        iterations: s.iterations as u32,
+        attempts: s.attempts as u32,
+        solve_ms: s.solve_ms,
+        t: if converged { s.t.clone() } else { Vec::new() },
+        x: if converged {
+            s.x.iter().flatten().copied().collect()
+        } else {
+            Vec::new()
+        },
+        u: if converged {
+            s.u.iter().flatten().copied().collect()
+        } else {
+            Vec::new()
+        },
+    }
+}
+
+async fn shutdown_signal() {
+    let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+    else {
+        let _ = tokio::signal::ctrl_c().await;
+        return;
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+    tracing::info!("shutting down: finishing or handing back leases");
+}
