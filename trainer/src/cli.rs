@@ -156,10 +156,12 @@ fn train(args: TrainArgs) -> Result<()> {
             }
             bar.set_position(step as u64);
         }
-        TrainEvent::LrFound(finding) => bar.println(format!(
-            "range test: steepest descent at {:.2e}, initial learning rate {:.0e}",
-            finding.steepest_lr, finding.suggested_lr
-        )),
+        TrainEvent::LrFound(finding) => bar.suspend(|| {
+            println!(
+                "range test: steepest descent at {:.2e}, initial learning rate {:.0e}",
+                finding.steepest_lr, finding.suggested_lr
+            )
+        }),
         TrainEvent::Batch {
             epoch,
             batch,
@@ -170,15 +172,17 @@ fn train(args: TrainArgs) -> Result<()> {
             }
             bar.set_position(batch as u64);
         }
-        TrainEvent::Epoch(m) => bar.println(format!(
-            "epoch {:>3}  train {:.3e}  validation {:.3e}{}  lr {:.1e}  {:.1}s",
-            m.epoch,
-            m.train_loss,
-            m.validation_loss,
-            if m.improved { " *" } else { "  " },
-            m.learning_rate,
-            m.seconds
-        )),
+        TrainEvent::Epoch(m) => bar.suspend(|| {
+            println!(
+                "epoch {:>3}  train {:.3e}  validation {:.3e}{}  lr {:.1e}  {:.1}s",
+                m.epoch,
+                m.train_loss,
+                m.validation_loss,
+                if m.improved { " *" } else { "  " },
+                m.learning_rate,
+                m.seconds
+            )
+        }),
     })?;
     bar.finish_and_clear();
 

@@ -13,10 +13,8 @@ pub struct LrFinderSettings {
     /// At least this many minibatches even when one epoch is shorter, so small datasets still
     /// sweep the range finely enough.
     pub min_steps: usize,
-    /// Weight of the past in the exponential moving average of the loss that watches for
-    /// divergence.
-    pub smoothing: f64,
-    /// The sweep stops once that average exceeds this multiple of its minimum.
+    /// The sweep stops once the loss's exponential moving average (spanning the same
+    /// `window` as the analysis) exceeds this multiple of its minimum.
     pub divergence: f64,
 }
 
@@ -26,7 +24,6 @@ impl Default for LrFinderSettings {
             start_lr: 1e-6,
             end_lr: 1.0,
             min_steps: 100,
-            smoothing: 0.98,
             divergence: 4.0,
         }
     }
@@ -105,7 +102,7 @@ impl LrSweep {
         if !loss.is_finite() {
             return false;
         }
-        let beta = self.settings.smoothing;
+        let beta = 1.0 - 2.0 / (window(self.steps) as f64 + 1.0);
         self.average = beta * self.average + (1.0 - beta) * loss;
         let average = self.average / (1.0 - beta.powi(step as i32 + 1));
         self.best = self.best.min(average);
@@ -117,7 +114,7 @@ impl LrSweep {
     /// unlike the exponential average that watches for divergence they add no lag, which would
     /// shift the answer towards larger rates.
     pub fn finish(self) -> Result<LrFinding> {
-        let window = (self.curve.len() / 20).max(5);
+        let window = window(self.steps);
         if self.curve.len() < 2 * window + 2 {
             return Err(TrainerError::Diverged(format!(
                 "learning-rate range test: the loss diverged after {} minibatches, before a trend could be read",
@@ -136,11 +133,22 @@ impl LrSweep {
             .map(|w| w[1].smoothed - w[0].smoothed)
             .collect();
         let filtered = centred_mean(&slopes, window);
-        // Only where both windows lie inside the curve; the edges see a truncated average.
-        let interior = window..slopes.len() - window;
-        let steepest = interior
+        // The fall that matters ends where the smoothed loss bottoms out: past it Adam's
+        // bounded steps keep the loss noisy rather than exploding, and the recovery after a
+        // spike would read as a steep descent. Only where both windows lie inside the curve.
+        let bottom = (0..curve.len())
+            .min_by(|a, b| curve[*a].smoothed.total_cmp(&curve[*b].smoothed))
+            .expect("the curve is not empty");
+        let steepest = (window..bottom.min(slopes.len() - window))
             .min_by(|a, b| filtered[*a].total_cmp(&filtered[*b]))
-            .expect("the curve is longer than two windows");
+            .filter(|i| filtered[*i] < 0.0)
+            .ok_or_else(|| {
+                TrainerError::Diverged(format!(
+                    "learning-rate range test: the loss did not fall at any rate from {:e} to {:e}",
+                    curve[0].lr,
+                    curve[curve.len() - 1].lr
+                ))
+            })?;
         let steepest_lr = curve[steepest].lr;
         Ok(LrFinding {
             suggested_lr: round_up_to_power_of_ten(steepest_lr),
@@ -148,6 +156,12 @@ impl LrSweep {
             curve,
         })
     }
+}
+
+/// Width of the moving averages: a twentieth of the sweep, so that it spans the same fraction
+/// of the rate range however long an epoch is.
+fn window(steps: usize) -> usize {
+    (steps / 20).max(5)
 }
 
 /// Mean of each value's `window` neighbours (fewer at the edges).
@@ -217,6 +231,43 @@ mod tests {
             // The sweep stopped on divergence, well before the end of the range.
             assert!(finding.curve.last().unwrap().lr < 1.0);
         }
+    }
+
+    #[test]
+    fn recovery_from_a_spike_past_the_bottom_is_not_the_answer() {
+        // Adam at high rates: the loss stops falling at 1e-3 and then spikes and recovers
+        // without ever exploding, as seen on the quadcopter data.
+        let steps = 264;
+        let mut sweep = LrSweep::new(LrFinderSettings::default(), steps).unwrap();
+        for step in 0..steps {
+            let lr = sweep.lr(step);
+            let base = synthetic_loss(lr.min(3e-3), 3e-4);
+            let spike = if step % 40 == 39 && lr > 2e-3 {
+                5.0
+            } else {
+                1.0
+            };
+            if !sweep.record(base * spike) {
+                break;
+            }
+        }
+        let finding = sweep.finish().unwrap();
+        assert_eq!(
+            finding.suggested_lr, 1e-3,
+            "steepest {:e}",
+            finding.steepest_lr
+        );
+    }
+
+    #[test]
+    fn a_loss_that_never_falls_is_an_error() {
+        let mut sweep = LrSweep::new(LrFinderSettings::default(), 200).unwrap();
+        let mut step = 0;
+        while sweep.record(1.0 + step as f64 * 1e-3) {
+            step += 1;
+        }
+        let e = sweep.finish().unwrap_err().to_string();
+        assert!(e.contains("did not fall"), "{e}");
     }
 
     #[test]

@@ -23,7 +23,7 @@ pub struct TestMetrics {
 pub fn test_metrics(model: &Mlp, data: &PreparedDataset) -> TestMetrics {
     let test = data.pairs(Subset::Test);
     let p = data.preprocessing();
-    let (inputs, targets) = gather_all(&test);
+    let (inputs, targets) = test.gather(test.rows);
     let predictions = model.predict(&inputs);
     let mut scaled = [0.0; OUTPUTS];
     let mut physical = [0.0; OUTPUTS];
@@ -57,10 +57,9 @@ pub fn test_metrics(model: &Mlp, data: &PreparedDataset) -> TestMetrics {
 /// Mean squared error (the training loss) of `model` on `pairs`, computed in chunks.
 pub fn mse(model: &Mlp, pairs: &Pairs<'_>) -> f64 {
     const CHUNK_ROWS: usize = 16_384;
-    let (mut inputs, mut targets) = (Vec::new(), Vec::new());
     let mut sum = 0.0;
     for rows in pairs.rows.chunks(CHUNK_ROWS) {
-        pairs.gather(rows, &mut inputs, &mut targets);
+        let (inputs, targets) = pairs.gather(rows);
         let predictions = model.predict(&inputs);
         sum += predictions
             .iter()
@@ -69,12 +68,6 @@ pub fn mse(model: &Mlp, pairs: &Pairs<'_>) -> f64 {
             .sum::<f64>();
     }
     sum / (pairs.len() * OUTPUTS) as f64
-}
-
-fn gather_all(pairs: &Pairs<'_>) -> (Vec<f32>, Vec<f32>) {
-    let (mut inputs, mut targets) = (Vec::new(), Vec::new());
-    pairs.gather(pairs.rows, &mut inputs, &mut targets);
-    (inputs, targets)
 }
 
 fn medians(pairs: &Pairs<'_>) -> [f64; OUTPUTS] {

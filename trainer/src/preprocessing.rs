@@ -179,15 +179,16 @@ impl Pairs<'_> {
         self.rows.is_empty()
     }
 
-    /// Copies `rows` into contiguous batch buffers (cleared first).
-    pub(crate) fn gather(&self, rows: &[u32], inputs: &mut Vec<f32>, targets: &mut Vec<f32>) {
-        inputs.clear();
-        targets.clear();
+    /// Copies `rows` into contiguous row-major buffers (inputs, targets).
+    pub(crate) fn gather(&self, rows: &[u32]) -> (Vec<f32>, Vec<f32>) {
+        let mut inputs = Vec::with_capacity(rows.len() * INPUTS);
+        let mut targets = Vec::with_capacity(rows.len() * OUTPUTS);
         for &r in rows {
             let r = r as usize;
             inputs.extend_from_slice(&self.inputs[r * INPUTS..(r + 1) * INPUTS]);
             targets.extend_from_slice(&self.targets[r * OUTPUTS..(r + 1) * OUTPUTS]);
         }
+        (inputs, targets)
     }
 }
 

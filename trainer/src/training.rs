@@ -207,13 +207,11 @@ impl Plateau {
     }
 }
 
-/// The model being optimised with its Adam state and reusable minibatch buffers.
+/// The model being optimised with its Adam state.
 pub struct Stepper {
     model: Option<Mlp>,
     optimizer: ModuleOptimizer,
     device: Device,
-    inputs: Vec<f32>,
-    targets: Vec<f32>,
 }
 
 impl Stepper {
@@ -224,24 +222,16 @@ impl Stepper {
             model: Some(model),
             optimizer,
             device: device.clone(),
-            inputs: Vec::new(),
-            targets: Vec::new(),
         }
     }
 
     /// One Adam update on `rows` of `pairs`; returns the minibatch loss, still on the device
     /// so that a caller that does not need it now does not synchronise.
     pub fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
-        pairs.gather(rows, &mut self.inputs, &mut self.targets);
+        let (inputs, targets) = pairs.gather(rows);
         let n = rows.len();
-        let x = Tensor::<2>::from_data(
-            TensorData::new(self.inputs.clone(), [n, INPUTS]),
-            &self.device,
-        );
-        let y = Tensor::<2>::from_data(
-            TensorData::new(self.targets.clone(), [n, OUTPUTS]),
-            &self.device,
-        );
+        let x = Tensor::<2>::from_data(TensorData::new(inputs, [n, INPUTS]), &self.device);
+        let y = Tensor::<2>::from_data(TensorData::new(targets, [n, OUTPUTS]), &self.device);
         let model = self
             .model
             .take()
