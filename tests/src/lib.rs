@@ -207,6 +207,10 @@ impl Coordinator {
         });
     }
 
+    pub fn process_alive(&mut self) -> bool {
+        self.process.is_running()
+    }
+
     /// Writes the token to a file for workers' `--token-file`.
     pub fn token_file(&self) -> Option<PathBuf> {
         self.token.as_ref().map(|t| {
