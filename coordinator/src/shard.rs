@@ -313,6 +313,9 @@ fn write_shard(
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
         Err(e) => return Err(Error::io(&staging_file, e)),
     };
+    // A shard without a converged trajectory staged nothing, so its directory may be new.
+    let dir = dataset_dir(data_dir, dataset_id);
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let points_path = shard_path(data_dir, dataset_id, index, "points");
     let points_rows = write_atomically(&points_path, &POINTS_SCHEMA, |writer| {
         let mut written = 0;

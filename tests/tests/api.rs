@@ -224,3 +224,154 @@ async fn grpc_needs_the_token_and_the_same_protocol_version() {
         .unwrap_err();
     assert_eq!(status.code(), Code::NotFound);
 }
+
+fn converged(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
+    v1::TrajectoryResult {
+        trajectory_id,
+        status: v1::SolveStatus::Converged as i32,
+        cost: 1.0,
+        final_time: 2.0,
+        iterations: 5,
+        attempts: 1,
+        solve_ms: 1.0,
+        t: (0..points).map(|j| j as f64 * 0.5).collect(),
+        x: vec![0.25; 5 * points],
+        u: vec![1.0; 2 * points],
+    }
+}
+
+#[tokio::test]
+async fn attempts_are_capped_results_are_idempotent_and_expiries_are_counted() {
+    let dir = temp_dir();
+    let c = tokio::task::spawn_blocking({
+        let path = dir.path().join("data");
+        let args = [
+            "--max-attempts",
+            "2",
+            "--lease-timeout-s",
+            "1",
+            "--worker-timeout-s",
+            "600",
+        ];
+        move || Coordinator::start(&path, Some(TOKEN), &args)
+    })
+    .await
+    .unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let worker_id = client
+        .register(register(PROTOCOL_VERSION, 1))
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id;
+    let lease = |client: &mut fleet_proto::FleetClient| {
+        let mut client = client.clone();
+        async move {
+            client
+                .lease(LeaseRequest {
+                    worker_id,
+                    max_jobs: 1,
+                })
+                .await
+                .unwrap()
+                .into_inner()
+                .jobs
+        }
+    };
+    let spec = json!({"objective": "qoc", "trajectories": 4, "nodes": 3, "seed": 2, "job_size": 4});
+    let doomed = c.create_dataset(&spec);
+
+    // Attempt 1: a failure report. Attempt 2: a lease left to expire under a live worker.
+    let job = lease(&mut client).await.remove(0);
+    let ack = client
+        .report_failure(v1::FailureReport {
+            worker_id,
+            job_id: job.job_id,
+            lease_id: job.lease_id,
+            reason: "test".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((ack.job_failed, ack.attempts), (false, 1));
+    let again = lease(&mut client).await.remove(0);
+    assert_eq!(again.job_id, job.job_id);
+    assert_ne!(again.lease_id, job.lease_id, "a new lease gets a new id");
+    // The stale lease can no longer report.
+    let stale = client
+        .report_failure(v1::FailureReport {
+            worker_id,
+            job_id: job.job_id,
+            lease_id: job.lease_id,
+            reason: "late".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(stale.code(), Code::FailedPrecondition);
+    let c = tokio::task::spawn_blocking(move || {
+        system_tests::wait_until(
+            std::time::Duration::from_secs(20),
+            "the lease to expire",
+            || c.progress(doomed)["state"] == "completed",
+        );
+        c
+    })
+    .await
+    .unwrap();
+    let view = c.progress(doomed);
+    assert_eq!(view["progress"]["failed"], 4, "{view}");
+    let metrics = c.request("GET", "/metrics", None, None).1;
+    assert!(
+        metrics
+            .as_str()
+            .unwrap()
+            .contains("fleet_lease_expiries_total 1"),
+        "{metrics}"
+    );
+    let shards = c.get(&format!("/api/v1/datasets/{doomed}/shards"));
+    let path = c.download(shards[0]["trajectories_url"].as_str().unwrap(), dir.path());
+    let (_, batches) = system_tests::read_parquet(&path);
+    let status = batches[0].column_by_name("status").unwrap();
+    let status = status
+        .as_any()
+        .downcast_ref::<arrow_array::StringArray>()
+        .unwrap();
+    assert!(status.iter().all(|s| s == Some("job_failed")));
+    // A late result for the failed job changes nothing.
+    let late = v1::SubmitRequest {
+        worker_id,
+        job_id: job.job_id,
+        lease_id: again.lease_id,
+        results: (0..4).map(|i| converged(i, 5)).collect(),
+    };
+    assert!(client.submit(late).await.unwrap().into_inner().duplicate);
+    assert_eq!(c.progress(doomed)["progress"], view["progress"]);
+
+    // A good submission is stored once; repeating it is a no-op.
+    let fine = c.create_dataset(&spec);
+    let job = lease(&mut client).await.remove(0);
+    let ids: Vec<u64> = job.initial_states.iter().map(|s| s.trajectory_id).collect();
+    let submit = v1::SubmitRequest {
+        worker_id,
+        job_id: job.job_id,
+        lease_id: job.lease_id,
+        results: ids.iter().map(|&i| converged(i, 5)).collect(),
+    };
+    assert!(
+        !client
+            .submit(submit.clone())
+            .await
+            .unwrap()
+            .into_inner()
+            .duplicate
+    );
+    let after = c.progress(fine)["progress"].clone();
+    assert_eq!(after["done"], 4, "{after}");
+    assert!(client.submit(submit).await.unwrap().into_inner().duplicate);
+    assert_eq!(c.progress(fine)["progress"]["done"], 4);
+}
