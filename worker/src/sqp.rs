@@ -69,7 +69,9 @@ pub struct SqpSettings {
     pub max_iterations: usize,
     /// Infinity norm of the equality residual c(z), in the constraints' own units. Default 1e-9.
     pub tol_feasibility: f64,
-    /// Infinity norm of ∇f + Jᵀλ + ν, divided by max(1, ‖∇f‖∞). Default 1e-6.
+    /// Infinity norm of ∇f + Jᵀλ + ν, divided by max(1, ‖∇f‖∞). Default 1e-5: tighter
+    /// costs the time-optimal problems (bang-bang thrust) many iterations of active-set
+    /// zig-zag for no visible change in J or T.
     pub tol_stationarity: f64,
     /// Largest bound complementarity product ν_i·(distance to bound i). Default 1e-6.
     pub tol_complementarity: f64,
@@ -110,7 +112,7 @@ impl Default for SqpSettings {
         Self {
             max_iterations: 200,
             tol_feasibility: 1e-9,
-            tol_stationarity: 1e-6,
+            tol_stationarity: 1e-5,
             tol_complementarity: 1e-6,
             convexification: Convexification::Mirror,
             min_curvature: 1e-7,
@@ -339,6 +341,8 @@ pub fn solve_warm(
             }
         }
         rho_augmentation = (0.5 * rho_augmentation).max(settings.augmentation_initial);
+        // A third of δ carries over: measured, restarting δ from zero each iteration loses
+        // convergence (QOC 96% vs 100% first try, TOC 80% vs 100%) for fewer factorisations.
         delta = if delta > settings.regularization_initial {
             delta / 3.0
         } else {
