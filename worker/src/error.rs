@@ -13,6 +13,9 @@ pub enum WorkerError {
         #[source]
         source: std::io::Error,
     },
+    /// The coordinator refused this worker for good (wrong token, protocol mismatch).
+    #[error("the coordinator refused this worker: {0}")]
+    Refused(String),
     #[error("{path}: not valid JSON for {expected}: {source}")]
     Json {
         path: String,

@@ -7,6 +7,7 @@
 //! keeps solved jobs to submit later; on SIGTERM or ctrl-c it submits what is finished,
 //! hands the rest back and exits.
 
+use crate::WorkerError;
 use crate::dynamics::{NX, State};
 use crate::ocp::{self, Objective, OcpSettings, SolveStatus};
 use clap::Args;
@@ -20,7 +21,6 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, mpsc as std_mpsc};
 use std::time::Duration;
-use thiserror::Error;
 use tokio::sync::{mpsc, watch};
 use tonic::Code;
 
@@ -40,33 +40,15 @@ pub struct FleetArgs {
     pub host: Option<String>,
 }
 
-#[derive(Debug, Error)]
-pub enum FleetError {
-    #[error("invalid {field}: {reason}")]
-    Invalid { field: String, reason: String },
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    /// The coordinator refused this worker for good (wrong token, protocol mismatch).
-    #[error("the coordinator refused this worker: {0}")]
-    Refused(String),
-}
-
-fn invalid(field: &str, reason: impl std::fmt::Display) -> FleetError {
-    FleetError::Invalid {
-        field: field.to_owned(),
-        reason: reason.to_string(),
-    }
+fn invalid(field: &str, reason: impl std::fmt::Display) -> WorkerError {
+    WorkerError::invalid(field, reason.to_string())
 }
 
 /// First and longest wait between attempts to reach an absent coordinator.
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 
-pub fn run(args: FleetArgs) -> Result<(), FleetError> {
+pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
     let threads = match args.threads {
         Some(0) => return Err(invalid("threads", "must be at least 1")),
         Some(n) => n,
@@ -78,7 +60,7 @@ pub fn run(args: FleetArgs) -> Result<(), FleetError> {
         .map(|path| {
             std::fs::read_to_string(path)
                 .map(|t| t.trim().to_owned())
-                .map_err(|source| FleetError::Io {
+                .map_err(|source| WorkerError::Io {
                     path: path.display().to_string(),
                     source,
                 })
@@ -100,7 +82,7 @@ pub fn run(args: FleetArgs) -> Result<(), FleetError> {
         .worker_threads(1)
         .enable_all()
         .build()
-        .map_err(|source| FleetError::Io {
+        .map_err(|source| WorkerError::Io {
             path: "tokio runtime".into(),
             source,
         })?;
@@ -205,7 +187,7 @@ impl Worker {
         }
     }
 
-    async fn run(mut self) -> Result<(), FleetError> {
+    async fn run(mut self) -> Result<(), WorkerError> {
         let mut backoff = BACKOFF_MIN;
         loop {
             match self.session(&mut backoff).await? {
@@ -228,7 +210,7 @@ impl Worker {
     }
 
     /// Registers and works until shutdown or until the coordinator is lost.
-    async fn session(&mut self, backoff: &mut Duration) -> Result<End, FleetError> {
+    async fn session(&mut self, backoff: &mut Duration) -> Result<End, WorkerError> {
         let registered = self
             .client
             .register(RegisterRequest {
@@ -287,7 +269,7 @@ impl Worker {
 
     /// Leases enough jobs to keep every thread busy with one job queued behind, or just
     /// sends the heartbeat when there is no room.
-    async fn poll(&mut self, poll_interval: &mut Duration) -> Result<(), Result<End, FleetError>> {
+    async fn poll(&mut self, poll_interval: &mut Duration) -> Result<(), Result<End, WorkerError>> {
         let want = (self.threads + 1).saturating_sub(self.in_flight.len());
         let reply = self
             .client
@@ -307,7 +289,7 @@ impl Worker {
 
     /// Queues a job's trajectories for the solver threads, or reports it failed if it
     /// cannot be solved as sent.
-    async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, FleetError>> {
+    async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, WorkerError>> {
         let objective = match v1::Objective::try_from(job.objective) {
             Ok(v1::Objective::Qoc) => Objective::Qoc,
             Ok(v1::Objective::Toc) => Objective::Toc,
@@ -396,7 +378,7 @@ impl Worker {
         job_id: u64,
         lease_id: u64,
         reason: String,
-    ) -> Result<(), Result<End, FleetError>> {
+    ) -> Result<(), Result<End, WorkerError>> {
         tracing::error!(job_id, reason, "reporting a failed job");
         let reported = self
             .client
@@ -418,7 +400,7 @@ impl Worker {
     }
 
     /// Sends finished jobs. With the coordinator unreachable they stay for the next session.
-    async fn flush_unsent(&mut self) -> Result<(), Result<End, FleetError>> {
+    async fn flush_unsent(&mut self) -> Result<(), Result<End, WorkerError>> {
         while let Some(outgoing) = self.unsent.pop() {
             let sent = match &outgoing {
                 Outgoing::Results(request) => {
@@ -455,7 +437,7 @@ impl Worker {
     }
 
     /// Submits what is finished, hands back the rest, and says goodbye.
-    async fn leave(mut self) -> Result<(), FleetError> {
+    async fn leave(mut self) -> Result<(), WorkerError> {
         self.abandon.store(true, Ordering::SeqCst);
         while let Ok(solved) = self.solved.try_recv() {
             if let Some(outgoing) = self.record(solved) {
@@ -496,13 +478,13 @@ impl Worker {
 }
 
 /// What a failed call means for the session.
-fn classify(status: tonic::Status) -> Result<End, FleetError> {
+fn classify(status: tonic::Status) -> Result<End, WorkerError> {
     match status.code() {
         Code::Unauthenticated | Code::PermissionDenied => {
-            Err(FleetError::Refused(status.message().to_owned()))
+            Err(WorkerError::Refused(status.message().to_owned()))
         }
         Code::FailedPrecondition if status.message().contains("protocol") => {
-            Err(FleetError::Refused(status.message().to_owned()))
+            Err(WorkerError::Refused(status.message().to_owned()))
         }
         _ => Ok(End::Reconnect(format!(
             "{:?}: {}",

@@ -5,11 +5,16 @@ use worker::cli::{self, CaseResult};
 use worker::ocp::{Objective, OcpSettings};
 
 /// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
+///
+/// With --coordinator (and no subcommand) it joins the fleet: it pulls trajectory jobs from
+/// the coordinator and solves them on its threads until stopped.
 #[derive(Parser)]
-#[command(version, about)]
+#[command(version, about, args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    #[command(flatten)]
+    fleet: Option<worker::fleet::FleetArgs>,
 }
 
 #[derive(Subcommand)]
@@ -84,7 +89,16 @@ fn main() -> anyhow::Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    let Some(command) = cli.command else {
+        let Some(fleet) = cli.fleet else {
+            anyhow::bail!(
+                "give a subcommand (solve, bench, sample) or --coordinator URL to join a fleet; see --help"
+            );
+        };
+        return Ok(worker::fleet::run(fleet)?);
+    };
+    match command {
         Command::Solve {
             objective,
             x0,
