@@ -5,17 +5,28 @@
 #
 #   trainer/bench/gpu_check.sh [SAMPLES]        (default 4194304 = 2^22)
 #
+# A node that cannot reach crates.io cannot build: build here with
+# `cargo build --release -p trainer --features wgpu`, copy target/release/trainer over and
+# run with TRAINER_BIN=path/to/trainer.
+#
 # Needs Vulkan (vulkaninfo lists the GPU). burn's cuda backend is not used: its build script
 # downloads LLVM, which these machines cannot reach.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 samples="${1:-4194304}"
 
-command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-command -v vulkaninfo >/dev/null && vulkaninfo --summary 2>/dev/null | grep -E "deviceName|apiVersion" || echo "vulkaninfo not installed; wgpu will report what it finds"
+if command -v nvidia-smi >/dev/null; then
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+fi
+if command -v vulkaninfo >/dev/null; then
+    vulkaninfo --summary 2>/dev/null | grep -E "deviceName|apiVersion" || true
+fi
 
-cargo build --release -p trainer --features wgpu
-bin=target/release/trainer
+bin="${TRAINER_BIN:-}"
+if [[ -z "$bin" ]]; then
+    cargo build --release -p trainer --features wgpu
+    bin=target/release/trainer
+fi
 
 echo "== wgpu: one epoch of each network on ${samples} samples"
 "$bin" bench --backend wgpu --small-samples "$samples" --large-samples "$samples"
