@@ -142,35 +142,29 @@ impl SqpSettings {
 #[derive(Debug, Clone, Copy)]
 pub struct SqpSettingsBuilder(SqpSettings);
 
+/// One chainable setter per named field of [`SqpSettings`].
+macro_rules! setters {
+    ($($field:ident: $ty:ty),* $(,)?) => {
+        $(
+            pub fn $field(mut self, v: $ty) -> Self {
+                self.0.$field = v;
+                self
+            }
+        )*
+    };
+}
+
 impl SqpSettingsBuilder {
-    pub fn max_iterations(mut self, v: usize) -> Self {
-        self.0.max_iterations = v;
-        self
-    }
-    pub fn tol_feasibility(mut self, v: f64) -> Self {
-        self.0.tol_feasibility = v;
-        self
-    }
-    pub fn tol_stationarity(mut self, v: f64) -> Self {
-        self.0.tol_stationarity = v;
-        self
-    }
-    pub fn tol_complementarity(mut self, v: f64) -> Self {
-        self.0.tol_complementarity = v;
-        self
-    }
-    pub fn convexification(mut self, v: Convexification) -> Self {
-        self.0.convexification = v;
-        self
-    }
-    pub fn trust_radius_initial(mut self, v: f64) -> Self {
-        self.0.trust_radius_initial = v;
-        self
-    }
-    pub fn min_curvature(mut self, v: f64) -> Self {
-        self.0.min_curvature = v;
-        self
-    }
+    setters!(
+        max_iterations: usize,
+        tol_feasibility: f64,
+        tol_stationarity: f64,
+        tol_complementarity: f64,
+        convexification: Convexification,
+        trust_radius_initial: f64,
+        min_curvature: f64,
+    );
+
     pub fn build(self) -> SqpSettings {
         self.0
     }

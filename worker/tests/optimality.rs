@@ -15,6 +15,18 @@ fn settings() -> OcpSettings {
     OcpSettings::default()
 }
 
+fn solve_with_nodes(objective: Objective, x0: &State, nodes: usize) -> Solution {
+    ocp::solve(
+        objective,
+        x0,
+        &ORIGIN,
+        &OcpSettings {
+            nodes,
+            ..settings()
+        },
+    )
+}
+
 fn nlp_for(objective: Objective, x0: &State, target: &State) -> HermiteSimpson {
     let s = settings();
     HermiteSimpson::new(
@@ -144,15 +156,7 @@ fn reintegration_miss(s: &Solution) -> f64 {
 fn reintegrated_controls_reach_the_target() {
     for x0 in StateSpace::paper().sample(23, 4) {
         let coarse = ocp::solve(Objective::Qoc, &x0, &ORIGIN, &settings());
-        let fine = ocp::solve(
-            Objective::Qoc,
-            &x0,
-            &ORIGIN,
-            &OcpSettings {
-                nodes: 60,
-                ..settings()
-            },
-        );
+        let fine = solve_with_nodes(Objective::Qoc, &x0, 60);
         assert!(coarse.converged() && fine.converged());
         let (a, b) = (reintegration_miss(&coarse), reintegration_miss(&fine));
         assert!(a < 0.1, "from {x0:?}: missed the target by {a:e}");
@@ -252,15 +256,7 @@ fn hamiltonian_vanishes_at_both_ends() {
         let (mut coarse_sum, mut fine_sum) = (0.0, 0.0);
         for x0 in StateSpace::paper().sample(47, 3) {
             let coarse = ocp::solve(objective, &x0, &ORIGIN, &settings());
-            let fine = ocp::solve(
-                objective,
-                &x0,
-                &ORIGIN,
-                &OcpSettings {
-                    nodes: 60,
-                    ..settings()
-                },
-            );
+            let fine = solve_with_nodes(objective, &x0, 60);
             assert!(coarse.converged() && fine.converged());
             let a = boundary_hamiltonians(objective, &coarse, 30);
             let b = boundary_hamiltonians(objective, &fine, 60);
