@@ -162,8 +162,8 @@ impl Dataset {
         }
         let subsets = split.assign(converged)?;
 
+        // Footers first, one file open at a time, so the buffers are allocated once and exactly.
         let mut rows = 0usize;
-        let mut readers = Vec::with_capacity(shards.len());
         for shard in &shards {
             let builder = open(&shard.points)?;
             verify_schema(&shard.points, builder.schema(), &POINTS_SCHEMA)?;
@@ -174,7 +174,6 @@ impl Dataset {
                         reason: "negative row count in footer".into(),
                     }
                 })?;
-            readers.push(builder);
         }
         if rows > u32::MAX as usize {
             return Err(TrainerError::Dataset(format!(
@@ -192,8 +191,8 @@ impl Dataset {
             finished: HashSet::with_capacity(subsets.len()),
             next_point: 0,
         };
-        for (shard, builder) in shards.iter().zip(readers) {
-            sink.read(&shard.points, builder)?;
+        for shard in &shards {
+            sink.read(&shard.points, open(&shard.points)?)?;
         }
         let PairSink {
             inputs,
