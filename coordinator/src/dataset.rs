@@ -14,7 +14,9 @@ pub const MAX_NODES: u64 = 500;
 pub const MAX_SHARD_SIZE: u64 = 50_000;
 pub const MAX_JOB_SIZE: u64 = 1_000;
 const DEFAULT_SHARD_SIZE: u64 = 1_000;
-const DEFAULT_JOB_SIZE: u64 = 4;
+/// Each job costs a lease and a submission round trip; 8 trajectories amortise them well
+/// (see `coordinator bench-ingest --job-size`) while keeping a lost job cheap to redo.
+const DEFAULT_JOB_SIZE: u64 = 8;
 
 /// A validated dataset request, every default filled in.
 #[derive(Debug, Clone, PartialEq)]
@@ -476,7 +478,7 @@ mod tests {
         assert_eq!(spec.target, [0.0; NX]);
         assert_eq!(
             (spec.shard_size, spec.job_size, spec.points()),
-            (1000, 4, 59)
+            (1000, 8, 59)
         );
         let again = DatasetSpec::from_json(spec.to_json().to_string().as_bytes(), 1000).unwrap();
         assert_eq!(again, spec);

@@ -76,6 +76,8 @@ struct Job {
     dataset_id: i64,
     shard: i64,
     worker_id: i64,
+    /// Index of the submission in its batch.
+    outcome: usize,
     results: Vec<Accepted>,
     offsets: Vec<Option<i64>>,
 }
@@ -207,7 +209,6 @@ fn check_grid(r: &v1::TrajectoryResult, points: usize) -> Result<()> {
 /// Looks the submission's job up and validates it; `None` for a job already finished.
 async fn check(
     c: &Coordinator,
-    tx: &mut Transaction<'_, Sqlite>,
     request: &v1::SubmitRequest,
     in_batch: &HashSet<i64>,
 ) -> Result<Option<Job>> {
@@ -217,7 +218,7 @@ async fn check(
         .map_err(|_| Error::NotFound(format!("worker {}", request.worker_id)))?;
     let worker: Option<i64> = sqlx::query_scalar("SELECT id FROM workers WHERE id = ?")
         .bind(worker_id)
-        .fetch_optional(&mut **tx)
+        .fetch_optional(&c.db.read)
         .await?;
     if worker.is_none() {
         return Err(Error::NotFound(format!("worker {worker_id}")));
@@ -226,7 +227,7 @@ async fn check(
         "SELECT dataset_id, shard, first_trajectory, trajectories, state FROM jobs WHERE id = ?",
     )
     .bind(job_id)
-    .fetch_optional(&mut **tx)
+    .fetch_optional(&c.db.read)
     .await?;
     let Some((dataset_id, shard, first, count, state)) = job else {
         return Err(Error::NotFound(format!("job {job_id}")));
@@ -243,6 +244,7 @@ async fn check(
         dataset_id,
         shard,
         worker_id,
+        outcome: 0,
         results,
         offsets: Vec::new(),
     }))
@@ -284,19 +286,15 @@ async fn record(
     requests: &[v1::SubmitRequest],
     outcomes: &mut Vec<Option<Result<bool>>>,
 ) -> Result<(StagingFiles, Vec<(i64, i64)>), (StagingFiles, Error)> {
-    let mut tx = match c.db.write.begin().await {
-        Ok(tx) => tx,
-        Err(e) => {
-            outcomes.resize_with(requests.len(), || None);
-            return Err((staging, e.into()));
-        }
-    };
+    // Validation reads and the staging fsync run without the writer connection, so leases
+    // proceed meanwhile; the transaction below re-checks that each job is still open.
     let mut jobs = Vec::new();
     let mut in_batch = HashSet::new();
     for request in requests {
-        match check(c, &mut tx, request, &in_batch).await {
-            Ok(Some(job)) => {
+        match check(c, request, &in_batch).await {
+            Ok(Some(mut job)) => {
                 in_batch.insert(job.id);
+                job.outcome = outcomes.len();
                 jobs.push(job);
                 outcomes.push(None);
             }
@@ -305,10 +303,7 @@ async fn record(
         }
     }
     if jobs.is_empty() {
-        return match tx.commit().await {
-            Ok(()) => Ok((staging, Vec::new())),
-            Err(e) => Err((staging, e.into())),
-        };
+        return Ok((staging, Vec::new()));
     }
     let data_dir = c.config.data_dir.clone();
     let staged = tokio::task::spawn_blocking(move || {
@@ -327,6 +322,14 @@ async fn record(
             ));
         }
     };
+    let mut tx = match c.db.write.begin().await {
+        Ok(tx) => tx,
+        Err(e) => return Err((staging, e.into())),
+    };
+    let jobs = match still_open(&mut tx, jobs, outcomes).await {
+        Ok(jobs) => jobs,
+        Err(e) => return Err((staging, e)),
+    };
     match store(&mut tx, &jobs).await {
         Ok(completed) => match tx.commit().await {
             Ok(()) => {
@@ -339,6 +342,37 @@ async fn record(
         },
         Err(e) => Err((staging, e)),
     }
+}
+
+/// Drops the jobs that finished, failed or were cancelled since they were checked; their
+/// submissions become duplicates and their staged bytes are never referenced.
+async fn still_open(
+    tx: &mut Transaction<'_, Sqlite>,
+    jobs: Vec<Job>,
+    outcomes: &mut [Option<Result<bool>>],
+) -> Result<Vec<Job>> {
+    let mut open = HashSet::new();
+    for chunk in jobs.chunks(500) {
+        let sql = format!(
+            "SELECT id FROM jobs WHERE state IN ('queued', 'leased') AND id IN ({})",
+            vec!["?"; chunk.len()].join(", ")
+        );
+        let mut q = sqlx::query_scalar::<_, i64>(AssertSqlSafe(sql));
+        for job in chunk {
+            q = q.bind(job.id);
+        }
+        open.extend(q.fetch_all(&mut **tx).await?);
+    }
+    Ok(jobs
+        .into_iter()
+        .filter(|job| {
+            let keep = open.contains(&job.id);
+            if !keep {
+                outcomes[job.outcome] = Some(Ok(true));
+            }
+            keep
+        })
+        .collect())
 }
 
 /// Appends every converged grid to its shard's staging file and fsyncs them, before the
