@@ -398,9 +398,9 @@ fn list_shards(dir: &Path) -> Result<Vec<ShardFiles>> {
 
 fn open(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
     let file = File::open(path).map_err(|e| TrainerError::io(path, e))?;
-    ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| TrainerError::Parquet {
+    ParquetRecordBatchReaderBuilder::try_new(file).map_err(|cause| TrainerError::Parquet {
         path: path.to_owned(),
-        source,
+        cause,
     })
 }
 
@@ -442,15 +442,15 @@ fn batches(
         .with_projection(mask)
         .with_batch_size(BATCH_ROWS)
         .build()
-        .map_err(|source| TrainerError::Parquet {
+        .map_err(|cause| TrainerError::Parquet {
             path: path.to_owned(),
-            source,
+            cause,
         })?;
     let path = path.to_owned();
     Ok(reader.map(move |batch| {
-        batch.map_err(|source| TrainerError::Arrow {
+        batch.map_err(|cause| TrainerError::Arrow {
             path: path.clone(),
-            source,
+            cause,
         })
     }))
 }

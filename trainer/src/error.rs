@@ -1,26 +1,24 @@
 use std::path::PathBuf;
 
 /// Everything the trainer library can fail with; each variant names the file, field or
-/// setting at fault so a bad shard or flag is diagnosable from the message alone.
+/// setting at fault so a bad shard or flag is diagnosable from the message alone. Underlying
+/// errors are part of that one-line message (`cause`), not a separate source to print again.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainerError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    #[error("{path}: not a readable Parquet file: {source}")]
+    #[error("{path}: not a readable Parquet file: {cause}")]
     Parquet {
         path: PathBuf,
-        #[source]
-        source: parquet::errors::ParquetError,
+        cause: parquet::errors::ParquetError,
     },
-    #[error("{path}: reading record batch: {source}")]
+    #[error("{path}: reading record batch: {cause}")]
     Arrow {
         path: PathBuf,
-        #[source]
-        source: arrow_schema::ArrowError,
+        cause: arrow_schema::ArrowError,
     },
     #[error("{path}: column `{column}`: {reason}")]
     Schema {
@@ -43,10 +41,10 @@ pub enum TrainerError {
 pub type Result<T, E = TrainerError> = std::result::Result<T, E>;
 
 impl TrainerError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: impl Into<PathBuf>, cause: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
-            source,
+            cause,
         }
     }
 
