@@ -14,7 +14,8 @@ HTTP=127.0.0.1:18080
 GRPC=127.0.0.1:15051
 trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$DIR"' EXIT
 
-"$BIN/worker" bench --objective qoc --n 200 --nodes 30 | tail -1
+# The same initial states as the dataset (seed 1), so both rates see the same problems.
+"$BIN/worker" bench --objective qoc --n "$M" --seed 1 --nodes 30 | tail -1
 "$BIN/coordinator" serve --data-dir "$DIR" --http-addr $HTTP --grpc-addr $GRPC --poll-interval-ms 100 2>"$DIR/coordinator.log" &
 until curl -sf http://$HTTP/metrics >/dev/null; do sleep 0.1; done
 for _ in $(seq "$WORKERS"); do
@@ -28,4 +29,5 @@ curl -sf http://$HTTP/api/v1/datasets/"$ID" | python3 -c '
 import json, sys
 d = json.load(sys.stdin); p = d["progress"]
 s = (d["finished_at_ms"] - d["created_at_ms"]) / 1000
-print(f"fleet: {p[\"total\"]} trajectories ({p[\"done\"]} converged) in {s:.1f} s = {p[\"total\"] / s:.1f} trajectories/s")'
+t, c = p["total"], p["done"]
+print(f"fleet: {t} trajectories ({c} converged) in {s:.1f} s = {t / s:.1f} trajectories/s")'
