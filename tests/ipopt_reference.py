@@ -77,7 +77,7 @@ BETA = 0.5
 THETA_MAX = math.pi / 4
 F_MAX = 9.1
 OMEGA_MAX = 35.0
-T_MIN, T_MAX = 0.1, 20.0
+T_MIN, T_MAX = 0.2, 10.0  # worker::transcription::FinalTimeBounds::default()
 ALPHA = 0.1
 
 # Table 3 of the paper: [x, vx, z, vz, theta].
