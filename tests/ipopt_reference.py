@@ -30,7 +30,7 @@ The NLP (paper eq. 2, Tables 2 and 3):
     x_k1 - x_k - h/6 (f_k + 4 f_m + f_k1) = 0. x(point 0) = x0, x(last) = target;
     x0 and target are NLP parameters, so each solver is built once and reused.
   * Bounds at every point: 0 <= F <= F_max, |omega| <= omega_max,
-    |theta| <= theta_max; 0.1 <= T <= 20 s.
+    |theta| <= theta_max; 0.2 <= T <= 10 s.
   * Running costs by Simpson quadrature, sum_k h/6 (L_k + 4 L_m + L_k1).
   * QOC: J = int F^2 + omega^2. TOC: stage 1 J = T from the initial guess, then
     stage 2 J = T + 0.1 int omega^2, warm started from stage 1's primal solution
