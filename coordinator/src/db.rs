@@ -54,3 +54,21 @@ pub fn value_rows(rows: usize, columns: usize) -> String {
     let row = format!("({})", vec!["?"; columns].join(", "));
     vec![row; rows].join(", ")
 }
+
+/// Count `n` trajectories of a shard as finished; true when that was the shard's last.
+pub async fn count_down_shard(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset_id: i64,
+    shard: i64,
+    n: i64,
+) -> Result<bool> {
+    let remaining: i64 = sqlx::query_scalar(
+        "UPDATE shards SET remaining = remaining - ? WHERE dataset_id = ? AND idx = ? RETURNING remaining",
+    )
+    .bind(n)
+    .bind(dataset_id)
+    .bind(shard)
+    .fetch_one(&mut **tx)
+    .await?;
+    Ok(remaining == 0)
+}

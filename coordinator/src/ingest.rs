@@ -5,7 +5,7 @@
 //! per submission.
 
 use crate::dataset::DatasetSpec;
-use crate::db::{now_ms, value_rows};
+use crate::db::{count_down_shard, now_ms, value_rows};
 use crate::shard::{self, StagingFiles};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1::{self, SolveStatus};
@@ -454,15 +454,7 @@ async fn store(tx: &mut Transaction<'_, Sqlite>, jobs: &[Job]) -> Result<Vec<(i6
     }
     let mut completed = Vec::new();
     for ((dataset_id, shard), n) in per_shard {
-        let remaining: i64 = sqlx::query_scalar(
-            "UPDATE shards SET remaining = remaining - ? WHERE dataset_id = ? AND idx = ? RETURNING remaining",
-        )
-        .bind(n)
-        .bind(dataset_id)
-        .bind(shard)
-        .fetch_one(&mut **tx)
-        .await?;
-        if remaining == 0 {
+        if count_down_shard(tx, dataset_id, shard, n).await? {
             completed.push((dataset_id, shard));
         }
     }

@@ -2,7 +2,7 @@
 //! hand-backs and failure reports. Every mutation is one transaction on the single writer
 //! connection, so a job's state changes are totally ordered.
 
-use crate::db::{now_ms, value_rows};
+use crate::db::{count_down_shard, now_ms, value_rows};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
@@ -267,15 +267,7 @@ pub async fn add_attempts(
             .bind(dataset_id)
             .execute(&mut **tx)
             .await?;
-        let remaining: i64 = sqlx::query_scalar(
-            "UPDATE shards SET remaining = remaining - ? WHERE dataset_id = ? AND idx = ? RETURNING remaining",
-        )
-        .bind(count)
-        .bind(dataset_id)
-        .bind(shard)
-        .fetch_one(&mut **tx)
-        .await?;
-        if remaining == 0 {
+        if count_down_shard(tx, dataset_id, shard, count).await? {
             completed.push((dataset_id, shard));
         }
     }
