@@ -1,4 +1,4 @@
-//! Lease expiry and worker liveness, swept periodically.
+//! Lease expiry and worker and trainer liveness, swept periodically.
 
 use crate::db::now_ms;
 use crate::{Coordinator, Result, queue};
@@ -27,7 +27,8 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
     // Workers get a full timeout after a coordinator restart to find it again.
     let silent_since = now - c.config.worker_timeout.as_millis() as i64;
     let mut tx = c.db.write.begin().await?;
-    let lost: Vec<i64> = if c.started_at_ms < silent_since {
+    let after_grace = c.started_at_ms < silent_since;
+    let lost: Vec<i64> = if after_grace {
         sqlx::query_scalar("SELECT id FROM workers WHERE state = 'alive' AND last_poll_at < ?")
             .bind(silent_since)
             .fetch_all(&mut *tx)
@@ -57,6 +58,7 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
             .execute(&mut *tx)
             .await?;
     }
+    crate::training_queue::sweep(c, &mut tx, after_grace.then_some(silent_since), now).await?;
     tx.commit().await?;
     c.seal_completed(&completed);
     Ok(())

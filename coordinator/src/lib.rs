@@ -1,6 +1,7 @@
-//! The generation fleet's coordinator: owns the job queue (SQLite), the results (Parquet
-//! shards) and the APIs (REST for people, gRPC for workers). Workers are stateless; all
-//! state lives here and survives restarts.
+//! The fleet's coordinator: owns the job queues (SQLite) of solver workers and trainers,
+//! the results (Parquet shards, trained models, evaluations) and the APIs (REST for people,
+//! gRPC for workers and trainers). Workers and trainers are stateless; all state lives here
+//! and survives restarts.
 
 pub mod api;
 pub mod auth;
@@ -16,6 +17,8 @@ pub mod lease;
 pub mod metrics;
 pub mod queue;
 pub mod shard;
+pub mod sweep;
+pub mod training_queue;
 
 pub use config::Config;
 pub use error::{Error, Result};
@@ -137,8 +140,16 @@ pub async fn serve(
         },
         move |request| auth.check_grpc(request),
     );
+    let auth = c.auth.clone();
+    let training = fleet_proto::v1::training_server::TrainingServer::with_interceptor(
+        grpc::TrainingService {
+            coordinator: c.clone(),
+        },
+        move |request| auth.check_grpc(request),
+    );
     let grpc_server = tonic::transport::Server::builder()
         .add_service(service)
+        .add_service(training)
         .serve_with_incoming_shutdown(
             tonic::transport::server::TcpIncoming::from(grpc),
             stopped(stop_rx.clone()),

@@ -41,9 +41,32 @@ impl Interceptor for BearerToken {
     }
 }
 
+/// This machine's host name, as peers report it when they register.
+pub fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_owned())
+        .ok()
+        .filter(|h| !h.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown".to_owned())
+}
+
+/// The fleet's shared token from a file, surrounding whitespace ignored.
+pub fn read_token_file(path: &std::path::Path) -> std::io::Result<String> {
+    std::fs::read_to_string(path).map(|t| t.trim().to_owned())
+}
+
 /// A fleet client that authenticates every call.
 pub type FleetClient = v1::fleet_client::FleetClient<InterceptedService<Channel, BearerToken>>;
 
 pub fn client(channel: Channel, token: BearerToken) -> FleetClient {
     v1::fleet_client::FleetClient::with_interceptor(channel, token)
+}
+
+/// A training-fleet client that authenticates every call.
+pub type TrainingClient =
+    v1::training_client::TrainingClient<InterceptedService<Channel, BearerToken>>;
+
+pub fn training_client(channel: Channel, token: BearerToken) -> TrainingClient {
+    v1::training_client::TrainingClient::with_interceptor(channel, token)
 }

@@ -1,5 +1,5 @@
-//! Harness for the system tests: builds and spawns the real `coordinator` and `worker`
-//! binaries on loopback with ephemeral ports and temporary data directories, and talks to
+//! Harness for the system tests: builds and spawns the real `coordinator`, `worker` and
+//! `trainer` binaries on loopback with ephemeral ports and temporary data directories, and talks to
 //! them over REST and gRPC like any client would.
 
 use arrow_array::RecordBatch;
@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 pub struct Binaries {
     pub coordinator: PathBuf,
     pub worker: PathBuf,
+    pub trainer: PathBuf,
 }
 
 /// `cargo test` builds other packages' binaries only for their own integration tests, so
@@ -44,6 +45,8 @@ pub fn binaries() -> &'static Binaries {
                 "coordinator",
                 "-p",
                 "worker",
+                "-p",
+                "trainer",
                 "--bins",
                 "--message-format=json-render-diagnostics",
             ])
@@ -54,9 +57,9 @@ pub fn binaries() -> &'static Binaries {
         let output = command.output().expect("cargo runs");
         assert!(
             output.status.success(),
-            "building the coordinator and worker binaries failed"
+            "building the coordinator, worker and trainer binaries failed"
         );
-        let mut found = (None, None);
+        let mut found = (None, None, None);
         for line in String::from_utf8_lossy(&output.stdout).lines() {
             let Ok(message) = serde_json::from_str::<Value>(line) else {
                 continue;
@@ -70,12 +73,14 @@ pub fn binaries() -> &'static Binaries {
             match name {
                 "coordinator" => found.0 = Some(PathBuf::from(exe)),
                 "worker" => found.1 = Some(PathBuf::from(exe)),
+                "trainer" => found.2 = Some(PathBuf::from(exe)),
                 _ => {}
             }
         }
         Binaries {
             coordinator: found.0.expect("cargo reported the coordinator executable"),
             worker: found.1.expect("cargo reported the worker executable"),
+            trainer: found.2.expect("cargo reported the trainer executable"),
         }
     })
 }
@@ -278,6 +283,18 @@ impl Coordinator {
         body["id"].as_i64().expect("the id is a number")
     }
 
+    /// Creates a sweep; returns its id.
+    pub fn create_sweep(&self, spec: &Value) -> i64 {
+        let (status, body) = self.request(
+            "POST",
+            "/api/v1/sweeps",
+            Some(&spec.to_string()),
+            self.token.as_deref(),
+        );
+        assert_eq!(status, 201, "creating {spec}: {body}");
+        body["id"].as_i64().expect("the id is a number")
+    }
+
     pub fn progress(&self, id: i64) -> Value {
         self.get(&format!("/api/v1/datasets/{id}"))
     }
@@ -314,6 +331,24 @@ impl Coordinator {
             command.arg("--token-file").arg(path);
         }
         Process(command.spawn().expect("the worker starts"))
+    }
+}
+
+impl Coordinator {
+    /// A trainer in service mode on the CPU backend, caching shards under `cache_dir`.
+    pub fn spawn_trainer(&self, cache_dir: &Path) -> Process {
+        let mut command = Command::new(&binaries().trainer);
+        command
+            .arg("--coordinator")
+            .arg(&self.grpc)
+            .arg("--cache-dir")
+            .arg(cache_dir)
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null());
+        if let Some(path) = self.token_file() {
+            command.arg("--token-file").arg(path);
+        }
+        Process(command.spawn().expect("the trainer starts"))
     }
 }
 

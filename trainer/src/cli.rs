@@ -1,4 +1,5 @@
-//! `trainer train` (one cell on local shards, with a progress bar) and `trainer bench`.
+//! `trainer train` (one cell on local shards, with a progress bar), `trainer bench`, and
+//! with `--coordinator` (no subcommand) the training fleet's service mode.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -9,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::backend::Backend;
 use crate::bench::throughput;
 use crate::dataset::{Dataset, SplitSpec};
-use crate::error::Result;
+use crate::error::{Result, TrainerError};
 use crate::export;
 use crate::lr_finder::LrFinderSettings;
 use crate::mlp::{Activation, MlpSpec};
@@ -20,11 +21,17 @@ use crate::training::{LearningRate, TrainEvent, TrainSettings, train_cell};
 #[command(
     name = "trainer",
     version,
-    about = "Trains MLP state-feedback policies on trajectory shards"
+    about = "Trains MLP state-feedback policies on trajectory shards",
+    long_about = "Trains MLP state-feedback policies on trajectory shards.\n\n\
+        With --coordinator (and no subcommand) it joins the training fleet: it pulls the cells \
+        of sweeps from the coordinator, trains and evaluates them, and uploads the results.",
+    args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
     #[command(subcommand)]
-    pub command: Command,
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub fleet: Option<crate::fleet::FleetArgs>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -85,9 +92,14 @@ pub struct BenchArgs {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    match cli.command {
-        Command::Train(args) => train(args),
-        Command::Bench(args) => bench(args),
+    match (cli.command, cli.fleet) {
+        (Some(Command::Train(args)), _) => train(args),
+        (Some(Command::Bench(args)), _) => bench(args),
+        (None, Some(fleet)) => crate::fleet::run(fleet),
+        (None, None) => Err(TrainerError::setting(
+            "coordinator",
+            "give a subcommand (train, bench) or --coordinator URL to join a training fleet",
+        )),
     }
 }
 

@@ -301,7 +301,7 @@ impl DatasetSummary {
 }
 
 impl SplitSpec {
-    fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         for (field, value) in [
             ("test_fraction", self.test_fraction),
             ("validation_fraction", self.validation_fraction),

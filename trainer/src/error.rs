@@ -34,6 +34,9 @@ pub enum TrainerError {
     Setting { field: &'static str, reason: String },
     #[error("training diverged: {0}")]
     Diverged(String),
+    /// The coordinator refused a call or sent something unusable.
+    #[error("fleet: {0}")]
+    Fleet(String),
     #[error("{path}: model export: {reason}")]
     Export { path: PathBuf, reason: String },
 }

@@ -11,6 +11,7 @@ pub mod cli;
 pub mod dataset;
 pub mod error;
 pub mod export;
+pub mod fleet;
 pub mod lr_finder;
 pub mod metrics;
 pub mod mlp;

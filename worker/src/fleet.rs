@@ -58,12 +58,10 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         .token_file
         .as_ref()
         .map(|path| {
-            std::fs::read_to_string(path)
-                .map(|t| t.trim().to_owned())
-                .map_err(|source| WorkerError::Io {
-                    path: path.display().to_string(),
-                    source,
-                })
+            fleet_proto::read_token_file(path).map_err(|source| WorkerError::Io {
+                path: path.display().to_string(),
+                source,
+            })
         })
         .transpose()?;
     let bearer = BearerToken::new(token.as_deref())
@@ -77,7 +75,7 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         })?
         .connect_timeout(Duration::from_secs(5))
         .timeout(Duration::from_secs(60));
-    let host = args.host.unwrap_or_else(host_name);
+    let host = args.host.unwrap_or_else(fleet_proto::host_name);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -91,15 +89,6 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         let client = fleet_proto::client(endpoint.connect_lazy(), bearer);
         Worker::new(client, host, threads).run().await
     })
-}
-
-fn host_name() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|h| h.trim().to_owned())
-        .ok()
-        .filter(|h| !h.is_empty())
-        .or_else(|| std::env::var("HOSTNAME").ok())
-        .unwrap_or_else(|| "unknown".to_owned())
 }
 
 /// One trajectory for a solver thread.

@@ -5,12 +5,11 @@ use crate::dataset::{self, DatasetSpec};
 use crate::{Error, Result, shard};
 use axum::Json;
 use axum::Router;
-use axum::body::{Body, Bytes};
+use axum::body::Bytes;
 use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
+use axum::http::StatusCode;
 use axum::response::IntoResponse;
 use axum::routing::{get, post};
-use tokio_util::io::ReaderStream;
 
 pub fn router() -> Router<AppState> {
     Router::new()
@@ -23,7 +22,7 @@ pub fn router() -> Router<AppState> {
 
 /// Path ids are parsed by hand so a malformed one is a 404 in our JSON shape, not axum's
 /// plain-text rejection.
-fn id(raw: &str, what: &str) -> Result<i64> {
+pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
     raw.parse()
         .map_err(|_| Error::NotFound(format!("{what} {raw:?}")))
 }
@@ -59,30 +58,5 @@ async fn download(
 ) -> Result<impl IntoResponse> {
     let (dataset_id, index) = (id(&raw_id, "dataset")?, id(&raw_index, "shard")?);
     let path = shard::sealed_file(&c, dataset_id, index, &kind).await?;
-    let file = tokio::fs::File::open(&path)
-        .await
-        .map_err(|e| Error::io(&path, e))?;
-    let len = file
-        .metadata()
-        .await
-        .map_err(|e| Error::io(&path, e))?
-        .len();
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    Ok((
-        [
-            (
-                header::CONTENT_TYPE,
-                "application/vnd.apache.parquet".to_owned(),
-            ),
-            (header::CONTENT_LENGTH, len.to_string()),
-            (
-                header::CONTENT_DISPOSITION,
-                format!("attachment; filename=\"{name}\""),
-            ),
-        ],
-        Body::from_stream(ReaderStream::new(file)),
-    ))
+    super::file_response(&path, "application/vnd.apache.parquet").await
 }

@@ -2,6 +2,7 @@
 //! plus `/metrics`.
 
 mod datasets;
+mod sweeps;
 mod workers;
 
 use crate::{Coordinator, auth};
@@ -16,7 +17,9 @@ pub type AppState = Arc<Coordinator>;
 pub fn router(c: Arc<Coordinator>) -> Router {
     let api = Router::new()
         .nest("/datasets", datasets::router())
-        .nest("/workers", workers::router());
+        .nest("/sweeps", sweeps::router())
+        .nest("/workers", workers::router())
+        .nest("/trainers", workers::trainers_router());
     Router::new()
         .nest("/api/v1", api)
         .route("/metrics", get(metrics))
@@ -32,4 +35,32 @@ async fn metrics(
 ) -> crate::Result<impl IntoResponse> {
     let text = crate::metrics::render(&c).await?;
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text))
+}
+
+/// A file streamed from disk as a download, never read into memory whole.
+async fn file_response(
+    path: &std::path::Path,
+    content_type: &'static str,
+) -> crate::Result<axum::response::Response> {
+    use crate::Error;
+    let file = tokio::fs::File::open(path)
+        .await
+        .map_err(|e| Error::io(path, e))?;
+    let len = file.metadata().await.map_err(|e| Error::io(path, e))?.len();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok((
+        [
+            (header::CONTENT_TYPE, content_type.to_owned()),
+            (header::CONTENT_LENGTH, len.to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
+        ],
+        axum::body::Body::from_stream(tokio_util::io::ReaderStream::new(file)),
+    )
+        .into_response())
 }

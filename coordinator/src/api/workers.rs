@@ -1,4 +1,5 @@
-//! `/api/v1/workers`: who is (or was) in the fleet and how fast they go.
+//! `/api/v1/workers` and `/api/v1/trainers`: who is (or was) in the fleet and how fast
+//! they go.
 
 use super::AppState;
 use crate::Result;
@@ -12,6 +13,14 @@ use serde::Serialize;
 
 pub fn router() -> Router<AppState> {
     Router::new().route("/", get(list))
+}
+
+pub fn trainers_router() -> Router<AppState> {
+    Router::new().route("/", get(trainers))
+}
+
+async fn trainers(State(c): State<AppState>) -> Result<impl IntoResponse> {
+    Ok(Json(crate::training_queue::trainers(&c).await?))
 }
 
 #[derive(Debug, Serialize)]

@@ -1,0 +1,651 @@
+//! The trainers' queue: registration, pull-mode leasing of cells to train and trained cells
+//! to evaluate (each poll is the trainer's heartbeat and keeps its leases alive), epoch
+//! reports, model uploads and results. Like the solver queue, every mutation is one
+//! transaction on the single writer connection.
+
+use crate::db::now_ms;
+use crate::queue::FailureOutcome;
+use crate::sweep::stored_spec;
+use crate::{Coordinator, Error, Result};
+use fleet_proto::v1;
+use sqlx::{Sqlite, Transaction};
+use std::path::{Path, PathBuf};
+use worker::ocp::Objective;
+
+/// The model files a trained cell must upload, as `trainer::export::save` writes them.
+pub const MODEL_FILES: [&str; 4] = [
+    trainer::export::SAFETENSORS_FILE,
+    trainer::export::CARD_FILE,
+    trainer::export::RECORD_FILE,
+    trainer::export::REPORT_FILE,
+];
+
+/// Where a trained cell's model files live.
+pub fn model_dir(data_dir: &Path, sweep_id: i64, cell: i64) -> PathBuf {
+    data_dir
+        .join("sweeps")
+        .join(format!("sweep-{sweep_id:05}"))
+        .join(format!("cell-{cell:05}"))
+}
+
+/// Where an upload collects until its training result makes it the cell's model.
+pub fn upload_dir(data_dir: &Path, sweep_id: i64, cell: i64, lease_id: i64) -> PathBuf {
+    data_dir
+        .join("sweeps")
+        .join(format!("sweep-{sweep_id:05}"))
+        .join(format!("cell-{cell:05}.upload-{lease_id}"))
+}
+
+fn key(id: u64, what: &str) -> Result<i64> {
+    i64::try_from(id).map_err(|_| Error::NotFound(format!("{what} {id}")))
+}
+
+pub async fn register(c: &Coordinator, host: &str, backend: &str, threads: u32) -> Result<i64> {
+    let now = now_ms();
+    Ok(sqlx::query_scalar(
+        "INSERT INTO trainers (host, backend, threads, state, registered_at, last_poll_at) \
+         VALUES (?, ?, ?, 'alive', ?, ?) RETURNING id",
+    )
+    .bind(host)
+    .bind(backend)
+    .bind(threads as i64)
+    .bind(now)
+    .bind(now)
+    .fetch_one(&c.db.write)
+    .await?)
+}
+
+async fn check_alive(tx: &mut Transaction<'_, Sqlite>, trainer_id: i64) -> Result<()> {
+    let state: Option<String> = sqlx::query_scalar("SELECT state FROM trainers WHERE id = ?")
+        .bind(trainer_id)
+        .fetch_optional(&mut **tx)
+        .await?;
+    match state.as_deref() {
+        None => Err(Error::NotFound(format!("trainer {trainer_id}"))),
+        Some("alive") => Ok(()),
+        Some(s) => Err(Error::Conflict(format!(
+            "trainer {trainer_id} is {s} and its leases were released; register again"
+        ))),
+    }
+}
+
+/// A heartbeat, and with `want_job` the next job: evaluations first (they finish what is
+/// already trained), then cells whose dataset is complete, oldest first.
+pub async fn lease(
+    c: &Coordinator,
+    trainer_id: u64,
+    want_job: bool,
+) -> Result<Option<v1::TrainingJob>> {
+    let trainer_id = key(trainer_id, "trainer")?;
+    let now = now_ms();
+    let expires = now + c.config.lease_timeout.as_millis() as i64;
+    let mut tx = c.db.write.begin().await?;
+    check_alive(&mut tx, trainer_id).await?;
+    sqlx::query("UPDATE trainers SET last_poll_at = ? WHERE id = ?")
+        .bind(now)
+        .bind(trainer_id)
+        .execute(&mut *tx)
+        .await?;
+    // A live trainer's poll keeps its jobs leased: an epoch of a large network can outlast
+    // any fixed lease, and a trainer that dies stops polling.
+    sqlx::query(
+        "UPDATE training_jobs SET lease_expires_at = ? WHERE trainer_id = ? AND state = 'leased'",
+    )
+    .bind(expires)
+    .bind(trainer_id)
+    .execute(&mut *tx)
+    .await?;
+    if !want_job {
+        tx.commit().await?;
+        return Ok(None);
+    }
+    sqlx::query(
+        "UPDATE training_jobs SET state = 'cancelled', last_error = 'its dataset was cancelled' \
+         WHERE state = 'queued' AND kind = 'train' AND EXISTS (SELECT 1 FROM cells c JOIN datasets d \
+         ON d.id = c.dataset_id WHERE c.sweep_id = training_jobs.sweep_id AND c.idx = training_jobs.cell \
+         AND d.state = 'cancelled')",
+    )
+    .execute(&mut *tx)
+    .await?;
+    let leased: Option<(i64, i64, String, i64, i64)> = sqlx::query_as(
+        "UPDATE training_jobs SET state = 'leased', lease_id = lease_id + 1, trainer_id = ?, \
+         lease_expires_at = ?, started_at = ? WHERE id = ( \
+           SELECT j.id FROM training_jobs j JOIN cells c ON c.sweep_id = j.sweep_id AND c.idx = j.cell \
+           JOIN datasets d ON d.id = c.dataset_id JOIN sweeps s ON s.id = j.sweep_id \
+           WHERE j.state = 'queued' AND s.state = 'running' AND (j.kind = 'evaluate' OR d.state = 'completed') \
+           ORDER BY j.kind = 'evaluate' DESC, j.id LIMIT 1) \
+         RETURNING id, lease_id, kind, sweep_id, cell",
+    )
+    .bind(trainer_id)
+    .bind(expires)
+    .bind(now)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some((job_id, lease_id, kind, sweep_id, cell)) = leased else {
+        tx.commit().await?;
+        return Ok(None);
+    };
+    let (dataset_id, units, layers, activation, sweep_spec): (i64, i64, i64, String, String) =
+        sqlx::query_as(
+            "SELECT c.dataset_id, c.units, c.layers, c.activation, s.spec FROM cells c \
+             JOIN sweeps s ON s.id = c.sweep_id WHERE c.sweep_id = ? AND c.idx = ?",
+        )
+        .bind(sweep_id)
+        .bind(cell)
+        .fetch_one(&mut *tx)
+        .await?;
+    let shards: Vec<(i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT idx, points_bytes, trajectories_bytes, points_rows FROM shards \
+         WHERE dataset_id = ? AND sealed_at IS NOT NULL ORDER BY idx",
+    )
+    .bind(dataset_id)
+    .fetch_all(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    let dataset = c.spec(dataset_id).await?;
+    let settings = stored_spec(&sweep_spec)?.settings;
+    tracing::info!(
+        job_id,
+        trainer_id,
+        sweep_id,
+        cell,
+        kind,
+        "training job leased"
+    );
+    Ok(Some(v1::TrainingJob {
+        job_id: job_id as u64,
+        lease_id: lease_id as u64,
+        kind: if kind == "train" {
+            v1::TrainingJobKind::Train
+        } else {
+            v1::TrainingJobKind::Evaluate
+        } as i32,
+        sweep_id: sweep_id as u64,
+        cell: cell as u32,
+        dataset_id: dataset_id as u64,
+        objective: match dataset.objective {
+            Objective::Qoc => v1::Objective::Qoc,
+            Objective::Toc => v1::Objective::Toc,
+        } as i32,
+        nodes: dataset.nodes,
+        target: dataset.target.to_vec(),
+        shards: shards
+            .into_iter()
+            .map(|(index, points, trajectories, rows)| v1::ShardFile {
+                index: index as u32,
+                points_bytes: points as u64,
+                trajectories_bytes: trajectories as u64,
+                points_rows: rows as u64,
+            })
+            .collect(),
+        units: units as u32,
+        layers: layers as u32,
+        activation,
+        settings_json: serde_json::to_string(&settings)
+            .map_err(|e| Error::Internal(format!("cell settings: {e}")))?,
+        lease_expires_unix_ms: expires,
+    }))
+}
+
+/// The job a current lease names: (sweep, cell, kind).
+pub struct LeasedJob {
+    pub sweep_id: i64,
+    pub cell: i64,
+    pub kind: String,
+    pub lease_id: i64,
+}
+
+/// Refuses anything but the current lease of a live trainer: a stale trainer must not
+/// overwrite the work of the one that holds the job now.
+async fn current_lease(
+    tx: &mut Transaction<'_, Sqlite>,
+    trainer_id: u64,
+    job_id: u64,
+    lease_id: u64,
+) -> Result<LeasedJob> {
+    let trainer_id = key(trainer_id, "trainer")?;
+    let job_id = key(job_id, "training job")?;
+    check_alive(tx, trainer_id).await?;
+    let job: Option<(String, i64, Option<i64>, i64, i64, String)> = sqlx::query_as(
+        "SELECT state, lease_id, trainer_id, sweep_id, cell, kind FROM training_jobs WHERE id = ?",
+    )
+    .bind(job_id)
+    .fetch_optional(&mut **tx)
+    .await?;
+    let Some((state, current, holder, sweep_id, cell, kind)) = job else {
+        return Err(Error::NotFound(format!("training job {job_id}")));
+    };
+    if state != "leased" || current as u64 != lease_id || holder != Some(trainer_id) {
+        return Err(Error::Conflict(format!(
+            "lease {lease_id} of training job {job_id} is not current (job is {state}, lease {current})"
+        )));
+    }
+    Ok(LeasedJob {
+        sweep_id,
+        cell,
+        kind,
+        lease_id: current,
+    })
+}
+
+/// Checks a lease without changing anything (uploads check before writing a byte).
+pub async fn check_lease(
+    c: &Coordinator,
+    trainer_id: u64,
+    job_id: u64,
+    lease_id: u64,
+) -> Result<LeasedJob> {
+    let mut tx = c.db.write.begin().await?;
+    let job = current_lease(&mut tx, trainer_id, job_id, lease_id).await?;
+    tx.commit().await?;
+    Ok(job)
+}
+
+/// Records one epoch of a running cell; `Ok(false)` tells the trainer its lease is gone.
+pub async fn report_epoch(c: &Coordinator, r: &v1::EpochReport) -> Result<bool> {
+    let mut tx = c.db.write.begin().await?;
+    let job = match current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await {
+        Ok(job) => job,
+        Err(Error::Conflict(_)) => return Ok(false),
+        Err(e) => return Err(e),
+    };
+    if job.kind != "train" {
+        return Err(Error::invalid("job_id", "epochs belong to training jobs"));
+    }
+    for (field, value) in [
+        ("train_loss", r.train_loss),
+        ("validation_loss", r.validation_loss),
+        ("learning_rate", r.learning_rate),
+        ("seconds", r.seconds),
+    ] {
+        if !value.is_finite() {
+            return Err(Error::invalid(field, format!("{value} is not finite")));
+        }
+    }
+    if r.epoch == 0 {
+        return Err(Error::invalid("epoch", "epochs are numbered from 1"));
+    }
+    if r.epoch == 1 {
+        // A re-leased cell starts its history again.
+        sqlx::query("DELETE FROM cell_epochs WHERE sweep_id = ? AND cell = ?")
+            .bind(job.sweep_id)
+            .bind(job.cell)
+            .execute(&mut *tx)
+            .await?;
+    }
+    sqlx::query(
+        "INSERT OR REPLACE INTO cell_epochs (sweep_id, cell, epoch, train_loss, validation_loss, learning_rate, seconds, improved) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(job.sweep_id)
+    .bind(job.cell)
+    .bind(r.epoch as i64)
+    .bind(r.train_loss)
+    .bind(r.validation_loss)
+    .bind(r.learning_rate)
+    .bind(r.seconds)
+    .bind(r.improved)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query(
+        "UPDATE cells SET epochs = ?, \
+         best_epoch = CASE WHEN ? THEN ? ELSE best_epoch END, \
+         best_validation_loss = CASE WHEN ? THEN ? ELSE best_validation_loss END \
+         WHERE sweep_id = ? AND idx = ?",
+    )
+    .bind(r.epoch as i64)
+    .bind(r.improved)
+    .bind(r.epoch as i64)
+    .bind(r.improved)
+    .bind(r.validation_loss)
+    .bind(job.sweep_id)
+    .bind(job.cell)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(true)
+}
+
+/// Marks the sweep completed once none of its jobs is left to run.
+async fn finish_sweep_if_done(tx: &mut Transaction<'_, Sqlite>, sweep_id: i64) -> Result<()> {
+    let open: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM training_jobs WHERE sweep_id = ? AND state IN ('queued', 'leased')",
+    )
+    .bind(sweep_id)
+    .fetch_one(&mut **tx)
+    .await?;
+    if open == 0 {
+        sqlx::query(
+            "UPDATE sweeps SET state = 'completed', finished_at = ? WHERE id = ? AND state = 'running'",
+        )
+        .bind(now_ms())
+        .bind(sweep_id)
+        .execute(&mut **tx)
+        .await?;
+    }
+    Ok(())
+}
+
+/// A trained cell: its uploaded files become the cell's model, its report its metrics,
+/// and its evaluation is queued.
+pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Result<()> {
+    let report: trainer::export::TrainingReport = serde_json::from_str(&r.report_json)
+        .map_err(|e| Error::invalid("report_json", format!("not a training report: {e}")))?;
+    let mut tx = c.db.write.begin().await?;
+    let job = current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
+    if job.kind != "train" {
+        return Err(Error::invalid("job_id", "not a training job"));
+    }
+    let upload = upload_dir(&c.config.data_dir, job.sweep_id, job.cell, job.lease_id);
+    for file in MODEL_FILES {
+        if !upload.join(file).is_file() {
+            return Err(Error::invalid(
+                "model",
+                format!("{file} was not uploaded before the result"),
+            ));
+        }
+    }
+    let dest = model_dir(&c.config.data_dir, job.sweep_id, job.cell);
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest).map_err(|e| Error::io(&dest, e))?;
+    }
+    std::fs::rename(&upload, &dest).map_err(|e| Error::io(&dest, e))?;
+    let now = now_ms();
+    let mut summary = serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
+    // The history lives in cell_epochs, row per epoch.
+    summary.as_object_mut().map(|o| o.remove("history"));
+    let best = report
+        .history
+        .iter()
+        .find(|m| m.epoch == report.best_epoch)
+        .map(|m| m.validation_loss);
+    sqlx::query(
+        "UPDATE cells SET epochs = ?, best_epoch = ?, best_validation_loss = ?, report = ?, \
+         mae_normalised = ?, trained_at = ?, evaluation = NULL, evaluated_at = NULL \
+         WHERE sweep_id = ? AND idx = ?",
+    )
+    .bind(report.history.len() as i64)
+    .bind(report.best_epoch as i64)
+    .bind(best)
+    .bind(summary.to_string())
+    .bind(report.test.mae_normalised)
+    .bind(now)
+    .bind(job.sweep_id)
+    .bind(job.cell)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query("DELETE FROM cell_epochs WHERE sweep_id = ? AND cell = ?")
+        .bind(job.sweep_id)
+        .bind(job.cell)
+        .execute(&mut *tx)
+        .await?;
+    for m in &report.history {
+        sqlx::query(
+            "INSERT INTO cell_epochs (sweep_id, cell, epoch, train_loss, validation_loss, learning_rate, seconds, improved) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(job.sweep_id)
+        .bind(job.cell)
+        .bind(m.epoch as i64)
+        .bind(m.train_loss)
+        .bind(m.validation_loss)
+        .bind(m.learning_rate)
+        .bind(m.seconds)
+        .bind(m.improved)
+        .execute(&mut *tx)
+        .await?;
+    }
+    sqlx::query(
+        "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
+    )
+    .bind(now)
+    .bind(r.job_id as i64)
+    .execute(&mut *tx)
+    .await?;
+    queue_evaluation(&mut tx, job.sweep_id, job.cell).await?;
+    tx.commit().await?;
+    tracing::info!(
+        sweep_id = job.sweep_id,
+        cell = job.cell,
+        mae = report.test.mae_normalised,
+        "cell trained"
+    );
+    Ok(())
+}
+
+/// Queues (or re-queues, replacing the old result) the evaluation of a trained cell.
+pub async fn queue_evaluation(
+    tx: &mut Transaction<'_, Sqlite>,
+    sweep_id: i64,
+    cell: i64,
+) -> Result<()> {
+    sqlx::query(
+        "INSERT INTO training_jobs (sweep_id, cell, kind, state) VALUES (?, ?, 'evaluate', 'queued') \
+         ON CONFLICT (sweep_id, cell, kind) DO UPDATE SET state = 'queued', attempts = 0, \
+         trainer_id = NULL, lease_expires_at = NULL, last_error = NULL, finished_at = NULL",
+    )
+    .bind(sweep_id)
+    .bind(cell)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> Result<()> {
+    let evaluation: serde_json::Value = serde_json::from_str(&r.evaluation_json)
+        .map_err(|e| Error::invalid("evaluation_json", format!("not JSON: {e}")))?;
+    if !evaluation.is_object() {
+        return Err(Error::invalid("evaluation_json", "expected a JSON object"));
+    }
+    let mut tx = c.db.write.begin().await?;
+    let job = current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
+    if job.kind != "evaluate" {
+        return Err(Error::invalid("job_id", "not an evaluation job"));
+    }
+    let now = now_ms();
+    sqlx::query("UPDATE cells SET evaluation = ?, evaluated_at = ? WHERE sweep_id = ? AND idx = ?")
+        .bind(evaluation.to_string())
+        .bind(now)
+        .bind(job.sweep_id)
+        .bind(job.cell)
+        .execute(&mut *tx)
+        .await?;
+    sqlx::query(
+        "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
+    )
+    .bind(now)
+    .bind(r.job_id as i64)
+    .execute(&mut *tx)
+    .await?;
+    finish_sweep_if_done(&mut tx, job.sweep_id).await?;
+    tx.commit().await?;
+    tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
+    Ok(())
+}
+
+/// A failure report counts against the job's attempts.
+pub async fn report_failure(c: &Coordinator, r: &v1::TrainingFailure) -> Result<FailureOutcome> {
+    let mut tx = c.db.write.begin().await?;
+    current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
+    let reason: String = r.reason.chars().take(1000).collect();
+    let outcome = add_attempts(c, &mut tx, &[r.job_id as i64], &reason).await?;
+    tx.commit().await?;
+    Ok(outcome.into_iter().next().unwrap_or(FailureOutcome {
+        job_failed: false,
+        attempts: 0,
+    }))
+}
+
+/// One failed attempt per job: back to the queue, or failed with the budget spent.
+pub async fn add_attempts(
+    c: &Coordinator,
+    tx: &mut Transaction<'_, Sqlite>,
+    job_ids: &[i64],
+    reason: &str,
+) -> Result<Vec<FailureOutcome>> {
+    let mut outcomes = Vec::with_capacity(job_ids.len());
+    for &job_id in job_ids {
+        let (state, attempts, sweep_id, cell): (String, i64, i64, i64) = sqlx::query_as(
+            "UPDATE training_jobs SET attempts = attempts + 1, last_error = ?, trainer_id = NULL, \
+             lease_expires_at = NULL, state = CASE WHEN attempts + 1 >= ? THEN 'failed' ELSE 'queued' END \
+             WHERE id = ? RETURNING state, attempts, sweep_id, cell",
+        )
+        .bind(reason)
+        .bind(c.config.max_attempts as i64)
+        .bind(job_id)
+        .fetch_one(&mut **tx)
+        .await?;
+        if state == "failed" {
+            tracing::warn!(
+                sweep_id,
+                cell,
+                reason,
+                "training job failed after its last attempt"
+            );
+            finish_sweep_if_done(tx, sweep_id).await?;
+        }
+        outcomes.push(FailureOutcome {
+            job_failed: state == "failed",
+            attempts: attempts as u32,
+        });
+    }
+    Ok(outcomes)
+}
+
+/// Hands leases back without using up attempts.
+pub async fn release(
+    c: &Coordinator,
+    trainer_id: u64,
+    leases: &[v1::JobLease],
+    leaving: bool,
+) -> Result<u32> {
+    let trainer_id = key(trainer_id, "trainer")?;
+    let mut tx = c.db.write.begin().await?;
+    check_alive(&mut tx, trainer_id).await?;
+    let mut released = 0;
+    for lease in leases {
+        let (Ok(job_id), Ok(lease_id)) =
+            (i64::try_from(lease.job_id), i64::try_from(lease.lease_id))
+        else {
+            continue;
+        };
+        released += sqlx::query(
+            "UPDATE training_jobs SET state = 'queued', trainer_id = NULL, lease_expires_at = NULL \
+             WHERE id = ? AND lease_id = ? AND trainer_id = ? AND state = 'leased'",
+        )
+        .bind(job_id)
+        .bind(lease_id)
+        .bind(trainer_id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected() as u32;
+    }
+    if leaving {
+        released += release_trainer(&mut tx, trainer_id, "left").await?;
+    }
+    tx.commit().await?;
+    Ok(released)
+}
+
+/// Marks a trainer lost or left and returns its leases to the queue, attempts untouched.
+pub async fn release_trainer(
+    tx: &mut Transaction<'_, Sqlite>,
+    trainer_id: i64,
+    state: &str,
+) -> Result<u32> {
+    sqlx::query("UPDATE trainers SET state = ? WHERE id = ?")
+        .bind(state)
+        .bind(trainer_id)
+        .execute(&mut **tx)
+        .await?;
+    Ok(sqlx::query(
+        "UPDATE training_jobs SET state = 'queued', trainer_id = NULL, lease_expires_at = NULL \
+         WHERE trainer_id = ? AND state = 'leased'",
+    )
+    .bind(trainer_id)
+    .execute(&mut **tx)
+    .await?
+    .rows_affected() as u32)
+}
+
+/// The lease sweeper's part for trainers: silent trainers are lost (leases back, no attempt
+/// charged); leases that expired anyway count an attempt.
+pub async fn sweep(
+    c: &Coordinator,
+    tx: &mut Transaction<'_, Sqlite>,
+    silent_since: Option<i64>,
+    now: i64,
+) -> Result<()> {
+    if let Some(silent_since) = silent_since {
+        let lost: Vec<i64> = sqlx::query_scalar(
+            "SELECT id FROM trainers WHERE state = 'alive' AND last_poll_at < ?",
+        )
+        .bind(silent_since)
+        .fetch_all(&mut **tx)
+        .await?;
+        for trainer_id in lost {
+            let released = release_trainer(tx, trainer_id, "lost").await?;
+            tracing::warn!(
+                trainer_id,
+                released,
+                "trainer lost; its jobs are back in the queue"
+            );
+        }
+    }
+    let expired: Vec<i64> = sqlx::query_scalar(
+        "SELECT id FROM training_jobs WHERE state = 'leased' AND lease_expires_at < ?",
+    )
+    .bind(now)
+    .fetch_all(&mut **tx)
+    .await?;
+    if !expired.is_empty() {
+        tracing::warn!(jobs = expired.len(), "training leases expired");
+        add_attempts(c, tx, &expired, "lease expired").await?;
+    }
+    Ok(())
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainerView {
+    pub id: i64,
+    pub host: String,
+    pub backend: String,
+    pub threads: i64,
+    pub state: String,
+    pub seconds_since_last_poll: f64,
+    /// What it is working on now.
+    pub job: Option<serde_json::Value>,
+    pub jobs_done: i64,
+}
+
+pub async fn trainers(c: &Coordinator) -> Result<Vec<TrainerView>> {
+    let now = now_ms();
+    let rows: Vec<(i64, String, String, i64, String, i64, i64)> = sqlx::query_as(
+        "SELECT t.id, t.host, t.backend, t.threads, t.state, t.last_poll_at, \
+         (SELECT COUNT(*) FROM training_jobs j WHERE j.trainer_id = t.id AND j.state = 'done') \
+         FROM trainers t ORDER BY t.id",
+    )
+    .fetch_all(&c.db.read)
+    .await?;
+    let current: Vec<(i64, i64, i64, String)> = sqlx::query_as(
+        "SELECT trainer_id, sweep_id, cell, kind FROM training_jobs WHERE state = 'leased'",
+    )
+    .fetch_all(&c.db.read)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|(id, host, backend, threads, state, last_poll, jobs_done)| TrainerView {
+            job: current
+                .iter()
+                .find(|(t, ..)| *t == id)
+                .map(|(_, sweep, cell, kind)| serde_json::json!({"sweep_id": sweep, "cell": cell, "kind": kind})),
+            id,
+            host,
+            backend,
+            threads,
+            state,
+            seconds_since_last_poll: (now - last_poll).max(0) as f64 / 1000.0,
+            jobs_done,
+        })
+        .collect())
+}

@@ -1,0 +1,526 @@
+//! Service mode: `trainer --coordinator URL` pulls the cells of sweeps (and evaluations of
+//! trained cells) from the coordinator, as workers pull solver jobs.
+//!
+//! The trainer keeps no state the coordinator needs: it registers, leases one job at a
+//! time, and while it works a heartbeat task keeps polling (which keeps its lease alive), so
+//! a killed trainer's job goes back to the queue once it falls silent. Shards are fetched
+//! once per dataset into a local cache and checked against the sizes the coordinator
+//! recorded when it sealed them.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::Args;
+use fleet_proto::v1::{self, TrainingJob, TrainingJobKind};
+use fleet_proto::{BearerToken, PROTOCOL_VERSION, TrainingClient};
+use serde::{Deserialize, Serialize};
+use tokio::io::AsyncWriteExt;
+use tonic::Code;
+
+use crate::backend::Backend;
+use crate::dataset::{Dataset, SplitSpec};
+use crate::error::{Result, TrainerError};
+use crate::export;
+use crate::mlp::MlpSpec;
+use crate::preprocessing::PreparedDataset;
+use crate::training::{TrainEvent, TrainSettings, train_cell};
+
+/// Everything a sweep fixes for each of its cells; travels as JSON in the job.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CellSettings {
+    pub training: TrainSettings,
+    pub split: SplitSpec,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct FleetArgs {
+    /// The coordinator's gRPC URL, e.g. http://coordinator:50051.
+    #[arg(long, env = "TRAINER_COORDINATOR")]
+    pub coordinator: String,
+    /// flex (CPU) or wgpu (GPU; needs a build with `--features wgpu`).
+    #[arg(long, env = "TRAINER_BACKEND", default_value = "flex")]
+    pub backend: Backend,
+    /// File holding the fleet's shared token.
+    #[arg(long, env = "TRAINER_TOKEN_FILE")]
+    pub token_file: Option<PathBuf>,
+    /// Name reported to the coordinator; by default this machine's host name.
+    #[arg(long, env = "TRAINER_HOST")]
+    pub host: Option<String>,
+    /// Where fetched shards and models are kept between jobs.
+    #[arg(long, env = "TRAINER_CACHE_DIR", default_value = "./trainer-cache")]
+    pub cache_dir: PathBuf,
+}
+
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> TrainerError {
+    TrainerError::Setting {
+        field,
+        reason: reason.into(),
+    }
+}
+
+fn rpc(what: &str, status: tonic::Status) -> TrainerError {
+    TrainerError::Fleet(format!("{what}: {}: {}", status.code(), status.message()))
+}
+
+pub fn run(args: FleetArgs) -> Result<()> {
+    let token = args
+        .token_file
+        .as_ref()
+        .map(|path| fleet_proto::read_token_file(path).map_err(|e| TrainerError::io(path, e)))
+        .transpose()?;
+    let bearer = BearerToken::new(token.as_deref())
+        .map_err(|_| invalid("token-file", "the token must be visible ASCII"))?;
+    let endpoint = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
+        .map_err(|e| {
+            invalid(
+                "coordinator",
+                format!("{:?} is not a URL: {e}", args.coordinator),
+            )
+        })?
+        .connect_timeout(Duration::from_secs(5));
+    let device = args.backend.device()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| TrainerError::io("tokio runtime", e))?;
+    runtime.block_on(async move {
+        let trainer = Trainer {
+            client: fleet_proto::training_client(endpoint.connect_lazy(), bearer),
+            host: args.host.unwrap_or_else(fleet_proto::host_name),
+            backend: args.backend,
+            device,
+            cache_dir: args.cache_dir,
+            trainer_id: 0,
+            datasets: HashMap::new(),
+        };
+        trainer.run().await
+    })
+}
+
+struct Trainer {
+    client: TrainingClient,
+    host: String,
+    backend: Backend,
+    device: burn::tensor::Device,
+    cache_dir: PathBuf,
+    trainer_id: u64,
+    /// Loaded datasets by (dataset, split), so the cells of one dataset share one load.
+    datasets: HashMap<(u64, String), Arc<PreparedDataset>>,
+}
+
+/// What ended a session with the coordinator.
+enum End {
+    Shutdown,
+    Reconnect(String),
+}
+
+impl Trainer {
+    async fn run(mut self) -> Result<()> {
+        let mut backoff = BACKOFF_MIN;
+        loop {
+            match self.session(&mut backoff).await? {
+                End::Shutdown => return self.leave().await,
+                End::Reconnect(why) => {
+                    tracing::warn!(
+                        reason = why,
+                        retry_in_ms = backoff.as_millis() as u64,
+                        "coordinator unavailable"
+                    );
+                    tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = shutdown_signal() => return Ok(()),
+                    }
+                    backoff = (backoff * 2).min(BACKOFF_MAX);
+                }
+            }
+        }
+    }
+
+    async fn session(&mut self, backoff: &mut Duration) -> Result<End> {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
+        let registered = self
+            .client
+            .register_trainer(v1::RegisterTrainerRequest {
+                version: Some(v1::Version {
+                    protocol: PROTOCOL_VERSION,
+                }),
+                host: self.host.clone(),
+                backend: self.backend.to_string(),
+                threads,
+            })
+            .await;
+        let reply = match registered {
+            Ok(r) => r.into_inner(),
+            Err(status) => return classify(status),
+        };
+        *backoff = BACKOFF_MIN;
+        self.trainer_id = reply.worker_id;
+        tracing::info!(trainer_id = self.trainer_id, backend = %self.backend, "registered with the coordinator");
+        loop {
+            let leased = self
+                .client
+                .lease_training(v1::TrainingLeaseRequest {
+                    trainer_id: self.trainer_id,
+                    want_job: true,
+                })
+                .await;
+            let reply = match leased {
+                Ok(r) => r.into_inner(),
+                Err(status) => return classify(status),
+            };
+            let poll = Duration::from_millis(reply.poll_interval_ms.max(1).into());
+            let Some(job) = reply.job else {
+                tokio::select! {
+                    _ = tokio::time::sleep(poll) => continue,
+                    _ = shutdown_signal() => return Ok(End::Shutdown),
+                }
+            };
+            let heartbeat = self.heartbeat(poll);
+            let (job_id, lease_id) = (job.job_id, job.lease_id);
+            let outcome = tokio::select! {
+                outcome = self.work(job) => outcome,
+                _ = shutdown_signal() => {
+                    heartbeat.abort();
+                    // Hand the job back unfinished: no attempt is charged for a shutdown.
+                    let _ = self.client.release_training(v1::TrainingRelease {
+                        trainer_id: self.trainer_id,
+                        leases: vec![v1::JobLease { job_id, lease_id }],
+                        leaving: true,
+                    }).await;
+                    return Ok(End::Shutdown);
+                }
+            };
+            heartbeat.abort();
+            match outcome {
+                Ok(()) => {}
+                Err(JobError::Rpc(status)) => {
+                    if matches!(status.code(), Code::FailedPrecondition | Code::NotFound) {
+                        // The lease moved on (expired, cancelled): nothing to report.
+                        tracing::warn!(job_id, reason = status.message(), "job abandoned");
+                    } else {
+                        return classify(status);
+                    }
+                }
+                Err(JobError::Failed(e)) => {
+                    tracing::error!(job_id, error = %e, "job failed");
+                    let reported = self
+                        .client
+                        .report_training_failure(v1::TrainingFailure {
+                            trainer_id: self.trainer_id,
+                            job_id,
+                            lease_id,
+                            reason: e.to_string(),
+                        })
+                        .await;
+                    if let Err(status) = reported
+                        && !matches!(status.code(), Code::FailedPrecondition | Code::NotFound)
+                    {
+                        return classify(status);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Polls without asking for work while a job runs, which keeps its lease alive.
+    fn heartbeat(&self, every: Duration) -> tokio::task::JoinHandle<()> {
+        let mut client = self.client.clone();
+        let trainer_id = self.trainer_id;
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.tick().await;
+            loop {
+                tick.tick().await;
+                let beat = client
+                    .lease_training(v1::TrainingLeaseRequest {
+                        trainer_id,
+                        want_job: false,
+                    })
+                    .await;
+                if let Err(status) = beat {
+                    tracing::warn!(error = %status.message(), "heartbeat failed");
+                }
+            }
+        })
+    }
+
+    async fn leave(&mut self) -> Result<()> {
+        let _ = self
+            .client
+            .release_training(v1::TrainingRelease {
+                trainer_id: self.trainer_id,
+                leases: Vec::new(),
+                leaving: true,
+            })
+            .await;
+        Ok(())
+    }
+
+    async fn work(&mut self, job: TrainingJob) -> Result<(), JobError> {
+        let settings: CellSettings = serde_json::from_str(&job.settings_json)
+            .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("settings_json: {e}"))))?;
+        match TrainingJobKind::try_from(job.kind) {
+            Ok(TrainingJobKind::Train) => self.train(&job, &settings).await,
+            Ok(TrainingJobKind::Evaluate) => self.evaluate(&job, &settings).await,
+            _ => Err(JobError::Failed(TrainerError::Fleet(format!(
+                "unknown job kind {}",
+                job.kind
+            )))),
+        }
+    }
+
+    /// The dataset of a job, fetched and loaded once per (dataset, split).
+    async fn dataset(
+        &mut self,
+        job: &TrainingJob,
+        split: &SplitSpec,
+    ) -> Result<Arc<PreparedDataset>, JobError> {
+        let key = (
+            job.dataset_id,
+            serde_json::to_string(split).unwrap_or_default(),
+        );
+        if let Some(d) = self.datasets.get(&key) {
+            return Ok(d.clone());
+        }
+        let dir = self.fetch_shards(job).await?;
+        let split = split.clone();
+        let prepared = tokio::task::spawn_blocking(move || {
+            PreparedDataset::new(Dataset::from_shards(&dir, &split)?)
+        })
+        .await
+        .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("loading task: {e}"))))??;
+        let prepared = Arc::new(prepared);
+        // One dataset at a time in memory: cells arrive grouped by dataset.
+        self.datasets.clear();
+        self.datasets.insert(key, prepared.clone());
+        Ok(prepared)
+    }
+
+    /// Downloads the shards a job names that the cache lacks (or holds at another size).
+    async fn fetch_shards(&mut self, job: &TrainingJob) -> Result<PathBuf, JobError> {
+        let dir = self
+            .cache_dir
+            .join(format!("dataset-{:05}", job.dataset_id));
+        tokio::fs::create_dir_all(&dir)
+            .await
+            .map_err(|e| TrainerError::io(&dir, e))?;
+        for shard in &job.shards {
+            for (kind, bytes) in [
+                ("points", shard.points_bytes),
+                ("trajectories", shard.trajectories_bytes),
+            ] {
+                let path = dir.join(format!("shard-{:05}.{kind}.parquet", shard.index));
+                if tokio::fs::metadata(&path)
+                    .await
+                    .is_ok_and(|m| m.len() == bytes)
+                {
+                    continue;
+                }
+                let stream = self
+                    .client
+                    .fetch_shard(v1::ShardRequest {
+                        dataset_id: job.dataset_id,
+                        index: shard.index,
+                        kind: kind.into(),
+                    })
+                    .await?
+                    .into_inner();
+                let got = download(stream, &path).await?;
+                if got != bytes {
+                    let _ = tokio::fs::remove_file(&path).await;
+                    return Err(JobError::Failed(TrainerError::Shard {
+                        path,
+                        reason: format!("received {got} bytes, the coordinator sealed {bytes}"),
+                    }));
+                }
+            }
+        }
+        Ok(dir)
+    }
+
+    async fn train(&mut self, job: &TrainingJob, settings: &CellSettings) -> Result<(), JobError> {
+        let spec = MlpSpec {
+            units: job.units as usize,
+            layers: job.layers as usize,
+            activation: job.activation.parse()?,
+        };
+        spec.validate()?;
+        let data = self.dataset(job, &settings.split).await?;
+        let out = self.cache_dir.join(format!(
+            "sweep-{:05}-cell-{:05}-lease-{}",
+            job.sweep_id, job.cell, job.lease_id
+        ));
+        let (epochs_tx, mut epochs_rx) = tokio::sync::mpsc::unbounded_channel();
+        let (training, device, out_dir) =
+            (settings.training.clone(), self.device.clone(), out.clone());
+        let task = tokio::task::spawn_blocking(move || -> Result<()> {
+            let trained = train_cell(&data, &spec, &training, &device, |event| {
+                if let TrainEvent::Epoch(m) = event {
+                    let _ = epochs_tx.send(m.clone());
+                }
+            })?;
+            export::save(&trained, &out_dir)?;
+            Ok(())
+        });
+        while let Some(m) = epochs_rx.recv().await {
+            let ack = self
+                .client
+                .report_epoch(v1::EpochReport {
+                    trainer_id: self.trainer_id,
+                    job_id: job.job_id,
+                    lease_id: job.lease_id,
+                    epoch: m.epoch as u32,
+                    train_loss: m.train_loss,
+                    validation_loss: m.validation_loss,
+                    learning_rate: m.learning_rate,
+                    seconds: m.seconds,
+                    improved: m.improved,
+                })
+                .await?
+                .into_inner();
+            if ack.stop {
+                tracing::warn!(
+                    job_id = job.job_id,
+                    "lease no longer current; its result will be refused"
+                );
+            }
+        }
+        task.await
+            .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("training task: {e}"))))??;
+        for name in [
+            export::SAFETENSORS_FILE,
+            export::CARD_FILE,
+            export::RECORD_FILE,
+            export::REPORT_FILE,
+        ] {
+            self.upload(job, &out.join(name), name).await?;
+        }
+        let report_path = out.join(export::REPORT_FILE);
+        let report_json = tokio::fs::read_to_string(&report_path)
+            .await
+            .map_err(|e| TrainerError::io(&report_path, e))?;
+        self.client
+            .complete_training(v1::TrainingResult {
+                trainer_id: self.trainer_id,
+                job_id: job.job_id,
+                lease_id: job.lease_id,
+                report_json,
+            })
+            .await?;
+        let _ = tokio::fs::remove_dir_all(&out).await;
+        tracing::info!(
+            sweep_id = job.sweep_id,
+            cell = job.cell,
+            "cell trained and uploaded"
+        );
+        Ok(())
+    }
+
+    async fn upload(&mut self, job: &TrainingJob, path: &Path, name: &str) -> Result<(), JobError> {
+        let bytes = tokio::fs::read(path)
+            .await
+            .map_err(|e| TrainerError::io(path, e))?;
+        const CHUNK: usize = 1 << 20;
+        let mut chunks: Vec<v1::FileChunk> = bytes
+            .chunks(CHUNK)
+            .map(|data| v1::FileChunk {
+                data: data.to_vec(),
+                ..v1::FileChunk::default()
+            })
+            .collect();
+        if chunks.is_empty() {
+            chunks.push(v1::FileChunk::default());
+        }
+        chunks[0].trainer_id = self.trainer_id;
+        chunks[0].job_id = job.job_id;
+        chunks[0].lease_id = job.lease_id;
+        chunks[0].name = name.to_owned();
+        self.client.upload_model(tokio_stream::iter(chunks)).await?;
+        Ok(())
+    }
+
+    async fn evaluate(
+        &mut self,
+        job: &TrainingJob,
+        _settings: &CellSettings,
+    ) -> Result<(), JobError> {
+        Err(JobError::Failed(TrainerError::Fleet(format!(
+            "evaluation of cell {} is not available in this build",
+            job.cell
+        ))))
+    }
+}
+
+/// Why a job did not complete: the coordinator refused a call (the lease moved on, or the
+/// coordinator is away), or the work itself failed (reported as a failed attempt).
+enum JobError {
+    Rpc(tonic::Status),
+    Failed(TrainerError),
+}
+
+impl From<tonic::Status> for JobError {
+    fn from(s: tonic::Status) -> Self {
+        Self::Rpc(s)
+    }
+}
+
+impl From<TrainerError> for JobError {
+    fn from(e: TrainerError) -> Self {
+        Self::Failed(e)
+    }
+}
+
+async fn download(
+    mut stream: tonic::Streaming<v1::FileChunk>,
+    path: &Path,
+) -> Result<u64, JobError> {
+    let partial = path.with_extension("part");
+    let mut file = tokio::fs::File::create(&partial)
+        .await
+        .map_err(|e| TrainerError::io(&partial, e))?;
+    let mut bytes = 0u64;
+    while let Some(chunk) = stream.message().await? {
+        bytes += chunk.data.len() as u64;
+        file.write_all(&chunk.data)
+            .await
+            .map_err(|e| TrainerError::io(&partial, e))?;
+    }
+    file.sync_all()
+        .await
+        .map_err(|e| TrainerError::io(&partial, e))?;
+    tokio::fs::rename(&partial, path)
+        .await
+        .map_err(|e| TrainerError::io(path, e))?;
+    Ok(bytes)
+}
+
+/// Unreachable coordinator, or one that forgot us: register again. Anything else is a bug
+/// on one side and stops the trainer with the coordinator's message.
+fn classify(status: tonic::Status) -> Result<End> {
+    match status.code() {
+        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded | Code::Cancelled => {
+            Ok(End::Reconnect(status.message().to_owned()))
+        }
+        Code::NotFound | Code::FailedPrecondition if status.message().contains("trainer") => {
+            Ok(End::Reconnect(status.message().to_owned()))
+        }
+        _ => Err(rpc("coordinator refused", status)),
+    }
+}
+
+async fn shutdown_signal() {
+    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(t) => t,
+        Err(_) => return std::future::pending().await,
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}
