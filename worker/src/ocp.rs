@@ -102,6 +102,9 @@ pub struct Solution {
     pub iterations: usize,
     /// Ladder rungs tried; 1 means the first guess succeeded.
     pub attempts: usize,
+    /// clarabel's interior-point iterations over all QPs, stages and rungs.
+    #[serde(skip)]
+    pub qp_iterations: usize,
     pub solve_ms: f64,
     pub kkt: KktResiduals,
     pub t: Vec<f64>,
@@ -226,6 +229,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
         &LADDER[..1]
     };
     let mut iterations = 0;
+    let mut qp_iterations = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     for rung in rungs {
@@ -243,6 +247,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 };
                 let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
                 iterations += qoc.iterations;
+                qp_iterations += qoc.qp_iterations;
                 if !qoc.converged() {
                     continue;
                 }
@@ -274,6 +279,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 stage1_settings.convexification = rung.convexification;
                 let first = sqp::solve(&stage1, &guess, &stage1_settings);
                 iterations += first.iterations;
+                qp_iterations += first.qp_iterations;
                 tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
                 // Stage 1's iterate helps whenever it is near feasible, and then needs no
                 // trust region; its multipliers only help when it converged.
@@ -294,6 +300,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
         };
         attempts += 1;
         iterations += result.iterations;
+        qp_iterations += result.qp_iterations;
         tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
         let done = result.status == SqpStatus::Converged;
         last = Some(result);
@@ -305,6 +312,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     let mut solution = to_solution(objective, &nlp, &result);
     solution.iterations = iterations;
     solution.attempts = attempts;
+    solution.qp_iterations = qp_iterations;
     solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
     solution
 }
@@ -326,6 +334,7 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
         final_time,
         iterations: result.iterations,
         attempts: 1,
+        qp_iterations: result.qp_iterations,
         solve_ms: result.solve_ms,
         kkt: result.residuals,
         t: nlp.grid(final_time),

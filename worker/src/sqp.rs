@@ -83,6 +83,8 @@ pub struct SqpSettings {
     /// Smallest step length tried before declaring a line-search failure. Default 1e-10.
     pub min_step: f64,
     /// Loosest and tightest QP tolerances; in between, 1e-3 × the current KKT residual.
+    /// Defaults 1e-3 and 1e-10 (1e-3 rather than 1e-5: 5% fewer interior-point iterations,
+    /// same SQP iterations and convergence on 150 QOC and 40 TOC samples).
     pub qp_tol_loose: f64,
     pub qp_tol_tight: f64,
     /// Interior-point iteration cap of each QP.
@@ -105,6 +107,16 @@ pub struct SqpSettings {
     /// Price of constraint violation in elastic mode, relative to max(1, ‖∇f‖∞); it bounds the
     /// elastic QP's multipliers, so it must not follow them up. Default 100.
     pub elastic_weight: f64,
+    /// Factor by which δ falls from one iteration to the next. Default 3.
+    pub regularization_decay: f64,
+    /// Try δ = 0 first every iteration (IPOPT) instead of starting from the decayed δ.
+    pub regularization_first_zero: bool,
+    /// Curvature added on variables whose bound was active in the last QP (0: none).
+    pub active_bound_curvature: f64,
+    /// clarabel's iterative refinement of its KKT solves. Default off: measured with
+    /// callgrind on 3 QOC samples, 34% fewer instructions for the same SQP and
+    /// interior-point iterations (its extra solves and KKT products were a third of the work).
+    pub qp_iterative_refinement: bool,
 }
 
 impl Default for SqpSettings {
@@ -118,7 +130,7 @@ impl Default for SqpSettings {
             min_curvature: 1e-7,
             armijo: 1e-4,
             min_step: 1e-10,
-            qp_tol_loose: 1e-5,
+            qp_tol_loose: 1e-3,
             qp_tol_tight: 1e-10,
             qp_max_iterations: 100,
             elastic_weight: 100.0,
@@ -128,6 +140,10 @@ impl Default for SqpSettings {
             regularization_initial: 1e-4,
             regularization_max: 1e2,
             merit_penalty_min: 1.0,
+            regularization_decay: 3.0,
+            regularization_first_zero: false,
+            active_bound_curvature: 0.0,
+            qp_iterative_refinement: false,
         }
     }
 }
@@ -163,6 +179,12 @@ impl SqpSettingsBuilder {
         convexification: Convexification,
         trust_radius_initial: f64,
         min_curvature: f64,
+        regularization_decay: f64,
+        regularization_first_zero: bool,
+        active_bound_curvature: f64,
+        qp_iterative_refinement: bool,
+        qp_tol_loose: f64,
+        qp_tol_tight: f64,
     );
 
     pub fn build(self) -> SqpSettings {
@@ -202,6 +224,8 @@ pub struct SqpResult {
     pub bound_multipliers: Vec<f64>,
     pub objective: f64,
     pub iterations: usize,
+    /// Interior-point iterations of clarabel over all QPs.
+    pub qp_iterations: usize,
     pub residuals: KktResiduals,
     pub solve_ms: f64,
 }
@@ -244,6 +268,19 @@ pub fn solve_warm(
     lambda0: Option<&[f64]>,
     settings: &SqpSettings,
 ) -> SqpResult {
+    let mut qp_iterations = 0;
+    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations);
+    result.qp_iterations = qp_iterations;
+    result
+}
+
+fn solve_counting(
+    nlp: &dyn Nlp,
+    z0: &[f64],
+    lambda0: Option<&[f64]>,
+    settings: &SqpSettings,
+    qp_iterations: &mut usize,
+) -> SqpResult {
     let start = Instant::now();
     let n = nlp.num_variables();
     let m = nlp.num_constraints();
@@ -277,6 +314,7 @@ pub fn solve_warm(
     let mut delta = 0.0;
     let mut radius = settings.trust_radius_initial;
     let mut q = vec![0.0; n];
+    let mut extra_diagonal = vec![0.0; n];
     let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, false);
     // Built the first time a linearisation is infeasible, then kept.
     let mut elastic_qp: Option<QpWorkspace> = None;
@@ -301,23 +339,41 @@ pub fn solve_warm(
         // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
         // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
         let mut exact = true;
+        // Bounds active in the last QP pin their variables, so curvature there changes
+        // neither the step nor the multipliers while the active set holds.
+        extra_diagonal.fill(0.0);
+        if settings.active_bound_curvature > 0.0 {
+            for i in 0..n {
+                let at_upper = nu[i] > 0.0 && z[i] >= upper[i] - 1e-9 * (1.0 + upper[i].abs());
+                let at_lower = nu[i] < 0.0 && z[i] <= lower[i] + 1e-9 * (1.0 + lower[i].abs());
+                if at_upper || at_lower {
+                    extra_diagonal[i] = settings.active_bound_curvature;
+                }
+            }
+        }
+        let mut delta_try = if settings.regularization_first_zero {
+            0.0
+        } else {
+            delta
+        };
         loop {
             hessian.assemble(
                 &blocks,
                 &jac,
                 rho_augmentation,
-                settings.min_curvature + delta,
+                settings.min_curvature + delta_try,
+                &extra_diagonal,
             );
             if hessian.is_positive_definite() {
                 break;
             }
             if rho_augmentation < settings.augmentation_max {
                 rho_augmentation = (10.0 * rho_augmentation).min(settings.augmentation_max);
-            } else if delta < settings.regularization_max {
-                delta = if delta == 0.0 {
-                    settings.regularization_initial
+            } else if delta_try < settings.regularization_max {
+                delta_try = if delta_try == 0.0 {
+                    (delta / settings.regularization_decay).max(settings.regularization_initial)
                 } else {
-                    10.0 * delta
+                    10.0 * delta_try
                 };
             } else {
                 exact = false;
@@ -330,18 +386,30 @@ pub fn solve_warm(
                         settings.min_curvature,
                     );
                 }
-                hessian.assemble(&blocks, &jac, rho_augmentation, settings.min_curvature);
+                hessian.assemble(
+                    &blocks,
+                    &jac,
+                    rho_augmentation,
+                    settings.min_curvature,
+                    &extra_diagonal,
+                );
                 break;
             }
         }
         rho_augmentation = (0.5 * rho_augmentation).max(settings.augmentation_initial);
-        // A third of δ carries over: measured, restarting δ from zero each iteration loses
-        // convergence (QOC 96% vs 100% first try, TOC 80% vs 100%) for fewer factorisations.
-        delta = if delta > settings.regularization_initial {
-            delta / 3.0
+        if settings.regularization_first_zero {
+            if delta_try > 0.0 {
+                delta = delta_try;
+            }
         } else {
-            0.0
-        };
+            // A fraction of δ carries over: measured, restarting δ from zero each iteration
+            // loses convergence (QOC 96% vs 100% first try, TOC 80% vs 100%).
+            delta = if delta_try > settings.regularization_initial {
+                delta_try / settings.regularization_decay
+            } else {
+                0.0
+            };
+        }
         let kkt = residuals
             .feasibility
             .max(residuals.stationarity)
@@ -354,7 +422,18 @@ pub fn solve_warm(
             q[col] += hessian.rho * v * c[row];
         }
         let step = match qp.solve(
-            &hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, 0.0, radius, settings,
+            &hessian,
+            &jac,
+            &q,
+            &c,
+            &z,
+            &lower,
+            &upper,
+            qp_tol,
+            0.0,
+            radius,
+            settings,
+            qp_iterations,
         ) {
             Ok(step) => step,
             Err(SqpStatus::Infeasible) => {
@@ -363,7 +442,18 @@ pub fn solve_warm(
                 });
                 let weight = settings.elastic_weight * norm_inf(&grad).max(1.0);
                 match elastic.solve(
-                    &hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, weight, radius, settings,
+                    &hessian,
+                    &jac,
+                    &q,
+                    &c,
+                    &z,
+                    &lower,
+                    &upper,
+                    qp_tol,
+                    weight,
+                    radius,
+                    settings,
+                    qp_iterations,
                 ) {
                     Ok(step) => step,
                     Err(status) => {
@@ -546,6 +636,7 @@ fn finish(
         bound_multipliers,
         objective,
         iterations,
+        qp_iterations: 0,
         residuals,
         solve_ms: start.elapsed().as_secs_f64() * 1e3,
     }
@@ -822,6 +913,7 @@ impl QpWorkspace {
         elastic_weight: f64,
         radius: f64,
         settings: &SqpSettings,
+        qp_iterations: &mut usize,
     ) -> Result<QpStep, SqpStatus> {
         let (n, m) = (self.n, self.m);
         let base = hessian.values.len();
@@ -875,6 +967,7 @@ impl QpWorkspace {
             }
         };
         solver.solve();
+        *qp_iterations += solver.info.iterations as usize;
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
@@ -915,7 +1008,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
         .tol_gap_rel(tol)
         .tol_feas(tol)
         .tol_ktratio(tol.max(1e-8))
-        // Refining the KKT solves beyond the QP's own tolerance buys nothing.
+        // Refining the KKT solves (when enabled) beyond the QP's own tolerance buys nothing.
+        .iterative_refinement_enable(settings.qp_iterative_refinement)
         .iterative_refinement_reltol(1e-10)
         .iterative_refinement_abstol(1e-11)
         .build()
@@ -1010,7 +1104,14 @@ impl Hessian {
     }
 
     /// P = Σ blocks + ρJᵀJ + diagonal·I.
-    fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, diagonal: f64) {
+    fn assemble(
+        &mut self,
+        blocks: &[Vec<f64>],
+        jac: &[f64],
+        rho: f64,
+        diagonal: f64,
+        extra_diagonal: &[f64],
+    ) {
         self.rho = rho;
         self.values.fill(0.0);
         for (block, map) in blocks.iter().zip(&self.block_map) {
@@ -1027,8 +1128,8 @@ impl Hessian {
             // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
             self.values[pos] += rho * jac[a] * jac[b];
         }
-        for &pos in &self.diagonal {
-            self.values[pos] += diagonal;
+        for (&pos, extra) in self.diagonal.iter().zip(extra_diagonal) {
+            self.values[pos] += diagonal + extra;
         }
     }
 
