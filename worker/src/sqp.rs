@@ -46,9 +46,26 @@ pub trait Nlp {
 
 /// The Lagrangian Hessian as `Σ_k E_kᵀ B_k E_k`: block `k` is dense over the variables
 /// `blocks[k]`. Blocks may share variables; their contributions add.
+///
+/// `nonzeros`, when given, lists for each block the local entries `(r, s)`, `r ≤ s`, that
+/// may be nonzero; the others must stay exactly zero. The solver closes the list under
+/// convexification (each connected private part becomes dense, with its rows to the shared
+/// variables), so it only has to name what the problem itself fills. `None`: dense blocks.
+/// Fewer structural entries make clarabel's P, and so every interior-point iteration, cheaper.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HessianLayout {
     pub blocks: Vec<Vec<usize>>,
+    pub nonzeros: Option<Vec<Vec<(usize, usize)>>>,
+}
+
+impl HessianLayout {
+    /// Dense blocks over these variables.
+    pub fn dense(blocks: Vec<Vec<usize>>) -> Self {
+        Self {
+            blocks,
+            nonzeros: None,
+        }
+    }
 }
 
 /// How an indefinite Hessian block is made positive definite.
@@ -642,6 +659,65 @@ fn finish(
     }
 }
 
+/// The local upper-triangle entries `(r, s)`, `r ≤ s`, of a block of size `k` that can be
+/// nonzero after [`convexify`]: all of them when `given` is `None`; otherwise `given` plus
+/// the diagonal, each connected component of the private part made dense, a component's
+/// rows to every shared variable it touches, and the shared block dense.
+fn block_structure(
+    k: usize,
+    shared: &[bool],
+    given: Option<&[(usize, usize)]>,
+) -> Vec<(usize, usize)> {
+    let Some(given) = given else {
+        return (0..k).flat_map(|r| (r..k).map(move |s| (r, s))).collect();
+    };
+    let mut mask = vec![false; k * k];
+    for &(r, s) in given {
+        mask[r * k + s] = true;
+        mask[s * k + r] = true;
+    }
+    let mut component = vec![usize::MAX; k];
+    for seed in 0..k {
+        if shared[seed] || component[seed] != usize::MAX {
+            continue;
+        }
+        let mut members = vec![seed];
+        component[seed] = seed;
+        let mut head = 0;
+        while head < members.len() {
+            let r = members[head];
+            head += 1;
+            for s in 0..k {
+                if !shared[s] && component[s] == usize::MAX && mask[r * k + s] {
+                    component[s] = seed;
+                    members.push(s);
+                }
+            }
+        }
+        let touched: Vec<usize> = (0..k)
+            .filter(|&t| shared[t] && members.iter().any(|&r| mask[r * k + t]))
+            .collect();
+        for &r in &members {
+            for &s in members.iter().chain(&touched) {
+                mask[r * k + s] = true;
+                mask[s * k + r] = true;
+            }
+        }
+    }
+    for r in 0..k {
+        mask[r * k + r] = true;
+        for s in 0..k {
+            if shared[r] && shared[s] {
+                mask[r * k + s] = true;
+            }
+        }
+    }
+    (0..k)
+        .flat_map(|r| (r..k).map(move |s| (r, s)))
+        .filter(|&(r, s)| mask[r * k + s])
+        .collect()
+}
+
 /// For each block, which of its variables appear in other blocks too.
 fn shared_variables(layout: &HessianLayout, n: usize) -> Vec<Vec<bool>> {
     let mut count = vec![0usize; n];
@@ -1020,8 +1096,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
 /// upper-triangular CSC, with a profile Cholesky factorisation to test definiteness.
 struct Hessian {
     pattern: CscPattern,
-    /// For block k, local upper-triangle entry (r, s), r ≤ s, in row-major order: its position.
-    block_map: Vec<Vec<usize>>,
+    /// For block k, each structural upper-triangle entry: (r·size + s, its position in P).
+    block_map: Vec<Vec<(usize, usize)>>,
     /// Pairs of Jacobian entries in one row, (entry a, entry b, position of their product).
     jtj: Vec<(usize, usize, usize)>,
     diagonal: Vec<usize>,
@@ -1035,12 +1111,21 @@ struct Hessian {
 
 impl Hessian {
     fn new(n: usize, layout: &HessianLayout, jac_pattern: &[(usize, usize)]) -> Self {
+        let shared = shared_variables(layout, n);
+        let local: Vec<Vec<(usize, usize)>> = layout
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(b, vars)| {
+                let given = layout.nonzeros.as_ref().map(|nz| nz[b].as_slice());
+                block_structure(vars.len(), &shared[b], given)
+            })
+            .collect();
         let mut entries: Vec<(usize, usize)> = (0..n).map(|i| (i, i)).collect();
-        for block in &layout.blocks {
-            for (r, &vr) in block.iter().enumerate() {
-                for &vs in &block[r..] {
-                    entries.push((vr.min(vs), vr.max(vs)));
-                }
+        for (block, local) in layout.blocks.iter().zip(&local) {
+            for &(r, s) in local {
+                let (vr, vs) = (block[r], block[s]);
+                entries.push((vr.min(vs), vr.max(vs)));
             }
         }
         let mut rows: Vec<Vec<(usize, usize)>> = Vec::new();
@@ -1061,14 +1146,16 @@ impl Hessian {
         let block_map = layout
             .blocks
             .iter()
-            .map(|block| {
-                let mut map = Vec::new();
-                for (r, &vr) in block.iter().enumerate() {
-                    for &vs in &block[r..] {
-                        map.push(pattern.position(vr.min(vs), vr.max(vs)));
-                    }
-                }
-                map
+            .zip(&local)
+            .map(|(block, local)| {
+                let k = block.len();
+                local
+                    .iter()
+                    .map(|&(r, s)| {
+                        let (vr, vs) = (block[r], block[s]);
+                        (r * k + s, pattern.position(vr.min(vs), vr.max(vs)))
+                    })
+                    .collect()
             })
             .collect();
         let mut jtj = Vec::new();
@@ -1115,13 +1202,8 @@ impl Hessian {
         self.rho = rho;
         self.values.fill(0.0);
         for (block, map) in blocks.iter().zip(&self.block_map) {
-            let k = (block.len() as f64).sqrt() as usize;
-            let mut e = 0;
-            for r in 0..k {
-                for s in r..k {
-                    self.values[map[e]] += block[r * k + s];
-                    e += 1;
-                }
+            for &(e, pos) in map {
+                self.values[pos] += block[e];
             }
         }
         for &(a, b, pos) in &self.jtj {
@@ -1277,9 +1359,7 @@ mod tests {
             v[1] = 2.0 * z[1];
         }
         fn hessian_layout(&self) -> HessianLayout {
-            HessianLayout {
-                blocks: vec![vec![0, 1]],
-            }
+            HessianLayout::dense(vec![vec![0, 1]])
         }
         fn hessian_values(&self, z: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]) {
             let r = z[1] - z[0] * z[0];

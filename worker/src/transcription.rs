@@ -289,10 +289,16 @@ impl Nlp for HermiteSimpson {
 
     fn hessian_layout(&self) -> HessianLayout {
         let ti = self.time_index();
+        // Per point [x, vx, z, vz, θ, F, ω, T]: the dynamics fill θθ and θF, the running
+        // costs FF and ωω, and T couples with everything (hessian_values fills no more).
+        const T: usize = NXU;
+        let mut local = vec![(4, 4), (4, 5), (5, 5), (6, 6)];
+        local.extend((0..=T).map(|c| (c, T)));
         HessianLayout {
             blocks: (0..self.points())
                 .map(|j| (NXU * j..NXU * (j + 1)).chain([ti]).collect())
                 .collect(),
+            nonzeros: Some(vec![local; self.points()]),
         }
     }
 
@@ -470,6 +476,32 @@ mod tests {
                     (fd - an).abs() < 1e-5 * (1.0 + fd.abs()),
                     "({row},{col}): {an} vs {fd}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn hessian_blocks_fill_only_their_declared_nonzeros() {
+        let nlp = problem();
+        let z = point(&nlp);
+        let lambda: Vec<f64> = (0..nlp.num_constraints())
+            .map(|i| ((i as f64) * 1.37).cos())
+            .collect();
+        let layout = nlp.hessian_layout();
+        let nonzeros = layout.nonzeros.as_ref().expect("sparse layout");
+        let mut blocks: Vec<Vec<f64>> = layout
+            .blocks
+            .iter()
+            .map(|b| vec![0.0; b.len() * b.len()])
+            .collect();
+        nlp.hessian_values(&z, 0.8, &lambda, &mut blocks);
+        for (b, block) in blocks.iter().enumerate() {
+            let k = layout.blocks[b].len();
+            for r in 0..k {
+                for s in 0..k {
+                    let declared = nonzeros[b].contains(&(r.min(s), r.max(s)));
+                    assert!(declared || block[r * k + s] == 0.0, "block {b} ({r},{s})");
+                }
             }
         }
     }
