@@ -46,9 +46,26 @@ pub trait Nlp {
 
 /// The Lagrangian Hessian as `Σ_k E_kᵀ B_k E_k`: block `k` is dense over the variables
 /// `blocks[k]`. Blocks may share variables; their contributions add.
+///
+/// `nonzeros`, when given, lists for each block the local entries `(r, s)`, `r ≤ s`, that
+/// may be nonzero; the others must stay exactly zero. The solver closes the list under
+/// convexification (each connected private part becomes dense, with its rows to the shared
+/// variables), so it only has to name what the problem itself fills. `None`: dense blocks.
+/// Fewer structural entries make clarabel's P, and so every interior-point iteration, cheaper.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HessianLayout {
     pub blocks: Vec<Vec<usize>>,
+    pub nonzeros: Option<Vec<Vec<(usize, usize)>>>,
+}
+
+impl HessianLayout {
+    /// Dense blocks over these variables.
+    pub fn dense(blocks: Vec<Vec<usize>>) -> Self {
+        Self {
+            blocks,
+            nonzeros: None,
+        }
+    }
 }
 
 /// How an indefinite Hessian block is made positive definite.
@@ -83,6 +100,8 @@ pub struct SqpSettings {
     /// Smallest step length tried before declaring a line-search failure. Default 1e-10.
     pub min_step: f64,
     /// Loosest and tightest QP tolerances; in between, 1e-3 × the current KKT residual.
+    /// Defaults 1e-3 and 1e-10 (1e-3 rather than 1e-5: 5% fewer interior-point iterations,
+    /// same SQP iterations and convergence on 150 QOC and 40 TOC samples).
     pub qp_tol_loose: f64,
     pub qp_tol_tight: f64,
     /// Interior-point iteration cap of each QP.
@@ -105,6 +124,16 @@ pub struct SqpSettings {
     /// Price of constraint violation in elastic mode, relative to max(1, ‖∇f‖∞); it bounds the
     /// elastic QP's multipliers, so it must not follow them up. Default 100.
     pub elastic_weight: f64,
+    /// Factor by which δ falls from one iteration to the next. Default 3.
+    pub regularization_decay: f64,
+    /// Try δ = 0 first every iteration (IPOPT) instead of starting from the decayed δ.
+    pub regularization_first_zero: bool,
+    /// Curvature added on variables whose bound was active in the last QP (0: none).
+    pub active_bound_curvature: f64,
+    /// clarabel's iterative refinement of its KKT solves. Default off: measured with
+    /// callgrind on 3 QOC samples, 34% fewer instructions for the same SQP and
+    /// interior-point iterations (its extra solves and KKT products were a third of the work).
+    pub qp_iterative_refinement: bool,
 }
 
 impl Default for SqpSettings {
@@ -118,7 +147,7 @@ impl Default for SqpSettings {
             min_curvature: 1e-7,
             armijo: 1e-4,
             min_step: 1e-10,
-            qp_tol_loose: 1e-5,
+            qp_tol_loose: 1e-3,
             qp_tol_tight: 1e-10,
             qp_max_iterations: 100,
             elastic_weight: 100.0,
@@ -128,6 +157,10 @@ impl Default for SqpSettings {
             regularization_initial: 1e-4,
             regularization_max: 1e2,
             merit_penalty_min: 1.0,
+            regularization_decay: 3.0,
+            regularization_first_zero: false,
+            active_bound_curvature: 0.0,
+            qp_iterative_refinement: false,
         }
     }
 }
@@ -163,6 +196,12 @@ impl SqpSettingsBuilder {
         convexification: Convexification,
         trust_radius_initial: f64,
         min_curvature: f64,
+        regularization_decay: f64,
+        regularization_first_zero: bool,
+        active_bound_curvature: f64,
+        qp_iterative_refinement: bool,
+        qp_tol_loose: f64,
+        qp_tol_tight: f64,
     );
 
     pub fn build(self) -> SqpSettings {
@@ -202,6 +241,8 @@ pub struct SqpResult {
     pub bound_multipliers: Vec<f64>,
     pub objective: f64,
     pub iterations: usize,
+    /// Interior-point iterations of clarabel over all QPs.
+    pub qp_iterations: usize,
     pub residuals: KktResiduals,
     pub solve_ms: f64,
 }
@@ -244,6 +285,19 @@ pub fn solve_warm(
     lambda0: Option<&[f64]>,
     settings: &SqpSettings,
 ) -> SqpResult {
+    let mut qp_iterations = 0;
+    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations);
+    result.qp_iterations = qp_iterations;
+    result
+}
+
+fn solve_counting(
+    nlp: &dyn Nlp,
+    z0: &[f64],
+    lambda0: Option<&[f64]>,
+    settings: &SqpSettings,
+    qp_iterations: &mut usize,
+) -> SqpResult {
     let start = Instant::now();
     let n = nlp.num_variables();
     let m = nlp.num_constraints();
@@ -277,6 +331,7 @@ pub fn solve_warm(
     let mut delta = 0.0;
     let mut radius = settings.trust_radius_initial;
     let mut q = vec![0.0; n];
+    let mut extra_diagonal = vec![0.0; n];
     let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, false);
     // Built the first time a linearisation is infeasible, then kept.
     let mut elastic_qp: Option<QpWorkspace> = None;
@@ -301,23 +356,41 @@ pub fn solve_warm(
         // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
         // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
         let mut exact = true;
+        // Bounds active in the last QP pin their variables, so curvature there changes
+        // neither the step nor the multipliers while the active set holds.
+        extra_diagonal.fill(0.0);
+        if settings.active_bound_curvature > 0.0 {
+            for i in 0..n {
+                let at_upper = nu[i] > 0.0 && z[i] >= upper[i] - 1e-9 * (1.0 + upper[i].abs());
+                let at_lower = nu[i] < 0.0 && z[i] <= lower[i] + 1e-9 * (1.0 + lower[i].abs());
+                if at_upper || at_lower {
+                    extra_diagonal[i] = settings.active_bound_curvature;
+                }
+            }
+        }
+        let mut delta_try = if settings.regularization_first_zero {
+            0.0
+        } else {
+            delta
+        };
         loop {
             hessian.assemble(
                 &blocks,
                 &jac,
                 rho_augmentation,
-                settings.min_curvature + delta,
+                settings.min_curvature + delta_try,
+                &extra_diagonal,
             );
             if hessian.is_positive_definite() {
                 break;
             }
             if rho_augmentation < settings.augmentation_max {
                 rho_augmentation = (10.0 * rho_augmentation).min(settings.augmentation_max);
-            } else if delta < settings.regularization_max {
-                delta = if delta == 0.0 {
-                    settings.regularization_initial
+            } else if delta_try < settings.regularization_max {
+                delta_try = if delta_try == 0.0 {
+                    (delta / settings.regularization_decay).max(settings.regularization_initial)
                 } else {
-                    10.0 * delta
+                    10.0 * delta_try
                 };
             } else {
                 exact = false;
@@ -330,18 +403,30 @@ pub fn solve_warm(
                         settings.min_curvature,
                     );
                 }
-                hessian.assemble(&blocks, &jac, rho_augmentation, settings.min_curvature);
+                hessian.assemble(
+                    &blocks,
+                    &jac,
+                    rho_augmentation,
+                    settings.min_curvature,
+                    &extra_diagonal,
+                );
                 break;
             }
         }
         rho_augmentation = (0.5 * rho_augmentation).max(settings.augmentation_initial);
-        // A third of δ carries over: measured, restarting δ from zero each iteration loses
-        // convergence (QOC 96% vs 100% first try, TOC 80% vs 100%) for fewer factorisations.
-        delta = if delta > settings.regularization_initial {
-            delta / 3.0
+        if settings.regularization_first_zero {
+            if delta_try > 0.0 {
+                delta = delta_try;
+            }
         } else {
-            0.0
-        };
+            // A fraction of δ carries over: measured, restarting δ from zero each iteration
+            // loses convergence (QOC 96% vs 100% first try, TOC 80% vs 100%).
+            delta = if delta_try > settings.regularization_initial {
+                delta_try / settings.regularization_decay
+            } else {
+                0.0
+            };
+        }
         let kkt = residuals
             .feasibility
             .max(residuals.stationarity)
@@ -354,7 +439,18 @@ pub fn solve_warm(
             q[col] += hessian.rho * v * c[row];
         }
         let step = match qp.solve(
-            &hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, 0.0, radius, settings,
+            &hessian,
+            &jac,
+            &q,
+            &c,
+            &z,
+            &lower,
+            &upper,
+            qp_tol,
+            0.0,
+            radius,
+            settings,
+            qp_iterations,
         ) {
             Ok(step) => step,
             Err(SqpStatus::Infeasible) => {
@@ -363,7 +459,18 @@ pub fn solve_warm(
                 });
                 let weight = settings.elastic_weight * norm_inf(&grad).max(1.0);
                 match elastic.solve(
-                    &hessian, &jac, &q, &c, &z, &lower, &upper, qp_tol, weight, radius, settings,
+                    &hessian,
+                    &jac,
+                    &q,
+                    &c,
+                    &z,
+                    &lower,
+                    &upper,
+                    qp_tol,
+                    weight,
+                    radius,
+                    settings,
+                    qp_iterations,
                 ) {
                     Ok(step) => step,
                     Err(status) => {
@@ -546,9 +653,69 @@ fn finish(
         bound_multipliers,
         objective,
         iterations,
+        qp_iterations: 0,
         residuals,
         solve_ms: start.elapsed().as_secs_f64() * 1e3,
     }
+}
+
+/// The local upper-triangle entries `(r, s)`, `r ≤ s`, of a block of size `k` that can be
+/// nonzero after [`convexify`]: all of them when `given` is `None`; otherwise `given` plus
+/// the diagonal, each connected component of the private part made dense, a component's
+/// rows to every shared variable it touches, and the shared block dense.
+fn block_structure(
+    k: usize,
+    shared: &[bool],
+    given: Option<&[(usize, usize)]>,
+) -> Vec<(usize, usize)> {
+    let Some(given) = given else {
+        return (0..k).flat_map(|r| (r..k).map(move |s| (r, s))).collect();
+    };
+    let mut mask = vec![false; k * k];
+    for &(r, s) in given {
+        mask[r * k + s] = true;
+        mask[s * k + r] = true;
+    }
+    let mut component = vec![usize::MAX; k];
+    for seed in 0..k {
+        if shared[seed] || component[seed] != usize::MAX {
+            continue;
+        }
+        let mut members = vec![seed];
+        component[seed] = seed;
+        let mut head = 0;
+        while head < members.len() {
+            let r = members[head];
+            head += 1;
+            for s in 0..k {
+                if !shared[s] && component[s] == usize::MAX && mask[r * k + s] {
+                    component[s] = seed;
+                    members.push(s);
+                }
+            }
+        }
+        let touched: Vec<usize> = (0..k)
+            .filter(|&t| shared[t] && members.iter().any(|&r| mask[r * k + t]))
+            .collect();
+        for &r in &members {
+            for &s in members.iter().chain(&touched) {
+                mask[r * k + s] = true;
+                mask[s * k + r] = true;
+            }
+        }
+    }
+    for r in 0..k {
+        mask[r * k + r] = true;
+        for s in 0..k {
+            if shared[r] && shared[s] {
+                mask[r * k + s] = true;
+            }
+        }
+    }
+    (0..k)
+        .flat_map(|r| (r..k).map(move |s| (r, s)))
+        .filter(|&(r, s)| mask[r * k + s])
+        .collect()
 }
 
 /// For each block, which of its variables appear in other blocks too.
@@ -822,6 +989,7 @@ impl QpWorkspace {
         elastic_weight: f64,
         radius: f64,
         settings: &SqpSettings,
+        qp_iterations: &mut usize,
     ) -> Result<QpStep, SqpStatus> {
         let (n, m) = (self.n, self.m);
         let base = hessian.values.len();
@@ -875,6 +1043,7 @@ impl QpWorkspace {
             }
         };
         solver.solve();
+        *qp_iterations += solver.info.iterations as usize;
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
@@ -915,7 +1084,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
         .tol_gap_rel(tol)
         .tol_feas(tol)
         .tol_ktratio(tol.max(1e-8))
-        // Refining the KKT solves beyond the QP's own tolerance buys nothing.
+        // Refining the KKT solves (when enabled) beyond the QP's own tolerance buys nothing.
+        .iterative_refinement_enable(settings.qp_iterative_refinement)
         .iterative_refinement_reltol(1e-10)
         .iterative_refinement_abstol(1e-11)
         .build()
@@ -926,8 +1096,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
 /// upper-triangular CSC, with a profile Cholesky factorisation to test definiteness.
 struct Hessian {
     pattern: CscPattern,
-    /// For block k, local upper-triangle entry (r, s), r ≤ s, in row-major order: its position.
-    block_map: Vec<Vec<usize>>,
+    /// For block k, each structural upper-triangle entry: (r·size + s, its position in P).
+    block_map: Vec<Vec<(usize, usize)>>,
     /// Pairs of Jacobian entries in one row, (entry a, entry b, position of their product).
     jtj: Vec<(usize, usize, usize)>,
     diagonal: Vec<usize>,
@@ -941,12 +1111,21 @@ struct Hessian {
 
 impl Hessian {
     fn new(n: usize, layout: &HessianLayout, jac_pattern: &[(usize, usize)]) -> Self {
+        let shared = shared_variables(layout, n);
+        let local: Vec<Vec<(usize, usize)>> = layout
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(b, vars)| {
+                let given = layout.nonzeros.as_ref().map(|nz| nz[b].as_slice());
+                block_structure(vars.len(), &shared[b], given)
+            })
+            .collect();
         let mut entries: Vec<(usize, usize)> = (0..n).map(|i| (i, i)).collect();
-        for block in &layout.blocks {
-            for (r, &vr) in block.iter().enumerate() {
-                for &vs in &block[r..] {
-                    entries.push((vr.min(vs), vr.max(vs)));
-                }
+        for (block, local) in layout.blocks.iter().zip(&local) {
+            for &(r, s) in local {
+                let (vr, vs) = (block[r], block[s]);
+                entries.push((vr.min(vs), vr.max(vs)));
             }
         }
         let mut rows: Vec<Vec<(usize, usize)>> = Vec::new();
@@ -967,14 +1146,16 @@ impl Hessian {
         let block_map = layout
             .blocks
             .iter()
-            .map(|block| {
-                let mut map = Vec::new();
-                for (r, &vr) in block.iter().enumerate() {
-                    for &vs in &block[r..] {
-                        map.push(pattern.position(vr.min(vs), vr.max(vs)));
-                    }
-                }
-                map
+            .zip(&local)
+            .map(|(block, local)| {
+                let k = block.len();
+                local
+                    .iter()
+                    .map(|&(r, s)| {
+                        let (vr, vs) = (block[r], block[s]);
+                        (r * k + s, pattern.position(vr.min(vs), vr.max(vs)))
+                    })
+                    .collect()
             })
             .collect();
         let mut jtj = Vec::new();
@@ -1010,25 +1191,27 @@ impl Hessian {
     }
 
     /// P = Σ blocks + ρJᵀJ + diagonal·I.
-    fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, diagonal: f64) {
+    fn assemble(
+        &mut self,
+        blocks: &[Vec<f64>],
+        jac: &[f64],
+        rho: f64,
+        diagonal: f64,
+        extra_diagonal: &[f64],
+    ) {
         self.rho = rho;
         self.values.fill(0.0);
         for (block, map) in blocks.iter().zip(&self.block_map) {
-            let k = (block.len() as f64).sqrt() as usize;
-            let mut e = 0;
-            for r in 0..k {
-                for s in r..k {
-                    self.values[map[e]] += block[r * k + s];
-                    e += 1;
-                }
+            for &(e, pos) in map {
+                self.values[pos] += block[e];
             }
         }
         for &(a, b, pos) in &self.jtj {
             // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
             self.values[pos] += rho * jac[a] * jac[b];
         }
-        for &pos in &self.diagonal {
-            self.values[pos] += diagonal;
+        for (&pos, extra) in self.diagonal.iter().zip(extra_diagonal) {
+            self.values[pos] += diagonal + extra;
         }
     }
 
@@ -1176,9 +1359,7 @@ mod tests {
             v[1] = 2.0 * z[1];
         }
         fn hessian_layout(&self) -> HessianLayout {
-            HessianLayout {
-                blocks: vec![vec![0, 1]],
-            }
+            HessianLayout::dense(vec![vec![0, 1]])
         }
         fn hessian_values(&self, z: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]) {
             let r = z[1] - z[0] * z[0];
