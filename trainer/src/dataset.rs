@@ -98,6 +98,17 @@ pub struct TrajectoryRows {
     pub subset: Subset,
 }
 
+/// What the trajectories table says of one converged trajectory, kept for evaluation
+/// (Algorithm 1 flies from `x0` for `final_time` and compares with `cost`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryInfo {
+    pub x0: [f64; INPUTS],
+    /// J of the dataset's objective.
+    pub cost: f64,
+    /// T, s.
+    pub final_time: f64,
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SubsetSummary {
     pub trajectories: usize,
@@ -122,6 +133,7 @@ pub struct Dataset {
     inputs: Vec<f32>,
     targets: Vec<f32>,
     trajectories: Vec<TrajectoryRows>,
+    info: HashMap<i64, TrajectoryInfo>,
     summary: DatasetSummary,
 }
 
@@ -138,8 +150,12 @@ impl Dataset {
         }
 
         let mut statuses: HashMap<i64, (String, usize)> = HashMap::new();
+        let mut info = HashMap::new();
         for (index, shard) in shards.iter().enumerate() {
-            for (id, status) in read_statuses(&shard.trajectories)? {
+            for (id, status, row) in read_trajectory_table(&shard.trajectories)? {
+                if status == CONVERGED {
+                    info.insert(id, row);
+                }
                 if let Some((_, first)) = statuses.insert(id, (status, index)) {
                     return Err(TrainerError::Shard {
                         path: shard.trajectories.clone(),
@@ -226,8 +242,14 @@ impl Dataset {
             inputs,
             targets,
             trajectories,
+            info,
             summary,
         })
+    }
+
+    /// x0, cost and final time of a converged trajectory, from its trajectories table.
+    pub fn trajectory_info(&self, id: i64) -> Option<&TrajectoryInfo> {
+        self.info.get(&id)
     }
 
     pub fn summary(&self) -> &DatasetSummary {
@@ -488,12 +510,22 @@ fn f64_column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a
         .values())
 }
 
-fn read_statuses(path: &Path) -> Result<Vec<(i64, String)>> {
+const X0_COLUMNS: [&str; INPUTS] = ["x0_x", "x0_vx", "x0_z", "x0_vz", "x0_theta"];
+
+fn read_trajectory_table(path: &Path) -> Result<Vec<(i64, String, TrajectoryInfo)>> {
     let builder = open(path)?;
     verify_schema(path, builder.schema(), &TRAJECTORIES_SCHEMA)?;
     let mut out = Vec::new();
-    for batch in batches(path, builder, &["trajectory_id", "status"])? {
+    let mut wanted = vec!["trajectory_id", "status", "cost", "final_time"];
+    wanted.extend(X0_COLUMNS);
+    for batch in batches(path, builder, &wanted)? {
         let batch = batch?;
+        let mut x0 = Vec::with_capacity(INPUTS);
+        for name in X0_COLUMNS {
+            x0.push(f64_column(path, &batch, name)?);
+        }
+        let cost = f64_column(path, &batch, "cost")?;
+        let final_time = f64_column(path, &batch, "final_time")?;
         let ids = column(path, &batch, "trajectory_id")?
             .as_primitive_opt::<Int64Type>()
             .ok_or_else(|| wrong_type(path, "trajectory_id"))?;
@@ -504,9 +536,14 @@ fn read_statuses(path: &Path) -> Result<Vec<(i64, String)>> {
             DataType::Utf8View => Box::new(status.as_string_view().iter()),
             _ => return Err(wrong_type(path, "status")),
         };
-        for (id, status) in ids.values().iter().zip(strings) {
+        for (row, (id, status)) in ids.values().iter().zip(strings).enumerate() {
+            let info = TrajectoryInfo {
+                x0: std::array::from_fn(|c| x0[c][row]),
+                cost: cost[row],
+                final_time: final_time[row],
+            };
             // `column` has rejected nulls.
-            out.push((*id, status.unwrap_or_default().to_owned()));
+            out.push((*id, status.unwrap_or_default().to_owned(), info));
         }
     }
     Ok(out)

@@ -34,6 +34,8 @@ pub enum TrainerError {
     Setting { field: &'static str, reason: String },
     #[error("training diverged: {0}")]
     Diverged(String),
+    #[error("evaluation: {0}")]
+    Evaluation(String),
     #[error("{path}: model export: {reason}")]
     Export { path: PathBuf, reason: String },
 }
