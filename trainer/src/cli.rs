@@ -1,4 +1,5 @@
-//! `trainer train` (one cell on local shards, with a progress bar) and `trainer bench`.
+//! `trainer train` (one cell on local shards, with a progress bar), `trainer evaluate` (the
+//! paper's flown metrics of an exported model) and `trainer bench`.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -9,7 +10,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::backend::Backend;
 use crate::bench::throughput;
 use crate::dataset::{Dataset, SplitSpec};
-use crate::error::Result;
+use crate::error::{Result, TrainerError};
+use crate::evaluation::law::NetworkLaw;
+use crate::evaluation::{EquilibriumOutcome, Evaluation, EvaluationInput, EvaluationSettings};
 use crate::export;
 use crate::lr_finder::LrFinderSettings;
 use crate::mlp::{Activation, MlpSpec};
@@ -31,8 +34,42 @@ pub struct Cli {
 pub enum Command {
     /// Train one network on a directory of sealed shards and export it.
     Train(TrainArgs),
+    /// Fly an exported model on its dataset's test trajectories: relative optimality
+    /// (Algorithm 1), equilibrium, stability time, control profiles and smoothness.
+    Evaluate(EvaluateArgs),
     /// Print training throughput (samples/s) for the 100-3 and 1000-10 networks.
     Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// Directory of an exported model (model.safetensors + model.json).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The shards the model was trained on.
+    #[arg(long)]
+    pub shards: PathBuf,
+    /// Objective of the dataset: qoc or toc.
+    #[arg(long)]
+    pub objective: worker::ocp::Objective,
+    /// N, test trajectories flown (those with the smallest ids).
+    #[arg(long, default_value_t = 100)]
+    pub trajectories: usize,
+    /// Seed of the train / validation / test split: the one the model was trained with.
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    /// Hermite–Simpson nodes K of the dataset.
+    #[arg(long, default_value_t = 30)]
+    pub nodes: usize,
+    /// Target state of the dataset, `x,vx,z,vz,theta`.
+    #[arg(long, default_value = "0,0,0,0,0")]
+    pub target: String,
+    /// Worker threads (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print the whole evaluation as JSON instead of a summary.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -87,6 +124,7 @@ pub struct BenchArgs {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => train(args),
+        Command::Evaluate(args) => evaluate(args),
         Command::Bench(args) => bench(args),
     }
 }
@@ -206,6 +244,130 @@ fn train(args: TrainArgs) -> Result<()> {
         files.report.display()
     );
     Ok(())
+}
+
+fn parse_target(text: &str) -> Result<[f64; 5]> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| TrainerError::setting("target", format!("{text:?}: {e}")))?;
+    values.try_into().map_err(|v: Vec<f64>| {
+        TrainerError::setting("target", format!("{} values, expected 5", v.len()))
+    })
+}
+
+fn evaluate(args: EvaluateArgs) -> Result<()> {
+    let target = parse_target(&args.target)?;
+    let policy = export::load_safetensors(&args.model, &burn::tensor::Device::flex())?;
+    let law = NetworkLaw::from_policy(&policy)?;
+    let split = SplitSpec {
+        seed: args.split_seed,
+        ..SplitSpec::default()
+    };
+    let dataset = Dataset::from_shards(&args.shards, &split)?;
+    let input = EvaluationInput::from_dataset(&dataset, args.objective, target, args.nodes)?;
+    drop(dataset);
+    let settings = EvaluationSettings::default()
+        .with_trajectories(args.trajectories)
+        .with_threads(args.threads);
+    let evaluation = crate::evaluation::evaluate(&law, &input, &settings)?;
+    if args.json {
+        let json = serde_json::to_string_pretty(&evaluation)
+            .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))?;
+        println!("{json}");
+    } else {
+        print!("{}", summary(&policy.model.spec().to_string(), &evaluation));
+    }
+    Ok(())
+}
+
+/// The human-readable report of `trainer evaluate`.
+pub fn summary(name: &str, e: &Evaluation) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let o = &e.optimality;
+    let _ = writeln!(
+        out,
+        "{name} on {} {} test trajectories ({:.1} s)",
+        o.trajectories, e.objective, e.seconds
+    );
+    match &o.relative_error {
+        Some(s) => {
+            let _ = writeln!(
+                out,
+                "optimality (j^pi - j*)/j* over {}: mean {:.3}%  median {:.3}%  std {:.3}%  [p5 {:.3}%, p95 {:.3}%]  min {:.3}%  max {:.3}%",
+                s.count,
+                100.0 * s.mean,
+                100.0 * s.median,
+                100.0 * s.std,
+                100.0 * s.percentiles[0].1,
+                100.0 * s.percentiles[3].1,
+                100.0 * s.min,
+                100.0 * s.max
+            );
+        }
+        None => {
+            let _ = writeln!(out, "optimality: no trajectory flew and re-solved");
+        }
+    }
+    if !o.failures.is_empty() {
+        let _ = writeln!(out, "  {} failed, not averaged:", o.failures.len());
+        for f in &o.failures {
+            let _ = writeln!(out, "    trajectory {} ({}): {}", f.id, f.stage, f.reason);
+        }
+    }
+    match &e.equilibrium {
+        EquilibriumOutcome::Found(eq) => {
+            let _ = writeln!(
+                out,
+                "equilibrium x = {:.5} m, z = {:.5} m: distance from target {:.4} ({:?}, residual {:.1e})",
+                eq.state[0], eq.state[2], eq.distance_from_target, eq.method, eq.residual
+            );
+        }
+        EquilibriumOutcome::NotFound(reason) => {
+            let _ = writeln!(out, "equilibrium: not found: {reason}");
+        }
+    }
+    if let Some(s) = &e.stability {
+        let _ = writeln!(
+            out,
+            "stability time (horizon {} s, {} flights, {} failed):",
+            s.horizon,
+            s.flights,
+            s.failures.len()
+        );
+        for r in &s.radii {
+            let mean = r
+                .time
+                .as_ref()
+                .map_or("-".to_string(), |t| format!("{:.3} s", t.mean));
+            let _ = writeln!(
+                out,
+                "  r = {:.0e}: {mean:>9}  (never entered: {})",
+                r.radius, r.never_entered
+            );
+        }
+    }
+    if let Some(s) = &e.smoothness {
+        let _ = writeln!(
+            out,
+            "smoothness of flown controls (dt {} s): total variation {:.3} N/s, {:.3} rad/s²; mean squared 2nd difference {:.3e} N², {:.3e} rad²/s²",
+            s.dt,
+            s.total_variation_per_second[0],
+            s.total_variation_per_second[1],
+            s.mean_squared_second_difference[0],
+            s.mean_squared_second_difference[1]
+        );
+    }
+    let p = &e.profiles;
+    let mid = p.offset.len() / 2;
+    let _ = writeln!(
+        out,
+        "profiles at the target: thrust {:.4} N (hover {:.4} N), pitch rate {:.4} rad/s",
+        p.thrust_vs_z[mid], p.hover_thrust, p.pitch_rate_vs_x[mid]
+    );
+    out
 }
 
 fn restart(bar: &ProgressBar, len: usize, message: String) {

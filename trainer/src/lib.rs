@@ -10,6 +10,7 @@ pub mod bench;
 pub mod cli;
 pub mod dataset;
 pub mod error;
+pub mod evaluation;
 pub mod export;
 pub mod lr_finder;
 pub mod metrics;
