@@ -203,7 +203,8 @@ mod tests {
                     worst = worst.max((u[c] - b[c]).abs() / (1.0 + b[c].abs()));
                 }
             }
-            // burn runs in f32 (inputs rounded to f32, f32 accumulation): ~1e-7 relative.
+            eprintln!("{activation}: worst relative difference to burn {worst:.2e}");
+            // burn runs in f32 (inputs rounded to f32, f32 accumulation): measured 2e-6 (ReLU), 3e-7 (softplus).
             assert!(
                 worst < 1e-5,
                 "{activation}: worst relative difference {worst:e}"
