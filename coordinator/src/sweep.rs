@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use sqlx::AssertSqlSafe;
 use trainer::dataset::SplitSpec;
+use trainer::evaluation::EvaluationSettings;
 use trainer::fleet::CellSettings;
 use trainer::lr_finder::LrFinderSettings;
 use trainer::mlp::{Activation, MlpSpec};
@@ -52,7 +53,11 @@ impl SweepSpec {
         let Value::Object(fields) = value else {
             return Err(Error::invalid("body", "expected a JSON object"));
         };
-        known_fields(&fields, "", &["name", "datasets", "grid", "training"])?;
+        known_fields(
+            &fields,
+            "",
+            &["name", "datasets", "grid", "training", "evaluation"],
+        )?;
         let name = match fields.get("name") {
             None => String::new(),
             Some(Value::String(s)) if s.len() <= MAX_NAME_LEN => s.clone(),
@@ -86,10 +91,15 @@ impl SweepSpec {
                 format!("{cells} cells is more than the {MAX_CELLS} a sweep may have"),
             ));
         }
-        let settings = match fields.get("training") {
+        let mut settings = match fields.get("training") {
             None => parse_training(&Map::new())?,
             Some(Value::Object(t)) => parse_training(t)?,
             Some(_) => return Err(Error::invalid("training", "expected an object")),
+        };
+        settings.evaluation = match fields.get("evaluation") {
+            None => EvaluationSettings::default(),
+            Some(Value::Object(e)) => parse_evaluation(e)?,
+            Some(_) => return Err(Error::invalid("evaluation", "expected an object")),
         };
         Ok(Self {
             name,
@@ -120,6 +130,10 @@ impl SweepSpec {
                 "split_seed": self.settings.split.seed,
                 "test_fraction": self.settings.split.test_fraction,
                 "validation_fraction": self.settings.split.validation_fraction,
+            },
+            "evaluation": {
+                "trajectories": self.settings.evaluation.trajectories,
+                "horizon_s": self.settings.evaluation.stability.horizon,
             },
         })
     }
@@ -281,7 +295,32 @@ fn parse_training(t: &Map<String, Value>) -> Result<CellSettings> {
     };
     training.validate().map_err(named)?;
     split.validate().map_err(named)?;
-    Ok(CellSettings { training, split })
+    Ok(CellSettings {
+        training,
+        split,
+        evaluation: EvaluationSettings::default(),
+    })
+}
+
+/// Algorithm 1's N and the stability horizon; the rest keeps the paper's protocol.
+fn parse_evaluation(e: &Map<String, Value>) -> Result<EvaluationSettings> {
+    known_fields(e, "evaluation.", &["trajectories", "horizon_s"])?;
+    let mut settings = EvaluationSettings::default();
+    if let Some(v) = e.get("trajectories") {
+        settings.trajectories = bounded(v, "evaluation.trajectories".into(), 100_000)?;
+    }
+    if let Some(v) = e.get("horizon_s") {
+        settings.stability.horizon =
+            v.as_f64()
+                .filter(|h| *h > 0.0 && *h <= 3600.0)
+                .ok_or_else(|| {
+                    Error::invalid(
+                        "evaluation.horizon_s",
+                        format!("expected a number of seconds in (0, 3600], got {v}"),
+                    )
+                })?;
+    }
+    Ok(settings)
 }
 
 /// Parses a spec stored by [`create`]; it was validated then, so any error is corruption.

@@ -37,6 +37,8 @@ pub enum TrainerError {
     /// The coordinator refused a call or sent something unusable.
     #[error("fleet: {0}")]
     Fleet(String),
+    #[error("evaluation: {0}")]
+    Evaluation(String),
     #[error("{path}: model export: {reason}")]
     Export { path: PathBuf, reason: String },
 }

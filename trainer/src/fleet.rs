@@ -22,6 +22,8 @@ use tonic::Code;
 use crate::backend::Backend;
 use crate::dataset::{Dataset, SplitSpec};
 use crate::error::{Result, TrainerError};
+use crate::evaluation::law::NetworkLaw;
+use crate::evaluation::{EvaluationInput, EvaluationSettings, evaluate};
 use crate::export;
 use crate::mlp::MlpSpec;
 use crate::preprocessing::PreparedDataset;
@@ -32,6 +34,7 @@ use crate::training::{TrainEvent, TrainSettings, train_cell};
 pub struct CellSettings {
     pub training: TrainSettings,
     pub split: SplitSpec,
+    pub evaluation: EvaluationSettings,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -445,15 +448,72 @@ impl Trainer {
         Ok(())
     }
 
+    /// Flies the trained cell's network on its dataset's test trajectories (the paper's
+    /// Algorithm 1, equilibrium, stability time, profiles) and sends the result.
     async fn evaluate(
         &mut self,
         job: &TrainingJob,
-        _settings: &CellSettings,
+        settings: &CellSettings,
     ) -> Result<(), JobError> {
-        Err(JobError::Failed(TrainerError::Fleet(format!(
-            "evaluation of cell {} is not available in this build",
-            job.cell
-        ))))
+        let objective = match v1::Objective::try_from(job.objective) {
+            Ok(v1::Objective::Qoc) => worker::ocp::Objective::Qoc,
+            Ok(v1::Objective::Toc) => worker::ocp::Objective::Toc,
+            _ => {
+                return Err(JobError::Failed(TrainerError::Fleet(format!(
+                    "unknown objective {}",
+                    job.objective
+                ))));
+            }
+        };
+        let target: worker::dynamics::State = job.target.as_slice().try_into().map_err(|_| {
+            TrainerError::Fleet(format!("target has {} values, not 5", job.target.len()))
+        })?;
+        let model_dir = self.cache_dir.join(format!(
+            "sweep-{:05}-cell-{:05}-model",
+            job.sweep_id, job.cell
+        ));
+        tokio::fs::create_dir_all(&model_dir)
+            .await
+            .map_err(|e| TrainerError::io(&model_dir, e))?;
+        for name in [export::SAFETENSORS_FILE, export::CARD_FILE] {
+            let stream = self
+                .client
+                .fetch_model(v1::ModelRequest {
+                    sweep_id: job.sweep_id,
+                    cell: job.cell,
+                    name: name.into(),
+                })
+                .await?
+                .into_inner();
+            download(stream, &model_dir.join(name)).await?;
+        }
+        let data = self.dataset(job, &settings.split).await?;
+        let (evaluation_settings, nodes, dir) = (
+            settings.evaluation.clone(),
+            job.nodes as usize,
+            model_dir.clone(),
+        );
+        let evaluation = tokio::task::spawn_blocking(move || -> Result<String> {
+            let policy = export::load_safetensors(&dir, &burn::tensor::Device::flex())?;
+            let law = NetworkLaw::from_policy(&policy)?;
+            let input = EvaluationInput::from_dataset(data.dataset(), objective, target, nodes)?;
+            let evaluation = evaluate(&law, &input, &evaluation_settings)?;
+            serde_json::to_string(&evaluation)
+                .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))
+        })
+        .await
+        .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("evaluation task: {e}"))))??;
+        self.client
+            .complete_evaluation(v1::EvaluationResult {
+                trainer_id: self.trainer_id,
+                job_id: job.job_id,
+                lease_id: job.lease_id,
+                evaluation_json: evaluation,
+            })
+            .await?;
+        let _ = tokio::fs::remove_dir_all(&model_dir).await;
+        tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
+        Ok(())
     }
 }
 
