@@ -1,6 +1,7 @@
 //! The REST API under `/api/v1`, one router per resource over the shared [`Coordinator`],
 //! plus `/metrics`.
 
+mod dataset_views;
 mod datasets;
 mod workers;
 
@@ -15,7 +16,10 @@ pub type AppState = Arc<Coordinator>;
 
 pub fn router(c: Arc<Coordinator>) -> Router {
     let api = Router::new()
-        .nest("/datasets", datasets::router())
+        .nest(
+            "/datasets",
+            datasets::router().merge(dataset_views::router()),
+        )
         .nest("/workers", workers::router());
     Router::new()
         .nest("/api/v1", api)
