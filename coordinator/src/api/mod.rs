@@ -3,6 +3,7 @@
 
 mod dataset_views;
 mod datasets;
+mod events;
 mod workers;
 
 use crate::{Coordinator, auth};
@@ -20,7 +21,8 @@ pub fn router(c: Arc<Coordinator>) -> Router {
             "/datasets",
             datasets::router().merge(dataset_views::router()),
         )
-        .nest("/workers", workers::router());
+        .nest("/workers", workers::router())
+        .nest("/events", events::router());
     Router::new()
         .nest("/api/v1", api)
         .route("/metrics", get(metrics))
