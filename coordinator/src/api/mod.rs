@@ -1,6 +1,7 @@
 //! The REST API under `/api/v1`, one router per resource over the shared [`Coordinator`],
-//! plus `/metrics`.
+//! plus `/metrics`, and the dashboard at `/`.
 
+mod dashboard;
 mod dataset_views;
 mod datasets;
 mod events;
@@ -30,6 +31,8 @@ pub fn router(c: Arc<Coordinator>) -> Router {
             c.auth.clone(),
             auth::require_token,
         ))
+        // After the token layer: the page's files hold no data and must load to ask for one.
+        .merge(dashboard::router())
         .with_state(c)
 }
 
