@@ -1,7 +1,10 @@
 //! The REST API under `/api/v1`, one router per resource over the shared [`Coordinator`],
-//! plus `/metrics`.
+//! plus `/metrics`, and the dashboard at `/`.
 
+mod dashboard;
+mod dataset_views;
 mod datasets;
+mod events;
 mod sweeps;
 mod workers;
 
@@ -16,10 +19,14 @@ pub type AppState = Arc<Coordinator>;
 
 pub fn router(c: Arc<Coordinator>) -> Router {
     let api = Router::new()
-        .nest("/datasets", datasets::router())
+        .nest(
+            "/datasets",
+            datasets::router().merge(dataset_views::router()),
+        )
         .nest("/sweeps", sweeps::router())
         .nest("/workers", workers::router())
-        .nest("/trainers", workers::trainers_router());
+        .nest("/trainers", workers::trainers_router())
+        .nest("/events", events::router());
     Router::new()
         .nest("/api/v1", api)
         .route("/metrics", get(metrics))
@@ -27,6 +34,8 @@ pub fn router(c: Arc<Coordinator>) -> Router {
             c.auth.clone(),
             auth::require_token,
         ))
+        // After the token layer: the page's files hold no data and must load to ask for one.
+        .merge(dashboard::router())
         .with_state(c)
 }
 
