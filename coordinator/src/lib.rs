@@ -11,6 +11,7 @@ pub mod config;
 pub mod dataset;
 pub mod db;
 pub mod error;
+pub mod flights;
 pub mod grpc;
 pub mod ingest;
 pub mod lease;
@@ -18,6 +19,7 @@ pub mod metrics;
 pub mod queue;
 pub mod shard;
 pub mod sweep;
+pub mod tables;
 pub mod training_queue;
 
 pub use config::Config;

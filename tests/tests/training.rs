@@ -38,6 +38,7 @@ fn a_sweep_is_trained_by_a_trainer_and_its_models_download() {
         "name": "tiny", "datasets": [dataset],
         "grid": {"units": [8, 16], "layers": [1], "activations": ["relu", "softplus"]},
         "training": {"max_epochs": 40, "batch_size": 64, "learning_rate": 0.01},
+        "evaluation": {"trajectories": 4, "horizon_s": 10},
     }));
     let view = c.get(&format!("/api/v1/sweeps/{sweep}"));
     assert_eq!(view["cells"]["total"], 4, "{view}");
@@ -84,6 +85,88 @@ fn a_sweep_is_trained_by_a_trainer_and_its_models_download() {
         );
         assert!(std::fs::metadata(weights).unwrap().len() > 100);
     }
+    wait_until(
+        Duration::from_secs(300),
+        "all cells to be evaluated",
+        || {
+            cells(&c, sweep)
+                .iter()
+                .all(|cell| cell["evaluation_state"] == "done")
+        },
+    );
+    let view = c.get(&format!("/api/v1/sweeps/{sweep}"));
+    assert_eq!(view["state"], "completed", "{view}");
+    assert_eq!(view["cells"]["evaluated"], 4, "{view}");
+    let detail = c.get(&format!("/api/v1/sweeps/{sweep}/cells/0"));
+    let optimality = &detail["evaluation"]["optimality"];
+    assert_eq!(optimality["trajectories"], 4, "{detail}");
+
+    let mae = c.get(&format!("/api/v1/sweeps/{sweep}/tables/mae"));
+    assert_eq!(mae["columns"][3], "qoc_normalised", "{mae}");
+    assert_eq!(
+        mae["rows"].as_array().map(Vec::len),
+        Some(4),
+        "one row per network: {mae}"
+    );
+    for kind in ["optimality", "stability", "profiles"] {
+        let table = c.get(&format!("/api/v1/sweeps/{sweep}/tables/{kind}"));
+        assert!(
+            !table["rows"].as_array().unwrap().is_empty(),
+            "{kind}: {table}"
+        );
+    }
+    let (status, markdown) = c.request(
+        "GET",
+        &format!("/api/v1/sweeps/{sweep}/tables/optimality?format=markdown"),
+        None,
+        Some("train-secret"),
+    );
+    assert_eq!(status, 200);
+    assert!(
+        markdown
+            .as_str()
+            .unwrap()
+            .contains("| activation | units | layers | qoc_mae |"),
+        "{markdown}"
+    );
+    let (status, body) = c.request(
+        "GET",
+        &format!("/api/v1/sweeps/{sweep}/tables/optimality?format=xml"),
+        None,
+        Some("train-secret"),
+    );
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (400, Some("format")),
+        "{body}"
+    );
+    let flight = c.get(&format!(
+        "/api/v1/sweeps/{sweep}/cells/0/flights?x0=-3,1,2,0,0.1"
+    ));
+    assert_eq!(flight["optimal_status"], "converged", "{flight}");
+    let flown = flight["policy"]["t"].as_array().unwrap();
+    let optimal_t = flight["optimal"]["t"].as_array().unwrap();
+    let (flown_end, optimal_end) = (
+        flown.last().and_then(Value::as_f64).unwrap(),
+        optimal_t.last().and_then(Value::as_f64).unwrap(),
+    );
+    assert!(
+        (flown_end - optimal_end).abs() < 1e-9,
+        "the policy flies for the optimal final time: {flown_end} vs {optimal_end}"
+    );
+    assert_eq!(flight["policy"]["x"][0], json!([-3.0, 1.0, 2.0, 0.0, 0.1]));
+    let (status, body) = c.request(
+        "GET",
+        &format!("/api/v1/sweeps/{sweep}/cells/0/flights?x0=1,2,3"),
+        None,
+        Some("train-secret"),
+    );
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (400, Some("x0")),
+        "{body}"
+    );
+
     let trainers = c.get("/api/v1/trainers");
     assert_eq!(trainers[0]["backend"], "flex", "{trainers}");
     assert_eq!(

@@ -6,6 +6,7 @@ mod dataset_views;
 mod datasets;
 mod events;
 mod sweeps;
+mod tables;
 mod workers;
 
 use crate::{Coordinator, auth};
@@ -23,7 +24,7 @@ pub fn router(c: Arc<Coordinator>) -> Router {
             "/datasets",
             datasets::router().merge(dataset_views::router()),
         )
-        .nest("/sweeps", sweeps::router())
+        .nest("/sweeps", sweeps::router().merge(tables::router()))
         .nest("/workers", workers::router())
         .nest("/trainers", workers::trainers_router())
         .nest("/events", events::router());
