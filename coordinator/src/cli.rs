@@ -1,14 +1,16 @@
 //! The `coordinator` command line.
 
 use crate::config::ServeArgs;
-use crate::{Result, bench};
-use clap::{Parser, Subcommand};
+use crate::{Error, Result, bench};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+use std::ffi::OsString;
+use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
 #[command(
     name = "coordinator",
     version,
-    about = "Coordinator of the trajectory generation fleet"
+    about = "Coordinator of the trajectory-generation and training fleet"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -17,8 +19,11 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Serve the REST API and the workers' gRPC service.
+    /// Serve the REST API, the dashboard and the fleet's gRPC services.
     Serve(ServeArgs),
+    /// Run the whole pipeline on this machine: coordinator, workers on every core and a
+    /// CPU trainer in one process, a preset's datasets and sweep, tables printed at the end.
+    Standalone(crate::standalone::StandaloneArgs),
     /// Measure ingestion: simulated workers submit pre-solved results as fast as they can.
     BenchIngest(bench::BenchArgs),
 }
@@ -29,7 +34,72 @@ pub async fn run(cli: Cli) -> Result<()> {
             let config = args.into_config()?;
             crate::serve(config, |_, _| {}, shutdown_signal()).await
         }
+        Command::Standalone(args) => crate::standalone::run(args).await,
         Command::BenchIngest(args) => bench::run(args).await,
+    }
+}
+
+impl Cli {
+    /// Parses the command line, with a `--config` TOML file (or `COORDINATOR_CONFIG`) as the
+    /// lowest-precedence source: its values become the flags' defaults, so environment
+    /// variables and flags still win. Bad flags exit with clap's usage message.
+    pub fn parse_with_config() -> Result<Self> {
+        let args: Vec<OsString> = std::env::args_os().collect();
+        let mut command = Self::command();
+        if let Some(path) = config_path(&args) {
+            let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+            let table: toml::Table = text
+                .parse()
+                .map_err(|e| Error::invalid("config", format!("{}: {e}", path.display())))?;
+            for (key, value) in &table {
+                let value = match value {
+                    toml::Value::String(s) => s.clone(),
+                    toml::Value::Integer(_) | toml::Value::Float(_) | toml::Value::Boolean(_) => {
+                        value.to_string()
+                    }
+                    _ => {
+                        return Err(Error::invalid(
+                            format!("config.{key}"),
+                            "expected a string, number or boolean",
+                        ));
+                    }
+                };
+                let mut known = false;
+                for sub in ["serve", "standalone"] {
+                    let has = command
+                        .find_subcommand(sub)
+                        .is_some_and(|s| s.get_arguments().any(|a| a.get_id() == key.as_str()));
+                    if has {
+                        known = true;
+                        let default: &'static str = value.clone().leak();
+                        command = command.mut_subcommand(sub, |s| {
+                            s.mut_arg(key.as_str(), |a| a.default_value(default))
+                        });
+                    }
+                }
+                if !known || key == "config" {
+                    return Err(Error::invalid(
+                        format!("config.{key}"),
+                        format!(
+                            "not a setting of coordinator serve or standalone ({})",
+                            path.display()
+                        ),
+                    ));
+                }
+            }
+        }
+        let matches = command
+            .try_get_matches_from(args)
+            .unwrap_or_else(|e| e.exit());
+        Self::from_arg_matches(&matches).map_err(|e| e.exit())
+    }
+
+    /// Log level when RUST_LOG is unset: progress bars own the terminal in standalone mode.
+    pub fn default_log_filter(&self) -> &'static str {
+        match self.command {
+            Command::Standalone(_) => "warn",
+            _ => "info",
+        }
     }
 }
 
@@ -42,4 +112,18 @@ pub async fn shutdown_signal() {
         _ = term.recv() => {}
     }
     tracing::info!("shutting down");
+}
+
+/// `--config FILE`, `--config=FILE` or `COORDINATOR_CONFIG`.
+fn config_path(args: &[OsString]) -> Option<PathBuf> {
+    let mut args = args.iter().map(|a| a.to_string_lossy());
+    while let Some(arg) = args.next() {
+        if arg == "--config" {
+            return args.next().map(|p| PathBuf::from(p.as_ref()));
+        }
+        if let Some(path) = arg.strip_prefix("--config=") {
+            return Some(PathBuf::from(path));
+        }
+    }
+    std::env::var_os("COORDINATOR_CONFIG").map(PathBuf::from)
 }

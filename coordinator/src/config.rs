@@ -1,4 +1,5 @@
-//! Settings of `coordinator serve`, from flags or environment variables.
+//! Settings of `coordinator serve` and `standalone`: flags, then environment variables, then
+//! an optional TOML file (`--config`), in that order of precedence.
 
 use clap::Args;
 use std::net::SocketAddr;
@@ -7,6 +8,11 @@ use std::time::Duration;
 
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
+    /// TOML file of settings, keyed by the long flag names with `_` for `-` (e.g.
+    /// `data_dir = "/var/lib/fleet"`, `lease_timeout_s = 300`); flags and environment
+    /// variables override it.
+    #[arg(long, env = "COORDINATOR_CONFIG")]
+    pub config: Option<PathBuf>,
     /// Directory for the database and the shards.
     #[arg(long, env = "COORDINATOR_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,

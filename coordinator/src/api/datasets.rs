@@ -28,6 +28,7 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
 }
 
 async fn create(State(c): State<AppState>, body: Bytes) -> Result<impl IntoResponse> {
+    let body = crate::preset::expand_dataset(&body)?;
     let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
     let id = dataset::create(&c.db, &spec).await?;
     tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, "dataset created");

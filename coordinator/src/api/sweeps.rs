@@ -24,6 +24,7 @@ pub fn router() -> Router<AppState> {
 }
 
 async fn create(State(c): State<AppState>, body: Bytes) -> Result<impl IntoResponse> {
+    let body = crate::preset::expand_sweep(&body)?;
     let spec = SweepSpec::from_json(&body)?;
     let id = sweep::create(&c.db, &spec).await?;
     tracing::info!(id, cells = spec.cells().len(), "sweep created");
