@@ -10,6 +10,7 @@ use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use sqlx::{Sqlite, Transaction};
 use std::path::{Path, PathBuf};
+use trainer::training::EpochMetrics;
 use worker::ocp::Objective;
 
 /// The model files a trained cell must upload, as `trainer::export::save` writes them.
@@ -273,20 +274,15 @@ pub async fn report_epoch(c: &Coordinator, r: &v1::EpochReport) -> Result<bool> 
             .execute(&mut *tx)
             .await?;
     }
-    sqlx::query(
-        "INSERT OR REPLACE INTO cell_epochs (sweep_id, cell, epoch, train_loss, validation_loss, learning_rate, seconds, improved) \
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-    )
-    .bind(job.sweep_id)
-    .bind(job.cell)
-    .bind(r.epoch as i64)
-    .bind(r.train_loss)
-    .bind(r.validation_loss)
-    .bind(r.learning_rate)
-    .bind(r.seconds)
-    .bind(r.improved)
-    .execute(&mut *tx)
-    .await?;
+    let metrics = EpochMetrics {
+        epoch: r.epoch as usize,
+        train_loss: r.train_loss,
+        validation_loss: r.validation_loss,
+        learning_rate: r.learning_rate,
+        seconds: r.seconds,
+        improved: r.improved,
+    };
+    insert_epoch(&mut tx, job.sweep_id, job.cell, &metrics).await?;
     sqlx::query(
         "UPDATE cells SET epochs = ?, \
          best_epoch = CASE WHEN ? THEN ? ELSE best_epoch END, \
@@ -304,6 +300,30 @@ pub async fn report_epoch(c: &Coordinator, r: &v1::EpochReport) -> Result<bool> 
     .await?;
     tx.commit().await?;
     Ok(true)
+}
+
+/// One row of a cell's epoch history (replacing a row of the same epoch).
+async fn insert_epoch(
+    tx: &mut Transaction<'_, Sqlite>,
+    sweep_id: i64,
+    cell: i64,
+    m: &EpochMetrics,
+) -> Result<()> {
+    sqlx::query(
+        "INSERT OR REPLACE INTO cell_epochs (sweep_id, cell, epoch, train_loss, validation_loss, learning_rate, seconds, improved) \
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(sweep_id)
+    .bind(cell)
+    .bind(m.epoch as i64)
+    .bind(m.train_loss)
+    .bind(m.validation_loss)
+    .bind(m.learning_rate)
+    .bind(m.seconds)
+    .bind(m.improved)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
 }
 
 /// Marks the sweep completed once none of its jobs is left to run.
@@ -380,20 +400,7 @@ pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Resul
         .execute(&mut *tx)
         .await?;
     for m in &report.history {
-        sqlx::query(
-            "INSERT INTO cell_epochs (sweep_id, cell, epoch, train_loss, validation_loss, learning_rate, seconds, improved) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-        )
-        .bind(job.sweep_id)
-        .bind(job.cell)
-        .bind(m.epoch as i64)
-        .bind(m.train_loss)
-        .bind(m.validation_loss)
-        .bind(m.learning_rate)
-        .bind(m.seconds)
-        .bind(m.improved)
-        .execute(&mut *tx)
-        .await?;
+        insert_epoch(&mut tx, job.sweep_id, job.cell, m).await?;
     }
     sqlx::query(
         "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
