@@ -6,6 +6,7 @@ use crate::{Error, Result};
 use serde::Serialize;
 use serde_json::{Map, Value, json};
 use sqlx::AssertSqlSafe;
+use sqlx::{Sqlite, Transaction};
 use worker::dynamics::{NX, State};
 use worker::ocp::Objective;
 use worker::state_space::{STATE_NAMES, StateSpace};
@@ -17,6 +18,19 @@ const DEFAULT_SHARD_SIZE: u64 = 1_000;
 /// Each job costs a lease and a submission round trip; 8 trajectories amortise them well
 /// (see `coordinator bench-ingest --job-size`) while keeping a lost job cheap to redo.
 const DEFAULT_JOB_SIZE: u64 = 8;
+
+/// The fields of a dataset spec (the creation body adds `priority`, which is not part of
+/// the spec: it can change).
+pub const FIELDS: [&str; 8] = [
+    "objective",
+    "trajectories",
+    "nodes",
+    "seed",
+    "bounds",
+    "target",
+    "shard_size",
+    "job_size",
+];
 
 /// A validated dataset request, every default filled in.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,17 +55,7 @@ impl DatasetSpec {
         let Value::Object(fields) = value else {
             return Err(Error::invalid("body", "expected a JSON object"));
         };
-        const KNOWN: [&str; 8] = [
-            "objective",
-            "trajectories",
-            "nodes",
-            "seed",
-            "bounds",
-            "target",
-            "shard_size",
-            "job_size",
-        ];
-        if let Some(unknown) = fields.keys().find(|k| !KNOWN.contains(&k.as_str())) {
+        if let Some(unknown) = fields.keys().find(|k| !FIELDS.contains(&k.as_str())) {
             return Err(Error::invalid(unknown.as_str(), "unknown field"));
         }
         let objective = match fields.get("objective") {
@@ -219,14 +223,28 @@ const INSERT_CHUNK: usize = 500;
 /// failure leaves nothing behind.
 pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
     let mut tx = db.write.begin().await?;
+    let id = create_in(&mut tx, spec, 0).await?;
+    tx.commit().await?;
+    Ok(id)
+}
+
+/// [`create`] inside the caller's transaction (which can then record an idempotency key
+/// with it), at a queue priority.
+pub async fn create_in(
+    tx: &mut Transaction<'_, Sqlite>,
+    spec: &DatasetSpec,
+    priority: i64,
+) -> Result<i64> {
     let id: i64 = sqlx::query_scalar(
-        "INSERT INTO datasets (spec, trajectories, shards, state, created_at) VALUES (?, ?, ?, 'running', ?) RETURNING id",
+        "INSERT INTO datasets (spec, trajectories, shards, state, created_at, priority) \
+         VALUES (?, ?, ?, 'running', ?, ?) RETURNING id",
     )
     .bind(spec.to_json().to_string())
     .bind(spec.trajectories as i64)
     .bind(spec.shards() as i64)
     .bind(now_ms())
-    .fetch_one(&mut *tx)
+    .bind(priority)
+    .fetch_one(&mut **tx)
     .await?;
 
     let mut shard_rows = Vec::new();
@@ -256,7 +274,7 @@ pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
                 .bind(*count as i64)
                 .bind(*count as i64);
         }
-        q.execute(&mut *tx).await?;
+        q.execute(&mut **tx).await?;
     }
     for chunk in job_rows.chunks(INSERT_CHUNK) {
         let sql = format!(
@@ -272,7 +290,7 @@ pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
                 .bind(*count as i64)
                 .bind("queued");
         }
-        q.execute(&mut *tx).await?;
+        q.execute(&mut **tx).await?;
     }
     // The sampler is a stream, so even a million states never sit in memory at once.
     let mut states = spec
@@ -296,13 +314,12 @@ pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
                 q = q.bind(*v);
             }
         }
-        q.execute(&mut *tx).await?;
+        q.execute(&mut **tx).await?;
     }
-    tx.commit().await?;
     Ok(id)
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq, utoipa::ToSchema)]
 pub struct Progress {
     pub total: i64,
     /// Converged trajectories stored.
@@ -319,10 +336,15 @@ pub struct Progress {
     pub shards_sealed: i64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct DatasetView {
     pub id: i64,
+    /// `running`, `completed` or `cancelled`.
     pub state: String,
+    /// Queue priority: higher first, oldest first within a priority.
+    pub priority: i64,
+    /// The validated spec, every default filled in (the request's shape, `priority` aside).
+    #[schema(value_type = Object)]
     pub spec: Value,
     pub created_at_ms: i64,
     pub first_done_at_ms: Option<i64>,
@@ -336,6 +358,7 @@ const RATE_WINDOW_MS: i64 = 60_000;
 struct DatasetRow {
     spec: String,
     state: String,
+    priority: i64,
     trajectories: i64,
     shards: i64,
     converged: i64,
@@ -347,8 +370,8 @@ struct DatasetRow {
 
 pub async fn view(db: &Db, id: i64) -> Result<DatasetView> {
     let row: Option<DatasetRow> = sqlx::query_as(
-        "SELECT spec, state, trajectories, shards, converged, failed, created_at, first_done_at, finished_at \
-         FROM datasets WHERE id = ?",
+        "SELECT spec, state, priority, trajectories, shards, converged, failed, created_at, first_done_at, \
+         finished_at FROM datasets WHERE id = ?",
     )
     .bind(id)
     .fetch_optional(&db.read)
@@ -356,6 +379,7 @@ pub async fn view(db: &Db, id: i64) -> Result<DatasetView> {
     let Some(DatasetRow {
         spec,
         state,
+        priority,
         trajectories: total,
         shards: shards_total,
         converged: done,
@@ -396,6 +420,7 @@ pub async fn view(db: &Db, id: i64) -> Result<DatasetView> {
     Ok(DatasetView {
         id,
         state,
+        priority,
         spec: serde_json::from_str(&spec).map_err(|e| Error::Internal(e.to_string()))?,
         created_at_ms: created_at,
         first_done_at_ms: first_done_at,
@@ -416,14 +441,38 @@ pub async fn view(db: &Db, id: i64) -> Result<DatasetView> {
 }
 
 pub async fn list(db: &Db) -> Result<Vec<DatasetView>> {
-    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM datasets ORDER BY id")
+    Ok(list_page(db, i64::MAX, 0).await?.1)
+}
+
+/// The total count and one page of datasets, oldest first.
+pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<DatasetView>)> {
+    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM datasets")
+        .fetch_one(&db.read)
+        .await?;
+    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM datasets ORDER BY id LIMIT ? OFFSET ?")
+        .bind(limit)
+        .bind(offset)
         .fetch_all(&db.read)
         .await?;
     let mut views = Vec::with_capacity(ids.len());
     for id in ids {
         views.push(view(db, id).await?);
     }
-    Ok(views)
+    Ok((total, views))
+}
+
+/// Changes the dataset's queue priority (any state: it only matters while jobs are queued).
+pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
+    let changed = sqlx::query("UPDATE datasets SET priority = ? WHERE id = ?")
+        .bind(priority)
+        .bind(id)
+        .execute(&db.write)
+        .await?
+        .rows_affected();
+    if changed == 0 {
+        return Err(Error::NotFound(format!("dataset {id}")));
+    }
+    Ok(())
 }
 
 /// Stops handing out the dataset's jobs; sealed shards stay available.
@@ -454,6 +503,135 @@ pub async fn cancel(db: &Db, id: i64) -> Result<()> {
         .await?;
     tx.commit().await?;
     Ok(())
+}
+
+/// What a rerun of failed work put back in the queue.
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
+pub struct Rerun {
+    /// Jobs re-queued with a fresh attempt budget.
+    pub requeued_jobs: i64,
+    /// Their trajectories (datasets), whose `job_failed` records were dropped.
+    pub requeued_trajectories: i64,
+    /// Sealed shards reopened to take them (datasets); their Parquet files are withdrawn
+    /// and written again when the shard completes.
+    pub reopened_shards: i64,
+}
+
+/// Re-queues the dataset's jobs that ran out of attempts (`job_failed` trajectories).
+///
+/// Trajectories the solver finished without converging are not rerun: a result is a pure
+/// function of the job, so the same solver would give the same status again. A shard
+/// sealed with failed jobs is reopened: its staging file is rebuilt from its points file
+/// and it seals again when the re-queued jobs are done. Refused (409) for a cancelled
+/// dataset and for one that a sweep has started training on, whose data must not change
+/// under it.
+pub async fn rerun_failed(c: &crate::Coordinator, id: i64) -> Result<Rerun> {
+    let mut tx = c.db.write.begin().await?;
+    let state: Option<String> = sqlx::query_scalar("SELECT state FROM datasets WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+    match state.as_deref() {
+        None => return Err(Error::NotFound(format!("dataset {id}"))),
+        Some("cancelled") => {
+            return Err(Error::Conflict(format!(
+                "dataset {id} was cancelled; its jobs do not run again"
+            )));
+        }
+        Some(_) => {}
+    }
+    let jobs: Vec<(i64, i64, i64)> = sqlx::query_as(
+        "SELECT shard, first_trajectory, trajectories FROM jobs WHERE dataset_id = ? AND state = 'failed' ORDER BY id",
+    )
+    .bind(id)
+    .fetch_all(&mut *tx)
+    .await?;
+    if jobs.is_empty() {
+        return Ok(Rerun::default());
+    }
+    let trained: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM training_jobs j JOIN cells c ON c.sweep_id = j.sweep_id AND c.idx = j.cell \
+         WHERE c.dataset_id = ? AND j.kind = 'train' AND j.state IN ('leased', 'done', 'failed')",
+    )
+    .bind(id)
+    .fetch_one(&mut *tx)
+    .await?;
+    if trained > 0 {
+        return Err(Error::Conflict(format!(
+            "dataset {id} has {trained} sweep cells trained or training on it; rerunning its failed \
+             jobs would change their data (create a new dataset instead)"
+        )));
+    }
+    let mut per_shard: std::collections::BTreeMap<i64, i64> = Default::default();
+    let mut trajectories = 0;
+    for &(shard, first, count) in &jobs {
+        *per_shard.entry(shard).or_default() += count;
+        trajectories += count;
+        let dropped = sqlx::query(
+            "DELETE FROM results WHERE dataset_id = ? AND trajectory_id >= ? AND trajectory_id < ? AND status = ?",
+        )
+        .bind(id)
+        .bind(first)
+        .bind(first + count)
+        .bind(crate::queue::JOB_FAILED)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if dropped != count as u64 {
+            return Err(Error::Internal(format!(
+                "failed job of dataset {id} at trajectory {first}: {dropped} of {count} job_failed records"
+            )));
+        }
+    }
+    let mut reopened = 0;
+    for (&shard, &count) in &per_shard {
+        let sealed: Option<i64> =
+            sqlx::query_scalar("SELECT sealed_at FROM shards WHERE dataset_id = ? AND idx = ?")
+                .bind(id)
+                .bind(shard)
+                .fetch_one(&mut *tx)
+                .await?;
+        if sealed.is_some() {
+            crate::shard::restore_staging(c, &mut tx, id, shard).await?;
+            reopened += 1;
+        }
+        sqlx::query(
+            "UPDATE shards SET remaining = remaining + ?, sealed_at = NULL, points_rows = NULL, \
+             points_bytes = NULL, trajectories_bytes = NULL WHERE dataset_id = ? AND idx = ?",
+        )
+        .bind(count)
+        .bind(id)
+        .bind(shard)
+        .execute(&mut *tx)
+        .await?;
+    }
+    sqlx::query(
+        "UPDATE jobs SET state = 'queued', attempts = 0, last_error = NULL, worker_id = NULL, \
+         lease_expires_at = NULL WHERE dataset_id = ? AND state = 'failed'",
+    )
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query(
+        "UPDATE datasets SET failed = failed - ?, state = 'running', finished_at = NULL WHERE id = ?",
+    )
+    .bind(trajectories)
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    tracing::info!(
+        id,
+        jobs = jobs.len(),
+        trajectories,
+        reopened,
+        "failed jobs of dataset re-queued"
+    );
+    Ok(Rerun {
+        requeued_jobs: jobs.len() as i64,
+        requeued_trajectories: trajectories,
+        reopened_shards: reopened,
+    })
 }
 
 #[cfg(test)]

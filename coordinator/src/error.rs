@@ -3,7 +3,6 @@
 use axum::Json;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use serde_json::json;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -16,6 +15,12 @@ pub enum Error {
     /// The request is well formed but the resource's state forbids it.
     #[error("{0}")]
     Conflict(String),
+    /// A conflict caused by one field of the request (409 naming it), e.g. an
+    /// `Idempotency-Key` reused with a different body.
+    #[error("{field}: {reason}")]
+    ConflictOn { field: String, reason: String },
+    #[error("method {0} not allowed")]
+    MethodNotAllowed(String),
     #[error("missing or wrong token")]
     Unauthenticated,
     #[error("{0}")]
@@ -59,7 +64,7 @@ impl Error {
 
     fn field(&self) -> Option<&str> {
         match self {
-            Error::Invalid { field, .. } => Some(field),
+            Error::Invalid { field, .. } | Error::ConflictOn { field, .. } => Some(field),
             _ => None,
         }
     }
@@ -68,7 +73,8 @@ impl Error {
         match self {
             Error::Invalid { .. } => StatusCode::BAD_REQUEST,
             Error::NotFound(_) => StatusCode::NOT_FOUND,
-            Error::Conflict(_) => StatusCode::CONFLICT,
+            Error::Conflict(_) | Error::ConflictOn { .. } => StatusCode::CONFLICT,
+            Error::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
             Error::Unauthenticated => StatusCode::UNAUTHORIZED,
             Error::Protocol(_) => StatusCode::BAD_REQUEST,
             Error::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
@@ -86,13 +92,25 @@ impl From<worker::WorkerError> for Error {
     }
 }
 
+/// The one JSON shape of every REST error response.
+#[derive(Debug, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    /// What went wrong, for people.
+    pub error: String,
+    /// The request field, query parameter or header at fault, when there is one.
+    pub field: Option<String>,
+}
+
 impl IntoResponse for Error {
     fn into_response(self) -> Response {
         let status = self.status();
         if status == StatusCode::INTERNAL_SERVER_ERROR {
             tracing::error!(error = %self, "request failed");
         }
-        let body = json!({ "error": self.to_string(), "field": self.field() });
+        let body = ErrorBody {
+            error: self.to_string(),
+            field: self.field().map(str::to_owned),
+        };
         (status, Json(body)).into_response()
     }
 }
@@ -103,7 +121,10 @@ impl From<Error> for tonic::Status {
         match e {
             Error::Invalid { .. } => tonic::Status::invalid_argument(message),
             Error::NotFound(_) => tonic::Status::not_found(message),
-            Error::Conflict(_) => tonic::Status::failed_precondition(message),
+            Error::Conflict(_) | Error::ConflictOn { .. } => {
+                tonic::Status::failed_precondition(message)
+            }
+            Error::MethodNotAllowed(_) => tonic::Status::unimplemented(message),
             Error::Unauthenticated => tonic::Status::unauthenticated(message),
             Error::Protocol(_) => tonic::Status::failed_precondition(message),
             Error::ShuttingDown => tonic::Status::unavailable(message),

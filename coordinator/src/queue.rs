@@ -65,20 +65,29 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
         .bind(worker_id)
         .execute(&mut *tx)
         .await?;
-    let leased: Vec<(i64, i64, i64, i64, i64)> = if max_jobs == 0 {
+    let wanted = max_jobs.min(MAX_JOBS_PER_LEASE) as usize;
+    let picked = if wanted == 0 {
         Vec::new()
     } else {
-        sqlx::query_as(
-            "UPDATE jobs SET state = 'leased', lease_id = lease_id + 1, worker_id = ?, lease_expires_at = ? \
-             WHERE id IN (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT ?) \
-             RETURNING id, lease_id, dataset_id, first_trajectory, trajectories",
-        )
-        .bind(worker_id)
-        .bind(expires)
-        .bind(max_jobs.min(MAX_JOBS_PER_LEASE) as i64)
-        .fetch_all(&mut *tx)
-        .await?
+        next_jobs(&mut tx, wanted).await?
     };
+    let mut leased: Vec<(i64, i64, i64, i64, i64)> = Vec::with_capacity(picked.len());
+    if !picked.is_empty() {
+        let sql = format!(
+            "UPDATE jobs SET state = 'leased', lease_id = lease_id + 1, worker_id = ?, lease_expires_at = ? \
+             WHERE id IN ({}) RETURNING id, lease_id, dataset_id, first_trajectory, trajectories",
+            vec!["?"; picked.len()].join(", ")
+        );
+        let mut q = sqlx::query_as(AssertSqlSafe(sql))
+            .bind(worker_id)
+            .bind(expires);
+        for id in &picked {
+            q = q.bind(*id);
+        }
+        leased = q.fetch_all(&mut *tx).await?;
+        // RETURNING follows no particular order; hand the jobs out in queue order.
+        leased.sort_by_key(|(id, ..)| picked.iter().position(|p| p == id));
+    }
     let mut jobs = Vec::with_capacity(leased.len());
     for (job_id, lease_id, dataset_id, first, count) in leased {
         let spec = c.spec(dataset_id).await?;
@@ -112,6 +121,32 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     }
     tx.commit().await?;
     Ok(jobs)
+}
+
+/// The ids of up to `wanted` queued jobs in queue order: datasets by priority (higher
+/// first), then oldest first; each dataset's jobs in id order. One indexed probe per running
+/// dataset rather than a sort of the whole queue.
+async fn next_jobs(tx: &mut Transaction<'_, Sqlite>, wanted: usize) -> Result<Vec<i64>> {
+    let datasets: Vec<i64> = sqlx::query_scalar(
+        "SELECT id FROM datasets WHERE state = 'running' ORDER BY priority DESC, id",
+    )
+    .fetch_all(&mut **tx)
+    .await?;
+    let mut ids = Vec::with_capacity(wanted);
+    for dataset_id in datasets {
+        let more: Vec<i64> = sqlx::query_scalar(
+            "SELECT id FROM jobs WHERE dataset_id = ? AND state = 'queued' ORDER BY id LIMIT ?",
+        )
+        .bind(dataset_id)
+        .bind((wanted - ids.len()) as i64)
+        .fetch_all(&mut **tx)
+        .await?;
+        ids.extend(more);
+        if ids.len() >= wanted {
+            break;
+        }
+    }
+    Ok(ids)
 }
 
 /// Hands leases back without using up attempts. Leases that are stale (the job moved on)

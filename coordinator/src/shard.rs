@@ -14,7 +14,7 @@ use serde::Serialize;
 use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
-use std::os::unix::fs::FileExt;
+use std::os::unix::fs::{FileExt, MetadataExt};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, LazyLock};
 use tokio::sync::mpsc;
@@ -73,6 +73,16 @@ impl StagingFiles {
         record: &[u8],
     ) -> Result<i64> {
         let key = (dataset_id, index);
+        // Once per batch, check that a kept file is still the shard's: sealing removes it,
+        // and a rerun of the shard's failed jobs then stages into a new one.
+        let stale = !self.dirty.contains(&key)
+            && self
+                .open
+                .get(&key)
+                .is_some_and(|(file, _)| !file.metadata().is_ok_and(|m| m.nlink() > 0));
+        if stale {
+            self.open.remove(&key);
+        }
         if !self.open.contains_key(&key) {
             if self.open.len() >= MAX_OPEN_STAGING {
                 self.sync()?;
@@ -221,9 +231,11 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
     .await
     .map_err(|e| Error::Internal(format!("sealing task: {e}")))??;
     let mut tx = c.db.write.begin().await?;
-    sqlx::query(
+    // Only if the shard is still complete: a rerun of its failed jobs may have reopened it
+    // while the files were written; they are then rewritten when it completes again.
+    let sealed = sqlx::query(
         "UPDATE shards SET sealed_at = ?, points_rows = ?, points_bytes = ?, trajectories_bytes = ? \
-         WHERE dataset_id = ? AND idx = ?",
+         WHERE dataset_id = ? AND idx = ? AND remaining = 0 AND sealed_at IS NULL",
     )
     .bind(now_ms())
     .bind(written.points_rows)
@@ -232,7 +244,16 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
     .bind(dataset_id)
     .bind(index)
     .execute(&mut *tx)
-    .await?;
+    .await?
+    .rows_affected();
+    if sealed == 0 {
+        tracing::info!(
+            dataset_id,
+            index,
+            "shard reopened while sealing; it seals again when complete"
+        );
+        return Ok(());
+    }
     sqlx::query(
         "UPDATE datasets SET state = 'completed', finished_at = ? WHERE id = ? AND state = 'running' \
          AND NOT EXISTS (SELECT 1 FROM shards WHERE dataset_id = ? AND sealed_at IS NULL)",
@@ -428,7 +449,7 @@ fn write_atomically(
     Ok(rows)
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct ShardView {
     pub index: i64,
     pub first_trajectory: i64,
@@ -497,4 +518,121 @@ pub async fn sealed_file(
             "sealed shard {index} of dataset {dataset_id}"
         ))),
     }
+}
+
+/// Rebuilds a sealed shard's staging file from its points Parquet file and points the
+/// shard's converged results at it, so that the shard can take more results and seal again
+/// (a rerun of its failed jobs). Runs inside the caller's write transaction: no job of the
+/// shard can be leased or recorded meanwhile, and a failure changes nothing stored (the
+/// rebuilt file of a shard still sealed is never read).
+pub async fn restore_staging(
+    c: &Coordinator,
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset_id: i64,
+    index: i64,
+) -> Result<()> {
+    let (first, count): (i64, i64) = sqlx::query_as(
+        "SELECT first_trajectory, trajectories FROM shards WHERE dataset_id = ? AND idx = ?",
+    )
+    .bind(dataset_id)
+    .bind(index)
+    .fetch_one(&mut **tx)
+    .await?;
+    let converged: Vec<i64> = sqlx::query_scalar(
+        "SELECT trajectory_id FROM results WHERE dataset_id = ? AND trajectory_id >= ? \
+         AND trajectory_id < ? AND status = 'converged' ORDER BY trajectory_id",
+    )
+    .bind(dataset_id)
+    .bind(first)
+    .bind(first + count)
+    .fetch_all(&mut **tx)
+    .await?;
+    let points = c.spec(dataset_id).await?.points();
+    let data_dir = c.config.data_dir.clone();
+    let offsets =
+        tokio::task::spawn_blocking(move || rebuild_staging(&data_dir, dataset_id, index, points))
+            .await
+            .map_err(|e| Error::Internal(format!("staging rebuild task: {e}")))??;
+    let restored: Vec<i64> = offsets.iter().map(|(id, _)| *id).collect();
+    if restored != converged {
+        return Err(Error::Internal(format!(
+            "shard {index} of dataset {dataset_id}: its points file holds {} trajectories, the \
+             database {} converged ones",
+            restored.len(),
+            converged.len()
+        )));
+    }
+    for (trajectory_id, offset) in offsets {
+        sqlx::query(
+            "UPDATE results SET staging_offset = ? WHERE dataset_id = ? AND trajectory_id = ?",
+        )
+        .bind(offset)
+        .bind(dataset_id)
+        .bind(trajectory_id)
+        .execute(&mut **tx)
+        .await?;
+    }
+    Ok(())
+}
+
+/// Writes the staging file of a sealed shard back from its points file (through `*.tmp`,
+/// fsync and rename); returns each trajectory's record offset, by trajectory id.
+fn rebuild_staging(
+    data_dir: &Path,
+    dataset_id: i64,
+    index: i64,
+    points: usize,
+) -> Result<Vec<(i64, i64)>> {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float64Type, Int64Type};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let points_path = shard_path(data_dir, dataset_id, index, "points");
+    let file = File::open(&points_path).map_err(|e| Error::io(&points_path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
+    let staging = staging_path(data_dir, dataset_id, index);
+    let tmp = staging.with_extension("staging.tmp");
+    let out = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let mut writer = std::io::BufWriter::new(&out);
+    let record_bytes = (POINT_VALUES * 8) as i64;
+    let mut offsets: Vec<(i64, i64)> = Vec::new();
+    let mut seen = 0usize;
+    let mut written = 0i64;
+    let bad = |what: String| Error::Internal(format!("{}: {what}", points_path.display()));
+    for batch in reader {
+        let batch = batch.map_err(|e| bad(e.to_string()))?;
+        let ids = batch.column(0).as_primitive::<Int64Type>();
+        // t, the five states, the two controls: the staging record's order.
+        let values: Vec<_> = (2..2 + POINT_VALUES)
+            .map(|k| batch.column(k).as_primitive::<Float64Type>())
+            .collect();
+        for row in 0..batch.num_rows() {
+            let id = ids.value(row);
+            if offsets.last().map(|(last, _)| *last) != Some(id) {
+                if !offsets.is_empty() && seen != points {
+                    return Err(bad(format!("a trajectory has {seen} of {points} points")));
+                }
+                offsets.push((id, written));
+                seen = 0;
+            }
+            for column in &values {
+                writer
+                    .write_all(&column.value(row).to_le_bytes())
+                    .map_err(|e| Error::io(&tmp, e))?;
+            }
+            written += record_bytes;
+            seen += 1;
+        }
+    }
+    if !offsets.is_empty() && seen != points {
+        return Err(bad(format!("a trajectory has {seen} of {points} points")));
+    }
+    writer.flush().map_err(|e| Error::io(&tmp, e))?;
+    drop(writer);
+    out.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, &staging).map_err(|e| Error::io(&staging, e))?;
+    let dir = dataset_dir(data_dir, dataset_id);
+    File::open(&dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| Error::io(&dir, e))?;
+    Ok(offsets)
 }

@@ -333,10 +333,22 @@ pub fn stored_spec(text: &str) -> Result<SweepSpec> {
 /// dataset must exist and not be cancelled; cells of a dataset still running wait for it.
 pub async fn create(db: &Db, spec: &SweepSpec) -> Result<i64> {
     let mut tx = db.write.begin().await?;
+    let id = create_in(&mut tx, spec, 0).await?;
+    tx.commit().await?;
+    Ok(id)
+}
+
+/// [`create`] inside the caller's transaction (which can then record an idempotency key
+/// with it), at a queue priority.
+pub async fn create_in(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    spec: &SweepSpec,
+    priority: i64,
+) -> Result<i64> {
     for (i, &dataset_id) in spec.datasets.iter().enumerate() {
         let state: Option<String> = sqlx::query_scalar("SELECT state FROM datasets WHERE id = ?")
             .bind(dataset_id)
-            .fetch_optional(&mut *tx)
+            .fetch_optional(&mut **tx)
             .await?;
         match state.as_deref() {
             None => {
@@ -355,12 +367,13 @@ pub async fn create(db: &Db, spec: &SweepSpec) -> Result<i64> {
         }
     }
     let id: i64 = sqlx::query_scalar(
-        "INSERT INTO sweeps (name, spec, state, created_at) VALUES (?, ?, 'running', ?) RETURNING id",
+        "INSERT INTO sweeps (name, spec, state, created_at, priority) VALUES (?, ?, 'running', ?, ?) RETURNING id",
     )
     .bind(&spec.name)
     .bind(spec.to_json().to_string())
     .bind(now_ms())
-    .fetch_one(&mut *tx)
+    .bind(priority)
+    .fetch_one(&mut **tx)
     .await?;
     let cells = spec.cells();
     for (chunk_index, chunk) in cells.chunks(200).enumerate() {
@@ -379,7 +392,7 @@ pub async fn create(db: &Db, spec: &SweepSpec) -> Result<i64> {
                 .bind(cell.spec.layers as i64)
                 .bind(cell.spec.activation.to_string());
         }
-        q.execute(&mut *tx).await?;
+        q.execute(&mut **tx).await?;
         let sql = format!(
             "INSERT INTO training_jobs (sweep_id, cell, kind, state) VALUES {}",
             value_rows(chunk.len(), 4)
@@ -392,13 +405,12 @@ pub async fn create(db: &Db, spec: &SweepSpec) -> Result<i64> {
                 .bind("train")
                 .bind("queued");
         }
-        q.execute(&mut *tx).await?;
+        q.execute(&mut **tx).await?;
     }
-    tx.commit().await?;
     Ok(id)
 }
 
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
 pub struct CellCounts {
     pub total: i64,
     pub queued: i64,
@@ -410,7 +422,7 @@ pub struct CellCounts {
     pub evaluated: i64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct BestCell {
     pub dataset_id: i64,
     pub objective: String,
@@ -421,15 +433,20 @@ pub struct BestCell {
     pub test_mae_normalised: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct SweepView {
     pub id: i64,
     pub name: String,
+    /// `running`, `completed` or `cancelled`.
     pub state: String,
+    /// Training-queue priority: higher first, oldest first within a priority.
+    pub priority: i64,
     pub created_at: i64,
     pub finished_at: Option<i64>,
     pub datasets: Vec<i64>,
+    #[schema(value_type = Object)]
     pub grid: Value,
+    #[schema(value_type = Object)]
     pub training: Value,
     pub cells: CellCounts,
     /// Lowest test MAE so far, per dataset and activation.
@@ -437,13 +454,13 @@ pub struct SweepView {
 }
 
 pub async fn view(db: &Db, id: i64) -> Result<SweepView> {
-    let row: Option<(String, String, String, i64, Option<i64>)> = sqlx::query_as(
-        "SELECT name, spec, state, created_at, finished_at FROM sweeps WHERE id = ?",
+    let row: Option<(String, String, String, i64, Option<i64>, i64)> = sqlx::query_as(
+        "SELECT name, spec, state, created_at, finished_at, priority FROM sweeps WHERE id = ?",
     )
     .bind(id)
     .fetch_optional(&db.read)
     .await?;
-    let Some((name, spec, state, created_at, finished_at)) = row else {
+    let Some((name, spec, state, created_at, finished_at, priority)) = row else {
         return Err(Error::NotFound(format!("sweep {id}")));
     };
     let spec: Value = serde_json::from_str(&spec).map_err(|e| Error::Internal(e.to_string()))?;
@@ -501,6 +518,7 @@ pub async fn view(db: &Db, id: i64) -> Result<SweepView> {
         id,
         name,
         state,
+        priority,
         created_at,
         finished_at,
         datasets: serde_json::from_value(spec["datasets"].clone())
@@ -521,14 +539,78 @@ pub fn objective_of(dataset_spec: &str) -> String {
 }
 
 pub async fn list(db: &Db) -> Result<Vec<SweepView>> {
-    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id")
+    Ok(list_page(db, i64::MAX, 0).await?.1)
+}
+
+/// The total count and one page of sweeps, oldest first.
+pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<SweepView>)> {
+    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sweeps")
+        .fetch_one(&db.read)
+        .await?;
+    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id LIMIT ? OFFSET ?")
+        .bind(limit)
+        .bind(offset)
         .fetch_all(&db.read)
         .await?;
     let mut views = Vec::with_capacity(ids.len());
     for id in ids {
         views.push(view(db, id).await?);
     }
-    Ok(views)
+    Ok((total, views))
+}
+
+/// Changes the sweep's training-queue priority.
+pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
+    let changed = sqlx::query("UPDATE sweeps SET priority = ? WHERE id = ?")
+        .bind(priority)
+        .bind(id)
+        .execute(&db.write)
+        .await?
+        .rows_affected();
+    if changed == 0 {
+        return Err(Error::NotFound(format!("sweep {id}")));
+    }
+    Ok(())
+}
+
+/// Re-queues the sweep's training and evaluation jobs that ran out of attempts, with a
+/// fresh attempt budget; a completed sweep runs again until they finish. Refused (409) for
+/// a cancelled sweep.
+pub async fn rerun_failed(db: &Db, id: i64) -> Result<crate::dataset::Rerun> {
+    let mut tx = db.write.begin().await?;
+    let state: Option<String> = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+    match state.as_deref() {
+        None => return Err(Error::NotFound(format!("sweep {id}"))),
+        Some("cancelled") => {
+            return Err(Error::Conflict(format!(
+                "sweep {id} was cancelled; its jobs do not run again"
+            )));
+        }
+        Some(_) => {}
+    }
+    let requeued = sqlx::query(
+        "UPDATE training_jobs SET state = 'queued', attempts = 0, last_error = NULL, trainer_id = NULL, \
+         lease_expires_at = NULL, started_at = NULL, finished_at = NULL WHERE sweep_id = ? AND state = 'failed'",
+    )
+    .bind(id)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected() as i64;
+    if requeued > 0 {
+        sqlx::query("UPDATE sweeps SET state = 'running', finished_at = NULL WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+    }
+    tx.commit().await?;
+    tracing::info!(id, requeued, "failed jobs of sweep re-queued");
+    Ok(crate::dataset::Rerun {
+        requeued_jobs: requeued,
+        ..Default::default()
+    })
 }
 
 /// Stops handing out the sweep's jobs; trained cells and their models stay.
@@ -561,7 +643,7 @@ pub async fn cancel(db: &Db, id: i64) -> Result<()> {
     Ok(())
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct EpochView {
     pub epoch: i64,
     pub train_loss: f64,
@@ -571,7 +653,7 @@ pub struct EpochView {
     pub improved: bool,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct CellView {
     pub cell: i64,
     pub dataset_id: i64,
@@ -587,19 +669,24 @@ pub struct CellView {
     pub epochs: i64,
     pub best_epoch: Option<i64>,
     pub best_validation_loss: Option<f64>,
+    #[schema(value_type = Option<Object>)]
     pub test: Option<Value>,
     /// queued, running, done, failed, or null before training finishes.
     pub evaluation_state: Option<String>,
+    #[schema(value_type = Option<Object>)]
     pub model_urls: Option<Value>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct CellDetail {
     #[serde(flatten)]
     pub cell: CellView,
     pub history: Vec<EpochView>,
+    #[schema(value_type = Option<Object>)]
     pub lr_finder: Option<Value>,
+    #[schema(value_type = Option<Object>)]
     pub stop_reason: Option<Value>,
+    #[schema(value_type = Option<Object>)]
     pub evaluation: Option<Value>,
 }
 
@@ -674,13 +761,29 @@ fn cell_view(sweep_id: i64, row: &CellRow) -> CellView {
 }
 
 pub async fn cells(db: &Db, sweep_id: i64) -> Result<Vec<CellView>> {
+    Ok(cells_page(db, sweep_id, i64::MAX, 0).await?.1)
+}
+
+/// The cell count and one page of the sweep's cells, by index.
+pub async fn cells_page(
+    db: &Db,
+    sweep_id: i64,
+    limit: i64,
+    offset: i64,
+) -> Result<(i64, Vec<CellView>)> {
     view(db, sweep_id).await?;
-    let sql = format!("{CELL_SELECT} ORDER BY c.idx");
+    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM cells WHERE sweep_id = ?")
+        .bind(sweep_id)
+        .fetch_one(&db.read)
+        .await?;
+    let sql = format!("{CELL_SELECT} ORDER BY c.idx LIMIT ? OFFSET ?");
     let rows: Vec<CellRow> = sqlx::query_as(AssertSqlSafe(sql))
         .bind(sweep_id)
+        .bind(limit)
+        .bind(offset)
         .fetch_all(&db.read)
         .await?;
-    Ok(rows.iter().map(|r| cell_view(sweep_id, r)).collect())
+    Ok((total, rows.iter().map(|r| cell_view(sweep_id, r)).collect()))
 }
 
 pub async fn cell(db: &Db, sweep_id: i64, idx: i64) -> Result<CellDetail> {

@@ -69,8 +69,9 @@ async fn check_alive(tx: &mut Transaction<'_, Sqlite>, trainer_id: i64) -> Resul
     }
 }
 
-/// A heartbeat, and with `want_job` the next job: evaluations first (they finish what is
-/// already trained), then cells whose dataset is complete, oldest first.
+/// A heartbeat, and with `want_job` the next job: sweeps by priority (higher first), then
+/// within a priority evaluations first (they finish what is already trained), then cells
+/// whose dataset is complete, oldest first.
 pub async fn lease(
     c: &Coordinator,
     trainer_id: u64,
@@ -113,7 +114,7 @@ pub async fn lease(
            SELECT j.id FROM training_jobs j JOIN cells c ON c.sweep_id = j.sweep_id AND c.idx = j.cell \
            JOIN datasets d ON d.id = c.dataset_id JOIN sweeps s ON s.id = j.sweep_id \
            WHERE j.state = 'queued' AND s.state = 'running' AND (j.kind = 'evaluate' OR d.state = 'completed') \
-           ORDER BY j.kind = 'evaluate' DESC, j.id LIMIT 1) \
+           ORDER BY s.priority DESC, j.kind = 'evaluate' DESC, j.id LIMIT 1) \
          RETURNING id, lease_id, kind, sweep_id, cell",
     )
     .bind(trainer_id)
@@ -605,7 +606,7 @@ pub async fn sweep(
     Ok(())
 }
 
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
 pub struct TrainerView {
     pub id: i64,
     pub host: String,
@@ -614,6 +615,7 @@ pub struct TrainerView {
     pub state: String,
     pub seconds_since_last_poll: f64,
     /// What it is working on now.
+    #[schema(value_type = Option<Object>)]
     pub job: Option<serde_json::Value>,
     pub jobs_done: i64,
 }

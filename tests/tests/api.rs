@@ -375,3 +375,653 @@ async fn attempts_are_capped_results_are_idempotent_and_expiries_are_counted() {
     assert!(client.submit(submit).await.unwrap().into_inner().duplicate);
     assert_eq!(c.progress(fine)["progress"]["done"], 4);
 }
+
+/// `(status, headers, JSON body)` of a request with extra headers (the token included).
+fn call(
+    c: &Coordinator,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    headers: &[(&str, &str)],
+) -> (u16, Vec<(String, String)>, Value) {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let url = format!("{}{path}", c.http);
+    let auth = c.token.as_ref().map(|t| format!("Bearer {t}"));
+    let mut all: Vec<(&str, &str)> = headers.to_vec();
+    if let Some(a) = &auth {
+        all.push(("Authorization", a));
+    }
+    let response = match method {
+        "GET" => {
+            let mut r = agent.get(&url);
+            for (k, v) in &all {
+                r = r.header(*k, *v);
+            }
+            r.call()
+        }
+        "DELETE" => {
+            let mut r = agent.delete(&url);
+            for (k, v) in &all {
+                r = r.header(*k, *v);
+            }
+            r.call()
+        }
+        _ => {
+            let mut r = agent.post(&url).header("Content-Type", "application/json");
+            for (k, v) in &all {
+                r = r.header(*k, *v);
+            }
+            r.send(body.unwrap_or(""))
+        }
+    }
+    .expect("the coordinator answers");
+    let status = response.status().as_u16();
+    let headers = response
+        .headers()
+        .iter()
+        .map(|(k, v)| (k.as_str().to_owned(), v.to_str().unwrap_or("").to_owned()))
+        .collect();
+    let text = response.into_body().read_to_string().unwrap_or_default();
+    (
+        status,
+        headers,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
+}
+
+fn header<'a>(headers: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    headers
+        .iter()
+        .find(|(k, _)| k.eq_ignore_ascii_case(name))
+        .map(|(_, v)| v.as_str())
+}
+
+fn sweep_of(dataset: i64) -> Value {
+    json!({"name": "s", "datasets": [dataset], "grid": {"units": [4], "layers": [1], "activations": ["relu"]}})
+}
+
+#[test]
+fn openapi_documents_every_route_and_each_answers() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let doc = c.get("/api/v1/openapi.json");
+    assert!(
+        doc["openapi"].as_str().is_some_and(|v| v.starts_with("3.")),
+        "{}",
+        doc["openapi"]
+    );
+    let paths = doc["paths"].as_object().expect("paths");
+    let mut operations = 0;
+    for (path, item) in paths {
+        for method in ["get", "post", "put", "delete", "patch"] {
+            if item.get(method).is_none() {
+                continue;
+            }
+            operations += 1;
+            if path == "/api/v1/events" {
+                // A stream that stays open for a minute; the dashboard tests read it.
+                continue;
+            }
+            // Unknown ids: every route must be mounted (no route-level 404 or 405), and no
+            // call may create anything.
+            let concrete = path
+                .replace("{id}", "999")
+                .replace("{cell}", "0")
+                .replace("{index}", "0")
+                .replace("{kind}", "points")
+                .replace("{file}", "model.safetensors");
+            let (status, _, body) = call(&c, &method.to_uppercase(), &concrete, Some(""), &[]);
+            assert_ne!(status, 405, "{method} {concrete}: {body}");
+            assert!(
+                !body["error"]
+                    .as_str()
+                    .is_some_and(|e| e.starts_with("route ")),
+                "{method} {concrete} is documented but not mounted: {body}"
+            );
+        }
+    }
+    assert!(operations >= 25, "only {operations} operations documented");
+    for path in [
+        "/api/v1/datasets",
+        "/api/v1/datasets/{id}/rerun-failed",
+        "/api/v1/datasets/{id}/priority",
+        "/api/v1/sweeps/{id}/cells",
+        "/api/v1/workers",
+        "/api/v1/trainers",
+        "/api/v1/openapi.json",
+        "/metrics",
+    ] {
+        assert!(paths.contains_key(path), "{path} is not documented");
+    }
+    assert_eq!(c.get("/api/v1/datasets"), json!([]), "nothing was created");
+}
+
+#[test]
+fn errors_share_one_json_shape_even_from_the_router() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let id = c.create_dataset(&good());
+    let cases: Vec<(&str, String, u16, Option<&str>)> = vec![
+        ("GET", "/api/v1/nowhere".into(), 404, None),
+        ("GET", "/nowhere".into(), 404, None),
+        ("DELETE", "/api/v1/datasets".into(), 405, None),
+        ("GET", format!("/api/v1/datasets/{id}/cancel"), 405, None),
+        (
+            "GET",
+            format!("/api/v1/datasets/{id}/timeline?buckets=many"),
+            400,
+            Some("buckets"),
+        ),
+        (
+            "GET",
+            format!("/api/v1/datasets/{id}/failures?limit=2&offset=-1"),
+            400,
+            Some("offset"),
+        ),
+        ("GET", "/api/v1/datasets?limit=0".into(), 400, Some("limit")),
+        ("GET", "/api/v1/sweeps?offset=x".into(), 400, Some("offset")),
+    ];
+    for (method, path, status, field) in cases {
+        let (got, headers, body) = call(&c, method, &path, None, &[]);
+        assert_eq!(got, status, "{method} {path}: {body}");
+        assert!(
+            header(&headers, "content-type").is_some_and(|t| t.starts_with("application/json")),
+            "{method} {path}: {headers:?}"
+        );
+        assert!(body["error"].is_string(), "{method} {path}: {body}");
+        assert_eq!(body["field"].as_str(), field, "{method} {path}: {body}");
+    }
+}
+
+#[test]
+fn lists_page_with_limit_and_offset() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let ids: Vec<i64> = (0..3).map(|_| c.create_dataset(&good())).collect();
+    // Without parameters: every item, as before paging.
+    let (status, headers, all) = call(&c, "GET", "/api/v1/datasets", None, &[]);
+    assert_eq!(status, 200);
+    assert_eq!(all.as_array().unwrap().len(), 3);
+    assert_eq!(header(&headers, "x-total-count"), Some("3"));
+    assert_eq!(header(&headers, "link"), None);
+    let (_, headers, first) = call(&c, "GET", "/api/v1/datasets?limit=2", None, &[]);
+    let got: Vec<i64> = first
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["id"].as_i64().unwrap())
+        .collect();
+    assert_eq!(got, ids[..2]);
+    assert_eq!(header(&headers, "x-total-count"), Some("3"));
+    assert_eq!(
+        header(&headers, "link"),
+        Some("</api/v1/datasets?limit=2&offset=2>; rel=\"next\"")
+    );
+    let (_, headers, rest) = call(&c, "GET", "/api/v1/datasets?limit=2&offset=2", None, &[]);
+    assert_eq!(rest.as_array().unwrap().len(), 1);
+    assert_eq!(rest[0]["id"], ids[2]);
+    assert_eq!(header(&headers, "link"), None);
+    let (_, _, past) = call(&c, "GET", "/api/v1/datasets?offset=10", None, &[]);
+    assert_eq!(past, json!([]));
+
+    let sweep = c.create_sweep(&json!({"datasets": [ids[0]], "grid": {"units": [4, 8, 16], "layers": [1], "activations": ["relu"]}}));
+    let (_, headers, cells) = call(
+        &c,
+        "GET",
+        &format!("/api/v1/sweeps/{sweep}/cells?offset=1&limit=1"),
+        None,
+        &[],
+    );
+    assert_eq!(cells.as_array().unwrap().len(), 1);
+    assert_eq!(cells[0]["cell"], 1);
+    assert_eq!(header(&headers, "x-total-count"), Some("3"));
+    for list in ["/api/v1/sweeps", "/api/v1/workers", "/api/v1/trainers"] {
+        let (status, headers, body) = call(&c, "GET", &format!("{list}?limit=1"), None, &[]);
+        assert_eq!(status, 200, "{list}: {body}");
+        assert!(header(&headers, "x-total-count").is_some(), "{list}");
+        for bad in ["limit=1001", "limit=-1", "limit=", "offset=1.5"] {
+            let (status, _, body) = call(&c, "GET", &format!("{list}?{bad}"), None, &[]);
+            assert_eq!(status, 400, "{list}?{bad}: {body}");
+            assert_eq!(body["field"], bad.split('=').next().unwrap(), "{body}");
+        }
+    }
+}
+
+#[test]
+fn idempotency_keys_make_creation_retries_safe_across_restarts() {
+    let dir = temp_dir();
+    let mut c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let body = good().to_string();
+    let key = [("Idempotency-Key", "retry-1")];
+    let (status, headers, first) = call(&c, "POST", "/api/v1/datasets", Some(&body), &key);
+    assert_eq!(status, 201, "{first}");
+    assert_eq!(header(&headers, "idempotent-replayed"), None);
+    // The same request, even spelt differently (defaults made explicit), is a replay.
+    let mut explicit = good();
+    explicit["job_size"] = json!(8);
+    for again in [body.clone(), explicit.to_string()] {
+        let (status, headers, replay) = call(&c, "POST", "/api/v1/datasets", Some(&again), &key);
+        assert_eq!(status, 200, "{replay}");
+        assert_eq!(replay["id"], first["id"]);
+        assert_eq!(header(&headers, "idempotent-replayed"), Some("true"));
+    }
+    let (status, _, conflict) = call(
+        &c,
+        "POST",
+        "/api/v1/datasets",
+        Some(&with("seed", json!(2)).to_string()),
+        &key,
+    );
+    assert_eq!(status, 409, "{conflict}");
+    assert_eq!(conflict["field"], "Idempotency-Key");
+    let long = "k".repeat(256);
+    for bad in [long.as_str(), "two words"] {
+        let (status, _, answer) = call(
+            &c,
+            "POST",
+            "/api/v1/datasets",
+            Some(&body),
+            &[("Idempotency-Key", bad)],
+        );
+        assert_eq!(status, 400, "{answer}");
+        assert_eq!(answer["field"], "Idempotency-Key");
+    }
+    assert_eq!(c.get("/api/v1/datasets").as_array().unwrap().len(), 1);
+
+    // Sweeps too, and the records survive a restart.
+    let sweep = sweep_of(first["id"].as_i64().unwrap()).to_string();
+    let sweep_key = [("Idempotency-Key", "sweep-1")];
+    let (status, _, s1) = call(&c, "POST", "/api/v1/sweeps", Some(&sweep), &sweep_key);
+    assert_eq!(status, 201, "{s1}");
+    c.restart();
+    let (status, _, replay) = call(&c, "POST", "/api/v1/datasets", Some(&body), &key);
+    assert_eq!((status, &replay["id"]), (200, &first["id"]), "{replay}");
+    let (status, _, s2) = call(&c, "POST", "/api/v1/sweeps", Some(&sweep), &sweep_key);
+    assert_eq!((status, &s2["id"]), (200, &s1["id"]), "{s2}");
+    // The same key on the other route is a different key.
+    let (status, _, other) = call(&c, "POST", "/api/v1/sweeps", Some(&sweep), &key);
+    assert_eq!(status, 201, "{other}");
+    assert_eq!(c.get("/api/v1/datasets").as_array().unwrap().len(), 1);
+    assert_eq!(c.get("/api/v1/sweeps").as_array().unwrap().len(), 2);
+}
+
+#[tokio::test]
+async fn priority_orders_the_queue_and_changes_with_validation() {
+    let dir = temp_dir();
+    let c = tokio::task::spawn_blocking({
+        let path = dir.path().join("data");
+        move || Coordinator::start(&path, Some(TOKEN), &[])
+    })
+    .await
+    .unwrap();
+    let spec = json!({"objective": "qoc", "trajectories": 2, "nodes": 3, "seed": 2, "job_size": 1});
+    let older = c.create_dataset(&spec);
+    let mut urgent = spec.clone();
+    urgent["priority"] = json!(5);
+    let (status, _, newer) = call(
+        &c,
+        "POST",
+        "/api/v1/datasets",
+        Some(&urgent.to_string()),
+        &[],
+    );
+    assert_eq!(status, 201, "{newer}");
+    assert_eq!(newer["priority"], 5);
+    assert!(newer["spec"].get("priority").is_none(), "{newer}");
+    let newer = newer["id"].as_i64().unwrap();
+    // Bad priorities are 400 naming the field, and change nothing.
+    for bad in [
+        json!({"priority": "high"}),
+        json!({"priority": 1.5}),
+        json!({}),
+        json!({"priority": 2, "x": 1}),
+        json!({"priority": 10_000_000}),
+    ] {
+        let (status, _, body) = call(
+            &c,
+            "POST",
+            &format!("/api/v1/datasets/{older}/priority"),
+            Some(&bad.to_string()),
+            &[],
+        );
+        assert_eq!(status, 400, "{bad}: {body}");
+        assert!(
+            body["field"] == "priority" || body["field"] == "x",
+            "{bad}: {body}"
+        );
+    }
+    let mut bad_create = spec.clone();
+    bad_create["priority"] = json!("soon");
+    let (status, _, body) = call(
+        &c,
+        "POST",
+        "/api/v1/datasets",
+        Some(&bad_create.to_string()),
+        &[],
+    );
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (400, Some("priority")),
+        "{body}"
+    );
+    assert_eq!(c.progress(older)["priority"], 0);
+    assert_eq!(c.get("/api/v1/datasets").as_array().unwrap().len(), 2);
+
+    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let worker_id = client
+        .register(register(PROTOCOL_VERSION, 1))
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id;
+    let mut lease_one = async || {
+        client
+            .lease(LeaseRequest {
+                worker_id,
+                max_jobs: 1,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .jobs
+            .remove(0)
+            .dataset_id as i64
+    };
+    assert_eq!(
+        lease_one().await,
+        newer,
+        "the later, higher-priority dataset first"
+    );
+    let (status, _, raised) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/datasets/{older}/priority"),
+        Some(r#"{"priority": 9}"#),
+        &[],
+    );
+    assert_eq!((status, &raised["priority"]), (200, &json!(9)), "{raised}");
+    assert_eq!(lease_one().await, older, "raised above the other");
+    assert_eq!(
+        lease_one().await,
+        older,
+        "oldest job first within the dataset"
+    );
+    assert_eq!(lease_one().await, newer);
+}
+
+#[test]
+fn a_worker_solves_the_later_higher_priority_dataset_first() {
+    let dir = temp_dir();
+    let c = Coordinator::start(
+        &dir.path().join("data"),
+        Some(TOKEN),
+        &system_tests::FAST_TIMINGS,
+    );
+    let spec =
+        json!({"objective": "qoc", "trajectories": 24, "nodes": 8, "seed": 3, "job_size": 4});
+    let older = c.create_dataset(&spec);
+    let mut urgent = spec.clone();
+    urgent["seed"] = json!(4);
+    urgent["priority"] = json!(1);
+    let (status, _, newer) = call(
+        &c,
+        "POST",
+        "/api/v1/datasets",
+        Some(&urgent.to_string()),
+        &[],
+    );
+    assert_eq!(status, 201, "{newer}");
+    let newer = newer["id"].as_i64().unwrap();
+    let _worker = c.spawn_worker(1);
+    system_tests::wait_until(
+        std::time::Duration::from_secs(120),
+        "both datasets to complete",
+        || {
+            [older, newer]
+                .iter()
+                .all(|&id| c.progress(id)["state"] == "completed")
+        },
+    );
+    let (a, b) = (c.progress(older), c.progress(newer));
+    assert!(
+        b["first_done_at_ms"].as_i64() <= a["first_done_at_ms"].as_i64(),
+        "the higher-priority dataset started later: {a} {b}"
+    );
+    assert!(
+        b["finished_at_ms"].as_i64() <= a["finished_at_ms"].as_i64(),
+        "the higher-priority dataset finished later: {a} {b}"
+    );
+}
+
+fn graded(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
+    let v = trajectory_id as f64;
+    v1::TrajectoryResult {
+        x: (0..5 * points).map(|k| v + k as f64 * 1e-3).collect(),
+        ..converged(trajectory_id, points)
+    }
+}
+
+#[tokio::test]
+async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
+    let dir = temp_dir();
+    let c = tokio::task::spawn_blocking({
+        let path = dir.path().join("data");
+        move || Coordinator::start(&path, Some(TOKEN), &["--max-attempts", "1"])
+    })
+    .await
+    .unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let worker_id = client
+        .register(register(PROTOCOL_VERSION, 1))
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id;
+    let spec = json!({"objective": "qoc", "trajectories": 4, "nodes": 3, "seed": 2, "job_size": 2});
+    let id = c.create_dataset(&spec);
+    let (_, _, nothing) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/datasets/{id}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(nothing["requeued_jobs"], 0, "{nothing}");
+    let jobs = client
+        .lease(LeaseRequest {
+            worker_id,
+            max_jobs: 2,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(jobs.len(), 2);
+    let ids = |job: &v1::Job| -> Vec<u64> {
+        job.initial_states.iter().map(|s| s.trajectory_id).collect()
+    };
+    let submit = |job: &v1::Job| v1::SubmitRequest {
+        worker_id,
+        job_id: job.job_id,
+        lease_id: job.lease_id,
+        results: ids(job).into_iter().map(|i| graded(i, 5)).collect(),
+    };
+    client.submit(submit(&jobs[0])).await.unwrap();
+    let ack = client
+        .report_failure(v1::FailureReport {
+            worker_id,
+            job_id: jobs[1].job_id,
+            lease_id: jobs[1].lease_id,
+            reason: "test".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(ack.job_failed);
+    let c = tokio::task::spawn_blocking(move || {
+        system_tests::wait_until(
+            std::time::Duration::from_secs(20),
+            "the shard to seal",
+            || c.progress(id)["state"] == "completed",
+        );
+        c
+    })
+    .await
+    .unwrap();
+    assert_eq!(c.progress(id)["progress"]["failed"], 2);
+
+    let (status, _, rerun) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/datasets/{id}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(status, 200, "{rerun}");
+    assert_eq!(
+        rerun,
+        json!({"requeued_jobs": 1, "requeued_trajectories": 2, "reopened_shards": 1})
+    );
+    let view = c.progress(id);
+    assert_eq!(view["state"], "running", "{view}");
+    assert_eq!(
+        (
+            view["progress"]["failed"].as_i64(),
+            view["progress"]["queued"].as_i64(),
+            view["progress"]["shards_sealed"].as_i64()
+        ),
+        (Some(0), Some(2), Some(0)),
+        "{view}"
+    );
+    assert_eq!(
+        c.get(&format!("/api/v1/datasets/{id}/shards")),
+        json!([]),
+        "a reopened shard is not served"
+    );
+
+    let again = client
+        .lease(LeaseRequest {
+            worker_id,
+            max_jobs: 2,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(again.len(), 1);
+    assert_eq!(again[0].job_id, jobs[1].job_id);
+    client.submit(submit(&again[0])).await.unwrap();
+    let c = tokio::task::spawn_blocking(move || {
+        system_tests::wait_until(
+            std::time::Duration::from_secs(20),
+            "the shard to seal again",
+            || c.progress(id)["state"] == "completed",
+        );
+        c
+    })
+    .await
+    .unwrap();
+    let view = c.progress(id);
+    assert_eq!(
+        (
+            view["progress"]["done"].as_i64(),
+            view["progress"]["failed"].as_i64()
+        ),
+        (Some(4), Some(0)),
+        "{view}"
+    );
+    let shards = c.get(&format!("/api/v1/datasets/{id}/shards"));
+    let path = c.download(shards[0]["points_url"].as_str().unwrap(), dir.path());
+    let (_, batches) = system_tests::read_parquet(&path);
+    let column = |name: &str| -> Vec<f64> {
+        batches
+            .iter()
+            .flat_map(|b| {
+                b.column_by_name(name)
+                    .unwrap()
+                    .as_any()
+                    .downcast_ref::<arrow_array::Float64Array>()
+                    .unwrap()
+                    .values()
+                    .to_vec()
+            })
+            .collect()
+    };
+    let trajectory: Vec<i64> = batches
+        .iter()
+        .flat_map(|b| {
+            b.column_by_name("trajectory_id")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::Int64Array>()
+                .unwrap()
+                .values()
+                .to_vec()
+        })
+        .collect();
+    assert_eq!(
+        trajectory,
+        [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3]
+    );
+    // Every grid, the rebuilt ones of the first job included, is the one submitted.
+    let x = column("x");
+    for (row, &t) in trajectory.iter().enumerate() {
+        let point = row % 5;
+        assert_eq!(x[row], t as f64 + (5 * point) as f64 * 1e-3, "row {row}");
+    }
+
+    // A sweep that trains on the dataset freezes it; a cancelled dataset never reruns.
+    let sweep = c.create_sweep(&sweep_of(id));
+    let (_, _, sweep_rerun) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/sweeps/{sweep}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(sweep_rerun["requeued_jobs"], 0, "{sweep_rerun}");
+    let other = c.create_dataset(&good());
+    c.request(
+        "POST",
+        &format!("/api/v1/datasets/{other}/cancel"),
+        None,
+        Some(TOKEN),
+    );
+    let (status, _, body) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/datasets/{other}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(status, 409, "{body}");
+    let (status, _, _) = call(&c, "POST", "/api/v1/datasets/999/rerun-failed", None, &[]);
+    assert_eq!(status, 404);
+    c.request(
+        "POST",
+        &format!("/api/v1/sweeps/{sweep}/cancel"),
+        None,
+        Some(TOKEN),
+    );
+    let (status, _, body) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/sweeps/{sweep}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(status, 409, "{body}");
+}

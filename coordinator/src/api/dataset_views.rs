@@ -12,25 +12,28 @@
 //!   grid point) read back from the sealed shards' Parquet files, spread evenly over them.
 
 use super::AppState;
+use super::Query;
 use crate::db::now_ms;
+use crate::error::ErrorBody;
 use crate::{Coordinator, Error, Result, shard};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float64Type, Int64Type};
-use axum::extract::{Path, Query, State};
+use axum::Json;
+use axum::extract::{Path, State};
 use axum::response::IntoResponse;
-use axum::routing::get;
-use axum::{Json, Router};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use worker::dynamics::{NU, NX};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/{id}/timeline", get(timeline))
-        .route("/{id}/histogram", get(histogram))
-        .route("/{id}/failures", get(failures))
-        .route("/{id}/samples", get(samples))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(timeline))
+        .routes(routes!(histogram))
+        .routes(routes!(failures))
+        .routes(routes!(samples))
 }
 
 /// Path ids parse by hand so a malformed one is a 404 in the API's JSON shape.
@@ -54,12 +57,14 @@ fn bounded(value: Option<u64>, name: &str, default: u64, min: u64, max: u64) -> 
     Ok(n)
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct TimelineQuery {
+    /// Time buckets, 1..=1000 (default 60).
     buckets: Option<u64>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct TimelinePoint {
     /// End of the bucket, unix ms.
     t_ms: i64,
@@ -68,13 +73,24 @@ struct TimelinePoint {
     failed: i64,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Timeline {
     start_ms: i64,
     bucket_ms: i64,
     points: Vec<TimelinePoint>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/{id}/timeline",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id"), TimelineQuery),
+    responses(
+        (status = 200, description = "Cumulative converged / failed counts over time", body = Timeline),
+        (status = 400, description = "A bad query parameter, named in `field`", body = ErrorBody),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn timeline(
     State(c): State<AppState>,
     Path(raw): Path<String>,
@@ -121,12 +137,14 @@ async fn timeline(
     }))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct HistogramQuery {
+    /// Bins, 1..=500 (default 30).
     bins: Option<u64>,
 }
 
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
 struct Bin {
     lo_ms: f64,
     hi_ms: f64,
@@ -134,7 +152,7 @@ struct Bin {
     failed: u64,
 }
 
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
 struct Histogram {
     /// Trajectories with a solve time (jobs that ran out of attempts have none).
     count: usize,
@@ -206,6 +224,17 @@ fn build_histogram(mut times: Vec<(f64, bool)>, bins: usize) -> Histogram {
     h
 }
 
+#[utoipa::path(
+    get,
+    path = "/{id}/histogram",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id"), HistogramQuery),
+    responses(
+        (status = 200, description = "Solve times, converged and failed apart", body = Histogram),
+        (status = 400, description = "A bad query parameter, named in `field`", body = ErrorBody),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn histogram(
     State(c): State<AppState>,
     Path(raw): Path<String>,
@@ -222,13 +251,16 @@ async fn histogram(
     Ok(Json(build_histogram(rows, bins)))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct FailuresQuery {
+    /// Failed trajectories to list, 1..=1000 (default 100).
     limit: Option<u64>,
+    /// Failed trajectories to skip (default 0).
     offset: Option<u64>,
 }
 
-#[derive(Debug, Serialize, sqlx::FromRow)]
+#[derive(Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 struct Failure {
     trajectory_id: i64,
     status: String,
@@ -250,7 +282,7 @@ struct Failure {
     theta: f64,
 }
 
-#[derive(Debug, Serialize, sqlx::FromRow)]
+#[derive(Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 struct RetryingJob {
     job_id: i64,
     state: String,
@@ -260,7 +292,7 @@ struct RetryingJob {
     last_error: Option<String>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Failures {
     /// Non-converged trajectories in all.
     total: i64,
@@ -271,6 +303,17 @@ struct Failures {
     retrying_jobs: Vec<RetryingJob>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/{id}/failures",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id"), FailuresQuery),
+    responses(
+        (status = 200, description = "Non-converged trajectories, counts per status, and jobs waiting for another attempt", body = Failures),
+        (status = 400, description = "A bad query parameter, named in `field`", body = ErrorBody),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn failures(
     State(c): State<AppState>,
     Path(raw): Path<String>,
@@ -315,12 +358,14 @@ async fn failures(
     }))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 struct SamplesQuery {
+    /// Trajectories to return, 1..=32 (default 8).
     n: Option<u64>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Sample {
     trajectory_id: i64,
     cost: Option<f64>,
@@ -332,7 +377,7 @@ struct Sample {
     u: Vec<[f64; NU]>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Samples {
     dataset_id: i64,
     objective: String,
@@ -387,6 +432,17 @@ fn read_points(path: &std::path::Path, wanted: &[i64]) -> Result<HashMap<i64, Gr
     Ok(grids)
 }
 
+#[utoipa::path(
+    get,
+    path = "/{id}/samples",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id"), SamplesQuery),
+    responses(
+        (status = 200, description = "A few converged trajectories read back from the sealed shards", body = Samples),
+        (status = 400, description = "A bad query parameter, named in `field`", body = ErrorBody),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn samples(
     State(c): State<AppState>,
     Path(raw): Path<String>,

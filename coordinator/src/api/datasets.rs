@@ -1,23 +1,30 @@
-//! `/api/v1/datasets`: create, list, inspect, cancel, and the sealed shards.
+//! `/api/v1/datasets`: create, list, inspect, cancel, rerun failed jobs, change priority,
+//! and the sealed shards.
 
-use super::AppState;
-use crate::dataset::{self, DatasetSpec};
+use super::idempotency;
+use super::{AppState, Page};
+use crate::dataset::{self, DatasetSpec, DatasetView, Rerun};
+use crate::error::ErrorBody;
+use crate::shard::ShardView;
 use crate::{Error, Result, shard};
 use axum::Json;
-use axum::Router;
 use axum::body::Bytes;
-use axum::extract::{Path, State};
-use axum::http::StatusCode;
-use axum::response::IntoResponse;
-use axum::routing::{get, post};
+use axum::extract::{OriginalUri, Path, State};
+use axum::http::HeaderMap;
+use axum::response::{IntoResponse, Response};
+use serde_json::Value;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/", post(create).get(list))
-        .route("/{id}", get(show))
-        .route("/{id}/cancel", post(cancel))
-        .route("/{id}/shards", get(shards))
-        .route("/{id}/shards/{index}/{kind}", get(download))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create, list))
+        .routes(routes!(show))
+        .routes(routes!(cancel))
+        .routes(routes!(rerun_failed))
+        .routes(routes!(set_priority))
+        .routes(routes!(shards))
+        .routes(routes!(download))
 }
 
 /// Path ids are parsed by hand so a malformed one is a 404 in our JSON shape, not axum's
@@ -27,31 +34,210 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
         .map_err(|_| Error::NotFound(format!("{what} {raw:?}")))
 }
 
-async fn create(State(c): State<AppState>, body: Bytes) -> Result<impl IntoResponse> {
+/// The body of `POST /api/v1/datasets` (the stored spec is this, `priority` aside, with
+/// every default filled in).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub(super) struct DatasetRequest {
+    /// `qoc` (quadratic) or `toc` (time-optimal).
+    objective: String,
+    /// M, the number of trajectories, 1..=`--max-trajectories`.
+    trajectories: u64,
+    /// K, 3..=500; each trajectory has 2K−1 grid points.
+    nodes: u32,
+    /// Seed of the initial-state sampler.
+    seed: u64,
+    /// Per-state `[lower, upper]` overrides of the paper's box, e.g. `{"z": [-3, 3]}`.
+    #[schema(value_type = Option<Object>)]
+    bounds: Option<Value>,
+    /// Per-state target overrides (default the origin), e.g. `{"x": 1}`.
+    #[schema(value_type = Option<Object>)]
+    target: Option<Value>,
+    /// Trajectories per shard, 1..=50000 (default 1000).
+    shard_size: Option<u64>,
+    /// Trajectories per job, 1..=1000 (default 8).
+    job_size: Option<u64>,
+    /// Queue priority, ±1000000 (default 0): higher first, oldest first within a priority.
+    priority: Option<i64>,
+}
+
+/// Creates a dataset: its initial states are drawn and its jobs queued.
+///
+/// With an `Idempotency-Key`, a retry of the same request returns the dataset the first
+/// one created (200) and creates nothing; the key with a different request is a 409.
+#[utoipa::path(
+    post,
+    path = "/",
+    tag = "datasets",
+    params(("Idempotency-Key" = Option<String>, Header, description = "1..=255 visible ASCII characters; makes retrying the request safe")),
+    request_body(content = DatasetRequest, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = DatasetView),
+        (status = 200, description = "A retry with the same Idempotency-Key: the dataset it created", body = DatasetView),
+        (status = 400, description = "Bad request; `field` names the first bad field", body = ErrorBody),
+        (status = 409, description = "The Idempotency-Key was used for a different request", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
+    let key = super::idempotency_key(&headers)?;
+    let (body, priority) = super::split_priority(&body)?;
     let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
-    let id = dataset::create(&c.db, &spec).await?;
-    tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, "dataset created");
-    Ok((StatusCode::CREATED, Json(dataset::view(&c.db, id).await?)))
+    let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
+    let mut tx = c.db.write.begin().await?;
+    if let Some(key) = &key
+        && let Some(id) = idempotency::replayed(&mut tx, "datasets", key, &request).await?
+    {
+        drop(tx);
+        return Ok(super::creation(true, dataset::view(&c.db, id).await?));
+    }
+    let id = dataset::create_in(&mut tx, &spec, priority).await?;
+    if let Some(key) = &key {
+        idempotency::record(&mut tx, "datasets", key, &request, id).await?;
+    }
+    tx.commit().await?;
+    tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, priority, "dataset created");
+    Ok(super::creation(false, dataset::view(&c.db, id).await?))
 }
 
-async fn list(State(c): State<AppState>) -> Result<impl IntoResponse> {
-    Ok(Json(dataset::list(&c.db).await?))
+/// Lists datasets, oldest first, a page at a time.
+#[utoipa::path(
+    get,
+    path = "/",
+    tag = "datasets",
+    params(Page),
+    responses(
+        (status = 200, description = "One page of datasets", body = [DatasetView], headers(
+            ("x-total-count" = i64, description = "Datasets in all"),
+            ("link" = String, description = "`<...>; rel=\"next\"`: the next page, when there is one"),
+        )),
+        (status = 400, description = "A bad `limit` or `offset`", body = ErrorBody),
+    )
+)]
+async fn list(
+    State(c): State<AppState>,
+    page: Page,
+    OriginalUri(uri): OriginalUri,
+) -> Result<Response> {
+    let (total, items) = dataset::list_page(&c.db, page.limit, page.offset).await?;
+    Ok(page.respond(&uri, total, items))
 }
 
+/// One dataset with its progress.
+#[utoipa::path(
+    get,
+    path = "/{id}",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id")),
+    responses(
+        (status = 200, description = "The dataset", body = DatasetView),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     Ok(Json(dataset::view(&c.db, id(&raw, "dataset")?).await?))
 }
 
+/// Stops handing out the dataset's jobs; sealed shards stay available.
+#[utoipa::path(
+    post,
+    path = "/{id}/cancel",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id")),
+    responses(
+        (status = 200, description = "The cancelled dataset (cancelling twice is fine)", body = DatasetView),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+        (status = 409, description = "The dataset is already completed", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
 async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     let id = id(&raw, "dataset")?;
     dataset::cancel(&c.db, id).await?;
     Ok(Json(dataset::view(&c.db, id).await?))
 }
 
+/// Re-queues the jobs that ran out of attempts (their trajectories recorded `job_failed`).
+///
+/// Solver outcomes other than convergence (`iteration_limit`, `infeasible`, ...) are not
+/// rerun: the solver is deterministic, so they would come out the same. Shards sealed with
+/// failed jobs are reopened (their files are withdrawn until they seal again). Refused for
+/// a cancelled dataset and for one that a sweep has started training on.
+#[utoipa::path(
+    post,
+    path = "/{id}/rerun-failed",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id")),
+    responses(
+        (status = 200, description = "What was re-queued (all zero when nothing had failed)", body = Rerun),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+        (status = 409, description = "Cancelled, or a sweep trains on it", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn rerun_failed(
+    State(c): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<impl IntoResponse> {
+    let id = id(&raw, "dataset")?;
+    Ok(Json(dataset::rerun_failed(&c, id).await?))
+}
+
+/// Changes the dataset's queue priority.
+#[utoipa::path(
+    post,
+    path = "/{id}/priority",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id")),
+    request_body(content = super::PriorityRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The dataset at its new priority", body = DatasetView),
+        (status = 400, description = "A bad body; `field` is `priority` or `body`", body = ErrorBody),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn set_priority(
+    State(c): State<AppState>,
+    Path(raw): Path<String>,
+    body: Bytes,
+) -> Result<impl IntoResponse> {
+    let id = id(&raw, "dataset")?;
+    let priority = super::parse_priority_request(&body)?;
+    dataset::set_priority(&c.db, id, priority).await?;
+    Ok(Json(dataset::view(&c.db, id).await?))
+}
+
+/// The dataset's sealed shards with their download links.
+#[utoipa::path(
+    get,
+    path = "/{id}/shards",
+    tag = "datasets",
+    params(("id" = i64, Path, description = "Dataset id")),
+    responses(
+        (status = 200, description = "Sealed shards, by index", body = [ShardView]),
+        (status = 404, description = "No such dataset", body = ErrorBody),
+    )
+)]
 async fn shards(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     Ok(Json(shard::list(&c, id(&raw, "dataset")?).await?))
 }
 
+/// Downloads a sealed shard's Parquet file (docs/CONTRACTS.md has the schemas).
+#[utoipa::path(
+    get,
+    path = "/{id}/shards/{index}/{kind}",
+    tag = "datasets",
+    params(
+        ("id" = i64, Path, description = "Dataset id"),
+        ("index" = i64, Path, description = "Shard index"),
+        ("kind" = String, Path, description = "`points` or `trajectories`"),
+    ),
+    responses(
+        (status = 200, description = "The Parquet file", content_type = "application/vnd.apache.parquet"),
+        (status = 404, description = "No such sealed shard or kind", body = ErrorBody),
+    )
+)]
 async fn download(
     State(c): State<AppState>,
     Path((raw_id, raw_index, kind)): Path<(String, String, String)>,

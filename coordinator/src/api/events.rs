@@ -21,19 +21,17 @@ use super::AppState;
 use crate::Result;
 use crate::dataset;
 use crate::db::now_ms;
-use axum::Router;
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::IntoResponse;
-use axum::routing::get;
 use serde::Serialize;
 use std::time::Duration;
 use tokio::io::AsyncWriteExt;
 use tokio_util::io::ReaderStream;
 
-pub fn router() -> Router<AppState> {
-    Router::new().route("/", get(events))
+pub fn router() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    utoipa_axum::router::OpenApiRouter::new().routes(utoipa_axum::routes!(events))
 }
 
 const TICK: Duration = Duration::from_secs(1);
@@ -42,7 +40,7 @@ const TICK: Duration = Duration::from_secs(1);
 const KEEP_ALIVE: Duration = Duration::from_secs(5);
 pub const STREAM_LIFETIME: Duration = Duration::from_secs(60);
 
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
 pub struct DatasetSnapshot {
     pub id: i64,
     pub state: String,
@@ -59,7 +57,7 @@ pub struct DatasetSnapshot {
     pub shards_total: i64,
 }
 
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
 pub struct FleetSnapshot {
     pub alive: i64,
     pub lost: i64,
@@ -68,7 +66,7 @@ pub struct FleetSnapshot {
     pub threads: i64,
 }
 
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
 pub struct Snapshot {
     pub at_ms: i64,
     pub datasets: Vec<DatasetSnapshot>,
@@ -122,6 +120,15 @@ fn event(s: &Snapshot) -> String {
     format!("event: snapshot\ndata: {json}\n\n")
 }
 
+/// Server-sent events: a `snapshot` event (data: a [`Snapshot`] as JSON) at once and
+/// whenever the progress of a dataset or of the fleet changes; a stream ends after a minute
+/// and clients reconnect.
+#[utoipa::path(
+    get,
+    path = "/",
+    tag = "events",
+    responses((status = 200, description = "`text/event-stream` of `snapshot` events, each data line a Snapshot", content_type = "text/event-stream", body = Snapshot))
+)]
 async fn events(State(c): State<AppState>) -> Result<impl IntoResponse> {
     // Fail the request itself (with the API's JSON error) if the first snapshot fails.
     let first = snapshot(&c).await?;

@@ -1,24 +1,69 @@
 //! The REST API under `/api/v1`, one router per resource over the shared [`Coordinator`],
 //! plus `/metrics`, and the dashboard at `/`.
+//!
+//! Every REST route is mounted through [`utoipa_axum`]'s `routes!`, which takes the path and
+//! method from the handler's `#[utoipa::path]` annotation: mounting a route and documenting
+//! it are one act, so `GET /api/v1/openapi.json` cannot drift from what is served (a test
+//! checks that no module mounts a route any other way).
+//!
+//! Conventions shared by the routes (docs/CONTRACTS.md):
+//! - errors are `{"error": "...", "field": "..." | null}`, axum's own rejections included
+//!   ([`json_errors`]);
+//! - list routes page with `?limit=&offset=` ([`Page`]) and answer with the page as a JSON
+//!   array plus `X-Total-Count` and, when more follows, a `Link: <...>; rel="next"` header.
 
 mod dashboard;
 mod dataset_views;
 mod datasets;
 mod events;
+mod idempotency;
 mod sweeps;
 mod workers;
 
-use crate::{Coordinator, auth};
+use crate::{Coordinator, Error, auth};
 use axum::Router;
-use axum::http::header;
-use axum::response::IntoResponse;
-use axum::routing::get;
-use std::sync::Arc;
+use axum::body::Body;
+use axum::extract::{FromRequestParts, OriginalUri};
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, Uri, header, request::Parts};
+use axum::response::{IntoResponse, Response};
+use serde::de::DeserializeOwned;
+use std::sync::{Arc, LazyLock};
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 pub type AppState = Arc<Coordinator>;
 
-pub fn router(c: Arc<Coordinator>) -> Router {
-    let api = Router::new()
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "quadcopter-imitation coordinator",
+        description = "Datasets of optimal trajectories solved by a worker fleet, and sweeps of MLP \
+                       training over them. Mutating calls need `Authorization: Bearer <token>` when \
+                       the coordinator has a token (reads too with --auth-reads). Errors are \
+                       `{\"error\", \"field\"}`; list routes page with `limit` / `offset`."
+    ),
+    components(schemas(crate::error::ErrorBody)),
+    modifiers(&BearerAuth)
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// Every documented route: the REST API under `/api/v1`, and `/metrics`.
+fn documented() -> OpenApiRouter<AppState> {
+    let api = OpenApiRouter::new()
         .nest(
             "/datasets",
             datasets::router().merge(dataset_views::router()),
@@ -26,19 +71,98 @@ pub fn router(c: Arc<Coordinator>) -> Router {
         .nest("/sweeps", sweeps::router())
         .nest("/workers", workers::router())
         .nest("/trainers", workers::trainers_router())
-        .nest("/events", events::router());
-    Router::new()
+        .nest("/events", events::router())
+        .routes(routes!(openapi_json));
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
         .nest("/api/v1", api)
-        .route("/metrics", get(metrics))
-        .layer(axum::middleware::from_fn_with_state(
-            c.auth.clone(),
-            auth::require_token,
-        ))
-        // After the token layer: the page's files hold no data and must load to ask for one.
-        .merge(dashboard::router())
-        .with_state(c)
+        .routes(routes!(metrics))
 }
 
+/// The OpenAPI 3 document of every REST route, as served at `/api/v1/openapi.json`.
+pub fn openapi() -> &'static utoipa::openapi::OpenApi {
+    static DOC: LazyLock<utoipa::openapi::OpenApi> = LazyLock::new(|| documented().into_openapi());
+    &DOC
+}
+
+pub fn router(c: Arc<Coordinator>) -> Router {
+    let (api, _) = documented().split_for_parts();
+    api.layer(axum::middleware::from_fn_with_state(
+        c.auth.clone(),
+        auth::require_token,
+    ))
+    // After the token layer: the page's files hold no data and must load to ask for one.
+    .merge(dashboard::router())
+    .fallback(no_route)
+    .method_not_allowed_fallback(method_not_allowed)
+    .layer(axum::middleware::map_response(json_errors))
+    .with_state(c)
+}
+
+async fn no_route(method: Method, uri: OriginalUri) -> Error {
+    Error::NotFound(format!("route {method} {}", uri.path()))
+}
+
+async fn method_not_allowed(method: Method, uri: OriginalUri) -> Response {
+    let e = Error::MethodNotAllowed(format!("{method} {}", uri.path()));
+    e.into_response()
+}
+
+/// Gives every error response the API's JSON shape: axum's own rejections (a path that does
+/// not parse, a body over the limit, a method not allowed) come as plain text or empty, and
+/// are wrapped as `{"error": <their text>, "field": null}` with their status kept.
+async fn json_errors(response: Response) -> Response {
+    let status = response.status();
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return response;
+    }
+    let (mut parts, body) = response.into_parts();
+    let text = axum::body::to_bytes(body, 16 * 1024)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).trim().to_owned())
+        .unwrap_or_default();
+    let message = if text.is_empty() {
+        status
+            .canonical_reason()
+            .unwrap_or("error")
+            .to_ascii_lowercase()
+    } else {
+        text
+    };
+    let body = serde_json::to_vec(&crate::error::ErrorBody {
+        error: message,
+        field: None,
+    })
+    .expect("an error body serialises");
+    parts.headers.remove(header::CONTENT_LENGTH);
+    parts.headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    Response::from_parts(parts, Body::from(body))
+}
+
+/// The OpenAPI 3 document of this API.
+#[utoipa::path(
+    get,
+    path = "/openapi.json",
+    tag = "meta",
+    responses((status = 200, description = "The OpenAPI 3 document of every REST route", content_type = "application/json"))
+)]
+async fn openapi_json() -> impl IntoResponse {
+    axum::Json(openapi())
+}
+
+/// Prometheus text metrics of the queues and the fleet.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    tag = "meta",
+    responses((status = 200, description = "Prometheus text exposition format", content_type = "text/plain", body = String))
+)]
 async fn metrics(
     axum::extract::State(c): axum::extract::State<AppState>,
 ) -> crate::Result<impl IntoResponse> {
@@ -46,12 +170,193 @@ async fn metrics(
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text))
 }
 
+/// `?limit=&offset=` of a list route. Without them a list answers its first
+/// [`Page::DEFAULT_LIMIT`] items, which is every item for any fleet of today's size, so
+/// clients written before paging keep working.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct Page {
+    /// Most items to return, 1..=1000 (default 1000).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: i64,
+    /// Items to skip (default 0).
+    #[param(minimum = 0)]
+    pub offset: i64,
+}
+
+impl Page {
+    pub const DEFAULT_LIMIT: i64 = 1000;
+    pub const MAX_LIMIT: i64 = 1000;
+
+    /// Parses the query string; an unknown parameter is ignored, a bad value is a 400 that
+    /// names it.
+    pub fn parse(query: Option<&str>) -> crate::Result<Self> {
+        let mut page = Page {
+            limit: Self::DEFAULT_LIMIT,
+            offset: 0,
+        };
+        for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+            let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
+            let (target, min, max) = match name {
+                "limit" => (&mut page.limit, 1, Self::MAX_LIMIT),
+                "offset" => (&mut page.offset, 0, i64::MAX),
+                _ => continue,
+            };
+            let n: i64 = value
+                .parse()
+                .map_err(|_| Error::invalid(name, format!("expected an integer, got {value:?}")))?;
+            if n < min || n > max {
+                return Err(Error::invalid(
+                    name,
+                    format!("{n} is outside {min}..={max}"),
+                ));
+            }
+            *target = n;
+        }
+        Ok(page)
+    }
+
+    /// The page of `items` (already cut to this page) as the response: the JSON array, with
+    /// `X-Total-Count` and a `Link` to the next page when there is one.
+    pub fn respond<T: serde::Serialize>(&self, uri: &Uri, total: i64, items: Vec<T>) -> Response {
+        let mut headers = HeaderMap::new();
+        headers.insert("x-total-count", HeaderValue::from(total));
+        let shown = self.offset.saturating_add(items.len() as i64);
+        if !items.is_empty() && shown < total {
+            let others: Vec<&str> = uri
+                .query()
+                .unwrap_or("")
+                .split('&')
+                .filter(|p| !p.is_empty() && !p.starts_with("limit=") && !p.starts_with("offset="))
+                .collect();
+            let mut query = format!("limit={}&offset={shown}", self.limit);
+            for p in others {
+                query.push('&');
+                query.push_str(p);
+            }
+            if let Ok(v) = HeaderValue::from_str(&format!("<{}?{query}>; rel=\"next\"", uri.path()))
+            {
+                headers.insert(header::LINK, v);
+            }
+        }
+        (headers, axum::Json(items)).into_response()
+    }
+
+    /// Cuts an in-memory list to this page.
+    pub fn slice<T>(&self, items: Vec<T>) -> Vec<T> {
+        items
+            .into_iter()
+            .skip(self.offset.min(usize::MAX as i64) as usize)
+            .take(self.limit as usize)
+            .collect()
+    }
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for Page {
+    type Rejection = Error;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Page::parse(parts.uri.query())
+    }
+}
+
+/// `axum::extract::Query` whose rejection is a 400 in the API's shape naming the parameter
+/// that did not parse (each parameter is tried alone to find it; the fields of `T` must all
+/// be optional for that).
+pub struct Query<T>(pub T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for Query<T> {
+    type Rejection = Error;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        let query = parts.uri.query().unwrap_or("");
+        let all = axum::extract::Query::<T>::try_from_uri(&parts.uri);
+        match all {
+            Ok(axum::extract::Query(value)) => Ok(Query(value)),
+            Err(e) => {
+                for pair in query.split('&').filter(|p| !p.is_empty()) {
+                    let uri: Uri = format!("/?{pair}")
+                        .parse()
+                        .map_err(|_| Error::invalid("query", "the query string is not valid"))?;
+                    if let Err(one) = axum::extract::Query::<T>::try_from_uri(&uri) {
+                        let name = pair.split_once('=').map_or(pair, |(n, _)| n);
+                        return Err(Error::invalid(name, one.body_text()));
+                    }
+                }
+                Err(Error::invalid("query", e.body_text()))
+            }
+        }
+    }
+}
+
+/// The `Idempotency-Key` request header, when sent: 1..=255 visible ASCII characters.
+pub fn idempotency_key(headers: &HeaderMap) -> crate::Result<Option<String>> {
+    let Some(value) = headers.get(IDEMPOTENCY_KEY) else {
+        return Ok(None);
+    };
+    let bytes = value.as_bytes();
+    if bytes.is_empty() || bytes.len() > 255 || !bytes.iter().all(u8::is_ascii_graphic) {
+        return Err(Error::invalid(
+            IDEMPOTENCY_KEY,
+            "expected 1 to 255 visible ASCII characters",
+        ));
+    }
+    Ok(Some(String::from_utf8_lossy(bytes).into_owned()))
+}
+
+pub const IDEMPOTENCY_KEY: &str = "Idempotency-Key";
+
+/// A JSON body of a small mutating call such as `{"priority": 3}`, parsed as an object.
+pub fn json_object(body: &[u8]) -> crate::Result<serde_json::Map<String, serde_json::Value>> {
+    match serde_json::from_slice(body) {
+        Ok(serde_json::Value::Object(map)) => Ok(map),
+        Ok(_) => Err(Error::invalid("body", "expected a JSON object")),
+        Err(e) => Err(Error::invalid("body", format!("not valid JSON: {e}"))),
+    }
+}
+
+/// `{"priority": n}` of the priority routes and of creation bodies.
+pub const MAX_PRIORITY: i64 = 1_000_000;
+
+pub fn priority_of(value: Option<&serde_json::Value>) -> crate::Result<i64> {
+    let Some(v) = value else {
+        return Ok(0);
+    };
+    let n = v
+        .as_i64()
+        .ok_or_else(|| Error::invalid("priority", format!("expected an integer, got {v}")))?;
+    if !(-MAX_PRIORITY..=MAX_PRIORITY).contains(&n) {
+        return Err(Error::invalid(
+            "priority",
+            format!("{n} is outside -{MAX_PRIORITY}..={MAX_PRIORITY}"),
+        ));
+    }
+    Ok(n)
+}
+
+/// The body of `POST .../priority`.
+#[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
+pub struct PriorityRequest {
+    /// Higher runs first; within a priority, oldest first. Range ±1000000.
+    pub priority: i64,
+}
+
+pub fn parse_priority_request(body: &[u8]) -> crate::Result<i64> {
+    let fields = json_object(body)?;
+    if let Some(unknown) = fields.keys().find(|k| k.as_str() != "priority") {
+        return Err(Error::invalid(unknown.as_str(), "unknown field"));
+    }
+    match fields.get("priority") {
+        None => Err(Error::invalid("priority", "missing")),
+        v => priority_of(v),
+    }
+}
+
 /// A file streamed from disk as a download, never read into memory whole.
 async fn file_response(
     path: &std::path::Path,
     content_type: &'static str,
 ) -> crate::Result<axum::response::Response> {
-    use crate::Error;
     let file = tokio::fs::File::open(path)
         .await
         .map_err(|e| Error::io(path, e))?;
@@ -72,4 +377,187 @@ async fn file_response(
         axum::body::Body::from_stream(tokio_util::io::ReaderStream::new(file)),
     )
         .into_response())
+}
+
+/// Status of a creation: 201 for a new resource, 200 for a retried `Idempotency-Key`.
+pub fn created_status(replayed: bool) -> StatusCode {
+    if replayed {
+        StatusCode::OK
+    } else {
+        StatusCode::CREATED
+    }
+}
+
+/// Takes `priority` out of a creation body: it is not part of the stored spec (it can
+/// change). A body that is not a JSON object is left for the spec parser to reject.
+pub fn split_priority(body: &[u8]) -> crate::Result<(Vec<u8>, i64)> {
+    match serde_json::from_slice::<serde_json::Value>(body) {
+        Ok(serde_json::Value::Object(mut fields)) => {
+            let priority = priority_of(fields.get("priority"))?;
+            fields.remove("priority");
+            let rest = serde_json::to_vec(&fields).map_err(|e| Error::Internal(e.to_string()))?;
+            Ok((rest, priority))
+        }
+        _ => Ok((body.to_vec(), 0)),
+    }
+}
+
+/// A created (201) or replayed (200, `Idempotent-Replayed: true`) resource.
+pub fn creation<T: serde::Serialize>(replayed: bool, view: T) -> Response {
+    let mut headers = HeaderMap::new();
+    if replayed {
+        headers.insert("idempotent-replayed", HeaderValue::from_static("true"));
+    }
+    (created_status(replayed), headers, axum::Json(view)).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Mounting and documenting are one act only if nothing mounts a route around
+    /// `routes!`: `OpenApiRouter::route` (and axum's `Router::route`) would serve a route the
+    /// document does not list. Only the dashboard's page and assets, which are no REST API,
+    /// are mounted that way.
+    #[test]
+    fn every_route_is_mounted_through_the_document() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/api");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "rs") {
+                continue;
+            }
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            let text = std::fs::read_to_string(&path).unwrap();
+            // mod.rs holds this test's list; its router is checked below.
+            if name == "dashboard.rs" || name == "mod.rs" {
+                continue;
+            }
+            for bypass in [
+                ".route(",
+                ".route_service(",
+                ".nest_service(",
+                "routing::get",
+                "routing::post",
+            ] {
+                assert!(
+                    !text.contains(bypass),
+                    "{name} mounts a route with `{bypass}`, which the OpenAPI document does not \
+                     see: annotate the handler with #[utoipa::path] and mount it with routes!"
+                );
+            }
+            checked += 1;
+        }
+        assert!(checked >= 6, "only {checked} files checked");
+        let router_text = include_str!("mod.rs");
+        let router_fn = router_text
+            .split("pub fn router(")
+            .nth(1)
+            .and_then(|s| s.split("\n}\n").next())
+            .unwrap();
+        assert!(!router_fn.contains(".route("), "{router_fn}");
+    }
+
+    #[test]
+    fn the_document_lists_the_api() {
+        let doc = serde_json::to_value(openapi()).unwrap();
+        assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
+        let mut operations: Vec<String> = Vec::new();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for method in item.as_object().unwrap().keys() {
+                operations.push(format!("{} {path}", method.to_uppercase()));
+            }
+        }
+        operations.sort();
+        let expected = [
+            "GET /api/v1/datasets",
+            "GET /api/v1/datasets/{id}",
+            "GET /api/v1/datasets/{id}/failures",
+            "GET /api/v1/datasets/{id}/histogram",
+            "GET /api/v1/datasets/{id}/samples",
+            "GET /api/v1/datasets/{id}/shards",
+            "GET /api/v1/datasets/{id}/shards/{index}/{kind}",
+            "GET /api/v1/datasets/{id}/timeline",
+            "GET /api/v1/events",
+            "GET /api/v1/openapi.json",
+            "GET /api/v1/sweeps",
+            "GET /api/v1/sweeps/{id}",
+            "GET /api/v1/sweeps/{id}/cells",
+            "GET /api/v1/sweeps/{id}/cells/{cell}",
+            "GET /api/v1/sweeps/{id}/cells/{cell}/model/{file}",
+            "GET /api/v1/trainers",
+            "GET /api/v1/workers",
+            "GET /metrics",
+            "POST /api/v1/datasets",
+            "POST /api/v1/datasets/{id}/cancel",
+            "POST /api/v1/datasets/{id}/priority",
+            "POST /api/v1/datasets/{id}/rerun-failed",
+            "POST /api/v1/sweeps",
+            "POST /api/v1/sweeps/{id}/cancel",
+            "POST /api/v1/sweeps/{id}/priority",
+            "POST /api/v1/sweeps/{id}/rerun-failed",
+        ];
+        for op in expected {
+            assert!(
+                operations.iter().any(|o| o == op),
+                "{op} missing from {operations:#?}"
+            );
+        }
+        // Every schema a route refers to is defined.
+        let text = doc.to_string();
+        let schemas = doc["components"]["schemas"].as_object().unwrap();
+        for reference in text.split("\"#/components/schemas/").skip(1) {
+            let name = reference.split('"').next().unwrap();
+            assert!(
+                schemas.contains_key(name),
+                "{name} is referred to but not defined"
+            );
+        }
+    }
+
+    #[test]
+    fn the_documented_dataset_body_has_the_parser_s_fields() {
+        let doc = serde_json::to_value(openapi()).unwrap();
+        let props = doc["components"]["schemas"]["DatasetRequest"]["properties"]
+            .as_object()
+            .unwrap();
+        let mut documented: Vec<&str> = props.keys().map(String::as_str).collect();
+        documented.sort();
+        let mut parsed: Vec<&str> = crate::dataset::FIELDS.to_vec();
+        parsed.push("priority");
+        parsed.sort();
+        assert_eq!(documented, parsed);
+    }
+
+    #[test]
+    fn pages_parse_and_name_the_bad_parameter() {
+        assert_eq!(
+            Page::parse(None).unwrap(),
+            Page {
+                limit: 1000,
+                offset: 0
+            }
+        );
+        assert_eq!(
+            Page::parse(Some("offset=5&limit=2&other=x")).unwrap(),
+            Page {
+                limit: 2,
+                offset: 5
+            }
+        );
+        for (query, field) in [
+            ("limit=0", "limit"),
+            ("limit=1001", "limit"),
+            ("limit=", "limit"),
+            ("limit=ten", "limit"),
+            ("offset=-1", "offset"),
+            ("offset=1e3", "offset"),
+        ] {
+            match Page::parse(Some(query)) {
+                Err(Error::Invalid { field: f, .. }) => assert_eq!(f, field, "{query}"),
+                other => panic!("{query}: {other:?}"),
+            }
+        }
+    }
 }

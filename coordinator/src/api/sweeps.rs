@@ -1,53 +1,238 @@
-//! `/api/v1/sweeps`: create, list, inspect, cancel; the cells with their epoch histories,
-//! and the trained models.
+//! `/api/v1/sweeps`: create, list, inspect, cancel, rerun failed jobs, change priority; the
+//! cells with their epoch histories, and the trained models.
 
-use super::AppState;
 use super::datasets::id;
-use crate::sweep::{self, SweepSpec};
+use super::idempotency;
+use super::{AppState, Page};
+use crate::dataset::Rerun;
+use crate::error::ErrorBody;
+use crate::sweep::{self, CellDetail, CellView, SweepSpec, SweepView};
 use crate::{Error, Result};
 use axum::Json;
-use axum::Router;
 use axum::body::Bytes;
-use axum::extract::{Path, State};
-use axum::http::StatusCode;
-use axum::response::IntoResponse;
-use axum::routing::{get, post};
+use axum::extract::{OriginalUri, Path, State};
+use axum::http::HeaderMap;
+use axum::response::{IntoResponse, Response};
+use serde_json::Value;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/", post(create).get(list))
-        .route("/{id}", get(show))
-        .route("/{id}/cancel", post(cancel))
-        .route("/{id}/cells", get(cells))
-        .route("/{id}/cells/{cell}", get(cell))
-        .route("/{id}/cells/{cell}/model/{file}", get(model))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create, list))
+        .routes(routes!(show))
+        .routes(routes!(cancel))
+        .routes(routes!(rerun_failed))
+        .routes(routes!(set_priority))
+        .routes(routes!(cells))
+        .routes(routes!(cell))
+        .routes(routes!(model))
 }
 
-async fn create(State(c): State<AppState>, body: Bytes) -> Result<impl IntoResponse> {
+/// The body of `POST /api/v1/sweeps` (docs/CONTRACTS.md has every field and default).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub(super) struct SweepRequest {
+    /// A label, at most 200 bytes.
+    name: Option<String>,
+    /// Ids of the datasets to train on (not cancelled; running ones are waited for).
+    datasets: Vec<i64>,
+    /// `{"units": [..], "layers": [..], "activations": ["relu" | "softplus", ..]}`.
+    #[schema(value_type = Object)]
+    grid: Value,
+    /// Training settings: batch_size, max_epochs, early_stopping_patience, plateau_patience,
+    /// plateau_factor, learning_rate (a number or "find"), seed, split_seed, test_fraction,
+    /// validation_fraction.
+    #[schema(value_type = Option<Object>)]
+    training: Option<Value>,
+    /// Evaluation settings: trajectories, horizon_s.
+    #[schema(value_type = Option<Object>)]
+    evaluation: Option<Value>,
+    /// Training-queue priority, ±1000000 (default 0): higher first, oldest first within a
+    /// priority.
+    priority: Option<i64>,
+}
+
+/// Creates a sweep: one cell per dataset and grid point, each a queued training job.
+///
+/// With an `Idempotency-Key`, a retry of the same request returns the sweep the first one
+/// created (200) and creates nothing; the key with a different request is a 409.
+#[utoipa::path(
+    post,
+    path = "/",
+    tag = "sweeps",
+    params(("Idempotency-Key" = Option<String>, Header, description = "1..=255 visible ASCII characters; makes retrying the request safe")),
+    request_body(content = SweepRequest, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = SweepView),
+        (status = 200, description = "A retry with the same Idempotency-Key: the sweep it created", body = SweepView),
+        (status = 400, description = "Bad request; `field` names the first bad field", body = ErrorBody),
+        (status = 409, description = "The Idempotency-Key was used for a different request", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
+    let key = super::idempotency_key(&headers)?;
+    let (body, priority) = super::split_priority(&body)?;
     let spec = SweepSpec::from_json(&body)?;
-    let id = sweep::create(&c.db, &spec).await?;
-    tracing::info!(id, cells = spec.cells().len(), "sweep created");
-    Ok((StatusCode::CREATED, Json(sweep::view(&c.db, id).await?)))
+    let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
+    let mut tx = c.db.write.begin().await?;
+    if let Some(key) = &key
+        && let Some(id) = idempotency::replayed(&mut tx, "sweeps", key, &request).await?
+    {
+        drop(tx);
+        return Ok(super::creation(true, sweep::view(&c.db, id).await?));
+    }
+    let id = sweep::create_in(&mut tx, &spec, priority).await?;
+    if let Some(key) = &key {
+        idempotency::record(&mut tx, "sweeps", key, &request, id).await?;
+    }
+    tx.commit().await?;
+    tracing::info!(id, cells = spec.cells().len(), priority, "sweep created");
+    Ok(super::creation(false, sweep::view(&c.db, id).await?))
 }
 
-async fn list(State(c): State<AppState>) -> Result<impl IntoResponse> {
-    Ok(Json(sweep::list(&c.db).await?))
+/// Lists sweeps, oldest first, a page at a time.
+#[utoipa::path(
+    get,
+    path = "/",
+    tag = "sweeps",
+    params(Page),
+    responses(
+        (status = 200, description = "One page of sweeps", body = [SweepView], headers(
+            ("x-total-count" = i64, description = "Sweeps in all"),
+            ("link" = String, description = "`<...>; rel=\"next\"`: the next page, when there is one"),
+        )),
+        (status = 400, description = "A bad `limit` or `offset`", body = ErrorBody),
+    )
+)]
+async fn list(
+    State(c): State<AppState>,
+    page: Page,
+    OriginalUri(uri): OriginalUri,
+) -> Result<Response> {
+    let (total, items) = sweep::list_page(&c.db, page.limit, page.offset).await?;
+    Ok(page.respond(&uri, total, items))
 }
 
+/// One sweep with its cell counts and best cells.
+#[utoipa::path(
+    get,
+    path = "/{id}",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id")),
+    responses(
+        (status = 200, description = "The sweep", body = SweepView),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+    )
+)]
 async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     Ok(Json(sweep::view(&c.db, id(&raw, "sweep")?).await?))
 }
 
+/// Stops handing out the sweep's jobs; trained cells and their models stay.
+#[utoipa::path(
+    post,
+    path = "/{id}/cancel",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id")),
+    responses(
+        (status = 200, description = "The cancelled sweep (cancelling twice is fine)", body = SweepView),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+        (status = 409, description = "The sweep is already completed", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
 async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     let id = id(&raw, "sweep")?;
     sweep::cancel(&c.db, id).await?;
     Ok(Json(sweep::view(&c.db, id).await?))
 }
 
-async fn cells(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
-    Ok(Json(sweep::cells(&c.db, id(&raw, "sweep")?).await?))
+/// Re-queues the training and evaluation jobs that ran out of attempts, with a fresh
+/// attempt budget; a completed sweep runs again until they finish.
+#[utoipa::path(
+    post,
+    path = "/{id}/rerun-failed",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id")),
+    responses(
+        (status = 200, description = "What was re-queued (`requeued_jobs`; zero when nothing had failed)", body = Rerun),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+        (status = 409, description = "The sweep was cancelled", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn rerun_failed(
+    State(c): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<impl IntoResponse> {
+    let id = id(&raw, "sweep")?;
+    Ok(Json(sweep::rerun_failed(&c.db, id).await?))
 }
 
+/// Changes the sweep's training-queue priority.
+#[utoipa::path(
+    post,
+    path = "/{id}/priority",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id")),
+    request_body(content = super::PriorityRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The sweep at its new priority", body = SweepView),
+        (status = 400, description = "A bad body; `field` is `priority` or `body`", body = ErrorBody),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+async fn set_priority(
+    State(c): State<AppState>,
+    Path(raw): Path<String>,
+    body: Bytes,
+) -> Result<impl IntoResponse> {
+    let id = id(&raw, "sweep")?;
+    let priority = super::parse_priority_request(&body)?;
+    sweep::set_priority(&c.db, id, priority).await?;
+    Ok(Json(sweep::view(&c.db, id).await?))
+}
+
+/// The sweep's cells by index, a page at a time.
+#[utoipa::path(
+    get,
+    path = "/{id}/cells",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id"), Page),
+    responses(
+        (status = 200, description = "One page of cells", body = [CellView], headers(
+            ("x-total-count" = i64, description = "Cells in all"),
+            ("link" = String, description = "`<...>; rel=\"next\"`: the next page, when there is one"),
+        )),
+        (status = 400, description = "A bad `limit` or `offset`", body = ErrorBody),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+    )
+)]
+async fn cells(
+    State(c): State<AppState>,
+    Path(raw): Path<String>,
+    page: Page,
+    OriginalUri(uri): OriginalUri,
+) -> Result<Response> {
+    let sweep_id = id(&raw, "sweep")?;
+    let (total, items) = sweep::cells_page(&c.db, sweep_id, page.limit, page.offset).await?;
+    Ok(page.respond(&uri, total, items))
+}
+
+/// One cell with its epoch history, learning-rate finder curve and evaluation.
+#[utoipa::path(
+    get,
+    path = "/{id}/cells/{cell}",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id"), ("cell" = i64, Path, description = "Cell index")),
+    responses(
+        (status = 200, description = "The cell", body = CellDetail),
+        (status = 404, description = "No such sweep or cell", body = ErrorBody),
+    )
+)]
 async fn cell(
     State(c): State<AppState>,
     Path((raw_id, raw_cell)): Path<(String, String)>,
@@ -59,6 +244,21 @@ async fn cell(
     ))
 }
 
+/// Downloads a file of a trained cell's model export.
+#[utoipa::path(
+    get,
+    path = "/{id}/cells/{cell}/model/{file}",
+    tag = "sweeps",
+    params(
+        ("id" = i64, Path, description = "Sweep id"),
+        ("cell" = i64, Path, description = "Cell index"),
+        ("file" = String, Path, description = "A file of the export, as listed in the cell's `model_urls`"),
+    ),
+    responses(
+        (status = 200, description = "The file (JSON or safetensors)", content_type = "application/octet-stream"),
+        (status = 404, description = "No such sweep, cell or file", body = ErrorBody),
+    )
+)]
 async fn model(
     State(c): State<AppState>,
     Path((raw_id, raw_cell, file)): Path<(String, String, String)>,
