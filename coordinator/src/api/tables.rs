@@ -3,22 +3,39 @@
 
 use super::AppState;
 use super::datasets::id;
+use crate::error::ErrorBody;
 use crate::tables::{self, Format, Kind};
 use crate::{Result, flights};
 use axum::Json;
-use axum::Router;
 use axum::extract::{Path, Query, State};
 use axum::http::header;
 use axum::response::IntoResponse;
-use axum::routing::get;
 use std::collections::HashMap;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/{id}/tables/{kind}", get(table))
-        .route("/{id}/cells/{cell}/flights", get(flight))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(table))
+        .routes(routes!(flight))
 }
 
+/// One of the paper's tables for a sweep (columns and units in docs/CONTRACTS.md).
+#[utoipa::path(
+    get,
+    path = "/{id}/tables/{kind}",
+    tag = "sweeps",
+    params(
+        ("id" = i64, Path, description = "Sweep id"),
+        ("kind" = String, Path, description = "mae, optimality, stability or profiles"),
+        ("format" = Option<String>, Query, description = "json (default), csv or markdown"),
+    ),
+    responses(
+        (status = 200, description = "The table: JSON {title, columns, rows, notes}, CSV or Markdown"),
+        (status = 400, description = "Unknown format", body = ErrorBody),
+        (status = 404, description = "No such sweep or table", body = ErrorBody),
+    )
+)]
 async fn table(
     State(c): State<AppState>,
     Path((raw_id, kind)): Path<(String, String)>,
@@ -33,6 +50,23 @@ async fn table(
     Ok(([(header::CONTENT_TYPE, content_type)], body))
 }
 
+/// The cell's network flown from `x0` for the optimal trajectory's final time, next to the
+/// optimal trajectory from `x0`.
+#[utoipa::path(
+    get,
+    path = "/{id}/cells/{cell}/flights",
+    tag = "sweeps",
+    params(
+        ("id" = i64, Path, description = "Sweep id"),
+        ("cell" = i64, Path, description = "Cell index"),
+        ("x0" = String, Query, description = "Initial state x,vx,z,vz,theta (m, m/s, m, m/s, rad)"),
+    ),
+    responses(
+        (status = 200, description = "{x0, target, objective, policy {t, x, u}, policy_cost, optimal, optimal_cost, optimal_status}"),
+        (status = 400, description = "Bad x0", body = ErrorBody),
+        (status = 404, description = "No such sweep or cell, or the cell is not trained", body = ErrorBody),
+    )
+)]
 async fn flight(
     State(c): State<AppState>,
     Path((raw_id, raw_cell)): Path<(String, String)>,
