@@ -428,32 +428,7 @@ pub async fn list(db: &Db) -> Result<Vec<DatasetView>> {
 
 /// Stops handing out the dataset's jobs; sealed shards stay available.
 pub async fn cancel(db: &Db, id: i64) -> Result<()> {
-    let mut tx = db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM datasets WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("dataset {id}"))),
-        Some("completed") => {
-            return Err(Error::Conflict(format!(
-                "dataset {id} is already completed"
-            )));
-        }
-        Some("cancelled") => return Ok(()),
-        Some(_) => {}
-    }
-    sqlx::query("UPDATE datasets SET state = 'cancelled', finished_at = ? WHERE id = ?")
-        .bind(now_ms())
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    sqlx::query("UPDATE jobs SET state = 'cancelled' WHERE dataset_id = ? AND state IN ('queued', 'leased')")
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(())
+    crate::db::cancel(db, crate::db::Cancellable::Dataset, id).await
 }
 
 #[cfg(test)]

@@ -72,3 +72,58 @@ pub async fn count_down_shard(
     .await?;
     Ok(remaining == 0)
 }
+
+/// What can be cancelled together with its open jobs.
+#[derive(Debug, Clone, Copy)]
+pub enum Cancellable {
+    Dataset,
+    Sweep,
+}
+
+impl Cancellable {
+    /// (noun, table, jobs table, the jobs' column naming it); literals only, for `AssertSqlSafe`.
+    fn names(self) -> (&'static str, &'static str, &'static str, &'static str) {
+        match self {
+            Self::Dataset => ("dataset", "datasets", "jobs", "dataset_id"),
+            Self::Sweep => ("sweep", "sweeps", "training_jobs", "sweep_id"),
+        }
+    }
+}
+
+/// Cancels a dataset or sweep and its queued and leased jobs in one transaction: unknown is
+/// a 404, completed a 409, already cancelled changes nothing. Finished work stays.
+pub async fn cancel(db: &Db, what: Cancellable, id: i64) -> Result<()> {
+    let (noun, table, jobs, column) = what.names();
+    let mut tx = db.write.begin().await?;
+    let state: Option<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+        "SELECT state FROM {table} WHERE id = ?"
+    )))
+    .bind(id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    match state.as_deref() {
+        None => return Err(crate::Error::NotFound(format!("{noun} {id}"))),
+        Some("completed") => {
+            return Err(crate::Error::Conflict(format!(
+                "{noun} {id} is already completed"
+            )));
+        }
+        Some("cancelled") => return Ok(()),
+        Some(_) => {}
+    }
+    sqlx::query(sqlx::AssertSqlSafe(format!(
+        "UPDATE {table} SET state = 'cancelled', finished_at = ? WHERE id = ?"
+    )))
+    .bind(now_ms())
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query(sqlx::AssertSqlSafe(format!(
+        "UPDATE {jobs} SET state = 'cancelled' WHERE {column} = ? AND state IN ('queued', 'leased')"
+    )))
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(())
+}

@@ -533,32 +533,7 @@ pub async fn list(db: &Db) -> Result<Vec<SweepView>> {
 
 /// Stops handing out the sweep's jobs; trained cells and their models stay.
 pub async fn cancel(db: &Db, id: i64) -> Result<()> {
-    let mut tx = db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("sweep {id}"))),
-        Some("completed") => {
-            return Err(Error::Conflict(format!("sweep {id} is already completed")));
-        }
-        Some("cancelled") => return Ok(()),
-        Some(_) => {}
-    }
-    sqlx::query("UPDATE sweeps SET state = 'cancelled', finished_at = ? WHERE id = ?")
-        .bind(now_ms())
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    sqlx::query(
-        "UPDATE training_jobs SET state = 'cancelled' WHERE sweep_id = ? AND state IN ('queued', 'leased')",
-    )
-    .bind(id)
-    .execute(&mut *tx)
-    .await?;
-    tx.commit().await?;
-    Ok(())
+    crate::db::cancel(db, crate::db::Cancellable::Sweep, id).await
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -56,6 +56,32 @@ pub fn read_token_file(path: &std::path::Path) -> std::io::Result<String> {
     std::fs::read_to_string(path).map(|t| t.trim().to_owned())
 }
 
+/// Why a peer's connection settings are unusable.
+#[derive(Debug)]
+pub enum ConnectError {
+    TokenFile(std::path::PathBuf, std::io::Error),
+    /// A bad flag: its name and why.
+    Invalid(&'static str, String),
+}
+
+/// The coordinator's endpoint (lazily connected, 5 s connect timeout) and the bearer token
+/// from `token_file`, as every fleet peer (worker, trainer) needs them.
+pub fn connection(
+    url: &str,
+    token_file: Option<&std::path::Path>,
+) -> Result<(tonic::transport::Endpoint, BearerToken), ConnectError> {
+    let token = token_file
+        .map(|path| read_token_file(path).map_err(|e| ConnectError::TokenFile(path.to_owned(), e)))
+        .transpose()?;
+    let bearer = BearerToken::new(token.as_deref()).map_err(|_| {
+        ConnectError::Invalid("token-file", "the token must be visible ASCII".into())
+    })?;
+    let endpoint = tonic::transport::Endpoint::from_shared(url.to_owned())
+        .map_err(|e| ConnectError::Invalid("coordinator", format!("{url:?} is not a URL: {e}")))?
+        .connect_timeout(std::time::Duration::from_secs(5));
+    Ok((endpoint, bearer))
+}
+
 /// A fleet client that authenticates every call.
 pub type FleetClient = v1::fleet_client::FleetClient<InterceptedService<Channel, BearerToken>>;
 

@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use clap::Args;
 use fleet_proto::v1::{self, TrainingJob, TrainingJobKind};
-use fleet_proto::{BearerToken, PROTOCOL_VERSION, TrainingClient};
+use fleet_proto::{PROTOCOL_VERSION, TrainingClient};
 use serde::{Deserialize, Serialize};
 use tokio::io::AsyncWriteExt;
 use tonic::Code;
@@ -71,21 +71,11 @@ fn rpc(what: &str, status: tonic::Status) -> TrainerError {
 }
 
 pub fn run(args: FleetArgs) -> Result<()> {
-    let token = args
-        .token_file
-        .as_ref()
-        .map(|path| fleet_proto::read_token_file(path).map_err(|e| TrainerError::io(path, e)))
-        .transpose()?;
-    let bearer = BearerToken::new(token.as_deref())
-        .map_err(|_| invalid("token-file", "the token must be visible ASCII"))?;
-    let endpoint = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
-        .map_err(|e| {
-            invalid(
-                "coordinator",
-                format!("{:?} is not a URL: {e}", args.coordinator),
-            )
-        })?
-        .connect_timeout(Duration::from_secs(5));
+    let (endpoint, bearer) = fleet_proto::connection(&args.coordinator, args.token_file.as_deref())
+        .map_err(|e| match e {
+            fleet_proto::ConnectError::TokenFile(path, source) => TrainerError::io(path, source),
+            fleet_proto::ConnectError::Invalid(field, reason) => invalid(field, reason),
+        })?;
     let device = args.backend.device()?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

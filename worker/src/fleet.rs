@@ -14,7 +14,7 @@ use clap::Args;
 use fleet_proto::v1::{
     self, FailureReport, JobLease, LeaseRequest, RegisterRequest, ReleaseRequest, SubmitRequest,
 };
-use fleet_proto::{BearerToken, FleetClient, PROTOCOL_VERSION};
+use fleet_proto::{FleetClient, PROTOCOL_VERSION};
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
@@ -54,27 +54,15 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
-    let token = args
-        .token_file
-        .as_ref()
-        .map(|path| {
-            fleet_proto::read_token_file(path).map_err(|source| WorkerError::Io {
+    let (endpoint, bearer) = fleet_proto::connection(&args.coordinator, args.token_file.as_deref())
+        .map_err(|e| match e {
+            fleet_proto::ConnectError::TokenFile(path, source) => WorkerError::Io {
                 path: path.display().to_string(),
                 source,
-            })
-        })
-        .transpose()?;
-    let bearer = BearerToken::new(token.as_deref())
-        .map_err(|_| invalid("token-file", "the token must be visible ASCII"))?;
-    let endpoint = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
-        .map_err(|e| {
-            invalid(
-                "coordinator",
-                format!("{:?} is not a URL: {e}", args.coordinator),
-            )
-        })?
-        .connect_timeout(Duration::from_secs(5))
-        .timeout(Duration::from_secs(60));
+            },
+            fleet_proto::ConnectError::Invalid(field, reason) => invalid(field, reason),
+        })?;
+    let endpoint = endpoint.timeout(Duration::from_secs(60));
     let host = args.host.unwrap_or_else(fleet_proto::host_name);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
