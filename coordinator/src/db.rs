@@ -124,6 +124,34 @@ pub async fn cancel(db: &Db, what: Cancellable, id: i64) -> Result<()> {
     .bind(id)
     .execute(&mut *tx)
     .await?;
+    if let Cancellable::Dataset = what {
+        cancel_cells_of_dataset(&mut tx, id).await?;
+    }
     tx.commit().await?;
+    Ok(())
+}
+
+/// Cells waiting for a cancelled dataset would wait forever: their train jobs are
+/// cancelled, and a sweep left with nothing else to run completes. (Their jobs can only be
+/// queued: cells are leased once their dataset is completed.)
+async fn cancel_cells_of_dataset(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset: i64,
+) -> Result<()> {
+    let sweeps: Vec<i64> = sqlx::query_scalar(
+        "UPDATE training_jobs SET state = 'cancelled', last_error = 'its dataset was cancelled' \
+         WHERE state = 'queued' AND kind = 'train' AND EXISTS (SELECT 1 FROM cells c \
+         WHERE c.sweep_id = training_jobs.sweep_id AND c.idx = training_jobs.cell AND c.dataset_id = ?) \
+         RETURNING sweep_id",
+    )
+    .bind(dataset)
+    .fetch_all(&mut **tx)
+    .await?;
+    let mut sweeps = sweeps;
+    sweeps.sort_unstable();
+    sweeps.dedup();
+    for sweep in sweeps {
+        crate::training_queue::finish_sweep_if_done(tx, sweep).await?;
+    }
     Ok(())
 }

@@ -101,14 +101,6 @@ pub async fn lease(
         tx.commit().await?;
         return Ok(None);
     }
-    sqlx::query(
-        "UPDATE training_jobs SET state = 'cancelled', last_error = 'its dataset was cancelled' \
-         WHERE state = 'queued' AND kind = 'train' AND EXISTS (SELECT 1 FROM cells c JOIN datasets d \
-         ON d.id = c.dataset_id WHERE c.sweep_id = training_jobs.sweep_id AND c.idx = training_jobs.cell \
-         AND d.state = 'cancelled')",
-    )
-    .execute(&mut *tx)
-    .await?;
     let leased: Option<(i64, i64, String, i64, i64)> = sqlx::query_as(
         "UPDATE training_jobs SET state = 'leased', lease_id = lease_id + 1, trainer_id = ?, \
          lease_expires_at = ?, started_at = ? WHERE id = ( \
@@ -328,7 +320,10 @@ async fn insert_epoch(
 }
 
 /// Marks the sweep completed once none of its jobs is left to run.
-async fn finish_sweep_if_done(tx: &mut Transaction<'_, Sqlite>, sweep_id: i64) -> Result<()> {
+pub(crate) async fn finish_sweep_if_done(
+    tx: &mut Transaction<'_, Sqlite>,
+    sweep_id: i64,
+) -> Result<()> {
     let open: i64 = sqlx::query_scalar(
         "SELECT COUNT(*) FROM training_jobs WHERE sweep_id = ? AND state IN ('queued', 'leased')",
     )

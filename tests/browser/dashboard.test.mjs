@@ -186,6 +186,16 @@ async function main() {
   await sleep(500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'dataset.png'), fullPage: true });
 
+  // ---- an action: the priority set on the page is the API's, and the overview shows it ----
+  assert.equal(finalApi.priority, 0);
+  await page.fill('input[aria-label=priority]', '5');
+  await page.click('form:has(input[aria-label=priority]) button[type=submit]');
+  const prioritised = Date.now() + 5000;
+  while ((await api(`/api/v1/datasets/${id}`)).json.priority !== 5) {
+    assert.ok(Date.now() < prioritised, 'the priority set on the dataset page did not reach the API');
+    await sleep(200);
+  }
+
   // ---- overview and fleet agree with the API ----
   await page.click('nav a[data-page=overview]');
   const row = `#datasets-table tr[data-key="${id}"]`;
@@ -193,6 +203,7 @@ async function main() {
   assert.equal(await page.textContent(`${row} td[data-col=done]`), String(finalApi.progress.done));
   assert.equal(await page.textContent(`${row} td[data-col=failed]`), String(finalApi.progress.failed));
   assert.equal(await page.textContent(`${row} td[data-col=state]`), 'completed');
+  await page.waitForFunction((sel) => document.querySelector(sel)?.textContent === '5', `${row} td[data-col=priority]`, { timeout: 5000 });
   await page.waitForSelector('#sweeps-table .empty');
   await page.screenshot({ path: path.join(ARTIFACTS, 'overview.png'), fullPage: true });
 

@@ -1025,3 +1025,46 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     );
     assert_eq!(status, 409, "{body}");
 }
+
+#[test]
+fn cancelling_a_dataset_cancels_the_cells_waiting_for_it_and_their_sweep_completes() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let waiting = c.create_dataset(&good());
+    let sweep = c.create_sweep(&sweep_of(waiting));
+    assert_eq!(
+        c.get(&format!("/api/v1/sweeps/{sweep}"))["cells"]["queued"],
+        1
+    );
+
+    let (status, body) = c.request(
+        "POST",
+        &format!("/api/v1/datasets/{waiting}/cancel"),
+        None,
+        Some(TOKEN),
+    );
+    assert_eq!(status, 200, "{body}");
+    let view = c.get(&format!("/api/v1/sweeps/{sweep}"));
+    assert_eq!(view["state"], "completed", "{view}");
+    assert_eq!(
+        (
+            view["cells"]["cancelled"].as_i64(),
+            view["cells"]["queued"].as_i64()
+        ),
+        (Some(1), Some(0)),
+        "{view}"
+    );
+    // Nothing of it can run again.
+    let (status, _, rerun) = call(
+        &c,
+        "POST",
+        &format!("/api/v1/sweeps/{sweep}/rerun-failed"),
+        None,
+        &[],
+    );
+    assert_eq!(
+        (status, rerun["requeued_jobs"].as_i64()),
+        (200, Some(0)),
+        "{rerun}"
+    );
+}

@@ -4,7 +4,7 @@
 import { get } from '../api.js';
 import { h, panel, num, sig, duration, badge, progressBar, barLegend, KeyedTable, empty, clear } from '../ui.js';
 import { LineChart, HistogramChart, PathChart, COLOURS } from '../charts.js';
-import { compactDataset, cancelDataset } from './overview.js';
+import { compactDataset, cancelDataset, rerunFailed, priorityControl } from './overview.js';
 
 const uPlot = window.uPlot;
 
@@ -29,6 +29,8 @@ export async function mount(root, args, ctx) {
   const stateEl = h('span', { 'data-testid': 'ds-state' });
   title.append(stateEl);
   const cancelBtn = h('button', { class: 'small danger', onclick: () => cancelDataset({ id }) }, 'cancel');
+  const priority = priorityControl('datasets', id);
+  const rerunBtn = h('button', { class: 'small secondary', 'data-testid': 'ds-rerun', onclick: async () => { await rerunFailed('datasets', id); loadFailures(); } }, 'rerun failed jobs');
   const switcher = h('select', { onchange: (e) => (location.hash = `#/dataset/${e.target.value}`) });
   get('/api/v1/datasets').then((list) => {
     for (const d of list) switcher.append(h('option', { value: d.id, selected: d.id === id }, `#${d.id} ${d.spec.objective} ${d.state}`));
@@ -53,7 +55,7 @@ export async function mount(root, args, ctx) {
   const thrustBox = h('div');
   const rateBox = h('div');
   root.append(
-    h('div', { class: 'row' }, title, h('span', { class: 'spacer' }), switcher, cancelBtn),
+    h('div', { class: 'row' }, title, h('span', { class: 'spacer' }), switcher, priority.el, cancelBtn),
     specLine,
     cards,
     h('div', { class: 'panel' }, bar, h('div', { style: { height: '6px' } }), barLegend()),
@@ -97,6 +99,7 @@ export async function mount(root, args, ctx) {
     state = d.state;
     stateEl.replaceChildren(badge(d.state));
     cancelBtn.style.display = d.state === 'running' ? '' : 'none';
+    priority.set(d.priority);
     stat.done.textContent = d.done;
     stat.failed.textContent = d.failed;
     stat.running.textContent = d.leased;
@@ -137,6 +140,8 @@ export async function mount(root, args, ctx) {
       h('span', { class: 'muted' }, `${num(r.total)} failed trajectories${r.total > r.items.length ? ` (first ${r.items.length} shown)` : ''}`),
       ...Object.entries(r.by_status).map(([s, n]) => h('span', {}, badge(s), ' ', num(n))),
     );
+    // Only jobs that ran out of attempts are rerun; solver outcomes would come out the same.
+    if (r.by_status.job_failed && state !== 'cancelled') failureCounts.append(rerunBtn);
     failures.update(r.items);
     retrying.update(r.retrying_jobs);
   };

@@ -8,7 +8,7 @@ import { h, panel, sig, duration, progressBar, barLegend, KeyedTable, memo, toas
 export function compactDataset(v) {
   const p = v.progress;
   return {
-    id: v.id, state: v.state, objective: v.spec?.objective ?? '', total: p.total, done: p.done, failed: p.failed,
+    id: v.id, state: v.state, priority: v.priority, objective: v.spec?.objective ?? '', total: p.total, done: p.done, failed: p.failed,
     leased: p.leased, queued: p.queued, cancelled: p.cancelled, trajectories_per_second: p.trajectories_per_second,
     eta_seconds: p.eta_seconds, shards_sealed: p.shards_sealed, shards_total: p.shards_total,
   };
@@ -21,6 +21,7 @@ export function datasetTable({ onCancel }) {
     { key: 'id', label: 'id', value: (d) => h('a', { href: `#/dataset/${d.id}` }, `#${d.id}`), sort: (d) => d.id },
     { key: 'objective', label: 'objective', value: (d) => d.objective },
     { key: 'state', label: 'state', value: (d) => d.state },
+    { key: 'priority', label: 'priority', num: true, value: (d) => d.priority },
     { key: 'progress', label: 'progress', value: (d) => {
       const bar = memo(bars, d.id, progressBar);
       bar.set({ total: d.total, done: d.done, failed: d.failed, running: d.leased });
@@ -48,6 +49,43 @@ export async function cancelDataset(d) {
   } catch (e) { reportError(e); }
 }
 
+// kind: 'datasets' or 'sweeps'.
+export async function rerunFailed(kind, id) {
+  const what = kind === 'datasets' ? 'Dataset' : 'Sweep';
+  try {
+    const r = await post(`/api/v1/${kind}/${id}/rerun-failed`);
+    toast(r.requeued_jobs
+      ? `${what} #${id}: ${r.requeued_jobs} failed jobs queued again${r.reopened_shards ? `, ${r.reopened_shards} shards reopened` : ''}`
+      : `${what} #${id}: no job ran out of attempts (solver outcomes are not rerun: they would come out the same)`);
+  } catch (e) { reportError(e); }
+}
+
+// The queue serves higher priorities first; returns { el, set(priority) } to follow the view.
+export function priorityControl(kind, id) {
+  const input = h('input', { type: 'number', step: 1, size: 4, 'aria-label': 'priority', style: { width: '5em' } });
+  let shown = null;
+  const apply = async () => {
+    const priority = Number(input.value);
+    if (!Number.isInteger(priority)) return reportError(new Error('priority: an integer'));
+    try {
+      await post(`/api/v1/${kind}/${id}/priority`, { priority });
+      shown = priority;
+      toast(`Priority of #${id} set to ${priority}`);
+    } catch (e) { reportError(e); }
+  };
+  const el = h('form', { class: 'inline', onsubmit: (e) => { e.preventDefault(); apply(); } },
+    h('label', {}, 'priority', input), h('button', { type: 'submit', class: 'small secondary' }, 'set'));
+  return {
+    el,
+    // The user's edit in progress is not overwritten by a refresh.
+    set(priority) {
+      if (document.activeElement === input || priority === shown) return;
+      shown = priority;
+      input.value = priority;
+    },
+  };
+}
+
 function sweepBest(s) {
   if (!s.best || !s.best.length) return '–';
   return s.best.map((b) => `${b.objective} ${sig(b.test_mae_normalised, 3)} (${b.units}×${b.layers} ${b.activation})`).join(' · ');
@@ -60,6 +98,7 @@ export function sweepTable() {
     { key: 'id', label: 'id', value: (s) => h('a', { href: `#/sweep/${s.id}` }, `#${s.id}`), sort: (s) => s.id },
     { key: 'name', label: 'name', value: (s) => s.name },
     { key: 'state', label: 'state', value: (s) => s.state },
+    { key: 'priority', label: 'priority', num: true, value: (s) => s.priority },
     { key: 'progress', label: 'cells', value: (s) => {
       const bar = memo(bars, s.id, progressBar);
       bar.set({ total: s.cells.total, done: s.cells.done, failed: s.cells.failed, running: s.cells.running });

@@ -5,6 +5,7 @@
 import { get, getOptional, post } from '../api.js';
 import { h, panel, num, sig, badge, progressBar, barLegend, KeyedTable, empty, clear, toast, reportError, when } from '../ui.js';
 import { LineChart, verticalMarks, heatColour } from '../charts.js';
+import { rerunFailed, priorityControl } from './overview.js';
 
 const METRICS = {
   mae_normalised: { label: 'test MAE (normalised)', value: (c) => c.test?.mae_normalised },
@@ -140,6 +141,8 @@ export async function mount(root, args, ctx) {
     if (!confirm(`Cancel sweep #${id}?`)) return;
     try { await post(`/api/v1/sweeps/${id}/cancel`); toast(`Sweep #${id} cancelled`); } catch (e) { reportError(e); }
   } }, 'cancel');
+  const priority = priorityControl('sweeps', id);
+  const rerunBtn = h('button', { class: 'small secondary', onclick: () => rerunFailed('sweeps', id) }, 'rerun failed cells');
   const bar = progressBar();
   const counts = h('p', { class: 'muted' });
   const bestBox = h('div');
@@ -168,7 +171,7 @@ export async function mount(root, args, ctx) {
 
   root.append(
     h('div', { class: 'row' }, h('h2', {}, `Sweep #${id} · ${first.name} · `, stateEl), h('span', { class: 'spacer' }),
-      h('a', { class: 'button secondary', href: `#/tables/${id}` }, 'Tables'), h('a', { class: 'button secondary', href: `#/flight/${id}` }, 'Flight'), cancelBtn),
+      h('a', { class: 'button secondary', href: `#/tables/${id}` }, 'Tables'), h('a', { class: 'button secondary', href: `#/flight/${id}` }, 'Flight'), priority.el, rerunBtn, cancelBtn),
     h('div', { class: 'panel' }, bar, h('div', { style: { height: '6px' } }), barLegend(), counts, bestBox),
     panel('Heatmap', h('div', { class: 'row' }, h('label', {}, 'metric', metricSelect), h('span', { class: 'hint' }, 'Darker is better (log colour scale); the best cell of each map is underlined; click a cell for its curves.')), h('div', { style: { height: '8px' } }), heatBox),
     panel('Running cells: live loss curves', runningNote, runningBox),
@@ -179,7 +182,9 @@ export async function mount(root, args, ctx) {
   const showSweep = (s) => {
     stateEl.replaceChildren(badge(s.state));
     cancelBtn.style.display = s.state === 'running' ? '' : 'none';
+    priority.set(s.priority);
     const c = s.cells;
+    rerunBtn.style.display = c.failed > 0 && s.state !== 'cancelled' ? '' : 'none';
     bar.set({ total: c.total, done: c.done, failed: c.failed, running: c.running });
     counts.textContent = `${c.done} done · ${c.running} running · ${c.queued} queued · ${c.failed} failed of ${c.total} cells · datasets ${s.datasets.map((d) => `#${d}`).join(', ')} · grid units ${JSON.stringify(s.grid.units)} × layers ${JSON.stringify(s.grid.layers)} × ${JSON.stringify(s.grid.activations)} · created ${when(s.created_at)}`;
     bestBox.replaceChildren(...(s.best || []).map((b) => h('span', { class: 'badge done', style: { marginRight: '8px', cursor: 'pointer' }, onclick: () => select(b.cell) },

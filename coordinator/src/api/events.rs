@@ -6,7 +6,7 @@
 //! retry: 2000
 //!
 //! event: snapshot
-//! data: {"at_ms":..,"datasets":[{"id":1,"state":"running","objective":"qoc","total":200,
+//! data: {"at_ms":..,"datasets":[{"id":1,"state":"running","priority":0,"objective":"qoc","total":200,
 //! data:   "done":57,"failed":0,"leased":16,"queued":127,"cancelled":0,"trajectories_per_second":9.5,
 //! data:   "eta_seconds":15.1,"shards_sealed":1,"shards_total":4}],"workers":{"alive":1,..}}
 //! ```
@@ -44,6 +44,8 @@ pub const STREAM_LIFETIME: Duration = Duration::from_secs(60);
 pub struct DatasetSnapshot {
     pub id: i64,
     pub state: String,
+    /// Queue priority: higher first.
+    pub priority: i64,
     pub objective: String,
     pub total: i64,
     pub done: i64,
@@ -80,6 +82,7 @@ pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
         .map(|v| DatasetSnapshot {
             id: v.id,
             state: v.state,
+            priority: v.priority,
             objective: v.spec["objective"].as_str().unwrap_or("").to_owned(),
             total: v.progress.total,
             done: v.progress.done,

@@ -247,8 +247,8 @@ impl Page {
     pub fn slice<T>(&self, items: Vec<T>) -> Vec<T> {
         items
             .into_iter()
-            .skip(self.offset.min(usize::MAX as i64) as usize)
-            .take(self.limit as usize)
+            .skip(usize::try_from(self.offset).unwrap_or(usize::MAX))
+            .take(usize::try_from(self.limit).unwrap_or(usize::MAX))
             .collect()
     }
 }
@@ -562,5 +562,19 @@ mod tests {
                 other => panic!("{query}: {other:?}"),
             }
         }
+    }
+
+    #[test]
+    fn an_in_memory_list_is_cut_to_its_page() {
+        let page = |query| Page::parse(Some(query)).unwrap();
+        let items = || (0..5).collect::<Vec<i32>>();
+        assert_eq!(Page::parse(None).unwrap().slice(items()), items());
+        assert_eq!(page("offset=1&limit=2").slice(items()), [1, 2]);
+        assert_eq!(page("offset=4").slice(items()), [4]);
+        assert!(
+            page(&format!("offset={}", i64::MAX))
+                .slice(items())
+                .is_empty()
+        );
     }
 }
