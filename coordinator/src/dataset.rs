@@ -7,6 +7,7 @@ use serde::Serialize;
 use serde_json::{Map, Value, json};
 use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
+use std::collections::HashMap;
 use worker::dynamics::{NX, State};
 use worker::ocp::Objective;
 use worker::state_space::{STATE_NAMES, StateSpace};
@@ -356,6 +357,7 @@ const RATE_WINDOW_MS: i64 = 60_000;
 
 #[derive(sqlx::FromRow)]
 struct DatasetRow {
+    id: i64,
     spec: String,
     state: String,
     priority: i64,
@@ -369,75 +371,10 @@ struct DatasetRow {
 }
 
 pub async fn view(db: &Db, id: i64) -> Result<DatasetView> {
-    let row: Option<DatasetRow> = sqlx::query_as(
-        "SELECT spec, state, priority, trajectories, shards, converged, failed, created_at, first_done_at, \
-         finished_at FROM datasets WHERE id = ?",
-    )
-    .bind(id)
-    .fetch_optional(&db.read)
-    .await?;
-    let Some(DatasetRow {
-        spec,
-        state,
-        priority,
-        trajectories: total,
-        shards: shards_total,
-        converged: done,
-        failed,
-        created_at,
-        first_done_at,
-        finished_at,
-    }) = row
-    else {
-        return Err(Error::NotFound(format!("dataset {id}")));
-    };
-    let by_state: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT state, SUM(trajectories) FROM jobs WHERE dataset_id = ? GROUP BY state",
-    )
-    .bind(id)
-    .fetch_all(&db.read)
-    .await?;
-    let count = |s: &str| by_state.iter().find(|(k, _)| k == s).map_or(0, |(_, n)| *n);
-    let now = now_ms();
-    let recent: i64 =
-        sqlx::query_scalar("SELECT COUNT(*) FROM results WHERE dataset_id = ? AND done_at > ?")
-            .bind(id)
-            .bind(now - RATE_WINDOW_MS)
-            .fetch_one(&db.read)
-            .await?;
-    let shards_sealed: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM shards WHERE dataset_id = ? AND sealed_at IS NOT NULL",
-    )
-    .bind(id)
-    .fetch_one(&db.read)
-    .await?;
-    // A dataset younger than the window would otherwise report a rate that is too low.
-    let window_ms =
-        first_done_at.map_or(RATE_WINDOW_MS, |t| (now - t).clamp(1_000, RATE_WINDOW_MS));
-    let rate = recent as f64 * 1000.0 / window_ms as f64;
-    let (queued, leased) = (count("queued"), count("leased"));
-    let eta_seconds = (state == "running" && rate > 0.0).then(|| (queued + leased) as f64 / rate);
-    Ok(DatasetView {
-        id,
-        state,
-        priority,
-        spec: serde_json::from_str(&spec).map_err(|e| Error::Internal(e.to_string()))?,
-        created_at_ms: created_at,
-        first_done_at_ms: first_done_at,
-        finished_at_ms: finished_at,
-        progress: Progress {
-            total,
-            done,
-            failed,
-            leased,
-            queued,
-            cancelled: count("cancelled"),
-            trajectories_per_second: rate,
-            eta_seconds,
-            shards_total,
-            shards_sealed,
-        },
-    })
+    views_between(db, id, id)
+        .await?
+        .pop()
+        .ok_or_else(|| Error::NotFound(format!("dataset {id}")))
 }
 
 pub async fn list(db: &Db) -> Result<Vec<DatasetView>> {
@@ -446,19 +383,92 @@ pub async fn list(db: &Db) -> Result<Vec<DatasetView>> {
 
 /// The total count and one page of datasets, oldest first.
 pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<DatasetView>)> {
-    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM datasets")
-        .fetch_one(&db.read)
-        .await?;
-    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM datasets ORDER BY id LIMIT ? OFFSET ?")
-        .bind(limit)
-        .bind(offset)
-        .fetch_all(&db.read)
-        .await?;
-    let mut views = Vec::with_capacity(ids.len());
-    for id in ids {
-        views.push(view(db, id).await?);
-    }
-    Ok((total, views))
+    let (total, range) = crate::db::page_range(db, "datasets", limit, offset).await?;
+    Ok(match range {
+        Some((first, last)) => (total, views_between(db, first, last).await?),
+        None => (total, Vec::new()),
+    })
+}
+
+/// The views of the datasets with ids in `first..=last`, by id, in four queries whatever
+/// their number: the dashboard's event stream lists every dataset each second.
+async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView>> {
+    let rows: Vec<DatasetRow> = sqlx::query_as(
+        "SELECT id, spec, state, priority, trajectories, shards, converged, failed, created_at, \
+         first_done_at, finished_at FROM datasets WHERE id BETWEEN ? AND ? ORDER BY id",
+    )
+    .bind(first)
+    .bind(last)
+    .fetch_all(&db.read)
+    .await?;
+    let jobs: HashMap<(i64, String), i64> = sqlx::query_as(
+        "SELECT dataset_id, state, SUM(trajectories) FROM jobs WHERE dataset_id BETWEEN ? AND ? \
+         GROUP BY dataset_id, state",
+    )
+    .bind(first)
+    .bind(last)
+    .fetch_all(&db.read)
+    .await?
+    .into_iter()
+    .map(|(d, state, n): (i64, String, i64)| ((d, state), n))
+    .collect();
+    let now = now_ms();
+    let recent: HashMap<i64, i64> = sqlx::query_as(
+        "SELECT dataset_id, COUNT(*) FROM results WHERE dataset_id BETWEEN ? AND ? AND done_at > ? \
+         GROUP BY dataset_id",
+    )
+    .bind(first)
+    .bind(last)
+    .bind(now - RATE_WINDOW_MS)
+    .fetch_all(&db.read)
+    .await?
+    .into_iter()
+    .collect();
+    let sealed: HashMap<i64, i64> = sqlx::query_as(
+        "SELECT dataset_id, COUNT(*) FROM shards WHERE dataset_id BETWEEN ? AND ? \
+         AND sealed_at IS NOT NULL GROUP BY dataset_id",
+    )
+    .bind(first)
+    .bind(last)
+    .fetch_all(&db.read)
+    .await?
+    .into_iter()
+    .collect();
+    rows.into_iter()
+        .map(|row| {
+            let count = |s: &str| jobs.get(&(row.id, s.to_owned())).copied().unwrap_or(0);
+            // A dataset younger than the window would otherwise report a rate that is too low.
+            let window_ms = row
+                .first_done_at
+                .map_or(RATE_WINDOW_MS, |t| (now - t).clamp(1_000, RATE_WINDOW_MS));
+            let rate = recent.get(&row.id).copied().unwrap_or(0) as f64 * 1000.0 / window_ms as f64;
+            let (queued, leased) = (count("queued"), count("leased"));
+            let eta_seconds =
+                (row.state == "running" && rate > 0.0).then(|| (queued + leased) as f64 / rate);
+            Ok(DatasetView {
+                id: row.id,
+                priority: row.priority,
+                spec: serde_json::from_str(&row.spec)
+                    .map_err(|e| Error::Internal(e.to_string()))?,
+                created_at_ms: row.created_at,
+                first_done_at_ms: row.first_done_at,
+                finished_at_ms: row.finished_at,
+                progress: Progress {
+                    total: row.trajectories,
+                    done: row.converged,
+                    failed: row.failed,
+                    leased,
+                    queued,
+                    cancelled: count("cancelled"),
+                    trajectories_per_second: rate,
+                    eta_seconds,
+                    shards_total: row.shards,
+                    shards_sealed: sealed.get(&row.id).copied().unwrap_or(0),
+                },
+                state: row.state,
+            })
+        })
+        .collect()
 }
 
 /// Changes the dataset's queue priority (any state: it only matters while jobs are queued).

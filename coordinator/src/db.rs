@@ -73,6 +73,26 @@ pub async fn count_down_shard(
     Ok(remaining == 0)
 }
 
+/// The row count of `table` (a literal) and the first and last id of the page
+/// `limit`/`offset` of it by id, so the page's views can be built with range queries.
+pub async fn page_range(
+    db: &Db,
+    table: &'static str,
+    limit: i64,
+    offset: i64,
+) -> Result<(i64, Option<(i64, i64)>)> {
+    let (total, first, last): (i64, Option<i64>, Option<i64>) =
+        sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT (SELECT COUNT(*) FROM {table}), MIN(id), MAX(id) FROM \
+             (SELECT id FROM {table} ORDER BY id LIMIT ? OFFSET ?)"
+        )))
+        .bind(limit)
+        .bind(offset)
+        .fetch_one(&db.read)
+        .await?;
+    Ok((total, first.zip(last)))
+}
+
 /// What can be cancelled together with its open jobs.
 #[derive(Debug, Clone, Copy)]
 pub enum Cancellable {

@@ -6,6 +6,7 @@ use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use sqlx::AssertSqlSafe;
+use std::collections::HashMap;
 use trainer::dataset::SplitSpec;
 use trainer::evaluation::EvaluationSettings;
 use trainer::fleet::CellSettings;
@@ -454,24 +455,58 @@ pub struct SweepView {
 }
 
 pub async fn view(db: &Db, id: i64) -> Result<SweepView> {
-    let row: Option<(String, String, String, i64, Option<i64>, i64)> = sqlx::query_as(
-        "SELECT name, spec, state, created_at, finished_at, priority FROM sweeps WHERE id = ?",
+    views_between(db, id, id)
+        .await?
+        .pop()
+        .ok_or_else(|| Error::NotFound(format!("sweep {id}")))
+}
+
+#[derive(sqlx::FromRow)]
+struct SweepRow {
+    id: i64,
+    name: String,
+    spec: String,
+    state: String,
+    created_at: i64,
+    finished_at: Option<i64>,
+    priority: i64,
+}
+
+/// A trained cell, with its dataset's spec.
+#[derive(sqlx::FromRow)]
+struct BestRow {
+    sweep_id: i64,
+    dataset_id: i64,
+    activation: String,
+    idx: i64,
+    units: i64,
+    layers: i64,
+    mae_normalised: f64,
+    spec: String,
+}
+
+/// The views of the sweeps with ids in `first..=last`, by id, in three queries whatever
+/// their number (the dashboard polls the list).
+async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<SweepView>> {
+    let rows: Vec<SweepRow> = sqlx::query_as(
+        "SELECT id, name, spec, state, created_at, finished_at, priority FROM sweeps \
+         WHERE id BETWEEN ? AND ? ORDER BY id",
     )
-    .bind(id)
-    .fetch_optional(&db.read)
-    .await?;
-    let Some((name, spec, state, created_at, finished_at, priority)) = row else {
-        return Err(Error::NotFound(format!("sweep {id}")));
-    };
-    let spec: Value = serde_json::from_str(&spec).map_err(|e| Error::Internal(e.to_string()))?;
-    let by_state: Vec<(String, String, i64)> = sqlx::query_as(
-        "SELECT kind, state, COUNT(*) FROM training_jobs WHERE sweep_id = ? GROUP BY kind, state",
-    )
-    .bind(id)
+    .bind(first)
+    .bind(last)
     .fetch_all(&db.read)
     .await?;
-    let mut cells = CellCounts::default();
-    for (kind, state, n) in by_state {
+    let mut counts: HashMap<i64, CellCounts> = HashMap::new();
+    let by_state: Vec<(i64, String, String, i64)> = sqlx::query_as(
+        "SELECT sweep_id, kind, state, COUNT(*) FROM training_jobs WHERE sweep_id BETWEEN ? AND ? \
+         GROUP BY sweep_id, kind, state",
+    )
+    .bind(first)
+    .bind(last)
+    .fetch_all(&db.read)
+    .await?;
+    for (sweep, kind, state, n) in by_state {
+        let cells = counts.entry(sweep).or_default();
         if kind == "evaluate" {
             if state == "done" {
                 cells.evaluated += n;
@@ -487,47 +522,55 @@ pub async fn view(db: &Db, id: i64) -> Result<SweepView> {
             _ => cells.cancelled += n,
         }
     }
-    let best_rows: Vec<(i64, String, i64, i64, i64, f64, String)> = sqlx::query_as(
-        "SELECT c.dataset_id, c.activation, c.idx, c.units, c.layers, c.mae_normalised, d.spec \
-         FROM cells c JOIN datasets d ON d.id = c.dataset_id \
-         WHERE c.sweep_id = ? AND c.mae_normalised IS NOT NULL \
-         ORDER BY c.dataset_id, c.activation, c.mae_normalised, c.idx",
+    let mut best: HashMap<i64, Vec<BestCell>> = HashMap::new();
+    let best_rows: Vec<BestRow> = sqlx::query_as(
+        "SELECT c.sweep_id, c.dataset_id, c.activation, c.idx, c.units, c.layers, c.mae_normalised, \
+         d.spec FROM cells c JOIN datasets d ON d.id = c.dataset_id \
+         WHERE c.sweep_id BETWEEN ? AND ? AND c.mae_normalised IS NOT NULL \
+         ORDER BY c.sweep_id, c.dataset_id, c.activation, c.mae_normalised, c.idx",
     )
-    .bind(id)
+    .bind(first)
+    .bind(last)
     .fetch_all(&db.read)
     .await?;
-    let mut best: Vec<BestCell> = Vec::new();
-    for (dataset_id, activation, cell, units, layers, mae, dataset_spec) in best_rows {
+    for row in best_rows {
+        let best = best.entry(row.sweep_id).or_default();
         if best
             .last()
-            .is_some_and(|b| b.dataset_id == dataset_id && b.activation == activation)
+            .is_some_and(|b| b.dataset_id == row.dataset_id && b.activation == row.activation)
         {
             continue;
         }
         best.push(BestCell {
-            dataset_id,
-            objective: objective_of(&dataset_spec),
-            activation,
-            cell,
-            units,
-            layers,
-            test_mae_normalised: mae,
+            dataset_id: row.dataset_id,
+            objective: objective_of(&row.spec),
+            activation: row.activation,
+            cell: row.idx,
+            units: row.units,
+            layers: row.layers,
+            test_mae_normalised: row.mae_normalised,
         });
     }
-    Ok(SweepView {
-        id,
-        name,
-        state,
-        priority,
-        created_at,
-        finished_at,
-        datasets: serde_json::from_value(spec["datasets"].clone())
-            .map_err(|e| Error::Internal(e.to_string()))?,
-        grid: spec["grid"].clone(),
-        training: spec["training"].clone(),
-        cells,
-        best,
-    })
+    rows.into_iter()
+        .map(|row| {
+            let spec: Value =
+                serde_json::from_str(&row.spec).map_err(|e| Error::Internal(e.to_string()))?;
+            Ok(SweepView {
+                id: row.id,
+                name: row.name,
+                state: row.state,
+                priority: row.priority,
+                created_at: row.created_at,
+                finished_at: row.finished_at,
+                datasets: serde_json::from_value(spec["datasets"].clone())
+                    .map_err(|e| Error::Internal(e.to_string()))?,
+                grid: spec["grid"].clone(),
+                training: spec["training"].clone(),
+                cells: counts.remove(&row.id).unwrap_or_default(),
+                best: best.remove(&row.id).unwrap_or_default(),
+            })
+        })
+        .collect()
 }
 
 /// The objective of a stored dataset spec.
@@ -544,19 +587,11 @@ pub async fn list(db: &Db) -> Result<Vec<SweepView>> {
 
 /// The total count and one page of sweeps, oldest first.
 pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<SweepView>)> {
-    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sweeps")
-        .fetch_one(&db.read)
-        .await?;
-    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id LIMIT ? OFFSET ?")
-        .bind(limit)
-        .bind(offset)
-        .fetch_all(&db.read)
-        .await?;
-    let mut views = Vec::with_capacity(ids.len());
-    for id in ids {
-        views.push(view(db, id).await?);
-    }
-    Ok((total, views))
+    let (total, range) = crate::db::page_range(db, "sweeps", limit, offset).await?;
+    Ok(match range {
+        Some((first, last)) => (total, views_between(db, first, last).await?),
+        None => (total, Vec::new()),
+    })
 }
 
 /// Changes the sweep's training-queue priority.

@@ -540,11 +540,22 @@ fn errors_share_one_json_shape_even_from_the_router() {
 fn lists_page_with_limit_and_offset() {
     let dir = temp_dir();
     let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
-    let ids: Vec<i64> = (0..3).map(|_| c.create_dataset(&good())).collect();
+    let ids: Vec<i64> = (0..3)
+        .map(|i| c.create_dataset(&with("trajectories", json!(10 + i))))
+        .collect();
     // Without parameters: every item, as before paging.
     let (status, headers, all) = call(&c, "GET", "/api/v1/datasets", None, &[]);
     assert_eq!(status, 200);
     assert_eq!(all.as_array().unwrap().len(), 3);
+    // Each listed view is that dataset's own (lists are built by grouped queries).
+    for (i, (listed, id)) in all.as_array().unwrap().iter().zip(&ids).enumerate() {
+        assert_eq!(
+            listed,
+            &c.get(&format!("/api/v1/datasets/{id}")),
+            "{listed}"
+        );
+        assert_eq!(listed["progress"]["queued"], 10 + i as i64, "{listed}");
+    }
     assert_eq!(header(&headers, "x-total-count"), Some("3"));
     assert_eq!(header(&headers, "link"), None);
     let (_, headers, first) = call(&c, "GET", "/api/v1/datasets?limit=2", None, &[]);
@@ -578,6 +589,18 @@ fn lists_page_with_limit_and_offset() {
     assert_eq!(cells.as_array().unwrap().len(), 1);
     assert_eq!(cells[0]["cell"], 1);
     assert_eq!(header(&headers, "x-total-count"), Some("3"));
+    let other = c.create_sweep(&sweep_of(ids[1]));
+    let (_, _, sweeps) = call(&c, "GET", "/api/v1/sweeps", None, &[]);
+    for (listed, (id, cells)) in sweeps
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip([(sweep, 3), (other, 1)])
+    {
+        assert_eq!(listed["id"], id);
+        assert_eq!(listed["cells"]["total"], cells, "{listed}");
+        assert_eq!(listed, &c.get(&format!("/api/v1/sweeps/{id}")));
+    }
     for list in ["/api/v1/sweeps", "/api/v1/workers", "/api/v1/trainers"] {
         let (status, headers, body) = call(&c, "GET", &format!("{list}?limit=1"), None, &[]);
         assert_eq!(status, 200, "{list}: {body}");
