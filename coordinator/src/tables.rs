@@ -493,27 +493,24 @@ fn profiles(cells: &[Cell]) -> Table {
             ]
         };
         let p = &e.profiles;
-        for (i, offset) in p.offset.iter().enumerate() {
-            let z = e.target[2] + offset;
-            let mut row = head();
-            row.extend([
-                json!("z"),
-                json!(z),
-                number(p.thrust_vs_z.get(i).copied()),
-                Value::Null,
-            ]);
-            rows.push(row);
-        }
-        for (i, offset) in p.offset.iter().enumerate() {
-            let x = e.target[0] + offset;
-            let mut row = head();
-            row.extend([
-                json!("x"),
-                json!(x),
-                Value::Null,
-                number(p.pitch_rate_vs_x.get(i).copied()),
-            ]);
-            rows.push(row);
+        // Thrust as z varies, then pitch rate as x varies: one control per variable.
+        for (variable, state, thrust, pitch_rate) in [
+            ("z", 2, Some(&p.thrust_vs_z), None),
+            ("x", 0, None, Some(&p.pitch_rate_vs_x)),
+        ] {
+            let at = |series: Option<&Vec<f64>>, i: usize| {
+                series.map_or(Value::Null, |s| number(s.get(i).copied()))
+            };
+            for (i, offset) in p.offset.iter().enumerate() {
+                let mut row = head();
+                row.extend([
+                    json!(variable),
+                    json!(e.target[state] + offset),
+                    at(thrust, i),
+                    at(pitch_rate, i),
+                ]);
+                rows.push(row);
+            }
         }
         if let Some(s) = &e.smoothness {
             for (name, figure) in [
