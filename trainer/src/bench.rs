@@ -1,6 +1,6 @@
 //! Training throughput: one timed epoch of Adam minibatch steps on synthetic pairs, through
 //! the same [`Stepper`] the training loop uses. `bench/keras_reference.py` times the same
-//! network, data size and batch in Keras 3 for comparison.
+//! network, data size and batch in Keras 3; `bench/compare.sh` runs both and prints the ratio.
 
 use std::time::Instant;
 
@@ -44,8 +44,7 @@ pub fn throughput(
         rows: &order,
     };
 
-    let autodiff = device.clone().autodiff();
-    let mut stepper = Stepper::new(Mlp::init(spec, 0, &autodiff)?, 1e-7, &autodiff);
+    let mut stepper = Stepper::new(&Mlp::init(spec, 0, device)?, 1e-7, device)?;
     let warmup = &order[..(WARMUP_BATCHES * batch_size).min(samples)];
     stepper.epoch(&pairs, warmup, batch_size, 1e-4, |_, _| {});
 

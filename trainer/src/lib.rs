@@ -6,6 +6,7 @@
 //! [`export::save`].
 
 pub mod backend;
+pub mod backprop;
 pub mod bench;
 pub mod cli;
 pub mod dataset;

@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+use crate::backprop::CpuStepper;
 use crate::dataset::{DatasetSummary, INPUTS, OUTPUTS, Subset, shuffle};
 use crate::error::{Result, TrainerError};
 use crate::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
@@ -207,27 +208,28 @@ impl Plateau {
     }
 }
 
-/// The model being optimised with its Adam state.
+/// The model being optimised with its Adam state: on the CPU (flex) by [`CpuStepper`], on
+/// other devices by burn's autodiff and Adam.
 pub struct Stepper {
+    inner: Inner,
+    /// The plain device, where [`Stepper::snapshot`] puts the model.
+    device: Device,
+}
+
+enum Inner {
+    Cpu(CpuStepper),
+    Autodiff(AutodiffStepper),
+}
+
+struct AutodiffStepper {
     model: Option<Mlp>,
     optimizer: ModuleOptimizer,
     device: Device,
 }
 
-impl Stepper {
-    /// `model` must live on an autodiff device.
-    pub fn new(model: Mlp, adam_epsilon: f32, device: &Device) -> Self {
-        let optimizer = AdamConfig::new().with_epsilon(adam_epsilon).init();
-        Self {
-            model: Some(model),
-            optimizer,
-            device: device.clone(),
-        }
-    }
-
-    /// One Adam update on `rows` of `pairs`; returns the minibatch loss, still on the device
-    /// so that a caller that does not need it now does not synchronise.
-    pub fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
+impl AutodiffStepper {
+    /// One step, its loss left on the device so that an epoch synchronises once.
+    fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
         let (inputs, targets) = pairs.gather(rows);
         let n = rows.len();
         let x = Tensor::<2>::from_data(TensorData::new(inputs, [n, INPUTS]), &self.device);
@@ -241,6 +243,45 @@ impl Stepper {
         self.model = Some(self.optimizer.step(learning_rate, model, grads));
         loss.detach()
     }
+}
+
+impl Stepper {
+    /// `device` is the plain device the cell trains on (`Device::flex()`, `Device::wgpu(..)`).
+    pub fn new(model: &Mlp, adam_epsilon: f32, device: &Device) -> Result<Self> {
+        let inner = if *device == Device::flex() {
+            Inner::Cpu(CpuStepper::new(
+                model.layers(),
+                model.activation(),
+                adam_epsilon,
+            ))
+        } else {
+            let autodiff = device.clone().autodiff();
+            Inner::Autodiff(AutodiffStepper {
+                model: Some(Mlp::from_layers(
+                    model.layers(),
+                    model.activation(),
+                    &autodiff,
+                )?),
+                optimizer: AdamConfig::new().with_epsilon(adam_epsilon).init(),
+                device: autodiff,
+            })
+        };
+        Ok(Self {
+            inner,
+            device: device.clone(),
+        })
+    }
+
+    /// One Adam update on `rows` of `pairs`; returns the minibatch loss.
+    pub fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> f32 {
+        match &mut self.inner {
+            Inner::Cpu(cpu) => {
+                let (inputs, targets) = pairs.gather(rows);
+                cpu.step(&inputs, &targets, learning_rate)
+            }
+            Inner::Autodiff(a) => a.step(pairs, rows, learning_rate).into_scalar::<f32>(),
+        }
+    }
 
     /// One pass over `order` in minibatches of `batch_size`; returns the mean minibatch loss.
     pub fn epoch(
@@ -252,24 +293,43 @@ impl Stepper {
         mut on_batch: impl FnMut(usize, usize),
     ) -> f64 {
         let batches = order.len().div_ceil(batch_size);
-        let mut sum: Option<Tensor<1>> = None;
-        for (i, rows) in order.chunks(batch_size).enumerate() {
-            let loss = self.step(pairs, rows, learning_rate);
-            sum = Some(match sum {
-                Some(s) => s + loss,
-                None => loss,
-            });
-            on_batch(i + 1, batches);
+        match &mut self.inner {
+            Inner::Cpu(cpu) => {
+                let mut sum = 0.0f64;
+                for (i, rows) in order.chunks(batch_size).enumerate() {
+                    let (inputs, targets) = pairs.gather(rows);
+                    sum += f64::from(cpu.step(&inputs, &targets, learning_rate));
+                    on_batch(i + 1, batches);
+                }
+                sum / batches as f64
+            }
+            Inner::Autodiff(a) => {
+                let mut sum: Option<Tensor<1>> = None;
+                for (i, rows) in order.chunks(batch_size).enumerate() {
+                    let loss = a.step(pairs, rows, learning_rate);
+                    sum = Some(match sum {
+                        Some(s) => s + loss,
+                        None => loss,
+                    });
+                    on_batch(i + 1, batches);
+                }
+                sum.map_or(f64::NAN, |s| {
+                    f64::from(s.into_scalar::<f32>()) / batches as f64
+                })
+            }
         }
-        sum.map_or(f64::NAN, |s| {
-            f64::from(s.into_scalar::<f32>()) / batches as f64
-        })
     }
 
-    pub fn model(&self) -> &Mlp {
-        self.model
-            .as_ref()
-            .expect("the model is put back after every step")
+    /// The model as it is now, for inference on the plain device.
+    pub fn snapshot(&self) -> Result<Mlp> {
+        match &self.inner {
+            Inner::Cpu(cpu) => Mlp::from_layers(cpu.layers(), cpu.activation(), &self.device),
+            Inner::Autodiff(a) => Ok(a
+                .model
+                .as_ref()
+                .expect("the model is put back after every step")
+                .valid()),
+        }
     }
 }
 
@@ -288,27 +348,20 @@ pub fn train_cell(
     spec.validate()?;
     let train = data.pairs(Subset::Train);
     let validation = data.pairs(Subset::Validation);
-    let autodiff = device.clone().autodiff();
-    let initial = Mlp::init(spec, seed_stream(settings.seed, INIT_STREAM), &autodiff)?;
+    let initial = Mlp::init(spec, seed_stream(settings.seed, INIT_STREAM), device)?;
 
     let (lr_finder, initial_learning_rate) = match &settings.learning_rate {
         LearningRate::Fixed(lr) => (None, *lr),
         LearningRate::Find(finder) => {
-            let finding = find_learning_rate(
-                initial.clone(),
-                &train,
-                finder,
-                settings,
-                &autodiff,
-                &mut on_event,
-            )?;
+            let finding =
+                find_learning_rate(&initial, &train, finder, settings, device, &mut on_event)?;
             on_event(TrainEvent::LrFound(&finding));
             let lr = finding.suggested_lr;
             (Some(finding), lr)
         }
     };
 
-    let mut stepper = Stepper::new(initial, settings.adam_epsilon, &autodiff);
+    let mut stepper = Stepper::new(&initial, settings.adam_epsilon, device)?;
     let mut plateau = Plateau::new(
         initial_learning_rate,
         settings.early_stopping_patience,
@@ -341,7 +394,7 @@ pub fn train_cell(
             stop_reason = StopReason::Diverged;
             break;
         }
-        let snapshot = stepper.model().valid();
+        let snapshot = stepper.snapshot()?;
         let validation_loss = mse(&snapshot, &validation);
         let verdict = plateau.observe(validation_loss);
         let metrics = EpochMetrics {
@@ -385,25 +438,23 @@ pub fn train_cell(
 }
 
 fn find_learning_rate(
-    model: Mlp,
+    model: &Mlp,
     train: &Pairs<'_>,
     finder: &LrFinderSettings,
     settings: &TrainSettings,
-    autodiff: &Device,
+    device: &Device,
     on_event: &mut impl FnMut(TrainEvent<'_>),
 ) -> Result<LrFinding> {
     let batches = train.len().div_ceil(settings.batch_size);
     let mut sweep = LrSweep::new(finder.clone(), batches.max(finder.min_steps))?;
-    let mut stepper = Stepper::new(model, settings.adam_epsilon, autodiff);
+    let mut stepper = Stepper::new(model, settings.adam_epsilon, device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(settings.seed, LR_FINDER_STREAM));
     let mut order = train.rows.to_vec();
     let mut step = 0;
     'sweep: loop {
         shuffle(&mut order, &mut rng);
         for rows in order.chunks(settings.batch_size) {
-            let loss = stepper
-                .step(train, rows, sweep.lr(step))
-                .into_scalar::<f32>();
+            let loss = stepper.step(train, rows, sweep.lr(step));
             step += 1;
             on_event(TrainEvent::LrFinderStep {
                 step,
@@ -429,6 +480,73 @@ fn seed_stream(seed: u64, stream: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The CPU step is burn's autodiff and Adam written out: the same updates, step by step.
+    #[test]
+    fn the_cpu_step_follows_burn_autodiff_and_adam() {
+        use crate::mlp::Activation;
+        let rows = 300;
+        let inputs: Vec<f32> = (0..rows * INPUTS)
+            .map(|i| (i as f32 * 0.731).sin() * 1.5)
+            .collect();
+        let targets: Vec<f32> = (0..rows * OUTPUTS)
+            .map(|i| (i as f32 * 0.377).cos() * 0.8)
+            .collect();
+        let order: Vec<u32> = (0..rows as u32).rev().collect();
+        let pairs = Pairs {
+            inputs: &inputs,
+            targets: &targets,
+            rows: &order,
+        };
+        for activation in [Activation::Relu, Activation::Softplus] {
+            let spec = MlpSpec {
+                units: 24,
+                layers: 2,
+                activation,
+            };
+            let flex = Device::flex();
+            let initial = Mlp::init(&spec, 3, &flex).unwrap();
+            let mut cpu = Stepper::new(&initial, 1e-7, &flex).unwrap();
+            assert!(matches!(cpu.inner, Inner::Cpu(_)));
+            let autodiff = flex.clone().autodiff();
+            let mut reference = AutodiffStepper {
+                model: Some(Mlp::from_layers(initial.layers(), activation, &autodiff).unwrap()),
+                optimizer: AdamConfig::new().with_epsilon(1e-7).init(),
+                device: autodiff,
+            };
+            for step in 0..4 {
+                let lr = 1e-3 * (step + 1) as f64;
+                let a = cpu.step(&pairs, &order[..256], lr);
+                let b = reference
+                    .step(&pairs, &order[..256], lr)
+                    .into_scalar::<f32>();
+                assert!(
+                    (a - b).abs() <= 1e-5 * b,
+                    "{activation} step {step}: loss {a} vs {b}"
+                );
+            }
+            let ours = cpu.snapshot().unwrap().layers();
+            let theirs = reference.model.as_ref().unwrap().valid().layers();
+            let before = initial.layers();
+            for ((o, t), b) in ours.iter().zip(&theirs).zip(&before) {
+                let values = |l: &crate::mlp::DenseLayer| {
+                    l.weight
+                        .iter()
+                        .chain(&l.bias)
+                        .copied()
+                        .collect::<Vec<f32>>()
+                };
+                for ((o, t), b) in values(o).iter().zip(values(t)).zip(values(b)) {
+                    // Four steps of up to 4e-3 each: the moves agree to a few per cent.
+                    let (ours, theirs) = (o - b, t - b);
+                    assert!(
+                        (ours - theirs).abs() <= 1e-5 + 0.03 * theirs.abs(),
+                        "{activation}: moved {ours} vs burn's {theirs}"
+                    );
+                }
+            }
+        }
+    }
 
     fn run(losses: &[f64]) -> Vec<Verdict> {
         let mut p = Plateau::new(1e-3, 5, 3, 0.5);
