@@ -473,16 +473,7 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView
 
 /// Changes the dataset's queue priority (any state: it only matters while jobs are queued).
 pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
-    let changed = sqlx::query("UPDATE datasets SET priority = ? WHERE id = ?")
-        .bind(priority)
-        .bind(id)
-        .execute(&db.write)
-        .await?
-        .rows_affected();
-    if changed == 0 {
-        return Err(Error::NotFound(format!("dataset {id}")));
-    }
-    Ok(())
+    crate::db::set_priority(db, crate::db::Cancellable::Dataset, id, priority).await
 }
 
 /// Stops handing out the dataset's jobs; sealed shards stay available.

@@ -93,7 +93,7 @@ pub async fn page_range(
     Ok((total, first.zip(last)))
 }
 
-/// What can be cancelled together with its open jobs.
+/// What is submitted with a priority and cancelled together with its open jobs.
 #[derive(Debug, Clone, Copy)]
 pub enum Cancellable {
     Dataset,
@@ -108,6 +108,23 @@ impl Cancellable {
             Self::Sweep => ("sweep", "sweeps", "training_jobs", "sweep_id"),
         }
     }
+}
+
+/// Sets a dataset's or sweep's queue priority, in any state (it matters while jobs wait).
+pub async fn set_priority(db: &Db, what: Cancellable, id: i64, priority: i64) -> Result<()> {
+    let (noun, table, ..) = what.names();
+    let changed = sqlx::query(sqlx::AssertSqlSafe(format!(
+        "UPDATE {table} SET priority = ? WHERE id = ?"
+    )))
+    .bind(priority)
+    .bind(id)
+    .execute(&db.write)
+    .await?
+    .rows_affected();
+    if changed == 0 {
+        return Err(crate::Error::NotFound(format!("{noun} {id}")));
+    }
+    Ok(())
 }
 
 /// Cancels a dataset or sweep and its queued and leased jobs in one transaction: unknown is

@@ -596,16 +596,7 @@ pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<Swe
 
 /// Changes the sweep's training-queue priority.
 pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
-    let changed = sqlx::query("UPDATE sweeps SET priority = ? WHERE id = ?")
-        .bind(priority)
-        .bind(id)
-        .execute(&db.write)
-        .await?
-        .rows_affected();
-    if changed == 0 {
-        return Err(Error::NotFound(format!("sweep {id}")));
-    }
-    Ok(())
+    crate::db::set_priority(db, crate::db::Cancellable::Sweep, id, priority).await
 }
 
 /// Re-queues the sweep's training and evaluation jobs that ran out of attempts, with a
