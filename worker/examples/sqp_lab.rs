@@ -22,7 +22,14 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.active_bound_curvature = env("LAB_ACTIVE", s.active_bound_curvature);
     s.qp_iterative_refinement = env("LAB_REFINE", s.qp_iterative_refinement);
     s.qp_tol_loose = env("LAB_QP_LOOSE", s.qp_tol_loose);
+    s.qp_tol_tight = env("LAB_QP_TIGHT", s.qp_tol_tight);
     s.trust_radius_initial = env("LAB_RADIUS", s.trust_radius_initial);
+    s.restoration_penalty = env("LAB_PENALTY", s.restoration_penalty);
+    s.restoration_keeps_multipliers = env("LAB_KEEP", s.restoration_keeps_multipliers);
+    s.restoration_first = env("LAB_RFIRST", s.restoration_first);
+    s.restoration_stalls = env("LAB_STALLS", s.restoration_stalls);
+    s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
+    s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
     s
 }
 
@@ -35,11 +42,19 @@ fn main() {
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
-        toc_stage1: tune(defaults.toc_stage1),
+        toc_stage1: if env("LAB_STAGE1", true) {
+            tune(defaults.toc_stage1)
+        } else {
+            defaults.toc_stage1
+        },
         retry_ladder: ladder,
         ..defaults
     };
-    let states = StateSpace::paper().sample(seed, n);
+    let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
+        Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
+        Err(_) => StateSpace::paper().sample(seed, n),
+    };
+    let n = states.len();
     let (mut first, mut any, mut its, mut qp_its) = (0, 0, 0, 0);
     let mut ms = Vec::new();
     let mut per_case = Vec::new();
@@ -55,7 +70,7 @@ fn main() {
                 first += 1;
             }
         } else if verbose {
-            println!("failed {:?}: {:?}", x0, s.status);
+            println!("failed {:?}: {:?} {:?} its {}", x0, s.status, s.kkt, s.iterations);
         }
     }
     ms.sort_by(f64::total_cmp);

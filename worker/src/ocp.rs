@@ -81,6 +81,10 @@ impl Default for OcpSettings {
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)
+                // Measured on 40 TOC samples: the penalty restoration makes stage 1 a worse
+                // start (95.5 vs 89.5 SQP iterations in all), so stage 1 keeps the elastic QP.
+                .restoration_penalty(0.0)
+                .restoration_keeps_multipliers(false)
                 .build(),
             retry_ladder: true,
         }

@@ -134,6 +134,32 @@ pub struct SqpSettings {
     /// callgrind on 3 QOC samples, 34% fewer instructions for the same SQP and
     /// interior-point iterations (its extra solves and KKT products were a third of the work).
     pub qp_iterative_refinement: bool,
+    /// When positive, an infeasible linearisation is answered by a QP without equality rows
+    /// that charges `½ w ‖J d + c‖²`, w = this × max(1, ‖∇f‖∞) (a Gauss–Newton restoration
+    /// step inside the trust region), instead of the elastic QP (0). Default 100: measured on
+    /// 100 QOC samples (seed 2), 10.4 SQP / 90 interior-point iterations per solve instead of
+    /// 18.3 / 181, all converged first try; the elastic QP doubles the variables and its
+    /// multipliers (up to the elastic weight) then need δ ≈ 100 for ten iterations.
+    /// Flat between 30 and 1000.
+    pub restoration_penalty: f64,
+    /// Keep the multipliers across a restoration step instead of taking the QP's
+    /// (w(Jd + c) in penalty mode). Default true (with false: 16.8 SQP iterations, 98/100).
+    pub restoration_keeps_multipliers: bool,
+    /// Start with a restoration step when the first point is infeasible and the trust
+    /// region is active, without first proving the plain QP infeasible (which it is as a
+    /// rule from a straight-line guess; the proof costs ≈ 6 interior-point iterations).
+    /// Default true.
+    pub restoration_first: bool,
+    /// Penalty restoration steps that reduce ‖c‖∞ by less than 10% before the solve starts
+    /// again with the elastic QP. Default 3.
+    pub restoration_stalls: usize,
+    /// clarabel's static regularisation of its KKT matrix. Default 1e-9 (clarabel: 1e-8):
+    /// at 1e-8 the QP steps leave ‖c‖ near 2e-9 at the end, above the 1e-9 tolerance, and
+    /// some solves ran to the iteration cap there (2 of 1000 QOC samples, seed 0).
+    pub qp_static_regularization: f64,
+    /// clarabel's fraction of the step to the cone boundary. Default 0.999 (clarabel: 0.99):
+    /// 4.5% fewer interior-point iterations on 100 QOC samples, same SQP iterations.
+    pub qp_max_step_fraction: f64,
 }
 
 impl Default for SqpSettings {
@@ -161,6 +187,12 @@ impl Default for SqpSettings {
             regularization_first_zero: false,
             active_bound_curvature: 0.0,
             qp_iterative_refinement: false,
+            restoration_penalty: 100.0,
+            restoration_keeps_multipliers: true,
+            restoration_first: true,
+            restoration_stalls: 5,
+            qp_static_regularization: 1e-9,
+            qp_max_step_fraction: 0.999,
         }
     }
 }
@@ -200,6 +232,12 @@ impl SqpSettingsBuilder {
         regularization_first_zero: bool,
         active_bound_curvature: f64,
         qp_iterative_refinement: bool,
+        restoration_penalty: f64,
+        restoration_keeps_multipliers: bool,
+        restoration_first: bool,
+        restoration_stalls: usize,
+        qp_static_regularization: f64,
+        qp_max_step_fraction: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
     );
@@ -260,7 +298,11 @@ struct QpWorkspace {
     cones: Vec<SupportedConeT<f64>>,
     n: usize,
     m: usize,
-    elastic: bool,
+    mode: QpMode,
+    /// Equality rows in A: m, or 0 in penalty mode.
+    eq_rows: usize,
+    /// The Jacobian's pattern, kept in penalty mode only.
+    jac_pattern: Vec<(usize, usize)>,
     /// P's values: the Hessian's (same pattern on the first n columns), then the elastic diagonal.
     p_values: Vec<f64>,
     a_values: Vec<f64>,
@@ -286,7 +328,22 @@ pub fn solve_warm(
     settings: &SqpSettings,
 ) -> SqpResult {
     let mut qp_iterations = 0;
-    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations);
+    let mut stalled = false;
+    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations, &mut stalled);
+    if stalled {
+        // The penalty restoration stalled at an infeasible point: start again with the
+        // elastic QP, which escapes most of these.
+        let elastic = SqpSettings {
+            restoration_penalty: 0.0,
+            restoration_keeps_multipliers: false,
+            ..*settings
+        };
+        let iterations = result.iterations;
+        let spent_ms = result.solve_ms;
+        result = solve_counting(nlp, z0, lambda0, &elastic, &mut qp_iterations, &mut stalled);
+        result.iterations += iterations;
+        result.solve_ms += spent_ms;
+    }
     result.qp_iterations = qp_iterations;
     result
 }
@@ -297,6 +354,7 @@ fn solve_counting(
     lambda0: Option<&[f64]>,
     settings: &SqpSettings,
     qp_iterations: &mut usize,
+    stalled: &mut bool,
 ) -> SqpResult {
     let start = Instant::now();
     let n = nlp.num_variables();
@@ -332,9 +390,14 @@ fn solve_counting(
     let mut radius = settings.trust_radius_initial;
     let mut q = vec![0.0; n];
     let mut extra_diagonal = vec![0.0; n];
-    let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, false);
-    // Built the first time a linearisation is infeasible, then kept.
+    let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, QpMode::Plain);
+    // Built the first time each is needed, then kept.
     let mut elastic_qp: Option<QpWorkspace> = None;
+    let mut penalty_qp: Option<QpWorkspace> = None;
+    // Restoration steps in a row.
+    let mut restorations = 0usize;
+    let mut restoration_feasibility = f64::INFINITY;
+    let mut stalls = 0usize;
 
     let mut rho = 0.0_f64;
     let mut residuals = kkt_residuals(
@@ -438,27 +501,78 @@ fn solve_counting(
         for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
             q[col] += hessian.rho * v * c[row];
         }
-        let step = match qp.solve(
-            &hessian,
-            &jac,
-            &q,
-            &c,
-            &z,
-            &lower,
-            &upper,
-            qp_tol,
-            0.0,
-            radius,
-            settings,
-            qp_iterations,
-        ) {
-            Ok(step) => step,
+        // A first step inside a small trust region from a guess that violates the
+        // constraints is infeasible as a rule; proving it costs a QP solve.
+        let restore_now = iteration == 0
+            && settings.restoration_first
+            && radius < 1.0
+            && residuals.feasibility > settings.tol_feasibility;
+        let plain = if restore_now {
+            Err(SqpStatus::Infeasible)
+        } else {
+            qp.solve(
+                &hessian,
+                &jac,
+                &q,
+                &c,
+                &z,
+                &lower,
+                &upper,
+                qp_tol,
+                0.0,
+                radius,
+                settings,
+                qp_iterations,
+            )
+        };
+        let step = match plain {
+            Ok(step) => {
+                restorations = 0;
+                step
+            }
             Err(SqpStatus::Infeasible) => {
-                let elastic = elastic_qp.get_or_insert_with(|| {
-                    QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, true)
+                // Gauss–Newton restoration first; the elastic QP once that has not reached a
+                // feasible linearisation after a few steps (a fixed quadratic penalty can
+                // stall where c = −λ/w).
+                // A restoration step that left ‖c‖ nearly where the last one did has stalled.
+                let penalty = settings.restoration_penalty > 0.0;
+                if penalty
+                    && restorations > 0
+                    && residuals.feasibility > 0.9 * restoration_feasibility
+                {
+                    stalls += 1;
+                    if stalls >= settings.restoration_stalls {
+                        *stalled = true;
+                        return finish(
+                            SqpStatus::Infeasible,
+                            z,
+                            lambda,
+                            nu,
+                            f,
+                            iteration,
+                            residuals,
+                            start,
+                        );
+                    }
+                }
+                restoration_feasibility = residuals.feasibility;
+                let (workspace, mode, weight) = if penalty {
+                    (
+                        &mut penalty_qp,
+                        QpMode::Penalty,
+                        settings.restoration_penalty * norm_inf(&grad).max(1.0),
+                    )
+                } else {
+                    (
+                        &mut elastic_qp,
+                        QpMode::Elastic,
+                        settings.elastic_weight * norm_inf(&grad).max(1.0),
+                    )
+                };
+                let workspace = workspace.get_or_insert_with(|| {
+                    QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, mode)
                 });
-                let weight = settings.elastic_weight * norm_inf(&grad).max(1.0);
-                match elastic.solve(
+                match workspace.solve(
                     &hessian,
                     &jac,
                     &q,
@@ -472,7 +586,13 @@ fn solve_counting(
                     settings,
                     qp_iterations,
                 ) {
-                    Ok(step) => step,
+                    Ok(mut step) => {
+                        if penalty && settings.restoration_keeps_multipliers {
+                            step.lambda.copy_from_slice(&lambda);
+                        }
+                        restorations += 1;
+                        step
+                    }
                     Err(status) => {
                         return finish(status, z, lambda, nu, f, iteration, residuals, start);
                     }
@@ -891,6 +1011,17 @@ pub fn convexify(block: &mut [f64], k: usize, shared: &[bool], how: Convexificat
 /// curvature is at least this fraction of the block's largest.
 const SCHUR_CURVATURE_RATIO: f64 = 1e-3;
 
+/// Which QP a workspace holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum QpMode {
+    /// `J d = −c` as equality rows.
+    Plain,
+    /// `J d + c = p − n`, `p, n ≥ 0`, charged linearly.
+    Elastic,
+    /// No equality rows: `½ w ‖J d + c‖²` joins the objective (a Gauss–Newton restoration).
+    Penalty,
+}
+
 struct QpStep {
     d: Vec<f64>,
     lambda: Vec<f64>,
@@ -908,8 +1039,10 @@ impl QpWorkspace {
         jac_pattern: &[(usize, usize)],
         lower: &[f64],
         upper: &[f64],
-        elastic: bool,
+        mode: QpMode,
     ) -> Self {
+        let elastic = mode == QpMode::Elastic;
+        let eq_rows = if mode == QpMode::Penalty { 0 } else { m };
         let vars = if elastic { n + 2 * m } else { n };
         // P: the Hessian's pattern, then the elastic variables' diagonal in columns n.. .
         let elastic_vars = n..vars;
@@ -922,20 +1055,29 @@ impl QpWorkspace {
         let upper_rows: Vec<usize> = (0..n).filter(|&i| upper[i].is_finite()).collect();
         let mut lower_rows: Vec<usize> = (0..n).filter(|&i| lower[i].is_finite()).collect();
         lower_rows.extend(elastic_vars.clone());
-        let rows = m + upper_rows.len() + lower_rows.len();
-        let mut a_entries: Vec<(usize, usize)> = jac_pattern.to_vec();
+        let m_eq = eq_rows;
+        let rows = m_eq + upper_rows.len() + lower_rows.len();
+        let mut a_entries: Vec<(usize, usize)> = if mode == QpMode::Penalty {
+            Vec::new()
+        } else {
+            jac_pattern.to_vec()
+        };
         if elastic {
             a_entries.extend((0..m).flat_map(|r| [(r, n + r), (r, n + m + r)]));
         }
-        a_entries.extend(upper_rows.iter().enumerate().map(|(k, &i)| (m + k, i)));
+        a_entries.extend(upper_rows.iter().enumerate().map(|(k, &i)| (m_eq + k, i)));
         a_entries.extend(
             lower_rows
                 .iter()
                 .enumerate()
-                .map(|(k, &i)| (m + upper_rows.len() + k, i)),
+                .map(|(k, &i)| (m_eq + upper_rows.len() + k, i)),
         );
         let a = csc_from_entries(rows, vars, &mut a_entries);
-        let jac_map: Vec<usize> = jac_pattern.iter().map(|&(r, c)| a.position(r, c)).collect();
+        let jac_map: Vec<usize> = if mode == QpMode::Penalty {
+            Vec::new()
+        } else {
+            jac_pattern.iter().map(|&(r, c)| a.position(r, c)).collect()
+        };
         let mut a_values = vec![0.0; a.nnz()];
         if elastic {
             for r in 0..m {
@@ -944,25 +1086,32 @@ impl QpWorkspace {
             }
         }
         for (k, &i) in upper_rows.iter().enumerate() {
-            a_values[a.position(m + k, i)] = 1.0;
+            a_values[a.position(m_eq + k, i)] = 1.0;
         }
         for (k, &i) in lower_rows.iter().enumerate() {
-            a_values[a.position(m + upper_rows.len() + k, i)] = -1.0;
+            a_values[a.position(m_eq + upper_rows.len() + k, i)] = -1.0;
         }
 
         let p_nnz = p.nnz();
-        let cones = [
-            SupportedConeT::ZeroConeT(m),
-            SupportedConeT::NonnegativeConeT(rows - m),
-        ];
+        let mut cones = Vec::new();
+        if m_eq > 0 {
+            cones.push(SupportedConeT::ZeroConeT(m_eq));
+        }
+        cones.push(SupportedConeT::NonnegativeConeT(rows - m_eq));
         Self {
             solver: None,
             p_pattern: p,
             a_pattern: a,
-            cones: cones.to_vec(),
+            cones,
             n,
             m,
-            elastic,
+            mode,
+            eq_rows,
+            jac_pattern: if mode == QpMode::Penalty {
+                jac_pattern.to_vec()
+            } else {
+                Vec::new()
+            },
             p_values: vec![0.0; p_nnz],
             a_values,
             jac_map,
@@ -992,22 +1141,32 @@ impl QpWorkspace {
         qp_iterations: &mut usize,
     ) -> Result<QpStep, SqpStatus> {
         let (n, m) = (self.n, self.m);
+        let penalty = self.mode == QpMode::Penalty;
         let base = hessian.values.len();
         self.p_values[..base].copy_from_slice(&hessian.values);
         self.p_values[base..].fill(settings.min_curvature);
-        for (&pos, v) in self.jac_map.iter().zip(jac) {
-            self.a_values[pos] = *v;
-        }
         self.q[..n].copy_from_slice(grad);
-        self.q[n..].fill(elastic_weight);
-        for (b, c) in self.b.iter_mut().zip(c) {
-            *b = -c;
+        if penalty {
+            // ½w‖Jd + c‖²: P gains wJᵀJ and q gains wJᵀc.
+            hessian.add_jtj(&mut self.p_values[..base], jac, elastic_weight);
+            for (&(row, col), v) in self.jac_pattern.iter().zip(jac) {
+                self.q[col] += elastic_weight * v * c[row];
+            }
+        } else {
+            for (&pos, v) in self.jac_map.iter().zip(jac) {
+                self.a_values[pos] = *v;
+            }
+            self.q[n..].fill(elastic_weight);
+            for (b, c) in self.b.iter_mut().zip(c) {
+                *b = -c;
+            }
         }
+        let m_eq = self.eq_rows;
         let step_limit = |i: usize| radius * (upper[i] - lower[i]);
         for (k, &i) in self.upper_rows.iter().enumerate() {
-            self.b[m + k] = (upper[i] - z[i]).min(step_limit(i));
+            self.b[m_eq + k] = (upper[i] - z[i]).min(step_limit(i));
         }
-        let offset = m + self.upper_rows.len();
+        let offset = m_eq + self.upper_rows.len();
         for (k, &i) in self.lower_rows.iter().enumerate() {
             self.b[offset + k] = if i < n {
                 (z[i] - lower[i]).min(step_limit(i))
@@ -1044,6 +1203,12 @@ impl QpWorkspace {
         };
         solver.solve();
         *qp_iterations += solver.info.iterations as usize;
+        tracing::trace!(
+            mode = ?self.mode,
+            iterations = solver.info.iterations,
+            status = ?solver.solution.status,
+            "qp"
+        );
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
@@ -1054,18 +1219,29 @@ impl QpWorkspace {
         let sol = &solver.solution;
         let mut nu = vec![0.0; n];
         for (k, &i) in self.upper_rows.iter().enumerate() {
-            nu[i] += sol.z[m + k];
+            nu[i] += sol.z[m_eq + k];
         }
         for (k, &i) in self.lower_rows.iter().enumerate() {
             if i < n {
                 nu[i] -= sol.z[offset + k];
             }
         }
+        let d = sol.x[..n].to_vec();
+        let lambda = if penalty {
+            // The penalty's multipliers, w(Jd + c).
+            let mut r = c.to_vec();
+            for (&(row, col), v) in self.jac_pattern.iter().zip(jac) {
+                r[row] += v * d[col];
+            }
+            r.iter().map(|r| elastic_weight * r).collect()
+        } else {
+            sol.z[..m].to_vec()
+        };
         Ok(QpStep {
-            d: sol.x[..n].to_vec(),
-            lambda: sol.z[..m].to_vec(),
+            d,
+            lambda,
             nu,
-            elastic: self.elastic,
+            elastic: self.mode != QpMode::Plain,
         })
     }
 }
@@ -1088,6 +1264,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
         .iterative_refinement_enable(settings.qp_iterative_refinement)
         .iterative_refinement_reltol(1e-10)
         .iterative_refinement_abstol(1e-11)
+        .max_step_fraction(settings.qp_max_step_fraction)
+        .static_regularization_constant(settings.qp_static_regularization)
         .build()
         .expect("QP settings are valid by construction")
 }
@@ -1244,6 +1422,13 @@ impl Hessian {
             }
         }
         true
+    }
+
+    /// `values += w JᵀJ` on P's pattern.
+    fn add_jtj(&self, values: &mut [f64], jac: &[f64], w: f64) {
+        for &(a, b, pos) in &self.jtj {
+            values[pos] += w * jac[a] * jac[b];
+        }
     }
 
     /// dᵀPd.
