@@ -48,6 +48,7 @@ fn main() {
             defaults.toc_stage1
         },
         retry_ladder: ladder,
+        toc_start_from_qoc: env("LAB_TOC_QOC", false),
         ..defaults
     };
     let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {

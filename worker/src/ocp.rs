@@ -66,6 +66,11 @@ pub struct OcpSettings {
     pub toc_stage1: SqpSettings,
     /// Try the other initial guesses of the ladder when the first fails.
     pub retry_ladder: bool,
+    /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
+    /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
+    /// Default false (the paper's method). Measured on 40 TOC samples (seed 2): 66.0 SQP /
+    /// 638 interior-point iterations per case instead of 89.8 / 845, 40/40 first try.
+    pub toc_start_from_qoc: bool,
 }
 
 impl Default for OcpSettings {
@@ -87,6 +92,7 @@ impl Default for OcpSettings {
                 .restoration_keeps_multipliers(false)
                 .build(),
             retry_ladder: true,
+            toc_start_from_qoc: false,
         }
     }
 }
@@ -227,16 +233,21 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
-    let rungs = if settings.retry_ladder {
-        &LADDER[..]
-    } else {
-        &LADDER[..1]
-    };
+    // QOC has no QOC solution to start from; TOC may start from it first.
+    let mut rungs: Vec<&Rung> = LADDER
+        .iter()
+        .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
+        .collect();
+    if objective == Objective::Toc && settings.toc_start_from_qoc {
+        rungs.swap(0, 1);
+    }
+    rungs.truncate(if settings.retry_ladder { rungs.len() } else { 1 });
     let mut iterations = 0;
     let mut qp_iterations = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     for rung in rungs {
+        let rung = *rung;
         let mut sqp_settings = settings.sqp;
         sqp_settings.convexification = rung.convexification;
         let result = match (objective, rung.start) {

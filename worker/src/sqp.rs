@@ -1093,6 +1093,7 @@ impl QpWorkspace {
         }
 
         let p_nnz = p.nnz();
+        tracing::debug!(?mode, vars, rows, p_nnz, a_nnz = a.nnz(), "qp workspace");
         let mut cones = Vec::new();
         if m_eq > 0 {
             cones.push(SupportedConeT::ZeroConeT(m_eq));
