@@ -1022,6 +1022,78 @@ enum QpMode {
     Penalty,
 }
 
+/// The structure of a QP: two with equal keys differ only in their values.
+#[derive(PartialEq)]
+struct QpKey {
+    mode: QpMode,
+    p: (Vec<usize>, Vec<usize>),
+    a: (Vec<usize>, Vec<usize>),
+    upper_rows: Vec<usize>,
+    lower_rows: Vec<usize>,
+}
+
+thread_local! {
+    /// clarabel solvers left by finished NLP solves on this thread, by QP structure: the
+    /// next NLP of the same structure (every trajectory of a bench or a dataset) takes one
+    /// over through its data-update API instead of building a new one (a symbolic
+    /// factorisation, ≈ 4.5 M instructions, 5% of a QOC solve).
+    static SOLVER_CACHE: std::cell::RefCell<Vec<(QpKey, DefaultSolver<f64>)>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Solvers kept per thread (plain, penalty, elastic QPs of one or two problem sizes).
+const SOLVER_CACHE_SIZE: usize = 6;
+
+impl QpWorkspace {
+    fn key_matches(&self, key: &QpKey) -> bool {
+        key.mode == self.mode
+            && key.p.0 == self.p_pattern.colptr
+            && key.p.1 == self.p_pattern.rowval
+            && key.a.0 == self.a_pattern.colptr
+            && key.a.1 == self.a_pattern.rowval
+            && key.upper_rows == self.upper_rows
+            && key.lower_rows == self.lower_rows
+    }
+
+    /// A cached solver of this structure, if one is left.
+    fn take_cached_solver(&mut self) {
+        self.solver = SOLVER_CACHE.with(|cache| {
+            let mut cache = cache.borrow_mut();
+            let found = cache.iter().position(|(key, _)| self.key_matches(key))?;
+            Some(cache.swap_remove(found).1)
+        });
+    }
+}
+
+impl Drop for QpWorkspace {
+    fn drop(&mut self) {
+        let Some(solver) = self.solver.take() else {
+            return;
+        };
+        let key = QpKey {
+            mode: self.mode,
+            p: (
+                std::mem::take(&mut self.p_pattern.colptr),
+                std::mem::take(&mut self.p_pattern.rowval),
+            ),
+            a: (
+                std::mem::take(&mut self.a_pattern.colptr),
+                std::mem::take(&mut self.a_pattern.rowval),
+            ),
+            upper_rows: std::mem::take(&mut self.upper_rows),
+            lower_rows: std::mem::take(&mut self.lower_rows),
+        };
+        // try_with: a thread being torn down has no cache left to fill.
+        let _ = SOLVER_CACHE.try_with(|cache| {
+            let mut cache = cache.borrow_mut();
+            if cache.len() >= SOLVER_CACHE_SIZE {
+                cache.remove(0);
+            }
+            cache.push((key, solver));
+        });
+    }
+}
+
 struct QpStep {
     d: Vec<f64>,
     lambda: Vec<f64>,
@@ -1099,7 +1171,7 @@ impl QpWorkspace {
             cones.push(SupportedConeT::ZeroConeT(m_eq));
         }
         cones.push(SupportedConeT::NonnegativeConeT(rows - m_eq));
-        Self {
+        let mut workspace = Self {
             solver: None,
             p_pattern: p,
             a_pattern: a,
@@ -1120,7 +1192,9 @@ impl QpWorkspace {
             b: vec![0.0; rows],
             upper_rows,
             lower_rows,
-        }
+        };
+        workspace.take_cached_solver();
+        workspace
     }
 
     /// Solve the QP `min ½dᵀPd + gradᵀd` at `z`. `elastic_weight` is the price of constraint
