@@ -30,6 +30,7 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.restoration_stalls = env("LAB_STALLS", s.restoration_stalls);
     s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
     s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
+    s.qp_tol_factor = env("LAB_QP_FACTOR", s.qp_tol_factor);
     s
 }
 

@@ -99,9 +99,8 @@ pub struct SqpSettings {
     pub armijo: f64,
     /// Smallest step length tried before declaring a line-search failure. Default 1e-10.
     pub min_step: f64,
-    /// Loosest and tightest QP tolerances; in between, 1e-3 × the current KKT residual.
-    /// Defaults 1e-3 and 1e-10 (1e-3 rather than 1e-5: 5% fewer interior-point iterations,
-    /// same SQP iterations and convergence on 150 QOC and 40 TOC samples).
+    /// Loosest and tightest QP tolerances; in between, qp_tol_factor × the current KKT
+    /// residual. Defaults 1e-2 and 1e-10.
     pub qp_tol_loose: f64,
     pub qp_tol_tight: f64,
     /// Interior-point iteration cap of each QP.
@@ -160,6 +159,11 @@ pub struct SqpSettings {
     /// clarabel's fraction of the step to the cone boundary. Default 0.999 (clarabel: 0.99):
     /// 4.5% fewer interior-point iterations on 100 QOC samples, same SQP iterations.
     pub qp_max_step_fraction: f64,
+    /// QP tolerance as a fraction of the current KKT residual (within the loose and tight
+    /// bounds). Default 0.1 (with qp_tol_loose 1e-2; before 1e-3 and 1e-3): measured, QOC
+    /// n=1000 seed 0 74.6 instead of 83.7 interior-point iterations per solve, 998/1000
+    /// first try either way; TOC n=20 seed 2 774 instead of 848, 20/20.
+    pub qp_tol_factor: f64,
 }
 
 impl Default for SqpSettings {
@@ -173,7 +177,7 @@ impl Default for SqpSettings {
             min_curvature: 1e-7,
             armijo: 1e-4,
             min_step: 1e-10,
-            qp_tol_loose: 1e-3,
+            qp_tol_loose: 1e-2,
             qp_tol_tight: 1e-10,
             qp_max_iterations: 100,
             elastic_weight: 100.0,
@@ -193,6 +197,7 @@ impl Default for SqpSettings {
             restoration_stalls: 5,
             qp_static_regularization: 1e-9,
             qp_max_step_fraction: 0.999,
+            qp_tol_factor: 0.1,
         }
     }
 }
@@ -238,6 +243,7 @@ impl SqpSettingsBuilder {
         restoration_stalls: usize,
         qp_static_regularization: f64,
         qp_max_step_fraction: f64,
+        qp_tol_factor: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
     );
@@ -494,7 +500,7 @@ fn solve_counting(
             .feasibility
             .max(residuals.stationarity)
             .max(residuals.complementarity);
-        let qp_tol = (1e-3 * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
+        let qp_tol = (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
         // ½ρ‖Jd + c‖² vanishes on the QP's feasible set, so adding it changes neither the
         // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
         q.copy_from_slice(&grad);
