@@ -31,6 +31,8 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
     s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
     s.qp_tol_factor = env("LAB_QP_FACTOR", s.qp_tol_factor);
+    s.regularization_max = env("LAB_DMAX", s.regularization_max);
+    s.augmentation_max = env("LAB_RHOMAX", s.augmentation_max);
     s
 }
 
@@ -43,10 +45,16 @@ fn main() {
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
-        toc_stage1: if env("LAB_STAGE1", true) {
-            tune(defaults.toc_stage1)
-        } else {
-            defaults.toc_stage1
+        toc_stage1: {
+            let mut s1 = if env("LAB_STAGE1", true) {
+                tune(defaults.toc_stage1)
+            } else {
+                defaults.toc_stage1
+            };
+            s1.max_iterations = env("LAB_S1_MAX", s1.max_iterations);
+            s1.tol_feasibility = env("LAB_S1_FEAS", s1.tol_feasibility);
+            s1.tol_stationarity = env("LAB_S1_STAT", s1.tol_stationarity);
+            s1
         },
         retry_ladder: ladder,
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
@@ -72,7 +80,10 @@ fn main() {
                 first += 1;
             }
         } else if verbose {
-            println!("failed {:?}: {:?} {:?} its {}", x0, s.status, s.kkt, s.iterations);
+            println!(
+                "failed {:?}: {:?} {:?} its {}",
+                x0, s.status, s.kkt, s.iterations
+            );
         }
     }
     ms.sort_by(f64::total_cmp);

@@ -241,7 +241,11 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     if objective == Objective::Toc && settings.toc_start_from_qoc {
         rungs.swap(0, 1);
     }
-    rungs.truncate(if settings.retry_ladder { rungs.len() } else { 1 });
+    rungs.truncate(if settings.retry_ladder {
+        rungs.len()
+    } else {
+        1
+    });
     let mut iterations = 0;
     let mut qp_iterations = 0;
     let mut last: Option<SqpResult> = None;

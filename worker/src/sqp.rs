@@ -244,6 +244,8 @@ impl SqpSettingsBuilder {
         qp_static_regularization: f64,
         qp_max_step_fraction: f64,
         qp_tol_factor: f64,
+        regularization_max: f64,
+        augmentation_max: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
     );
@@ -500,7 +502,8 @@ fn solve_counting(
             .feasibility
             .max(residuals.stationarity)
             .max(residuals.complementarity);
-        let qp_tol = (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
+        let qp_tol =
+            (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
         // ½ρ‖Jd + c‖² vanishes on the QP's feasible set, so adding it changes neither the
         // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
         q.copy_from_slice(&grad);
