@@ -32,6 +32,7 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
     s.qp_tol_factor = env("LAB_QP_FACTOR", s.qp_tol_factor);
     s.regularization_max = env("LAB_DMAX", s.regularization_max);
+    s.regularization_growth = env("LAB_DGROW", s.regularization_growth);
     s.augmentation_max = env("LAB_RHOMAX", s.augmentation_max);
     s
 }

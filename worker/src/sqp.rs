@@ -123,6 +123,12 @@ pub struct SqpSettings {
     /// Price of constraint violation in elastic mode, relative to max(1, ‖∇f‖∞); it bounds the
     /// elastic QP's multipliers, so it must not follow them up. Default 100.
     pub elastic_weight: f64,
+    /// Factor by which δ grows while P is not yet positive definite. Default 2 (was 10):
+    /// the δ that works is then overshot by at most 2×, and in TOC's end game, where some
+    /// δ is needed every iteration, the steps are less damped. Measured with sqp_lab:
+    /// TOC n=30 seed 5 76.2 SQP / 576 IPM its per case instead of 125.5 / 1010, 30/30
+    /// instead of 29/30 after the ladder; QOC n=100 seed 2 76.7 instead of 84.8 IPM its.
+    pub regularization_growth: f64,
     /// Factor by which δ falls from one iteration to the next. Default 3.
     pub regularization_decay: f64,
     /// Try δ = 0 first every iteration (IPOPT) instead of starting from the decayed δ.
@@ -188,6 +194,7 @@ impl Default for SqpSettings {
             regularization_max: 1e2,
             merit_penalty_min: 1.0,
             regularization_decay: 3.0,
+            regularization_growth: 2.0,
             regularization_first_zero: false,
             active_bound_curvature: 0.0,
             qp_iterative_refinement: false,
@@ -245,6 +252,7 @@ impl SqpSettingsBuilder {
         qp_max_step_fraction: f64,
         qp_tol_factor: f64,
         regularization_max: f64,
+        regularization_growth: f64,
         augmentation_max: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
@@ -461,7 +469,7 @@ fn solve_counting(
                 delta_try = if delta_try == 0.0 {
                     (delta / settings.regularization_decay).max(settings.regularization_initial)
                 } else {
-                    10.0 * delta_try
+                    settings.regularization_growth * delta_try
                 };
             } else {
                 exact = false;
