@@ -46,6 +46,7 @@ fn main() {
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
+        toc_final: tune(defaults.toc_final),
         toc_stage1: {
             let mut s1 = if env("LAB_STAGE1", true) {
                 tune(defaults.toc_stage1)

@@ -60,8 +60,10 @@ pub struct OcpSettings {
     /// Weight α of `∫ω²` in the regularised time-optimal objective. The paper: 0.1.
     pub toc_alpha: f64,
     pub final_time: FinalTimeBounds,
-    /// Settings of every final solve.
+    /// Settings of QOC's solves.
     pub sqp: SqpSettings,
+    /// Settings of TOC's final stage (stage 2).
+    pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, which only has to produce a starting point.
     pub toc_stage1: SqpSettings,
     /// Try the other initial guesses of the ladder when the first fails.
@@ -81,7 +83,18 @@ impl Default for OcpSettings {
             toc_alpha: 0.1,
             final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
+            // TOC's end game needs some δ every iteration (bang-bang thrust has no
+            // curvature), so δ follows its need closely. Measured with sqp_lab (both stages):
+            // TOC n=40 seed 2 70.5 SQP / 556 IPM its per case instead of 79.8 / 612, n=30
+            // seed 5 64.9 / 503 instead of 76.2 / 576, all converged first try; on QOC the
+            // same costs 83.3 instead of 76.7 IPM its (n=100 seed 2), so QOC keeps 2 and 3.
+            toc_final: SqpSettings::builder()
+                .regularization_growth(1.5)
+                .regularization_decay(2.0)
+                .build(),
             toc_stage1: SqpSettings::builder()
+                .regularization_growth(1.5)
+                .regularization_decay(2.0)
                 .max_iterations(30)
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
@@ -252,7 +265,10 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     let mut attempts = 0;
     for rung in rungs {
         let rung = *rung;
-        let mut sqp_settings = settings.sqp;
+        let mut sqp_settings = match objective {
+            Objective::Qoc => settings.sqp,
+            Objective::Toc => settings.toc_final,
+        };
         sqp_settings.convexification = rung.convexification;
         let result = match (objective, rung.start) {
             (Objective::Qoc, Start::QocSolution) => continue,
