@@ -7,6 +7,8 @@
 //!   as acados does); a sum of positive definite blocks is positive definite, so clarabel
 //!   always receives a convex QP, and variables shared by several blocks (a free final
 //!   time, say) keep their cross curvature.
+//! * Infeasible linearisations (a poor first guess under the trust region) are answered by a
+//!   Gauss–Newton restoration QP, with the elastic QP as the fallback.
 //! * Globalisation by an augmented-Lagrangian merit function searched jointly in the
 //!   primal and multiplier steps (as SNOPT does); being smooth, it does not reject the
 //!   full Newton steps near a solution that an ℓ1 merit can (the Maratos effect).
@@ -303,9 +305,11 @@ pub struct SqpResult {
 
 /// One problem's QP in clarabel form, kept across iterations so that only values change.
 ///
-/// In elastic mode (used once a linearisation turns out infeasible, as SNOPT does) the
-/// equalities become `J d + c = p − n` with `p, n ≥ 0` charged `weight · Σ(p + n)`, which
-/// always has a solution and drives the constraint violation down.
+/// When a linearisation is infeasible, a restoration QP takes over: by default the penalty
+/// QP ([`QpMode::Penalty`]: no equality rows, `½ w ‖J d + c‖²` in the objective, a
+/// Gauss–Newton step inside the trust region); if that stalls, the elastic QP (as SNOPT
+/// does), where the equalities become `J d + c = p − n` with `p, n ≥ 0` charged
+/// `weight · Σ(p + n)`. Both always have a solution and drive the violation down.
 struct QpWorkspace {
     /// Built at the first solve, so that clarabel's equilibration sees real data.
     solver: Option<DefaultSolver<f64>>,
