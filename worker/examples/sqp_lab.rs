@@ -22,7 +22,18 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.active_bound_curvature = env("LAB_ACTIVE", s.active_bound_curvature);
     s.qp_iterative_refinement = env("LAB_REFINE", s.qp_iterative_refinement);
     s.qp_tol_loose = env("LAB_QP_LOOSE", s.qp_tol_loose);
+    s.qp_tol_tight = env("LAB_QP_TIGHT", s.qp_tol_tight);
     s.trust_radius_initial = env("LAB_RADIUS", s.trust_radius_initial);
+    s.restoration_penalty = env("LAB_PENALTY", s.restoration_penalty);
+    s.restoration_keeps_multipliers = env("LAB_KEEP", s.restoration_keeps_multipliers);
+    s.restoration_first = env("LAB_RFIRST", s.restoration_first);
+    s.restoration_stalls = env("LAB_STALLS", s.restoration_stalls);
+    s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
+    s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
+    s.qp_tol_factor = env("LAB_QP_FACTOR", s.qp_tol_factor);
+    s.regularization_max = env("LAB_DMAX", s.regularization_max);
+    s.regularization_growth = env("LAB_DGROW", s.regularization_growth);
+    s.augmentation_max = env("LAB_RHOMAX", s.augmentation_max);
     s
 }
 
@@ -35,11 +46,27 @@ fn main() {
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
-        toc_stage1: tune(defaults.toc_stage1),
+        toc_final: tune(defaults.toc_final),
+        toc_stage1: {
+            let mut s1 = if env("LAB_STAGE1", true) {
+                tune(defaults.toc_stage1)
+            } else {
+                defaults.toc_stage1
+            };
+            s1.max_iterations = env("LAB_S1_MAX", s1.max_iterations);
+            s1.tol_feasibility = env("LAB_S1_FEAS", s1.tol_feasibility);
+            s1.tol_stationarity = env("LAB_S1_STAT", s1.tol_stationarity);
+            s1
+        },
         retry_ladder: ladder,
+        toc_start_from_qoc: env("LAB_TOC_QOC", false),
         ..defaults
     };
-    let states = StateSpace::paper().sample(seed, n);
+    let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
+        Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
+        Err(_) => StateSpace::paper().sample(seed, n),
+    };
+    let n = states.len();
     let (mut first, mut any, mut its, mut qp_its) = (0, 0, 0, 0);
     let mut ms = Vec::new();
     let mut per_case = Vec::new();
@@ -55,7 +82,10 @@ fn main() {
                 first += 1;
             }
         } else if verbose {
-            println!("failed {:?}: {:?}", x0, s.status);
+            println!(
+                "failed {:?}: {:?} {:?} its {}",
+                x0, s.status, s.kkt, s.iterations
+            );
         }
     }
     ms.sort_by(f64::total_cmp);

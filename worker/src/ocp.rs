@@ -60,12 +60,19 @@ pub struct OcpSettings {
     /// Weight α of `∫ω²` in the regularised time-optimal objective. The paper: 0.1.
     pub toc_alpha: f64,
     pub final_time: FinalTimeBounds,
-    /// Settings of every final solve.
+    /// Settings of QOC's solves.
     pub sqp: SqpSettings,
+    /// Settings of TOC's final stage (stage 2).
+    pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, which only has to produce a starting point.
     pub toc_stage1: SqpSettings,
     /// Try the other initial guesses of the ladder when the first fails.
     pub retry_ladder: bool,
+    /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
+    /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
+    /// Default false (the paper's method). Measured on 40 TOC samples (seed 2): 66.0 SQP /
+    /// 638 interior-point iterations per case instead of 89.8 / 845, 40/40 first try.
+    pub toc_start_from_qoc: bool,
 }
 
 impl Default for OcpSettings {
@@ -76,13 +83,29 @@ impl Default for OcpSettings {
             toc_alpha: 0.1,
             final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
+            // TOC's end game needs some δ every iteration (bang-bang thrust has no
+            // curvature), so δ follows its need closely. Measured with sqp_lab (both stages):
+            // TOC n=40 seed 2 70.5 SQP / 556 IPM its per case instead of 79.8 / 612, n=30
+            // seed 5 64.9 / 503 instead of 76.2 / 576, all converged first try; on QOC the
+            // same costs 83.3 instead of 76.7 IPM its (n=100 seed 2), so QOC keeps 2 and 3.
+            toc_final: SqpSettings::builder()
+                .regularization_growth(1.5)
+                .regularization_decay(2.0)
+                .build(),
             toc_stage1: SqpSettings::builder()
+                .regularization_growth(1.5)
+                .regularization_decay(2.0)
                 .max_iterations(30)
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)
+                // Measured on 40 TOC samples: the penalty restoration makes stage 1 a worse
+                // start (95.5 vs 89.5 SQP iterations in all), so stage 1 keeps the elastic QP.
+                .restoration_penalty(0.0)
+                .restoration_keeps_multipliers(false)
                 .build(),
             retry_ladder: true,
+            toc_start_from_qoc: false,
         }
     }
 }
@@ -223,17 +246,29 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
-    let rungs = if settings.retry_ladder {
-        &LADDER[..]
+    // QOC has no QOC solution to start from; TOC may start from it first.
+    let mut rungs: Vec<&Rung> = LADDER
+        .iter()
+        .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
+        .collect();
+    if objective == Objective::Toc && settings.toc_start_from_qoc {
+        rungs.swap(0, 1);
+    }
+    rungs.truncate(if settings.retry_ladder {
+        rungs.len()
     } else {
-        &LADDER[..1]
-    };
+        1
+    });
     let mut iterations = 0;
     let mut qp_iterations = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     for rung in rungs {
-        let mut sqp_settings = settings.sqp;
+        let rung = *rung;
+        let mut sqp_settings = match objective {
+            Objective::Qoc => settings.sqp,
+            Objective::Toc => settings.toc_final,
+        };
         sqp_settings.convexification = rung.convexification;
         let result = match (objective, rung.start) {
             (Objective::Qoc, Start::QocSolution) => continue,

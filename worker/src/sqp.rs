@@ -7,6 +7,8 @@
 //!   as acados does); a sum of positive definite blocks is positive definite, so clarabel
 //!   always receives a convex QP, and variables shared by several blocks (a free final
 //!   time, say) keep their cross curvature.
+//! * Infeasible linearisations (a poor first guess under the trust region) are answered by a
+//!   Gauss–Newton restoration QP, with the elastic QP as the fallback.
 //! * Globalisation by an augmented-Lagrangian merit function searched jointly in the
 //!   primal and multiplier steps (as SNOPT does); being smooth, it does not reject the
 //!   full Newton steps near a solution that an ℓ1 merit can (the Maratos effect).
@@ -99,9 +101,8 @@ pub struct SqpSettings {
     pub armijo: f64,
     /// Smallest step length tried before declaring a line-search failure. Default 1e-10.
     pub min_step: f64,
-    /// Loosest and tightest QP tolerances; in between, 1e-3 × the current KKT residual.
-    /// Defaults 1e-3 and 1e-10 (1e-3 rather than 1e-5: 5% fewer interior-point iterations,
-    /// same SQP iterations and convergence on 150 QOC and 40 TOC samples).
+    /// Loosest and tightest QP tolerances; in between, qp_tol_factor × the current KKT
+    /// residual. Defaults 1e-2 and 1e-10.
     pub qp_tol_loose: f64,
     pub qp_tol_tight: f64,
     /// Interior-point iteration cap of each QP.
@@ -124,6 +125,12 @@ pub struct SqpSettings {
     /// Price of constraint violation in elastic mode, relative to max(1, ‖∇f‖∞); it bounds the
     /// elastic QP's multipliers, so it must not follow them up. Default 100.
     pub elastic_weight: f64,
+    /// Factor by which δ grows while P is not yet positive definite. Default 2 (was 10):
+    /// the δ that works is then overshot by at most 2×, and in TOC's end game, where some
+    /// δ is needed every iteration, the steps are less damped. Measured with sqp_lab:
+    /// TOC n=30 seed 5 76.2 SQP / 576 IPM its per case instead of 125.5 / 1010, 30/30
+    /// instead of 29/30 after the ladder; QOC n=100 seed 2 76.7 instead of 84.8 IPM its.
+    pub regularization_growth: f64,
     /// Factor by which δ falls from one iteration to the next. Default 3.
     pub regularization_decay: f64,
     /// Try δ = 0 first every iteration (IPOPT) instead of starting from the decayed δ.
@@ -134,6 +141,37 @@ pub struct SqpSettings {
     /// callgrind on 3 QOC samples, 34% fewer instructions for the same SQP and
     /// interior-point iterations (its extra solves and KKT products were a third of the work).
     pub qp_iterative_refinement: bool,
+    /// When positive, an infeasible linearisation is answered by a QP without equality rows
+    /// that charges `½ w ‖J d + c‖²`, w = this × max(1, ‖∇f‖∞) (a Gauss–Newton restoration
+    /// step inside the trust region), instead of the elastic QP (0). Default 100: measured on
+    /// 100 QOC samples (seed 2), 10.4 SQP / 90 interior-point iterations per solve instead of
+    /// 18.3 / 181, all converged first try; the elastic QP doubles the variables and its
+    /// multipliers (up to the elastic weight) then need δ ≈ 100 for ten iterations.
+    /// Flat between 30 and 1000.
+    pub restoration_penalty: f64,
+    /// Keep the multipliers across a restoration step instead of taking the QP's
+    /// (w(Jd + c) in penalty mode). Default true (with false: 16.8 SQP iterations, 98/100).
+    pub restoration_keeps_multipliers: bool,
+    /// Start with a restoration step when the first point is infeasible and the trust
+    /// region is active, without first proving the plain QP infeasible (which it is as a
+    /// rule from a straight-line guess; the proof costs ≈ 6 interior-point iterations).
+    /// Default true.
+    pub restoration_first: bool,
+    /// Penalty restoration steps that reduce ‖c‖∞ by less than 10% before the solve starts
+    /// again with the elastic QP. Default 3.
+    pub restoration_stalls: usize,
+    /// clarabel's static regularisation of its KKT matrix. Default 1e-9 (clarabel: 1e-8):
+    /// at 1e-8 the QP steps leave ‖c‖ near 2e-9 at the end, above the 1e-9 tolerance, and
+    /// some solves ran to the iteration cap there (2 of 1000 QOC samples, seed 0).
+    pub qp_static_regularization: f64,
+    /// clarabel's fraction of the step to the cone boundary. Default 0.999 (clarabel: 0.99):
+    /// 4.5% fewer interior-point iterations on 100 QOC samples, same SQP iterations.
+    pub qp_max_step_fraction: f64,
+    /// QP tolerance as a fraction of the current KKT residual (within the loose and tight
+    /// bounds). Default 0.1 (with qp_tol_loose 1e-2; before 1e-3 and 1e-3): measured, QOC
+    /// n=1000 seed 0 74.6 instead of 83.7 interior-point iterations per solve, 998/1000
+    /// first try either way; TOC n=20 seed 2 774 instead of 848, 20/20.
+    pub qp_tol_factor: f64,
 }
 
 impl Default for SqpSettings {
@@ -147,7 +185,7 @@ impl Default for SqpSettings {
             min_curvature: 1e-7,
             armijo: 1e-4,
             min_step: 1e-10,
-            qp_tol_loose: 1e-3,
+            qp_tol_loose: 1e-2,
             qp_tol_tight: 1e-10,
             qp_max_iterations: 100,
             elastic_weight: 100.0,
@@ -158,9 +196,17 @@ impl Default for SqpSettings {
             regularization_max: 1e2,
             merit_penalty_min: 1.0,
             regularization_decay: 3.0,
+            regularization_growth: 2.0,
             regularization_first_zero: false,
             active_bound_curvature: 0.0,
             qp_iterative_refinement: false,
+            restoration_penalty: 100.0,
+            restoration_keeps_multipliers: true,
+            restoration_first: true,
+            restoration_stalls: 5,
+            qp_static_regularization: 1e-9,
+            qp_max_step_fraction: 0.999,
+            qp_tol_factor: 0.1,
         }
     }
 }
@@ -200,6 +246,16 @@ impl SqpSettingsBuilder {
         regularization_first_zero: bool,
         active_bound_curvature: f64,
         qp_iterative_refinement: bool,
+        restoration_penalty: f64,
+        restoration_keeps_multipliers: bool,
+        restoration_first: bool,
+        restoration_stalls: usize,
+        qp_static_regularization: f64,
+        qp_max_step_fraction: f64,
+        qp_tol_factor: f64,
+        regularization_max: f64,
+        regularization_growth: f64,
+        augmentation_max: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
     );
@@ -249,9 +305,11 @@ pub struct SqpResult {
 
 /// One problem's QP in clarabel form, kept across iterations so that only values change.
 ///
-/// In elastic mode (used once a linearisation turns out infeasible, as SNOPT does) the
-/// equalities become `J d + c = p − n` with `p, n ≥ 0` charged `weight · Σ(p + n)`, which
-/// always has a solution and drives the constraint violation down.
+/// When a linearisation is infeasible, a restoration QP takes over: by default the penalty
+/// QP ([`QpMode::Penalty`]: no equality rows, `½ w ‖J d + c‖²` in the objective, a
+/// Gauss–Newton step inside the trust region); if that stalls, the elastic QP (as SNOPT
+/// does), where the equalities become `J d + c = p − n` with `p, n ≥ 0` charged
+/// `weight · Σ(p + n)`. Both always have a solution and drive the violation down.
 struct QpWorkspace {
     /// Built at the first solve, so that clarabel's equilibration sees real data.
     solver: Option<DefaultSolver<f64>>,
@@ -260,7 +318,11 @@ struct QpWorkspace {
     cones: Vec<SupportedConeT<f64>>,
     n: usize,
     m: usize,
-    elastic: bool,
+    mode: QpMode,
+    /// Equality rows in A: m, or 0 in penalty mode.
+    eq_rows: usize,
+    /// The Jacobian's pattern, kept in penalty mode only.
+    jac_pattern: Vec<(usize, usize)>,
     /// P's values: the Hessian's (same pattern on the first n columns), then the elastic diagonal.
     p_values: Vec<f64>,
     a_values: Vec<f64>,
@@ -286,7 +348,22 @@ pub fn solve_warm(
     settings: &SqpSettings,
 ) -> SqpResult {
     let mut qp_iterations = 0;
-    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations);
+    let mut stalled = false;
+    let mut result = solve_counting(nlp, z0, lambda0, settings, &mut qp_iterations, &mut stalled);
+    if stalled {
+        // The penalty restoration stalled at an infeasible point: start again with the
+        // elastic QP, which escapes most of these.
+        let elastic = SqpSettings {
+            restoration_penalty: 0.0,
+            restoration_keeps_multipliers: false,
+            ..*settings
+        };
+        let iterations = result.iterations;
+        let spent_ms = result.solve_ms;
+        result = solve_counting(nlp, z0, lambda0, &elastic, &mut qp_iterations, &mut stalled);
+        result.iterations += iterations;
+        result.solve_ms += spent_ms;
+    }
     result.qp_iterations = qp_iterations;
     result
 }
@@ -297,6 +374,7 @@ fn solve_counting(
     lambda0: Option<&[f64]>,
     settings: &SqpSettings,
     qp_iterations: &mut usize,
+    stalled: &mut bool,
 ) -> SqpResult {
     let start = Instant::now();
     let n = nlp.num_variables();
@@ -332,9 +410,14 @@ fn solve_counting(
     let mut radius = settings.trust_radius_initial;
     let mut q = vec![0.0; n];
     let mut extra_diagonal = vec![0.0; n];
-    let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, false);
-    // Built the first time a linearisation is infeasible, then kept.
+    let mut qp = QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, QpMode::Plain);
+    // Built the first time each is needed, then kept.
     let mut elastic_qp: Option<QpWorkspace> = None;
+    let mut penalty_qp: Option<QpWorkspace> = None;
+    // Restoration steps in a row.
+    let mut restorations = 0usize;
+    let mut restoration_feasibility = f64::INFINITY;
+    let mut stalls = 0usize;
 
     let mut rho = 0.0_f64;
     let mut residuals = kkt_residuals(
@@ -390,7 +473,7 @@ fn solve_counting(
                 delta_try = if delta_try == 0.0 {
                     (delta / settings.regularization_decay).max(settings.regularization_initial)
                 } else {
-                    10.0 * delta_try
+                    settings.regularization_growth * delta_try
                 };
             } else {
                 exact = false;
@@ -431,34 +514,86 @@ fn solve_counting(
             .feasibility
             .max(residuals.stationarity)
             .max(residuals.complementarity);
-        let qp_tol = (1e-3 * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
+        let qp_tol =
+            (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
         // ½ρ‖Jd + c‖² vanishes on the QP's feasible set, so adding it changes neither the
         // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
         q.copy_from_slice(&grad);
         for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
             q[col] += hessian.rho * v * c[row];
         }
-        let step = match qp.solve(
-            &hessian,
-            &jac,
-            &q,
-            &c,
-            &z,
-            &lower,
-            &upper,
-            qp_tol,
-            0.0,
-            radius,
-            settings,
-            qp_iterations,
-        ) {
-            Ok(step) => step,
+        // A first step inside a small trust region from a guess that violates the
+        // constraints is infeasible as a rule; proving it costs a QP solve.
+        let restore_now = iteration == 0
+            && settings.restoration_first
+            && radius < 1.0
+            && residuals.feasibility > settings.tol_feasibility;
+        let plain = if restore_now {
+            Err(SqpStatus::Infeasible)
+        } else {
+            qp.solve(
+                &hessian,
+                &jac,
+                &q,
+                &c,
+                &z,
+                &lower,
+                &upper,
+                qp_tol,
+                0.0,
+                radius,
+                settings,
+                qp_iterations,
+            )
+        };
+        let step = match plain {
+            Ok(step) => {
+                restorations = 0;
+                step
+            }
             Err(SqpStatus::Infeasible) => {
-                let elastic = elastic_qp.get_or_insert_with(|| {
-                    QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, true)
+                // Gauss–Newton restoration first; the elastic QP once that has not reached a
+                // feasible linearisation after a few steps (a fixed quadratic penalty can
+                // stall where c = −λ/w).
+                // A restoration step that left ‖c‖ nearly where the last one did has stalled.
+                let penalty = settings.restoration_penalty > 0.0;
+                if penalty
+                    && restorations > 0
+                    && residuals.feasibility > 0.9 * restoration_feasibility
+                {
+                    stalls += 1;
+                    if stalls >= settings.restoration_stalls {
+                        *stalled = true;
+                        return finish(
+                            SqpStatus::Infeasible,
+                            z,
+                            lambda,
+                            nu,
+                            f,
+                            iteration,
+                            residuals,
+                            start,
+                        );
+                    }
+                }
+                restoration_feasibility = residuals.feasibility;
+                let (workspace, mode, weight) = if penalty {
+                    (
+                        &mut penalty_qp,
+                        QpMode::Penalty,
+                        settings.restoration_penalty * norm_inf(&grad).max(1.0),
+                    )
+                } else {
+                    (
+                        &mut elastic_qp,
+                        QpMode::Elastic,
+                        settings.elastic_weight * norm_inf(&grad).max(1.0),
+                    )
+                };
+                let workspace = workspace.get_or_insert_with(|| {
+                    QpWorkspace::new(n, m, &hessian, &jac_pattern, &lower, &upper, mode)
                 });
-                let weight = settings.elastic_weight * norm_inf(&grad).max(1.0);
-                match elastic.solve(
+                match workspace.solve(
                     &hessian,
                     &jac,
                     &q,
@@ -472,7 +607,13 @@ fn solve_counting(
                     settings,
                     qp_iterations,
                 ) {
-                    Ok(step) => step,
+                    Ok(mut step) => {
+                        if penalty && settings.restoration_keeps_multipliers {
+                            step.lambda.copy_from_slice(&lambda);
+                        }
+                        restorations += 1;
+                        step
+                    }
                     Err(status) => {
                         return finish(status, z, lambda, nu, f, iteration, residuals, start);
                     }
@@ -891,6 +1032,89 @@ pub fn convexify(block: &mut [f64], k: usize, shared: &[bool], how: Convexificat
 /// curvature is at least this fraction of the block's largest.
 const SCHUR_CURVATURE_RATIO: f64 = 1e-3;
 
+/// Which QP a workspace holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum QpMode {
+    /// `J d = −c` as equality rows.
+    Plain,
+    /// `J d + c = p − n`, `p, n ≥ 0`, charged linearly.
+    Elastic,
+    /// No equality rows: `½ w ‖J d + c‖²` joins the objective (a Gauss–Newton restoration).
+    Penalty,
+}
+
+/// The structure of a QP: two with equal keys differ only in their values.
+#[derive(PartialEq)]
+struct QpKey {
+    mode: QpMode,
+    p: (Vec<usize>, Vec<usize>),
+    a: (Vec<usize>, Vec<usize>),
+    upper_rows: Vec<usize>,
+    lower_rows: Vec<usize>,
+}
+
+thread_local! {
+    /// clarabel solvers left by finished NLP solves on this thread, by QP structure: the
+    /// next NLP of the same structure (every trajectory of a bench or a dataset) takes one
+    /// over through its data-update API instead of building a new one (a symbolic
+    /// factorisation, ≈ 4.5 M instructions, 5% of a QOC solve).
+    static SOLVER_CACHE: std::cell::RefCell<Vec<(QpKey, DefaultSolver<f64>)>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Solvers kept per thread (plain, penalty, elastic QPs of one or two problem sizes).
+const SOLVER_CACHE_SIZE: usize = 6;
+
+impl QpWorkspace {
+    fn key_matches(&self, key: &QpKey) -> bool {
+        key.mode == self.mode
+            && key.p.0 == self.p_pattern.colptr
+            && key.p.1 == self.p_pattern.rowval
+            && key.a.0 == self.a_pattern.colptr
+            && key.a.1 == self.a_pattern.rowval
+            && key.upper_rows == self.upper_rows
+            && key.lower_rows == self.lower_rows
+    }
+
+    /// A cached solver of this structure, if one is left.
+    fn take_cached_solver(&mut self) {
+        self.solver = SOLVER_CACHE.with(|cache| {
+            let mut cache = cache.borrow_mut();
+            let found = cache.iter().position(|(key, _)| self.key_matches(key))?;
+            Some(cache.swap_remove(found).1)
+        });
+    }
+}
+
+impl Drop for QpWorkspace {
+    fn drop(&mut self) {
+        let Some(solver) = self.solver.take() else {
+            return;
+        };
+        let key = QpKey {
+            mode: self.mode,
+            p: (
+                std::mem::take(&mut self.p_pattern.colptr),
+                std::mem::take(&mut self.p_pattern.rowval),
+            ),
+            a: (
+                std::mem::take(&mut self.a_pattern.colptr),
+                std::mem::take(&mut self.a_pattern.rowval),
+            ),
+            upper_rows: std::mem::take(&mut self.upper_rows),
+            lower_rows: std::mem::take(&mut self.lower_rows),
+        };
+        // try_with: a thread being torn down has no cache left to fill.
+        let _ = SOLVER_CACHE.try_with(|cache| {
+            let mut cache = cache.borrow_mut();
+            if cache.len() >= SOLVER_CACHE_SIZE {
+                cache.remove(0);
+            }
+            cache.push((key, solver));
+        });
+    }
+}
+
 struct QpStep {
     d: Vec<f64>,
     lambda: Vec<f64>,
@@ -908,8 +1132,10 @@ impl QpWorkspace {
         jac_pattern: &[(usize, usize)],
         lower: &[f64],
         upper: &[f64],
-        elastic: bool,
+        mode: QpMode,
     ) -> Self {
+        let elastic = mode == QpMode::Elastic;
+        let eq_rows = if mode == QpMode::Penalty { 0 } else { m };
         let vars = if elastic { n + 2 * m } else { n };
         // P: the Hessian's pattern, then the elastic variables' diagonal in columns n.. .
         let elastic_vars = n..vars;
@@ -922,20 +1148,29 @@ impl QpWorkspace {
         let upper_rows: Vec<usize> = (0..n).filter(|&i| upper[i].is_finite()).collect();
         let mut lower_rows: Vec<usize> = (0..n).filter(|&i| lower[i].is_finite()).collect();
         lower_rows.extend(elastic_vars.clone());
-        let rows = m + upper_rows.len() + lower_rows.len();
-        let mut a_entries: Vec<(usize, usize)> = jac_pattern.to_vec();
+        let m_eq = eq_rows;
+        let rows = m_eq + upper_rows.len() + lower_rows.len();
+        let mut a_entries: Vec<(usize, usize)> = if mode == QpMode::Penalty {
+            Vec::new()
+        } else {
+            jac_pattern.to_vec()
+        };
         if elastic {
             a_entries.extend((0..m).flat_map(|r| [(r, n + r), (r, n + m + r)]));
         }
-        a_entries.extend(upper_rows.iter().enumerate().map(|(k, &i)| (m + k, i)));
+        a_entries.extend(upper_rows.iter().enumerate().map(|(k, &i)| (m_eq + k, i)));
         a_entries.extend(
             lower_rows
                 .iter()
                 .enumerate()
-                .map(|(k, &i)| (m + upper_rows.len() + k, i)),
+                .map(|(k, &i)| (m_eq + upper_rows.len() + k, i)),
         );
         let a = csc_from_entries(rows, vars, &mut a_entries);
-        let jac_map: Vec<usize> = jac_pattern.iter().map(|&(r, c)| a.position(r, c)).collect();
+        let jac_map: Vec<usize> = if mode == QpMode::Penalty {
+            Vec::new()
+        } else {
+            jac_pattern.iter().map(|&(r, c)| a.position(r, c)).collect()
+        };
         let mut a_values = vec![0.0; a.nnz()];
         if elastic {
             for r in 0..m {
@@ -944,25 +1179,33 @@ impl QpWorkspace {
             }
         }
         for (k, &i) in upper_rows.iter().enumerate() {
-            a_values[a.position(m + k, i)] = 1.0;
+            a_values[a.position(m_eq + k, i)] = 1.0;
         }
         for (k, &i) in lower_rows.iter().enumerate() {
-            a_values[a.position(m + upper_rows.len() + k, i)] = -1.0;
+            a_values[a.position(m_eq + upper_rows.len() + k, i)] = -1.0;
         }
 
         let p_nnz = p.nnz();
-        let cones = [
-            SupportedConeT::ZeroConeT(m),
-            SupportedConeT::NonnegativeConeT(rows - m),
-        ];
-        Self {
+        tracing::debug!(?mode, vars, rows, p_nnz, a_nnz = a.nnz(), "qp workspace");
+        let mut cones = Vec::new();
+        if m_eq > 0 {
+            cones.push(SupportedConeT::ZeroConeT(m_eq));
+        }
+        cones.push(SupportedConeT::NonnegativeConeT(rows - m_eq));
+        let mut workspace = Self {
             solver: None,
             p_pattern: p,
             a_pattern: a,
-            cones: cones.to_vec(),
+            cones,
             n,
             m,
-            elastic,
+            mode,
+            eq_rows,
+            jac_pattern: if mode == QpMode::Penalty {
+                jac_pattern.to_vec()
+            } else {
+                Vec::new()
+            },
             p_values: vec![0.0; p_nnz],
             a_values,
             jac_map,
@@ -970,7 +1213,9 @@ impl QpWorkspace {
             b: vec![0.0; rows],
             upper_rows,
             lower_rows,
-        }
+        };
+        workspace.take_cached_solver();
+        workspace
     }
 
     /// Solve the QP `min ½dᵀPd + gradᵀd` at `z`. `elastic_weight` is the price of constraint
@@ -992,22 +1237,32 @@ impl QpWorkspace {
         qp_iterations: &mut usize,
     ) -> Result<QpStep, SqpStatus> {
         let (n, m) = (self.n, self.m);
+        let penalty = self.mode == QpMode::Penalty;
         let base = hessian.values.len();
         self.p_values[..base].copy_from_slice(&hessian.values);
         self.p_values[base..].fill(settings.min_curvature);
-        for (&pos, v) in self.jac_map.iter().zip(jac) {
-            self.a_values[pos] = *v;
-        }
         self.q[..n].copy_from_slice(grad);
-        self.q[n..].fill(elastic_weight);
-        for (b, c) in self.b.iter_mut().zip(c) {
-            *b = -c;
+        if penalty {
+            // ½w‖Jd + c‖²: P gains wJᵀJ and q gains wJᵀc.
+            hessian.add_jtj(&mut self.p_values[..base], jac, elastic_weight);
+            for (&(row, col), v) in self.jac_pattern.iter().zip(jac) {
+                self.q[col] += elastic_weight * v * c[row];
+            }
+        } else {
+            for (&pos, v) in self.jac_map.iter().zip(jac) {
+                self.a_values[pos] = *v;
+            }
+            self.q[n..].fill(elastic_weight);
+            for (b, c) in self.b.iter_mut().zip(c) {
+                *b = -c;
+            }
         }
+        let m_eq = self.eq_rows;
         let step_limit = |i: usize| radius * (upper[i] - lower[i]);
         for (k, &i) in self.upper_rows.iter().enumerate() {
-            self.b[m + k] = (upper[i] - z[i]).min(step_limit(i));
+            self.b[m_eq + k] = (upper[i] - z[i]).min(step_limit(i));
         }
-        let offset = m + self.upper_rows.len();
+        let offset = m_eq + self.upper_rows.len();
         for (k, &i) in self.lower_rows.iter().enumerate() {
             self.b[offset + k] = if i < n {
                 (z[i] - lower[i]).min(step_limit(i))
@@ -1044,6 +1299,12 @@ impl QpWorkspace {
         };
         solver.solve();
         *qp_iterations += solver.info.iterations as usize;
+        tracing::trace!(
+            mode = ?self.mode,
+            iterations = solver.info.iterations,
+            status = ?solver.solution.status,
+            "qp"
+        );
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
@@ -1054,18 +1315,29 @@ impl QpWorkspace {
         let sol = &solver.solution;
         let mut nu = vec![0.0; n];
         for (k, &i) in self.upper_rows.iter().enumerate() {
-            nu[i] += sol.z[m + k];
+            nu[i] += sol.z[m_eq + k];
         }
         for (k, &i) in self.lower_rows.iter().enumerate() {
             if i < n {
                 nu[i] -= sol.z[offset + k];
             }
         }
+        let d = sol.x[..n].to_vec();
+        let lambda = if penalty {
+            // The penalty's multipliers, w(Jd + c).
+            let mut r = c.to_vec();
+            for (&(row, col), v) in self.jac_pattern.iter().zip(jac) {
+                r[row] += v * d[col];
+            }
+            r.iter().map(|r| elastic_weight * r).collect()
+        } else {
+            sol.z[..m].to_vec()
+        };
         Ok(QpStep {
-            d: sol.x[..n].to_vec(),
-            lambda: sol.z[..m].to_vec(),
+            d,
+            lambda,
             nu,
-            elastic: self.elastic,
+            elastic: self.mode != QpMode::Plain,
         })
     }
 }
@@ -1088,6 +1360,8 @@ fn qp_settings(settings: &SqpSettings, tol: f64) -> DefaultSettings<f64> {
         .iterative_refinement_enable(settings.qp_iterative_refinement)
         .iterative_refinement_reltol(1e-10)
         .iterative_refinement_abstol(1e-11)
+        .max_step_fraction(settings.qp_max_step_fraction)
+        .static_regularization_constant(settings.qp_static_regularization)
         .build()
         .expect("QP settings are valid by construction")
 }
@@ -1244,6 +1518,13 @@ impl Hessian {
             }
         }
         true
+    }
+
+    /// `values += w JᵀJ` on P's pattern.
+    fn add_jtj(&self, values: &mut [f64], jac: &[f64], w: f64) {
+        for &(a, b, pos) in &self.jtj {
+            values[pos] += w * jac[a] * jac[b];
+        }
     }
 
     /// dᵀPd.
