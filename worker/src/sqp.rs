@@ -158,7 +158,7 @@ pub struct SqpSettings {
     /// Default true.
     pub restoration_first: bool,
     /// Penalty restoration steps that reduce ‖c‖∞ by less than 10% before the solve starts
-    /// again with the elastic QP. Default 3.
+    /// again with the elastic QP. Default 5.
     pub restoration_stalls: usize,
     /// clarabel's static regularisation of its KKT matrix. Default 1e-9 (clarabel: 1e-8):
     /// at 1e-8 the QP steps leave ‖c‖ near 2e-9 at the end, above the 1e-9 tolerance, and
