@@ -390,8 +390,9 @@ pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<Dat
     })
 }
 
-/// The views of the datasets with ids in `first..=last`, by id, in four queries whatever
-/// their number: the dashboard's event stream lists every dataset each second.
+/// The views of the datasets with ids in `first..=last`, by id, in three queries whatever
+/// their number and one per dataset still running or just finished: the dashboard's event
+/// stream lists every dataset each second.
 async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView>> {
     let rows: Vec<DatasetRow> = sqlx::query_as(
         "SELECT id, spec, state, priority, trajectories, shards, converged, failed, created_at, \
@@ -413,17 +414,22 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView
     .map(|(d, state, n): (i64, String, i64)| ((d, state), n))
     .collect();
     let now = now_ms();
-    let recent: HashMap<i64, i64> = sqlx::query_as(
-        "SELECT dataset_id, COUNT(*) FROM results WHERE dataset_id BETWEEN ? AND ? AND done_at > ? \
-         GROUP BY dataset_id",
-    )
-    .bind(first)
-    .bind(last)
-    .bind(now - RATE_WINDOW_MS)
-    .fetch_all(&db.read)
-    .await?
-    .into_iter()
-    .collect();
+    // Per dataset, so that results_by_time serves (dataset_id, done_at) as one range: grouped
+    // over an id range it would read every result of those datasets. Datasets finished
+    // before the window have no result in it.
+    let mut recent: HashMap<i64, i64> = HashMap::new();
+    for row in rows
+        .iter()
+        .filter(|r| r.finished_at.is_none_or(|t| t > now - RATE_WINDOW_MS))
+    {
+        let n: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM results WHERE dataset_id = ? AND done_at > ?")
+                .bind(row.id)
+                .bind(now - RATE_WINDOW_MS)
+                .fetch_one(&db.read)
+                .await?;
+        recent.insert(row.id, n);
+    }
     let sealed: HashMap<i64, i64> = sqlx::query_as(
         "SELECT dataset_id, COUNT(*) FROM shards WHERE dataset_id BETWEEN ? AND ? \
          AND sealed_at IS NOT NULL GROUP BY dataset_id",
