@@ -175,7 +175,7 @@ async fn cancel_cells_of_dataset(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
     dataset: i64,
 ) -> Result<()> {
-    let sweeps: Vec<i64> = sqlx::query_scalar(
+    let mut sweeps: Vec<i64> = sqlx::query_scalar(
         "UPDATE training_jobs SET state = 'cancelled', last_error = 'its dataset was cancelled' \
          WHERE state = 'queued' AND kind = 'train' AND EXISTS (SELECT 1 FROM cells c \
          WHERE c.sweep_id = training_jobs.sweep_id AND c.idx = training_jobs.cell AND c.dataset_id = ?) \
@@ -184,7 +184,6 @@ async fn cancel_cells_of_dataset(
     .bind(dataset)
     .fetch_all(&mut **tx)
     .await?;
-    let mut sweeps = sweeps;
     sweeps.sort_unstable();
     sweeps.dedup();
     for sweep in sweeps {
