@@ -34,10 +34,16 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.regularization_max = env("LAB_DMAX", s.regularization_max);
     s.regularization_growth = env("LAB_DGROW", s.regularization_growth);
     s.augmentation_max = env("LAB_RHOMAX", s.augmentation_max);
+    s.min_curvature = env("LAB_MINCURV", s.min_curvature);
+    s.max_step_extension = env("LAB_EXTEND", s.max_step_extension);
     s
 }
 
 fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let objective: Objective = env("LAB_OBJ", "qoc".to_string()).parse().unwrap();
     let n = env("LAB_N", 100usize);
     let seed = env("LAB_SEED", 0u64);

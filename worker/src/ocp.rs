@@ -92,10 +92,14 @@ impl Default for OcpSettings {
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
                 .build(),
+            // Stage 1 (J = T) chatters and mostly runs to its cap; 20 iterations (was 30) are a
+            // start as good: over the 1000 samples of seed 0, 65.9 instead of 73.9 SQP
+            // iterations per case in all, 999 instead of 998 converged after the ladder;
+            // sqp_lab n=100 seeds 3 and 4: 467 / 541 instead of 578 / 615 IPM iterations.
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
-                .max_iterations(30)
+                .max_iterations(20)
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)

@@ -172,6 +172,14 @@ pub struct SqpSettings {
     /// n=1000 seed 0 74.6 instead of 83.7 interior-point iterations per solve, 998/1000
     /// first try either way; TOC n=20 seed 2 774 instead of 848, 20/20.
     pub qp_tol_factor: f64,
+    /// Largest multiple of a full step tried (doubling while the merit keeps falling) once
+    /// the trust region is inactive; 1: never longer than the QP's step. Default 16: in TOC's
+    /// end game a thrust near a switch walks to its bound by short full steps, damped by the
+    /// δ that P needs there (traced: 0.04 N per iteration for 200 iterations). Measured,
+    /// `worker solve --objective toc` over `worker sample --n 1000 --seed 0`: 980 instead of
+    /// 966 converged first try, 998 instead of 988 after the ladder, 73.9 instead of 95.7
+    /// SQP iterations per case; QOC n=100 seed 2 unchanged (10.6 SQP, 76.7 IPM iterations).
+    pub max_step_extension: f64,
 }
 
 impl Default for SqpSettings {
@@ -207,6 +215,7 @@ impl Default for SqpSettings {
             qp_static_regularization: 1e-9,
             qp_max_step_fraction: 0.999,
             qp_tol_factor: 0.1,
+            max_step_extension: 16.0,
         }
     }
 }
@@ -258,6 +267,7 @@ impl SqpSettingsBuilder {
         augmentation_max: f64,
         qp_tol_loose: f64,
         qp_tol_tight: f64,
+        max_step_extension: f64,
     );
 
     pub fn build(self) -> SqpSettings {
@@ -433,6 +443,8 @@ fn solve_counting(
     );
     let mut trial_z = vec![0.0; n];
     let mut trial_c = vec![0.0; m];
+    let mut extended_z = vec![0.0; n];
+    let mut extended_c = vec![0.0; m];
     for iteration in 0..settings.max_iterations {
         nlp.hessian_values(&z, 1.0, &lambda, &mut blocks);
         // Exact Hessian plus ρJᵀJ, with ρ raised to its cap until a Cholesky factorisation
@@ -669,29 +681,56 @@ fn solve_counting(
         // A step at rounding level (a start at the solution) cannot show a merit decrease.
         let negligible = norm_inf(d) <= 1e-12 * norm_inf(&z).max(1.0);
         let accepted = loop {
-            for i in 0..n {
-                trial_z[i] = (z[i] + alpha * d[i]).clamp(lower[i], upper[i]);
-            }
-            let trial_f = nlp.objective(&trial_z);
-            nlp.constraints(&trial_z, &mut trial_c);
-            let trial_lambda_dot_c: f64 = trial_c
-                .iter()
-                .zip(lambda.iter().zip(&step.lambda))
-                .map(|(c, (l, lq))| (l + alpha * (lq - l)) * c)
-                .sum();
-            let trial_c_sq: f64 = trial_c.iter().map(|v| v * v).sum();
-            let merit = trial_f + trial_lambda_dot_c + 0.5 * rho * trial_c_sq;
+            let (trial_f, merit) = merit_along(
+                nlp,
+                &z,
+                d,
+                alpha,
+                (&lower, &upper),
+                (&lambda, &step.lambda),
+                rho,
+                (&mut trial_z, &mut trial_c),
+            );
             if negligible
                 || (merit.is_finite() && merit <= merit0 + settings.armijo * alpha * slope.min(0.0))
             {
-                break Some(trial_f);
+                break Some((trial_f, merit));
             }
             alpha *= 0.5;
             if alpha < settings.min_step {
                 break None;
             }
         };
-        let Some(trial_f) = accepted else {
+        // A full step that the model trusts but that stops short (flat directions, such as a
+        // bang-bang thrust walking to its bound under δ) is tried longer, bounds clamping it.
+        let accepted = match accepted {
+            Some((mut best_f, mut best_merit)) if alpha == 1.0 && radius >= 1.0 && !negligible => {
+                let mut longer = 2.0;
+                while longer <= settings.max_step_extension {
+                    let (ext_f, ext_merit) = merit_along(
+                        nlp,
+                        &z,
+                        d,
+                        longer,
+                        (&lower, &upper),
+                        (&lambda, &step.lambda),
+                        rho,
+                        (&mut extended_z, &mut extended_c),
+                    );
+                    // NaN counts as no better.
+                    if ext_merit.partial_cmp(&best_merit) != Some(std::cmp::Ordering::Less) {
+                        break;
+                    }
+                    std::mem::swap(&mut trial_z, &mut extended_z);
+                    std::mem::swap(&mut trial_c, &mut extended_c);
+                    (best_f, best_merit, alpha) = (ext_f, ext_merit, longer);
+                    longer *= 2.0;
+                }
+                Some((best_f, best_merit))
+            }
+            other => other,
+        };
+        let Some((trial_f, trial_merit)) = accepted else {
             return finish(
                 SqpStatus::LineSearchFailure,
                 z,
@@ -716,6 +755,8 @@ fn solve_counting(
             elastic = step.elastic,
             feasibility = residuals.feasibility,
             stationarity = residuals.stationarity,
+            ratio = (merit0 - trial_merit) / (-alpha * slope),
+            step = norm_inf(d),
             "sqp step"
         );
         let at_limit = (0..n).any(|i| {
@@ -729,11 +770,12 @@ fn solve_counting(
         std::mem::swap(&mut z, &mut trial_z);
         std::mem::swap(&mut c, &mut trial_c);
         f = trial_f;
+        let multiplier_step = alpha.min(1.0);
         for (l, lq) in lambda.iter_mut().zip(&step.lambda) {
-            *l += alpha * (lq - *l);
+            *l += multiplier_step * (lq - *l);
         }
         for (v, vq) in nu.iter_mut().zip(&step.nu) {
-            *v += alpha * (vq - *v);
+            *v += multiplier_step * (vq - *v);
         }
         nlp.gradient(&z, &mut grad);
         nlp.jacobian_values(&z, &mut jac);
@@ -774,6 +816,35 @@ fn solve_counting(
         residuals,
         start,
     )
+}
+
+/// Objective and merit `f + λ(α)ᵀc + ρ/2 ‖c‖²` at `z + α d` clamped into the bounds, with the
+/// multipliers stepped by min(α, 1) towards the QP's; the point and its constraints are left
+/// in `trial`.
+#[allow(clippy::too_many_arguments)]
+fn merit_along(
+    nlp: &dyn Nlp,
+    z: &[f64],
+    d: &[f64],
+    alpha: f64,
+    (lower, upper): (&[f64], &[f64]),
+    (lambda, qp_lambda): (&[f64], &[f64]),
+    rho: f64,
+    (trial_z, trial_c): (&mut [f64], &mut [f64]),
+) -> (f64, f64) {
+    for i in 0..z.len() {
+        trial_z[i] = (z[i] + alpha * d[i]).clamp(lower[i], upper[i]);
+    }
+    let f = nlp.objective(trial_z);
+    nlp.constraints(trial_z, trial_c);
+    let multiplier_step = alpha.min(1.0);
+    let lambda_dot_c: f64 = trial_c
+        .iter()
+        .zip(lambda.iter().zip(qp_lambda))
+        .map(|(c, (l, lq))| (l + multiplier_step * (lq - l)) * c)
+        .sum();
+    let c_sq: f64 = trial_c.iter().map(|v| v * v).sum();
+    (f, f + lambda_dot_c + 0.5 * rho * c_sq)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -1665,6 +1736,69 @@ mod tests {
         let l = result.lambda[0];
         assert!((g[0] + 2.0 * z[0] * l + result.bound_multipliers[0]).abs() < 1e-5);
         assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-5);
+    }
+
+    /// min −ln z0 s.t. z0 − z1 = 0, 1 ≤ z0 ≤ 100: each Newton step only doubles z0 (the
+    /// model's curvature 1/z0² overstates the flattening objective), the optimum is the bound.
+    struct Flattening;
+
+    impl Nlp for Flattening {
+        fn num_variables(&self) -> usize {
+            2
+        }
+        fn num_constraints(&self) -> usize {
+            1
+        }
+        fn bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
+            lower.copy_from_slice(&[1.0, f64::NEG_INFINITY]);
+            upper.copy_from_slice(&[100.0, f64::INFINITY]);
+        }
+        fn objective(&self, z: &[f64]) -> f64 {
+            -z[0].ln()
+        }
+        fn gradient(&self, z: &[f64], g: &mut [f64]) {
+            g.copy_from_slice(&[-1.0 / z[0], 0.0]);
+        }
+        fn constraints(&self, z: &[f64], c: &mut [f64]) {
+            c[0] = z[0] - z[1];
+        }
+        fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+            vec![(0, 0), (0, 1)]
+        }
+        fn jacobian_values(&self, _: &[f64], v: &mut [f64]) {
+            v.copy_from_slice(&[1.0, -1.0]);
+        }
+        fn hessian_layout(&self) -> HessianLayout {
+            HessianLayout::dense(vec![vec![0, 1]])
+        }
+        fn hessian_values(&self, z: &[f64], sigma: f64, _: &[f64], blocks: &mut [Vec<f64>]) {
+            blocks[0].copy_from_slice(&[sigma / (z[0] * z[0]), 0.0, 0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn a_full_step_that_stops_short_is_extended_to_the_bound() {
+        let run = |extension: f64| {
+            let settings = SqpSettings::builder()
+                .trust_radius_initial(1.0)
+                .max_step_extension(extension)
+                .build();
+            let result = solve(&Flattening, &[1.0, 1.0], &settings);
+            assert_eq!(result.status, SqpStatus::Converged, "{result:?}");
+            assert!((result.z[0] - 100.0).abs() < 1e-5, "{result:?}");
+            assert!(
+                (result.bound_multipliers[0] - 0.01).abs() < 1e-6,
+                "{result:?}"
+            );
+            result.iterations
+        };
+        // Plain Newton: 1, 2, 4, …, 64, 100, then the bound's multiplier settles.
+        let (plain, extended) = (run(1.0), run(16.0));
+        assert!(plain >= 7, "{plain} iterations without extension");
+        assert!(
+            extended + 4 <= plain,
+            "{extended} iterations with extension, {plain} without"
+        );
     }
 
     #[test]
