@@ -70,8 +70,9 @@ pub struct OcpSettings {
     pub retry_ladder: bool,
     /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
     /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
-    /// Default false (the paper's method). Measured on 40 TOC samples (seed 2): 66.0 SQP /
-    /// 638 interior-point iterations per case instead of 89.8 / 845, 40/40 first try.
+    /// Default false (the paper's method). Measured with sqp_lab over the 1000 samples of
+    /// seed 0, one thread: 985 instead of 979 converged first try, 999 after the ladder either
+    /// way, 50.2 SQP / 422 interior-point iterations per case instead of 65.9 / 536.
     pub toc_start_from_qoc: bool,
 }
 
