@@ -1,7 +1,7 @@
 //! `/api/v1/datasets`: create, list, inspect, cancel, rerun failed jobs, change priority,
 //! and the sealed shards.
 
-use super::idempotency;
+use super::idempotency::{self, Claim};
 use super::{AppState, Page};
 use crate::dataset::{self, DatasetSpec, DatasetView, Rerun};
 use crate::error::ErrorBody;
@@ -85,18 +85,12 @@ async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> R
     let (body, priority) = super::split_priority(&body)?;
     let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
     let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
-    let mut tx = c.db.write.begin().await?;
-    if let Some(key) = &key
-        && let Some(id) = idempotency::replayed(&mut tx, "datasets", key, &request).await?
-    {
-        drop(tx);
-        return Ok(super::creation(true, dataset::view(&c.db, id).await?));
-    }
-    let id = dataset::create_in(&mut tx, &spec, priority).await?;
-    if let Some(key) = &key {
-        idempotency::record(&mut tx, "datasets", key, &request, id).await?;
-    }
-    tx.commit().await?;
+    let mut fresh = match idempotency::claim(&c.db.write, "datasets", key, request).await? {
+        Claim::Replayed(id) => return Ok(super::creation(true, dataset::view(&c.db, id).await?)),
+        Claim::Fresh(fresh) => fresh,
+    };
+    let id = dataset::create_in(&mut fresh.tx, &spec, priority).await?;
+    fresh.commit(id).await?;
     tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, priority, "dataset created");
     Ok(super::creation(false, dataset::view(&c.db, id).await?))
 }

@@ -8,10 +8,57 @@
 use super::IDEMPOTENCY_KEY;
 use crate::db::now_ms;
 use crate::{Error, Result};
-use sqlx::{Sqlite, Transaction};
+use sqlx::{Sqlite, SqlitePool, Transaction};
+
+/// Where a creating request stands: a retry of one that already created its resource, or a
+/// fresh one with the transaction to create it in.
+pub enum Claim {
+    Replayed(i64),
+    Fresh(Fresh),
+}
+
+/// A creation in progress; [`Fresh::commit`] records its key with the new resource's id.
+pub struct Fresh {
+    pub tx: Transaction<'static, Sqlite>,
+    scope: &'static str,
+    key: Option<String>,
+    request: String,
+}
+
+/// Opens the creation of a resource in `scope` (a table name: `datasets`, `sweeps`) for a
+/// request in canonical form, under an optional key.
+pub async fn claim(
+    pool: &SqlitePool,
+    scope: &'static str,
+    key: Option<String>,
+    request: String,
+) -> Result<Claim> {
+    let mut tx = pool.begin().await?;
+    if let Some(key) = &key
+        && let Some(id) = replayed(&mut tx, scope, key, &request).await?
+    {
+        return Ok(Claim::Replayed(id));
+    }
+    Ok(Claim::Fresh(Fresh {
+        tx,
+        scope,
+        key,
+        request,
+    }))
+}
+
+impl Fresh {
+    pub async fn commit(mut self, resource_id: i64) -> Result<()> {
+        if let Some(key) = &self.key {
+            record(&mut self.tx, self.scope, key, &self.request, resource_id).await?;
+        }
+        self.tx.commit().await?;
+        Ok(())
+    }
+}
 
 /// The resource a key already created, if any; a different request under it is an error.
-pub async fn replayed(
+async fn replayed(
     tx: &mut Transaction<'_, Sqlite>,
     scope: &str,
     key: &str,
@@ -37,7 +84,7 @@ pub async fn replayed(
     }
 }
 
-pub async fn record(
+async fn record(
     tx: &mut Transaction<'_, Sqlite>,
     scope: &str,
     key: &str,

@@ -2,7 +2,7 @@
 //! cells with their epoch histories, and the trained models.
 
 use super::datasets::id;
-use super::idempotency;
+use super::idempotency::{self, Claim};
 use super::{AppState, Page};
 use crate::dataset::Rerun;
 use crate::error::ErrorBody;
@@ -77,18 +77,12 @@ async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> R
     let (body, priority) = super::split_priority(&body)?;
     let spec = SweepSpec::from_json(&body)?;
     let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
-    let mut tx = c.db.write.begin().await?;
-    if let Some(key) = &key
-        && let Some(id) = idempotency::replayed(&mut tx, "sweeps", key, &request).await?
-    {
-        drop(tx);
-        return Ok(super::creation(true, sweep::view(&c.db, id).await?));
-    }
-    let id = sweep::create_in(&mut tx, &spec, priority).await?;
-    if let Some(key) = &key {
-        idempotency::record(&mut tx, "sweeps", key, &request, id).await?;
-    }
-    tx.commit().await?;
+    let mut fresh = match idempotency::claim(&c.db.write, "sweeps", key, request).await? {
+        Claim::Replayed(id) => return Ok(super::creation(true, sweep::view(&c.db, id).await?)),
+        Claim::Fresh(fresh) => fresh,
+    };
+    let id = sweep::create_in(&mut fresh.tx, &spec, priority).await?;
+    fresh.commit(id).await?;
     tracing::info!(id, cells = spec.cells().len(), priority, "sweep created");
     Ok(super::creation(false, sweep::view(&c.db, id).await?))
 }
