@@ -1,6 +1,6 @@
 //! The gRPC services: `Fleet` for solver workers, `Training` for trainers.
 
-use crate::{Coordinator, Error, queue, shard, training_queue};
+use crate::{Coordinator, Error, lease, queue, shard, training_queue};
 use fleet_proto::PROTOCOL_VERSION;
 use fleet_proto::v1::fleet_server::Fleet;
 use fleet_proto::v1::training_server::Training;
@@ -86,7 +86,9 @@ impl Fleet for FleetService {
         request: Request<ReleaseRequest>,
     ) -> Result<Response<ReleaseAck>, Status> {
         let r = request.into_inner();
-        let released = queue::release(&self.coordinator, r.worker_id, &r.leases, r.leaving).await?;
+        let released = lease::WORKERS
+            .release(&self.coordinator, r.worker_id, &r.leases, r.leaving)
+            .await?;
         Ok(Response::new(ReleaseAck { released }))
     }
 }
@@ -334,8 +336,9 @@ impl Training for TrainingService {
         request: Request<TrainingRelease>,
     ) -> Result<Response<ReleaseAck>, Status> {
         let r = request.into_inner();
-        let released =
-            training_queue::release(&self.coordinator, r.trainer_id, &r.leases, r.leaving).await?;
+        let released = lease::TRAINERS
+            .release(&self.coordinator, r.trainer_id, &r.leases, r.leaving)
+            .await?;
         Ok(Response::new(ReleaseAck { released }))
     }
 }

@@ -1,8 +1,10 @@
-//! The job queue: registration, pull-mode leasing (each poll is the worker's heartbeat),
-//! hand-backs and failure reports. Every mutation is one transaction on the single writer
-//! connection, so a job's state changes are totally ordered.
+//! The job queue: registration, pull-mode leasing (each poll is the worker's heartbeat)
+//! and failure reports; hand-backs and liveness are [`crate::lease`]'s. Every mutation is
+//! one transaction on the single writer connection, so a job's state changes are totally
+//! ordered.
 
 use crate::db::{count_down_shard, now_ms, value_rows};
+use crate::lease::{self, WORKERS};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
@@ -29,42 +31,12 @@ pub async fn register(c: &Coordinator, host: &str, threads: u32) -> Result<i64> 
     Ok(id)
 }
 
-/// A worker id as the wire carries it; ids are SQLite rowids, so anything above i64 is unknown.
-fn worker_key(worker_id: u64) -> Result<i64> {
-    i64::try_from(worker_id).map_err(|_| Error::NotFound(format!("worker {worker_id}")))
-}
-
-fn job_key(job_id: u64) -> Result<i64> {
-    i64::try_from(job_id).map_err(|_| Error::NotFound(format!("job {job_id}")))
-}
-
-/// Refuses workers that are unknown or were declared lost or gone: they must register
-/// again, since their leases were already released.
-async fn check_alive(tx: &mut Transaction<'_, Sqlite>, worker_id: i64) -> Result<()> {
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM workers WHERE id = ?")
-        .bind(worker_id)
-        .fetch_optional(&mut **tx)
-        .await?;
-    match state.as_deref() {
-        None => Err(Error::NotFound(format!("worker {worker_id}"))),
-        Some("alive") => Ok(()),
-        Some(s) => Err(Error::Conflict(format!(
-            "worker {worker_id} is {s} and its leases were released; register again"
-        ))),
-    }
-}
-
 pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec<v1::Job>> {
-    let worker_id = worker_key(worker_id)?;
+    let worker_id = lease::key(worker_id, "worker")?;
     let now = now_ms();
     let expires = now + c.config.lease_timeout.as_millis() as i64;
     let mut tx = c.db.write.begin().await?;
-    check_alive(&mut tx, worker_id).await?;
-    sqlx::query("UPDATE workers SET last_poll_at = ? WHERE id = ?")
-        .bind(now)
-        .bind(worker_id)
-        .execute(&mut *tx)
-        .await?;
+    WORKERS.heartbeat(&mut tx, worker_id, now).await?;
     let wanted = max_jobs.min(MAX_JOBS_PER_LEASE) as usize;
     let picked = if wanted == 0 {
         Vec::new()
@@ -149,63 +121,6 @@ async fn next_jobs(tx: &mut Transaction<'_, Sqlite>, wanted: usize) -> Result<Ve
     Ok(ids)
 }
 
-/// Hands leases back without using up attempts. Leases that are stale (the job moved on)
-/// are skipped, not errors: the hand-back races with expiry by nature.
-pub async fn release(
-    c: &Coordinator,
-    worker_id: u64,
-    leases: &[v1::JobLease],
-    leaving: bool,
-) -> Result<u32> {
-    let worker_id = worker_key(worker_id)?;
-    let mut tx = c.db.write.begin().await?;
-    check_alive(&mut tx, worker_id).await?;
-    let mut released = 0;
-    for lease in leases {
-        let (Ok(job_id), Ok(lease_id)) = (job_key(lease.job_id), i64::try_from(lease.lease_id))
-        else {
-            continue;
-        };
-        released += sqlx::query(
-            "UPDATE jobs SET state = 'queued', worker_id = NULL, lease_expires_at = NULL \
-             WHERE id = ? AND lease_id = ? AND worker_id = ? AND state = 'leased'",
-        )
-        .bind(job_id)
-        .bind(lease_id)
-        .bind(worker_id)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected() as u32;
-    }
-    if leaving {
-        released += release_worker(&mut tx, worker_id, "left").await?;
-    }
-    tx.commit().await?;
-    Ok(released)
-}
-
-/// Marks a worker lost or left and returns all its leases to the queue at once; a job
-/// lost with its worker keeps its attempt budget.
-pub async fn release_worker(
-    tx: &mut Transaction<'_, Sqlite>,
-    worker_id: i64,
-    state: &str,
-) -> Result<u32> {
-    sqlx::query("UPDATE workers SET state = ? WHERE id = ?")
-        .bind(state)
-        .bind(worker_id)
-        .execute(&mut **tx)
-        .await?;
-    let released = sqlx::query(
-        "UPDATE jobs SET state = 'queued', worker_id = NULL, lease_expires_at = NULL WHERE worker_id = ? AND state = 'leased'",
-    )
-    .bind(worker_id)
-    .execute(&mut **tx)
-    .await?
-    .rows_affected();
-    Ok(released as u32)
-}
-
 pub struct FailureOutcome {
     pub job_failed: bool,
     pub attempts: u32,
@@ -220,10 +135,10 @@ pub async fn report_failure(
     lease_id: u64,
     reason: &str,
 ) -> Result<FailureOutcome> {
-    let worker_id = worker_key(worker_id)?;
-    let job_id = job_key(job_id)?;
+    let worker_id = lease::key(worker_id, "worker")?;
+    let job_id = lease::key(job_id, "job")?;
     let mut tx = c.db.write.begin().await?;
-    check_alive(&mut tx, worker_id).await?;
+    WORKERS.check_alive(&mut tx, worker_id).await?;
     let job: Option<(String, i64, Option<i64>)> =
         sqlx::query_as("SELECT state, lease_id, worker_id FROM jobs WHERE id = ?")
             .bind(job_id)

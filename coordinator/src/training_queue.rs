@@ -4,6 +4,7 @@
 //! transaction on the single writer connection.
 
 use crate::db::now_ms;
+use crate::lease::{TRAINERS, key};
 use crate::queue::FailureOutcome;
 use crate::sweep::stored_spec;
 use crate::{Coordinator, Error, Result};
@@ -37,10 +38,6 @@ pub fn upload_dir(data_dir: &Path, sweep_id: i64, cell: i64, lease_id: i64) -> P
         .join(format!("cell-{cell:05}.upload-{lease_id}"))
 }
 
-fn key(id: u64, what: &str) -> Result<i64> {
-    i64::try_from(id).map_err(|_| Error::NotFound(format!("{what} {id}")))
-}
-
 pub async fn register(c: &Coordinator, host: &str, backend: &str, threads: u32) -> Result<i64> {
     let now = now_ms();
     Ok(sqlx::query_scalar(
@@ -56,20 +53,6 @@ pub async fn register(c: &Coordinator, host: &str, backend: &str, threads: u32) 
     .await?)
 }
 
-async fn check_alive(tx: &mut Transaction<'_, Sqlite>, trainer_id: i64) -> Result<()> {
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM trainers WHERE id = ?")
-        .bind(trainer_id)
-        .fetch_optional(&mut **tx)
-        .await?;
-    match state.as_deref() {
-        None => Err(Error::NotFound(format!("trainer {trainer_id}"))),
-        Some("alive") => Ok(()),
-        Some(s) => Err(Error::Conflict(format!(
-            "trainer {trainer_id} is {s} and its leases were released; register again"
-        ))),
-    }
-}
-
 /// A heartbeat, and with `want_job` the next job: sweeps by priority (higher first), then
 /// within a priority evaluations first (they finish what is already trained), then cells
 /// whose dataset is complete, oldest first.
@@ -82,12 +65,7 @@ pub async fn lease(
     let now = now_ms();
     let expires = now + c.config.lease_timeout.as_millis() as i64;
     let mut tx = c.db.write.begin().await?;
-    check_alive(&mut tx, trainer_id).await?;
-    sqlx::query("UPDATE trainers SET last_poll_at = ? WHERE id = ?")
-        .bind(now)
-        .bind(trainer_id)
-        .execute(&mut *tx)
-        .await?;
+    TRAINERS.heartbeat(&mut tx, trainer_id, now).await?;
     // A live trainer's poll keeps its jobs leased: an epoch of a large network can outlast
     // any fixed lease, and a trainer that dies stops polling.
     sqlx::query(
@@ -199,7 +177,7 @@ async fn current_lease(
 ) -> Result<LeasedJob> {
     let trainer_id = key(trainer_id, "trainer")?;
     let job_id = key(job_id, "training job")?;
-    check_alive(tx, trainer_id).await?;
+    TRAINERS.check_alive(tx, trainer_id).await?;
     let job: Option<(String, i64, Option<i64>, i64, i64, String)> = sqlx::query_as(
         "SELECT state, lease_id, trainer_id, sweep_id, cell, kind FROM training_jobs WHERE id = ?",
     )
@@ -513,99 +491,6 @@ pub async fn add_attempts(
         });
     }
     Ok(outcomes)
-}
-
-/// Hands leases back without using up attempts.
-pub async fn release(
-    c: &Coordinator,
-    trainer_id: u64,
-    leases: &[v1::JobLease],
-    leaving: bool,
-) -> Result<u32> {
-    let trainer_id = key(trainer_id, "trainer")?;
-    let mut tx = c.db.write.begin().await?;
-    check_alive(&mut tx, trainer_id).await?;
-    let mut released = 0;
-    for lease in leases {
-        let (Ok(job_id), Ok(lease_id)) =
-            (i64::try_from(lease.job_id), i64::try_from(lease.lease_id))
-        else {
-            continue;
-        };
-        released += sqlx::query(
-            "UPDATE training_jobs SET state = 'queued', trainer_id = NULL, lease_expires_at = NULL \
-             WHERE id = ? AND lease_id = ? AND trainer_id = ? AND state = 'leased'",
-        )
-        .bind(job_id)
-        .bind(lease_id)
-        .bind(trainer_id)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected() as u32;
-    }
-    if leaving {
-        released += release_trainer(&mut tx, trainer_id, "left").await?;
-    }
-    tx.commit().await?;
-    Ok(released)
-}
-
-/// Marks a trainer lost or left and returns its leases to the queue, attempts untouched.
-pub async fn release_trainer(
-    tx: &mut Transaction<'_, Sqlite>,
-    trainer_id: i64,
-    state: &str,
-) -> Result<u32> {
-    sqlx::query("UPDATE trainers SET state = ? WHERE id = ?")
-        .bind(state)
-        .bind(trainer_id)
-        .execute(&mut **tx)
-        .await?;
-    Ok(sqlx::query(
-        "UPDATE training_jobs SET state = 'queued', trainer_id = NULL, lease_expires_at = NULL \
-         WHERE trainer_id = ? AND state = 'leased'",
-    )
-    .bind(trainer_id)
-    .execute(&mut **tx)
-    .await?
-    .rows_affected() as u32)
-}
-
-/// The lease sweeper's part for trainers: silent trainers are lost (leases back, no attempt
-/// charged); leases that expired anyway count an attempt.
-pub async fn sweep(
-    c: &Coordinator,
-    tx: &mut Transaction<'_, Sqlite>,
-    silent_since: Option<i64>,
-    now: i64,
-) -> Result<()> {
-    if let Some(silent_since) = silent_since {
-        let lost: Vec<i64> = sqlx::query_scalar(
-            "SELECT id FROM trainers WHERE state = 'alive' AND last_poll_at < ?",
-        )
-        .bind(silent_since)
-        .fetch_all(&mut **tx)
-        .await?;
-        for trainer_id in lost {
-            let released = release_trainer(tx, trainer_id, "lost").await?;
-            tracing::warn!(
-                trainer_id,
-                released,
-                "trainer lost; its jobs are back in the queue"
-            );
-        }
-    }
-    let expired: Vec<i64> = sqlx::query_scalar(
-        "SELECT id FROM training_jobs WHERE state = 'leased' AND lease_expires_at < ?",
-    )
-    .bind(now)
-    .fetch_all(&mut **tx)
-    .await?;
-    if !expired.is_empty() {
-        tracing::warn!(jobs = expired.len(), "training leases expired");
-        add_attempts(c, tx, &expired, "lease expired").await?;
-    }
-    Ok(())
 }
 
 #[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
