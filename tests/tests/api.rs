@@ -225,6 +225,83 @@ async fn grpc_needs_the_token_and_the_same_protocol_version() {
     assert_eq!(status.code(), Code::NotFound);
 }
 
+#[tokio::test]
+async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
+    let dir = temp_dir();
+    let c = tokio::task::spawn_blocking({
+        let path = dir.path().join("data");
+        move || Coordinator::start(&path, Some(TOKEN), &[])
+    })
+    .await
+    .unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let worker = |client: &mut fleet_proto::FleetClient| {
+        let mut client = client.clone();
+        async move {
+            client
+                .register(register(PROTOCOL_VERSION, 1))
+                .await
+                .unwrap()
+                .into_inner()
+                .worker_id
+        }
+    };
+    let leaving = worker(&mut client).await;
+    let spec = json!({"objective": "qoc", "trajectories": 4, "nodes": 3, "seed": 2, "job_size": 1});
+    c.create_dataset(&spec);
+    let jobs = client
+        .lease(LeaseRequest {
+            worker_id: leaving,
+            max_jobs: 3,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(jobs.len(), 3);
+
+    // One lease named, two more held: all three go back, none charged.
+    let released = client
+        .release(v1::ReleaseRequest {
+            worker_id: leaving,
+            leases: vec![v1::JobLease {
+                job_id: jobs[0].job_id,
+                lease_id: jobs[0].lease_id,
+            }],
+            leaving: true,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .released;
+    assert_eq!(released, 3);
+    let refused = client
+        .lease(LeaseRequest {
+            worker_id: leaving,
+            max_jobs: 1,
+        })
+        .await
+        .unwrap_err();
+    assert!(refused.message().contains("register again"), "{refused:?}");
+
+    let next = worker(&mut client).await;
+    let jobs = client
+        .lease(LeaseRequest {
+            worker_id: next,
+            max_jobs: 4,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(jobs.len(), 4, "every job is back in the queue");
+}
+
 fn converged(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
     v1::TrajectoryResult {
         trajectory_id,
