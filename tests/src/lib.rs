@@ -181,6 +181,29 @@ impl Coordinator {
         c
     }
 
+    /// [`Coordinator::start`] from async code, off the runtime's threads (it waits).
+    pub async fn start_async(data_dir: &Path, token: Option<&str>, extra: &[&str]) -> Self {
+        let data_dir = data_dir.to_owned();
+        let token = token.map(str::to_owned);
+        let extra: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        tokio::task::spawn_blocking(move || {
+            let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+            Self::start(&data_dir, token.as_deref(), &extra)
+        })
+        .await
+        .expect("the coordinator starts")
+    }
+
+    /// A fleet (solver worker) gRPC client on a fresh connection, with this bearer token.
+    pub async fn fleet_client(&self, token: Option<&str>) -> fleet_proto::FleetClient {
+        let channel = tonic::transport::Endpoint::from_shared(self.grpc.clone())
+            .expect("a valid gRPC address")
+            .connect()
+            .await
+            .expect("the coordinator's gRPC port answers");
+        fleet_proto::client(channel, fleet_proto::BearerToken::new(token).unwrap())
+    }
+
     /// (Re)starts the process on the same ports and data directory.
     pub fn restart(&mut self) {
         let mut command = Command::new(&binaries().coordinator);

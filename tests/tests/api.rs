@@ -1,8 +1,8 @@
 //! Bad input and auth against a real coordinator: every rejection names its field and
 //! reason, and nothing is written for it.
 
+use fleet_proto::PROTOCOL_VERSION;
 use fleet_proto::v1::{self, LeaseRequest, RegisterRequest};
-use fleet_proto::{BearerToken, PROTOCOL_VERSION};
 use serde_json::{Value, json};
 use system_tests::{Coordinator, temp_dir};
 use tonic::Code;
@@ -157,19 +157,9 @@ fn register(version: u32, threads: u32) -> RegisterRequest {
 #[tokio::test]
 async fn grpc_needs_the_token_and_the_same_protocol_version() {
     let dir = temp_dir();
-    let c = tokio::task::spawn_blocking({
-        let path = dir.path().join("data");
-        move || Coordinator::start(&path, Some(TOKEN), &[])
-    })
-    .await
-    .unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let c = Coordinator::start_async(&dir.path().join("data"), Some(TOKEN), &[]).await;
     for token in [None, Some("wrong")] {
-        let mut client = fleet_proto::client(channel.clone(), BearerToken::new(token).unwrap());
+        let mut client = c.fleet_client(token).await;
         let status = client
             .register(register(PROTOCOL_VERSION, 1))
             .await
@@ -184,7 +174,7 @@ async fn grpc_needs_the_token_and_the_same_protocol_version() {
             .unwrap_err();
         assert_eq!(status.code(), Code::Unauthenticated);
     }
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let status = client
         .register(register(PROTOCOL_VERSION + 1, 1))
         .await
@@ -228,18 +218,8 @@ async fn grpc_needs_the_token_and_the_same_protocol_version() {
 #[tokio::test]
 async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
     let dir = temp_dir();
-    let c = tokio::task::spawn_blocking({
-        let path = dir.path().join("data");
-        move || Coordinator::start(&path, Some(TOKEN), &[])
-    })
-    .await
-    .unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let c = Coordinator::start_async(&dir.path().join("data"), Some(TOKEN), &[]).await;
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker = |client: &mut fleet_proto::FleetClient| {
         let mut client = client.clone();
         async move {
@@ -265,7 +245,7 @@ async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
         .jobs;
     assert_eq!(jobs.len(), 3);
 
-    // One lease named, two more held: all three go back, none charged.
+    // One lease named, two more held: all three go back to the queue.
     let released = client
         .release(v1::ReleaseRequest {
             worker_id: leaving,
@@ -320,26 +300,16 @@ fn converged(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
 #[tokio::test]
 async fn attempts_are_capped_results_are_idempotent_and_expiries_are_counted() {
     let dir = temp_dir();
-    let c = tokio::task::spawn_blocking({
-        let path = dir.path().join("data");
-        let args = [
-            "--max-attempts",
-            "2",
-            "--lease-timeout-s",
-            "1",
-            "--worker-timeout-s",
-            "600",
-        ];
-        move || Coordinator::start(&path, Some(TOKEN), &args)
-    })
-    .await
-    .unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let args = [
+        "--max-attempts",
+        "2",
+        "--lease-timeout-s",
+        "1",
+        "--worker-timeout-s",
+        "600",
+    ];
+    let c = Coordinator::start_async(&dir.path().join("data"), Some(TOKEN), &args).await;
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
         .register(register(PROTOCOL_VERSION, 1))
         .await
@@ -751,12 +721,7 @@ fn idempotency_keys_make_creation_retries_safe_across_restarts() {
 #[tokio::test]
 async fn priority_orders_the_queue_and_changes_with_validation() {
     let dir = temp_dir();
-    let c = tokio::task::spawn_blocking({
-        let path = dir.path().join("data");
-        move || Coordinator::start(&path, Some(TOKEN), &[])
-    })
-    .await
-    .unwrap();
+    let c = Coordinator::start_async(&dir.path().join("data"), Some(TOKEN), &[]).await;
     let spec = json!({"objective": "qoc", "trajectories": 2, "nodes": 3, "seed": 2, "job_size": 1});
     let older = c.create_dataset(&spec);
     let mut urgent = spec.clone();
@@ -810,12 +775,7 @@ async fn priority_orders_the_queue_and_changes_with_validation() {
     assert_eq!(c.progress(older)["priority"], 0);
     assert_eq!(c.get("/api/v1/datasets").as_array().unwrap().len(), 2);
 
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
         .register(register(PROTOCOL_VERSION, 1))
         .await
@@ -912,18 +872,13 @@ fn graded(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
 #[tokio::test]
 async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     let dir = temp_dir();
-    let c = tokio::task::spawn_blocking({
-        let path = dir.path().join("data");
-        move || Coordinator::start(&path, Some(TOKEN), &["--max-attempts", "1"])
-    })
-    .await
-    .unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let c = Coordinator::start_async(
+        &dir.path().join("data"),
+        Some(TOKEN),
+        &["--max-attempts", "1"],
+    )
+    .await;
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
         .register(register(PROTOCOL_VERSION, 1))
         .await

@@ -5,7 +5,7 @@ use fleet_proto::v1::{
     self, FailureReport, JobLease, LeaseRequest, RegisterRequest, ReleaseRequest, SubmitRequest,
     TrajectoryResult,
 };
-use fleet_proto::{BearerToken, FleetClient, PROTOCOL_VERSION};
+use fleet_proto::{FleetClient, PROTOCOL_VERSION};
 use proptest::prelude::*;
 use serde_json::{Value, json};
 use system_tests::{Coordinator, temp_dir};
@@ -203,12 +203,7 @@ struct Fixture {
 }
 
 async fn fixture(c: &Coordinator) -> Fixture {
-    let channel = tonic::transport::Endpoint::from_shared(c.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut client = fleet_proto::client(channel, BearerToken::new(Some(TOKEN)).unwrap());
+    let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
         .register(RegisterRequest {
             version: Some(v1::Version {
