@@ -293,31 +293,28 @@ impl Stepper {
         mut on_batch: impl FnMut(usize, usize),
     ) -> f64 {
         let batches = order.len().div_ceil(batch_size);
-        match &mut self.inner {
-            Inner::Cpu(cpu) => {
-                let mut sum = 0.0f64;
-                for (i, rows) in order.chunks(batch_size).enumerate() {
-                    let (inputs, targets) = pairs.gather(rows);
-                    sum += f64::from(cpu.step(&inputs, &targets, learning_rate));
-                    on_batch(i + 1, batches);
-                }
-                sum / batches as f64
+        if let Inner::Autodiff(a) = &mut self.inner {
+            // The losses stay on the device until the end: reading each back would wait
+            // for every step.
+            let mut sum: Option<Tensor<1>> = None;
+            for (i, rows) in order.chunks(batch_size).enumerate() {
+                let loss = a.step(pairs, rows, learning_rate);
+                sum = Some(match sum {
+                    Some(s) => s + loss,
+                    None => loss,
+                });
+                on_batch(i + 1, batches);
             }
-            Inner::Autodiff(a) => {
-                let mut sum: Option<Tensor<1>> = None;
-                for (i, rows) in order.chunks(batch_size).enumerate() {
-                    let loss = a.step(pairs, rows, learning_rate);
-                    sum = Some(match sum {
-                        Some(s) => s + loss,
-                        None => loss,
-                    });
-                    on_batch(i + 1, batches);
-                }
-                sum.map_or(f64::NAN, |s| {
-                    f64::from(s.into_scalar::<f32>()) / batches as f64
-                })
-            }
+            return sum.map_or(f64::NAN, |s| {
+                f64::from(s.into_scalar::<f32>()) / batches as f64
+            });
         }
+        let mut sum = 0.0f64;
+        for (i, rows) in order.chunks(batch_size).enumerate() {
+            sum += f64::from(self.step(pairs, rows, learning_rate));
+            on_batch(i + 1, batches);
+        }
+        sum / batches as f64
     }
 
     /// The model as it is now, for inference on the plain device.
