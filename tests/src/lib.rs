@@ -5,10 +5,11 @@
 use arrow_array::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value;
-use std::net::TcpListener;
+use std::collections::VecDeque;
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex, OnceLock, mpsc};
 use std::time::{Duration, Instant};
 
 /// Paths of the freshly built binaries, built once per test process.
@@ -85,13 +86,6 @@ pub fn binaries() -> &'static Binaries {
     })
 }
 
-pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("an ephemeral port is available")
-}
-
 /// Polls `condition` every 50 ms until it holds; panics with `what` after `timeout`.
 pub fn wait_until(timeout: Duration, what: &str, mut condition: impl FnMut() -> bool) {
     let start = Instant::now();
@@ -147,8 +141,9 @@ pub struct Coordinator {
     pub grpc: String,
     pub data_dir: PathBuf,
     pub token: Option<String>,
-    http_port: u16,
-    grpc_port: u16,
+    /// The addresses the first start bound; `None` until then, so that start binds port 0.
+    bound: Option<(String, String)>,
+    log: Arc<Mutex<VecDeque<String>>>,
     extra: Vec<String>,
 }
 
@@ -163,7 +158,8 @@ pub const FAST_TIMINGS: [&str; 6] = [
 ];
 
 impl Coordinator {
-    /// Starts `coordinator serve` on fresh loopback ports and waits until it answers.
+    /// Starts `coordinator serve` on loopback ports the kernel picks (port 0, read back from
+    /// its log, so parallel tests never race for a "free" port) and waits until it listens.
     pub fn start(data_dir: &Path, token: Option<&str>, extra: &[&str]) -> Self {
         let mut c = Self {
             process: Process(Command::new("true").spawn().expect("true runs")),
@@ -171,12 +167,10 @@ impl Coordinator {
             grpc: String::new(),
             data_dir: data_dir.to_owned(),
             token: token.map(str::to_owned),
-            http_port: free_port(),
-            grpc_port: free_port(),
+            bound: None,
+            log: Arc::default(),
             extra: extra.iter().map(|s| s.to_string()).collect(),
         };
-        c.http = format!("http://127.0.0.1:{}", c.http_port);
-        c.grpc = format!("http://127.0.0.1:{}", c.grpc_port);
         c.restart();
         c
     }
@@ -206,33 +200,74 @@ impl Coordinator {
 
     /// (Re)starts the process on the same ports and data directory.
     pub fn restart(&mut self) {
+        let (http, grpc) = self
+            .bound
+            .clone()
+            .unwrap_or_else(|| ("127.0.0.1:0".to_owned(), "127.0.0.1:0".to_owned()));
         let mut command = Command::new(&binaries().coordinator);
         command
             .arg("serve")
             .arg("--data-dir")
             .arg(&self.data_dir)
             .arg("--http-addr")
-            .arg(format!("127.0.0.1:{}", self.http_port))
+            .arg(&http)
             .arg("--grpc-addr")
-            .arg(format!("127.0.0.1:{}", self.grpc_port))
+            .arg(&grpc)
             .args(&self.extra)
             .env_remove("COORDINATOR_TOKEN")
             .env_remove("COORDINATOR_TOKEN_FILE")
-            .env("RUST_LOG", "error")
-            .stdout(Stdio::null());
+            .env("RUST_LOG", "warn,coordinator=info")
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
         if let Some(token) = &self.token {
             command.env("COORDINATOR_TOKEN", token);
         }
-        self.process = Process(command.spawn().expect("the coordinator starts"));
-        // Any HTTP answer will do: with closed reads it is a 401.
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .http_status_as_error(false)
-            .build()
-            .into();
-        let url = format!("{}/metrics", self.http);
-        wait_until(Duration::from_secs(20), "the coordinator to answer", || {
-            agent.get(&url).call().is_ok()
+        let mut child = command.spawn().expect("the coordinator starts");
+        let stderr = child.stderr.take().expect("stderr is piped");
+        self.process = Process(child);
+        let (listening, addresses) = mpsc::channel();
+        let log = self.log.clone();
+        // Drains the pipe for the process's whole life (a full pipe would block its logging)
+        // and keeps the tail for failure messages.
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                if let Some(found) = listening_addresses(&line) {
+                    let _ = listening.send(found);
+                }
+                let mut log = log.lock().unwrap();
+                if log.len() == 200 {
+                    log.pop_front();
+                }
+                log.push_back(line);
+            }
         });
+        match addresses.recv_timeout(Duration::from_secs(60)) {
+            Ok((http, grpc)) => {
+                self.http = format!("http://{http}");
+                self.grpc = format!("http://{grpc}");
+                self.bound = Some((http, grpc));
+            }
+            Err(e) => {
+                let status = self.process.0.try_wait();
+                panic!(
+                    "the coordinator did not start listening ({e}; exit status {status:?}):\n{}",
+                    self.log_tail()
+                );
+            }
+        }
+    }
+
+    /// The last lines the coordinator logged (warnings, errors and its own info lines).
+    pub fn log_tail(&self) -> String {
+        let log = self.log.lock().unwrap();
+        log.iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 
     pub fn process_alive(&mut self) -> bool {
@@ -355,6 +390,17 @@ impl Coordinator {
         }
         Process(command.spawn().expect("the worker starts"))
     }
+}
+
+/// `(http, grpc)` from the coordinator's "coordinator listening http=… grpc=…" log line.
+fn listening_addresses(line: &str) -> Option<(String, String)> {
+    let rest = &line[line.find("coordinator listening ")? + "coordinator listening ".len()..];
+    let field = |name: &str| {
+        rest.split_whitespace()
+            .find_map(|kv| kv.strip_prefix(name))
+            .map(str::to_owned)
+    };
+    Some((field("http=")?, field("grpc=")?))
 }
 
 impl Coordinator {
