@@ -198,8 +198,10 @@ impl Coordinator {
         fleet_proto::client(channel, fleet_proto::BearerToken::new(token).unwrap())
     }
 
-    /// (Re)starts the process on the same ports and data directory.
+    /// (Re)starts the process on the same ports and data directory; a running one is killed
+    /// first (SIGKILL), so the new one finds its ports free.
     pub fn restart(&mut self) {
+        self.process.kill9();
         let (http, grpc) = self
             .bound
             .clone()
