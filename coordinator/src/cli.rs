@@ -105,12 +105,7 @@ impl Cli {
 
 /// Resolves on ctrl-c or SIGTERM.
 pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("installing a SIGTERM handler only fails outside a runtime");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term.recv() => {}
-    }
+    fleet_proto::shutdown_signal().await;
     tracing::info!("shutting down");
 }
 

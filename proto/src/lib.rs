@@ -51,6 +51,63 @@ pub fn host_name() -> String {
         .unwrap_or_else(|| "unknown".to_owned())
 }
 
+/// Resolves on the first SIGTERM or ctrl-c after the call (ctrl-c only where a SIGTERM
+/// handler cannot be installed). A signal is seen only by listeners that exist when it
+/// arrives, so a loop that must not miss one holds a [`shutdown_flag`] instead of calling
+/// this again and again.
+pub async fn shutdown_signal() {
+    let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+    else {
+        let _ = tokio::signal::ctrl_c().await;
+        return;
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}
+
+/// A flag that turns true on the first SIGTERM or ctrl-c from now on and stays true, fed by
+/// one listener task on the current runtime: `flag.wait_for(|stop| *stop)` at any point
+/// later still sees a signal that came in between.
+pub fn shutdown_flag() -> tokio::sync::watch::Receiver<bool> {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        let _ = tx.send(true);
+    });
+    rx
+}
+
+/// Exponential backoff between attempts to reach the coordinator: 100 ms, doubling, at most
+/// 5 s, back to 100 ms once a session is established.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    next: std::time::Duration,
+}
+
+impl Backoff {
+    const MIN: std::time::Duration = std::time::Duration::from_millis(100);
+    const MAX: std::time::Duration = std::time::Duration::from_secs(5);
+
+    /// The pause before the next attempt; each call doubles the one after.
+    pub fn next_delay(&mut self) -> std::time::Duration {
+        let delay = self.next;
+        self.next = (delay * 2).min(Self::MAX);
+        delay
+    }
+
+    pub fn reset(&mut self) {
+        self.next = Self::MIN;
+    }
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Self { next: Self::MIN }
+    }
+}
+
 /// The fleet's shared token from a file, surrounding whitespace ignored.
 pub fn read_token_file(path: &std::path::Path) -> std::io::Result<String> {
     std::fs::read_to_string(path).map(|t| t.trim().to_owned())
@@ -95,4 +152,19 @@ pub type TrainingClient =
 
 pub fn training_client(channel: Channel, token: BearerToken) -> TrainingClient {
     v1::training_client::TrainingClient::with_interceptor(channel, token)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn backoff_doubles_to_its_cap_and_resets() {
+        let mut b = Backoff::default();
+        let delays: Vec<_> = (0..8).map(|_| b.next_delay().as_millis()).collect();
+        assert_eq!(delays, [100, 200, 400, 800, 1600, 3200, 5000, 5000]);
+        b.reset();
+        assert_eq!(b.next_delay(), Duration::from_millis(100));
+    }
 }

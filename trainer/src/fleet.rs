@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use clap::Args;
 use fleet_proto::v1::{self, TrainingJob, TrainingJobKind};
-use fleet_proto::{PROTOCOL_VERSION, TrainingClient};
+use fleet_proto::{Backoff, PROTOCOL_VERSION, TrainingClient};
 use serde::{Deserialize, Serialize};
 use tokio::io::AsyncWriteExt;
 use tonic::Code;
@@ -56,9 +56,6 @@ pub struct FleetArgs {
     pub cache_dir: PathBuf,
 }
 
-const BACKOFF_MIN: Duration = Duration::from_millis(100);
-const BACKOFF_MAX: Duration = Duration::from_secs(5);
-
 fn invalid(field: &'static str, reason: impl Into<String>) -> TrainerError {
     TrainerError::Setting {
         field,
@@ -91,6 +88,7 @@ pub fn run(args: FleetArgs) -> Result<()> {
             cache_dir: args.cache_dir,
             trainer_id: 0,
             datasets: HashMap::new(),
+            stop: fleet_proto::shutdown_flag(),
         };
         trainer.run().await
     })
@@ -105,6 +103,8 @@ struct Trainer {
     trainer_id: u64,
     /// Loaded datasets by (dataset, split), so the cells of one dataset share one load.
     datasets: HashMap<(u64, String), Arc<PreparedDataset>>,
+    /// Set by SIGTERM or ctrl-c, whenever it comes.
+    stop: tokio::sync::watch::Receiver<bool>,
 }
 
 /// What ended a session with the coordinator.
@@ -115,27 +115,28 @@ enum End {
 
 impl Trainer {
     async fn run(mut self) -> Result<()> {
-        let mut backoff = BACKOFF_MIN;
+        let mut backoff = Backoff::default();
         loop {
             match self.session(&mut backoff).await? {
                 End::Shutdown => return self.leave().await,
                 End::Reconnect(why) => {
+                    let delay = backoff.next_delay();
                     tracing::warn!(
                         reason = why,
-                        retry_in_ms = backoff.as_millis() as u64,
+                        retry_in_ms = delay.as_millis() as u64,
                         "coordinator unavailable"
                     );
+                    let mut stop = self.stop.clone();
                     tokio::select! {
-                        _ = tokio::time::sleep(backoff) => {}
-                        _ = shutdown_signal() => return Ok(()),
+                        _ = tokio::time::sleep(delay) => {}
+                        _ = stop.wait_for(|s| *s) => return Ok(()),
                     }
-                    backoff = (backoff * 2).min(BACKOFF_MAX);
                 }
             }
         }
     }
 
-    async fn session(&mut self, backoff: &mut Duration) -> Result<End> {
+    async fn session(&mut self, backoff: &mut Backoff) -> Result<End> {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
         let registered = self
             .client
@@ -152,7 +153,7 @@ impl Trainer {
             Ok(r) => r.into_inner(),
             Err(status) => return classify(status),
         };
-        *backoff = BACKOFF_MIN;
+        backoff.reset();
         self.trainer_id = reply.worker_id;
         tracing::info!(trainer_id = self.trainer_id, backend = %self.backend, "registered with the coordinator");
         loop {
@@ -168,17 +169,18 @@ impl Trainer {
                 Err(status) => return classify(status),
             };
             let poll = Duration::from_millis(reply.poll_interval_ms.max(1).into());
+            let mut stop = self.stop.clone();
             let Some(job) = reply.job else {
                 tokio::select! {
                     _ = tokio::time::sleep(poll) => continue,
-                    _ = shutdown_signal() => return Ok(End::Shutdown),
+                    _ = stop.wait_for(|s| *s) => return Ok(End::Shutdown),
                 }
             };
             let heartbeat = self.heartbeat(poll);
             let (job_id, lease_id) = (job.job_id, job.lease_id);
             let outcome = tokio::select! {
                 outcome = self.work(job) => outcome,
-                _ = shutdown_signal() => {
+                _ = stop.wait_for(|s| *s) => {
                     heartbeat.abort();
                     // Hand the job back unfinished: no attempt is charged for a shutdown.
                     let _ = self.client.release_training(v1::TrainingRelease {
@@ -561,16 +563,5 @@ fn classify(status: tonic::Status) -> Result<End> {
             Ok(End::Reconnect(status.message().to_owned()))
         }
         _ => Err(rpc("coordinator refused", status)),
-    }
-}
-
-async fn shutdown_signal() {
-    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-        Ok(t) => t,
-        Err(_) => return std::future::pending().await,
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term.recv() => {}
     }
 }

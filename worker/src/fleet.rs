@@ -14,7 +14,7 @@ use clap::Args;
 use fleet_proto::v1::{
     self, FailureReport, JobLease, LeaseRequest, RegisterRequest, ReleaseRequest, SubmitRequest,
 };
-use fleet_proto::{FleetClient, PROTOCOL_VERSION};
+use fleet_proto::{Backoff, FleetClient, PROTOCOL_VERSION};
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
@@ -43,10 +43,6 @@ pub struct FleetArgs {
 fn invalid(field: &str, reason: impl std::fmt::Display) -> WorkerError {
     WorkerError::invalid(field, reason.to_string())
 }
-
-/// First and longest wait between attempts to reach an absent coordinator.
-const BACKOFF_MIN: Duration = Duration::from_millis(100);
-const BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
     let threads = match args.threads {
@@ -145,11 +141,7 @@ impl Worker {
                 (task_rx.clone(), solved_tx.clone(), abandon.clone());
             std::thread::spawn(move || solver_thread(&task_rx, &solved_tx, &abandon));
         }
-        let (stop_tx, stop) = watch::channel(false);
-        tokio::spawn(async move {
-            shutdown_signal().await;
-            let _ = stop_tx.send(true);
-        });
+        let stop = fleet_proto::shutdown_flag();
         Self {
             client,
             host,
@@ -165,29 +157,29 @@ impl Worker {
     }
 
     async fn run(mut self) -> Result<(), WorkerError> {
-        let mut backoff = BACKOFF_MIN;
+        let mut backoff = Backoff::default();
         loop {
             match self.session(&mut backoff).await? {
                 End::Shutdown => return self.leave().await,
                 End::Reconnect(why) => {
+                    let delay = backoff.next_delay();
                     tracing::warn!(
                         reason = why,
-                        retry_in_ms = backoff.as_millis() as u64,
+                        retry_in_ms = delay.as_millis() as u64,
                         "coordinator unavailable"
                     );
                     let mut stop = self.stop.clone();
                     tokio::select! {
-                        _ = tokio::time::sleep(backoff) => {}
+                        _ = tokio::time::sleep(delay) => {}
                         _ = stop.wait_for(|s| *s) => return self.leave().await,
                     }
-                    backoff = (backoff * 2).min(BACKOFF_MAX);
                 }
             }
         }
     }
 
     /// Registers and works until shutdown or until the coordinator is lost.
-    async fn session(&mut self, backoff: &mut Duration) -> Result<End, WorkerError> {
+    async fn session(&mut self, backoff: &mut Backoff) -> Result<End, WorkerError> {
         let registered = self
             .client
             .register(RegisterRequest {
@@ -202,7 +194,7 @@ impl Worker {
             Ok(r) => r.into_inner(),
             Err(status) => return classify(status),
         };
-        *backoff = BACKOFF_MIN;
+        backoff.reset();
         self.worker_id = reply.worker_id;
         tracing::info!(
             worker_id = self.worker_id,
@@ -415,6 +407,7 @@ impl Worker {
 
     /// Submits what is finished, hands back the rest, and says goodbye.
     async fn leave(mut self) -> Result<(), WorkerError> {
+        tracing::info!("shutting down: finishing or handing back leases");
         self.abandon.store(true, Ordering::SeqCst);
         while let Ok(solved) = self.solved.try_recv() {
             if let Some(outgoing) = self.record(solved) {
@@ -540,17 +533,4 @@ fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult {
             Vec::new()
         },
     }
-}
-
-async fn shutdown_signal() {
-    let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-    else {
-        let _ = tokio::signal::ctrl_c().await;
-        return;
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term.recv() => {}
-    }
-    tracing::info!("shutting down: finishing or handing back leases");
 }

@@ -139,7 +139,9 @@ async fn events(State(c): State<AppState>) -> Result<impl IntoResponse> {
     tokio::spawn(async move {
         let stop = tokio::time::sleep(STREAM_LIFETIME);
         tokio::pin!(stop);
-        let shutdown = shutdown_signal();
+        // tokio delivers a signal to every listener, so this one runs beside the command
+        // line's own handler without taking it over.
+        let shutdown = fleet_proto::shutdown_signal();
         tokio::pin!(shutdown);
         let mut sent = first;
         let mut quiet_since = tokio::time::Instant::now();
@@ -189,23 +191,6 @@ async fn events(State(c): State<AppState>) -> Result<impl IntoResponse> {
         ],
         Body::from_stream(ReaderStream::new(rx)),
     ))
-}
-
-/// Resolves on SIGTERM or ctrl-c. tokio delivers a signal to every listener, so this
-/// runs beside the command line's own handler without taking it over.
-async fn shutdown_signal() {
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term => {}
-    }
 }
 
 #[cfg(test)]
