@@ -94,6 +94,39 @@ pub struct DenseLayer {
     pub bias: Vec<f32>,
 }
 
+impl DenseLayer {
+    /// Checks that `layers` chain from the state's inputs through at least one hidden layer to
+    /// the controls, each with as many weights and biases as its shape says.
+    pub fn check_chain(layers: &[DenseLayer]) -> Result<()> {
+        let mut previous = INPUTS;
+        for (i, l) in layers.iter().enumerate() {
+            if l.inputs != previous
+                || l.weight.len() != l.inputs * l.outputs
+                || l.bias.len() != l.outputs
+            {
+                return Err(TrainerError::setting(
+                    "layers",
+                    format!(
+                        "layer {i}: {}×{} weight with {} values and {} biases does not follow a {previous}-wide layer",
+                        l.inputs,
+                        l.outputs,
+                        l.weight.len(),
+                        l.bias.len()
+                    ),
+                ));
+            }
+            previous = l.outputs;
+        }
+        if layers.len() < 2 || previous != OUTPUTS {
+            return Err(TrainerError::setting(
+                "layers",
+                format!("need at least one hidden layer and {OUTPUTS} outputs"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct Mlp {
     hidden: Vec<Linear>,
@@ -134,31 +167,7 @@ impl Mlp {
         activation: Activation,
         device: &Device,
     ) -> Result<Self> {
-        let mut previous = INPUTS;
-        for (i, l) in layers.iter().enumerate() {
-            if l.inputs != previous
-                || l.weight.len() != l.inputs * l.outputs
-                || l.bias.len() != l.outputs
-            {
-                return Err(TrainerError::setting(
-                    "layers",
-                    format!(
-                        "layer {i}: {}×{} weight with {} values and {} biases does not follow a {previous}-wide layer",
-                        l.inputs,
-                        l.outputs,
-                        l.weight.len(),
-                        l.bias.len()
-                    ),
-                ));
-            }
-            previous = l.outputs;
-        }
-        if layers.len() < 2 || previous != OUTPUTS {
-            return Err(TrainerError::setting(
-                "layers",
-                format!("need at least one hidden layer and {OUTPUTS} outputs"),
-            ));
-        }
+        DenseLayer::check_chain(&layers)?;
         let mut linears: Vec<Linear> = layers
             .into_iter()
             .map(|l| Linear {
@@ -249,6 +258,24 @@ fn unit_interval(rng: &mut impl RngCore) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_layer_chain_that_breaks_is_refused_naming_the_layer() {
+        let dense = |inputs: usize, outputs: usize| DenseLayer {
+            inputs,
+            outputs,
+            weight: vec![0.0; inputs * outputs],
+            bias: vec![0.0; outputs],
+        };
+        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), dense(8, OUTPUTS)]).is_ok());
+        let broken = DenseLayer::check_chain(&[dense(INPUTS, 8), dense(7, OUTPUTS)]);
+        assert!(format!("{}", broken.unwrap_err()).contains("layer 1: 7×2"));
+        let mut short_bias = dense(8, OUTPUTS);
+        short_bias.bias.pop();
+        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), short_bias]).is_err());
+        let no_hidden = DenseLayer::check_chain(&[dense(INPUTS, OUTPUTS)]);
+        assert!(format!("{}", no_hidden.unwrap_err()).contains("hidden layer"));
+    }
 
     #[test]
     fn xavier_uniform_bounds_zero_bias_and_shapes() {

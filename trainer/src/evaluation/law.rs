@@ -4,7 +4,7 @@
 use worker::dynamics::{Control, State};
 
 use crate::dataset::{INPUTS, OUTPUTS};
-use crate::error::{Result, TrainerError};
+use crate::error::Result;
 use crate::mlp::{Activation, DenseLayer};
 use crate::policy::Policy;
 use crate::preprocessing::Preprocessing;
@@ -55,25 +55,7 @@ impl NetworkLaw {
         activation: Activation,
         preprocessing: Preprocessing,
     ) -> Result<Self> {
-        let mut previous = INPUTS;
-        for (i, l) in layers.iter().enumerate() {
-            if l.inputs != previous
-                || l.weight.len() != l.inputs * l.outputs
-                || l.bias.len() != l.outputs
-            {
-                return Err(TrainerError::setting(
-                    "layers",
-                    format!("layer {i} does not follow a {previous}-wide layer"),
-                ));
-            }
-            previous = l.outputs;
-        }
-        if layers.len() < 2 || previous != OUTPUTS {
-            return Err(TrainerError::setting(
-                "layers",
-                format!("need at least one hidden layer and {OUTPUTS} outputs"),
-            ));
-        }
+        DenseLayer::check_chain(layers)?;
         let layers: Vec<Layer> = layers
             .iter()
             .map(|l| {
