@@ -5,6 +5,8 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use thiserror::Error;
 
+/// Underlying errors are part of the one-line message, not a separate source that an error
+/// report would print a second time.
 #[derive(Debug, Error)]
 pub enum Error {
     /// Bad input: names the offending field and says why.
@@ -26,24 +28,38 @@ pub enum Error {
     #[error("{0}")]
     Protocol(String),
     #[error("database: {0}")]
-    Db(#[from] sqlx::Error),
+    Db(sqlx::Error),
     #[error("database migration: {0}")]
-    Migrate(#[from] sqlx::migrate::MigrateError),
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    Migrate(sqlx::migrate::MigrateError),
+    #[error("{path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
     #[error("parquet: {0}")]
-    Parquet(#[from] parquet::errors::ParquetError),
+    Parquet(parquet::errors::ParquetError),
     #[error("arrow: {0}")]
-    Arrow(#[from] arrow_schema::ArrowError),
+    Arrow(arrow_schema::ArrowError),
     #[error("internal: {0}")]
     Internal(String),
     #[error("the coordinator is shutting down")]
     ShuttingDown,
 }
+
+// `?` on the libraries' errors, without `#[from]`: that would also make them the source.
+macro_rules! from_cause {
+    ($($variant:ident($cause:ty)),* $(,)?) => {$(
+        impl From<$cause> for Error {
+            fn from(cause: $cause) -> Self {
+                Self::$variant(cause)
+            }
+        }
+    )*};
+}
+
+from_cause!(
+    Db(sqlx::Error),
+    Migrate(sqlx::migrate::MigrateError),
+    Parquet(parquet::errors::ParquetError),
+    Arrow(arrow_schema::ArrowError),
+);
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
@@ -55,10 +71,10 @@ impl Error {
         }
     }
 
-    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
+    pub fn io(path: impl AsRef<std::path::Path>, cause: std::io::Error) -> Self {
         Self::Io {
             path: path.as_ref().display().to_string(),
-            source,
+            cause,
         }
     }
 
@@ -133,5 +149,21 @@ impl From<Error> for tonic::Status {
                 tonic::Status::internal(message)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error as _;
+
+    #[test]
+    fn a_cause_is_printed_once_in_the_message_and_is_not_also_a_source() {
+        let io = Error::io("/data", std::io::Error::other("disk on fire"));
+        assert_eq!(io.to_string(), "/data: disk on fire");
+        assert!(io.source().is_none());
+        let db = Error::from(sqlx::Error::RowNotFound);
+        assert!(db.to_string().starts_with("database: "));
+        assert!(db.source().is_none());
     }
 }

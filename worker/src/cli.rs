@@ -57,15 +57,12 @@ pub struct Case {
 
 /// Read a cases file: a JSON list of 5-vectors, or `{"cases": [{"id": .., "x0": [..]}]}`.
 pub fn read_cases(path: &str) -> Result<Vec<Case>, WorkerError> {
-    let text = std::fs::read_to_string(path).map_err(|source| WorkerError::Io {
-        path: path.into(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| WorkerError::io(path, e))?;
     let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|source| WorkerError::Json {
+        serde_json::from_str(&text).map_err(|cause| WorkerError::Json {
             path: path.into(),
             expected: "a cases file",
-            source,
+            cause,
         })?;
     let (items, wrapped) = match &value {
         serde_json::Value::Array(items) => (items.as_slice(), false),

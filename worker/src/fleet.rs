@@ -52,10 +52,9 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
     };
     let (endpoint, bearer) = fleet_proto::connection(&args.coordinator, args.token_file.as_deref())
         .map_err(|e| match e {
-            fleet_proto::ConnectError::TokenFile(path, source) => WorkerError::Io {
-                path: path.display().to_string(),
-                source,
-            },
+            fleet_proto::ConnectError::TokenFile(path, cause) => {
+                WorkerError::io(path.display().to_string(), cause)
+            }
             fleet_proto::ConnectError::Invalid(field, reason) => invalid(field, reason),
         })?;
     let endpoint = endpoint.timeout(Duration::from_secs(60));
@@ -64,10 +63,7 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         .worker_threads(1)
         .enable_all()
         .build()
-        .map_err(|source| WorkerError::Io {
-            path: "tokio runtime".into(),
-            source,
-        })?;
+        .map_err(|e| WorkerError::io("tokio runtime", e))?;
     runtime.block_on(async move {
         // Lazily connected: the channel reconnects by itself whenever a call finds it down.
         let client = fleet_proto::client(endpoint.connect_lazy(), bearer);

@@ -129,10 +129,7 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     cli::write_summary_line(&mut out, s)
                 };
-                written.map_err(|source| worker::WorkerError::Io {
-                    path: "stdout".into(),
-                    source,
-                })
+                written.map_err(|e| worker::WorkerError::io("stdout", e))
             })?;
             out.flush().context("writing stdout")?;
         }
