@@ -54,20 +54,8 @@ pub async fn run(args: BenchArgs) -> Result<()> {
         max_attempts: 3,
         max_trajectories: u64::MAX,
     };
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(crate::serve(
-        config,
-        move |c, addresses| {
-            let _ = ready_tx.send((c, addresses));
-        },
-        async move {
-            let _ = stop_rx.await;
-        },
-    ));
-    let (c, addresses) = ready_rx
-        .await
-        .map_err(|_| Error::Internal("the coordinator did not start".into()))?;
+    let mut served = crate::InProcess::start(config, std::future::pending()).await?;
+    let (c, addresses) = (served.coordinator.clone(), served.addresses);
     let spec = DatasetSpec::from_json(
         serde_json::json!({
             "objective": "qoc", "trajectories": args.trajectories, "nodes": args.nodes, "seed": 1,
@@ -125,8 +113,8 @@ pub async fn run(args: BenchArgs) -> Result<()> {
         spec.shards(),
         m / sealed
     );
-    let _ = stop_tx.send(());
-    server.await.map_err(|e| Error::Internal(e.to_string()))??;
+    served.stop();
+    served.finished().await?;
     if temporary {
         std::fs::remove_dir_all(&data_dir).map_err(|e| Error::io(&data_dir, e))?;
     }

@@ -167,3 +167,67 @@ pub async fn serve(
     http_result.map_err(|e| Error::io("http server", e))?;
     Ok(())
 }
+
+/// A coordinator served on this process's runtime, for the commands that drive it from the
+/// inside (`standalone`, `bench-ingest`).
+pub struct InProcess {
+    pub coordinator: Arc<Coordinator>,
+    pub addresses: Addresses,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<Result<()>>,
+}
+
+impl InProcess {
+    /// Serves `config` until `shutdown` resolves or [`InProcess::stop`] is called. What
+    /// stopped it from starting (a port in use, a bad database) is the error returned.
+    pub async fn start(
+        config: Config,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<Self> {
+        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(serve(
+            config,
+            move |c, addresses| {
+                let _ = ready_tx.send((c, addresses));
+            },
+            async move {
+                tokio::select! {
+                    _ = shutdown => {}
+                    _ = stop_rx => {}
+                }
+            },
+        ));
+        match ready_rx.await {
+            Ok((coordinator, addresses)) => Ok(Self {
+                coordinator,
+                addresses,
+                stop: Some(stop_tx),
+                server,
+            }),
+            Err(_) => Err(Self::joined(server.await).err().unwrap_or_else(|| {
+                Error::Internal("the coordinator stopped before it listened".into())
+            })),
+        }
+    }
+
+    /// Asks both servers to stop; [`InProcess::finished`] then returns once they have.
+    pub fn stop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
+
+    /// Waits until the servers stop (after [`InProcess::stop`] or the shutdown future).
+    pub async fn finished(self) -> Result<()> {
+        // Dropping the stop sender would stop the servers, so it lives until they have.
+        let Self { stop, server, .. } = self;
+        let result = Self::joined(server.await);
+        drop(stop);
+        result
+    }
+
+    fn joined(joined: std::result::Result<Result<()>, tokio::task::JoinError>) -> Result<()> {
+        joined.map_err(|e| Error::Internal(format!("coordinator task: {e}")))?
+    }
+}

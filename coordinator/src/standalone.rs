@@ -51,25 +51,8 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
     let config = args.serve.into_config()?;
     let data_dir = config.data_dir.clone();
     let token = config.token.clone();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(crate::serve(
-        config,
-        move |c, addresses| {
-            let _ = ready_tx.send((c, addresses));
-        },
-        async move {
-            tokio::select! {
-                _ = crate::cli::shutdown_signal() => {}
-                _ = stop_rx => {}
-            }
-        },
-    ));
-    let Ok((c, addresses)) = ready_rx.await else {
-        return server
-            .await
-            .map_err(|e| Error::Internal(format!("coordinator task: {e}")))?;
-    };
+    let mut served = crate::InProcess::start(config, crate::cli::shutdown_signal()).await?;
+    let (c, addresses) = (served.coordinator.clone(), served.addresses);
     let (dashboard, grpc) = urls(&addresses);
 
     let token_file = match &token {
@@ -100,13 +83,11 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
         "tables as CSV or JSON: {dashboard}api/v1/sweeps/{sweep_id}/tables/{{mae,optimality,stability,profiles}}?format=csv"
     );
     if args.exit_when_done {
-        let _ = stop_tx.send(());
+        served.stop();
     } else {
         println!("done; the dashboard stays up at {dashboard} (ctrl-c to stop)");
     }
-    server
-        .await
-        .map_err(|e| Error::Internal(format!("coordinator task: {e}")))?
+    served.finished().await
 }
 
 /// The dashboard's URL and the gRPC URL the in-process fleet dials: loopback when the
