@@ -376,13 +376,7 @@ pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Resul
     for m in &report.history {
         insert_epoch(&mut tx, job.sweep_id, job.cell, m).await?;
     }
-    sqlx::query(
-        "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
-    )
-    .bind(now)
-    .bind(r.job_id as i64)
-    .execute(&mut *tx)
-    .await?;
+    mark_done(&mut tx, r.job_id, now).await?;
     queue_evaluation(&mut tx, job.sweep_id, job.cell).await?;
     tx.commit().await?;
     tracing::info!(
@@ -391,6 +385,17 @@ pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Resul
         mae = report.test.mae_normalised,
         "cell trained"
     );
+    Ok(())
+}
+
+async fn mark_done(tx: &mut Transaction<'_, Sqlite>, job_id: u64, now: i64) -> Result<()> {
+    sqlx::query(
+        "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
+    )
+    .bind(now)
+    .bind(job_id as i64)
+    .execute(&mut **tx)
+    .await?;
     Ok(())
 }
 
@@ -431,13 +436,7 @@ pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> R
         .bind(job.cell)
         .execute(&mut *tx)
         .await?;
-    sqlx::query(
-        "UPDATE training_jobs SET state = 'done', finished_at = ?, lease_expires_at = NULL WHERE id = ?",
-    )
-    .bind(now)
-    .bind(r.job_id as i64)
-    .execute(&mut *tx)
-    .await?;
+    mark_done(&mut tx, r.job_id, now).await?;
     finish_sweep_if_done(&mut tx, job.sweep_id).await?;
     tx.commit().await?;
     tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
