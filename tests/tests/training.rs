@@ -1,5 +1,5 @@
 //! The training fleet end to end: a dataset solved by a worker, a sweep trained by real
-//! trainer processes, a trainer killed mid-cell.
+//! trainer processes, a trainer killed mid-cell and one stopped by SIGTERM.
 
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -196,7 +196,7 @@ fn a_sweep_is_trained_by_a_trainer_and_its_models_download() {
 }
 
 #[test]
-fn a_trainer_killed_mid_cell_is_replaced_and_the_cell_completes_uncharged() {
+fn a_trainer_killed_or_stopped_mid_cell_is_replaced_and_the_cell_completes_uncharged() {
     let dir = temp_dir();
     let c = Coordinator::start(&dir.path().join("data"), None, &FAST_TIMINGS);
     let dataset = solved_dataset(&c, 60);
@@ -224,9 +224,26 @@ fn a_trainer_killed_mid_cell_is_replaced_and_the_cell_completes_uncharged() {
         "queued",
         "the cell went back to the queue"
     );
+    // SIGTERM is the polite stop: the trainer hands the cell back and leaves, uncharged.
+    let mut polite = c.spawn_trainer(&dir.path().join("cache-2"));
+    wait_until(Duration::from_secs(60), "the cell to run again", || {
+        cells(&c, sweep)[0]["state"] == "running"
+    });
+    assert!(
+        polite.terminate(Duration::from_secs(20)),
+        "a trainer exits cleanly on SIGTERM"
+    );
+    let trainers = c.get("/api/v1/trainers");
+    assert_eq!(trainers[1]["state"], "left", "{trainers}");
+    let cell = &cells(&c, sweep)[0];
+    assert_eq!(
+        (&cell["state"], &cell["attempts"]),
+        (&json!("queued"), &json!(0)),
+        "handed back uncharged: {cell}"
+    );
     // Short settings for the replacement are not possible (the sweep fixes them), so it
     // trains the same 300 epochs: cancel-free, just slower; keep the net small enough.
-    let _replacement = c.spawn_trainer(&dir.path().join("cache-2"));
+    let _replacement = c.spawn_trainer(&dir.path().join("cache-3"));
     wait_until(Duration::from_secs(600), "the cell to complete", || {
         cells(&c, sweep)[0]["state"] == "done"
     });
