@@ -268,8 +268,8 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     let mut qp_iterations = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
-    for rung in rungs {
-        let rung = *rung;
+    let last_rung = rungs.len() - 1;
+    for (i, &rung) in rungs.iter().enumerate() {
         let mut sqp_settings = match objective {
             Objective::Qoc => settings.sqp,
             Objective::Toc => settings.toc_final,
@@ -288,20 +288,24 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
                 iterations += qoc.iterations;
                 qp_iterations += qoc.qp_iterations;
-                if !qoc.converged() {
+                if qoc.converged() {
+                    let qoc_nlp =
+                        transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
+                    let z = qoc_nlp.pack(&qoc.x, &qoc.u, qoc.final_time);
+                    sqp::solve(
+                        &nlp,
+                        &z,
+                        &SqpSettings {
+                            trust_radius_initial: 1.0,
+                            ..sqp_settings
+                        },
+                    )
+                } else if i < last_rung {
                     continue;
+                } else {
+                    // No rung follows to answer instead: the straight line, without stage 1.
+                    sqp::solve(&nlp, &initial_guess(&nlp, 1.0), &sqp_settings)
                 }
-                let qoc_nlp =
-                    transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
-                let z = qoc_nlp.pack(&qoc.x, &qoc.u, qoc.final_time);
-                sqp::solve(
-                    &nlp,
-                    &z,
-                    &SqpSettings {
-                        trust_radius_initial: 1.0,
-                        ..sqp_settings
-                    },
-                )
             }
             (Objective::Toc, Start::StraightLine(scale)) => {
                 let guess = initial_guess(&nlp, scale);

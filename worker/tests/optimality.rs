@@ -297,3 +297,24 @@ fn an_unreachable_target_is_a_failed_status_not_a_panic() {
     assert!(s.cost.is_nan());
     assert_eq!(s.x.len(), 2 * settings().nodes - 1);
 }
+
+/// Started from the QOC solution alone (no retry ladder), a TOC solve whose QOC start fails
+/// still answers, from the straight line, instead of having nothing to report.
+#[test]
+fn a_toc_start_whose_qoc_solve_fails_falls_back_to_the_straight_line() {
+    let mut s = OcpSettings {
+        nodes: 12,
+        retry_ladder: false,
+        toc_start_from_qoc: true,
+        ..settings()
+    };
+    s.sqp.max_iterations = 1;
+    let toc = ocp::solve(Objective::Toc, &PAPER_X0, &ORIGIN, &s);
+    assert!(
+        toc.converged(),
+        "{:?} after {} iterations",
+        toc.status,
+        toc.iterations
+    );
+    assert_eq!(toc.attempts, 1);
+}
