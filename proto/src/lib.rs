@@ -71,9 +71,24 @@ pub async fn shutdown_signal() {
 /// one listener task on the current runtime: `flag.wait_for(|stop| *stop)` at any point
 /// later still sees a signal that came in between.
 pub fn shutdown_flag() -> tokio::sync::watch::Receiver<bool> {
+    use tokio::signal::unix::{SignalKind, signal};
     let (tx, rx) = tokio::sync::watch::channel(false);
+    // Registered now rather than when the task first runs, so that a signal arriving in
+    // between is caught instead of taking the default action (ending the process).
+    let handlers = signal(SignalKind::terminate()).and_then(|term| {
+        let interrupt = signal(SignalKind::interrupt())?;
+        Ok((term, interrupt))
+    });
     tokio::spawn(async move {
-        shutdown_signal().await;
+        match handlers {
+            Ok((mut term, mut interrupt)) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = interrupt.recv() => {}
+                }
+            }
+            Err(_) => shutdown_signal().await,
+        }
         let _ = tx.send(true);
     });
     rx
@@ -158,6 +173,22 @@ pub fn training_client(channel: Channel, token: BearerToken) -> TrainingClient {
 mod tests {
     use super::*;
     use std::time::Duration;
+
+    /// The current-thread runtime cannot run the listener task before the signal lands, so
+    /// this is the window between the call and the task's first poll.
+    #[tokio::test]
+    async fn a_sigterm_before_the_listener_task_runs_still_sets_the_flag() {
+        let mut flag = shutdown_flag();
+        let sent = std::process::Command::new("kill")
+            .args(["-TERM", &std::process::id().to_string()])
+            .status()
+            .expect("kill runs");
+        assert!(sent.success());
+        tokio::time::timeout(Duration::from_secs(10), flag.wait_for(|stop| *stop))
+            .await
+            .expect("the flag is set within 10 s")
+            .expect("the listener task is alive");
+    }
 
     #[test]
     fn backoff_doubles_to_its_cap_and_resets() {
