@@ -141,8 +141,6 @@ pub struct Coordinator {
     pub grpc: String,
     pub data_dir: PathBuf,
     pub token: Option<String>,
-    /// The addresses the first start bound; `None` until then, so that start binds port 0.
-    bound: Option<(String, String)>,
     log: Arc<Mutex<VecDeque<String>>>,
     extra: Vec<String>,
 }
@@ -167,7 +165,6 @@ impl Coordinator {
             grpc: String::new(),
             data_dir: data_dir.to_owned(),
             token: token.map(str::to_owned),
-            bound: None,
             log: Arc::default(),
             extra: extra.iter().map(|s| s.to_string()).collect(),
         };
@@ -202,10 +199,13 @@ impl Coordinator {
     /// first (SIGKILL), so the new one finds its ports free.
     pub fn restart(&mut self) {
         self.process.kill9();
-        let (http, grpc) = self
-            .bound
-            .clone()
-            .unwrap_or_else(|| ("127.0.0.1:0".to_owned(), "127.0.0.1:0".to_owned()));
+        // The addresses of the first start; before it (empty URLs) the kernel picks ports.
+        let address = |url: &str| {
+            url.strip_prefix("http://")
+                .unwrap_or("127.0.0.1:0")
+                .to_owned()
+        };
+        let (http, grpc) = (address(&self.http), address(&self.grpc));
         let mut command = Command::new(&binaries().coordinator);
         command
             .arg("serve")
@@ -251,7 +251,6 @@ impl Coordinator {
             Ok((http, grpc)) => {
                 self.http = format!("http://{http}");
                 self.grpc = format!("http://{grpc}");
-                self.bound = Some((http, grpc));
             }
             Err(e) => {
                 let status = self.process.0.try_wait();
@@ -392,6 +391,23 @@ impl Coordinator {
         }
         Process(command.spawn().expect("the worker starts"))
     }
+}
+
+/// The jobs a worker's poll is handed (at most `max_jobs`), failing the test on any error.
+pub async fn lease_jobs(
+    client: &mut fleet_proto::FleetClient,
+    worker_id: u64,
+    max_jobs: u32,
+) -> Vec<fleet_proto::v1::Job> {
+    client
+        .lease(fleet_proto::v1::LeaseRequest {
+            worker_id,
+            max_jobs,
+        })
+        .await
+        .expect("the lease is granted")
+        .into_inner()
+        .jobs
 }
 
 /// `(http, grpc)` from the coordinator's "coordinator listening http=… grpc=…" log line.

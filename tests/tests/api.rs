@@ -234,15 +234,7 @@ async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
     let leaving = worker(&mut client).await;
     let spec = json!({"objective": "qoc", "trajectories": 4, "nodes": 3, "seed": 2, "job_size": 1});
     c.create_dataset(&spec);
-    let jobs = client
-        .lease(LeaseRequest {
-            worker_id: leaving,
-            max_jobs: 3,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs;
+    let jobs = system_tests::lease_jobs(&mut client, leaving, 3).await;
     assert_eq!(jobs.len(), 3);
 
     // One lease named, two more held: all three go back to the queue.
@@ -270,15 +262,7 @@ async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
     assert!(refused.message().contains("register again"), "{refused:?}");
 
     let next = worker(&mut client).await;
-    let jobs = client
-        .lease(LeaseRequest {
-            worker_id: next,
-            max_jobs: 4,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs;
+    let jobs = system_tests::lease_jobs(&mut client, next, 4).await;
     assert_eq!(jobs.len(), 4, "every job is back in the queue");
 }
 
@@ -895,15 +879,7 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
         &[],
     );
     assert_eq!(nothing["requeued_jobs"], 0, "{nothing}");
-    let jobs = client
-        .lease(LeaseRequest {
-            worker_id,
-            max_jobs: 2,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs;
+    let jobs = system_tests::lease_jobs(&mut client, worker_id, 2).await;
     assert_eq!(jobs.len(), 2);
     let ids = |job: &v1::Job| -> Vec<u64> {
         job.initial_states.iter().map(|s| s.trajectory_id).collect()
@@ -967,15 +943,7 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
         "a reopened shard is not served"
     );
 
-    let again = client
-        .lease(LeaseRequest {
-            worker_id,
-            max_jobs: 2,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs;
+    let again = system_tests::lease_jobs(&mut client, worker_id, 2).await;
     assert_eq!(again.len(), 1);
     assert_eq!(again[0].job_id, jobs[1].job_id);
     client.submit(submit(&again[0])).await.unwrap();

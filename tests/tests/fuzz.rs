@@ -216,15 +216,7 @@ async fn fixture(c: &Coordinator) -> Fixture {
         .unwrap()
         .into_inner()
         .worker_id;
-    let jobs = client
-        .lease(LeaseRequest {
-            worker_id,
-            max_jobs: 4,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs;
+    let jobs = system_tests::lease_jobs(&mut client, worker_id, 4).await;
     assert_eq!(jobs.len(), 4);
     Fixture {
         client,
