@@ -24,6 +24,9 @@ pub enum Command {
     /// Run the whole pipeline on this machine: coordinator, workers on every core and a
     /// CPU trainer in one process, a preset's datasets and sweep, tables printed at the end.
     Standalone(crate::standalone::StandaloneArgs),
+    /// Reproduce the paper's tables at its scale on this machine (the standalone pipeline
+    /// with the paper's settings) and write a report beside the published figures.
+    Reproduce(crate::reproduce::ReproduceArgs),
     /// Measure ingestion: simulated workers submit pre-solved results as fast as they can.
     BenchIngest(bench::BenchArgs),
 }
@@ -35,6 +38,7 @@ pub async fn run(cli: Cli) -> Result<()> {
             crate::serve(config, |_, _| {}, shutdown_signal()).await
         }
         Command::Standalone(args) => crate::standalone::run(args).await,
+        Command::Reproduce(args) => crate::reproduce::run(args).await,
         Command::BenchIngest(args) => bench::run(args).await,
     }
 }
@@ -65,7 +69,7 @@ impl Cli {
                     }
                 };
                 let mut known = false;
-                for sub in ["serve", "standalone"] {
+                for sub in ["serve", "standalone", "reproduce"] {
                     let has = command
                         .find_subcommand(sub)
                         .is_some_and(|s| s.get_arguments().any(|a| a.get_id() == key.as_str()));
@@ -97,7 +101,7 @@ impl Cli {
     /// Log level when RUST_LOG is unset: progress bars own the terminal in standalone mode.
     pub fn default_log_filter(&self) -> &'static str {
         match self.command {
-            Command::Standalone(_) => "warn",
+            Command::Standalone(_) | Command::Reproduce(_) => "warn",
             _ => "info",
         }
     }

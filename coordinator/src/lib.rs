@@ -18,6 +18,7 @@ pub mod lease;
 pub mod metrics;
 pub mod preset;
 pub mod queue;
+pub mod reproduce;
 pub mod shard;
 pub mod standalone;
 pub mod sweep;

@@ -15,6 +15,7 @@ use std::net::{Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
+use trainer::backend::Backend;
 
 #[derive(Debug, Clone, Args)]
 pub struct StandaloneArgs {
@@ -55,18 +56,17 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
     let (c, addresses) = (served.coordinator.clone(), served.addresses);
     let (dashboard, grpc) = urls(&addresses);
 
-    let token_file = match &token {
-        Some(t) => {
-            let path = data_dir.join("standalone.token");
-            std::fs::write(&path, t).map_err(|e| Error::io(&path, e))?;
-            Some(path)
-        }
-        None => None,
-    };
+    let token_file = write_token(&data_dir, token.as_deref())?;
     let threads = args
         .worker_threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    spawn_fleet(&grpc, threads, token_file, data_dir.join("trainer-cache"));
+    spawn_fleet(
+        &grpc,
+        threads,
+        token_file,
+        data_dir.join("trainer-cache"),
+        Backend::Flex,
+    );
 
     let (datasets, sweep_id) = submit(&c, &args.preset).await?;
     println!(
@@ -74,7 +74,7 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
         args.preset, datasets[0], datasets[1]
     );
     println!("dashboard: {dashboard}");
-    watch(&c, &datasets, sweep_id).await?;
+    watch(&c, &datasets, &[sweep_id]).await?;
     for kind in [Kind::Mae, Kind::Optimality, Kind::Stability] {
         let table = tables::build(&c.db, sweep_id, kind).await?;
         println!("\n{}", table.to_markdown());
@@ -90,9 +90,24 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
     served.finished().await
 }
 
+/// The token file the in-process fleet reads, when the coordinator has a token.
+pub(crate) fn write_token(
+    data_dir: &std::path::Path,
+    token: Option<&str>,
+) -> Result<Option<PathBuf>> {
+    match token {
+        Some(t) => {
+            let path = data_dir.join("standalone.token");
+            std::fs::write(&path, t).map_err(|e| Error::io(&path, e))?;
+            Ok(Some(path))
+        }
+        None => Ok(None),
+    }
+}
+
 /// The dashboard's URL and the gRPC URL the in-process fleet dials: loopback when the
 /// coordinator listens on every interface.
-fn urls(addresses: &Addresses) -> (String, String) {
+pub(crate) fn urls(addresses: &Addresses) -> (String, String) {
     let local = |a: SocketAddr| {
         if a.ip().is_unspecified() {
             SocketAddr::new(Ipv4Addr::LOCALHOST.into(), a.port())
@@ -108,7 +123,13 @@ fn urls(addresses: &Addresses) -> (String, String) {
 
 /// The worker and the trainer, each on threads of its own with its own runtime, exactly as
 /// their binaries run them; they stop with the process.
-fn spawn_fleet(grpc: &str, threads: usize, token_file: Option<PathBuf>, cache_dir: PathBuf) {
+pub(crate) fn spawn_fleet(
+    grpc: &str,
+    threads: usize,
+    token_file: Option<PathBuf>,
+    cache_dir: PathBuf,
+    backend: Backend,
+) {
     let worker = worker::fleet::FleetArgs {
         coordinator: grpc.to_owned(),
         threads: Some(threads),
@@ -122,7 +143,7 @@ fn spawn_fleet(grpc: &str, threads: usize, token_file: Option<PathBuf>, cache_di
     });
     let trainer = trainer::fleet::FleetArgs {
         coordinator: grpc.to_owned(),
-        backend: trainer::backend::Backend::Flex,
+        backend,
         token_file,
         host: Some("standalone".into()),
         cache_dir,
@@ -166,18 +187,25 @@ fn bar(progress: &MultiProgress, len: u64, label: &str) -> ProgressBar {
     bar
 }
 
-/// Progress bars until the sweep is completed (or cancelled from the dashboard).
-async fn watch(c: &Arc<Coordinator>, datasets: &[i64; 2], sweep_id: i64) -> Result<()> {
+/// Progress bars until every sweep is completed (or cancelled from the dashboard).
+pub(crate) async fn watch(c: &Arc<Coordinator>, datasets: &[i64], sweeps: &[i64]) -> Result<()> {
     let progress = MultiProgress::new();
     let mut solve_bars = Vec::new();
-    for (&id, label) in datasets
-        .iter()
-        .zip(["QOC trajectories", "TOC trajectories"])
-    {
+    for &id in datasets {
         let view = dataset::view(&c.db, id).await?;
-        solve_bars.push(bar(&progress, view.progress.total as u64, label));
+        let label = format!(
+            "{} trajectories",
+            view.spec["objective"]
+                .as_str()
+                .unwrap_or_default()
+                .to_uppercase()
+        );
+        solve_bars.push(bar(&progress, view.progress.total as u64, &label));
     }
-    let cells = sweep::view(&c.db, sweep_id).await?.cells.total as u64;
+    let mut cells = 0;
+    for &id in sweeps {
+        cells += sweep::view(&c.db, id).await?.cells.total as u64;
+    }
     let trained = bar(&progress, cells, "cells trained");
     let evaluated = bar(&progress, cells, "cells evaluated");
     loop {
@@ -192,22 +220,33 @@ async fn watch(c: &Arc<Coordinator>, datasets: &[i64; 2], sweep_id: i64) -> Resu
                     .map_or(String::new(), |s| format!(", ETA {s:.0} s"))
             ));
         }
-        let view = sweep::view(&c.db, sweep_id).await?;
-        trained.set_position((view.cells.done + view.cells.failed) as u64);
-        trained.set_message(match view.best.first() {
+        let (mut done, mut running, mut evaluated_cells, mut finished) = (0, 0, 0, true);
+        let mut best: Option<sweep::BestCell> = None;
+        for &id in sweeps {
+            let view = sweep::view(&c.db, id).await?;
+            done += view.cells.done + view.cells.failed;
+            running += view.cells.running;
+            evaluated_cells += view.cells.evaluated;
+            finished &= view.state != "running";
+            for b in view.best {
+                if best
+                    .as_ref()
+                    .is_none_or(|x| b.test_mae_normalised < x.test_mae_normalised)
+                {
+                    best = Some(b);
+                }
+            }
+        }
+        trained.set_position(done as u64);
+        trained.set_message(match best {
             Some(b) => format!(
-                "{} running; best {} {}-{} {} MAE {:.4}",
-                view.cells.running,
-                b.objective,
-                b.units,
-                b.layers,
-                b.activation,
-                b.test_mae_normalised
+                "{running} running; best {} {}-{} {} MAE {:.4}",
+                b.objective, b.units, b.layers, b.activation, b.test_mae_normalised
             ),
-            None => format!("{} running", view.cells.running),
+            None => format!("{running} running"),
         });
-        evaluated.set_position(view.cells.evaluated as u64);
-        if view.state != "running" {
+        evaluated.set_position(evaluated_cells as u64);
+        if finished {
             for b in solve_bars.iter().chain([&trained, &evaluated]) {
                 b.finish();
             }

@@ -123,6 +123,8 @@ impl SweepSpec {
                 "early_stopping_patience": t.early_stopping_patience,
                 "plateau_patience": t.plateau_patience,
                 "plateau_factor": t.plateau_factor,
+                "plateau_min_delta": t.plateau_min_delta,
+                "early_stopping_min_delta": t.early_stopping_min_delta,
                 "learning_rate": match t.learning_rate {
                     LearningRate::Fixed(lr) => json!(lr),
                     LearningRate::Find(_) => json!("find"),
@@ -230,12 +232,14 @@ fn parse_grid(grid: &Map<String, Value>) -> Result<Grid> {
 
 /// The paper's training settings unless overridden, field by field.
 fn parse_training(t: &Map<String, Value>) -> Result<CellSettings> {
-    const KNOWN: [&str; 10] = [
+    const KNOWN: [&str; 12] = [
         "batch_size",
         "max_epochs",
         "early_stopping_patience",
         "plateau_patience",
         "plateau_factor",
+        "plateau_min_delta",
+        "early_stopping_min_delta",
         "learning_rate",
         "seed",
         "split_seed",
@@ -274,6 +278,11 @@ fn parse_training(t: &Map<String, Value>) -> Result<CellSettings> {
     )?;
     training.plateau_patience = count("plateau_patience", training.plateau_patience, 1000)?;
     training.plateau_factor = fraction("plateau_factor", training.plateau_factor)?;
+    training.plateau_min_delta = fraction("plateau_min_delta", training.plateau_min_delta)?;
+    training.early_stopping_min_delta = fraction(
+        "early_stopping_min_delta",
+        training.early_stopping_min_delta,
+    )?;
     training.learning_rate = match t.get("learning_rate") {
         None => training.learning_rate,
         Some(Value::String(s)) if s == "find" => LearningRate::Find(LrFinderSettings::default()),

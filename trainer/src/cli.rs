@@ -46,6 +46,8 @@ pub enum Command {
     Evaluate(EvaluateArgs),
     /// Print training throughput (samples/s) for the 100-3 and 1000-10 networks.
     Bench(BenchArgs),
+    /// Run the learning-rate range test alone and print its curve and choice.
+    LrFind(LrFindArgs),
 }
 
 #[derive(Debug, Args)]
@@ -115,6 +117,31 @@ pub struct TrainArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct LrFindArgs {
+    /// Directory holding the sealed shards.
+    #[arg(long)]
+    pub shards: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    pub units: usize,
+    #[arg(long, default_value_t = 3)]
+    pub layers: usize,
+    #[arg(long, default_value = "relu")]
+    pub activation: Activation,
+    /// Minibatches of the sweep [default: the finder's own].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    /// Write the curve (lr, loss, smoothed) as CSV here.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
+}
+
+#[derive(Debug, Args)]
 pub struct BenchArgs {
     /// Samples in the timed epoch of the 100-3 network.
     #[arg(long, default_value_t = 1 << 20)]
@@ -133,6 +160,7 @@ pub fn run(cli: Cli) -> Result<()> {
         (Some(Command::Train(args)), _) => train(args),
         (Some(Command::Evaluate(args)), _) => evaluate(args),
         (Some(Command::Bench(args)), _) => bench(args),
+        (Some(Command::LrFind(args)), _) => lr_find(args),
         (None, Some(fleet)) => crate::fleet::run(fleet),
         (None, None) => Err(TrainerError::setting(
             "coordinator",
@@ -254,6 +282,54 @@ fn train(args: TrainArgs) -> Result<()> {
         files.card.display(),
         files.record.display(),
         files.report.display()
+    );
+    Ok(())
+}
+
+fn lr_find(args: LrFindArgs) -> Result<()> {
+    let spec = MlpSpec {
+        units: args.units,
+        layers: args.layers,
+        activation: args.activation,
+    };
+    let finder = LrFinderSettings {
+        steps: args.steps.unwrap_or(LrFinderSettings::default().steps),
+        ..LrFinderSettings::default()
+    };
+    let settings = TrainSettings {
+        learning_rate: LearningRate::Find(finder.clone()),
+        seed: args.seed,
+        ..TrainSettings::default()
+    };
+    let split = SplitSpec {
+        seed: args.split_seed,
+        ..SplitSpec::default()
+    };
+    let data = PreparedDataset::new(Dataset::from_shards(&args.shards, &split)?)?;
+    let device = args.backend.device()?;
+    let bar = ProgressBar::hidden();
+    let finding =
+        crate::training::range_test(&data, &spec, &settings, &finder, &device, |event| {
+            if let TrainEvent::LrFinderStep { step, steps } = event {
+                if step == 1 {
+                    restart(&bar, steps, "range test".into());
+                }
+                bar.set_position(step as u64);
+            }
+        })?;
+    bar.finish_and_clear();
+    if let Some(path) = &args.csv {
+        let mut csv = String::from("lr,loss,smoothed\n");
+        for p in &finding.curve {
+            csv.push_str(&format!("{:e},{:e},{:e}\n", p.lr, p.loss, p.smoothed));
+        }
+        std::fs::write(path, csv).map_err(|e| TrainerError::io(path, e))?;
+    }
+    println!(
+        "{spec}: {} minibatches, steepest descent at {:.2e}, initial learning rate {:.0e}",
+        finding.curve.len(),
+        finding.steepest_lr,
+        finding.suggested_lr
     );
     Ok(())
 }

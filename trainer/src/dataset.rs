@@ -63,7 +63,11 @@ const TRAJECTORIES_SCHEMA: [(&str, DataType); 12] = [
 ];
 
 /// How converged trajectories are divided: `test_fraction` of them are held out, then
-/// `validation_fraction` of the rest track training (the paper: 10% and 10%).
+/// `validation_fraction` of the rest track training. The default is 80 / 10 / 10 of the
+/// whole (validation 1/9 of the rest): the paper holds out 10 % for test and "10 %" for
+/// validation, and its count of 9,440,000 training pairs is 160,000 of its 200,000
+/// trajectories × 59 points, which pins the validation share to 10 % of the whole rather
+/// than 10 % of the training set (that would leave 162,000).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SplitSpec {
     pub test_fraction: f64,
@@ -75,7 +79,7 @@ impl Default for SplitSpec {
     fn default() -> Self {
         Self {
             test_fraction: 0.1,
-            validation_fraction: 0.1,
+            validation_fraction: 1.0 / 9.0,
             seed: 0,
         }
     }

@@ -58,6 +58,9 @@ pub struct TrainingReport {
     pub spec: MlpSpec,
     pub settings: TrainSettings,
     pub dataset: DatasetSummary,
+    /// The scalers fitted on the training subset: their target ranges set what a
+    /// normalised MAE means in newtons and radians per second.
+    pub preprocessing: Preprocessing,
     pub initial_learning_rate: f64,
     pub lr_finder: Option<LrFinding>,
     pub history: Vec<EpochMetrics>,
@@ -114,6 +117,7 @@ pub fn save(trained: &TrainedModel, dir: &Path) -> Result<ExportedFiles> {
         spec: trained.spec,
         settings: trained.settings.clone(),
         dataset: trained.dataset.clone(),
+        preprocessing: trained.preprocessing.clone(),
         initial_learning_rate: trained.initial_learning_rate,
         lr_finder: trained.lr_finder.clone(),
         history: trained.history.clone(),

@@ -1,6 +1,12 @@
 //! Learning-rate range test (Smith 2017, as in the paper): train with the rate rising
 //! exponentially every minibatch from 1e-6, smooth the loss, take the rate where the smoothed
 //! loss falls fastest, and round it up to a power of ten.
+//!
+//! The sweep is a fixed number of minibatches whatever the dataset's size, where the paper
+//! says "a single epoch": over an epoch of M = 200,000 trajectories (18,000 minibatches) the
+//! network trains for thousands of steps at rates near 1e-5, so the loss has mostly fallen
+//! before the rate is large and the steepest descent lands at 1e-5; the answer scaled with
+//! the epoch's length (docs/ARCHITECTURE.md has the figures).
 
 use serde::{Deserialize, Serialize};
 
@@ -10,9 +16,8 @@ use crate::error::{Result, TrainerError};
 pub struct LrFinderSettings {
     pub start_lr: f64,
     pub end_lr: f64,
-    /// At least this many minibatches even when one epoch is shorter, so small datasets still
-    /// sweep the range finely enough.
-    pub min_steps: usize,
+    /// Minibatches of the sweep (reshuffled epochs when the training set is smaller).
+    pub steps: usize,
     /// The sweep stops once the loss's exponential moving average (spanning the same
     /// `window` as the analysis) exceeds this multiple of its minimum.
     pub divergence: f64,
@@ -23,7 +28,7 @@ impl Default for LrFinderSettings {
         Self {
             start_lr: 1e-6,
             end_lr: 1.0,
-            min_steps: 100,
+            steps: 250,
             divergence: 4.0,
         }
     }
@@ -59,7 +64,8 @@ pub struct LrSweep {
 }
 
 impl LrSweep {
-    pub fn new(settings: LrFinderSettings, steps: usize) -> Result<Self> {
+    pub fn new(settings: LrFinderSettings) -> Result<Self> {
+        let steps = settings.steps;
         if !(settings.start_lr > 0.0 && settings.end_lr > settings.start_lr) {
             return Err(TrainerError::setting(
                 "lr_finder",
@@ -197,8 +203,15 @@ mod tests {
         1.0 - 0.9 * fall + blow
     }
 
+    fn settings(steps: usize) -> LrFinderSettings {
+        LrFinderSettings {
+            steps,
+            ..LrFinderSettings::default()
+        }
+    }
+
     fn run(knee: f64, noise: f64) -> LrFinding {
-        let mut sweep = LrSweep::new(LrFinderSettings::default(), 600).unwrap();
+        let mut sweep = LrSweep::new(settings(600)).unwrap();
         let mut step = 0;
         loop {
             let jitter = noise * ((step as f64 * 12.9898).sin() * 43_758.545).fract();
@@ -212,7 +225,7 @@ mod tests {
 
     #[test]
     fn rates_rise_exponentially_from_the_start() {
-        let sweep = LrSweep::new(LrFinderSettings::default(), 7).unwrap();
+        let sweep = LrSweep::new(settings(7)).unwrap();
         assert_eq!(sweep.lr(0), 1e-6);
         assert!((sweep.lr(6) - 1.0).abs() < 1e-12);
         assert!((sweep.lr(3) - 1e-3).abs() < 1e-12);
@@ -238,7 +251,7 @@ mod tests {
         // Adam at high rates: the loss stops falling at 1e-3 and then spikes and recovers
         // without ever exploding, as seen on the quadcopter data.
         let steps = 264;
-        let mut sweep = LrSweep::new(LrFinderSettings::default(), steps).unwrap();
+        let mut sweep = LrSweep::new(settings(steps)).unwrap();
         for step in 0..steps {
             let lr = sweep.lr(step);
             let base = synthetic_loss(lr.min(3e-3), 3e-4);
@@ -261,7 +274,7 @@ mod tests {
 
     #[test]
     fn a_loss_that_never_falls_is_an_error() {
-        let mut sweep = LrSweep::new(LrFinderSettings::default(), 200).unwrap();
+        let mut sweep = LrSweep::new(settings(200)).unwrap();
         let mut step = 0;
         while sweep.record(1.0 + step as f64 * 1e-3) {
             step += 1;
@@ -279,7 +292,7 @@ mod tests {
 
     #[test]
     fn immediate_divergence_is_an_error() {
-        let mut sweep = LrSweep::new(LrFinderSettings::default(), 100).unwrap();
+        let mut sweep = LrSweep::new(settings(100)).unwrap();
         assert!(sweep.record(1.0));
         assert!(!sweep.record(f64::NAN));
         assert!(sweep.finish().is_err());

@@ -16,13 +16,15 @@ use crate::dataset::{DatasetSummary, INPUTS, OUTPUTS, Subset, shuffle};
 use crate::error::{Result, TrainerError};
 use crate::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
 use crate::metrics::{TestMetrics, mse, test_metrics};
-use crate::mlp::{Mlp, MlpSpec};
+use crate::mlp::{Activation, Mlp, MlpSpec};
 use crate::preprocessing::{Pairs, PreparedDataset, Preprocessing};
 
 /// ChaCha8 streams of one seed: independent draws for each random choice of a run.
 const INIT_STREAM: u64 = 0;
 const SHUFFLE_STREAM: u64 = 1;
 const LR_FINDER_STREAM: u64 = 2;
+/// Streams from here on pick the cells' seeds, clear of the three above.
+const CELL_STREAMS: u64 = 1 << 8;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -39,10 +41,23 @@ pub struct TrainSettings {
     pub early_stopping_patience: usize,
     pub plateau_patience: usize,
     pub plateau_factor: f64,
+    /// Absolute decrease of the validation loss (on scaled targets) below which an epoch
+    /// does not count as progress for the plateau schedule: Keras' `ReduceLROnPlateau`
+    /// default, which the paper's training kept.
+    #[serde(default = "default_plateau_min_delta")]
+    pub plateau_min_delta: f64,
+    /// The same for early stopping: Keras' `EarlyStopping` default is 0.
+    #[serde(default)]
+    pub early_stopping_min_delta: f64,
     pub learning_rate: LearningRate,
     /// Adam's ε; Keras' default, since the paper trained with Keras.
     pub adam_epsilon: f32,
+    /// The sweep's seed; each cell draws its own from it and its network ([`cell_seed`]).
     pub seed: u64,
+}
+
+fn default_plateau_min_delta() -> f64 {
+    1e-4
 }
 
 impl Default for TrainSettings {
@@ -53,6 +68,8 @@ impl Default for TrainSettings {
             early_stopping_patience: 5,
             plateau_patience: 3,
             plateau_factor: 0.5,
+            plateau_min_delta: default_plateau_min_delta(),
+            early_stopping_min_delta: 0.0,
             learning_rate: LearningRate::Find(LrFinderSettings::default()),
             adam_epsilon: 1e-7,
             seed: 0,
@@ -79,6 +96,17 @@ impl TrainSettings {
                 "plateau_factor",
                 format!("{} is not strictly between 0 and 1", self.plateau_factor),
             ));
+        }
+        for (field, value) in [
+            ("plateau_min_delta", self.plateau_min_delta),
+            ("early_stopping_min_delta", self.early_stopping_min_delta),
+        ] {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(TrainerError::setting(
+                    field,
+                    format!("{value} is not a non-negative finite number"),
+                ));
+            }
         }
         if let LearningRate::Fixed(lr) = self.learning_rate
             && !(lr > 0.0 && lr.is_finite())
@@ -145,20 +173,57 @@ pub struct TrainedModel {
     pub test: TestMetrics,
 }
 
-/// Early stopping and the plateau schedule, which watch the same validation loss.
+/// Early stopping, the plateau schedule and the best-parameter checkpoint, which watch the
+/// same validation loss, each as its Keras callback does (the paper trained with Keras):
+/// `ReduceLROnPlateau` counts an epoch as progress only if it beats its own best by more than
+/// the absolute `plateau_min_delta`, and only then moves that best; `EarlyStopping` and
+/// `ModelCheckpoint(save_best_only)` keep a best of their own that any strict improvement
+/// (beyond `early_stopping_min_delta`) moves. Cooldown 0 and no floor on the rate, as Keras'
+/// defaults.
 #[derive(Clone, Debug)]
 pub struct Plateau {
-    best: f64,
-    epochs_without_improvement: usize,
-    epochs_since_reduction: usize,
     learning_rate: f64,
-    stop_patience: usize,
+    reduce: Watch,
+    stop: Watch,
+    checkpoint_best: f64,
     reduce_patience: usize,
+    stop_patience: usize,
     factor: f64,
+}
+
+/// One callback's view of the history: its best loss and the epochs since it last moved.
+#[derive(Clone, Debug)]
+struct Watch {
+    best: f64,
+    wait: usize,
+    min_delta: f64,
+}
+
+impl Watch {
+    fn new(min_delta: f64) -> Self {
+        Self {
+            best: f64::INFINITY,
+            wait: 0,
+            min_delta,
+        }
+    }
+
+    /// True when `loss` counts as progress (NaN never does); resets or advances the wait.
+    fn observe(&mut self, loss: f64) -> bool {
+        if loss < self.best - self.min_delta {
+            self.best = loss;
+            self.wait = 0;
+            true
+        } else {
+            self.wait += 1;
+            false
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Verdict {
+    /// A new best validation loss: these parameters are the ones kept.
     pub improved: bool,
     /// The rate for the next epoch.
     pub learning_rate: f64,
@@ -166,44 +231,32 @@ pub struct Verdict {
 }
 
 impl Plateau {
-    pub fn new(
-        learning_rate: f64,
-        stop_patience: usize,
-        reduce_patience: usize,
-        factor: f64,
-    ) -> Self {
+    pub fn new(learning_rate: f64, settings: &TrainSettings) -> Self {
         Self {
-            best: f64::INFINITY,
-            epochs_without_improvement: 0,
-            epochs_since_reduction: 0,
             learning_rate,
-            stop_patience,
-            reduce_patience,
-            factor,
+            reduce: Watch::new(settings.plateau_min_delta),
+            stop: Watch::new(settings.early_stopping_min_delta),
+            checkpoint_best: f64::INFINITY,
+            reduce_patience: settings.plateau_patience,
+            stop_patience: settings.early_stopping_patience,
+            factor: settings.plateau_factor,
         }
     }
 
-    /// As Keras' `EarlyStopping` and `ReduceLROnPlateau` (min_delta 0, cooldown 0): a strictly
-    /// lower loss is an improvement; the rate is cut each time `reduce_patience` epochs pass
-    /// without one; training stops once `stop_patience` epochs have.
     pub fn observe(&mut self, validation_loss: f64) -> Verdict {
-        let improved = validation_loss < self.best;
+        let improved = validation_loss < self.checkpoint_best;
         if improved {
-            self.best = validation_loss;
-            self.epochs_without_improvement = 0;
-            self.epochs_since_reduction = 0;
-        } else {
-            self.epochs_without_improvement += 1;
-            self.epochs_since_reduction += 1;
-            if self.epochs_since_reduction >= self.reduce_patience {
-                self.learning_rate *= self.factor;
-                self.epochs_since_reduction = 0;
-            }
+            self.checkpoint_best = validation_loss;
         }
+        if !self.reduce.observe(validation_loss) && self.reduce.wait >= self.reduce_patience {
+            self.learning_rate *= self.factor;
+            self.reduce.wait = 0;
+        }
+        self.stop.observe(validation_loss);
         Verdict {
             improved,
             learning_rate: self.learning_rate,
-            stop: self.epochs_without_improvement >= self.stop_patience,
+            stop: self.stop.wait >= self.stop_patience,
         }
     }
 }
@@ -345,13 +398,21 @@ pub fn train_cell(
     spec.validate()?;
     let train = data.pairs(Subset::Train);
     let validation = data.pairs(Subset::Validation);
-    let initial = Mlp::init(spec, seed_stream(settings.seed, INIT_STREAM), device)?;
+    let seed = cell_seed(settings.seed, spec);
+    let initial = Mlp::init(spec, seed_stream(seed, INIT_STREAM), device)?;
 
     let (lr_finder, initial_learning_rate) = match &settings.learning_rate {
         LearningRate::Fixed(lr) => (None, *lr),
         LearningRate::Find(finder) => {
-            let finding =
-                find_learning_rate(&initial, &train, finder, settings, device, &mut on_event)?;
+            let finding = sweep_rates(
+                &initial,
+                &train,
+                finder,
+                settings,
+                seed,
+                device,
+                &mut on_event,
+            )?;
             on_event(TrainEvent::LrFound(&finding));
             let lr = finding.suggested_lr;
             (Some(finding), lr)
@@ -359,13 +420,8 @@ pub fn train_cell(
     };
 
     let mut stepper = Stepper::new(&initial, settings.adam_epsilon, device)?;
-    let mut plateau = Plateau::new(
-        initial_learning_rate,
-        settings.early_stopping_patience,
-        settings.plateau_patience,
-        settings.plateau_factor,
-    );
-    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(settings.seed, SHUFFLE_STREAM));
+    let mut plateau = Plateau::new(initial_learning_rate, settings);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(seed, SHUFFLE_STREAM));
     let mut order = train.rows.to_vec();
     let mut learning_rate = initial_learning_rate;
     let mut history = Vec::new();
@@ -434,18 +490,44 @@ pub fn train_cell(
     })
 }
 
-fn find_learning_rate(
+/// The learning-rate range test alone, from the same initial weights and with the same
+/// seeds that [`train_cell`] would use for `spec`.
+pub fn range_test(
+    data: &PreparedDataset,
+    spec: &MlpSpec,
+    settings: &TrainSettings,
+    finder: &LrFinderSettings,
+    device: &Device,
+    mut on_event: impl FnMut(TrainEvent<'_>),
+) -> Result<LrFinding> {
+    settings.validate()?;
+    spec.validate()?;
+    let seed = cell_seed(settings.seed, spec);
+    let initial = Mlp::init(spec, seed_stream(seed, INIT_STREAM), device)?;
+    let train = data.pairs(Subset::Train);
+    sweep_rates(
+        &initial,
+        &train,
+        finder,
+        settings,
+        seed,
+        device,
+        &mut on_event,
+    )
+}
+
+fn sweep_rates(
     model: &Mlp,
     train: &Pairs<'_>,
     finder: &LrFinderSettings,
     settings: &TrainSettings,
+    seed: u64,
     device: &Device,
     on_event: &mut impl FnMut(TrainEvent<'_>),
 ) -> Result<LrFinding> {
-    let batches = train.len().div_ceil(settings.batch_size);
-    let mut sweep = LrSweep::new(finder.clone(), batches.max(finder.min_steps))?;
+    let mut sweep = LrSweep::new(finder.clone())?;
     let mut stepper = Stepper::new(model, settings.adam_epsilon, device)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(settings.seed, LR_FINDER_STREAM));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(seed, LR_FINDER_STREAM));
     let mut order = train.rows.to_vec();
     let mut step = 0;
     'sweep: loop {
@@ -465,6 +547,18 @@ fn find_learning_rate(
     sweep.finish()
 }
 
+/// The seed of one network of a sweep: the paper trains every network independently, so the
+/// ReLU and softplus cells of one shape (and any two shapes) start from unrelated weights
+/// and shuffles, while the same sweep seed reproduces each cell exactly.
+pub fn cell_seed(seed: u64, spec: &MlpSpec) -> u64 {
+    let activation = match spec.activation {
+        Activation::Relu => 0,
+        Activation::Softplus => 1,
+    };
+    let shape = ((spec.units as u64) << 16) ^ ((spec.layers as u64) << 2) ^ activation;
+    seed_stream(seed, CELL_STREAMS + shape)
+}
+
 /// Distinct, reproducible seeds for the independent random choices of one run.
 fn seed_stream(seed: u64, stream: u64) -> u64 {
     // SplitMix64 finaliser: neighbouring (seed, stream) pairs give unrelated seeds.
@@ -481,7 +575,6 @@ mod tests {
     /// The CPU step is burn's autodiff and Adam written out: the same updates, step by step.
     #[test]
     fn the_cpu_step_follows_burn_autodiff_and_adam() {
-        use crate::mlp::Activation;
         let rows = 300;
         let inputs: Vec<f32> = (0..rows * INPUTS)
             .map(|i| (i as f32 * 0.731).sin() * 1.5)
@@ -545,9 +638,79 @@ mod tests {
         }
     }
 
+    /// The paper's schedule (halve after 3, stop after 5) with Keras' `min_delta`s.
+    fn paper(plateau_min_delta: f64) -> TrainSettings {
+        TrainSettings {
+            plateau_min_delta,
+            ..TrainSettings::default()
+        }
+    }
+
     fn run(losses: &[f64]) -> Vec<Verdict> {
-        let mut p = Plateau::new(1e-3, 5, 3, 0.5);
+        let mut p = Plateau::new(1e-3, &paper(0.0));
         losses.iter().map(|l| p.observe(*l)).collect()
+    }
+
+    #[test]
+    fn improvements_below_keras_min_delta_halve_the_rate_but_keep_training() {
+        // Validation loss falling by 3e-5 an epoch: each epoch is a new best, so nothing
+        // stops, but only a fall of more than 1e-4 from the plateau's own best counts for
+        // the rate, as in Keras' ReduceLROnPlateau(min_delta=1e-4).
+        let losses = [
+            0.0100, 0.00997, 0.00994, 0.00991, 0.00988, 0.00985, 0.00982, 0.00979,
+        ];
+        let mut p = Plateau::new(1e-3, &paper(1e-4));
+        let v: Vec<Verdict> = losses.iter().map(|l| p.observe(*l)).collect();
+        let lrs: Vec<f64> = v.iter().map(|v| v.learning_rate).collect();
+        // 0.00991 is not below 0.0100 − 1e-4: the third epoch without progress halves the
+        // rate; 0.00988 is, and becomes the plateau's best; 0.00979 is not below 0.00978.
+        assert_eq!(lrs, [1e-3, 1e-3, 1e-3, 5e-4, 5e-4, 5e-4, 5e-4, 2.5e-4]);
+        assert!(v.iter().all(|v| v.improved && !v.stop));
+        // With min_delta 0 every one of these epochs is progress and the rate stays.
+        let mut p = Plateau::new(1e-3, &paper(0.0));
+        assert!(losses.iter().all(|l| p.observe(*l).learning_rate == 1e-3));
+    }
+
+    #[test]
+    fn early_stopping_min_delta_is_absolute_too() {
+        let settings = TrainSettings {
+            early_stopping_min_delta: 1e-3,
+            ..paper(0.0)
+        };
+        let mut p = Plateau::new(1e-3, &settings);
+        // Falls of 5e-4 are kept as best parameters but do not reset the stopping count.
+        let v: Vec<Verdict> = (0..6).map(|i| p.observe(0.1 - 5e-4 * i as f64)).collect();
+        assert!(v.iter().all(|v| v.improved));
+        assert_eq!(
+            v.iter().map(|v| v.stop).collect::<Vec<_>>(),
+            [false, false, false, false, false, true]
+        );
+    }
+
+    #[test]
+    fn cells_of_one_sweep_get_distinct_seeds() {
+        let mut seeds = std::collections::HashSet::new();
+        for units in [50, 100, 200, 500, 1000] {
+            for layers in 1..=10 {
+                for activation in [Activation::Relu, Activation::Softplus] {
+                    let spec = MlpSpec {
+                        units,
+                        layers,
+                        activation,
+                    };
+                    assert!(seeds.insert(cell_seed(0, &spec)), "{spec} repeats a seed");
+                }
+            }
+        }
+        let spec = MlpSpec {
+            units: 100,
+            layers: 3,
+            activation: Activation::Relu,
+        };
+        assert_eq!(cell_seed(0, &spec), cell_seed(0, &spec));
+        assert_ne!(cell_seed(0, &spec), cell_seed(1, &spec));
+        // Pinned: a change here changes every trained network of every sweep.
+        assert_eq!(cell_seed(0, &spec), 0x3c7b_5d4e_8d2b_8f1d);
     }
 
     #[test]
@@ -572,7 +735,11 @@ mod tests {
 
     #[test]
     fn long_plateau_halves_repeatedly_until_stopped() {
-        let mut p = Plateau::new(1.0, 10, 3, 0.5);
+        let settings = TrainSettings {
+            early_stopping_patience: 10,
+            ..paper(0.0)
+        };
+        let mut p = Plateau::new(1.0, &settings);
         p.observe(1.0);
         let v: Vec<Verdict> = (0..10).map(|_| p.observe(2.0)).collect();
         assert_eq!(v[2].learning_rate, 0.5);

@@ -304,7 +304,7 @@ fn schedule_and_best_parameters_follow_the_validation_history() {
     let trained = train(&data, &spec(16, 2), &settings);
     let h = &trained.history;
 
-    let mut replay = Plateau::new(lr, 5, 3, 0.5);
+    let mut replay = Plateau::new(lr, &settings);
     for (i, m) in h.iter().enumerate() {
         let verdict = replay.observe(m.validation_loss);
         assert_eq!(verdict.improved, m.improved);

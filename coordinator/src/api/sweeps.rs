@@ -41,7 +41,7 @@ pub(super) struct SweepRequest {
     #[schema(value_type = Object)]
     grid: Value,
     /// Training settings: batch_size, max_epochs, early_stopping_patience, plateau_patience,
-    /// plateau_factor, learning_rate (a number or "find"), seed, split_seed, test_fraction,
+    /// plateau_factor, plateau_min_delta, early_stopping_min_delta, learning_rate (a number or "find"), seed, split_seed, test_fraction,
     /// validation_fraction.
     #[schema(value_type = Option<Object>)]
     training: Option<Value>,

@@ -1,0 +1,493 @@
+//! `coordinator reproduce`: the paper's experiment on this machine at the scale asked for,
+//! and a report that sets every figure beside the published one.
+//!
+//! It is `standalone` with the `paper` preset: the coordinator on its embedded SQLite, the
+//! solver threads and a trainer in this process, the dashboard live while it runs. Each
+//! objective's dataset and each network's sweep is created once per data directory and
+//! found again on the next run, so a stopped run resumes where it was and a finished one
+//! only rewrites its report.
+
+pub mod paper;
+pub mod report;
+
+use crate::config::ServeArgs;
+use crate::dataset::{self, DatasetSpec};
+use crate::sweep::{self, SweepSpec};
+use crate::{Coordinator, Error, Result, preset, standalone};
+use clap::Args;
+use report::{DatasetFacts, Machine, Measured, NetworkFacts, Report, SubsetSize};
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+use trainer::backend::Backend;
+use trainer::evaluation::{EquilibriumOutcome, Evaluation};
+use trainer::export::TrainingReport;
+use trainer::mlp::{Activation, MlpSpec};
+use worker::ocp::Objective;
+
+/// What a CPU trains at M = 200,000 within the run's time: the paper's reference network
+/// in both activations, then the shallower ReLU networks of its optimality table.
+pub const DEFAULT_NETS: &str = "100x3:relu,100x3:softplus,100x1:relu,100x2:relu";
+
+#[derive(Debug, Clone, Args)]
+pub struct ReproduceArgs {
+    #[command(flatten)]
+    pub serve: ServeArgs,
+    /// Objectives to reproduce, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "qoc,toc")]
+    pub objectives: Vec<Objective>,
+    /// M per objective: one number for every objective, or `qoc=200000,toc=20000`
+    /// [default: the paper's 200,000].
+    #[arg(long, default_value = "200000")]
+    pub trajectories: String,
+    /// Networks, `<units>x<layers>:<activation>`, comma-separated, trained in this order.
+    #[arg(long, value_delimiter = ',', default_value = DEFAULT_NETS)]
+    pub nets: Vec<String>,
+    /// Test trajectories flown per network (Algorithm 1's N and the stability flights).
+    #[arg(long, default_value_t = 100)]
+    pub evaluation_trajectories: usize,
+    /// Where the report goes [default: <data-dir>/reproduce].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Trainer backend: flex (CPU) or wgpu (GPU; a build with `--features wgpu`).
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
+    /// Solver threads of the in-process worker [default: one per core].
+    #[arg(long)]
+    pub worker_threads: Option<usize>,
+    /// Exit once the report is written instead of keeping the dashboard up.
+    #[arg(long)]
+    pub exit_when_done: bool,
+}
+
+/// The validated request.
+#[derive(Debug, Clone, PartialEq)]
+struct Plan {
+    datasets: Vec<(Objective, u64)>,
+    nets: Vec<MlpSpec>,
+}
+
+fn plan(args: &ReproduceArgs, max_trajectories: u64) -> Result<Plan> {
+    if args.objectives.is_empty() {
+        return Err(Error::invalid(
+            "objectives",
+            "name at least one of qoc, toc",
+        ));
+    }
+    let mut objectives = args.objectives.clone();
+    objectives.dedup();
+    let trajectories = parse_trajectories(&args.trajectories, &objectives, max_trajectories)?;
+    let mut nets: Vec<MlpSpec> = Vec::new();
+    for (i, text) in args.nets.iter().enumerate() {
+        let net = parse_net(text).map_err(|reason| Error::invalid(format!("nets[{i}]"), reason))?;
+        if nets.contains(&net) {
+            return Err(Error::invalid(
+                format!("nets[{i}]"),
+                format!("{text} is listed twice"),
+            ));
+        }
+        nets.push(net);
+    }
+    if nets.is_empty() {
+        return Err(Error::invalid("nets", "name at least one network"));
+    }
+    if args.evaluation_trajectories == 0 {
+        return Err(Error::invalid(
+            "evaluation-trajectories",
+            "must be at least 1",
+        ));
+    }
+    Ok(Plan {
+        datasets: objectives.into_iter().zip(trajectories).collect(),
+        nets,
+    })
+}
+
+/// `200000` for all, or `qoc=200000,toc=20000` with every objective named once.
+fn parse_trajectories(text: &str, objectives: &[Objective], max: u64) -> Result<Vec<u64>> {
+    let field = "trajectories";
+    let count = |s: &str| -> Result<u64> {
+        s.trim()
+            .parse::<u64>()
+            .ok()
+            .filter(|m| (3..=max).contains(m))
+            .ok_or_else(|| {
+                Error::invalid(
+                    field,
+                    format!("{s:?} is not a number of trajectories in 3..={max}"),
+                )
+            })
+    };
+    if !text.contains('=') {
+        let m = count(text)?;
+        return Ok(vec![m; objectives.len()]);
+    }
+    let mut given: Vec<(Objective, u64)> = Vec::new();
+    for part in text.split(',') {
+        let (name, m) = part
+            .split_once('=')
+            .ok_or_else(|| Error::invalid(field, format!("{part:?} is not <objective>=<M>")))?;
+        let objective: Objective = name
+            .trim()
+            .parse()
+            .map_err(|e: worker::WorkerError| Error::invalid(field, e.to_string()))?;
+        if given.iter().any(|(o, _)| *o == objective) {
+            return Err(Error::invalid(field, format!("{objective} is given twice")));
+        }
+        given.push((objective, count(m)?));
+    }
+    objectives
+        .iter()
+        .map(|o| {
+            given
+                .iter()
+                .find(|(g, _)| g == o)
+                .map(|(_, m)| *m)
+                .ok_or_else(|| Error::invalid(field, format!("no M for {o}")))
+        })
+        .collect()
+}
+
+/// `100x3:relu`.
+fn parse_net(text: &str) -> std::result::Result<MlpSpec, String> {
+    let bad = || format!("{text:?} is not <units>x<layers>:<activation>, e.g. 100x3:relu");
+    let (shape, activation) = text.trim().split_once(':').ok_or_else(bad)?;
+    let (units, layers) = shape.split_once('x').ok_or_else(bad)?;
+    let spec = MlpSpec {
+        units: units.parse().map_err(|_| bad())?,
+        layers: layers.parse().map_err(|_| bad())?,
+        activation: activation
+            .parse::<Activation>()
+            .map_err(|e| e.to_string())?,
+    };
+    spec.validate().map_err(|e| e.to_string())?;
+    Ok(spec)
+}
+
+pub async fn run(args: ReproduceArgs) -> Result<()> {
+    let started = Instant::now();
+    if args.worker_threads == Some(0) {
+        return Err(Error::invalid("worker-threads", "must be at least 1"));
+    }
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let config = args.serve.clone().into_config()?;
+    let plan = plan(&args, config.max_trajectories)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| config.data_dir.join("reproduce"));
+    let data_dir = config.data_dir.clone();
+    let token = config.token.clone();
+    let mut served = crate::InProcess::start(config, crate::cli::shutdown_signal()).await?;
+    let c = served.coordinator.clone();
+    let (dashboard, grpc) = standalone::urls(&served.addresses);
+    let threads = args
+        .worker_threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let token_file = standalone::write_token(&data_dir, token.as_deref())?;
+    standalone::spawn_fleet(
+        &grpc,
+        threads,
+        token_file,
+        data_dir.join("trainer-cache"),
+        args.backend,
+    );
+
+    let mut datasets = Vec::new();
+    for &(objective, m) in &plan.datasets {
+        datasets.push(find_or_create_dataset(&c, objective, m).await?);
+    }
+    let mut sweeps = Vec::new();
+    for net in &plan.nets {
+        sweeps.push(find_or_create_sweep(&c, net, &datasets, args.evaluation_trajectories).await?);
+    }
+    println!(
+        "reproduce: datasets {datasets:?} ({}), one sweep per network {sweeps:?} ({}); {threads} solver threads and a {} trainer in this process",
+        plan.datasets
+            .iter()
+            .map(|(o, m)| format!("{o} M = {m}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        plan.nets
+            .iter()
+            .map(|n| n.to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        args.backend
+    );
+    println!("dashboard: {dashboard}");
+    standalone::watch(&c, &datasets, &sweeps).await?;
+
+    let machine = Machine {
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        cpu: cpu_model(),
+        backend: args.backend.to_string(),
+        gpu: match args.backend {
+            Backend::Flex => "none".into(),
+            Backend::Wgpu => "wgpu default device".into(),
+        },
+    };
+    let report = gather(
+        &c,
+        command,
+        machine,
+        started.elapsed().as_secs_f64(),
+        &datasets,
+        &sweeps,
+        &out,
+    )
+    .await?;
+    let files = report.write(&out)?;
+    println!("\n{}", report.to_markdown());
+    println!(
+        "wrote {}",
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    if args.exit_when_done {
+        served.stop();
+    } else {
+        println!("done; the dashboard stays up at {dashboard} (ctrl-c to stop)");
+    }
+    served.finished().await
+}
+
+/// The dataset of the `paper` preset with M trajectories: the one this data directory
+/// already has (not cancelled), or a new one.
+async fn find_or_create_dataset(c: &Arc<Coordinator>, objective: Objective, m: u64) -> Result<i64> {
+    let body = preset::expand_dataset(
+        json!({"preset": "paper", "objective": objective.to_string(), "trajectories": m})
+            .to_string()
+            .as_bytes(),
+    )?;
+    let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
+    let existing: Option<i64> = sqlx::query_scalar(
+        "SELECT id FROM datasets WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
+    )
+    .bind(spec.to_json().to_string())
+    .fetch_optional(&c.db.read)
+    .await?;
+    match existing {
+        Some(id) => Ok(id),
+        None => dataset::create(&c.db, &spec).await,
+    }
+}
+
+/// One sweep per network over every dataset, with the `paper` preset's training.
+async fn find_or_create_sweep(
+    c: &Arc<Coordinator>,
+    net: &MlpSpec,
+    datasets: &[i64],
+    evaluation_trajectories: usize,
+) -> Result<i64> {
+    let body = preset::expand_sweep(
+        json!({
+            "preset": "paper",
+            "name": format!("reproduce {net}"),
+            "datasets": datasets,
+            "grid": {"units": [net.units], "layers": [net.layers], "activations": [net.activation.to_string()]},
+            "evaluation": {"trajectories": evaluation_trajectories},
+        })
+        .to_string()
+        .as_bytes(),
+    )?;
+    let spec = SweepSpec::from_json(&body)?;
+    let existing: Option<i64> = sqlx::query_scalar(
+        "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
+    )
+    .bind(spec.to_json().to_string())
+    .fetch_optional(&c.db.read)
+    .await?;
+    match existing {
+        Some(id) => Ok(id),
+        None => sweep::create(&c.db, &spec).await,
+    }
+}
+
+#[derive(sqlx::FromRow)]
+struct CellRow {
+    dataset_id: i64,
+    epochs: i64,
+    units: i64,
+    layers: i64,
+    activation: String,
+    report: Option<String>,
+    evaluation: Option<String>,
+    training_s: Option<f64>,
+    evaluation_s: Option<f64>,
+}
+
+/// The report from what the database holds for the run's datasets and sweeps; the range
+/// tests' curves are written beside it in `out`.
+async fn gather(
+    c: &Arc<Coordinator>,
+    command: String,
+    machine: Machine,
+    wall_s: f64,
+    datasets: &[i64],
+    sweeps: &[i64],
+    out: &Path,
+) -> Result<Report> {
+    let mut facts = Vec::new();
+    for &id in datasets {
+        let view = dataset::view(&c.db, id).await?;
+        let objective = view.spec["objective"]
+            .as_str()
+            .unwrap_or_default()
+            .to_owned();
+        let p = &view.progress;
+        facts.push(DatasetFacts {
+            id,
+            objective,
+            trajectories: p.total,
+            nodes: view.spec["nodes"].as_u64().unwrap_or_default() as u32,
+            converged: p.done,
+            failed: p.failed,
+            converged_fraction: p.done as f64 / p.total.max(1) as f64,
+            generation_s: view
+                .finished_at_ms
+                .map(|f| (f - view.created_at_ms) as f64 / 1e3),
+        });
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut networks: Vec<(NetworkFacts, Measured)> = Vec::new();
+    for &sweep_id in sweeps {
+        let rows: Vec<CellRow> = sqlx::query_as(
+            "SELECT c.dataset_id, c.epochs, c.units, c.layers, c.activation, c.report, c.evaluation, \
+             (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
+              WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'train' AND t.state = 'done') AS training_s, \
+             (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
+              WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'evaluate' AND t.state = 'done') AS evaluation_s \
+             FROM cells c WHERE c.sweep_id = ? ORDER BY c.idx",
+        )
+        .bind(sweep_id)
+        .fetch_all(&c.db.read)
+        .await?;
+        for row in rows {
+            let Some(text) = row.report.as_deref() else {
+                continue;
+            };
+            let objective = facts
+                .iter()
+                .find(|d| d.id == row.dataset_id)
+                .map_or_else(String::new, |d| d.objective.clone());
+            let evaluation: Option<Evaluation> = row
+                .evaluation
+                .as_deref()
+                .and_then(|e| serde_json::from_str(e).ok());
+            networks.push(network(&row, text, &objective, evaluation.as_ref(), out)?);
+        }
+    }
+    let comparisons = Report::compare(&networks);
+    Ok(Report {
+        command,
+        machine,
+        wall_s,
+        datasets: facts,
+        networks: networks.into_iter().map(|(n, _)| n).collect(),
+        comparisons,
+    })
+}
+
+fn network(
+    row: &CellRow,
+    report_json: &str,
+    objective: &str,
+    evaluation: Option<&Evaluation>,
+    out: &Path,
+) -> Result<(NetworkFacts, Measured)> {
+    // The stored report is the trainer's with its history moved to cell_epochs.
+    let mut value: Value = serde_json::from_str(report_json)
+        .map_err(|e| Error::Internal(format!("stored training report: {e}")))?;
+    value["history"] = json!([]);
+    let report: TrainingReport = serde_json::from_value(value)
+        .map_err(|e| Error::Internal(format!("stored training report: {e}")))?;
+    let pre = &report.preprocessing;
+    let target_range = [0, 1].map(|c| pre.target_std[c] * (pre.target_max[c] - pre.target_min[c]));
+    let lr_curve = match &report.lr_finder {
+        Some(finding) => {
+            let name = format!(
+                "lr-{objective}-{}x{}-{}.csv",
+                row.units, row.layers, row.activation
+            );
+            let mut csv = String::from("lr,loss,smoothed\r\n");
+            for p in &finding.curve {
+                csv.push_str(&format!("{},{},{}\r\n", p.lr, p.loss, p.smoothed));
+            }
+            let path = out.join(&name);
+            std::fs::write(&path, csv).map_err(|e| Error::io(&path, e))?;
+            Some(name)
+        }
+        None => None,
+    };
+    let d = &report.dataset;
+    let size = |s: &trainer::dataset::SubsetSummary| SubsetSize {
+        trajectories: s.trajectories,
+        pairs: s.pairs,
+    };
+    let mut measured: Measured = vec![
+        ("mae_normalised".into(), report.test.mae_normalised),
+        ("mae_u1".into(), report.test.mae_physical[0]),
+        ("mae_u2".into(), report.test.mae_physical[1]),
+    ];
+    let mut never_entered = Vec::new();
+    let mut stability_horizon_s = None;
+    if let Some(e) = evaluation {
+        if let Some(spread) = &e.optimality.relative_error {
+            measured.push(("optimality_pct".into(), 100.0 * spread.mean));
+        }
+        if let EquilibriumOutcome::Found(eq) = &e.equilibrium {
+            measured.push(("equilibrium_distance_m".into(), eq.distance_from_target));
+        }
+        if let Some(s) = &e.stability {
+            stability_horizon_s = Some(s.horizon);
+            for r in &s.radii {
+                never_entered.push((r.radius, r.never_entered));
+                if let Some(t) = &r.time {
+                    measured.push((format!("stability_time_s_r{:e}", r.radius), t.mean));
+                }
+            }
+        }
+    }
+    let facts = NetworkFacts {
+        objective: objective.to_owned(),
+        activation: row.activation.clone(),
+        units: row.units as usize,
+        layers: row.layers as usize,
+        train: size(&d.train),
+        validation: size(&d.validation),
+        test: size(&d.test),
+        target_range,
+        epochs: row.epochs as usize,
+        best_epoch: report.best_epoch,
+        stop_reason: serde_json::to_value(report.stop_reason)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default(),
+        steepest_lr: report.lr_finder.as_ref().map(|f| f.steepest_lr),
+        initial_lr: report.initial_learning_rate,
+        lr_curve,
+        training_s: row.training_s,
+        evaluation_s: row.evaluation_s,
+        evaluated_trajectories: evaluation.map_or(0, |e| e.trajectory_ids.len()),
+        never_entered,
+        stability_horizon_s,
+    };
+    Ok((facts, measured))
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, m)| m.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}

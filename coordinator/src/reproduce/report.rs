@@ -1,0 +1,461 @@
+//! The report of a `reproduce` run: for every network it trained and every table of the
+//! paper that has a value for it, the paper's figure, ours and their relative difference,
+//! with the facts of the run that explain a gap (scale, convergence, split, scaling ranges,
+//! epochs, learning rate, wall time, machine). Written as Markdown, JSON and CSV.
+
+use super::paper::{self, PaperTable};
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+
+/// What the machine was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Machine {
+    pub cores: usize,
+    pub cpu: String,
+    /// The trainer's backend: `flex` (CPU) or `wgpu` (GPU).
+    pub backend: String,
+    /// `none` on a CPU run.
+    pub gpu: String,
+}
+
+/// One dataset of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetFacts {
+    pub id: i64,
+    pub objective: String,
+    /// M.
+    pub trajectories: i64,
+    /// K.
+    pub nodes: u32,
+    pub converged: i64,
+    pub failed: i64,
+    pub converged_fraction: f64,
+    /// From creation to the last trajectory; `None` while it runs.
+    pub generation_s: Option<f64>,
+}
+
+/// Trajectories and state→control pairs of one subset.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SubsetSize {
+    pub trajectories: usize,
+    pub pairs: usize,
+}
+
+/// One trained (and evaluated) network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetworkFacts {
+    pub objective: String,
+    pub activation: String,
+    pub units: usize,
+    pub layers: usize,
+    pub train: SubsetSize,
+    pub validation: SubsetSize,
+    pub test: SubsetSize,
+    /// Physical width of the range the min–max scaling maps onto [−1, 1]: thrust in N,
+    /// pitch rate in rad/s. The normalised MAE is the mean over both controls of
+    /// 2 · MAE / range.
+    pub target_range: [f64; 2],
+    pub epochs: usize,
+    pub best_epoch: usize,
+    pub stop_reason: String,
+    /// The range test's steepest descent and the rate it chose; `None` when the rate was set.
+    pub steepest_lr: Option<f64>,
+    pub initial_lr: f64,
+    /// The range test's curve as a CSV file beside the report.
+    pub lr_curve: Option<String>,
+    pub training_s: Option<f64>,
+    pub evaluation_s: Option<f64>,
+    /// Algorithm 1's N: test trajectories flown.
+    pub evaluated_trajectories: usize,
+    /// Flights that never entered each ball of Table 1 within the horizon, by radius, and
+    /// the horizon; they are left out of the mean stability time.
+    pub never_entered: Vec<(f64, usize)>,
+    pub stability_horizon_s: Option<f64>,
+}
+
+/// One figure: the paper's, ours and (ours − paper) / paper.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    pub table: String,
+    pub objective: String,
+    pub activation: String,
+    pub units: usize,
+    pub layers: usize,
+    pub metric: String,
+    pub paper: f64,
+    pub ours: Option<f64>,
+    pub relative_difference: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub command: String,
+    pub machine: Machine,
+    pub wall_s: f64,
+    pub datasets: Vec<DatasetFacts>,
+    pub networks: Vec<NetworkFacts>,
+    pub comparisons: Vec<Comparison>,
+}
+
+/// Our value of each published metric for one network, by metric name.
+pub type Measured = Vec<(String, f64)>;
+
+impl Report {
+    /// Pairs every published value of the networks that ran with ours.
+    pub fn compare(networks: &[(NetworkFacts, Measured)]) -> Vec<Comparison> {
+        let mut out = Vec::new();
+        for table in PaperTable::ALL {
+            for (n, measured) in networks {
+                for p in paper::of(table, &n.objective, &n.activation, n.units, n.layers) {
+                    let ours = measured
+                        .iter()
+                        .find(|(m, _)| *m == p.metric)
+                        .map(|(_, v)| *v)
+                        .filter(|v| v.is_finite());
+                    out.push(Comparison {
+                        table: table.name().into(),
+                        objective: n.objective.clone(),
+                        activation: n.activation.clone(),
+                        units: n.units,
+                        layers: n.layers,
+                        metric: p.metric.clone(),
+                        paper: p.value,
+                        ours,
+                        relative_difference: ours.map(|o| (o - p.value) / p.value),
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// `report.md`, `report.json` and one CSV per table of the paper, in `dir`.
+    pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let mut written = Vec::new();
+        let mut put = |name: &str, text: String| -> Result<()> {
+            let path = dir.join(name);
+            std::fs::write(&path, text).map_err(|e| Error::io(&path, e))?;
+            written.push(path);
+            Ok(())
+        };
+        put("report.md", self.to_markdown())?;
+        let json =
+            serde_json::to_string_pretty(self).map_err(|e| Error::Internal(e.to_string()))?;
+        put("report.json", json + "\n")?;
+        for table in PaperTable::ALL {
+            let mut csv = String::from(
+                "table,objective,activation,units,layers,metric,paper,ours,relative_difference\r\n",
+            );
+            for c in self.comparisons.iter().filter(|c| c.table == table.name()) {
+                let _ = write!(
+                    csv,
+                    "{},{},{},{},{},{},{},{},{}\r\n",
+                    c.table,
+                    c.objective,
+                    c.activation,
+                    c.units,
+                    c.layers,
+                    c.metric,
+                    c.paper,
+                    c.ours.map_or(String::new(), |v| v.to_string()),
+                    c.relative_difference
+                        .map_or(String::new(), |v| v.to_string()),
+                );
+            }
+            put(&format!("{}.csv", table.name()), csv)?;
+        }
+        Ok(written)
+    }
+
+    pub fn to_markdown(&self) -> String {
+        let mut out = String::from("# Reproduction of Tailor & Izzo's tables\n\n");
+        let m = &self.machine;
+        let _ = writeln!(
+            out,
+            "`{}`\n\nMachine: {} cores ({}), trainer backend {}, GPU {}. Wall time {}.\n",
+            self.command,
+            m.cores,
+            m.cpu,
+            m.backend,
+            m.gpu,
+            duration(Some(self.wall_s))
+        );
+        out.push_str("## Datasets\n\n| objective | M | K | converged | failed | converged fraction | generation |\n| --- | --- | --- | --- | --- | --- | --- |\n");
+        for d in &self.datasets {
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {:.4} | {} |",
+                d.objective,
+                d.trajectories,
+                d.nodes,
+                d.converged,
+                d.failed,
+                d.converged_fraction,
+                duration(d.generation_s)
+            );
+        }
+        out.push_str("\n## Networks\n\n| objective | network | train / validation / test trajectories (pairs) | target ranges (N, rad/s) | steepest descent | initial rate | epochs (best) | stop | training | evaluation (N) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        for n in &self.networks {
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} ({}) / {} ({}) / {} ({}) | {:.3}, {:.3} | {} | {:.0e} | {} ({}) | {} | {} | {} ({}) |",
+                n.objective,
+                net_name(n.units, n.layers, &n.activation),
+                n.train.trajectories,
+                n.train.pairs,
+                n.validation.trajectories,
+                n.validation.pairs,
+                n.test.trajectories,
+                n.test.pairs,
+                n.target_range[0],
+                n.target_range[1],
+                n.steepest_lr
+                    .map_or("set by hand".into(), |lr| format!("{lr:.2e}")),
+                n.initial_lr,
+                n.epochs,
+                n.best_epoch,
+                n.stop_reason,
+                duration(n.training_s),
+                duration(n.evaluation_s),
+                n.evaluated_trajectories
+            );
+        }
+        let curves: Vec<&NetworkFacts> = self
+            .networks
+            .iter()
+            .filter(|n| n.lr_curve.is_some())
+            .collect();
+        if !curves.is_empty() {
+            out.push_str("\nRange-test curves (learning rate, minibatch loss, smoothed loss):");
+            for n in curves {
+                let file = n.lr_curve.as_deref().unwrap_or_default();
+                let _ = write!(
+                    out,
+                    " [{} {}]({file}),",
+                    n.objective,
+                    net_name(n.units, n.layers, &n.activation)
+                );
+            }
+            out.pop();
+            out.push_str(".\n");
+        }
+        let never: Vec<String> = self
+            .networks
+            .iter()
+            .filter(|n| n.never_entered.iter().any(|(_, k)| *k > 0))
+            .map(|n| {
+                format!(
+                    "{} {}: {}",
+                    n.objective,
+                    net_name(n.units, n.layers, &n.activation),
+                    n.never_entered
+                        .iter()
+                        .map(|(r, k)| format!("{k} at r = {r:e}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })
+            .collect();
+        out.push_str("\nStability time is the mean entry time of the flights that entered the ball within the horizon");
+        if never.is_empty() {
+            out.push_str("; every flight entered every ball.\n");
+        } else {
+            let _ = writeln!(out, "; flights that never entered: {}.", never.join("; "));
+        }
+        for table in PaperTable::ALL {
+            let rows: Vec<&Comparison> = self
+                .comparisons
+                .iter()
+                .filter(|c| c.table == table.name())
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let _ = writeln!(out, "\n## {}\n", table.title());
+            out.push_str("| objective | network | figure | paper | ours | difference |\n| --- | --- | --- | --- | --- | --- |\n");
+            for c in rows {
+                let _ = writeln!(
+                    out,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    c.objective,
+                    net_name(c.units, c.layers, &c.activation),
+                    metric_label(&c.metric),
+                    significant(c.paper),
+                    c.ours.map_or("–".into(), significant),
+                    c.relative_difference
+                        .map_or("–".into(), |d| format!("{:+.1} %", 100.0 * d)),
+                );
+            }
+        }
+        out
+    }
+}
+
+pub fn net_name(units: usize, layers: usize, activation: &str) -> String {
+    format!("{units}-{layers} {activation}")
+}
+
+fn metric_label(metric: &str) -> String {
+    match metric {
+        "mae_normalised" => "MAE normalised".into(),
+        "mae_u1" => "MAE u1 (N)".into(),
+        "mae_u2" => "MAE u2 (rad/s)".into(),
+        "optimality_pct" => "optimality (%)".into(),
+        "equilibrium_distance_m" => "equilibrium distance (m)".into(),
+        other => match other.strip_prefix("stability_time_s_r") {
+            Some(r) => format!("stability time (s), r = {r}"),
+            None => other.into(),
+        },
+    }
+}
+
+fn significant(x: f64) -> String {
+    if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e5) {
+        format!("{x:.3e}")
+    } else {
+        let decimals = (3.0 - x.abs().log10().floor()).max(0.0) as usize;
+        format!("{x:.decimals$}")
+    }
+}
+
+fn duration(seconds: Option<f64>) -> String {
+    match seconds {
+        None => "–".into(),
+        Some(s) if s < 120.0 => format!("{s:.0} s"),
+        Some(s) if s < 7200.0 => format!("{:.1} min", s / 60.0),
+        Some(s) => format!("{:.2} h", s / 3600.0),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn network(units: usize, layers: usize, activation: &str) -> NetworkFacts {
+        let size = |trajectories| SubsetSize {
+            trajectories,
+            pairs: trajectories * 59,
+        };
+        NetworkFacts {
+            objective: "qoc".into(),
+            activation: activation.into(),
+            units,
+            layers,
+            train: size(160),
+            validation: size(20),
+            test: size(20),
+            target_range: [9.1, 66.0],
+            epochs: 40,
+            best_epoch: 35,
+            stop_reason: "early_stopping".into(),
+            steepest_lr: Some(2.5e-4),
+            initial_lr: 1e-3,
+            lr_curve: Some("lr-qoc-100x3-relu.csv".into()),
+            training_s: Some(75.0),
+            evaluation_s: Some(12.5),
+            evaluated_trajectories: 100,
+            never_entered: vec![(1e-1, 0), (1e-5, 3)],
+            stability_horizon_s: Some(30.0),
+        }
+    }
+
+    fn report() -> Report {
+        let measured: Measured = vec![
+            ("mae_normalised".into(), 0.0071),
+            ("mae_u1".into(), 0.0496),
+            ("optimality_pct".into(), 0.08),
+            ("stability_time_s_r1e-1".into(), 2.449),
+        ];
+        let networks = vec![
+            (network(100, 3, "relu"), measured.clone()),
+            (
+                network(100, 3, "softplus"),
+                vec![("mae_normalised".into(), f64::NAN)],
+            ),
+        ];
+        Report {
+            command: "coordinator reproduce".into(),
+            machine: Machine {
+                cores: 2,
+                cpu: "test CPU".into(),
+                backend: "flex".into(),
+                gpu: "none".into(),
+            },
+            wall_s: 3600.0,
+            datasets: vec![DatasetFacts {
+                id: 1,
+                objective: "qoc".into(),
+                trajectories: 200,
+                nodes: 30,
+                converged: 200,
+                failed: 0,
+                converged_fraction: 1.0,
+                generation_s: Some(10.0),
+            }],
+            comparisons: Report::compare(&networks),
+            networks: networks.into_iter().map(|(n, _)| n).collect(),
+        }
+    }
+
+    #[test]
+    fn every_published_figure_of_a_network_is_compared_and_the_json_round_trips() {
+        let r = report();
+        let of = |table: &str, activation: &str| {
+            r.comparisons
+                .iter()
+                .filter(|c| c.table == table && c.activation == activation)
+                .collect::<Vec<_>>()
+        };
+        // 100-3 ReLU: Table 5 (3), softplus table (1), optimality (2), Table 1 (6).
+        assert_eq!(of("table5", "relu").len(), 3);
+        assert_eq!(of("softplus", "relu").len(), 1);
+        assert_eq!(of("optimality", "relu").len(), 2);
+        assert_eq!(of("table1", "relu").len(), 6);
+        // Softplus nets stand only in the softplus table.
+        assert_eq!(of("table5", "softplus").len(), 0);
+        assert_eq!(of("softplus", "softplus").len(), 1);
+        let mae = &of("table5", "relu")[0];
+        assert_eq!(
+            (mae.metric.as_str(), mae.paper, mae.ours),
+            ("mae_normalised", 0.0070, Some(0.0071))
+        );
+        assert!((mae.relative_difference.unwrap() - (0.0071 - 0.0070) / 0.0070).abs() < 1e-12);
+        // What was not measured, or not finite, has no figure and no difference.
+        let u2 = of("table5", "relu")
+            .into_iter()
+            .find(|c| c.metric == "mae_u2")
+            .unwrap();
+        assert_eq!((u2.ours, u2.relative_difference), (None, None));
+        assert_eq!(of("softplus", "softplus")[0].ours, None);
+
+        let json = serde_json::to_string(&r).unwrap();
+        let back: Report = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, r);
+    }
+
+    #[test]
+    fn the_markdown_has_a_row_per_comparison_and_the_csvs_a_line_each() {
+        let r = report();
+        let md = r.to_markdown();
+        for table in PaperTable::ALL {
+            assert!(
+                md.contains(&format!("## {}", table.title())),
+                "{}",
+                table.title()
+            );
+        }
+        assert!(
+            md.contains("| qoc | 100-3 relu | MAE normalised | 0.007000 | 0.007100 | +1.4 % |"),
+            "{md}"
+        );
+        assert!(md.contains("3 at r = 1e-5"), "{md}");
+        let dir = tempfile::tempdir().unwrap();
+        let files = r.write(dir.path()).unwrap();
+        assert_eq!(files.len(), 2 + PaperTable::ALL.len());
+        let csv = std::fs::read_to_string(dir.path().join("table1.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 1 + 6);
+    }
+}
