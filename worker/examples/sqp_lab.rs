@@ -18,15 +18,11 @@ fn env<T: FromStr>(name: &str, default: T) -> T {
 
 fn tune(mut s: SqpSettings) -> SqpSettings {
     s.regularization_decay = env("LAB_DECAY", s.regularization_decay);
-    s.regularization_first_zero = env("LAB_ZERO", s.regularization_first_zero);
-    s.active_bound_curvature = env("LAB_ACTIVE", s.active_bound_curvature);
-    s.qp_iterative_refinement = env("LAB_REFINE", s.qp_iterative_refinement);
     s.qp_tol_loose = env("LAB_QP_LOOSE", s.qp_tol_loose);
     s.qp_tol_tight = env("LAB_QP_TIGHT", s.qp_tol_tight);
     s.trust_radius_initial = env("LAB_RADIUS", s.trust_radius_initial);
     s.restoration_penalty = env("LAB_PENALTY", s.restoration_penalty);
     s.restoration_keeps_multipliers = env("LAB_KEEP", s.restoration_keeps_multipliers);
-    s.restoration_first = env("LAB_RFIRST", s.restoration_first);
     s.restoration_stalls = env("LAB_STALLS", s.restoration_stalls);
     s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
     s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);

@@ -3,6 +3,7 @@
 use crate::WorkerError;
 use crate::dynamics::{NX, State};
 use crate::ocp::{self, Objective, OcpSettings, Solution};
+use crate::sqp::QpBackend;
 use crate::state_space::{STATE_NAMES, StateSpace};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -209,6 +210,7 @@ pub fn write_summary_line(out: &mut impl Write, s: &Solution) -> std::io::Result
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub objective: Objective,
+    pub qp_backend: QpBackend,
     pub n: usize,
     pub seed: u64,
     pub nodes: usize,
@@ -220,20 +222,34 @@ pub struct BenchReport {
     pub p90_ms: f64,
     pub max_ms: f64,
     pub mean_iterations: f64,
+    /// Interior-point iterations over all QPs, per trajectory.
+    pub mean_qp_iterations: f64,
+    /// QPs per trajectory that the structured backend failed and clarabel solved.
+    pub mean_qp_fallbacks: f64,
     /// Trajectories per second on one thread, over the whole run.
     pub rate_per_s: f64,
 }
 
-/// Solve `n` uniform samples one after another on this thread.
-pub fn bench(objective: Objective, n: usize, seed: u64, settings: &OcpSettings) -> BenchReport {
+/// Solve `n` uniform samples one after another on this thread, every QP solved by `backend`.
+pub fn bench(
+    objective: Objective,
+    n: usize,
+    seed: u64,
+    settings: &OcpSettings,
+    backend: QpBackend,
+) -> BenchReport {
+    let settings = settings.with_qp_backend(backend);
     let started = std::time::Instant::now();
     let states = StateSpace::paper().sample(seed, n);
     let mut ms = Vec::with_capacity(n);
     let (mut first, mut any, mut iterations) = (0usize, 0usize, 0usize);
+    let (mut qp_iterations, mut fallbacks) = (0usize, 0usize);
     for x0 in &states {
-        let s = ocp::solve(objective, x0, &[0.0; NX], settings);
+        let s = ocp::solve(objective, x0, &[0.0; NX], &settings);
         ms.push(s.solve_ms);
         iterations += s.iterations;
+        qp_iterations += s.qp_iterations;
+        fallbacks += s.qp_fallbacks;
         if s.converged() {
             any += 1;
             if s.attempts == 1 {
@@ -253,6 +269,7 @@ pub fn bench(objective: Objective, n: usize, seed: u64, settings: &OcpSettings) 
     let n_f = n.max(1) as f64;
     BenchReport {
         objective,
+        qp_backend: backend,
         n,
         seed,
         nodes: settings.nodes,
@@ -262,6 +279,8 @@ pub fn bench(objective: Objective, n: usize, seed: u64, settings: &OcpSettings) 
         p90_ms: quantile(0.9),
         max_ms: quantile(1.0),
         mean_iterations: iterations as f64 / n_f,
+        mean_qp_iterations: qp_iterations as f64 / n_f,
+        mean_qp_fallbacks: fallbacks as f64 / n_f,
         rate_per_s: n as f64 / elapsed,
     }
 }
@@ -270,8 +289,8 @@ impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "objective {}  n {}  seed {}  K {}",
-            self.objective, self.n, self.seed, self.nodes
+            "objective {}  QP backend {:?}  n {}  seed {}  K {}",
+            self.objective, self.qp_backend, self.n, self.seed, self.nodes
         )?;
         writeln!(
             f,
@@ -281,8 +300,13 @@ impl std::fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "ms per trajectory: median {:.2}  p90 {:.2}  max {:.2}   ({:.1} SQP iterations on average, {:.1} trajectories/s on one thread)",
-            self.median_ms, self.p90_ms, self.max_ms, self.mean_iterations, self.rate_per_s
+            "ms per trajectory: median {:.2}  p90 {:.2}  max {:.2}   ({:.1} trajectories/s on one thread)",
+            self.median_ms, self.p90_ms, self.max_ms, self.rate_per_s
+        )?;
+        writeln!(
+            f,
+            "per trajectory: {:.1} SQP iterations, {:.1} QP interior-point iterations, {:.2} QPs handed to clarabel",
+            self.mean_iterations, self.mean_qp_iterations, self.mean_qp_fallbacks
         )
     }
 }

@@ -3,6 +3,7 @@ use clap::{Parser, Subcommand};
 use std::io::Write;
 use worker::cli::{self, CaseResult};
 use worker::ocp::{Objective, OcpSettings};
+use worker::sqp::QpBackend;
 
 /// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
 ///
@@ -57,6 +58,9 @@ enum Command {
         seed: u64,
         #[arg(long, default_value_t = 30)]
         nodes: usize,
+        /// QP backend: structured, clarabel, or both (one after the other, same cases).
+        #[arg(long, default_value = "both", value_parser = ["both", "structured", "clarabel"])]
+        qp: String,
         #[arg(long)]
         json: bool,
     },
@@ -138,13 +142,21 @@ fn main() -> anyhow::Result<()> {
             n,
             seed,
             nodes,
+            qp,
             json,
         } => {
-            let report = cli::bench(objective, n, seed, &settings(nodes)?);
-            if json {
-                println!("{}", serde_json::to_string(&report)?);
-            } else {
-                print!("{report}");
+            let backends: &[QpBackend] = match qp.as_str() {
+                "structured" => &[QpBackend::Structured],
+                "clarabel" => &[QpBackend::Clarabel],
+                _ => &[QpBackend::Structured, QpBackend::Clarabel],
+            };
+            for &backend in backends {
+                let report = cli::bench(objective, n, seed, &settings(nodes)?, backend);
+                if json {
+                    println!("{}", serde_json::to_string(&report)?);
+                } else {
+                    print!("{report}");
+                }
             }
         }
         Command::Sample { n, seed } => {

@@ -10,7 +10,9 @@
 //! [`Solution`] with its status, never a panic.
 
 use crate::dynamics::{NX, NXU, QuadcopterParams, State};
-use crate::sqp::{self, Convexification, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use crate::sqp::{
+    self, Convexification, KktResiduals, Nlp, QpBackend, SqpResult, SqpSettings, SqpStatus,
+};
 use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -92,7 +94,8 @@ impl Default for OcpSettings {
             toc_final: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
-                .build(),
+                .build()
+                .expect("valid by construction"),
             // Stage 1 (J = T) chatters and mostly runs to its cap; 20 iterations (was 30) are a
             // start as good: over the 1000 samples of seed 0, 65.9 instead of 73.9 SQP
             // iterations per case in all, 999 instead of 998 converged after the ladder;
@@ -108,10 +111,21 @@ impl Default for OcpSettings {
                 // start (95.5 vs 89.5 SQP iterations in all), so stage 1 keeps the elastic QP.
                 .restoration_penalty(0.0)
                 .restoration_keeps_multipliers(false)
-                .build(),
+                .build()
+                .expect("valid by construction"),
             retry_ladder: true,
             toc_start_from_qoc: false,
         }
+    }
+}
+
+impl OcpSettings {
+    /// These settings with every stage's QPs solved by `backend`.
+    pub fn with_qp_backend(mut self, backend: QpBackend) -> Self {
+        for sqp in [&mut self.sqp, &mut self.toc_final, &mut self.toc_stage1] {
+            sqp.qp_backend = backend;
+        }
+        self
     }
 }
 
@@ -130,9 +144,12 @@ pub struct Solution {
     pub iterations: usize,
     /// Ladder rungs tried; 1 means the first guess succeeded.
     pub attempts: usize,
-    /// clarabel's interior-point iterations over all QPs, stages and rungs.
+    /// Interior-point iterations over all QPs, stages and rungs.
     #[serde(skip)]
     pub qp_iterations: usize,
+    /// QPs that the structured backend failed and clarabel solved instead.
+    #[serde(skip)]
+    pub qp_fallbacks: usize,
     pub solve_ms: f64,
     pub kkt: KktResiduals,
     pub t: Vec<f64>,
@@ -266,6 +283,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     });
     let mut iterations = 0;
     let mut qp_iterations = 0;
+    let mut qp_fallbacks = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     let last_rung = rungs.len() - 1;
@@ -288,6 +306,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
                 iterations += qoc.iterations;
                 qp_iterations += qoc.qp_iterations;
+                qp_fallbacks += qoc.qp_fallbacks;
                 if qoc.converged() {
                     let qoc_nlp =
                         transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
@@ -324,6 +343,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 let first = sqp::solve(&stage1, &guess, &stage1_settings);
                 iterations += first.iterations;
                 qp_iterations += first.qp_iterations;
+                qp_fallbacks += first.qp_fallbacks;
                 tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
                 // Stage 1's iterate helps whenever it is near feasible, and then needs no
                 // trust region; its multipliers only help when it converged.
@@ -345,6 +365,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
         attempts += 1;
         iterations += result.iterations;
         qp_iterations += result.qp_iterations;
+        qp_fallbacks += result.qp_fallbacks;
         tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
         let done = result.status == SqpStatus::Converged;
         last = Some(result);
@@ -357,6 +378,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     solution.iterations = iterations;
     solution.attempts = attempts;
     solution.qp_iterations = qp_iterations;
+    solution.qp_fallbacks = qp_fallbacks;
     solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
     solution
 }
@@ -379,6 +401,7 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
         iterations: result.iterations,
         attempts: 1,
         qp_iterations: result.qp_iterations,
+        qp_fallbacks: result.qp_fallbacks,
         solve_ms: result.solve_ms,
         kkt: result.residuals,
         t: nlp.grid(final_time),

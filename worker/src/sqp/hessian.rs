@@ -1,0 +1,490 @@
+//! The QP's Hessian: exact blocks, ρJᵀJ augmentation, inertia correction and convexification.
+
+use super::{HessianLayout, settings::Convexification};
+use clarabel::algebra::CscMatrix;
+
+/// The local upper-triangle entries `(r, s)`, `r ≤ s`, of a block of size `k` that can be
+/// nonzero after [`convexify`]: all of them when `given` is `None`; otherwise `given` plus
+/// the diagonal, each connected component of the private part made dense, a component's
+/// rows to every shared variable it touches, and the shared block dense.
+fn block_structure(
+    k: usize,
+    shared: &[bool],
+    given: Option<&[(usize, usize)]>,
+) -> Vec<(usize, usize)> {
+    let Some(given) = given else {
+        return (0..k).flat_map(|r| (r..k).map(move |s| (r, s))).collect();
+    };
+    let mut mask = vec![false; k * k];
+    for &(r, s) in given {
+        mask[r * k + s] = true;
+        mask[s * k + r] = true;
+    }
+    let mut component = vec![usize::MAX; k];
+    for seed in 0..k {
+        if shared[seed] || component[seed] != usize::MAX {
+            continue;
+        }
+        let mut members = vec![seed];
+        component[seed] = seed;
+        let mut head = 0;
+        while head < members.len() {
+            let r = members[head];
+            head += 1;
+            for s in 0..k {
+                if !shared[s] && component[s] == usize::MAX && mask[r * k + s] {
+                    component[s] = seed;
+                    members.push(s);
+                }
+            }
+        }
+        let touched: Vec<usize> = (0..k)
+            .filter(|&t| shared[t] && members.iter().any(|&r| mask[r * k + t]))
+            .collect();
+        for &r in &members {
+            for &s in members.iter().chain(&touched) {
+                mask[r * k + s] = true;
+                mask[s * k + r] = true;
+            }
+        }
+    }
+    for r in 0..k {
+        mask[r * k + r] = true;
+        for s in 0..k {
+            if shared[r] && shared[s] {
+                mask[r * k + s] = true;
+            }
+        }
+    }
+    (0..k)
+        .flat_map(|r| (r..k).map(move |s| (r, s)))
+        .filter(|&(r, s)| mask[r * k + s])
+        .collect()
+}
+
+/// For each block, which of its variables appear in other blocks too.
+pub(super) fn shared_variables(layout: &HessianLayout, n: usize) -> Vec<Vec<bool>> {
+    let mut count = vec![0usize; n];
+    for vars in &layout.blocks {
+        for &v in vars {
+            count[v] += 1;
+        }
+    }
+    layout
+        .blocks
+        .iter()
+        .map(|vars| vars.iter().map(|&v| count[v] > 1).collect())
+        .collect()
+}
+
+/// Make the dense symmetric `k × k` block positive semidefinite in place.
+///
+/// `shared[r]` marks local variables that other blocks use too (a free final time, say).
+/// The private part is split into the connected components of its nonzero pattern, and
+/// each component's eigenvalues are projected or mirrored to at least `floor` (the
+/// quadcopter's blocks are mostly zero, and small components decompose cheaply). The
+/// shared part is then handled through the Schur complement: cross curvature along
+/// well-curved private directions is kept and paid for on the shared diagonal (the
+/// smallest change that keeps the block semidefinite), and cross terms along directions
+/// with too little curvature ([`SCHUR_CURVATURE_RATIO`]) are dropped, since keeping them would
+/// need an unbounded shared curvature.
+pub fn convexify(block: &mut [f64], k: usize, shared: &[bool], how: Convexification, floor: f64) {
+    let fix = |lambda: f64| match how {
+        Convexification::Project => lambda.max(floor),
+        Convexification::Mirror => lambda.abs().max(floor),
+    };
+    let shared_vars: Vec<usize> = (0..k).filter(|&r| shared[r]).collect();
+    let ns = shared_vars.len();
+    let mut schur = vec![0.0; ns * ns];
+    let mut component = vec![usize::MAX; k];
+    let mut members = Vec::with_capacity(k);
+    for seed in 0..k {
+        if shared[seed] || component[seed] != usize::MAX {
+            continue;
+        }
+        members.clear();
+        members.push(seed);
+        component[seed] = seed;
+        let mut head = 0;
+        while head < members.len() {
+            let r = members[head];
+            head += 1;
+            for s in 0..k {
+                if !shared[s] && component[s] == usize::MAX && block[r * k + s] != 0.0 {
+                    component[s] = seed;
+                    members.push(s);
+                }
+            }
+        }
+        let size = members.len();
+        let (values, vectors) = if size == 1 {
+            let i = members[0];
+            (
+                nalgebra::DVector::from_element(1, block[i * k + i]),
+                nalgebra::DMatrix::from_element(1, 1, 1.0),
+            )
+        } else {
+            let sub =
+                nalgebra::DMatrix::from_fn(size, size, |r, s| block[members[r] * k + members[s]]);
+            let eig = sub.symmetric_eigen();
+            (eig.eigenvalues, eig.eigenvectors)
+        };
+        let fixed = values.map(fix);
+        let scale = fixed.max();
+        for r in 0..size {
+            for s in 0..size {
+                block[members[r] * k + members[s]] = (0..size)
+                    .map(|e| vectors[(r, e)] * fixed[e] * vectors[(s, e)])
+                    .sum();
+            }
+        }
+        for e in 0..size {
+            // a = vᵀC: the cross curvature between eigen-direction e and each shared variable.
+            let a: Vec<f64> = shared_vars
+                .iter()
+                .map(|&t| {
+                    (0..size)
+                        .map(|r| vectors[(r, e)] * block[members[r] * k + t])
+                        .sum()
+                })
+                .collect();
+            if a.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            if fixed[e] >= SCHUR_CURVATURE_RATIO * scale && fixed[e] > floor {
+                for (i, ai) in a.iter().enumerate() {
+                    for (j, aj) in a.iter().enumerate() {
+                        schur[i * ns + j] += ai * aj / fixed[e];
+                    }
+                }
+            } else {
+                for (i, &t) in shared_vars.iter().enumerate() {
+                    for r in 0..size {
+                        let v = block[members[r] * k + t] - vectors[(r, e)] * a[i];
+                        block[members[r] * k + t] = v;
+                        block[t * k + members[r]] = v;
+                    }
+                }
+            }
+        }
+    }
+    if ns == 0 {
+        return;
+    }
+    // The shared diagonal block must dominate the Schur term: D' = S + fix(D − S).
+    let gap = nalgebra::DMatrix::from_fn(ns, ns, |i, j| {
+        block[shared_vars[i] * k + shared_vars[j]] - schur[i * ns + j]
+    });
+    let eig = gap.symmetric_eigen();
+    let needs_change = eig.eigenvalues.iter().any(|&l| l < floor);
+    if needs_change {
+        let fixed = eig.eigenvalues.map(|l| l.max(floor));
+        for i in 0..ns {
+            for j in 0..ns {
+                let g: f64 = (0..ns)
+                    .map(|e| eig.eigenvectors[(i, e)] * fixed[e] * eig.eigenvectors[(j, e)])
+                    .sum();
+                block[shared_vars[i] * k + shared_vars[j]] = schur[i * ns + j] + g;
+            }
+        }
+    }
+}
+
+/// Cross terms with shared variables are kept only along private directions whose
+/// curvature is at least this fraction of the block's largest.
+const SCHUR_CURVATURE_RATIO: f64 = 1e-3;
+
+/// The QP's P: the Lagrangian Hessian blocks plus ρJᵀJ plus a small diagonal, in clarabel's
+/// upper-triangular CSC, with a profile Cholesky factorisation to test definiteness.
+pub(super) struct Hessian {
+    pub(super) pattern: CscPattern,
+    /// For block k, each structural upper-triangle entry: (r·size + s, its position in P).
+    block_map: Vec<Vec<(usize, usize)>>,
+    /// Pairs of Jacobian entries in one row, (entry a, entry b, position of their product).
+    jtj: Vec<(usize, usize, usize)>,
+    diagonal: Vec<usize>,
+    pub(super) values: Vec<f64>,
+    pub(super) rho: f64,
+    /// The layout's blocks without their shared variables, as variable lists in order of
+    /// their first variable (variables in no block alone), and which variables are shared.
+    atoms: Vec<Vec<usize>>,
+    shared: Vec<bool>,
+    /// Row i of the lower-triangular profile holds columns first[i]..=i at offset[i].
+    first: Vec<usize>,
+    offset: Vec<usize>,
+    factor: Vec<f64>,
+}
+
+impl Hessian {
+    pub(super) fn new(n: usize, layout: &HessianLayout, jac_pattern: &[(usize, usize)]) -> Self {
+        let shared = shared_variables(layout, n);
+        let local: Vec<Vec<(usize, usize)>> = layout
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(b, vars)| {
+                let given = layout.nonzeros.as_ref().map(|nz| nz[b].as_slice());
+                block_structure(vars.len(), &shared[b], given)
+            })
+            .collect();
+        let mut entries: Vec<(usize, usize)> = (0..n).map(|i| (i, i)).collect();
+        for (block, local) in layout.blocks.iter().zip(&local) {
+            for &(r, s) in local {
+                let (vr, vs) = (block[r], block[s]);
+                entries.push((vr.min(vs), vr.max(vs)));
+            }
+        }
+        let mut rows: Vec<Vec<(usize, usize)>> = Vec::new();
+        for (k, &(row, col)) in jac_pattern.iter().enumerate() {
+            if rows.len() <= row {
+                rows.resize(row + 1, Vec::new());
+            }
+            rows[row].push((k, col));
+        }
+        for row in &rows {
+            for (i, &(_, a)) in row.iter().enumerate() {
+                for &(_, b) in &row[i..] {
+                    entries.push((a.min(b), a.max(b)));
+                }
+            }
+        }
+        let pattern = csc_from_entries(n, n, &mut entries);
+        let block_map = layout
+            .blocks
+            .iter()
+            .zip(&local)
+            .map(|(block, local)| {
+                let k = block.len();
+                local
+                    .iter()
+                    .map(|&(r, s)| {
+                        let (vr, vs) = (block[r], block[s]);
+                        (r * k + s, pattern.position(vr.min(vs), vr.max(vs)))
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut jtj = Vec::new();
+        for row in &rows {
+            for (i, &(ka, a)) in row.iter().enumerate() {
+                for &(kb, b) in &row[i..] {
+                    jtj.push((ka, kb, pattern.position(a.min(b), a.max(b))));
+                }
+            }
+        }
+        let diagonal = (0..n).map(|i| pattern.position(i, i)).collect();
+        // Column j of the upper triangle is row j of the lower one; its first row index
+        // is where that row's profile starts.
+        let first: Vec<usize> = (0..n).map(|j| pattern.rowval[pattern.colptr[j]]).collect();
+        let mut offset = Vec::with_capacity(n + 1);
+        offset.push(0);
+        for (j, &f) in first.iter().enumerate() {
+            offset.push(offset[j] + (j - f + 1));
+        }
+        let factor = vec![0.0; offset[n]];
+        let values = vec![0.0; pattern.nnz()];
+        let mut is_shared = vec![false; n];
+        let mut in_block = vec![false; n];
+        for (vars, flags) in layout.blocks.iter().zip(&shared) {
+            for (&v, &f) in vars.iter().zip(flags) {
+                is_shared[v] |= f;
+                in_block[v] = true;
+            }
+        }
+        let mut atoms: Vec<Vec<usize>> = layout
+            .blocks
+            .iter()
+            .map(|vars| {
+                let mut own: Vec<usize> = vars.iter().copied().filter(|&v| !is_shared[v]).collect();
+                own.sort_unstable();
+                own
+            })
+            .filter(|own| !own.is_empty())
+            .chain((0..n).filter(|&v| !in_block[v]).map(|v| vec![v]))
+            .collect();
+        atoms.sort_unstable_by_key(|a| a[0]);
+        Self {
+            atoms,
+            shared: is_shared,
+            pattern,
+            block_map,
+            jtj,
+            diagonal,
+            values,
+            rho: 0.0,
+            first,
+            offset,
+            factor,
+        }
+    }
+
+    /// The layout's private blocks as [`Hessian::new`] found them: for each variable its atom
+    /// (unused for shared ones), the atoms, and which variables are shared.
+    pub(super) fn stage_atoms(&self, n: usize) -> (Vec<usize>, &[Vec<usize>], &[bool]) {
+        let mut atom_of = vec![usize::MAX; n];
+        for (a, vars) in self.atoms.iter().enumerate() {
+            for &v in vars {
+                atom_of[v] = a;
+            }
+        }
+        (atom_of, &self.atoms, &self.shared)
+    }
+
+    /// The structural entries `(row, column)`, row ≤ column, in storage order.
+    pub(super) fn pattern_entries(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let p = &self.pattern;
+        (0..p.cols).flat_map(move |c| {
+            p.rowval[p.colptr[c]..p.colptr[c + 1]]
+                .iter()
+                .map(move |&r| (r, c))
+        })
+    }
+
+    /// `y += P x`.
+    pub(super) fn multiply(&self, x: &[f64], y: &mut [f64]) {
+        let p = &self.pattern;
+        for c in 0..p.cols {
+            for idx in p.colptr[c]..p.colptr[c + 1] {
+                let r = p.rowval[idx];
+                let v = self.values[idx];
+                y[r] += v * x[c];
+                if r != c {
+                    y[c] += v * x[r];
+                }
+            }
+        }
+    }
+
+    /// P = Σ blocks + ρJᵀJ + diagonal·I.
+    pub(super) fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, diagonal: f64) {
+        self.rho = rho;
+        self.values.fill(0.0);
+        for (block, map) in blocks.iter().zip(&self.block_map) {
+            for &(e, pos) in map {
+                self.values[pos] += block[e];
+            }
+        }
+        for &(a, b, pos) in &self.jtj {
+            // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
+            self.values[pos] += rho * jac[a] * jac[b];
+        }
+        for &pos in &self.diagonal {
+            self.values[pos] += diagonal;
+        }
+    }
+
+    /// Profile Cholesky: succeeds exactly when P is positive definite (to rounding).
+    pub(super) fn is_positive_definite(&mut self) -> bool {
+        let n = self.first.len();
+        self.factor.fill(0.0);
+        for j in 0..n {
+            for idx in self.pattern.colptr[j]..self.pattern.colptr[j + 1] {
+                let i = self.pattern.rowval[idx];
+                self.factor[self.offset[j] + (i - self.first[j])] = self.values[idx];
+            }
+        }
+        for i in 0..n {
+            let (fi, oi) = (self.first[i], self.offset[i]);
+            for j in fi..=i {
+                let (fj, oj) = (self.first[j], self.offset[j]);
+                let start = fi.max(fj);
+                let mut sum = self.factor[oi + (j - fi)];
+                for k in start..j {
+                    sum -= self.factor[oi + (k - fi)] * self.factor[oj + (k - fj)];
+                }
+                if j < i {
+                    self.factor[oi + (j - fi)] = sum / self.factor[oj + (j - fj)];
+                } else if sum > 0.0 && sum.is_finite() {
+                    self.factor[oi + (i - fi)] = sum.sqrt();
+                } else {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// `values += w JᵀJ` on P's pattern.
+    pub(super) fn add_jtj(&self, values: &mut [f64], jac: &[f64], w: f64) {
+        for &(a, b, pos) in &self.jtj {
+            values[pos] += w * jac[a] * jac[b];
+        }
+    }
+
+    /// dᵀPd.
+    pub(super) fn quadratic_form(&self, d: &[f64]) -> f64 {
+        let mut total = 0.0;
+        for j in 0..self.first.len() {
+            for idx in self.pattern.colptr[j]..self.pattern.colptr[j + 1] {
+                let i = self.pattern.rowval[idx];
+                let v = self.values[idx] * d[i] * d[j];
+                total += if i == j { v } else { 2.0 * v };
+            }
+        }
+        total
+    }
+}
+
+/// A sparsity pattern in compressed-column form, before values are attached.
+pub(super) struct CscPattern {
+    rows: usize,
+    cols: usize,
+    pub(super) colptr: Vec<usize>,
+    pub(super) rowval: Vec<usize>,
+}
+
+pub(super) fn csc_from_entries(
+    rows: usize,
+    cols: usize,
+    entries: &mut Vec<(usize, usize)>,
+) -> CscPattern {
+    entries.sort_unstable_by_key(|&(r, c)| (c, r));
+    entries.dedup();
+    let mut colptr = vec![0; cols + 1];
+    for &(_, c) in entries.iter() {
+        colptr[c + 1] += 1;
+    }
+    for c in 0..cols {
+        colptr[c + 1] += colptr[c];
+    }
+    CscPattern {
+        rows,
+        cols,
+        colptr,
+        rowval: entries.iter().map(|&(r, _)| r).collect(),
+    }
+}
+
+impl CscPattern {
+    pub(super) fn entries(&self) -> Vec<(usize, usize)> {
+        (0..self.cols)
+            .flat_map(|c| {
+                self.rowval[self.colptr[c]..self.colptr[c + 1]]
+                    .iter()
+                    .map(move |&r| (r, c))
+            })
+            .collect()
+    }
+
+    pub(super) fn nnz(&self) -> usize {
+        self.rowval.len()
+    }
+
+    pub(super) fn position(&self, row: usize, col: usize) -> usize {
+        let range = self.colptr[col]..self.colptr[col + 1];
+        let offset = self.rowval[range.clone()]
+            .binary_search(&row)
+            .expect("entry belongs to the pattern");
+        range.start + offset
+    }
+
+    pub(super) fn to_clarabel(&self, values: Vec<f64>) -> CscMatrix<f64> {
+        CscMatrix::new(
+            self.rows,
+            self.cols,
+            self.colptr.clone(),
+            self.rowval.clone(),
+            values,
+        )
+    }
+}

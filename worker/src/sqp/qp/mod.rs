@@ -1,0 +1,275 @@
+//! QP subproblem backends behind one trait, and the choice between them.
+//!
+//! Every SQP iteration solves `min ½dᵀPd + qᵀd` subject to the linearised constraints and
+//! the step box `l ≤ d ≤ u` (the variable bounds intersected with the trust region), in one of
+//! three forms ([`QpMode`]). [`QpBackend::Structured`] solves the plain and penalty forms with
+//! [`structured::StructuredQp`]; clarabel ([`clarabel::ClarabelQp`]) solves the elastic form,
+//! every form of a problem whose structure the structured backend declines, and any QP on
+//! which the structured backend fails (it takes a stalled primal residual for a sign of an infeasible QP, which only clarabel can prove).
+
+pub(super) mod clarabel;
+pub(super) mod structured;
+
+use super::SqpStatus;
+use super::hessian::Hessian;
+use super::settings::{QpBackend, SqpSettings};
+
+/// Which QP a workspace holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum QpMode {
+    /// `J d = −c` as equality rows.
+    Plain,
+    /// `J d + c = p − n`, `p, n ≥ 0`, charged linearly.
+    Elastic,
+    /// No equality rows: `½ w ‖J d + c‖²` joins the objective (a Gauss–Newton restoration).
+    Penalty,
+}
+
+/// The data of one subproblem; the step box is ±∞ where a variable is unbounded.
+pub(super) struct Subproblem<'a> {
+    pub hessian: &'a Hessian,
+    pub jac_pattern: &'a [(usize, usize)],
+    pub jac: &'a [f64],
+    pub q: &'a [f64],
+    pub c: &'a [f64],
+    pub lower: &'a [f64],
+    pub upper: &'a [f64],
+    /// Relative tolerance of the QP's residuals and gap.
+    pub tol: f64,
+    /// The penalty (penalty mode) or the price of violation (elastic mode).
+    pub weight: f64,
+}
+
+pub(super) struct QpStep {
+    pub d: Vec<f64>,
+    pub lambda: Vec<f64>,
+    pub nu: Vec<f64>,
+    /// Whether the step came from the elastic QP (and so may not satisfy J d = −c).
+    pub elastic: bool,
+    /// Interior-point iterations spent on it.
+    pub iterations: usize,
+}
+
+/// A solver of the subproblems of one problem in one [`QpMode`].
+pub(super) trait QpSolver {
+    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, SqpStatus>;
+}
+
+/// The penalty QP's multipliers of the linearised constraints, w(Jd + c).
+fn penalty_multipliers(qp: &Subproblem<'_>, d: &[f64]) -> Vec<f64> {
+    let mut r = qp.c.to_vec();
+    for (&(row, col), v) in qp.jac_pattern.iter().zip(qp.jac) {
+        r[row] += v * d[col];
+    }
+    r.iter().map(|r| qp.weight * r).collect()
+}
+
+/// The backends of one QP mode, each built when first needed.
+pub(super) struct Backends {
+    mode: QpMode,
+    n: usize,
+    m: usize,
+    /// `None` inside: tried and declined by the structure.
+    structured: Option<Option<structured::StructuredQp>>,
+    clarabel: Option<clarabel::ClarabelQp>,
+}
+
+impl Backends {
+    pub(super) fn new(mode: QpMode, n: usize, m: usize) -> Self {
+        Self {
+            mode,
+            n,
+            m,
+            structured: None,
+            clarabel: None,
+        }
+    }
+
+    /// Solve with the backend `settings` chooses; `fallbacks` counts the QPs handed from the
+    /// structured backend to clarabel.
+    pub(super) fn solve(
+        &mut self,
+        qp: &Subproblem<'_>,
+        settings: &SqpSettings,
+        fallbacks: &mut usize,
+    ) -> Result<QpStep, SqpStatus> {
+        let mut spent = None;
+        if settings.qp_backend == QpBackend::Structured && self.mode != QpMode::Elastic {
+            let (n, m, mode) = (self.n, self.m, self.mode);
+            let structured = self
+                .structured
+                .get_or_insert_with(|| structured::StructuredQp::new(n, m, qp.hessian, mode));
+            if let Some(solver) = structured {
+                match solver.solve(qp, settings) {
+                    Ok(step) => return Ok(step),
+                    Err(_) => {
+                        *fallbacks += 1;
+                        spent = Some(solver.iterations);
+                    }
+                }
+            }
+        }
+        let (n, m, mode) = (self.n, self.m, self.mode);
+        let clarabel = self
+            .clarabel
+            .get_or_insert_with(|| clarabel::ClarabelQp::new(n, m, qp, mode));
+        clarabel.solve(qp, settings).map(|mut step| {
+            step.iterations += spent.unwrap_or(0);
+            step
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::QuadcopterParams;
+    use crate::sqp::Nlp;
+    use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
+    use rand_chacha::ChaCha8Rng;
+    use rand_core::{RngCore, SeedableRng};
+
+    /// A uniform draw in [lo, hi).
+    fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// The QP data of one random SQP iterate of a TOC-like transcription: a perturbed
+    /// straight line, random multipliers, the convexified-by-δ Hessian, and a linear term and
+    /// constraint offset for which a known step inside the box is feasible.
+    struct Random {
+        hessian: Hessian,
+        jac_pattern: Vec<(usize, usize)>,
+        jac: Vec<f64>,
+        q: Vec<f64>,
+        c: Vec<f64>,
+        lower: Vec<f64>,
+        upper: Vec<f64>,
+    }
+
+    fn random_subproblem(seed: u64) -> Random {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let nlp = HermiteSimpson::new(
+            QuadcopterParams::default(),
+            8,
+            [-5.0, 2.0, 0.0, 2.0, 0.1],
+            [0.0; 5],
+            CostWeights {
+                time: 1.0,
+                thrust_sq: 0.5,
+                pitch_rate_sq: 0.1,
+            },
+            FinalTimeBounds::default(),
+        );
+        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
+        let (mut lo, mut hi) = (vec![0.0; n], vec![0.0; n]);
+        nlp.bounds(&mut lo, &mut hi);
+        let mut z = crate::ocp::initial_guess(&nlp, 1.0);
+        for (i, v) in z.iter_mut().enumerate() {
+            let range = if (hi[i] - lo[i]).is_finite() {
+                hi[i] - lo[i]
+            } else {
+                2.0
+            };
+            *v = (*v + 0.1 * range * uniform(&mut rng, -1.0, 1.0)).clamp(lo[i], hi[i]);
+        }
+        let lambda: Vec<f64> = (0..m).map(|_| uniform(&mut rng, -3.0, 3.0)).collect();
+        let layout = nlp.hessian_layout();
+        let jac_pattern = nlp.jacobian_pattern();
+        let mut jac = vec![0.0; jac_pattern.len()];
+        nlp.jacobian_values(&z, &mut jac);
+        let mut blocks: Vec<Vec<f64>> = layout
+            .blocks
+            .iter()
+            .map(|b| vec![0.0; b.len() * b.len()])
+            .collect();
+        nlp.hessian_values(&z, 1.0, &lambda, &mut blocks);
+        let mut hessian = Hessian::new(n, &layout, &jac_pattern);
+        let mut delta = 1e-4;
+        loop {
+            hessian.assemble(&blocks, &jac, 1.0, delta);
+            if hessian.is_positive_definite() {
+                break;
+            }
+            delta *= 10.0;
+        }
+        let radius = uniform(&mut rng, 0.05, 1.0);
+        let (mut lower, mut upper) = (vec![0.0; n], vec![0.0; n]);
+        for i in 0..n {
+            let limit = radius * (hi[i] - lo[i]);
+            lower[i] = -(z[i] - lo[i]).min(limit);
+            upper[i] = (hi[i] - z[i]).min(limit);
+        }
+        // c = −J d° for a step d° inside the box, so that the plain QP is feasible.
+        let inside: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = (lower[i].max(-1.0), upper[i].min(1.0));
+                a + (b - a) * uniform(&mut rng, 0.1, 0.9)
+            })
+            .collect();
+        let mut c = vec![0.0; m];
+        for (&(r, col), v) in jac_pattern.iter().zip(&jac) {
+            c[r] -= v * inside[col];
+        }
+        let q = (0..n).map(|_| uniform(&mut rng, -300.0, 300.0)).collect();
+        Random {
+            hessian,
+            jac_pattern,
+            jac,
+            q,
+            c,
+            lower,
+            upper,
+        }
+    }
+
+    #[test]
+    fn structured_and_clarabel_give_the_same_qp_solution_on_random_subproblems() {
+        let settings = SqpSettings::default();
+        for seed in 0..12 {
+            let r = random_subproblem(seed);
+            let (n, m) = (r.q.len(), r.c.len());
+            for mode in [QpMode::Plain, QpMode::Penalty] {
+                let qp = Subproblem {
+                    hessian: &r.hessian,
+                    jac_pattern: &r.jac_pattern,
+                    jac: &r.jac,
+                    q: &r.q,
+                    c: &r.c,
+                    lower: &r.lower,
+                    upper: &r.upper,
+                    tol: 1e-10,
+                    weight: 100.0,
+                };
+                let mut structured = structured::StructuredQp::new(n, m, &r.hessian, mode)
+                    .expect("the transcription has the stage structure");
+                let a = structured.solve(&qp, &settings).expect("structured solve");
+                let b = clarabel::ClarabelQp::new(n, m, &qp, mode)
+                    .solve(&qp, &settings)
+                    .expect("clarabel solve");
+                let close = |x: &[f64], y: &[f64], what: &str| {
+                    let scale = y.iter().fold(1.0_f64, |s, v| s.max(v.abs()));
+                    for (i, (u, v)) in x.iter().zip(y).enumerate() {
+                        assert!(
+                            (u - v).abs() <= 1e-6 * scale,
+                            "seed {seed} {mode:?} {what}[{i}]: structured {u} clarabel {v}"
+                        );
+                    }
+                };
+                close(&a.d, &b.d, "d");
+                close(&a.lambda, &b.lambda, "lambda");
+                close(&a.nu, &b.nu, "nu");
+                let active =
+                    a.d.iter()
+                        .zip(&r.upper)
+                        .zip(&r.lower)
+                        .filter(|((d, u), l)| **d > **u - 1e-6 || **d < **l + 1e-6)
+                        .count();
+                assert!(
+                    active > 0,
+                    "seed {seed} {mode:?}: no bound active, a weak test"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,763 @@
+//! The structured QP backend: a primal-dual interior point whose Newton systems are solved by
+//! a block-tridiagonal-arrow Cholesky factorisation.
+//!
+//! The subproblem is `min ½dᵀHd + qᵀd` subject to `J d + c = 0` (plain mode; in penalty mode
+//! there are no equality rows and `½w‖Jd + c‖²` joins the objective) and `l ≤ d ≤ u`. Only
+//! simple bounds are inequalities, so the interior point keeps `d` strictly inside the box and
+//! the bound slacks are `d − l` and `u − d` themselves.
+//!
+//! Each Newton system `[H + Σ, Jᵀ; J, 0]` is regularised to `[H + Σ + εI, Jᵀ; J, −δI]` and
+//! reduced, as PIQP's multistage backend does, to the positive definite `Φ = H + Σ + εI +
+//! JᵀJ/δ`. Φ has the sparsity of the SQP's Hessian, which already holds every JᵀJ pair (the
+//! ρJᵀJ augmentation). With the variables grouped into the Hessian layout's private blocks
+//! (the grid points) and the variables shared between blocks (the final time) as a border,
+//! Φ is block tridiagonal with an arrow: the collocation rows of an interval couple its
+//! three points, so blocks pair up into stages (midpoint, end point) that touch only their
+//! neighbours.
+//!
+//! Storage and work vectors are sized when the backend is built; an interior-point
+//! iteration allocates nothing.
+
+use super::{QpMode, QpSolver, QpStep, Subproblem, penalty_multipliers};
+use crate::sqp::SqpStatus;
+use crate::sqp::hessian::Hessian;
+use crate::sqp::settings::SqpSettings;
+
+/// Fewest variables a problem needs before a border is worth splitting off.
+const MAX_BORDER: usize = 8;
+/// Largest stage the dense kernels are meant for; beyond it clarabel's sparse LDLᵀ wins.
+const MAX_STAGE: usize = 64;
+/// Primal and dual regularisation of the Newton system (ε, δ above).
+const PRIMAL_REGULARIZATION: f64 = 1e-10;
+const DUAL_REGULARIZATION: f64 = 1e-8;
+/// The primal residual must fall below `STALL_PROGRESS` times its value `STALL_WINDOW − 1`
+/// iterations earlier, from iteration `STALL_START` on, or the QP counts as infeasible.
+const STALL_WINDOW: usize = 4;
+const STALL_PROGRESS: f64 = 0.5;
+const STALL_START: usize = 6;
+/// Fraction of the step to the boundary of the box and of the multipliers' orthant.
+const STEP_FRACTION: f64 = 0.995;
+
+/// Where Φ's stages and border lie in the flat factor storage.
+#[derive(Debug, Clone)]
+struct Layout {
+    /// Variables in factorisation order: stage by stage, then the border.
+    order: Vec<usize>,
+    /// First position (in `order`) and size of every stage.
+    stages: Vec<(usize, usize)>,
+    border: usize,
+    /// Offsets of each stage's diagonal block D_k (size b_k²), its coupling to the next stage
+    /// C_k (b_{k+1} × b_k) and its border rows E_k (border × b_k); then the border block F.
+    diag: Vec<usize>,
+    next: Vec<usize>,
+    edge: Vec<usize>,
+    corner: usize,
+    len: usize,
+    /// Leading columns of each C_k that are structurally zero: a stage's first variables
+    /// (the midpoint) do not reach the next stage, and the factorisation keeps those zeros.
+    lead: Vec<usize>,
+}
+
+impl Layout {
+    /// Group the variables into stages and a border, or `None` when Φ's pattern is not
+    /// block tridiagonal with a narrow arrow.
+    fn new(n: usize, hessian: &Hessian) -> Option<Self> {
+        let (atom_of, atoms, is_border) = hessian.stage_atoms(n);
+        let border_vars: Vec<usize> = (0..n).filter(|&v| is_border[v]).collect();
+        if border_vars.len() > MAX_BORDER || border_vars.len() == n {
+            return None;
+        }
+        // reach[a]: the furthest atom that atom a is coupled to.
+        let mut reach: Vec<usize> = (0..atoms.len()).collect();
+        for (r, c) in hessian.pattern_entries() {
+            if is_border[r] || is_border[c] {
+                continue;
+            }
+            let (a, b) = (atom_of[r], atom_of[c]);
+            let (lo, hi) = (a.min(b), a.max(b));
+            reach[lo] = reach[lo].max(hi);
+        }
+        // Each stage holds every atom its predecessor reaches beyond it, so that couplings
+        // never skip a stage.
+        let mut stage_atoms: Vec<std::ops::Range<usize>> = Vec::new();
+        let mut start = 0;
+        let mut end = 1;
+        while start < atoms.len() {
+            stage_atoms.push(start..end);
+            let furthest = (start..end).map(|a| reach[a]).max().unwrap_or(start);
+            start = end;
+            end = (furthest + 1).max(end + 1).min(atoms.len());
+        }
+        let mut order = Vec::with_capacity(n);
+        let mut stages = Vec::with_capacity(stage_atoms.len());
+        for range in &stage_atoms {
+            let first = order.len();
+            for a in range.clone() {
+                order.extend_from_slice(&atoms[a]);
+            }
+            let size = order.len() - first;
+            if size > MAX_STAGE {
+                return None;
+            }
+            stages.push((first, size));
+        }
+        order.extend_from_slice(&border_vars);
+        let border = border_vars.len();
+        let (mut diag, mut next, mut edge) = (Vec::new(), Vec::new(), Vec::new());
+        let mut len = 0;
+        for (k, &(_, b)) in stages.iter().enumerate() {
+            diag.push(len);
+            len += b * b;
+            next.push(len);
+            len += stages.get(k + 1).map_or(0, |&(_, b1)| b1 * b);
+            edge.push(len);
+            len += border * b;
+        }
+        let corner = len;
+        len += border * border;
+        Some(Self {
+            order,
+            stages,
+            border,
+            diag,
+            next,
+            edge,
+            corner,
+            len,
+            lead: Vec::new(),
+        })
+    }
+
+    /// Position in the factor storage of the lower-triangle entry of variables at positions
+    /// `i` and `j` of `order`, or `None` if the layout has no room for it.
+    fn position(&self, i: usize, j: usize, stage_of: &[usize]) -> Option<usize> {
+        let (i, j) = (i.max(j), i.min(j));
+        let nb = self.order.len() - self.border;
+        if j >= nb {
+            let (bi, bj) = (i - nb, j - nb);
+            return Some(self.corner + bi * self.border + bj);
+        }
+        let sj = stage_of[j];
+        let (first_j, bj) = self.stages[sj];
+        let lj = j - first_j;
+        if i >= nb {
+            return Some(self.edge[sj] + (i - nb) * bj + lj);
+        }
+        let si = stage_of[i];
+        let (first_i, bi) = self.stages[si];
+        let li = i - first_i;
+        if si == sj {
+            Some(self.diag[si] + li * bi + lj)
+        } else if si == sj + 1 {
+            Some(self.next[sj] + li * bj + lj)
+        } else {
+            None
+        }
+    }
+}
+
+/// The structured interior point of one problem size and QP mode.
+pub(in crate::sqp) struct StructuredQp {
+    mode: QpMode,
+    layout: Layout,
+    /// For each entry of the Hessian's upper-triangle storage, its position in the factor.
+    map: Vec<usize>,
+    /// Factor positions of the diagonal, in `layout.order`.
+    diagonal: Vec<usize>,
+    /// The Hessian's values with the JᵀJ term of this mode, and Φ without Σ.
+    scratch: Vec<f64>,
+    base: Vec<f64>,
+    factor: Vec<f64>,
+    work: Work,
+    /// Interior-point iterations of the last solve.
+    pub(super) iterations: usize,
+}
+
+/// Vectors of one subproblem solve, in the problem's variable order.
+struct Work {
+    /// The linear term of the mode's objective.
+    q: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z_lower: Vec<f64>,
+    z_upper: Vec<f64>,
+    sigma: Vec<f64>,
+    r_dual: Vec<f64>,
+    r_primal: Vec<f64>,
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    dz_lower: Vec<f64>,
+    dz_upper: Vec<f64>,
+    rhs_x: Vec<f64>,
+    rhs_y: Vec<f64>,
+    hx: Vec<f64>,
+    jx: Vec<f64>,
+    /// Complementarity right-hand sides of the current pass, and the predictor's step.
+    comp_lower: Vec<f64>,
+    comp_upper: Vec<f64>,
+    affine_dx: Vec<f64>,
+    affine_dz_lower: Vec<f64>,
+    affine_dz_upper: Vec<f64>,
+    /// A right-hand side in factorisation order.
+    permuted: Vec<f64>,
+}
+
+impl Work {
+    /// `m` equality rows (none in penalty mode) of a Jacobian with `rows` rows.
+    fn new(n: usize, m: usize, rows: usize) -> Self {
+        let v = |len| vec![0.0; len];
+        Self {
+            q: v(n),
+            x: v(n),
+            y: v(m),
+            z_lower: v(n),
+            z_upper: v(n),
+            sigma: v(n),
+            r_dual: v(n),
+            r_primal: v(m),
+            dx: v(n),
+            dy: v(m),
+            dz_lower: v(n),
+            dz_upper: v(n),
+            rhs_x: v(n),
+            rhs_y: v(m),
+            hx: v(n),
+            jx: v(rows),
+            comp_lower: v(n),
+            comp_upper: v(n),
+            affine_dx: v(n),
+            affine_dz_lower: v(n),
+            affine_dz_upper: v(n),
+            permuted: v(n),
+        }
+    }
+}
+
+impl StructuredQp {
+    /// `None` when the problem's structure does not fit (see [`Layout::new`]); clarabel then
+    /// solves its QPs.
+    pub(in crate::sqp) fn new(n: usize, m: usize, hessian: &Hessian, mode: QpMode) -> Option<Self> {
+        debug_assert!(mode != QpMode::Elastic, "elastic QPs are clarabel's");
+        let layout = Layout::new(n, hessian)?;
+        let nb = n - layout.border;
+        let mut position_of = vec![0; n];
+        for (p, &v) in layout.order.iter().enumerate() {
+            position_of[v] = p;
+        }
+        let mut stage_of = vec![0; nb];
+        for (k, &(first, size)) in layout.stages.iter().enumerate() {
+            stage_of[first..first + size].fill(k);
+        }
+        let map = hessian
+            .pattern_entries()
+            .map(|(r, c)| layout.position(position_of[r], position_of[c], &stage_of))
+            .collect::<Option<Vec<usize>>>()?;
+        let diagonal = (0..n)
+            .map(|p| layout.position(p, p, &stage_of))
+            .collect::<Option<Vec<usize>>>()?;
+        let mut layout = layout;
+        layout.lead = layout.stages.iter().map(|&(_, b)| b).collect();
+        for (r, c) in hessian.pattern_entries() {
+            let (i, j) = (position_of[r], position_of[c]);
+            let (i, j) = (i.max(j), i.min(j));
+            if i < nb && stage_of[i] == stage_of[j] + 1 {
+                let k = stage_of[j];
+                layout.lead[k] = layout.lead[k].min(j - layout.stages[k].0);
+            }
+        }
+        let storage = layout.len;
+        tracing::debug!(
+            ?mode,
+            stages = ?layout.stages.iter().map(|s| s.1).collect::<Vec<_>>(),
+            border = layout.border,
+            storage,
+            "structured qp"
+        );
+        Some(Self {
+            mode,
+            layout,
+            map,
+            diagonal,
+            scratch: vec![0.0; hessian.values.len()],
+            base: vec![0.0; storage],
+            factor: vec![0.0; storage],
+            work: Work::new(n, if mode == QpMode::Plain { m } else { 0 }, m),
+            iterations: 0,
+        })
+    }
+
+    /// Φ = base + diag(σ + ε), factorised in place; false if not positive definite.
+    fn factorise(&mut self) -> bool {
+        self.factor.copy_from_slice(&self.base);
+        for (p, &v) in self.layout.order.iter().enumerate() {
+            self.factor[self.diagonal[p]] += self.work.sigma[v] + PRIMAL_REGULARIZATION;
+        }
+        let l = &self.layout;
+        let f = &mut self.factor;
+        let nb = l.border;
+        for k in 0..l.stages.len() {
+            let b = l.stages[k].1;
+            let (head, tail) = f.split_at_mut(l.next[k]);
+            let d = &mut head[l.diag[k]..l.diag[k] + b * b];
+            if !cholesky(d, b) {
+                return false;
+            }
+            let e_len = nb * b;
+            let (c, rest) = tail.split_at_mut(l.edge[k] - l.next[k]);
+            let e = &mut rest[..e_len];
+            solve_rows(d, b, e, nb, 0);
+            let lead = l.lead[k];
+            solve_rows(d, b, c, c.len() / b, lead);
+            if let Some(&(_, b1)) = l.stages.get(k + 1) {
+                // D_{k+1} −= C_k C_kᵀ, E_{k+1} −= E_k C_kᵀ, F −= E_k E_kᵀ.
+                let (before, after) = rest.split_at_mut(l.diag[k + 1] - l.edge[k]);
+                let e = &before[..e_len];
+                let d1 = &mut after[..b1 * b1];
+                subtract_products(d1, b1, (c, c), b, lead, true);
+                let e1 = l.edge[k + 1] - l.diag[k + 1];
+                let e1 = &mut after[e1..e1 + nb * b1];
+                subtract_products(e1, nb, (e, c), b, lead, false);
+                let corner = l.corner - l.diag[k + 1];
+                subtract_products(&mut after[corner..corner + nb * nb], nb, (e, e), b, 0, true);
+            } else {
+                let corner = l.corner - l.edge[k];
+                let (e, fc) = rest.split_at_mut(corner);
+                let e = &e[..e_len];
+                subtract_products(&mut fc[..nb * nb], nb, (e, e), b, 0, true);
+            }
+        }
+        cholesky(&mut f[l.corner..l.corner + nb * nb], nb)
+    }
+
+    /// `v ← Φ⁻¹ v` with the factor, `v` in factorisation order.
+    fn substitute(&self, v: &mut [f64]) {
+        let l = &self.layout;
+        let f = &self.factor;
+        let nb = l.border;
+        let border_at = l.order.len() - nb;
+        let stages = l.stages.len();
+        for k in 0..stages {
+            let (first, b) = l.stages[k];
+            if k > 0 {
+                let (prev, pb) = l.stages[k - 1];
+                let c = &f[l.next[k - 1]..l.next[k - 1] + b * pb];
+                let (done, rest) = v.split_at_mut(first);
+                multiply_subtract(&mut rest[..b], c, &done[prev..prev + pb], pb);
+            }
+            forward(&f[l.diag[k]..], b, &mut v[first..first + b], 0);
+            let e = &f[l.edge[k]..l.edge[k] + nb * b];
+            let (head, border) = v.split_at_mut(border_at);
+            multiply_subtract(border, e, &head[first..first + b], b);
+        }
+        let corner = &f[l.corner..l.corner + nb * nb];
+        forward(corner, nb, &mut v[border_at..], 0);
+        backward(corner, nb, &mut v[border_at..]);
+        for k in (0..stages).rev() {
+            let (first, b) = l.stages[k];
+            let (head, tail) = v.split_at_mut(first + b);
+            let own = &mut head[first..];
+            let e = &f[l.edge[k]..l.edge[k] + nb * b];
+            transpose_multiply_subtract(own, e, &tail[tail.len() - nb..], b);
+            if let Some(&(_, b1)) = l.stages.get(k + 1) {
+                let c = &f[l.next[k]..l.next[k] + b1 * b];
+                transpose_multiply_subtract(own, c, &tail[..b1], b);
+            }
+            backward(&f[l.diag[k]..], b, own);
+        }
+    }
+}
+
+/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused).
+fn cholesky(a: &mut [f64], n: usize) -> bool {
+    for i in 0..n {
+        let (above, rest) = a.split_at_mut(i * n);
+        let row = &mut rest[..n];
+        for j in 0..i {
+            let other = &above[j * n..j * n + j + 1];
+            let sum = row[j] - dot(&row[..j], &other[..j]);
+            row[j] = sum / other[j];
+        }
+        let sum = row[i] - dot(&row[..i], &row[..i]);
+        if !(sum > 0.0 && sum.is_finite()) {
+            return false;
+        }
+        row[i] = sum.sqrt();
+    }
+    true
+}
+
+/// `v ← L⁻¹ v` for the lower factor `l` (row-major, leading dimension n), where the first
+/// `from` entries of v are zero (and stay so).
+fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+    for i in from..n {
+        let row = &l[i * n..i * n + i + 1];
+        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) / row[i];
+    }
+}
+
+/// `v ← L⁻ᵀ v`, by rows of L: once x_i is known, its terms leave the equations above it.
+fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+    for i in (0..n).rev() {
+        let row = &l[i * n..i * n + i + 1];
+        let x = v[i] / row[i];
+        v[i] = x;
+        for (vk, lk) in v[..i].iter_mut().zip(&row[..i]) {
+            *vk -= lk * x;
+        }
+    }
+}
+
+/// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
+fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    for r in 0..rows {
+        forward(l, n, &mut x[r * n..(r + 1) * n], from);
+    }
+}
+
+/// `T −= A Bᵀ` for row-major `A` (t_rows × inner) and `B` (cols × inner) whose first `from`
+/// columns are zero, T having t_rows rows of `T.len() / t_rows` columns; only the lower
+/// triangle when `lower`.
+fn subtract_products(
+    t: &mut [f64],
+    t_rows: usize,
+    (a, b): (&[f64], &[f64]),
+    inner: usize,
+    from: usize,
+    lower: bool,
+) {
+    if t_rows == 0 || inner == 0 {
+        return;
+    }
+    let cols = t.len() / t_rows;
+    for i in 0..t_rows {
+        let ai = &a[i * inner + from..(i + 1) * inner];
+        let last = if lower { i + 1 } else { cols };
+        for (j, tij) in t[i * cols..i * cols + last].iter_mut().enumerate() {
+            *tij -= dot(ai, &b[j * inner + from..(j + 1) * inner]);
+        }
+    }
+}
+
+/// `y −= A x` for row-major A (y.len() × cols).
+fn multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+    for (i, yi) in y.iter_mut().enumerate() {
+        *yi -= a[i * cols..(i + 1) * cols]
+            .iter()
+            .zip(x)
+            .map(|(a, x)| a * x)
+            .sum::<f64>();
+    }
+}
+
+/// `y −= Aᵀ x` for row-major A (x.len() × cols), cols = y.len().
+fn transpose_multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+    for (r, xr) in x.iter().enumerate() {
+        for (yi, a) in y.iter_mut().zip(&a[r * cols..(r + 1) * cols]) {
+            *yi -= a * xr;
+        }
+    }
+}
+
+fn norm_inf(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+impl StructuredQp {
+    /// `hx = H x` with H the mode's Hessian (the penalty's wJᵀJ included), `jx = J x`.
+    fn multiply(&mut self, qp: &Subproblem<'_>) {
+        let w = &mut self.work;
+        let x = &w.x;
+        w.hx.fill(0.0);
+        qp.hessian.multiply(x, &mut w.hx);
+        w.jx.fill(0.0);
+        for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+            w.jx[r] += v * x[c];
+        }
+        if self.mode == QpMode::Penalty {
+            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                w.hx[c] += qp.weight * v * w.jx[r];
+            }
+        }
+    }
+
+    /// Solve the regularised Newton system `[H + Σ + εI, Jᵀ; J, −δI] (dx, dy) = (rhs_x,
+    /// rhs_y)` through Φ. The regularisation only perturbs the direction: the residuals of
+    /// every iterate are the exact ones, so the QP's solution is not. Measured on 50 QOC
+    /// samples, iterative refinement against the unregularised system changed no SQP or
+    /// interior-point iteration count and cost 40% of the time.
+    fn newton_solve(&mut self, qp: &Subproblem<'_>) {
+        let plain = self.mode == QpMode::Plain;
+        let w = &mut self.work;
+        w.dx.copy_from_slice(&w.rhs_x);
+        if plain {
+            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                w.dx[c] += v * w.rhs_y[r] / DUAL_REGULARIZATION;
+            }
+        }
+        for (p, &v) in self.layout.order.iter().enumerate() {
+            w.permuted[p] = w.dx[v];
+        }
+        let mut permuted = std::mem::take(&mut self.work.permuted);
+        self.substitute(&mut permuted);
+        let w = &mut self.work;
+        for (p, &v) in self.layout.order.iter().enumerate() {
+            w.dx[v] = permuted[p];
+        }
+        w.permuted = permuted;
+        if plain {
+            w.dy.iter_mut().zip(&w.rhs_y).for_each(|(y, r)| *y = -r);
+            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                w.dy[r] += v * w.dx[c];
+            }
+            w.dy.iter_mut().for_each(|y| *y /= DUAL_REGULARIZATION);
+        }
+    }
+}
+
+impl QpSolver for StructuredQp {
+    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, SqpStatus> {
+        let plain = self.mode == QpMode::Plain;
+        let (lo, hi) = (qp.lower, qp.upper);
+        let n = lo.len();
+        // Φ without Σ: the Hessian, the mode's JᵀJ, scattered into the stage blocks.
+        self.scratch.copy_from_slice(&qp.hessian.values);
+        let jtj_weight = if plain {
+            1.0 / DUAL_REGULARIZATION
+        } else {
+            qp.weight
+        };
+        qp.hessian.add_jtj(&mut self.scratch, qp.jac, jtj_weight);
+        self.base.fill(0.0);
+        for (&pos, v) in self.map.iter().zip(&self.scratch) {
+            self.base[pos] += v;
+        }
+        // The linear term: q, plus wJᵀc in penalty mode.
+        let mut q = std::mem::take(&mut self.work.q);
+        q.copy_from_slice(qp.q);
+        if !plain {
+            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                q[c] += qp.weight * v * qp.c[r];
+            }
+        }
+        let q_scale = norm_inf(&q).max(1.0);
+        let c_scale = norm_inf(qp.c).max(1.0);
+        let w = &mut self.work;
+        let mut bounds = 0usize;
+        for i in 0..n {
+            if lo[i] >= hi[i] || lo[i].is_nan() || hi[i].is_nan() {
+                return Err(SqpStatus::QpFailure);
+            }
+            // Start at the SQP's current point where it lies well inside the box.
+            let margin = (0.25 * (hi[i] - lo[i])).min(1.0);
+            w.x[i] = 0.0_f64.clamp(lo[i] + margin, hi[i] - margin);
+            bounds += lo[i].is_finite() as usize + hi[i].is_finite() as usize;
+        }
+        // Bound multipliers that balance the gradient at the start, as far as a bounded side
+        // can: a start with unit multipliers against gradients in the hundreds takes steps of
+        // 1% for its first iterations.
+        self.multiply(qp);
+        let w = &mut self.work;
+        for i in 0..n {
+            let g = w.hx[i] + q[i];
+            let (has_lower, has_upper) = (lo[i].is_finite(), hi[i].is_finite());
+            let push_down = g > 0.0;
+            w.z_lower[i] = match (has_lower, push_down || !has_upper) {
+                (false, _) => 0.0,
+                (true, true) => 1.0 + g.max(0.0),
+                (true, false) => 1.0,
+            };
+            w.z_upper[i] = match (has_upper, !push_down || !has_lower) {
+                (false, _) => 0.0,
+                (true, true) => 1.0 + (-g).max(0.0),
+                (true, false) => 1.0,
+            };
+        }
+        w.y.fill(0.0);
+        let bounds = bounds.max(1) as f64;
+        let mut iterations = 0;
+        let mut converged = false;
+        let mut history = [f64::INFINITY; STALL_WINDOW];
+        while iterations < settings.qp_max_iterations as usize {
+            // Residuals at the current point.
+            self.multiply(qp);
+            let w = &mut self.work;
+            let mut gap = 0.0;
+            for i in 0..n {
+                w.r_dual[i] = w.hx[i] + q[i] - w.z_lower[i] + w.z_upper[i];
+                if lo[i].is_finite() {
+                    gap += (w.x[i] - lo[i]) * w.z_lower[i];
+                }
+                if hi[i].is_finite() {
+                    gap += (hi[i] - w.x[i]) * w.z_upper[i];
+                }
+            }
+            if plain {
+                for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                    w.r_dual[c] += v * w.y[r];
+                }
+                for i in 0..w.r_primal.len() {
+                    w.r_primal[i] = w.jx[i] + qp.c[i];
+                }
+            }
+            let objective = 0.5 * dot(&w.x, &w.hx) + dot(&q, &w.x);
+            let mu = gap / bounds;
+            if norm_inf(&w.r_primal) <= qp.tol * c_scale
+                && norm_inf(&w.r_dual) <= qp.tol * q_scale
+                && gap <= qp.tol * objective.abs().max(1.0)
+            {
+                converged = true;
+                break;
+            }
+            if !(gap.is_finite() && norm_inf(&w.y) < 1e14) {
+                break;
+            }
+            // Each Newton step cuts the linear constraints' residual by its step length, so a
+            // residual that has stopped falling is, as a rule, a box that the linearisation
+            // misses. This interior point cannot prove it: clarabel decides.
+            let primal = norm_inf(&w.r_primal);
+            history[iterations % STALL_WINDOW] = primal;
+            if plain
+                && iterations >= STALL_START
+                && primal > STALL_PROGRESS * history[(iterations + 1) % STALL_WINDOW]
+            {
+                break;
+            }
+            iterations += 1;
+            for i in 0..n {
+                w.sigma[i] = 0.0;
+                if lo[i].is_finite() {
+                    w.sigma[i] += w.z_lower[i] / (w.x[i] - lo[i]);
+                }
+                if hi[i].is_finite() {
+                    w.sigma[i] += w.z_upper[i] / (hi[i] - w.x[i]);
+                }
+            }
+            if !self.factorise() {
+                break;
+            }
+            // Predictor (centring target 0), then Mehrotra's corrector with the same factor:
+            // its target σμ from the predictor's progress and its second-order term.
+            let mut target = 0.0;
+            let mut alpha = 0.0;
+            for pass in 0..2 {
+                let corrector = pass == 1;
+                let w = &mut self.work;
+                for i in 0..n {
+                    let mut rhs = -w.r_dual[i];
+                    if lo[i].is_finite() {
+                        let s = w.x[i] - lo[i];
+                        let second = if corrector {
+                            w.affine_dx[i] * w.affine_dz_lower[i]
+                        } else {
+                            0.0
+                        };
+                        w.comp_lower[i] = target - s * w.z_lower[i] - second;
+                        rhs += w.comp_lower[i] / s;
+                    }
+                    if hi[i].is_finite() {
+                        let s = hi[i] - w.x[i];
+                        let second = if corrector {
+                            -w.affine_dx[i] * w.affine_dz_upper[i]
+                        } else {
+                            0.0
+                        };
+                        w.comp_upper[i] = target - s * w.z_upper[i] - second;
+                        rhs -= w.comp_upper[i] / s;
+                    }
+                    w.rhs_x[i] = rhs;
+                }
+                for i in 0..w.rhs_y.len() {
+                    w.rhs_y[i] = -w.r_primal[i];
+                }
+                self.newton_solve(qp);
+                let w = &mut self.work;
+                for i in 0..n {
+                    w.dz_lower[i] = if lo[i].is_finite() {
+                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) / (w.x[i] - lo[i])
+                    } else {
+                        0.0
+                    };
+                    w.dz_upper[i] = if hi[i].is_finite() {
+                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) / (hi[i] - w.x[i])
+                    } else {
+                        0.0
+                    };
+                }
+                alpha = step_to_boundary(w, lo, hi);
+                if !corrector {
+                    let mut gap_affine = 0.0;
+                    for i in 0..n {
+                        if lo[i].is_finite() {
+                            gap_affine += (w.x[i] + alpha * w.dx[i] - lo[i])
+                                * (w.z_lower[i] + alpha * w.dz_lower[i]);
+                        }
+                        if hi[i].is_finite() {
+                            gap_affine += (hi[i] - w.x[i] - alpha * w.dx[i])
+                                * (w.z_upper[i] + alpha * w.dz_upper[i]);
+                        }
+                    }
+                    target = (gap_affine / gap).clamp(0.0, 1.0).powi(3) * mu;
+                    w.affine_dx.copy_from_slice(&w.dx);
+                    w.affine_dz_lower.copy_from_slice(&w.dz_lower);
+                    w.affine_dz_upper.copy_from_slice(&w.dz_upper);
+                }
+            }
+            let w = &mut self.work;
+            let alpha = (STEP_FRACTION * alpha).min(1.0);
+            for i in 0..n {
+                w.x[i] += alpha * w.dx[i];
+                w.z_lower[i] += alpha * w.dz_lower[i];
+                w.z_upper[i] += alpha * w.dz_upper[i];
+            }
+            for (y, dy) in w.y.iter_mut().zip(&w.dy) {
+                *y += alpha * dy;
+            }
+        }
+        self.work.q = q;
+        self.iterations = iterations;
+        tracing::trace!(?self.mode, iterations, converged, "structured qp solve");
+        if !converged {
+            return Err(SqpStatus::QpFailure);
+        }
+        let w = &self.work;
+        let d = w.x.clone();
+        let nu: Vec<f64> = (0..n).map(|i| w.z_upper[i] - w.z_lower[i]).collect();
+        let lambda = if plain {
+            w.y.clone()
+        } else {
+            penalty_multipliers(qp, &d)
+        };
+        Ok(QpStep {
+            d,
+            lambda,
+            nu,
+            elastic: !plain,
+            iterations,
+        })
+    }
+}
+
+/// Largest step in (0, 1] along (dx, dz) that keeps the slacks and bound multipliers positive.
+fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
+    let mut alpha: f64 = 1.0;
+    let mut limit = |value: f64, change: f64| {
+        if change < 0.0 {
+            alpha = alpha.min(-value / change);
+        }
+    };
+    for i in 0..lo.len() {
+        if lo[i].is_finite() {
+            limit(w.x[i] - lo[i], w.dx[i]);
+            limit(w.z_lower[i], w.dz_lower[i]);
+        }
+        if hi[i].is_finite() {
+            limit(hi[i] - w.x[i], -w.dx[i]);
+            limit(w.z_upper[i], w.dz_upper[i]);
+        }
+    }
+    alpha
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(a, b)| a * b).sum()
+}
