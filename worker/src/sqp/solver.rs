@@ -129,7 +129,8 @@ fn solve_counting(
                 rho_augmentation,
                 settings.min_curvature + delta_try,
             );
-            if hessian.is_positive_definite() {
+            let definite = qp.is_positive_definite(&hessian, settings);
+            if definite.unwrap_or_else(|| hessian.is_positive_definite()) {
                 break;
             }
             if rho_augmentation < settings.augmentation_max {

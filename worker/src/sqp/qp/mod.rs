@@ -5,7 +5,8 @@
 //! three forms ([`QpMode`]). [`QpBackend::Structured`] solves the plain and penalty forms with
 //! [`structured::StructuredQp`]; clarabel ([`clarabel::ClarabelQp`]) solves the elastic form,
 //! every form of a problem whose structure the structured backend declines, and any QP on
-//! which the structured backend fails (it takes a stalled primal residual for a sign of an infeasible QP, which only clarabel can prove).
+//! which the structured backend fails (a stalled primal residual it reports as an infeasible QP: not a proof, but measured, it
+//! costs fewer SQP iterations than it saves clarabel solves).
 
 pub(super) mod clarabel;
 pub(super) mod structured;
@@ -85,6 +86,23 @@ impl Backends {
         }
     }
 
+    /// Whether the Hessian is positive definite, by the structured factorisation when the
+    /// settings choose that backend and the problem has its structure; `None` otherwise.
+    pub(super) fn is_positive_definite(
+        &mut self,
+        hessian: &Hessian,
+        settings: &SqpSettings,
+    ) -> Option<bool> {
+        if settings.qp_backend != QpBackend::Structured || self.mode == QpMode::Elastic {
+            return None;
+        }
+        let (n, m, mode) = (self.n, self.m, self.mode);
+        self.structured
+            .get_or_insert_with(|| structured::StructuredQp::new(n, m, hessian, mode))
+            .as_mut()
+            .map(|solver| solver.is_positive_definite(hessian))
+    }
+
     /// Solve with the backend `settings` chooses; `fallbacks` counts the QPs handed from the
     /// structured backend to clarabel.
     pub(super) fn solve(
@@ -101,11 +119,11 @@ impl Backends {
                 .get_or_insert_with(|| structured::StructuredQp::new(n, m, qp.hessian, mode));
             if let Some(solver) = structured {
                 match solver.solve(qp, settings) {
-                    Ok(step) => return Ok(step),
-                    Err(_) => {
+                    Err(SqpStatus::QpFailure) => {
                         *fallbacks += 1;
                         spent = Some(solver.iterations);
                     }
+                    solved_or_infeasible => return solved_or_infeasible,
                 }
             }
         }

@@ -286,6 +286,17 @@ impl StructuredQp {
         })
     }
 
+    /// Whether the Hessian alone is positive definite, by the stage factorisation (far cheaper
+    /// than a profile Cholesky over the arrow).
+    pub(super) fn is_positive_definite(&mut self, hessian: &Hessian) -> bool {
+        self.base.fill(0.0);
+        for (&pos, v) in self.map.iter().zip(&hessian.values) {
+            self.base[pos] += v;
+        }
+        self.work.sigma.fill(0.0);
+        self.factorise()
+    }
+
     /// Φ = base + diag(σ + ε), factorised in place; false if not positive definite.
     fn factorise(&mut self) -> bool {
         self.factor.copy_from_slice(&self.base);
@@ -577,6 +588,7 @@ impl QpSolver for StructuredQp {
         let mut iterations = 0;
         let mut converged = false;
         let mut history = [f64::INFINITY; STALL_WINDOW];
+        let mut stalled = false;
         while iterations < settings.qp_max_iterations as usize {
             // Residuals at the current point.
             self.multiply(qp);
@@ -612,14 +624,16 @@ impl QpSolver for StructuredQp {
                 break;
             }
             // Each Newton step cuts the linear constraints' residual by its step length, so a
-            // residual that has stopped falling is, as a rule, a box that the linearisation
-            // misses. This interior point cannot prove it: clarabel decides.
+            // residual that has stopped falling is a box that the linearisation misses. Not a
+            // proof: a feasible QP taken for infeasible costs the SQP a restoration step in
+            // place of a plain one, no more (see `qp` for the measured trade).
             let primal = norm_inf(&w.r_primal);
             history[iterations % STALL_WINDOW] = primal;
             if plain
                 && iterations >= STALL_START
                 && primal > STALL_PROGRESS * history[(iterations + 1) % STALL_WINDOW]
             {
+                stalled = true;
                 break;
             }
             iterations += 1;
@@ -716,6 +730,9 @@ impl QpSolver for StructuredQp {
         self.work.q = q;
         self.iterations = iterations;
         tracing::trace!(?self.mode, iterations, converged, "structured qp solve");
+        if stalled {
+            return Err(SqpStatus::Infeasible);
+        }
         if !converged {
             return Err(SqpStatus::QpFailure);
         }
@@ -758,6 +775,23 @@ fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
     alpha
 }
 
+/// Four partial sums: the dense kernels' dot products are 7 to 14 long, and one running sum
+/// serialises them on the adder's latency.
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(a, b)| a * b).sum()
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    let mut s = [0.0; 4];
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
 }
