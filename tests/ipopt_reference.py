@@ -20,6 +20,11 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
     tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective qoc
     tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective toc
 
+bench gives IPOPT its best start by default (--guess best): each case is solved from both
+final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
+counts (its time alone, not the two together). It prints the worker/IPOPT ratio of the median
+times next to both solvers' iteration counts and J agreement.
+
 The NLP (paper eq. 2, Tables 2 and 3):
   * state [x, vx, z, vz, theta], control [F, omega],
     xdot = [vx, F/m sin(theta) - beta vx, vz, F/m cos(theta) - g - beta vz, omega].
@@ -180,7 +185,8 @@ class Transcription:
         lower[-1], upper[-1] = T_MIN, T_MAX
         self.lbw, self.ubw = lower, upper
 
-    def initial_guess(self, x0, target):
+    def initial_guess(self, x0, target, fixed_t=None):
+        """The straight line; T from the distance, or `fixed_t` seconds when given."""
         x0, target = np.asarray(x0, float), np.asarray(target, float)
         w = np.empty(self.nw)
         for j in range(self.points):
@@ -191,7 +197,7 @@ class Transcription:
             w[base + 6] = 0.0
         dpos = math.hypot(x0[0] - target[0], x0[2] - target[2])
         dvel = math.hypot(x0[1] - target[1], x0[3] - target[3])
-        w[-1] = 1.0 + 0.15 * dpos + 0.1 * dvel
+        w[-1] = 1.0 + 0.15 * dpos + 0.1 * dvel if fixed_t is None else fixed_t
         return np.clip(w, self.lbw, self.ubw)
 
     def pack(self, x, u, big_t):
@@ -230,9 +236,9 @@ class Transcription:
         return {"status": "converged" if status == "Solve_Succeeded" else status, "J": cost,
                 "iterations": stats["iter_count"]}
 
-    def solve(self, objective, x0, target):
+    def solve(self, objective, x0, target, fixed_t=None):
         p = np.concatenate([x0, target])
-        w0 = self.initial_guess(x0, target)
+        w0 = self.initial_guess(x0, target, fixed_t)
         stages = ["qoc"] if objective == "qoc" else ["toc1", "toc2"]
         total_s, iterations, stage_status = 0.0, 0, []
         w = w0
@@ -445,6 +451,20 @@ def timing_line(name, times, converged, n):
             f"max {max(times):8.2f} ms")
 
 
+# The final-time guesses IPOPT is given in bench: the distance-based one (as the worker's)
+# and a fixed 3 s (issue 14: about 15 instead of 43 iterations on QOC).
+GUESSES = {"distance": None, "fixed-3s": 3.0}
+
+
+def ipopt_best(tr, objective, x0, target, guess):
+    """IPOPT from the guess named, or with --guess best from both, keeping the faster run
+    among the converged ones (the peer at its best, case by case)."""
+    names = list(GUESSES) if guess == "best" else [guess]
+    runs = [dict(tr.solve(objective, x0, target, GUESSES[name]), guess=name) for name in names]
+    converged = [r for r in runs if r["status"] == "converged"]
+    return min(converged or runs, key=lambda r: r["solve_ms"])
+
+
 def cmd_bench(args):
     worker = find_worker(args.worker)
     tr = Transcription(args.nodes)
@@ -456,7 +476,7 @@ def cmd_bench(args):
     for start in range(0, args.n, args.chunk):
         chunk = cases[start : start + args.chunk]
         rows += worker_solve(worker, args.objective, chunk, args.nodes, target)
-        refs += [tr.solve(args.objective, x0, target) for x0 in chunk]
+        refs += [ipopt_best(tr, args.objective, x0, target, args.guess) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
     r_ms = [r["solve_ms"] for r in refs]
@@ -464,21 +484,36 @@ def cmd_bench(args):
     r_conv = sum(r["status"] == "converged" for r in refs)
     print(f"bench {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
           f"one thread each, alternating in chunks of {args.chunk}, worker {worker}")
+    chosen = {name: sum(r["guess"] == name for r in refs) for name in GUESSES}
+    print(f"IPOPT's guess: {args.guess} (" + ", ".join(f"{k} {v}" for k, v in chosen.items()) + ")")
     print(timing_line("worker", w_ms, w_conv, args.n))
     if all("attempts" in r for r in rows):
         first = sum(r["status"] == "converged" and r["attempts"] == 1 for r in rows)
         print(f"         converged on the first try {first}/{args.n} ({100 * first / args.n:.1f}%)")
     print(timing_line("ipopt", r_ms, r_conv, args.n))
-    print(f"speed ratio ipopt/worker: median {statistics.median(r_ms) / statistics.median(w_ms):.2f}x, "
-          f"p90 {percentile(r_ms, 90) / percentile(w_ms, 90):.2f}x, "
-          f"max {max(r_ms) / max(w_ms):.2f}x")
+    print(f"time ratio worker/ipopt: median {statistics.median(w_ms) / statistics.median(r_ms):.3f} "
+          f"(target <= 0.333), p90 {percentile(w_ms, 90) / percentile(r_ms, 90):.3f}")
+    w_it = [r["iterations"] for r in rows]
+    r_it = [r["iterations"] for r in refs]
+    print(f"iterations (worker SQP, all stages and rungs | ipopt, all stages): "
+          f"mean {statistics.mean(w_it):.1f} | {statistics.mean(r_it):.1f}, "
+          f"median {statistics.median(w_it):.1f} | {statistics.median(r_it):.1f}")
+    both = [(w, r) for w, r in zip(rows, refs)
+            if w["status"] == "converged" and r["status"] == "converged"]
+    if both:
+        rel = [(w["J"] - r["J"]) / abs(r["J"]) for w, r in both]
+        rel_t = [abs(w["T"] - r["T"]) / abs(r["T"]) for w, r in both]
+        print(f"J over both-converged ({len(both)}): worker no worse than ipopt (dJ/J <= 1e-6) "
+              f"{sum(d <= 1e-6 for d in rel)}/{len(both)} "
+              f"({100 * sum(d <= 1e-6 for d in rel) / len(both):.1f}%), "
+              f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
+              f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
+              f"dJ/J min {min(rel):.2e} max {max(rel):.2e}")
     for name, results in (("worker", rows), ("ipopt", refs)):
         for i, r in enumerate(results):
             if r["status"] != "converged":
                 print(f"  not converged, {name}: case {i} x0 {np.round(cases[i], 4).tolist()} "
                       f"status {r['status']}" + (f" stages {r['stages']}" if "stages" in r else ""))
-    print(f"mean iterations: worker {statistics.mean(r['iterations'] for r in rows):.1f}, "
-          f"ipopt {statistics.mean(r['iterations'] for r in refs):.1f}")
     return 0
 
 
@@ -512,6 +547,9 @@ def main():
     common(bench, True)
     bench.add_argument("--chunk", type=int, default=10,
                        help="cases per alternation between worker and IPOPT (default 10)")
+    bench.add_argument("--guess", choices=["best", *GUESSES], default="best",
+                       help="IPOPT's final-time guess: distance-based, a fixed 3 s, or best "
+                            "(both, keeping the faster converged run case by case; default)")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")
