@@ -297,14 +297,15 @@ def worker_sample(worker, n, seed):
     return cases
 
 
-def worker_solve(worker, objective, cases, nodes, target):
+def worker_solve(worker, objective, cases, nodes, target, qp="structured"):
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump(cases.tolist(), f)
         path = f.name
     try:
         proc = subprocess.run(
             [str(worker), "solve", "--objective", objective, "--cases", path, "--json",
-             "--nodes", str(nodes), "--target", ",".join(repr(float(v)) for v in target)],
+             "--nodes", str(nodes), "--target", ",".join(repr(float(v)) for v in target),
+             "--qp", qp],
             capture_output=True, text=True,
         )
     finally:
@@ -475,7 +476,7 @@ def cmd_bench(args):
     rows, refs = [], []
     for start in range(0, args.n, args.chunk):
         chunk = cases[start : start + args.chunk]
-        rows += worker_solve(worker, args.objective, chunk, args.nodes, target)
+        rows += worker_solve(worker, args.objective, chunk, args.nodes, target, args.qp)
         refs += [ipopt_best(tr, args.objective, x0, target, args.guess) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
@@ -483,7 +484,7 @@ def cmd_bench(args):
     w_conv = sum(r["status"] == "converged" for r in rows)
     r_conv = sum(r["status"] == "converged" for r in refs)
     print(f"bench {args.objective}: n = {args.n}, seed = {args.seed}, K = {args.nodes}, "
-          f"one thread each, alternating in chunks of {args.chunk}, worker {worker}")
+          f"one thread each, alternating in chunks of {args.chunk}, worker {worker} --qp {args.qp}")
     chosen = {name: sum(r["guess"] == name for r in refs) for name in GUESSES}
     print(f"IPOPT's guess: {args.guess} (" + ", ".join(f"{k} {v}" for k, v in chosen.items()) + ")")
     print(timing_line("worker", w_ms, w_conv, args.n))
@@ -550,6 +551,8 @@ def main():
     bench.add_argument("--guess", choices=["best", *GUESSES], default="best",
                        help="IPOPT's final-time guess: distance-based, a fixed 3 s, or best "
                             "(both, keeping the faster converged run case by case; default)")
+    bench.add_argument("--qp", choices=["structured", "clarabel"], default="structured",
+                       help="the worker's QP backend (default structured)")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")

@@ -6,7 +6,7 @@
 use std::str::FromStr;
 use worker::dynamics::NX;
 use worker::ocp::{self, Objective, OcpSettings};
-use worker::sqp::SqpSettings;
+use worker::sqp::{QpBackend, SqpSettings};
 use worker::state_space::StateSpace;
 
 fn env<T: FromStr>(name: &str, default: T) -> T {
@@ -46,6 +46,12 @@ fn main() {
     let seed = env("LAB_SEED", 0u64);
     let ladder = env("LAB_LADDER", true);
     let verbose = env("LAB_VERBOSE", false);
+    // One line per case, `J T status`, for comparing J with a reference solver case by case.
+    let per_case_j = env("LAB_PRINT_J", false);
+    let backend = match env("LAB_QP", "structured".to_string()).as_str() {
+        "clarabel" => QpBackend::Clarabel,
+        _ => QpBackend::Structured,
+    };
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
@@ -59,12 +65,15 @@ fn main() {
             s1.max_iterations = env("LAB_S1_MAX", s1.max_iterations);
             s1.tol_feasibility = env("LAB_S1_FEAS", s1.tol_feasibility);
             s1.tol_stationarity = env("LAB_S1_STAT", s1.tol_stationarity);
+            s1.tol_complementarity = env("LAB_S1_COMP", s1.tol_complementarity);
+            s1.restoration_penalty = env("LAB_S1_PENALTY", s1.restoration_penalty);
             s1
         },
         retry_ladder: ladder,
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
         ..defaults
-    };
+    }
+    .with_qp_backend(backend);
     let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
         Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
         Err(_) => StateSpace::paper().sample(seed, n),
@@ -79,6 +88,9 @@ fn main() {
         qp_its += s.qp_iterations;
         ms.push(s.solve_ms);
         per_case.push(s.iterations);
+        if per_case_j {
+            println!("J {:.10} {:.10} {:?}", s.cost, s.final_time, s.status);
+        }
         if s.converged() {
             any += 1;
             if s.attempts == 1 {

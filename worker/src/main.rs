@@ -47,6 +47,9 @@ enum Command {
         /// Solver threads (cases are solved in parallel, printed in input order).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// QP backend of every SQP iteration.
+        #[arg(long, default_value = "structured", value_parser = ["structured", "clarabel"])]
+        qp: String,
     },
     /// Solve N uniform samples on one thread and print convergence and timing.
     Bench {
@@ -75,6 +78,15 @@ enum Command {
 
 fn parse_objective(s: &str) -> Result<Objective, String> {
     s.parse().map_err(|e: worker::WorkerError| e.to_string())
+}
+
+/// A `--qp` value that clap has already checked.
+fn backend(name: &str) -> QpBackend {
+    if name == "clarabel" {
+        QpBackend::Clarabel
+    } else {
+        QpBackend::Structured
+    }
 }
 
 fn settings(nodes: usize) -> anyhow::Result<OcpSettings> {
@@ -111,8 +123,9 @@ fn main() -> anyhow::Result<()> {
             nodes,
             json,
             threads,
+            qp,
         } => {
-            let settings = settings(nodes)?;
+            let settings = settings(nodes)?.with_qp_backend(backend(&qp));
             let target = cli::parse_state(&target, "--target")?;
             let cases = match (x0, cases) {
                 (Some(x0), _) => vec![cli::Case {
@@ -145,12 +158,11 @@ fn main() -> anyhow::Result<()> {
             qp,
             json,
         } => {
-            let backends: &[QpBackend] = match qp.as_str() {
-                "structured" => &[QpBackend::Structured],
-                "clarabel" => &[QpBackend::Clarabel],
-                _ => &[QpBackend::Structured, QpBackend::Clarabel],
+            let backends = match qp.as_str() {
+                "both" => vec![QpBackend::Structured, QpBackend::Clarabel],
+                one => vec![backend(one)],
             };
-            for &backend in backends {
+            for backend in backends {
                 let report = cli::bench(objective, n, seed, &settings(nodes)?, backend);
                 if json {
                     println!("{}", serde_json::to_string(&report)?);

@@ -63,10 +63,6 @@ fn solve_counting(
     let mut upper = vec![0.0; n];
     nlp.bounds(&mut lower, &mut upper);
 
-    let mut z: Vec<f64> = (0..n).map(|i| z0[i].clamp(lower[i], upper[i])).collect();
-    let mut lambda = lambda0.map_or_else(|| vec![0.0; m], <[f64]>::to_vec);
-    let mut nu = vec![0.0; n];
-
     let layout = nlp.hessian_layout();
     let shared = shared_variables(&layout, n);
     let jac_pattern = nlp.jacobian_pattern();
@@ -75,69 +71,77 @@ fn solve_counting(
         .iter()
         .map(|b| vec![0.0; b.len() * b.len()])
         .collect();
-    let mut jac = vec![0.0; jac_pattern.len()];
-    let mut grad = vec![0.0; n];
-    let mut c = vec![0.0; m];
-
-    let mut f = nlp.objective(&z);
-    nlp.gradient(&z, &mut grad);
-    nlp.constraints(&z, &mut c);
-    nlp.jacobian_values(&z, &mut jac);
+    let z: Vec<f64> = (0..n).map(|i| z0[i].clamp(lower[i], upper[i])).collect();
+    let mut it = Iterate {
+        f: nlp.objective(&z),
+        z,
+        lambda: lambda0.map_or_else(|| vec![0.0; m], <[f64]>::to_vec),
+        nu: vec![0.0; n],
+        grad: vec![0.0; n],
+        c: vec![0.0; m],
+        jac: vec![0.0; jac_pattern.len()],
+        residuals: KktResiduals::default(),
+    };
+    nlp.gradient(&it.z, &mut it.grad);
+    nlp.constraints(&it.z, &mut it.c);
+    nlp.jacobian_values(&it.z, &mut it.jac);
+    it.residuals = kkt_residuals(
+        &it.grad,
+        &jac_pattern,
+        &it.jac,
+        &it.c,
+        &it.lambda,
+        &it.nu,
+        &it.z,
+        &lower,
+        &upper,
+    );
+    let mut glob = Globalisation {
+        rho_augmentation: settings.augmentation_initial,
+        delta: 0.0,
+        radius: settings.trust_radius_initial,
+        rho: 0.0,
+        restorations: 0,
+        restoration_feasibility: f64::INFINITY,
+        stalls: 0,
+    };
 
     let mut hessian = Hessian::new(n, &layout, &jac_pattern);
-    let mut rho_augmentation = settings.augmentation_initial;
-    let mut delta = 0.0;
-    let mut radius = settings.trust_radius_initial;
     let mut q = vec![0.0; n];
     let mut step_lower = vec![0.0; n];
     let mut step_upper = vec![0.0; n];
     let mut qp = Backends::new(QpMode::Plain, n, m);
     let mut elastic_qp = Backends::new(QpMode::Elastic, n, m);
     let mut penalty_qp = Backends::new(QpMode::Penalty, n, m);
-    // Restoration steps in a row.
-    let mut restorations = 0usize;
-    let mut restoration_feasibility = f64::INFINITY;
-    let mut stalls = 0usize;
-
-    let mut rho = 0.0_f64;
-    let mut residuals = kkt_residuals(
-        &grad,
-        &jac_pattern,
-        &jac,
-        &c,
-        &lambda,
-        &nu,
-        &z,
-        &lower,
-        &upper,
-    );
     let mut trial_z = vec![0.0; n];
     let mut trial_c = vec![0.0; m];
     let mut extended_z = vec![0.0; n];
     let mut extended_c = vec![0.0; m];
     for iteration in 0..settings.max_iterations {
-        nlp.hessian_values(&z, 1.0, &lambda, &mut blocks);
+        nlp.hessian_values(&it.z, 1.0, &it.lambda, &mut blocks);
         // Exact Hessian plus ρJᵀJ, with ρ raised to its cap until a Cholesky factorisation
         // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
         // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
         let mut exact = true;
-        let mut delta_try = delta;
+        let mut delta_try = glob.delta;
         loop {
             hessian.assemble(
                 &blocks,
-                &jac,
-                rho_augmentation,
+                &it.jac,
+                glob.rho_augmentation,
                 settings.min_curvature + delta_try,
             );
             let definite = qp.is_positive_definite(&hessian, settings);
             if definite.unwrap_or_else(|| hessian.is_positive_definite()) {
                 break;
             }
-            if rho_augmentation < settings.augmentation_max {
-                rho_augmentation = (10.0 * rho_augmentation).min(settings.augmentation_max);
+            if glob.rho_augmentation < settings.augmentation_max {
+                glob.rho_augmentation =
+                    (10.0 * glob.rho_augmentation).min(settings.augmentation_max);
             } else if delta_try < settings.regularization_max {
                 delta_try = if delta_try == 0.0 {
-                    (delta / settings.regularization_decay).max(settings.regularization_initial)
+                    (glob.delta / settings.regularization_decay)
+                        .max(settings.regularization_initial)
                 } else {
                     settings.regularization_growth * delta_try
                 };
@@ -152,51 +156,58 @@ fn solve_counting(
                         settings.min_curvature,
                     );
                 }
-                hessian.assemble(&blocks, &jac, rho_augmentation, settings.min_curvature);
+                hessian.assemble(
+                    &blocks,
+                    &it.jac,
+                    glob.rho_augmentation,
+                    settings.min_curvature,
+                );
                 break;
             }
         }
-        rho_augmentation = (0.5 * rho_augmentation).max(settings.augmentation_initial);
+        glob.rho_augmentation = (0.5 * glob.rho_augmentation).max(settings.augmentation_initial);
         // A fraction of δ carries over: measured, restarting δ from zero each iteration
         // loses convergence (QOC 96% vs 100% first try, TOC 80% vs 100%).
-        delta = if delta_try > settings.regularization_initial {
+        glob.delta = if delta_try > settings.regularization_initial {
             delta_try / settings.regularization_decay
         } else {
             0.0
         };
-        let kkt = residuals
+        let kkt = it
+            .residuals
             .feasibility
-            .max(residuals.stationarity)
-            .max(residuals.complementarity);
+            .max(it.residuals.stationarity)
+            .max(it.residuals.complementarity);
         let qp_tol =
             (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
-        // ½ρ‖Jd + c‖² vanishes on the QP's feasible set, so adding it changes neither the
+        // ½ρ‖Jd + it.c‖² vanishes on the QP's feasible set, so adding it changes neither the
         // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
-        q.copy_from_slice(&grad);
-        for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
-            q[col] += hessian.rho * v * c[row];
+        q.copy_from_slice(&it.grad);
+        for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
+            q[col] += hessian.rho * v * it.c[row];
         }
         // A first step inside a small trust region from a guess that violates the
         // constraints is infeasible as a rule; proving it costs a QP solve.
         // The step box: the bounds, and the trust region on variables bounded both sides.
         for i in 0..n {
-            let limit = radius * (upper[i] - lower[i]);
-            step_lower[i] = -(z[i] - lower[i]).min(limit);
-            step_upper[i] = (upper[i] - z[i]).min(limit);
+            let limit = glob.radius * (upper[i] - lower[i]);
+            step_lower[i] = -(it.z[i] - lower[i]).min(limit);
+            step_upper[i] = (upper[i] - it.z[i]).min(limit);
         }
         let subproblem = |weight: f64| Subproblem {
             hessian: &hessian,
             jac_pattern: &jac_pattern,
-            jac: &jac,
+            jac: &it.jac,
             q: &q,
-            c: &c,
+            c: &it.c,
             lower: &step_lower,
             upper: &step_upper,
             tol: qp_tol,
             weight,
         };
-        let restore_now =
-            iteration == 0 && radius < 1.0 && residuals.feasibility > settings.tol_feasibility;
+        let restore_now = iteration == 0
+            && glob.radius < 1.0
+            && it.residuals.feasibility > settings.tol_feasibility;
         let plain = if restore_now {
             Err(SqpStatus::Infeasible)
         } else {
@@ -204,119 +215,113 @@ fn solve_counting(
         };
         let step = match plain {
             Ok(step) => {
-                restorations = 0;
+                glob.restorations = 0;
                 step
             }
             Err(SqpStatus::Infeasible) => {
                 // Gauss–Newton restoration first; the elastic QP once that has not reached a
                 // feasible linearisation after a few steps (a fixed quadratic penalty can
-                // stall where c = −λ/w).
-                // A restoration step that left ‖c‖ nearly where the last one did has stalled.
+                // stall where it.c = −λ/w).
+                // A restoration step that left ‖it.c‖ nearly where the last one did has stalled.
                 let penalty = settings.restoration_penalty > 0.0;
                 if penalty
-                    && restorations > 0
-                    && residuals.feasibility > 0.9 * restoration_feasibility
+                    && glob.restorations > 0
+                    && it.residuals.feasibility > 0.9 * glob.restoration_feasibility
                 {
-                    stalls += 1;
-                    if stalls >= settings.restoration_stalls {
+                    glob.stalls += 1;
+                    if glob.stalls >= settings.restoration_stalls {
                         counters.stalled = true;
-                        return finish(
-                            SqpStatus::Infeasible,
-                            z,
-                            lambda,
-                            nu,
-                            f,
-                            iteration,
-                            residuals,
-                            start,
-                        );
+                        return it.finish(SqpStatus::Infeasible, iteration, start);
                     }
                 }
-                restoration_feasibility = residuals.feasibility;
+                glob.restoration_feasibility = it.residuals.feasibility;
                 let (workspace, weight) = if penalty {
                     (
                         &mut penalty_qp,
-                        settings.restoration_penalty * norm_inf(&grad).max(1.0),
+                        settings.restoration_penalty * norm_inf(&it.grad).max(1.0),
                     )
                 } else {
                     (
                         &mut elastic_qp,
-                        settings.elastic_weight * norm_inf(&grad).max(1.0),
+                        settings.elastic_weight * norm_inf(&it.grad).max(1.0),
                     )
                 };
                 match workspace.solve(&subproblem(weight), settings, &mut counters.qp_fallbacks) {
                     Ok(mut step) => {
                         if penalty && settings.restoration_keeps_multipliers {
-                            step.lambda.copy_from_slice(&lambda);
+                            step.lambda.copy_from_slice(&it.lambda);
                         }
-                        restorations += 1;
+                        glob.restorations += 1;
                         step
                     }
                     Err(status) => {
-                        return finish(status, z, lambda, nu, f, iteration, residuals, start);
+                        return it.finish(status, iteration, start);
                     }
                 }
             }
             Err(status) => {
-                return finish(status, z, lambda, nu, f, iteration, residuals, start);
+                return it.finish(status, iteration, start);
             }
         };
 
         counters.qp_iterations += step.iterations;
 
-        // Merit φ(z, λ) = f + λᵀc + ρ/2 ‖c‖², searched along (d, λ_qp − λ). Its slope is
-        // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −c except after an elastic step.
+        // Merit φ(it.z, λ) = it.f + λᵀc + ρ/2 ‖it.c‖², searched along (d, λ_qp − λ). Its slope is
+        // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −it.c except after an elastic step.
         let d = &step.d;
         let mut jd = vec![0.0; m];
         if step.elastic {
-            for (&(row, col), v) in jac_pattern.iter().zip(&jac) {
+            for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
                 jd[row] += v * d[col];
             }
         } else {
-            for (jd, c) in jd.iter_mut().zip(&c) {
-                *jd = -c;
+            for (jd, ci) in jd.iter_mut().zip(&it.c) {
+                *jd = -ci;
             }
         }
-        let c_sq: f64 = c.iter().map(|v| v * v).sum();
-        let c_jd = dot(&c, &jd);
-        let slope_without_rho = dot(&grad, d)
-            + dot(&lambda, &jd)
-            + c.iter()
+        let c_sq: f64 = it.c.iter().map(|v| v * v).sum();
+        let c_jd = dot(&it.c, &jd);
+        let slope_without_rho = dot(&it.grad, d)
+            + dot(&it.lambda, &jd)
+            + it.c
+                .iter()
                 .zip(&step.lambda)
-                .zip(&lambda)
-                .map(|((c, lq), l)| (lq - l) * c)
+                .zip(&it.lambda)
+                .map(|((ci, lq), l)| (lq - l) * ci)
                 .sum::<f64>();
         let curvature = hessian.quadratic_form(d).max(0.0);
         // The smallest ρ that makes (d, λ_qp − λ) a descent direction, doubled. ρ is halved
         // only when far more than needed, since a ρ kept at its largest past value makes the
         // merit all about feasibility and the steps tiny, while one that follows every
-        // iteration's need oscillates and stalls the line search.
+        // iteration's need oscillates and glob.stalls the line search.
         let needed = if c_jd < 0.0 {
             2.0 * (slope_without_rho + 0.5 * curvature) / -c_jd
         } else {
             0.0
         };
-        if needed > rho {
-            rho = needed;
-        } else if needed < 0.25 * rho {
-            rho *= 0.5;
+        if needed > glob.rho {
+            glob.rho = needed;
+        } else if needed < 0.25 * glob.rho {
+            glob.rho *= 0.5;
         }
-        rho = rho.max(settings.merit_penalty_min * f.abs().max(1.0));
-        let slope = slope_without_rho + rho * c_jd;
-        let merit0 = f + dot(&lambda, &c) + 0.5 * rho * c_sq;
+        glob.rho = glob
+            .rho
+            .max(settings.merit_penalty_min * it.f.abs().max(1.0));
+        let slope = slope_without_rho + glob.rho * c_jd;
+        let merit0 = it.f + dot(&it.lambda, &it.c) + 0.5 * glob.rho * c_sq;
 
         let mut alpha = 1.0;
         // A step at rounding level (a start at the solution) cannot show a merit decrease.
-        let negligible = norm_inf(d) <= 1e-12 * norm_inf(&z).max(1.0);
+        let negligible = norm_inf(d) <= 1e-12 * norm_inf(&it.z).max(1.0);
         let accepted = loop {
             let (trial_f, merit) = merit_along(
                 nlp,
-                &z,
+                &it.z,
                 d,
                 alpha,
                 (&lower, &upper),
-                (&lambda, &step.lambda),
-                rho,
+                (&it.lambda, &step.lambda),
+                glob.rho,
                 (&mut trial_z, &mut trial_c),
             );
             if negligible
@@ -332,17 +337,19 @@ fn solve_counting(
         // A full step that the model trusts but that stops short (flat directions, such as a
         // bang-bang thrust walking to its bound under δ) is tried longer, bounds clamping it.
         let accepted = match accepted {
-            Some((mut best_f, mut best_merit)) if alpha == 1.0 && radius >= 1.0 && !negligible => {
+            Some((mut best_f, mut best_merit))
+                if alpha == 1.0 && glob.radius >= 1.0 && !negligible =>
+            {
                 let mut longer = 2.0;
                 while longer <= settings.max_step_extension {
                     let (ext_f, ext_merit) = merit_along(
                         nlp,
-                        &z,
+                        &it.z,
                         d,
                         longer,
                         (&lower, &upper),
-                        (&lambda, &step.lambda),
-                        rho,
+                        (&it.lambda, &step.lambda),
+                        glob.rho,
                         (&mut extended_z, &mut extended_c),
                     );
                     // NaN counts as no better.
@@ -359,30 +366,21 @@ fn solve_counting(
             other => other,
         };
         let Some((trial_f, trial_merit)) = accepted else {
-            return finish(
-                SqpStatus::LineSearchFailure,
-                z,
-                lambda,
-                nu,
-                f,
-                iteration + 1,
-                residuals,
-                start,
-            );
+            return it.finish(SqpStatus::LineSearchFailure, iteration + 1, start);
         };
 
         tracing::trace!(
             iteration,
             qp_iterations = step.iterations,
             alpha,
-            rho,
+            glob.rho,
             exact,
             augmentation = hessian.rho,
-            delta,
-            radius,
+            glob.delta,
+            glob.radius,
             elastic = step.elastic,
-            feasibility = residuals.feasibility,
-            stationarity = residuals.stationarity,
+            feasibility = it.residuals.feasibility,
+            stationarity = it.residuals.stationarity,
             ratio = (merit0 - trial_merit) / (-alpha * slope),
             step = norm_inf(d),
             "sqp step"
@@ -390,85 +388,87 @@ fn solve_counting(
         let at_limit = (0..n).any(|i| {
             lower[i].is_finite()
                 && upper[i].is_finite()
-                && d[i].abs() >= 0.99 * radius * (upper[i] - lower[i])
+                && d[i].abs() >= 0.99 * glob.radius * (upper[i] - lower[i])
         });
         if alpha == 1.0 && at_limit {
-            radius *= 2.0;
+            glob.radius *= 2.0;
         }
-        std::mem::swap(&mut z, &mut trial_z);
-        std::mem::swap(&mut c, &mut trial_c);
-        f = trial_f;
+        std::mem::swap(&mut it.z, &mut trial_z);
+        std::mem::swap(&mut it.c, &mut trial_c);
+        it.f = trial_f;
         let multiplier_step = alpha.min(1.0);
-        for (l, lq) in lambda.iter_mut().zip(&step.lambda) {
+        for (l, lq) in it.lambda.iter_mut().zip(&step.lambda) {
             *l += multiplier_step * (lq - *l);
         }
-        for (v, vq) in nu.iter_mut().zip(&step.nu) {
+        for (v, vq) in it.nu.iter_mut().zip(&step.nu) {
             *v += multiplier_step * (vq - *v);
         }
-        nlp.gradient(&z, &mut grad);
-        nlp.jacobian_values(&z, &mut jac);
-        residuals = kkt_residuals(
-            &grad,
+        nlp.gradient(&it.z, &mut it.grad);
+        nlp.jacobian_values(&it.z, &mut it.jac);
+        it.residuals = kkt_residuals(
+            &it.grad,
             &jac_pattern,
-            &jac,
-            &c,
-            &lambda,
-            &nu,
-            &z,
+            &it.jac,
+            &it.c,
+            &it.lambda,
+            &it.nu,
+            &it.z,
             &lower,
             &upper,
         );
-        if residuals.feasibility <= settings.tol_feasibility
-            && residuals.stationarity <= settings.tol_stationarity
-            && residuals.complementarity <= settings.tol_complementarity
+        if it.residuals.feasibility <= settings.tol_feasibility
+            && it.residuals.stationarity <= settings.tol_stationarity
+            && it.residuals.complementarity <= settings.tol_complementarity
         {
-            return finish(
-                SqpStatus::Converged,
-                z,
-                lambda,
-                nu,
-                f,
-                iteration + 1,
-                residuals,
-                start,
-            );
+            return it.finish(SqpStatus::Converged, iteration + 1, start);
         }
     }
-    finish(
-        SqpStatus::IterationLimit,
-        z,
-        lambda,
-        nu,
-        f,
-        settings.max_iterations,
-        residuals,
-        start,
-    )
+    it.finish(SqpStatus::IterationLimit, settings.max_iterations, start)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn finish(
-    status: SqpStatus,
+/// The current point and everything evaluated there.
+struct Iterate {
     z: Vec<f64>,
     lambda: Vec<f64>,
-    bound_multipliers: Vec<f64>,
-    objective: f64,
-    iterations: usize,
+    nu: Vec<f64>,
+    f: f64,
+    grad: Vec<f64>,
+    c: Vec<f64>,
+    jac: Vec<f64>,
     residuals: KktResiduals,
-    start: Instant,
-) -> SqpResult {
-    SqpResult {
-        status,
-        z,
-        lambda,
-        bound_multipliers,
-        objective,
-        iterations,
-        qp_iterations: 0,
-        qp_fallbacks: 0,
-        residuals,
-        solve_ms: start.elapsed().as_secs_f64() * 1e3,
+}
+
+impl Iterate {
+    fn finish(self, status: SqpStatus, iterations: usize, start: Instant) -> SqpResult {
+        SqpResult {
+            status,
+            z: self.z,
+            lambda: self.lambda,
+            bound_multipliers: self.nu,
+            objective: self.f,
+            iterations,
+            qp_iterations: 0,
+            qp_fallbacks: 0,
+            residuals: self.residuals,
+            solve_ms: start.elapsed().as_secs_f64() * 1e3,
+        }
     }
+}
+
+/// The globalisation's state, carried from one iteration to the next.
+struct Globalisation {
+    /// Weight of ρJᵀJ in the QP's Hessian.
+    rho_augmentation: f64,
+    /// Inertia correction δ carried over.
+    delta: f64,
+    /// Trust radius, a fraction of each doubly bounded variable's range.
+    radius: f64,
+    /// Penalty of the augmented-Lagrangian merit.
+    rho: f64,
+    /// Restoration steps in a row, the ‖c‖∞ at the last one, and how many stalled.
+    restorations: usize,
+    restoration_feasibility: f64,
+    stalls: usize,
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
