@@ -1,6 +1,6 @@
 //! Trajectory optimiser for the paper's 2-D quadcopter, and the solver fleet's worker.
 //!
-//! [`dynamics`] → [`transcription`] (Hermite–Simpson NLP) → [`sqp`] (our SQP over clarabel)
+//! [`dynamics`] → [`transcription`] (Hermite–Simpson NLP) → [`sqp`] (our SQP, its QPs by a stage-structured interior point or clarabel)
 //! → [`ocp`] (the QOC and TOC problems, continuation and retry ladder).
 
 pub mod cli;

@@ -72,9 +72,7 @@ pub struct OcpSettings {
     pub retry_ladder: bool,
     /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
     /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
-    /// Default false (the paper's method). Measured with sqp_lab over the 1000 samples of
-    /// seed 0, one thread: 985 instead of 979 converged first try, 999 after the ladder either
-    /// way, 50.2 SQP / 422 interior-point iterations per case instead of 65.9 / 536.
+    /// Default false (the paper's method; docs/TUNING.md has the comparison).
     pub toc_start_from_qoc: bool,
 }
 
@@ -87,19 +85,15 @@ impl Default for OcpSettings {
             final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
             // TOC's end game needs some δ every iteration (bang-bang thrust has no
-            // curvature), so δ follows its need closely. Measured with sqp_lab (both stages):
-            // TOC n=40 seed 2 70.5 SQP / 556 IPM its per case instead of 79.8 / 612, n=30
-            // seed 5 64.9 / 503 instead of 76.2 / 576, all converged first try; on QOC the
-            // same costs 83.3 instead of 76.7 IPM its (n=100 seed 2), so QOC keeps 2 and 3.
+            // curvature), so δ follows its need closely; QOC keeps 2 and 3 (docs/TUNING.md).
             toc_final: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
                 .build()
                 .expect("valid by construction"),
-            // Stage 1 (J = T) chatters and mostly runs to its cap; 20 iterations (was 30) are a
-            // start as good: over the 1000 samples of seed 0, 65.9 instead of 73.9 SQP
-            // iterations per case in all, 999 instead of 998 converged after the ladder;
-            // sqp_lab n=100 seeds 3 and 4: 467 / 541 instead of 578 / 615 IPM iterations.
+            // Stage 1 (J = T) chatters and mostly runs to its cap. Solved to the default
+            // tolerances it costs 3.4× the iterations and leads stage 2 to no better optimum
+            // (docs/TUNING.md, issue 14), so it is capped: a start, not a solution.
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
@@ -107,8 +101,8 @@ impl Default for OcpSettings {
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)
-                // Measured on 40 TOC samples: the penalty restoration makes stage 1 a worse
-                // start (95.5 vs 89.5 SQP iterations in all), so stage 1 keeps the elastic QP.
+                // The penalty restoration makes stage 1 a worse start, so stage 1 keeps the
+                // elastic QP.
                 .restoration_penalty(0.0)
                 .restoration_keeps_multipliers(false)
                 .build()

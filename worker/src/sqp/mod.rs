@@ -1,20 +1,24 @@
-//! A sparse SQP method for `min f(z) s.t. c(z) = 0, l ≤ z ≤ u`, with clarabel solving each QP.
+//! A sparse SQP method for `min f(z) s.t. c(z) = 0, l ≤ z ≤ u`.
 //!
 //! Nothing here knows about quadcopters: a problem implements [`Nlp`].
 //!
 //! * Exact second derivatives, given as a sum of small dense blocks ([`HessianLayout`]).
 //!   Each block is made positive definite on its own (eigenvalue projection or mirroring,
-//!   as acados does); a sum of positive definite blocks is positive definite, so clarabel
-//!   always receives a convex QP, and variables shared by several blocks (a free final
+//!   as acados does); a sum of positive definite blocks is positive definite, so every QP
+//!   is convex, and variables shared by several blocks (a free final
 //!   time, say) keep their cross curvature.
 //! * Infeasible linearisations (a poor first guess under the trust region) are answered by a
 //!   Gauss–Newton restoration QP, with the elastic QP as the fallback.
 //! * Globalisation by an augmented-Lagrangian merit function searched jointly in the
 //!   primal and multiplier steps (as SNOPT does); being smooth, it does not reject the
 //!   full Newton steps near a solution that an ℓ1 merit can (the Maratos effect).
-//! * The QP's sparsity never changes, so one clarabel solver is built per NLP and its
-//!   data are overwritten in place each iteration, reusing its symbolic factorisation.
+//! * QPs go to a backend chosen in [`SqpSettings::qp_backend`] (`qp`): by default an interior
+//!   point that factorises stage by stage, with clarabel as the general fallback. Their
+//!   sparsity never changes, so each backend is built once per NLP and only values change.
 //!   QP tolerances tighten with the KKT residual: rough early, exact at the end.
+//!
+//! Layout, as Clarabel's solver: `settings`, `hessian` (assembly, inertia correction,
+//! convexification), `qp` (the backends), `merit` (merit function), `solver` (the main loop).
 //! * Termination on scaled KKT residuals ([`SqpSettings`] documents the tolerances).
 
 mod hessian;

@@ -32,8 +32,7 @@ pub struct SqpSettings {
     /// Infinity norm of the equality residual c(z), in the constraints' own units. Default 1e-9.
     pub tol_feasibility: f64,
     /// Infinity norm of ∇f + Jᵀλ + ν, divided by max(1, ‖∇f‖∞). Default 1e-5: tighter
-    /// costs the time-optimal problems (bang-bang thrust) many iterations of active-set
-    /// zig-zag for no visible change in J or T.
+    /// buys bang-bang thrusts active-set zig-zag, not J or T.
     pub tol_stationarity: f64,
     /// Largest bound complementarity product ν_i·(distance to bound i). Default 1e-6.
     pub tol_complementarity: f64,
@@ -68,49 +67,38 @@ pub struct SqpSettings {
     /// Price of constraint violation in elastic mode, relative to max(1, ‖∇f‖∞); it bounds the
     /// elastic QP's multipliers, so it must not follow them up. Default 100.
     pub elastic_weight: f64,
-    /// Factor by which δ grows while P is not yet positive definite. Default 2 (was 10):
-    /// the δ that works is then overshot by at most 2×, and in TOC's end game, where some
-    /// δ is needed every iteration, the steps are less damped. Measured with sqp_lab:
-    /// TOC n=30 seed 5 76.2 SQP / 576 IPM its per case instead of 125.5 / 1010, 30/30
-    /// instead of 29/30 after the ladder; QOC n=100 seed 2 76.7 instead of 84.8 IPM its.
+    /// Factor by which δ grows while P is not yet positive definite. Default 2: the δ that
+    /// works is overshot by at most 2×, so in TOC's end game, where some δ is needed every
+    /// iteration, the steps are little damped (docs/TUNING.md).
     pub regularization_growth: f64,
     /// Factor by which δ falls from one iteration to the next. Default 3.
     pub regularization_decay: f64,
     /// When positive, an infeasible linearisation is answered by a QP without equality rows
     /// that charges `½ w ‖J d + c‖²`, w = this × max(1, ‖∇f‖∞) (a Gauss–Newton restoration
-    /// step inside the trust region), instead of the elastic QP (0). Default 100: measured on
-    /// 100 QOC samples (seed 2), 10.4 SQP / 90 interior-point iterations per solve instead of
-    /// 18.3 / 181, all converged first try; the elastic QP doubles the variables and its
-    /// multipliers (up to the elastic weight) then need δ ≈ 100 for ten iterations.
-    /// Flat between 30 and 1000.
+    /// step inside the trust region), instead of the elastic QP (0), whose doubled variables
+    /// and large multipliers need a large δ. Default 100 (docs/TUNING.md).
     pub restoration_penalty: f64,
     /// Keep the multipliers across a restoration step instead of taking the QP's
-    /// (w(Jd + c) in penalty mode). Default true (with false: 16.8 SQP iterations, 98/100).
+    /// (w(Jd + c) in penalty mode). Default true.
     pub restoration_keeps_multipliers: bool,
     /// Penalty restoration steps that reduce ‖c‖∞ by less than 10% before the solve starts
     /// again with the elastic QP. Default 5.
     pub restoration_stalls: usize,
-    /// clarabel's static regularisation of its KKT matrix. Default 1e-9 (clarabel: 1e-8):
-    /// at 1e-8 the QP steps leave ‖c‖ near 2e-9 at the end, above the 1e-9 tolerance, and
-    /// some solves ran to the iteration cap there (2 of 1000 QOC samples, seed 0).
+    /// clarabel's static regularisation of its KKT matrix. Default 1e-9 (clarabel: 1e-8, whose
+    /// steps leave ‖c‖ above the 1e-9 feasibility tolerance).
     pub qp_static_regularization: f64,
-    /// clarabel's fraction of the step to the cone boundary. Default 0.999 (clarabel: 0.99):
-    /// 4.5% fewer interior-point iterations on 100 QOC samples, same SQP iterations.
+    /// clarabel's fraction of the step to the cone boundary. Default 0.999 (clarabel: 0.99).
     pub qp_max_step_fraction: f64,
     /// QP tolerance as a fraction of the current KKT residual (within the loose and tight
-    /// bounds). Default 0.1 (with qp_tol_loose 1e-2; before 1e-3 and 1e-3): measured, QOC
-    /// n=1000 seed 0 74.6 instead of 83.7 interior-point iterations per solve, 998/1000
-    /// first try either way; TOC n=20 seed 2 774 instead of 848, 20/20.
+    /// bounds): rough QPs far from the solution, exact ones near it. Default 0.1.
     pub qp_tol_factor: f64,
     /// Largest multiple of a full step tried (doubling while the merit keeps falling) once
     /// the trust region is inactive; 1: never longer than the QP's step. Default 16: in TOC's
-    /// end game a thrust near a switch walks to its bound by short full steps, damped by the
-    /// δ that P needs there (traced: 0.04 N per iteration for 200 iterations). Measured,
-    /// `worker solve --objective toc` over `worker sample --n 1000 --seed 0`: 980 instead of
-    /// 966 converged first try, 998 instead of 988 after the ladder, 73.9 instead of 95.7
-    /// SQP iterations per case; QOC n=100 seed 2 unchanged (10.6 SQP, 76.7 IPM iterations).
+    /// end game a thrust near a switch otherwise walks to its bound by short full steps,
+    /// damped by the δ that P needs there.
     pub max_step_extension: f64,
-    /// Default [`QpBackend::Structured`].
+    /// Default [`QpBackend::Structured`]: on the same cases fewer instructions and a lower
+    /// time ratio to IPOPT than clarabel, at the same convergence (docs/TUNING.md).
     pub qp_backend: QpBackend,
 }
 

@@ -5,8 +5,9 @@
 //! three forms ([`QpMode`]). [`QpBackend::Structured`] solves the plain and penalty forms with
 //! [`structured::StructuredQp`]; clarabel ([`clarabel::ClarabelQp`]) solves the elastic form,
 //! every form of a problem whose structure the structured backend declines, and any QP on
-//! which the structured backend fails (a stalled primal residual it reports as an infeasible QP: not a proof, but measured, it
-//! costs fewer SQP iterations than it saves clarabel solves).
+//! which the structured backend fails. A plain QP whose primal residual stalls the structured
+//! backend reports as infeasible, without clarabel's proof: a wrong verdict costs the SQP one
+//! restoration step, and asking clarabel cost more than that saves (docs/TUNING.md).
 
 pub(super) mod clarabel;
 pub(super) mod structured;

@@ -492,10 +492,9 @@ impl StructuredQp {
     }
 
     /// Solve the regularised Newton system `[H + Σ + εI, Jᵀ; J, −δI] (dx, dy) = (rhs_x,
-    /// rhs_y)` through Φ. The regularisation only perturbs the direction: the residuals of
-    /// every iterate are the exact ones, so the QP's solution is not. Measured on 50 QOC
-    /// samples, iterative refinement against the unregularised system changed no SQP or
-    /// interior-point iteration count and cost 40% of the time.
+    /// rhs_y)` through Φ. No iterative refinement: the regularisation only perturbs the
+    /// direction, while every iterate's residuals are the exact ones, so the QP's solution is
+    /// unperturbed (refinement changed no iteration count; docs/TUNING.md).
     fn newton_solve(&mut self, qp: &Subproblem<'_>) {
         let plain = self.mode == QpMode::Plain;
         let w = &mut self.work;
@@ -626,7 +625,7 @@ impl QpSolver for StructuredQp {
             // Each Newton step cuts the linear constraints' residual by its step length, so a
             // residual that has stopped falling is a box that the linearisation misses. Not a
             // proof: a feasible QP taken for infeasible costs the SQP a restoration step in
-            // place of a plain one, no more (see `qp` for the measured trade).
+            // place of a plain one, no more (docs/TUNING.md).
             let primal = norm_inf(&w.r_primal);
             history[iterations % STALL_WINDOW] = primal;
             if plain
