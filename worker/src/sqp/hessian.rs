@@ -25,19 +25,10 @@ fn block_structure(
         if shared[seed] || component[seed] != usize::MAX {
             continue;
         }
-        let mut members = vec![seed];
-        component[seed] = seed;
-        let mut head = 0;
-        while head < members.len() {
-            let r = members[head];
-            head += 1;
-            for s in 0..k {
-                if !shared[s] && component[s] == usize::MAX && mask[r * k + s] {
-                    component[s] = seed;
-                    members.push(s);
-                }
-            }
-        }
+        let mut members = Vec::new();
+        grow_component(seed, shared, &mut component, &mut members, |r, s| {
+            mask[r * k + s]
+        });
         let touched: Vec<usize> = (0..k)
             .filter(|&t| shared[t] && members.iter().any(|&r| mask[r * k + t]))
             .collect();
@@ -60,6 +51,31 @@ fn block_structure(
         .flat_map(|r| (r..k).map(move |s| (r, s)))
         .filter(|&(r, s)| mask[r * k + s])
         .collect()
+}
+
+/// The private variables connected to `seed` through `linked`, breadth first, into `members`;
+/// each is marked in `component` with the seed.
+fn grow_component(
+    seed: usize,
+    shared: &[bool],
+    component: &mut [usize],
+    members: &mut Vec<usize>,
+    linked: impl Fn(usize, usize) -> bool,
+) {
+    members.clear();
+    members.push(seed);
+    component[seed] = seed;
+    let mut head = 0;
+    while head < members.len() {
+        let r = members[head];
+        head += 1;
+        for s in 0..shared.len() {
+            if !shared[s] && component[s] == usize::MAX && linked(r, s) {
+                component[s] = seed;
+                members.push(s);
+            }
+        }
+    }
 }
 
 /// For each block, which of its variables appear in other blocks too.
@@ -102,20 +118,9 @@ pub fn convexify(block: &mut [f64], k: usize, shared: &[bool], how: Convexificat
         if shared[seed] || component[seed] != usize::MAX {
             continue;
         }
-        members.clear();
-        members.push(seed);
-        component[seed] = seed;
-        let mut head = 0;
-        while head < members.len() {
-            let r = members[head];
-            head += 1;
-            for s in 0..k {
-                if !shared[s] && component[s] == usize::MAX && block[r * k + s] != 0.0 {
-                    component[s] = seed;
-                    members.push(s);
-                }
-            }
-        }
+        grow_component(seed, shared, &mut component, &mut members, |r, s| {
+            block[r * k + s] != 0.0
+        });
         let size = members.len();
         let (values, vectors) = if size == 1 {
             let i = members[0];

@@ -85,17 +85,7 @@ fn solve_counting(
     nlp.gradient(&it.z, &mut it.grad);
     nlp.constraints(&it.z, &mut it.c);
     nlp.jacobian_values(&it.z, &mut it.jac);
-    it.residuals = kkt_residuals(
-        &it.grad,
-        &jac_pattern,
-        &it.jac,
-        &it.c,
-        &it.lambda,
-        &it.nu,
-        &it.z,
-        &lower,
-        &upper,
-    );
+    it.update_residuals(&jac_pattern, &lower, &upper);
     let mut glob = Globalisation {
         rho_augmentation: settings.augmentation_initial,
         delta: 0.0,
@@ -405,17 +395,7 @@ fn solve_counting(
         }
         nlp.gradient(&it.z, &mut it.grad);
         nlp.jacobian_values(&it.z, &mut it.jac);
-        it.residuals = kkt_residuals(
-            &it.grad,
-            &jac_pattern,
-            &it.jac,
-            &it.c,
-            &it.lambda,
-            &it.nu,
-            &it.z,
-            &lower,
-            &upper,
-        );
+        it.update_residuals(&jac_pattern, &lower, &upper);
         if it.residuals.feasibility <= settings.tol_feasibility
             && it.residuals.stationarity <= settings.tol_stationarity
             && it.residuals.complementarity <= settings.tol_complementarity
@@ -439,6 +419,20 @@ struct Iterate {
 }
 
 impl Iterate {
+    fn update_residuals(&mut self, jac_pattern: &[(usize, usize)], lower: &[f64], upper: &[f64]) {
+        self.residuals = kkt_residuals(
+            &self.grad,
+            jac_pattern,
+            &self.jac,
+            &self.c,
+            &self.lambda,
+            &self.nu,
+            &self.z,
+            lower,
+            upper,
+        );
+    }
+
     fn finish(self, status: SqpStatus, iterations: usize, start: Instant) -> SqpResult {
         SqpResult {
             status,
