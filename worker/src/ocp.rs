@@ -197,32 +197,46 @@ enum Start {
 struct Rung {
     start: Start,
     convexification: Convexification,
+    /// The rung's QP backend; `None`: the settings' own.
+    qp_backend: Option<QpBackend>,
 }
 
-const LADDER: [Rung; 6] = [
+const LADDER: [Rung; 7] = [
     Rung {
         start: Start::StraightLine(1.0),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::QocSolution,
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(1.6),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(0.6),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(1.0),
         convexification: Convexification::Project,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(2.5),
         convexification: Convexification::Project,
+        qp_backend: None,
+    },
+    // clarabel, which proves infeasible QPs where the structured backend only sees a stall.
+    Rung {
+        start: Start::StraightLine(1.0),
+        convexification: Convexification::Mirror,
+        qp_backend: Some(QpBackend::Clarabel),
     },
 ];
 
@@ -266,6 +280,8 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     let mut rungs: Vec<&Rung> = LADDER
         .iter()
         .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
+        // A clarabel rung repeats the first one when every QP is clarabel's already.
+        .filter(|r| r.qp_backend.is_none_or(|b| b != settings.sqp.qp_backend))
         .collect();
     if objective == Objective::Toc && settings.toc_start_from_qoc {
         rungs.swap(0, 1);
@@ -287,6 +303,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
             Objective::Toc => settings.toc_final,
         };
         sqp_settings.convexification = rung.convexification;
+        sqp_settings.qp_backend = rung.qp_backend.unwrap_or(sqp_settings.qp_backend);
         let result = match (objective, rung.start) {
             (Objective::Qoc, Start::QocSolution) => continue,
             (Objective::Qoc, Start::StraightLine(scale)) => {
@@ -334,6 +351,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 );
                 let mut stage1_settings = settings.toc_stage1;
                 stage1_settings.convexification = rung.convexification;
+                stage1_settings.qp_backend = rung.qp_backend.unwrap_or(stage1_settings.qp_backend);
                 let first = sqp::solve(&stage1, &guess, &stage1_settings);
                 iterations += first.iterations;
                 qp_iterations += first.qp_iterations;

@@ -23,9 +23,10 @@ use crate::sqp::SqpStatus;
 use crate::sqp::hessian::Hessian;
 use crate::sqp::settings::SqpSettings;
 
-/// Fewest variables a problem needs before a border is worth splitting off.
+/// Largest border (variables shared by several Hessian blocks): its rows are dense, so a
+/// wide border is a dense matrix, which clarabel's sparse LDLᵀ handles better.
 const MAX_BORDER: usize = 8;
-/// Largest stage the dense kernels are meant for; beyond it clarabel's sparse LDLᵀ wins.
+/// Largest stage the dense kernels are meant for, for the same reason.
 const MAX_STAGE: usize = 64;
 /// Primal and dual regularisation of the Newton system (ε, δ above).
 const PRIMAL_REGULARIZATION: f64 = 1e-10;
