@@ -297,7 +297,7 @@ def worker_sample(worker, n, seed):
     return cases
 
 
-def worker_solve(worker, objective, cases, nodes, target, qp="structured"):
+def worker_solve(worker, objective, cases, nodes, target, qp="default"):
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump(cases.tolist(), f)
         path = f.name
@@ -551,8 +551,8 @@ def main():
     bench.add_argument("--guess", choices=["best", *GUESSES], default="best",
                        help="IPOPT's final-time guess: distance-based, a fixed 3 s, or best "
                             "(both, keeping the faster converged run case by case; default)")
-    bench.add_argument("--qp", choices=["structured", "clarabel"], default="structured",
-                       help="the worker's QP backend (default structured)")
+    bench.add_argument("--qp", choices=["default", "structured", "clarabel"], default="default",
+                       help="the worker's QP backend (default: the worker's own per objective)")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")

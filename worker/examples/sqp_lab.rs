@@ -48,9 +48,11 @@ fn main() {
     let verbose = env("LAB_VERBOSE", false);
     // One line per case, `J T status`, for comparing J with a reference solver case by case.
     let per_case_j = env("LAB_PRINT_J", false);
-    let backend = match env("LAB_QP", "structured".to_string()).as_str() {
-        "clarabel" => QpBackend::Clarabel,
-        _ => QpBackend::Structured,
+    // LAB_QP=structured|clarabel for every stage; unset, each stage's default.
+    let backend = match env("LAB_QP", String::new()).as_str() {
+        "clarabel" => Some(QpBackend::Clarabel),
+        "structured" => Some(QpBackend::Structured),
+        _ => None,
     };
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
@@ -72,8 +74,11 @@ fn main() {
         retry_ladder: ladder,
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
         ..defaults
-    }
-    .with_qp_backend(backend);
+    };
+    let settings = match backend {
+        Some(backend) => settings.with_qp_backend(backend),
+        None => settings,
+    };
     let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
         Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
         Err(_) => StateSpace::paper().sample(seed, n),

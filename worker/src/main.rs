@@ -47,8 +47,9 @@ enum Command {
         /// Solver threads (cases are solved in parallel, printed in input order).
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// QP backend of every SQP iteration.
-        #[arg(long, default_value = "structured", value_parser = ["structured", "clarabel"])]
+        /// QP backend of every SQP iteration; default: the settings' own (structured for QOC,
+        /// clarabel for TOC).
+        #[arg(long, default_value = "default", value_parser = ["default", "structured", "clarabel"])]
         qp: String,
     },
     /// Solve N uniform samples on one thread and print convergence and timing.
@@ -125,7 +126,10 @@ fn main() -> anyhow::Result<()> {
             threads,
             qp,
         } => {
-            let settings = settings(nodes)?.with_qp_backend(backend(&qp));
+            let settings = match qp.as_str() {
+                "default" => settings(nodes)?,
+                one => settings(nodes)?.with_qp_backend(backend(one)),
+            };
             let target = cli::parse_state(&target, "--target")?;
             let cases = match (x0, cases) {
                 (Some(x0), _) => vec![cli::Case {

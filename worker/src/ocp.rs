@@ -64,7 +64,9 @@ pub struct OcpSettings {
     pub final_time: FinalTimeBounds,
     /// Settings of QOC's solves.
     pub sqp: SqpSettings,
-    /// Settings of TOC's final stage (stage 2).
+    /// Settings of TOC's final stage (stage 2). Its QPs (and stage 1's) go to clarabel by
+    /// default: the structured backend is faster on TOC but converged on the first try less
+    /// often (docs/TUNING.md), and a default backend must be both.
     pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, which only has to produce a starting point.
     pub toc_stage1: SqpSettings,
@@ -89,6 +91,7 @@ impl Default for OcpSettings {
             toc_final: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
+                .qp_backend(QpBackend::Clarabel)
                 .build()
                 .expect("valid by construction"),
             // Stage 1 (J = T) chatters and mostly runs to its cap. Solved to the default
@@ -105,6 +108,7 @@ impl Default for OcpSettings {
                 // elastic QP.
                 .restoration_penalty(0.0)
                 .restoration_keeps_multipliers(false)
+                .qp_backend(QpBackend::Clarabel)
                 .build()
                 .expect("valid by construction"),
             retry_ladder: true,
@@ -276,12 +280,16 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
+    let own_backend = match objective {
+        Objective::Qoc => settings.sqp.qp_backend,
+        Objective::Toc => settings.toc_final.qp_backend,
+    };
     // QOC has no QOC solution to start from; TOC may start from it first.
     let mut rungs: Vec<&Rung> = LADDER
         .iter()
         .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
         // A clarabel rung repeats the first one when every QP is clarabel's already.
-        .filter(|r| r.qp_backend.is_none_or(|b| b != settings.sqp.qp_backend))
+        .filter(|r| r.qp_backend.is_none_or(|b| b != own_backend))
         .collect();
     if objective == Objective::Toc && settings.toc_start_from_qoc {
         rungs.swap(0, 1);

@@ -97,8 +97,9 @@ pub struct SqpSettings {
     /// end game a thrust near a switch otherwise walks to its bound by short full steps,
     /// damped by the δ that P needs there.
     pub max_step_extension: f64,
-    /// Default [`QpBackend::Structured`]: on the same cases fewer instructions and a lower
-    /// time ratio to IPOPT than clarabel, at the same convergence (docs/TUNING.md).
+    /// Default [`QpBackend::Structured`]: on QOC fewer instructions and a lower time ratio to
+    /// IPOPT than clarabel at the same convergence; `OcpSettings` gives TOC clarabel, on which
+    /// the structured backend converged on the first try less often (docs/TUNING.md).
     pub qp_backend: QpBackend,
 }
 

@@ -194,6 +194,7 @@ fn solve_counting(
             upper: &step_upper,
             tol: qp_tol,
             weight,
+            trust_region_active: glob.radius < 1.0,
         };
         let restore_now = iteration == 0
             && glob.radius < 1.0

@@ -5,9 +5,11 @@
 //! three forms ([`QpMode`]). [`QpBackend::Structured`] solves the plain and penalty forms with
 //! [`structured::StructuredQp`]; clarabel ([`clarabel::ClarabelQp`]) solves the elastic form,
 //! every form of a problem whose structure the structured backend declines, and any QP on
-//! which the structured backend fails. A plain QP whose primal residual stalls the structured
-//! backend reports as infeasible, without clarabel's proof: a wrong verdict costs the SQP one
-//! restoration step, and asking clarabel cost more than that saves (docs/TUNING.md).
+//! which the structured backend fails. While the trust region is active, a plain QP whose
+//! primal residual stalls counts as infeasible without clarabel's proof: infeasible
+//! linearisations are the rule then, a wrong verdict costs one restoration step, and asking
+//! clarabel cost more than that saves. Once the trust region is inactive a stall goes to
+//! clarabel: restoration steps in the end game cost convergence (docs/TUNING.md).
 
 pub(super) mod clarabel;
 pub(super) mod structured;
@@ -40,6 +42,9 @@ pub(super) struct Subproblem<'a> {
     pub tol: f64,
     /// The penalty (penalty mode) or the price of violation (elastic mode).
     pub weight: f64,
+    /// Whether a trust region cuts the step box: then an infeasible linearisation is the rule,
+    /// and a stalled structured solve is taken for one; otherwise clarabel decides.
+    pub trust_region_active: bool,
 }
 
 pub(super) struct QpStep {
@@ -120,11 +125,14 @@ impl Backends {
                 .get_or_insert_with(|| structured::StructuredQp::new(n, m, qp.hessian, mode));
             if let Some(solver) = structured {
                 match solver.solve(qp, settings) {
-                    Err(SqpStatus::QpFailure) => {
+                    Err(SqpStatus::Infeasible) if qp.trust_region_active => {
+                        return Err(SqpStatus::Infeasible);
+                    }
+                    Err(_) => {
                         *fallbacks += 1;
                         spent = Some(solver.iterations);
                     }
-                    solved_or_infeasible => return solved_or_infeasible,
+                    solved => return solved,
                 }
             }
         }
@@ -259,6 +267,7 @@ mod tests {
                     upper: &r.upper,
                     tol: 1e-10,
                     weight: 100.0,
+                    trust_region_active: true,
                 };
                 let mut structured = structured::StructuredQp::new(n, m, &r.hessian, mode)
                     .expect("the transcription has the stage structure");
