@@ -6,7 +6,7 @@
 use std::str::FromStr;
 use worker::dynamics::NX;
 use worker::ocp::{self, Objective, OcpSettings};
-use worker::sqp::SqpSettings;
+use worker::sqp::{QpBackend, SqpSettings};
 use worker::state_space::StateSpace;
 
 fn env<T: FromStr>(name: &str, default: T) -> T {
@@ -18,15 +18,11 @@ fn env<T: FromStr>(name: &str, default: T) -> T {
 
 fn tune(mut s: SqpSettings) -> SqpSettings {
     s.regularization_decay = env("LAB_DECAY", s.regularization_decay);
-    s.regularization_first_zero = env("LAB_ZERO", s.regularization_first_zero);
-    s.active_bound_curvature = env("LAB_ACTIVE", s.active_bound_curvature);
-    s.qp_iterative_refinement = env("LAB_REFINE", s.qp_iterative_refinement);
     s.qp_tol_loose = env("LAB_QP_LOOSE", s.qp_tol_loose);
     s.qp_tol_tight = env("LAB_QP_TIGHT", s.qp_tol_tight);
     s.trust_radius_initial = env("LAB_RADIUS", s.trust_radius_initial);
     s.restoration_penalty = env("LAB_PENALTY", s.restoration_penalty);
     s.restoration_keeps_multipliers = env("LAB_KEEP", s.restoration_keeps_multipliers);
-    s.restoration_first = env("LAB_RFIRST", s.restoration_first);
     s.restoration_stalls = env("LAB_STALLS", s.restoration_stalls);
     s.qp_static_regularization = env("LAB_STATIC", s.qp_static_regularization);
     s.qp_max_step_fraction = env("LAB_MSF", s.qp_max_step_fraction);
@@ -50,6 +46,14 @@ fn main() {
     let seed = env("LAB_SEED", 0u64);
     let ladder = env("LAB_LADDER", true);
     let verbose = env("LAB_VERBOSE", false);
+    // One line per case, `J T status`, for comparing J with a reference solver case by case.
+    let per_case_j = env("LAB_PRINT_J", false);
+    // LAB_QP=structured|clarabel for every stage; unset, each stage's default.
+    let backend = match env("LAB_QP", String::new()).as_str() {
+        "clarabel" => Some(QpBackend::Clarabel),
+        "structured" => Some(QpBackend::Structured),
+        _ => None,
+    };
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
@@ -63,11 +67,17 @@ fn main() {
             s1.max_iterations = env("LAB_S1_MAX", s1.max_iterations);
             s1.tol_feasibility = env("LAB_S1_FEAS", s1.tol_feasibility);
             s1.tol_stationarity = env("LAB_S1_STAT", s1.tol_stationarity);
+            s1.tol_complementarity = env("LAB_S1_COMP", s1.tol_complementarity);
+            s1.restoration_penalty = env("LAB_S1_PENALTY", s1.restoration_penalty);
             s1
         },
         retry_ladder: ladder,
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
         ..defaults
+    };
+    let settings = match backend {
+        Some(backend) => settings.with_qp_backend(backend),
+        None => settings,
     };
     let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
         Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
@@ -83,6 +93,9 @@ fn main() {
         qp_its += s.qp_iterations;
         ms.push(s.solve_ms);
         per_case.push(s.iterations);
+        if per_case_j {
+            println!("J {:.10} {:.10} {:?}", s.cost, s.final_time, s.status);
+        }
         if s.converged() {
             any += 1;
             if s.attempts == 1 {

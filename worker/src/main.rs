@@ -3,6 +3,7 @@ use clap::{Parser, Subcommand};
 use std::io::Write;
 use worker::cli::{self, CaseResult};
 use worker::ocp::{Objective, OcpSettings};
+use worker::sqp::QpBackend;
 
 /// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
 ///
@@ -46,6 +47,10 @@ enum Command {
         /// Solver threads (cases are solved in parallel, printed in input order).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// QP backend of every SQP iteration; default: the settings' own (structured for QOC,
+        /// clarabel for TOC).
+        #[arg(long, default_value = "default", value_parser = ["default", "structured", "clarabel"])]
+        qp: String,
     },
     /// Solve N uniform samples on one thread and print convergence and timing.
     Bench {
@@ -57,6 +62,9 @@ enum Command {
         seed: u64,
         #[arg(long, default_value_t = 30)]
         nodes: usize,
+        /// QP backend: structured, clarabel, or both (one after the other, same cases).
+        #[arg(long, default_value = "both", value_parser = ["both", "structured", "clarabel"])]
+        qp: String,
         #[arg(long)]
         json: bool,
     },
@@ -71,6 +79,15 @@ enum Command {
 
 fn parse_objective(s: &str) -> Result<Objective, String> {
     s.parse().map_err(|e: worker::WorkerError| e.to_string())
+}
+
+/// A `--qp` value that clap has already checked.
+fn backend(name: &str) -> QpBackend {
+    if name == "clarabel" {
+        QpBackend::Clarabel
+    } else {
+        QpBackend::Structured
+    }
 }
 
 fn settings(nodes: usize) -> anyhow::Result<OcpSettings> {
@@ -107,8 +124,12 @@ fn main() -> anyhow::Result<()> {
             nodes,
             json,
             threads,
+            qp,
         } => {
-            let settings = settings(nodes)?;
+            let settings = match qp.as_str() {
+                "default" => settings(nodes)?,
+                one => settings(nodes)?.with_qp_backend(backend(one)),
+            };
             let target = cli::parse_state(&target, "--target")?;
             let cases = match (x0, cases) {
                 (Some(x0), _) => vec![cli::Case {
@@ -138,13 +159,20 @@ fn main() -> anyhow::Result<()> {
             n,
             seed,
             nodes,
+            qp,
             json,
         } => {
-            let report = cli::bench(objective, n, seed, &settings(nodes)?);
-            if json {
-                println!("{}", serde_json::to_string(&report)?);
-            } else {
-                print!("{report}");
+            let backends = match qp.as_str() {
+                "both" => vec![QpBackend::Structured, QpBackend::Clarabel],
+                one => vec![backend(one)],
+            };
+            for backend in backends {
+                let report = cli::bench(objective, n, seed, &settings(nodes)?, backend);
+                if json {
+                    println!("{}", serde_json::to_string(&report)?);
+                } else {
+                    print!("{report}");
+                }
             }
         }
         Command::Sample { n, seed } => {

@@ -10,7 +10,9 @@
 //! [`Solution`] with its status, never a panic.
 
 use crate::dynamics::{NX, NXU, QuadcopterParams, State};
-use crate::sqp::{self, Convexification, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use crate::sqp::{
+    self, Convexification, KktResiduals, Nlp, QpBackend, SqpResult, SqpSettings, SqpStatus,
+};
 use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -62,7 +64,9 @@ pub struct OcpSettings {
     pub final_time: FinalTimeBounds,
     /// Settings of QOC's solves.
     pub sqp: SqpSettings,
-    /// Settings of TOC's final stage (stage 2).
+    /// Settings of TOC's final stage (stage 2). Its QPs (and stage 1's) go to clarabel by
+    /// default: the structured backend is faster on TOC but converged on the first try less
+    /// often (docs/TUNING.md), and a default backend must be both.
     pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, which only has to produce a starting point.
     pub toc_stage1: SqpSettings,
@@ -70,9 +74,7 @@ pub struct OcpSettings {
     pub retry_ladder: bool,
     /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
     /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
-    /// Default false (the paper's method). Measured with sqp_lab over the 1000 samples of
-    /// seed 0, one thread: 985 instead of 979 converged first try, 999 after the ladder either
-    /// way, 50.2 SQP / 422 interior-point iterations per case instead of 65.9 / 536.
+    /// Default false (the paper's method; docs/TUNING.md has the comparison).
     pub toc_start_from_qoc: bool,
 }
 
@@ -85,18 +87,16 @@ impl Default for OcpSettings {
             final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
             // TOC's end game needs some δ every iteration (bang-bang thrust has no
-            // curvature), so δ follows its need closely. Measured with sqp_lab (both stages):
-            // TOC n=40 seed 2 70.5 SQP / 556 IPM its per case instead of 79.8 / 612, n=30
-            // seed 5 64.9 / 503 instead of 76.2 / 576, all converged first try; on QOC the
-            // same costs 83.3 instead of 76.7 IPM its (n=100 seed 2), so QOC keeps 2 and 3.
+            // curvature), so δ follows its need closely; QOC keeps 2 and 3 (docs/TUNING.md).
             toc_final: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
-                .build(),
-            // Stage 1 (J = T) chatters and mostly runs to its cap; 20 iterations (was 30) are a
-            // start as good: over the 1000 samples of seed 0, 65.9 instead of 73.9 SQP
-            // iterations per case in all, 999 instead of 998 converged after the ladder;
-            // sqp_lab n=100 seeds 3 and 4: 467 / 541 instead of 578 / 615 IPM iterations.
+                .qp_backend(QpBackend::Clarabel)
+                .build()
+                .expect("valid by construction"),
+            // Stage 1 (J = T) chatters and mostly runs to its cap. Solved to the default
+            // tolerances it costs 3.4× the iterations and leads stage 2 to no better optimum
+            // (docs/TUNING.md, issue 14), so it is capped: a start, not a solution.
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
@@ -104,14 +104,26 @@ impl Default for OcpSettings {
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)
-                // Measured on 40 TOC samples: the penalty restoration makes stage 1 a worse
-                // start (95.5 vs 89.5 SQP iterations in all), so stage 1 keeps the elastic QP.
+                // The penalty restoration makes stage 1 a worse start, so stage 1 keeps the
+                // elastic QP.
                 .restoration_penalty(0.0)
                 .restoration_keeps_multipliers(false)
-                .build(),
+                .qp_backend(QpBackend::Clarabel)
+                .build()
+                .expect("valid by construction"),
             retry_ladder: true,
             toc_start_from_qoc: false,
         }
+    }
+}
+
+impl OcpSettings {
+    /// These settings with every stage's QPs solved by `backend`.
+    pub fn with_qp_backend(mut self, backend: QpBackend) -> Self {
+        for sqp in [&mut self.sqp, &mut self.toc_final, &mut self.toc_stage1] {
+            sqp.qp_backend = backend;
+        }
+        self
     }
 }
 
@@ -130,9 +142,12 @@ pub struct Solution {
     pub iterations: usize,
     /// Ladder rungs tried; 1 means the first guess succeeded.
     pub attempts: usize,
-    /// clarabel's interior-point iterations over all QPs, stages and rungs.
+    /// Interior-point iterations over all QPs, stages and rungs.
     #[serde(skip)]
     pub qp_iterations: usize,
+    /// QPs that the structured backend failed and clarabel solved instead.
+    #[serde(skip)]
+    pub qp_fallbacks: usize,
     pub solve_ms: f64,
     pub kkt: KktResiduals,
     pub t: Vec<f64>,
@@ -186,32 +201,46 @@ enum Start {
 struct Rung {
     start: Start,
     convexification: Convexification,
+    /// The rung's QP backend; `None`: the settings' own.
+    qp_backend: Option<QpBackend>,
 }
 
-const LADDER: [Rung; 6] = [
+const LADDER: [Rung; 7] = [
     Rung {
         start: Start::StraightLine(1.0),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::QocSolution,
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(1.6),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(0.6),
         convexification: Convexification::Mirror,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(1.0),
         convexification: Convexification::Project,
+        qp_backend: None,
     },
     Rung {
         start: Start::StraightLine(2.5),
         convexification: Convexification::Project,
+        qp_backend: None,
+    },
+    // clarabel, which proves infeasible QPs where the structured backend only sees a stall.
+    Rung {
+        start: Start::StraightLine(1.0),
+        convexification: Convexification::Mirror,
+        qp_backend: Some(QpBackend::Clarabel),
     },
 ];
 
@@ -251,10 +280,16 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
+    let own_backend = match objective {
+        Objective::Qoc => settings.sqp.qp_backend,
+        Objective::Toc => settings.toc_final.qp_backend,
+    };
     // QOC has no QOC solution to start from; TOC may start from it first.
     let mut rungs: Vec<&Rung> = LADDER
         .iter()
         .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
+        // A clarabel rung repeats the first one when every QP is clarabel's already.
+        .filter(|r| r.qp_backend.is_none_or(|b| b != own_backend))
         .collect();
     if objective == Objective::Toc && settings.toc_start_from_qoc {
         rungs.swap(0, 1);
@@ -266,6 +301,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     });
     let mut iterations = 0;
     let mut qp_iterations = 0;
+    let mut qp_fallbacks = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
     let last_rung = rungs.len() - 1;
@@ -275,6 +311,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
             Objective::Toc => settings.toc_final,
         };
         sqp_settings.convexification = rung.convexification;
+        sqp_settings.qp_backend = rung.qp_backend.unwrap_or(sqp_settings.qp_backend);
         let result = match (objective, rung.start) {
             (Objective::Qoc, Start::QocSolution) => continue,
             (Objective::Qoc, Start::StraightLine(scale)) => {
@@ -288,6 +325,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
                 iterations += qoc.iterations;
                 qp_iterations += qoc.qp_iterations;
+                qp_fallbacks += qoc.qp_fallbacks;
                 if qoc.converged() {
                     let qoc_nlp =
                         transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
@@ -321,9 +359,11 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 );
                 let mut stage1_settings = settings.toc_stage1;
                 stage1_settings.convexification = rung.convexification;
+                stage1_settings.qp_backend = rung.qp_backend.unwrap_or(stage1_settings.qp_backend);
                 let first = sqp::solve(&stage1, &guess, &stage1_settings);
                 iterations += first.iterations;
                 qp_iterations += first.qp_iterations;
+                qp_fallbacks += first.qp_fallbacks;
                 tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
                 // Stage 1's iterate helps whenever it is near feasible, and then needs no
                 // trust region; its multipliers only help when it converged.
@@ -345,6 +385,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
         attempts += 1;
         iterations += result.iterations;
         qp_iterations += result.qp_iterations;
+        qp_fallbacks += result.qp_fallbacks;
         tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
         let done = result.status == SqpStatus::Converged;
         last = Some(result);
@@ -357,6 +398,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     solution.iterations = iterations;
     solution.attempts = attempts;
     solution.qp_iterations = qp_iterations;
+    solution.qp_fallbacks = qp_fallbacks;
     solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
     solution
 }
@@ -379,6 +421,7 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
         iterations: result.iterations,
         attempts: 1,
         qp_iterations: result.qp_iterations,
+        qp_fallbacks: result.qp_fallbacks,
         solve_ms: result.solve_ms,
         kkt: result.residuals,
         t: nlp.grid(final_time),
