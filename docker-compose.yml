@@ -23,10 +23,12 @@ services:
   coordinator:
     image: quadcopter-imitation:latest
     build: *cpu-image
-    # Listens on its defaults, 0.0.0.0:8080 (REST, dashboard, /metrics) and 0.0.0.0:50051 (gRPC).
+    # Listens on every interface (it has a token): 8080 (REST, dashboard, /metrics), 50051 (gRPC).
     command: ["coordinator", "serve", "--data-dir", "/data"]
     environment:
       COORDINATOR_TOKEN_FILE: /run/secrets/token
+      COORDINATOR_HTTP_ADDR: 0.0.0.0:8080
+      COORDINATOR_GRPC_ADDR: 0.0.0.0:50051
     secrets:
       - token
     volumes:

@@ -11,6 +11,15 @@ export class ApiError extends Error {
   }
 }
 
+// `coordinator standalone` prints the dashboard's URL with its token in the fragment
+// (`#token=...`, never sent to a server): keep it, and take it out of the address bar.
+(function tokenFromUrl() {
+  const m = /^#token=([^&]+)/.exec(location.hash);
+  if (!m) return;
+  try { localStorage.setItem(KEY, decodeURIComponent(m[1])); } catch { /* private mode */ }
+  history.replaceState(null, '', location.pathname + location.search + '#/');
+})();
+
 export function token() {
   try { return localStorage.getItem(KEY) || null; } catch { return null; }
 }

@@ -1,6 +1,10 @@
 //! `coordinator bench-ingest`: an in-process coordinator on loopback and N simulated workers
-//! that lease jobs and submit pre-solved (synthetic, well-formed) results over gRPC as fast
-//! as they can. Prints trajectories recorded per second, and when the last shard sealed.
+//! that lease jobs and submit pre-solved results over gRPC as fast as they can. Prints
+//! trajectories recorded per second, and when the last shard sealed.
+//!
+//! Every result is validated against its job as a real one is, so the results must be
+//! solutions: the dataset's box of initial states is the single point of hover at the target,
+//! where hovering in place for T seconds solves the problem exactly.
 
 use crate::config::Config;
 use crate::dataset::{self, DatasetSpec};
@@ -60,6 +64,7 @@ pub async fn run(args: BenchArgs) -> Result<()> {
         serde_json::json!({
             "objective": "qoc", "trajectories": args.trajectories, "nodes": args.nodes, "seed": 1,
             "job_size": args.job_size, "shard_size": args.shard_size,
+            "bounds": {"x": [0, 0], "vx": [0, 0], "z": [0, 0], "vz": [0, 0], "theta": [0, 0]},
         })
         .to_string()
         .as_bytes(),
@@ -137,7 +142,9 @@ async fn simulated_worker(
                 protocol: PROTOCOL_VERSION,
             }),
             host: "bench".into(),
-            threads: 1,
+            // Room for the leases it asks for at once.
+            threads: jobs_per_lease.max(1),
+            instance: String::new(),
         })
         .await
         .map_err(rpc)?
@@ -165,7 +172,7 @@ async fn simulated_worker(
             let results = job
                 .initial_states
                 .iter()
-                .map(|s| presolved(s, &job.target, points))
+                .map(|s| presolved(s, points))
                 .collect();
             client
                 .submit(SubmitRequest {
@@ -180,29 +187,24 @@ async fn simulated_worker(
     }
 }
 
-/// A well-formed converged result: states straight from x0 to the target over T = 2 s at
-/// hover thrust. Its numbers are not optimal; only their shape and size matter here.
-fn presolved(state: &v1::InitialState, target: &[f64], points: usize) -> TrajectoryResult {
+/// The exact solution from x0 = target: hover there for T = 2 s at thrust m·g. Every defect
+/// is zero, and J is the QOC cost of that constant thrust.
+fn presolved(state: &v1::InitialState, points: usize) -> TrajectoryResult {
     let final_time = 2.0;
-    let mut t = Vec::with_capacity(points);
-    let mut x = Vec::with_capacity(points * 5);
-    let mut u = Vec::with_capacity(points * 2);
-    for j in 0..points {
-        let s = j as f64 / (points - 1) as f64;
-        t.push(s * final_time);
-        x.extend(state.x0.iter().zip(target).map(|(a, b)| a + s * (b - a)));
-        u.extend([0.38905 * 9.81, 0.0]);
-    }
+    let thrust = worker::dynamics::QuadcopterParams::default().hover_thrust();
+    let t = (0..points)
+        .map(|j| final_time * j as f64 / (points - 1) as f64)
+        .collect();
     TrajectoryResult {
         trajectory_id: state.trajectory_id,
         status: SolveStatus::Converged as i32,
-        cost: 30.0,
+        cost: final_time * thrust * thrust,
         final_time,
         iterations: 12,
         attempts: 1,
         solve_ms: 10.0,
         t,
-        x,
-        u,
+        x: state.x0.repeat(points),
+        u: [thrust, 0.0].repeat(points),
     }
 }

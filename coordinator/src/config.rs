@@ -16,12 +16,16 @@ pub struct ServeArgs {
     /// Directory for the database and the shards.
     #[arg(long, env = "COORDINATOR_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
-    /// REST API address.
-    #[arg(long, env = "COORDINATOR_HTTP_ADDR", default_value = "0.0.0.0:8080")]
-    pub http_addr: SocketAddr,
-    /// gRPC address for workers.
-    #[arg(long, env = "COORDINATOR_GRPC_ADDR", default_value = "0.0.0.0:50051")]
-    pub grpc_addr: SocketAddr,
+    /// REST API address [default: 0.0.0.0:8080 with a token, 127.0.0.1:8080 without].
+    #[arg(long, env = "COORDINATOR_HTTP_ADDR")]
+    pub http_addr: Option<SocketAddr>,
+    /// gRPC address for workers [default: 0.0.0.0:50051 with a token, 127.0.0.1:50051 without].
+    #[arg(long, env = "COORDINATOR_GRPC_ADDR")]
+    pub grpc_addr: Option<SocketAddr>,
+    /// Serve a non-loopback address without a token: anyone who can reach it may then create
+    /// and cancel work and feed results to the fleet.
+    #[arg(long, env = "COORDINATOR_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
     /// File holding the shared token (surrounding whitespace ignored).
     #[arg(long, env = "COORDINATOR_TOKEN_FILE", conflicts_with = "token")]
     pub token_file: Option<PathBuf>,
@@ -101,10 +105,24 @@ impl ServeArgs {
                 "must be longer than the poll interval, or every worker is lost between polls",
             ));
         }
+        let http_addr = listen_addr(
+            "http-addr",
+            self.http_addr,
+            8080,
+            &token,
+            self.insecure_no_auth,
+        )?;
+        let grpc_addr = listen_addr(
+            "grpc-addr",
+            self.grpc_addr,
+            50051,
+            &token,
+            self.insecure_no_auth,
+        )?;
         Ok(Config {
             data_dir: self.data_dir,
-            http_addr: self.http_addr,
-            grpc_addr: self.grpc_addr,
+            http_addr,
+            grpc_addr,
             token,
             auth_reads: self.auth_reads,
             lease_timeout: seconds("lease-timeout-s", self.lease_timeout_s)?,
@@ -113,5 +131,70 @@ impl ServeArgs {
             max_attempts: self.max_attempts,
             max_trajectories: self.max_trajectories,
         })
+    }
+}
+
+/// Where to listen: every interface with a token, loopback only without one (nothing would
+/// authenticate the callers). A non-loopback address without a token is refused unless
+/// `--insecure-no-auth` says that is meant.
+fn listen_addr(
+    field: &str,
+    given: Option<SocketAddr>,
+    port: u16,
+    token: &Option<String>,
+    insecure_no_auth: bool,
+) -> crate::Result<SocketAddr> {
+    use std::net::{IpAddr, Ipv4Addr};
+    let open = token.is_some() || insecure_no_auth;
+    let addr = given.unwrap_or_else(|| {
+        let ip = if token.is_some() {
+            Ipv4Addr::UNSPECIFIED
+        } else {
+            Ipv4Addr::LOCALHOST
+        };
+        SocketAddr::new(IpAddr::V4(ip), port)
+    });
+    if !addr.ip().is_loopback() && !open {
+        return Err(crate::Error::invalid(
+            field,
+            format!(
+                "{addr} is reachable from other machines and no token is set: give one with \
+                 --token-file, listen on 127.0.0.1, or pass --insecure-no-auth"
+            ),
+        ));
+    }
+    Ok(addr)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn resolve(given: Option<&str>, token: bool, insecure: bool) -> crate::Result<SocketAddr> {
+        let token = token.then(|| "t".to_owned());
+        listen_addr(
+            "http-addr",
+            given.map(|a| a.parse().unwrap()),
+            8080,
+            &token,
+            insecure,
+        )
+    }
+
+    #[test]
+    fn without_a_token_only_loopback_is_served_unless_insecure_is_asked_for() {
+        assert_eq!(
+            resolve(None, false, false).unwrap().to_string(),
+            "127.0.0.1:8080"
+        );
+        assert_eq!(
+            resolve(None, true, false).unwrap().to_string(),
+            "0.0.0.0:8080"
+        );
+        assert!(resolve(Some("[::1]:9"), false, false).is_ok());
+        let refused = resolve(Some("0.0.0.0:9"), false, false).unwrap_err();
+        assert!(refused.to_string().contains("http-addr"), "{refused}");
+        assert!(resolve(Some("0.0.0.0:9"), false, true).is_ok());
+        assert!(resolve(Some("192.168.1.2:9"), true, false).is_ok());
     }
 }

@@ -74,7 +74,15 @@ impl DatasetSpec {
             1,
             MAX_SHARD_SIZE,
         )?;
-        let job_size = integer(&fields, "job_size", Some(DEFAULT_JOB_SIZE), 1, MAX_JOB_SIZE)?;
+        // A job never spans two shards, so a larger one could not be made: refused when asked
+        // for, and the default shrinks to a small shard.
+        let job_size = integer(
+            &fields,
+            "job_size",
+            Some(DEFAULT_JOB_SIZE.min(shard_size)),
+            1,
+            MAX_JOB_SIZE.min(shard_size),
+        )?;
         let bounds = parse_bounds(fields.get("bounds"))?;
         let target = parse_target(fields.get("target"))?;
         if !bounds.contains(&target) {
@@ -194,6 +202,29 @@ fn parse_bounds(value: Option<&Value>) -> Result<StateSpace> {
                 upper[i] = number(hi, &field)?;
             }
             _ => return Err(Error::invalid(field, "expected [lower, upper]")),
+        }
+    }
+    let theta_max = worker::dynamics::QuadcopterParams::default().theta_max;
+    // Far beyond the paper's box (±10 m, ±5 m/s), yet every sample, grid and cost stays a
+    // sensible finite number; θ cannot start outside the path constraint |θ| ≤ θmax, or the
+    // problem has no feasible point at t = 0.
+    let limits = [1e3, 1e2, 1e3, 1e2, theta_max];
+    for i in 0..NX {
+        if lower[i] < -limits[i] || upper[i] > limits[i] {
+            return Err(Error::invalid(
+                format!("bounds.{}", STATE_NAMES[i]),
+                format!(
+                    "[{}, {}] reaches beyond ±{}{}",
+                    lower[i],
+                    upper[i],
+                    limits[i],
+                    if i == worker::dynamics::idx::THETA {
+                        " rad, the pitch limit of the dynamics"
+                    } else {
+                        ""
+                    }
+                ),
+            ));
         }
     }
     Ok(StateSpace::new(lower, upper)?)

@@ -25,6 +25,11 @@ pub enum Error {
     MethodNotAllowed(String),
     #[error("missing or wrong token")]
     Unauthenticated,
+    /// Refused because of where the request comes from (a header names it).
+    #[error("{field}: {reason}")]
+    Forbidden { field: String, reason: String },
+    #[error("{0}")]
+    UnsupportedMediaType(String),
     #[error("{0}")]
     Protocol(String),
     #[error("database: {0}")]
@@ -71,6 +76,13 @@ impl Error {
         }
     }
 
+    pub fn forbidden(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::Forbidden {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
     pub fn io(path: impl AsRef<std::path::Path>, cause: std::io::Error) -> Self {
         Self::Io {
             path: path.as_ref().display().to_string(),
@@ -80,7 +92,10 @@ impl Error {
 
     fn field(&self) -> Option<&str> {
         match self {
-            Error::Invalid { field, .. } | Error::ConflictOn { field, .. } => Some(field),
+            Error::Invalid { field, .. }
+            | Error::ConflictOn { field, .. }
+            | Error::Forbidden { field, .. } => Some(field),
+            Error::UnsupportedMediaType(_) => Some("Content-Type"),
             _ => None,
         }
     }
@@ -92,6 +107,8 @@ impl Error {
             Error::Conflict(_) | Error::ConflictOn { .. } => StatusCode::CONFLICT,
             Error::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
             Error::Unauthenticated => StatusCode::UNAUTHORIZED,
+            Error::Forbidden { .. } => StatusCode::FORBIDDEN,
+            Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Error::Protocol(_) => StatusCode::BAD_REQUEST,
             Error::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             _ => StatusCode::INTERNAL_SERVER_ERROR,
@@ -142,6 +159,8 @@ impl From<Error> for tonic::Status {
             }
             Error::MethodNotAllowed(_) => tonic::Status::unimplemented(message),
             Error::Unauthenticated => tonic::Status::unauthenticated(message),
+            Error::Forbidden { .. } => tonic::Status::permission_denied(message),
+            Error::UnsupportedMediaType(_) => tonic::Status::invalid_argument(message),
             Error::Protocol(_) => tonic::Status::failed_precondition(message),
             Error::ShuttingDown => tonic::Status::unavailable(message),
             _ => {

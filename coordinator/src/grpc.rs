@@ -16,6 +16,25 @@ use tonic::{Request, Response, Status, Streaming};
 const MAX_HOST_LEN: usize = 255;
 /// More threads than any machine has is a malformed registration.
 const MAX_THREADS: u32 = 4096;
+/// Longest `RegisterRequest.instance`.
+const MAX_INSTANCE_LEN: usize = 64;
+/// Largest model file a trainer may upload; the paper's largest network is well under 1 MiB.
+pub const MAX_UPLOAD_BYTES: u64 = 64 << 20;
+
+fn check_reason(reason: &str) -> Result<(), Status> {
+    if reason.len() > fleet_proto::MAX_REASON_BYTES {
+        return Err(Error::invalid(
+            "reason",
+            format!(
+                "{} bytes, more than {}",
+                reason.len(),
+                fleet_proto::MAX_REASON_BYTES
+            ),
+        )
+        .into());
+    }
+    Ok(())
+}
 
 pub struct FleetService {
     pub coordinator: Arc<Coordinator>,
@@ -29,7 +48,14 @@ impl Fleet for FleetService {
     ) -> Result<Response<RegisterResponse>, Status> {
         let r = request.into_inner();
         check_registration(r.version.as_ref(), &r.host, r.threads)?;
-        let worker_id = queue::register(&self.coordinator, &r.host, r.threads).await?;
+        if r.instance.len() > MAX_INSTANCE_LEN {
+            return Err(Error::invalid(
+                "instance",
+                format!("must be at most {MAX_INSTANCE_LEN} bytes"),
+            )
+            .into());
+        }
+        let worker_id = queue::register(&self.coordinator, &r.host, r.threads, &r.instance).await?;
         tracing::info!(
             worker_id,
             host = r.host,
@@ -67,6 +93,7 @@ impl Fleet for FleetService {
         request: Request<FailureReport>,
     ) -> Result<Response<FailureAck>, Status> {
         let r = request.into_inner();
+        check_reason(&r.reason)?;
         let outcome = queue::report_failure(
             &self.coordinator,
             r.worker_id,
@@ -271,18 +298,37 @@ impl Training for TrainingService {
         let mut file = tokio::fs::File::create(&path)
             .await
             .map_err(|e| Error::io(&path, e))?;
-        let mut bytes = first.data.len() as u64;
-        file.write_all(&first.data)
-            .await
-            .map_err(|e| Error::io(&path, e))?;
-        while let Some(chunk) = stream.next().await.transpose()? {
-            bytes += chunk.data.len() as u64;
-            file.write_all(&chunk.data)
-                .await
-                .map_err(|e| Error::io(&path, e))?;
+        let written = async {
+            let mut bytes = 0u64;
+            let mut chunk = first.data;
+            loop {
+                bytes += chunk.len() as u64;
+                if bytes > MAX_UPLOAD_BYTES {
+                    return Err(Status::from(Error::invalid(
+                        "data",
+                        format!("{} is larger than {MAX_UPLOAD_BYTES} bytes", first.name),
+                    )));
+                }
+                file.write_all(&chunk)
+                    .await
+                    .map_err(|e| Error::io(&path, e))?;
+                match stream.next().await.transpose()? {
+                    Some(next) => chunk = next.data,
+                    None => break,
+                }
+            }
+            file.sync_all().await.map_err(|e| Error::io(&path, e))?;
+            Ok(bytes)
         }
-        file.sync_all().await.map_err(|e| Error::io(&path, e))?;
-        Ok(Response::new(UploadAck { bytes }))
+        .await;
+        match written {
+            Ok(bytes) => Ok(Response::new(UploadAck { bytes })),
+            Err(status) => {
+                // Nothing half-written stays behind to be taken for the model.
+                let _ = tokio::fs::remove_file(&path).await;
+                Err(status)
+            }
+        }
     }
 
     async fn complete_training(
@@ -323,8 +369,9 @@ impl Training for TrainingService {
         &self,
         request: Request<TrainingFailure>,
     ) -> Result<Response<FailureAck>, Status> {
-        let outcome =
-            training_queue::report_failure(&self.coordinator, &request.into_inner()).await?;
+        let r = request.into_inner();
+        check_reason(&r.reason)?;
+        let outcome = training_queue::report_failure(&self.coordinator, &r).await?;
         Ok(Response::new(FailureAck {
             job_failed: outcome.job_failed,
             attempts: outcome.attempts,

@@ -14,7 +14,8 @@ use sqlx::{Sqlite, Transaction};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::Arc;
 use tokio::sync::{mpsc, oneshot};
-use worker::dynamics::{NU, NX};
+use worker::dynamics::State;
+use worker::validation::{self, Claim, Problem, Tolerances};
 
 /// Most submissions folded into one transaction.
 const MAX_BATCH: usize = 256;
@@ -73,6 +74,8 @@ struct Accepted {
 
 struct Job {
     id: i64,
+    /// The lease the submission named, the job's latest when it was checked.
+    lease_id: i64,
     dataset_id: i64,
     shard: i64,
     worker_id: i64,
@@ -95,13 +98,16 @@ pub fn status_name(status: SolveStatus) -> &'static str {
 }
 
 /// Checks a submission against its job: one result per initial state, and for converged
-/// trajectories a complete, finite grid. Nothing is stored for a submission that fails.
+/// trajectories a grid that solves the job's problem (see [`worker::validation`]). A
+/// non-converged result carries no grid, and its cost is NaN whatever it says, as the
+/// shards' contract has it. Nothing is stored for a submission that fails.
 fn validate(
     spec: &DatasetSpec,
     first: i64,
-    count: i64,
+    x0: &[State],
     results: &[v1::TrajectoryResult],
 ) -> Result<Vec<Accepted>> {
+    let count = x0.len() as i64;
     if results.len() as i64 != count {
         return Err(Error::invalid(
             "results",
@@ -111,7 +117,6 @@ fn validate(
             ),
         ));
     }
-    let points = spec.points();
     let mut seen = HashSet::new();
     let mut accepted = Vec::with_capacity(results.len());
     for r in results {
@@ -146,9 +151,13 @@ fn validate(
             ));
         }
         let converged = status == SolveStatus::Converged;
-        let grid = if converged {
-            check_grid(r, points)?;
-            Some(shard::encode_grid(&r.t, &r.x, &r.u))
+        let (cost, final_time, grid) = if converged {
+            check_solution(spec, x0[(id - first) as usize], r)?;
+            (
+                r.cost,
+                r.final_time,
+                Some(shard::encode_grid(&r.t, &r.x, &r.u)),
+            )
         } else {
             if !(r.t.is_empty() && r.x.is_empty() && r.u.is_empty()) {
                 return Err(Error::invalid(
@@ -156,14 +165,20 @@ fn validate(
                     "only converged trajectories carry a grid",
                 ));
             }
-            None
+            // The last iterate's T, when it is one; a non-finite T becomes NaN like the cost.
+            let final_time = if r.final_time.is_finite() && r.final_time >= 0.0 {
+                r.final_time
+            } else {
+                f64::NAN
+            };
+            (f64::NAN, final_time, None)
         };
         accepted.push(Accepted {
             trajectory_id: id,
             status: status_name(status),
             converged,
-            cost: r.cost,
-            final_time: r.final_time,
+            cost,
+            final_time,
             iterations: r.iterations.into(),
             attempts: r.attempts.into(),
             solve_ms: r.solve_ms,
@@ -174,39 +189,71 @@ fn validate(
     Ok(accepted)
 }
 
-fn check_grid(r: &v1::TrajectoryResult, points: usize) -> Result<()> {
-    for (field, values, width) in [("t", &r.t, 1), ("x", &r.x, NX), ("u", &r.u, NU)] {
-        let field = format!("results.{field}");
-        if values.len() != points * width {
-            return Err(Error::invalid(
-                field,
-                format!(
-                    "expected {} values ({points} points × {width}), got {}",
-                    points * width,
-                    values.len()
-                ),
-            ));
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(Error::invalid(field, format!("value {i} is {}", values[i])));
-        }
+/// The request field each check of [`worker::validation`] reads.
+fn checked_field(check: &str) -> &'static str {
+    match check {
+        "time_grid" => "results.t",
+        "final_time" => "results.final_time",
+        "cost" => "results.cost",
+        "bounds" | "defects" => "results.u",
+        _ => "results.x",
     }
-    if r.t.windows(2).any(|w| w[1] < w[0]) {
-        return Err(Error::invalid("results.t", "times must not decrease"));
-    }
-    if !(r.cost.is_finite() && r.final_time.is_finite() && r.final_time > 0.0) {
-        return Err(Error::invalid(
-            "results.final_time",
-            format!(
-                "a converged trajectory needs a finite cost and T > 0, got J={} T={}",
-                r.cost, r.final_time
-            ),
-        ));
-    }
-    Ok(())
 }
 
-/// Looks the submission's job up and validates it; `None` for a job already finished.
+/// A converged trajectory must solve its job's problem: checked with the worker library's
+/// own transcription, so the coordinator and the solver agree on what a solution is.
+fn check_solution(spec: &DatasetSpec, x0: State, r: &v1::TrajectoryResult) -> Result<()> {
+    let problem = Problem {
+        objective: spec.objective,
+        nodes: spec.nodes as usize,
+        x0,
+        target: spec.target,
+    };
+    let claim = Claim {
+        t: &r.t,
+        x: &r.x,
+        u: &r.u,
+        final_time: r.final_time,
+        cost: Some(r.cost),
+    };
+    validation::check(&problem, &claim, &Tolerances::default()).map_err(|e| match e {
+        worker::WorkerError::Invalid { field, reason } => Error::invalid(
+            checked_field(&field),
+            format!(
+                "trajectory {} fails the {field} check: {reason}",
+                r.trajectory_id
+            ),
+        ),
+        other => Error::Internal(other.to_string()),
+    })
+}
+
+/// Only the worker that a job's latest lease went to may submit for it, naming that lease:
+/// while it holds the lease, or late, after the lease expired or was handed back, as long as
+/// nobody has leased the job since. Results are a pure function of the job, so a late one is
+/// as good as a fresh one; anything else (another worker's job, an old or made-up lease, a job
+/// never leased) is refused.
+fn check_lease(
+    job_id: i64,
+    request: &v1::SubmitRequest,
+    latest: i64,
+    leased_to: Option<i64>,
+) -> Result<()> {
+    let worker_id = i64::try_from(request.worker_id).ok();
+    if request.lease_id == latest as u64 && leased_to.is_some() && leased_to == worker_id {
+        return Ok(());
+    }
+    Err(Error::Conflict(format!(
+        "lease {} of job {job_id} does not belong to worker {}: the job's latest lease is {latest}{}; \
+         only its holder may submit",
+        request.lease_id,
+        request.worker_id,
+        leased_to.map_or(String::new(), |w| format!(", leased to worker {w}"))
+    )))
+}
+
+/// Looks the submission's job up, checks the lease and validates the results; `None` for a
+/// job already finished (the submission is a duplicate).
 async fn check(
     c: &Coordinator,
     request: &v1::SubmitRequest,
@@ -214,36 +261,42 @@ async fn check(
 ) -> Result<Option<Job>> {
     let job_id = i64::try_from(request.job_id)
         .map_err(|_| Error::NotFound(format!("job {}", request.job_id)))?;
-    let worker_id = i64::try_from(request.worker_id)
-        .map_err(|_| Error::NotFound(format!("worker {}", request.worker_id)))?;
-    let worker: Option<i64> = sqlx::query_scalar("SELECT id FROM workers WHERE id = ?")
-        .bind(worker_id)
-        .fetch_optional(&c.db.read)
-        .await?;
-    if worker.is_none() {
-        return Err(Error::NotFound(format!("worker {worker_id}")));
-    }
-    let job: Option<(i64, i64, i64, i64, String)> = sqlx::query_as(
-        "SELECT dataset_id, shard, first_trajectory, trajectories, state FROM jobs WHERE id = ?",
+    type Row = (i64, i64, i64, i64, String, i64, Option<i64>);
+    let job: Option<Row> = sqlx::query_as(
+        "SELECT dataset_id, shard, first_trajectory, trajectories, state, lease_id, leased_to \
+         FROM jobs WHERE id = ?",
     )
     .bind(job_id)
     .fetch_optional(&c.db.read)
     .await?;
-    let Some((dataset_id, shard, first, count, state)) = job else {
+    let Some((dataset_id, shard, first, count, state, latest, leased_to)) = job else {
         return Err(Error::NotFound(format!("job {job_id}")));
     };
-    // Results are a pure function of the job, so a late result from an expired or
-    // released lease is as good as the current holder's: take it, unless one is stored.
+    check_lease(job_id, request, latest, leased_to)?;
     if !matches!(state.as_str(), "queued" | "leased") || in_batch.contains(&job_id) {
         return Ok(None);
     }
     let spec = c.spec(dataset_id).await?;
-    let results = validate(&spec, first, count, &request.results)?;
+    let x0: Vec<(f64, f64, f64, f64, f64)> = sqlx::query_as(
+        "SELECT x, vx, z, vz, theta FROM initial_states WHERE dataset_id = ? AND id >= ? AND id < ? ORDER BY id",
+    )
+    .bind(dataset_id)
+    .bind(first)
+    .bind(first + count)
+    .fetch_all(&c.db.read)
+    .await?;
+    let x0: Vec<State> = x0
+        .into_iter()
+        .map(|(x, vx, z, vz, theta)| [x, vx, z, vz, theta])
+        .collect();
+    let results = validate(&spec, first, &x0, &request.results)?;
     Ok(Some(Job {
         id: job_id,
+        lease_id: latest,
         dataset_id,
         shard,
-        worker_id,
+        // check_lease made sure this is the worker of the lease.
+        worker_id: leased_to.unwrap_or_default(),
         outcome: 0,
         results,
         offsets: Vec::new(),
@@ -290,6 +343,7 @@ async fn record(
     // proceed meanwhile; the transaction below re-checks that each job is still open.
     let mut jobs = Vec::new();
     let mut in_batch = HashSet::new();
+    let mut bad: BTreeMap<u64, i64> = BTreeMap::new();
     for request in requests {
         match check(c, request, &in_batch).await {
             Ok(Some(mut job)) => {
@@ -299,8 +353,23 @@ async fn record(
                 outcomes.push(None);
             }
             Ok(None) => outcomes.push(Some(Ok(true))),
-            Err(e) => outcomes.push(Some(Err(e))),
+            Err(e) => {
+                // Invalid results only come after the lease check, so from the lease's holder.
+                if matches!(e, Error::Invalid { .. }) {
+                    tracing::warn!(
+                        worker_id = request.worker_id,
+                        job_id = request.job_id,
+                        error = %e,
+                        "results refused"
+                    );
+                    *bad.entry(request.worker_id).or_default() += 1;
+                }
+                outcomes.push(Some(Err(e)));
+            }
         }
+    }
+    if let Err(e) = count_bad_results(c, &bad).await {
+        return Err((staging, e));
     }
     if jobs.is_empty() {
         return Ok((staging, Vec::new()));
@@ -344,33 +413,58 @@ async fn record(
     }
 }
 
-/// Drops the jobs that finished, failed or were cancelled since they were checked; their
-/// submissions become duplicates and their staged bytes are never referenced.
+/// Submissions refused as invalid, per worker, for the fleet views and `/metrics`.
+async fn count_bad_results(c: &Coordinator, bad: &BTreeMap<u64, i64>) -> Result<()> {
+    for (&worker_id, &n) in bad {
+        sqlx::query("UPDATE workers SET bad_results = bad_results + ? WHERE id = ?")
+            .bind(n)
+            .bind(worker_id as i64)
+            .execute(&c.db.write)
+            .await?;
+    }
+    Ok(())
+}
+
+/// Drops the jobs that finished, failed or were cancelled since they were checked (their
+/// submissions become duplicates) and those leased again meanwhile (refused, as for any
+/// lease that is no longer the latest); their staged bytes are never referenced.
 async fn still_open(
     tx: &mut Transaction<'_, Sqlite>,
     jobs: Vec<Job>,
     outcomes: &mut [Option<Result<bool>>],
 ) -> Result<Vec<Job>> {
-    let mut open = HashSet::new();
+    let mut open = HashMap::new();
     for chunk in jobs.chunks(500) {
         let sql = format!(
-            "SELECT id FROM jobs WHERE state IN ('queued', 'leased') AND id IN ({})",
+            "SELECT id, lease_id, leased_to FROM jobs WHERE state IN ('queued', 'leased') AND id IN ({})",
             vec!["?"; chunk.len()].join(", ")
         );
-        let mut q = sqlx::query_scalar::<_, i64>(AssertSqlSafe(sql));
+        let mut q = sqlx::query_as::<_, (i64, i64, Option<i64>)>(AssertSqlSafe(sql));
         for job in chunk {
             q = q.bind(job.id);
         }
-        open.extend(q.fetch_all(&mut **tx).await?);
+        open.extend(
+            q.fetch_all(&mut **tx)
+                .await?
+                .into_iter()
+                .map(|(id, lease, to)| (id, (lease, to))),
+        );
     }
     Ok(jobs
         .into_iter()
-        .filter(|job| {
-            let keep = open.contains(&job.id);
-            if !keep {
-                outcomes[job.outcome] = Some(Ok(true));
+        .filter(|job| match open.get(&job.id) {
+            Some(&(lease, to)) if lease == job.lease_id && to == Some(job.worker_id) => true,
+            Some(&(lease, _)) => {
+                outcomes[job.outcome] = Some(Err(Error::Conflict(format!(
+                    "job {} was leased again (lease {lease}) while its results were checked",
+                    job.id
+                ))));
+                false
             }
-            keep
+            None => {
+                outcomes[job.outcome] = Some(Ok(true));
+                false
+            }
         })
         .collect())
 }

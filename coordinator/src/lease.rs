@@ -113,6 +113,9 @@ impl Fleet {
             released += self.release_member(&mut tx, member_id, "left").await?;
         }
         tx.commit().await?;
+        if released > 0 && self.jobs == TRAINERS.jobs {
+            crate::training_queue::prune_uploads(c).await?;
+        }
         Ok(released)
     }
 
@@ -143,8 +146,9 @@ impl Fleet {
             .rows_affected() as u32)
     }
 
-    /// Declares lost every live member silent since `silent_since` (ms), releasing its leases.
-    async fn lose_silent(self, tx: &mut Transaction<'_, Sqlite>, silent_since: i64) -> Result<()> {
+    /// Declares lost every live member silent since `silent_since` (ms), releasing its
+    /// leases; returns how many leases that released.
+    async fn lose_silent(self, tx: &mut Transaction<'_, Sqlite>, silent_since: i64) -> Result<u32> {
         let sql = format!(
             "SELECT id FROM {} WHERE state = 'alive' AND last_poll_at < ?",
             self.members
@@ -153,8 +157,10 @@ impl Fleet {
             .bind(silent_since)
             .fetch_all(&mut **tx)
             .await?;
+        let mut all = 0;
         for id in lost {
             let released = self.release_member(tx, id, "lost").await?;
+            all += released;
             tracing::warn!(
                 fleet = self.members,
                 id,
@@ -163,7 +169,7 @@ impl Fleet {
                 self.member
             );
         }
-        Ok(())
+        Ok(all)
     }
 
     /// Leased jobs whose lease ran out before `now` (ms).
@@ -202,9 +208,10 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
     let silent_since = now - c.config.worker_timeout.as_millis() as i64;
     let mut tx = c.db.write.begin().await?;
     let after_grace = c.started_at_ms < silent_since;
+    let mut training_released = 0;
     if after_grace {
         WORKERS.lose_silent(&mut tx, silent_since).await?;
-        TRAINERS.lose_silent(&mut tx, silent_since).await?;
+        training_released = TRAINERS.lose_silent(&mut tx, silent_since).await?;
     }
     let expired = WORKERS.expired(&mut tx, now).await?;
     let mut completed = Vec::new();
@@ -220,8 +227,12 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
     if !expired.is_empty() {
         tracing::warn!(jobs = expired.len(), "training leases expired");
         crate::training_queue::add_attempts(c, &mut tx, &expired, "lease expired").await?;
+        training_released += expired.len() as u32;
     }
     tx.commit().await?;
     c.seal_completed(&completed);
+    if training_released > 0 {
+        crate::training_queue::prune_uploads(c).await?;
+    }
     Ok(())
 }

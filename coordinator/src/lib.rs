@@ -57,7 +57,8 @@ impl Coordinator {
         let (sealer, sealer_rx) = shard::Sealer::channel();
         let c = Arc::new(Self {
             db,
-            auth: auth::Auth::new(config.token.clone(), config.auth_reads),
+            auth: auth::Auth::new(config.token.clone(), config.auth_reads)
+                .loopback_hosts_only(config.token.is_none() && config.http_addr.ip().is_loopback()),
             config,
             started_at_ms: db::now_ms(),
             specs: RwLock::default(),
@@ -68,6 +69,8 @@ impl Coordinator {
         tokio::spawn(shard::run_sealer(c.clone(), sealer_rx));
         tokio::spawn(lease::run_sweeper(c.clone()));
         c.seal_completed(&shard::unsealed_complete(&c).await?);
+        // Uploads of leases that a crash or stop left behind.
+        training_queue::prune_uploads(&c).await?;
         Ok(c)
     }
 

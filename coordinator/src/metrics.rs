@@ -25,6 +25,12 @@ pub async fn render(c: &Coordinator) -> Result<String> {
     let sealed: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards WHERE sealed_at IS NOT NULL")
         .fetch_one(db)
         .await?;
+    // Workers are never deleted, so the sums only grow. Only workers that sent any are
+    // listed, which keeps the series few.
+    let bad: Vec<(i64, i64)> =
+        sqlx::query_as("SELECT id, bad_results FROM workers WHERE bad_results > 0 ORDER BY id")
+            .fetch_all(db)
+            .await?;
 
     let mut out = String::new();
     let mut family = |name: &str, kind: &str, help: &str, samples: &[(&str, i64)]| {
@@ -49,9 +55,11 @@ pub async fn render(c: &Coordinator) -> Result<String> {
         })
         .collect();
     family("fleet_jobs", "gauge", "Jobs by queue state.", &depth);
+    // Gauges, not counters: a rerun of failed jobs drops their records (and reopens their
+    // shards), so these go down then.
     family(
-        "fleet_trajectories_total",
-        "counter",
+        "fleet_trajectories",
+        "gauge",
         "Trajectories recorded, by outcome (failed: not converged or job failed).",
         &[
             ("{outcome=\"done\"}", converged),
@@ -70,9 +78,27 @@ pub async fn render(c: &Coordinator) -> Result<String> {
         "Workers polling within the worker timeout.",
         &[("", alive)],
     );
+    let bad_total: i64 = bad.iter().map(|(_, n)| n).sum();
     family(
-        "fleet_shards_sealed_total",
+        "fleet_bad_results_total",
         "counter",
+        "Submissions refused because a result failed validation against its job.",
+        &[("", bad_total)],
+    );
+    let bad_labels: Vec<(String, i64)> = bad
+        .iter()
+        .map(|(id, n)| (format!("{{worker=\"{id}\"}}"), *n))
+        .collect();
+    let bad_samples: Vec<(&str, i64)> = bad_labels.iter().map(|(l, n)| (l.as_str(), *n)).collect();
+    family(
+        "fleet_worker_bad_results_total",
+        "counter",
+        "Submissions refused because a result failed validation, by worker id.",
+        &bad_samples,
+    );
+    family(
+        "fleet_shards_sealed",
+        "gauge",
         "Shards sealed into Parquet.",
         &[("", sealed)],
     );

@@ -11,23 +11,55 @@ use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
 use worker::ocp::Objective;
 
-/// Cap on jobs per lease call, so one greedy worker cannot drain the queue.
+/// Cap on jobs per lease call, whatever the worker registered.
 pub const MAX_JOBS_PER_LEASE: u32 = 64;
 
 /// The status recorded for the trajectories of a job that ran out of attempts.
 pub const JOB_FAILED: &str = "job_failed";
 
-pub async fn register(c: &Coordinator, host: &str, threads: u32) -> Result<i64> {
+/// A new worker id; or, for a host and instance already registered (the same process
+/// registering again after a coordinator restart or an outage), that worker's id, alive again,
+/// so it is counted once and its late results still match their leases.
+pub async fn register(c: &Coordinator, host: &str, threads: u32, instance: &str) -> Result<i64> {
     let now = now_ms();
-    let id = sqlx::query_scalar(
-        "INSERT INTO workers (host, threads, state, registered_at, last_poll_at) VALUES (?, ?, 'alive', ?, ?) RETURNING id",
-    )
-    .bind(host)
-    .bind(threads as i64)
-    .bind(now)
-    .bind(now)
-    .fetch_one(&c.db.write)
-    .await?;
+    let mut tx = c.db.write.begin().await?;
+    let known: Option<i64> = if instance.is_empty() {
+        None
+    } else {
+        sqlx::query_scalar(
+            "SELECT id FROM workers WHERE host = ? AND instance = ? ORDER BY id DESC",
+        )
+        .bind(host)
+        .bind(instance)
+        .fetch_optional(&mut *tx)
+        .await?
+    };
+    let id =
+        match known {
+            Some(id) => {
+                sqlx::query(
+                "UPDATE workers SET threads = ?, state = 'alive', last_poll_at = ? WHERE id = ?",
+            )
+            .bind(threads as i64)
+            .bind(now)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+                id
+            }
+            None => sqlx::query_scalar(
+                "INSERT INTO workers (host, threads, state, registered_at, last_poll_at, instance) \
+                 VALUES (?, ?, 'alive', ?, ?, NULLIF(?, '')) RETURNING id",
+            )
+            .bind(host)
+            .bind(threads as i64)
+            .bind(now)
+            .bind(now)
+            .bind(instance)
+            .fetch_one(&mut *tx)
+            .await?,
+        };
+    tx.commit().await?;
     Ok(id)
 }
 
@@ -37,7 +69,18 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     let expires = now + c.config.lease_timeout.as_millis() as i64;
     let mut tx = c.db.write.begin().await?;
     WORKERS.heartbeat(&mut tx, worker_id, now).await?;
-    let wanted = max_jobs.min(MAX_JOBS_PER_LEASE) as usize;
+    // One lease per solver thread the worker registered and one queued behind, all calls
+    // together: asking for more, or asking again, cannot hand one worker the queue.
+    let (threads, held): (i64, i64) = sqlx::query_as(
+        "SELECT threads, (SELECT COUNT(*) FROM jobs WHERE worker_id = ? AND state = 'leased') \
+         FROM workers WHERE id = ?",
+    )
+    .bind(worker_id)
+    .bind(worker_id)
+    .fetch_one(&mut *tx)
+    .await?;
+    let room = (threads + 1 - held).clamp(0, MAX_JOBS_PER_LEASE.into()) as u32;
+    let wanted = max_jobs.min(room) as usize;
     let picked = if wanted == 0 {
         Vec::new()
     } else {
@@ -46,11 +89,14 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     let mut leased: Vec<(i64, i64, i64, i64, i64)> = Vec::with_capacity(picked.len());
     if !picked.is_empty() {
         let sql = format!(
-            "UPDATE jobs SET state = 'leased', lease_id = lease_id + 1, worker_id = ?, lease_expires_at = ? \
-             WHERE id IN ({}) RETURNING id, lease_id, dataset_id, first_trajectory, trajectories",
+            "UPDATE jobs SET state = 'leased', lease_id = lease_id + 1, worker_id = ?, leased_to = ?, \
+             lease_expires_at = ? WHERE id IN ({}) RETURNING id, lease_id, dataset_id, first_trajectory, trajectories",
             vec!["?"; picked.len()].join(", ")
         );
+        // Plain `?` only: sqlx numbers unnamed parameters on their own, so mixing them with
+        // `?N` in one statement binds the wrong values.
         let mut q = sqlx::query_as(AssertSqlSafe(sql))
+            .bind(worker_id)
             .bind(worker_id)
             .bind(expires);
         for id in &picked {
@@ -152,8 +198,7 @@ pub async fn report_failure(
             "lease {lease_id} of job {job_id} is not current (job is {state}, lease {current_lease})"
         )));
     }
-    let reason: String = reason.chars().take(1000).collect();
-    let failed = add_attempts(c, &mut tx, &[job_id], &reason).await?;
+    let failed = add_attempts(c, &mut tx, &[job_id], reason).await?;
     let attempts: i64 = sqlx::query_scalar("SELECT attempts FROM jobs WHERE id = ?")
         .bind(job_id)
         .fetch_one(&mut *tx)

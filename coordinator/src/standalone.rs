@@ -34,6 +34,12 @@ pub struct StandaloneArgs {
 /// How often the progress bars are refreshed.
 const REFRESH: Duration = Duration::from_millis(500);
 
+/// How long the in-process fleet gets to leave: each of the worker's two goodbye calls is
+/// bounded by `worker::fleet::LEAVE_TIMEOUT`, the trainer's one by its own.
+const FLEET_LEAVE: Duration = Duration::from_secs(12);
+/// How long the servers get to finish the requests in progress once the fleet has left.
+const SERVERS_STOP: Duration = Duration::from_secs(5);
+
 pub async fn run(args: StandaloneArgs) -> Result<()> {
     if !preset::NAMES.contains(&args.preset.as_str()) {
         return Err(Error::invalid(
@@ -48,10 +54,17 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
     if args.worker_threads == Some(0) {
         return Err(Error::invalid("worker-threads", "must be at least 1"));
     }
-    let config = args.serve.into_config()?;
+    // One listener for the whole process, registered before anything starts: the servers, the
+    // worker and the trainer stop when this says so, in an order that loses nothing.
+    let mut signal = fleet_proto::shutdown_flag();
+    let mut serve = args.serve;
+    if serve.token.is_none() && serve.token_file.is_none() {
+        serve.token_file = Some(own_token(&serve.data_dir)?);
+    }
+    let config = serve.into_config()?;
     let data_dir = config.data_dir.clone();
     let token = config.token.clone();
-    let mut served = crate::InProcess::start(config, crate::cli::shutdown_signal()).await?;
+    let served = crate::InProcess::start(config, std::future::pending()).await?;
     let (c, addresses) = (served.coordinator.clone(), served.addresses);
     let (dashboard, grpc) = urls(&addresses);
 
@@ -66,28 +79,75 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
     let threads = args
         .worker_threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    spawn_fleet(&grpc, threads, token_file, data_dir.join("trainer-cache"));
+    let (stop_fleet, fleet_stop) = tokio::sync::watch::channel(false);
+    let fleet = spawn_fleet(
+        &grpc,
+        threads,
+        token_file,
+        data_dir.join("trainer-cache"),
+        fleet_stop,
+    );
 
-    let (datasets, sweep_id) = submit(&c, &args.preset).await?;
-    println!(
-        "preset {}: datasets {} (QOC) and {} (TOC), sweep {sweep_id}; {threads} solver threads and a CPU trainer in this process",
-        args.preset, datasets[0], datasets[1]
-    );
-    println!("dashboard: {dashboard}");
-    watch(&c, &datasets, sweep_id).await?;
-    for kind in [Kind::Mae, Kind::Optimality, Kind::Stability] {
-        let table = tables::build(&c.db, sweep_id, kind).await?;
-        println!("\n{}", table.to_markdown());
-    }
-    println!(
-        "tables as CSV or JSON: {dashboard}api/v1/sweeps/{sweep_id}/tables/{{mae,optimality,stability,profiles}}?format=csv"
-    );
-    if args.exit_when_done {
-        served.stop();
-    } else {
+    let pipeline = async {
+        let (datasets, sweep_id) = resume_or_submit(&c, &data_dir, &args.preset).await?;
+        println!(
+            "preset {}: datasets {} (QOC) and {} (TOC), sweep {sweep_id}; {threads} solver threads and a CPU trainer in this process",
+            args.preset, datasets[0], datasets[1]
+        );
+        match &token {
+            // In the fragment, which the browser never sends: the dashboard keeps it and drops it
+            // from the address bar.
+            Some(t) => println!("dashboard: {dashboard}#token={}", fragment_encode(t)),
+            None => println!("dashboard: {dashboard}"),
+        }
+        watch(&c, &datasets, sweep_id).await?;
+        for kind in [Kind::Mae, Kind::Optimality, Kind::Stability] {
+            let table = tables::build(&c.db, sweep_id, kind).await?;
+            println!("\n{}", table.to_markdown());
+        }
+        println!(
+            "tables as CSV or JSON: {dashboard}api/v1/sweeps/{sweep_id}/tables/{{mae,optimality,stability,profiles}}?format=csv"
+        );
+        Ok(())
+    };
+    let outcome = tokio::select! {
+        outcome = pipeline => outcome,
+        _ = signal.wait_for(|stop| *stop) => Ok(()),
+    };
+    if outcome.is_ok() && !*signal.borrow() && !args.exit_when_done {
         println!("done; the dashboard stays up at {dashboard} (ctrl-c to stop)");
+        let _ = signal.wait_for(|stop| *stop).await;
     }
-    served.finished().await
+    shut_down(stop_fleet, fleet, served).await?;
+    outcome
+}
+
+/// Stops the fleet first, while the coordinator still answers, so that the worker submits
+/// what it finished and hands back the rest and the trainer hands back its cell; then the
+/// servers. Every wait is bounded: a part that does not stop in time is left to the process
+/// exit, and its leases expire as they would after a crash.
+async fn shut_down(
+    stop_fleet: tokio::sync::watch::Sender<bool>,
+    fleet: Vec<std::thread::JoinHandle<()>>,
+    mut served: crate::InProcess,
+) -> Result<()> {
+    let _ = stop_fleet.send(true);
+    let joined = tokio::task::spawn_blocking(move || {
+        for member in fleet {
+            let _ = member.join();
+        }
+    });
+    if tokio::time::timeout(FLEET_LEAVE, joined).await.is_err() {
+        tracing::warn!("the in-process worker or trainer did not stop in time");
+    }
+    served.stop();
+    match tokio::time::timeout(SERVERS_STOP, served.finished()).await {
+        Ok(result) => result,
+        Err(_) => {
+            tracing::warn!("requests still open after {SERVERS_STOP:?}; exiting anyway");
+            Ok(())
+        }
+    }
 }
 
 /// The dashboard's URL and the gRPC URL the in-process fleet dials: loopback when the
@@ -107,16 +167,23 @@ fn urls(addresses: &Addresses) -> (String, String) {
 }
 
 /// The worker and the trainer, each on threads of its own with its own runtime, exactly as
-/// their binaries run them; they stop with the process.
-fn spawn_fleet(grpc: &str, threads: usize, token_file: Option<PathBuf>, cache_dir: PathBuf) {
+/// their binaries run them, until `stop` turns true.
+fn spawn_fleet(
+    grpc: &str,
+    threads: usize,
+    token_file: Option<PathBuf>,
+    cache_dir: PathBuf,
+    stop: tokio::sync::watch::Receiver<bool>,
+) -> Vec<std::thread::JoinHandle<()>> {
     let worker = worker::fleet::FleetArgs {
         coordinator: grpc.to_owned(),
         threads: Some(threads),
         token_file: token_file.clone(),
         host: Some("standalone".into()),
     };
-    std::thread::spawn(move || {
-        if let Err(e) = worker::fleet::run(worker) {
+    let worker_stop = stop.clone();
+    let worker = std::thread::spawn(move || {
+        if let Err(e) = worker::fleet::run_until(worker, Some(worker_stop)) {
             tracing::error!(error = %e, "in-process worker stopped");
         }
     });
@@ -127,11 +194,94 @@ fn spawn_fleet(grpc: &str, threads: usize, token_file: Option<PathBuf>, cache_di
         host: Some("standalone".into()),
         cache_dir,
     };
-    std::thread::spawn(move || {
-        if let Err(e) = trainer::fleet::run(trainer) {
+    let trainer = std::thread::spawn(move || {
+        if let Err(e) = trainer::fleet::run_until(trainer, Some(stop)) {
             tracing::error!(error = %e, "in-process trainer stopped");
         }
     });
+    vec![worker, trainer]
+}
+
+/// The token file of a standalone run given none: made with a fresh random token at the
+/// first start and reused after, so the in-process fleet and the browser share one token and
+/// nothing listens unauthenticated.
+fn own_token(data_dir: &std::path::Path) -> Result<PathBuf> {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let path = data_dir.join("standalone.token");
+    if path.exists() {
+        return Ok(path);
+    }
+    std::fs::create_dir_all(data_dir).map_err(|e| Error::io(data_dir, e))?;
+    let mut bytes = [0u8; 24];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .map_err(|e| Error::io("/dev/urandom", e))?;
+    let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&path)
+        .and_then(|mut f| std::io::Write::write_all(&mut f, token.as_bytes()))
+        .map_err(|e| Error::io(&path, e))?;
+    Ok(path)
+}
+
+/// A token as a URL fragment value: unreserved characters as they are, the rest %-escaped.
+fn fragment_encode(token: &str) -> String {
+    token
+        .bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect()
+}
+
+/// Where a standalone run records what it submitted, so that a restart on the same data
+/// directory picks the run up instead of submitting it again.
+const RUN_FILE: &str = "standalone.json";
+
+/// The datasets and sweep of this data directory's earlier run of the same preset, or a new
+/// run's.
+async fn resume_or_submit(
+    c: &Arc<Coordinator>,
+    data_dir: &std::path::Path,
+    name: &str,
+) -> Result<([i64; 2], i64)> {
+    let path = data_dir.join(RUN_FILE);
+    if let Ok(text) = std::fs::read_to_string(&path) {
+        let run: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::invalid("data-dir", format!("{}: {e}", path.display())))?;
+        let ids = (
+            run["datasets"][0].as_i64(),
+            run["datasets"][1].as_i64(),
+            run["sweep"].as_i64(),
+        );
+        if run["preset"] == name
+            && let (Some(qoc), Some(toc), Some(sweep_id)) = ids
+        {
+            return Ok(([qoc, toc], sweep_id));
+        }
+        return Err(Error::invalid(
+            "data-dir",
+            format!(
+                "{} holds a run of another preset ({}); use another data directory",
+                path.display(),
+                run["preset"]
+            ),
+        ));
+    }
+    let (datasets, sweep_id) = submit(c, name).await?;
+    let run = serde_json::json!({"preset": name, "datasets": datasets, "sweep": sweep_id});
+    let partial = path.with_extension("json.tmp");
+    std::fs::write(&partial, run.to_string()).map_err(|e| Error::io(&partial, e))?;
+    std::fs::rename(&partial, &path).map_err(|e| Error::io(&path, e))?;
+    Ok((datasets, sweep_id))
 }
 
 /// The preset's QOC and TOC datasets and its sweep over both.

@@ -38,6 +38,54 @@ pub fn upload_dir(data_dir: &Path, sweep_id: i64, cell: i64, lease_id: i64) -> P
         .join(format!("cell-{cell:05}.upload-{lease_id}"))
 }
 
+/// Removes the upload directories of leases that are no longer current (released, expired,
+/// lost with their trainer, or finished): an upload only becomes a model with its lease's
+/// result, so what is left of any other lease is dead weight on the disk.
+pub async fn prune_uploads(c: &Coordinator) -> Result<()> {
+    let live: std::collections::HashSet<(i64, i64, i64)> = sqlx::query_as(
+        "SELECT sweep_id, cell, lease_id FROM training_jobs WHERE state = 'leased' AND kind = 'train'",
+    )
+    .fetch_all(&c.db.read)
+    .await?
+    .into_iter()
+    .collect();
+    let sweeps = c.config.data_dir.join("sweeps");
+    let Ok(entries) = std::fs::read_dir(&sweeps) else {
+        return Ok(());
+    };
+    for sweep in entries.flatten() {
+        let name = sweep.file_name();
+        let Some(sweep_id) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("sweep-"))
+            .and_then(|n| n.parse::<i64>().ok())
+        else {
+            continue;
+        };
+        let Ok(cells) = std::fs::read_dir(sweep.path()) else {
+            continue;
+        };
+        for cell in cells.flatten() {
+            let name = cell.file_name();
+            let Some((cell_idx, lease_id)) = name
+                .to_str()
+                .and_then(|n| n.strip_prefix("cell-"))
+                .and_then(|n| n.split_once(".upload-"))
+                .and_then(|(c, l)| Some((c.parse::<i64>().ok()?, l.parse::<i64>().ok()?)))
+            else {
+                continue;
+            };
+            if !live.contains(&(sweep_id, cell_idx, lease_id)) {
+                let path = cell.path();
+                if let Err(e) = std::fs::remove_dir_all(&path) {
+                    tracing::warn!(path = %path.display(), error = %e, "could not remove a stale upload");
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 pub async fn register(c: &Coordinator, host: &str, backend: &str, threads: u32) -> Result<i64> {
     let now = now_ms();
     Ok(sqlx::query_scalar(
@@ -447,8 +495,7 @@ pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> R
 pub async fn report_failure(c: &Coordinator, r: &v1::TrainingFailure) -> Result<FailureOutcome> {
     let mut tx = c.db.write.begin().await?;
     current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
-    let reason: String = r.reason.chars().take(1000).collect();
-    let outcome = add_attempts(c, &mut tx, &[r.job_id as i64], &reason).await?;
+    let outcome = add_attempts(c, &mut tx, &[r.job_id as i64], &r.reason).await?;
     tx.commit().await?;
     Ok(outcome.into_iter().next().unwrap_or(FailureOutcome {
         job_failed: false,

@@ -41,6 +41,31 @@ impl Interceptor for BearerToken {
     }
 }
 
+/// Longest failure reason the coordinator accepts, in bytes.
+pub const MAX_REASON_BYTES: usize = 1024;
+
+/// `reason` cut to [`MAX_REASON_BYTES`] at a character boundary, so a long message (a
+/// solver's panic, a refusal quoting the coordinator) still gets reported.
+pub fn fit_reason(mut reason: String) -> String {
+    if reason.len() > MAX_REASON_BYTES {
+        let mut end = MAX_REASON_BYTES;
+        while !reason.is_char_boundary(end) {
+            end -= 1;
+        }
+        reason.truncate(end);
+    }
+    reason
+}
+
+/// A fresh id for this process's registrations (`RegisterRequest.instance`): 64 bits from
+/// the standard library's per-process random hash keys, which need no RNG dependency.
+pub fn instance_id() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut hasher = std::collections::hash_map::RandomState::new().build_hasher();
+    hasher.write_u32(std::process::id());
+    format!("{:016x}", hasher.finish())
+}
+
 /// This machine's host name, as peers report it when they register.
 pub fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
@@ -188,6 +213,14 @@ mod tests {
             .await
             .expect("the flag is set within 10 s")
             .expect("the listener task is alive");
+    }
+
+    #[test]
+    fn a_long_reason_is_cut_at_a_character_boundary() {
+        let cut = fit_reason("é".repeat(MAX_REASON_BYTES));
+        assert_eq!(cut.len(), MAX_REASON_BYTES);
+        assert!(cut.chars().all(|c| c == 'é'));
+        assert_eq!(fit_reason("short".into()), "short");
     }
 
     #[test]

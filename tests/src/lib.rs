@@ -410,6 +410,29 @@ pub async fn lease_jobs(
         .jobs
 }
 
+/// Genuine results for a job, each trajectory solved as the worker solves it (the coordinator
+/// validates every converged grid against the job, so made-up ones are refused).
+pub fn solve_job(job: &fleet_proto::v1::Job) -> Vec<fleet_proto::v1::TrajectoryResult> {
+    use worker::ocp::{Objective, OcpSettings};
+    let objective = match fleet_proto::v1::Objective::try_from(job.objective) {
+        Ok(fleet_proto::v1::Objective::Toc) => Objective::Toc,
+        _ => Objective::Qoc,
+    };
+    let target: worker::dynamics::State = job.target.as_slice().try_into().expect("5 values");
+    let settings = OcpSettings {
+        nodes: job.nodes as usize,
+        ..OcpSettings::default()
+    };
+    job.initial_states
+        .iter()
+        .map(|s| {
+            let x0: worker::dynamics::State = s.x0.as_slice().try_into().expect("5 values");
+            let solution = worker::ocp::solve(objective, &x0, &target, &settings);
+            worker::fleet::to_result(s.trajectory_id, &solution)
+        })
+        .collect()
+}
+
 /// `(http, grpc)` from the coordinator's "coordinator listening http=… grpc=…" log line.
 fn listening_addresses(line: &str) -> Option<(String, String)> {
     let rest = &line[line.find("coordinator listening ")? + "coordinator listening ".len()..];

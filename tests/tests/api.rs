@@ -94,7 +94,6 @@ fn unknown_ids_are_404_in_json() {
     let c = Coordinator::start(&dir.path().join("data"), None, &[]);
     for path in [
         "/api/v1/datasets/7",
-        "/api/v1/datasets/abc",
         "/api/v1/datasets/7/shards",
         "/api/v1/datasets/7/shards/0/points",
         "/api/v1/datasets/7/shards/0/colours",
@@ -105,6 +104,19 @@ fn unknown_ids_are_404_in_json() {
     }
     let (status, _) = c.request("POST", "/api/v1/datasets/7/cancel", None, None);
     assert_eq!(status, 404);
+    // Not a number at all: a 400 naming the path parameter.
+    for (path, parameter) in [
+        ("/api/v1/datasets/abc", "id"),
+        ("/api/v1/datasets/7/shards/x/points", "index"),
+        ("/api/v1/sweeps/1/cells/y", "cell"),
+    ] {
+        let (status, body) = c.request("GET", path, None, None);
+        assert_eq!(
+            (status, body["field"].as_str()),
+            (400, Some(parameter)),
+            "{path}: {body}"
+        );
+    }
     // A known dataset, but a shard that has not sealed yet.
     let id = c.create_dataset(&good());
     let (status, _) = c.request(
@@ -151,6 +163,7 @@ fn register(version: u32, threads: u32) -> RegisterRequest {
         version: Some(v1::Version { protocol: version }),
         host: "test".into(),
         threads,
+        instance: String::new(),
     }
 }
 
@@ -161,7 +174,7 @@ async fn grpc_needs_the_token_and_the_same_protocol_version() {
     for token in [None, Some("wrong")] {
         let mut client = c.fleet_client(token).await;
         let status = client
-            .register(register(PROTOCOL_VERSION, 1))
+            .register(register(PROTOCOL_VERSION, 4))
             .await
             .unwrap_err();
         assert_eq!(status.code(), Code::Unauthenticated, "{token:?}");
@@ -224,7 +237,7 @@ async fn a_leaving_worker_hands_back_all_its_leases_and_must_register_again() {
         let mut client = client.clone();
         async move {
             client
-                .register(register(PROTOCOL_VERSION, 1))
+                .register(register(PROTOCOL_VERSION, 4))
                 .await
                 .unwrap()
                 .into_inner()
@@ -295,7 +308,7 @@ async fn attempts_are_capped_results_are_idempotent_and_expiries_are_counted() {
     let c = Coordinator::start_async(&dir.path().join("data"), Some(TOKEN), &args).await;
     let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
-        .register(register(PROTOCOL_VERSION, 1))
+        .register(register(PROTOCOL_VERSION, 4))
         .await
         .unwrap()
         .into_inner()
@@ -386,12 +399,11 @@ async fn attempts_are_capped_results_are_idempotent_and_expiries_are_counted() {
     // A good submission is stored once; repeating it is a no-op.
     let fine = c.create_dataset(&spec);
     let job = lease(&mut client).await.remove(0);
-    let ids: Vec<u64> = job.initial_states.iter().map(|s| s.trajectory_id).collect();
     let submit = v1::SubmitRequest {
         worker_id,
         job_id: job.job_id,
         lease_id: job.lease_id,
-        results: ids.iter().map(|&i| converged(i, 5)).collect(),
+        results: system_tests::solve_job(&job),
     };
     assert!(
         !client
@@ -761,7 +773,7 @@ async fn priority_orders_the_queue_and_changes_with_validation() {
 
     let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
-        .register(register(PROTOCOL_VERSION, 1))
+        .register(register(PROTOCOL_VERSION, 4))
         .await
         .unwrap()
         .into_inner()
@@ -845,14 +857,6 @@ fn a_worker_solves_the_later_higher_priority_dataset_first() {
     );
 }
 
-fn graded(trajectory_id: u64, points: usize) -> v1::TrajectoryResult {
-    let v = trajectory_id as f64;
-    v1::TrajectoryResult {
-        x: (0..5 * points).map(|k| v + k as f64 * 1e-3).collect(),
-        ..converged(trajectory_id, points)
-    }
-}
-
 #[tokio::test]
 async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     let dir = temp_dir();
@@ -864,7 +868,7 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     .await;
     let mut client = c.fleet_client(Some(TOKEN)).await;
     let worker_id = client
-        .register(register(PROTOCOL_VERSION, 1))
+        .register(register(PROTOCOL_VERSION, 4))
         .await
         .unwrap()
         .into_inner()
@@ -881,14 +885,18 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     assert_eq!(nothing["requeued_jobs"], 0, "{nothing}");
     let jobs = system_tests::lease_jobs(&mut client, worker_id, 2).await;
     assert_eq!(jobs.len(), 2);
-    let ids = |job: &v1::Job| -> Vec<u64> {
-        job.initial_states.iter().map(|s| s.trajectory_id).collect()
-    };
-    let submit = |job: &v1::Job| v1::SubmitRequest {
-        worker_id,
-        job_id: job.job_id,
-        lease_id: job.lease_id,
-        results: ids(job).into_iter().map(|i| graded(i, 5)).collect(),
+    let mut submitted = std::collections::BTreeMap::new();
+    let mut submit = |job: &v1::Job| {
+        let results = system_tests::solve_job(job);
+        for r in &results {
+            submitted.insert(r.trajectory_id as i64, r.x.clone());
+        }
+        v1::SubmitRequest {
+            worker_id,
+            job_id: job.job_id,
+            lease_id: job.lease_id,
+            results,
+        }
     };
     client.submit(submit(&jobs[0])).await.unwrap();
     let ack = client
@@ -1003,7 +1011,7 @@ async fn rerun_failed_reopens_a_sealed_shard_and_reseals_it_whole() {
     let x = column("x");
     for (row, &t) in trajectory.iter().enumerate() {
         let point = row % 5;
-        assert_eq!(x[row], t as f64 + (5 * point) as f64 * 1e-3, "row {row}");
+        assert_eq!(x[row], submitted[&t][5 * point], "row {row}");
     }
 
     // A sweep that trains on the dataset freezes it; a cancelled dataset never reruns.

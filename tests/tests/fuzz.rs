@@ -211,6 +211,7 @@ async fn fixture(c: &Coordinator) -> Fixture {
             }),
             host: "fuzz".into(),
             threads: 4,
+            instance: String::new(),
         })
         .await
         .unwrap()
@@ -287,6 +288,7 @@ async fn send(f: &mut Fixture, m: Message) -> Result<(), tonic::Status> {
                 version: (version > 0).then_some(v1::Version { protocol: version }),
                 host: "h".repeat(host_len),
                 threads,
+                instance: String::new(),
             };
             f.client.register(request).await.map(drop)
         }

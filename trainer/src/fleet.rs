@@ -67,7 +67,18 @@ fn rpc(what: &str, status: tonic::Status) -> TrainerError {
     TrainerError::Fleet(format!("{what}: {}: {}", status.code(), status.message()))
 }
 
+/// Runs the trainer until SIGTERM or ctrl-c.
 pub fn run(args: FleetArgs) -> Result<()> {
+    run_until(args, None)
+}
+
+/// How long each goodbye call may take at shutdown: a coordinator that is gone or hung must
+/// not keep the trainer from exiting. A job not handed back is leased again once it expires.
+pub const LEAVE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Runs the trainer until `stop` turns true, or, with `None`, until SIGTERM or ctrl-c (see
+/// `worker::fleet::run_until`).
+pub fn run_until(args: FleetArgs, stop: Option<tokio::sync::watch::Receiver<bool>>) -> Result<()> {
     let (endpoint, bearer) = fleet_proto::connection(&args.coordinator, args.token_file.as_deref())
         .map_err(|e| match e {
             fleet_proto::ConnectError::TokenFile(path, source) => TrainerError::io(path, source),
@@ -79,7 +90,7 @@ pub fn run(args: FleetArgs) -> Result<()> {
         .enable_all()
         .build()
         .map_err(|e| TrainerError::io("tokio runtime", e))?;
-    runtime.block_on(async move {
+    let result = runtime.block_on(async move {
         let trainer = Trainer {
             client: fleet_proto::training_client(endpoint.connect_lazy(), bearer),
             host: args.host.unwrap_or_else(fleet_proto::host_name),
@@ -88,10 +99,16 @@ pub fn run(args: FleetArgs) -> Result<()> {
             cache_dir: args.cache_dir,
             trainer_id: 0,
             datasets: HashMap::new(),
-            stop: fleet_proto::shutdown_flag(),
+            current: None,
+            stop: stop.unwrap_or_else(fleet_proto::shutdown_flag),
         };
         trainer.run().await
-    })
+    });
+    // A cell being trained or evaluated runs on a blocking thread that cannot be interrupted;
+    // waiting for it (as dropping the runtime would) kept a stopped trainer busy for minutes.
+    // Its lease is handed back or expires, so nothing it would produce is needed.
+    runtime.shutdown_background();
+    result
 }
 
 struct Trainer {
@@ -103,7 +120,9 @@ struct Trainer {
     trainer_id: u64,
     /// Loaded datasets by (dataset, split), so the cells of one dataset share one load.
     datasets: HashMap<(u64, String), Arc<PreparedDataset>>,
-    /// Set by SIGTERM or ctrl-c, whenever it comes.
+    /// The lease being worked on, handed back when the trainer leaves.
+    current: Option<v1::JobLease>,
+    /// Set by SIGTERM or ctrl-c (or the host process), whenever it comes.
     stop: tokio::sync::watch::Receiver<bool>,
 }
 
@@ -117,7 +136,13 @@ impl Trainer {
     async fn run(mut self) -> Result<()> {
         let mut backoff = Backoff::default();
         loop {
-            match self.session(&mut backoff).await? {
+            // A stop cuts a call in progress short, so a hung coordinator cannot hold it up.
+            let mut stop = self.stop.clone();
+            let end = tokio::select! {
+                end = self.session(&mut backoff) => end?,
+                _ = stop.wait_for(|s| *s) => End::Shutdown,
+            };
+            match end {
                 End::Shutdown => return self.leave().await,
                 End::Reconnect(why) => {
                     let delay = backoff.next_delay();
@@ -178,20 +203,17 @@ impl Trainer {
             };
             let heartbeat = self.heartbeat(poll);
             let (job_id, lease_id) = (job.job_id, job.lease_id);
+            self.current = Some(v1::JobLease { job_id, lease_id });
             let outcome = tokio::select! {
                 outcome = self.work(job) => outcome,
+                // leave() hands the job back unfinished: no attempt is charged for a shutdown.
                 _ = stop.wait_for(|s| *s) => {
                     heartbeat.abort();
-                    // Hand the job back unfinished: no attempt is charged for a shutdown.
-                    let _ = self.client.release_training(v1::TrainingRelease {
-                        trainer_id: self.trainer_id,
-                        leases: vec![v1::JobLease { job_id, lease_id }],
-                        leaving: true,
-                    }).await;
                     return Ok(End::Shutdown);
                 }
             };
             heartbeat.abort();
+            self.current = None;
             match outcome {
                 Ok(()) => {}
                 Err(JobError::Rpc(status)) => {
@@ -210,7 +232,7 @@ impl Trainer {
                             trainer_id: self.trainer_id,
                             job_id,
                             lease_id,
-                            reason: e.to_string(),
+                            reason: fleet_proto::fit_reason(e.to_string()),
                         })
                         .await;
                     if let Err(status) = reported
@@ -245,15 +267,20 @@ impl Trainer {
         })
     }
 
+    /// Hands back the job in progress and says goodbye, within [`LEAVE_TIMEOUT`].
     async fn leave(&mut self) -> Result<()> {
-        let _ = self
-            .client
-            .release_training(v1::TrainingRelease {
-                trainer_id: self.trainer_id,
-                leases: Vec::new(),
-                leaving: true,
-            })
-            .await;
+        let release = self.client.release_training(v1::TrainingRelease {
+            trainer_id: self.trainer_id,
+            leases: self.current.take().into_iter().collect(),
+            leaving: true,
+        });
+        match tokio::time::timeout(LEAVE_TIMEOUT, release).await {
+            Ok(Ok(_)) => tracing::info!("handed back the job in progress; exiting"),
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "could not hand back the lease; it will expire")
+            }
+            Err(_) => tracing::warn!("the coordinator did not answer; the lease will expire"),
+        }
         Ok(())
     }
 

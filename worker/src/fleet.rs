@@ -44,7 +44,15 @@ fn invalid(field: &str, reason: impl std::fmt::Display) -> WorkerError {
     WorkerError::invalid(field, reason.to_string())
 }
 
+/// Runs the worker until SIGTERM or ctrl-c.
 pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
+    run_until(args, None)
+}
+
+/// Runs the worker until `stop` turns true, or, with `None`, until SIGTERM or ctrl-c. A host
+/// process that runs the worker among other things (`coordinator standalone`) passes its own
+/// flag, so that it decides when the worker leaves: before the coordinator it talks to stops.
+pub fn run_until(args: FleetArgs, stop: Option<watch::Receiver<bool>>) -> Result<(), WorkerError> {
     let threads = match args.threads {
         Some(0) => return Err(invalid("threads", "must be at least 1")),
         Some(n) => n,
@@ -64,12 +72,22 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
         .enable_all()
         .build()
         .map_err(|e| WorkerError::io("tokio runtime", e))?;
-    runtime.block_on(async move {
+    let result = runtime.block_on(async move {
         // Lazily connected: the channel reconnects by itself whenever a call finds it down.
         let client = fleet_proto::client(endpoint.connect_lazy(), bearer);
-        Worker::new(client, host, threads).run().await
-    })
+        let stop = stop.unwrap_or_else(fleet_proto::shutdown_flag);
+        Worker::new(client, host, threads, stop).run().await
+    });
+    // Solver threads are plain threads and stop by themselves; nothing on the runtime is
+    // worth waiting for once the worker has left.
+    runtime.shutdown_background();
+    result
 }
+
+/// How long each goodbye call (submitting what is finished, handing back the rest) may take
+/// at shutdown: a coordinator that is gone or hung must not keep the worker from exiting.
+/// What is not handed back is leased again once it expires.
+pub const LEAVE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// One trajectory for a solver thread.
 struct Task {
@@ -95,6 +113,7 @@ struct InFlight {
 }
 
 /// A finished job waiting to be sent.
+#[derive(Clone)]
 enum Outgoing {
     Results(SubmitRequest),
     Failure {
@@ -114,6 +133,8 @@ enum End {
 struct Worker {
     client: FleetClient,
     host: String,
+    /// Sent with every registration, so the coordinator gives this process its id back.
+    instance: String,
     threads: usize,
     worker_id: u64,
     tasks: std_mpsc::Sender<Task>,
@@ -127,7 +148,7 @@ struct Worker {
 }
 
 impl Worker {
-    fn new(client: FleetClient, host: String, threads: usize) -> Self {
+    fn new(client: FleetClient, host: String, threads: usize, stop: watch::Receiver<bool>) -> Self {
         let (tasks, task_rx) = std_mpsc::channel::<Task>();
         let (solved_tx, solved) = mpsc::unbounded_channel();
         let abandon = Arc::new(AtomicBool::new(false));
@@ -137,10 +158,10 @@ impl Worker {
                 (task_rx.clone(), solved_tx.clone(), abandon.clone());
             std::thread::spawn(move || solver_thread(&task_rx, &solved_tx, &abandon));
         }
-        let stop = fleet_proto::shutdown_flag();
         Self {
             client,
             host,
+            instance: fleet_proto::instance_id(),
             threads,
             worker_id: 0,
             tasks,
@@ -155,7 +176,14 @@ impl Worker {
     async fn run(mut self) -> Result<(), WorkerError> {
         let mut backoff = Backoff::default();
         loop {
-            match self.session(&mut backoff).await? {
+            // A stop cuts a call in progress short: a coordinator that hangs must not keep the
+            // worker from leaving (leave() bounds its own calls).
+            let mut stop = self.stop.clone();
+            let end = tokio::select! {
+                end = self.session(&mut backoff) => end?,
+                _ = stop.wait_for(|s| *s) => End::Shutdown,
+            };
+            match end {
                 End::Shutdown => return self.leave().await,
                 End::Reconnect(why) => {
                     let delay = backoff.next_delay();
@@ -184,6 +212,7 @@ impl Worker {
                 }),
                 host: self.host.clone(),
                 threads: self.threads as u32,
+                instance: self.instance.clone(),
             })
             .await;
         let reply = match registered {
@@ -351,7 +380,7 @@ impl Worker {
                 worker_id: self.worker_id,
                 job_id,
                 lease_id,
-                reason,
+                reason: fleet_proto::fit_reason(reason),
             })
             .await;
         match reported {
@@ -366,7 +395,8 @@ impl Worker {
 
     /// Sends finished jobs. With the coordinator unreachable they stay for the next session.
     async fn flush_unsent(&mut self) -> Result<(), Result<End, WorkerError>> {
-        while let Some(outgoing) = self.unsent.pop() {
+        // Each stays listed until it went through, so a call cut short (shutdown) loses nothing.
+        while let Some(outgoing) = self.unsent.last().cloned() {
             let sent = match &outgoing {
                 Outgoing::Results(request) => {
                     let (job_id, lease_id) = (request.job_id, request.lease_id);
@@ -379,8 +409,17 @@ impl Worker {
                             let reason = format!("submission rejected: {}", status.message());
                             self.report_failure(job_id, lease_id, reason).await
                         }
-                        // The job is gone (its dataset was removed); nothing to keep.
-                        Err(status) if status.code() == Code::NotFound => Ok(()),
+                        // The job is gone (its dataset was removed), or our lease is no
+                        // longer its latest (someone else has it now): nothing to keep.
+                        Err(status)
+                            if matches!(
+                                status.code(),
+                                Code::NotFound | Code::FailedPrecondition
+                            ) =>
+                        {
+                            tracing::warn!(job_id, reason = status.message(), "result dropped");
+                            Ok(())
+                        }
                         Err(status) => Err(classify(status)),
                     }
                 }
@@ -393,10 +432,8 @@ impl Worker {
                         .await
                 }
             };
-            if let Err(end) = sent {
-                self.unsent.push(outgoing);
-                return Err(end);
-            }
+            sent?;
+            self.unsent.pop();
         }
         Ok(())
     }
@@ -410,7 +447,8 @@ impl Worker {
                 self.unsent.push(outgoing);
             }
         }
-        if self.flush_unsent().await.is_err() {
+        let flushed = tokio::time::timeout(LEAVE_TIMEOUT, self.flush_unsent()).await;
+        if !matches!(flushed, Ok(Ok(()))) {
             tracing::warn!(
                 jobs = self.unsent.len(),
                 "could not submit finished jobs before leaving"
@@ -424,20 +462,20 @@ impl Worker {
                 lease_id: f.job.lease_id,
             })
             .collect::<Vec<_>>();
-        let released = self
-            .client
-            .release(ReleaseRequest {
-                worker_id: self.worker_id,
-                leases,
-                leaving: true,
-            })
-            .await;
-        match released {
-            Ok(r) => tracing::info!(
+        let release = self.client.release(ReleaseRequest {
+            worker_id: self.worker_id,
+            leases,
+            leaving: true,
+        });
+        match tokio::time::timeout(LEAVE_TIMEOUT, release).await {
+            Ok(Ok(r)) => tracing::info!(
                 released = r.into_inner().released,
                 "handed back unfinished jobs; exiting"
             ),
-            Err(e) => tracing::warn!(error = %e, "could not hand back leases; they will expire"),
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "could not hand back leases; they will expire")
+            }
+            Err(_) => tracing::warn!("the coordinator did not answer; the leases will expire"),
         }
         Ok(())
     }
@@ -500,7 +538,7 @@ fn solver_thread(
 }
 
 /// The wire form of a solution; only a converged one carries its grid.
-fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult {
+pub fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult {
     let converged = s.status == SolveStatus::Converged;
     let status = match s.status {
         SolveStatus::Converged => v1::SolveStatus::Converged,

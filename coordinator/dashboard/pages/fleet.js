@@ -31,6 +31,8 @@ export async function mount(root, _args, ctx) {
     { key: 'heartbeat', label: 'since last heartbeat', num: true, value: (w) => heartbeat(w.seconds_since_last_poll), sort: (w) => w.seconds_since_last_poll },
     { key: 'done', label: 'trajectories done', num: true, value: (w) => num(w.trajectories_done), sort: (w) => w.trajectories_done },
     { key: 'rate', label: 'traj/s (1 min)', num: true, value: (w) => sig(w.trajectories_per_second, 3), sort: (w) => w.trajectories_per_second },
+    // Results refused by validation: a worker that keeps sending them is broken or hostile.
+    { key: 'bad', label: 'bad results', num: true, value: (w) => num(w.bad_results ?? 0), sort: (w) => w.bad_results ?? 0 },
   ], { rowClass: staleClass, sortable: true, emptyText: 'No worker has registered. Start one with: worker --coordinator http://HOST:50051' });
 
   const trainers = new KeyedTable([

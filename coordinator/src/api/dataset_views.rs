@@ -59,6 +59,7 @@ fn bounded(value: Option<u64>, name: &str, default: u64, min: u64, max: u64) -> 
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 struct TimelineQuery {
     /// Time buckets, 1..=1000 (default 60).
     buckets: Option<u64>,
@@ -139,6 +140,7 @@ async fn timeline(
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 struct HistogramQuery {
     /// Bins, 1..=500 (default 30).
     bins: Option<u64>,
@@ -253,6 +255,7 @@ async fn histogram(
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 struct FailuresQuery {
     /// Failed trajectories to list, 1..=1000 (default 100).
     limit: Option<u64>,
@@ -360,6 +363,7 @@ async fn failures(
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 struct SamplesQuery {
     /// Trajectories to return, 1..=32 (default 8).
     n: Option<u64>,

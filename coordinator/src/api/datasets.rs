@@ -27,11 +27,17 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(download))
 }
 
-/// Path ids are parsed by hand so a malformed one is a 404 in our JSON shape, not axum's
-/// plain-text rejection.
+/// Path ids are parsed by hand so a malformed one is a 400 in our JSON shape naming the path
+/// parameter, not axum's plain-text rejection.
 pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
-    raw.parse()
-        .map_err(|_| Error::NotFound(format!("{what} {raw:?}")))
+    raw.parse().map_err(|_| {
+        let parameter = match what {
+            "shard" => "index",
+            "cell" => "cell",
+            _ => "id",
+        };
+        Error::invalid(parameter, format!("{raw:?} is not a {what} number"))
+    })
 }
 
 /// The body of `POST /api/v1/datasets` (the stored spec is this, `priority` aside, with

@@ -238,7 +238,7 @@ mod tests {
 
         let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
         stream
-            .write_all(b"GET /api/v1/events HTTP/1.1\r\nhost: x\r\n\r\n")
+            .write_all(b"GET /api/v1/events HTTP/1.1\r\nhost: 127.0.0.1\r\n\r\n")
             .await
             .unwrap();
         let mut lines = tokio::io::BufReader::new(stream).lines();

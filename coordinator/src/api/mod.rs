@@ -81,8 +81,53 @@ fn documented() -> OpenApiRouter<AppState> {
 
 /// The OpenAPI 3 document of every REST route, as served at `/api/v1/openapi.json`.
 pub fn openapi() -> &'static utoipa::openapi::OpenApi {
-    static DOC: LazyLock<utoipa::openapi::OpenApi> = LazyLock::new(|| documented().into_openapi());
+    static DOC: LazyLock<utoipa::openapi::OpenApi> = LazyLock::new(|| {
+        let mut doc = documented().into_openapi();
+        document_refusals(&mut doc);
+        doc
+    });
     &DOC
+}
+
+/// The refusals of every mutating route that come before its handler: the token's (401) and
+/// the browser guard's (403, 415). Added here rather than route by route, so none is missed.
+fn document_refusals(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{Content, Ref, ResponseBuilder};
+    let error = |what: &str| {
+        ResponseBuilder::new()
+            .description(what)
+            .content(
+                "application/json",
+                Content::new(Some(Ref::from_schema_name("ErrorBody"))),
+            )
+            .build()
+    };
+    for item in doc.paths.paths.values_mut() {
+        let operations = [
+            &mut item.post,
+            &mut item.put,
+            &mut item.delete,
+            &mut item.patch,
+        ];
+        for operation in operations.into_iter().flatten() {
+            let responses = &mut operation.responses.responses;
+            for (status, what) in [
+                ("401", "A missing or wrong token (`field` is null)"),
+                (
+                    "403",
+                    "Sent from a page of another site (`field` is `Origin` or `Host`)",
+                ),
+                (
+                    "415",
+                    "A body that is not `application/json` (`field` is `Content-Type`)",
+                ),
+            ] {
+                responses
+                    .entry(status.to_owned())
+                    .or_insert_with(|| error(what).into());
+            }
+        }
+    }
 }
 
 pub fn router(c: Arc<Coordinator>) -> Router {
@@ -93,6 +138,11 @@ pub fn router(c: Arc<Coordinator>) -> Router {
     ))
     // After the token layer: the page's files hold no data and must load to ask for one.
     .merge(dashboard::router())
+    // Outermost: a request a browser was tricked into sending is refused before anything.
+    .layer(axum::middleware::from_fn_with_state(
+        c.auth.clone(),
+        auth::browser_guard,
+    ))
     .fallback(no_route)
     .method_not_allowed_fallback(method_not_allowed)
     .layer(axum::middleware::map_response(json_errors))
@@ -133,9 +183,11 @@ async fn json_errors(response: Response) -> Response {
     } else {
         text
     };
+    // A body over the limit is the one refusal of the router's that has a field to name.
+    let field = (status == StatusCode::PAYLOAD_TOO_LARGE).then(|| "body".to_owned());
     let body = serde_json::to_vec(&crate::error::ErrorBody {
         error: message,
-        field: None,
+        field,
     })
     .expect("an error body serialises");
     parts.headers.remove(header::CONTENT_LENGTH);
@@ -189,19 +241,20 @@ impl Page {
     pub const DEFAULT_LIMIT: i64 = 1000;
     pub const MAX_LIMIT: i64 = 1000;
 
-    /// Parses the query string; an unknown parameter is ignored, a bad value is a 400 that
-    /// names it.
+    /// Parses the query string; a bad value, an unknown parameter or one given twice is a 400
+    /// that names it.
     pub fn parse(query: Option<&str>) -> crate::Result<Self> {
         let mut page = Page {
             limit: Self::DEFAULT_LIMIT,
             offset: 0,
         };
+        once_each(query.unwrap_or(""))?;
         for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
             let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
             let (target, min, max) = match name {
                 "limit" => (&mut page.limit, 1, Self::MAX_LIMIT),
                 "offset" => (&mut page.offset, 0, i64::MAX),
-                _ => continue,
+                _ => return Err(Error::invalid(name, "unknown query parameter")),
             };
             let n: i64 = value
                 .parse()
@@ -261,6 +314,19 @@ impl<S: Send + Sync> FromRequestParts<S> for Page {
     }
 }
 
+/// Refuses a query parameter given more than once (`limit=1&limit=2`): which one was meant
+/// is anyone's guess.
+pub fn once_each(query: &str) -> crate::Result<()> {
+    let mut seen = std::collections::HashSet::new();
+    for pair in query.split('&').filter(|p| !p.is_empty()) {
+        let name = pair.split_once('=').map_or(pair, |(n, _)| n);
+        if !seen.insert(name) {
+            return Err(Error::invalid(name, "given more than once"));
+        }
+    }
+    Ok(())
+}
+
 /// `axum::extract::Query` whose rejection is a 400 in the API's shape naming the parameter
 /// that did not parse (each parameter is tried alone to find it; the fields of `T` must all
 /// be optional for that).
@@ -271,6 +337,7 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for Query<T> {
 
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
         let query = parts.uri.query().unwrap_or("");
+        once_each(query)?;
         let all = axum::extract::Query::<T>::try_from_uri(&parts.uri);
         match all {
             Ok(axum::extract::Query(value)) => Ok(Query(value)),
@@ -543,13 +610,15 @@ mod tests {
             }
         );
         assert_eq!(
-            Page::parse(Some("offset=5&limit=2&other=x")).unwrap(),
+            Page::parse(Some("offset=5&limit=2")).unwrap(),
             Page {
                 limit: 2,
                 offset: 5
             }
         );
         for (query, field) in [
+            ("offset=5&limit=2&other=x", "other"),
+            ("limit=1&limit=2", "limit"),
             ("limit=0", "limit"),
             ("limit=1001", "limit"),
             ("limit=", "limit"),

@@ -232,11 +232,9 @@ async fn cell(
     State(c): State<AppState>,
     Path((raw_id, raw_cell)): Path<(String, String)>,
 ) -> Result<impl IntoResponse> {
-    let sweep_id = id(&raw_id, "sweep")?;
+    let (sweep_id, cell) = (id(&raw_id, "sweep")?, id(&raw_cell, "cell")?);
     sweep::view(&c.db, sweep_id).await?;
-    Ok(Json(
-        sweep::cell(&c.db, sweep_id, id(&raw_cell, "cell")?).await?,
-    ))
+    Ok(Json(sweep::cell(&c.db, sweep_id, cell).await?))
 }
 
 /// Downloads a file of a trained cell's model export.

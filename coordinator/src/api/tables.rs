@@ -41,6 +41,12 @@ async fn table(
     Path((raw_id, kind)): Path<(String, String)>,
     Query(query): Query<HashMap<String, String>>,
 ) -> Result<impl IntoResponse> {
+    if let Some(unknown) = query.keys().find(|k| k.as_str() != "format") {
+        return Err(crate::Error::invalid(
+            unknown.as_str(),
+            "unknown query parameter",
+        ));
+    }
     let kind: Kind = kind.parse()?;
     let format: Format = query
         .get("format")

@@ -55,6 +55,8 @@ struct WorkerView {
     trajectories_done: i64,
     /// Over the last minute.
     trajectories_per_second: f64,
+    /// Submissions refused because a result failed validation against its job.
+    bad_results: i64,
 }
 
 const RATE_WINDOW_MS: i64 = 60_000;
@@ -82,9 +84,10 @@ async fn list(
     let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM workers")
         .fetch_one(&c.db.read)
         .await?;
-    let rows: Vec<(i64, String, i64, String, i64, i64, i64)> = sqlx::query_as(
+    type Row = (i64, String, i64, String, i64, i64, i64, i64);
+    let rows: Vec<Row> = sqlx::query_as(
         "SELECT w.id, w.host, w.threads, w.state, w.last_poll_at, w.trajectories_done, \
-         (SELECT COUNT(*) FROM results r WHERE r.worker_id = w.id AND r.done_at > ?) \
+         (SELECT COUNT(*) FROM results r WHERE r.worker_id = w.id AND r.done_at > ?), w.bad_results \
          FROM workers w ORDER BY w.id LIMIT ? OFFSET ?",
     )
     .bind(now - RATE_WINDOW_MS)
@@ -95,7 +98,7 @@ async fn list(
     let views: Vec<WorkerView> = rows
         .into_iter()
         .map(
-            |(id, host, threads, state, last_poll, done, recent)| WorkerView {
+            |(id, host, threads, state, last_poll, done, recent, bad_results)| WorkerView {
                 id,
                 host,
                 threads,
@@ -103,6 +106,7 @@ async fn list(
                 seconds_since_last_poll: (now - last_poll).max(0) as f64 / 1000.0,
                 trajectories_done: done,
                 trajectories_per_second: recent as f64 * 1000.0 / RATE_WINDOW_MS as f64,
+                bad_results,
             },
         )
         .collect();
