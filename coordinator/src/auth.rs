@@ -219,11 +219,7 @@ mod tests {
             ("content-type", "application/json"),
         ];
         let refused = check_browser(&open, &post, &headers(&evil)).unwrap_err();
-        assert_eq!(
-            refused.to_string().contains("evil.example"),
-            true,
-            "{refused}"
-        );
+        assert!(refused.to_string().contains("evil.example"), "{refused}");
         let same = [
             ("host", "127.0.0.1:8080"),
             ("origin", "http://127.0.0.1:8080"),

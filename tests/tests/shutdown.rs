@@ -124,21 +124,14 @@ fn standalone_stops_on_sigint_and_sigterm_and_resumes_its_run() {
     // The restart resumes the same datasets and sweep, with every result kept.
     let run = Standalone::start(&data);
     let again = run.get("/api/v1/datasets");
-    assert_eq!(
-        again
-            .as_array()
+    let ids = |list: &Value| -> Vec<Value> {
+        list.as_array()
             .unwrap()
             .iter()
             .map(|d| d["id"].clone())
-            .collect::<Vec<_>>(),
-        datasets
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|d| d["id"].clone())
-            .collect::<Vec<_>>(),
-        "no second run was submitted"
-    );
+            .collect()
+    };
+    assert_eq!(ids(&again), ids(&datasets), "no second run was submitted");
     let kept = run.done();
     assert!(kept >= 5, "{again}");
 

@@ -29,6 +29,23 @@ async fn register(client: &mut fleet_proto::FleetClient, host: &str, threads: u3
         .worker_id
 }
 
+/// Releases one lease of the worker; returns how many leases that released.
+async fn hand_back(client: &mut fleet_proto::FleetClient, worker_id: u64, job: &v1::Job) -> u32 {
+    client
+        .release(v1::ReleaseRequest {
+            worker_id,
+            leases: vec![v1::JobLease {
+                job_id: job.job_id,
+                lease_id: job.lease_id,
+            }],
+            leaving: false,
+        })
+        .await
+        .expect("the release is answered")
+        .into_inner()
+        .released
+}
+
 fn submission(worker_id: u64, job: &v1::Job, results: Vec<TrajectoryResult>) -> SubmitRequest {
     SubmitRequest {
         worker_id,
@@ -187,20 +204,7 @@ async fn a_foreign_worker_cannot_store_wrong_results_or_submit_for_leases_it_doe
     }
 
     // A late result of a lease handed back is taken while nobody leased the job since, once.
-    let released = client
-        .release(v1::ReleaseRequest {
-            worker_id: a,
-            leases: vec![v1::JobLease {
-                job_id: jobs[2].job_id,
-                lease_id: jobs[2].lease_id,
-            }],
-            leaving: false,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .released;
-    assert_eq!(released, 1);
+    assert_eq!(hand_back(&mut client, a, &jobs[2]).await, 1);
     let late = submission(a, &jobs[2], genuine(2));
     assert!(
         !client
@@ -212,17 +216,7 @@ async fn a_foreign_worker_cannot_store_wrong_results_or_submit_for_leases_it_doe
     );
     assert!(client.submit(late).await.unwrap().into_inner().duplicate);
     // Once someone else leased it, the old lease is refused and the new holder's is taken.
-    client
-        .release(v1::ReleaseRequest {
-            worker_id: a,
-            leases: vec![v1::JobLease {
-                job_id: jobs[3].job_id,
-                lease_id: jobs[3].lease_id,
-            }],
-            leaving: false,
-        })
-        .await
-        .unwrap();
+    assert_eq!(hand_back(&mut client, a, &jobs[3]).await, 1);
     let taken = system_tests::lease_jobs(&mut client, b, 1).await;
     assert_eq!(
         taken[0].job_id, jobs[3].job_id,
@@ -304,7 +298,7 @@ async fn a_foreign_worker_cannot_store_wrong_results_or_submit_for_leases_it_doe
 /// Every grid in the dataset's sealed points files passes the validation against its x0, and
 /// the non-converged trajectory's cost is NaN.
 fn assert_sealed_grids_are_solutions(c: &Coordinator, id: i64, dir: &std::path::Path) {
-    use arrow_array::{Array, Float64Array, Int64Array, StringArray};
+    use arrow_array::{Float64Array, Int64Array, StringArray};
     let space = worker::state_space::StateSpace::paper();
     let x0 = space.sample(11, 4);
     let shards = c.get(&format!("/api/v1/datasets/{id}/shards"));
@@ -318,7 +312,7 @@ fn assert_sealed_grids_are_solutions(c: &Coordinator, id: i64, dir: &std::path::
             .values()
             .to_vec()
     };
-    let mut grids = 0;
+    let (mut grids, mut not_converged) = (0, 0);
     for shard in shards.as_array().unwrap() {
         let path = c.download(shard["points_url"].as_str().unwrap(), dir);
         let (_, batches) = read_parquet(&path);
@@ -375,13 +369,13 @@ fn assert_sealed_grids_are_solutions(c: &Coordinator, id: i64, dir: &std::path::
                 .as_any()
                 .downcast_ref::<StringArray>()
                 .unwrap();
-            let cost = f64s(batch, "cost");
-            for row in 0..batch.num_rows() {
-                if !status.is_null(row) && status.value(row) != "converged" {
-                    assert!(cost[row].is_nan(), "row {row}: cost {}", cost[row]);
+            for (status, cost) in status.iter().zip(f64s(batch, "cost")) {
+                if status != Some("converged") {
+                    assert!(cost.is_nan(), "{status:?}: cost {cost}");
+                    not_converged += 1;
                 }
             }
         }
     }
-    assert_eq!(grids, 3);
+    assert_eq!((grids, not_converged), (3, 1));
 }

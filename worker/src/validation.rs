@@ -164,7 +164,7 @@ pub fn check(problem: &Problem, claim: &Claim<'_>, tol: &Tolerances) -> Result<(
             )
         } else {
             let interval = row / (2 * NX);
-            let block = if (row / NX) % 2 == 0 {
+            let block = if (row / NX).is_multiple_of(2) {
                 "midpoint"
             } else {
                 "Simpson"
@@ -183,7 +183,9 @@ pub fn check(problem: &Problem, claim: &Claim<'_>, tol: &Tolerances) -> Result<(
     };
     let recomputed = nlp.objective(&z);
     let allowed = tol.cost * recomputed.abs().max(1.0);
-    if !((cost - recomputed).abs() <= allowed) {
+    // A NaN cost fails too: it is within no distance of anything.
+    let within = (cost - recomputed).abs() <= allowed;
+    if !within {
         return Err(fail(
             "cost",
             format!("reported J = {cost} but the grid gives {recomputed} (tolerance {allowed:e})"),
@@ -275,7 +277,9 @@ mod tests {
     }
 
     /// The wire form of a solution: (t, x, u, T, J).
-    fn wire(s: &Solution) -> (Vec<f64>, Vec<f64>, Vec<f64>, f64, f64) {
+    type Wire = (Vec<f64>, Vec<f64>, Vec<f64>, f64, f64);
+
+    fn wire(s: &Solution) -> Wire {
         (
             s.t.clone(),
             s.x.iter().flatten().copied().collect(),
@@ -285,10 +289,7 @@ mod tests {
         )
     }
 
-    fn verdict(
-        problem: &Problem,
-        (t, x, u, final_time, cost): &(Vec<f64>, Vec<f64>, Vec<f64>, f64, f64),
-    ) -> Result<(), WorkerError> {
+    fn verdict(problem: &Problem, (t, x, u, final_time, cost): &Wire) -> Result<(), WorkerError> {
         let claim = Claim {
             t,
             x,
@@ -318,7 +319,7 @@ mod tests {
         let (problem, s) = &solutions()[0];
         let (other_problem, other) = &solutions()[2];
         let good = wire(s);
-        let with = |f: &dyn Fn(&mut (Vec<f64>, Vec<f64>, Vec<f64>, f64, f64))| {
+        let with = |f: &dyn Fn(&mut Wire)| {
             let mut w = good.clone();
             f(&mut w);
             failed_check(verdict(problem, &w))
@@ -356,7 +357,7 @@ mod tests {
         assert_eq!(with(&|w| w.1[7] = f64::NAN), "shape");
     }
 
-    fn w_last_state(w: &(Vec<f64>, Vec<f64>, Vec<f64>, f64, f64)) -> usize {
+    fn w_last_state(w: &Wire) -> usize {
         w.1.len() - NX
     }
 
