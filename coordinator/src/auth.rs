@@ -119,13 +119,25 @@ fn host_of(authority: &str) -> &str {
 ///   name this very host;
 /// * with [`Auth::loopback_hosts_only`], `Host` must be a loopback name or an IP literal.
 pub async fn browser_guard(State(auth): State<Auth>, request: Request, next: Next) -> Response {
-    match check_browser(&auth, request.method(), request.headers()) {
+    // HTTP/2 carries the host as the URI's authority rather than a `Host` header.
+    let authority = request.uri().authority().map(|a| a.as_str().to_owned());
+    match check_browser(
+        &auth,
+        request.method(),
+        request.headers(),
+        authority.as_deref(),
+    ) {
         Ok(()) => next.run(request).await,
         Err(e) => e.into_response(),
     }
 }
 
-fn check_browser(auth: &Auth, method: &Method, headers: &HeaderMap) -> Result<()> {
+fn check_browser(
+    auth: &Auth,
+    method: &Method,
+    headers: &HeaderMap,
+    authority: Option<&str>,
+) -> Result<()> {
     let text = |name: header::HeaderName| {
         headers
             .get(&name)
@@ -135,7 +147,7 @@ fn check_browser(auth: &Auth, method: &Method, headers: &HeaderMap) -> Result<()
             })
             .transpose()
     };
-    let host = text(header::HOST)?;
+    let host = text(header::HOST)?.or(authority);
     if auth.loopback_hosts {
         let name = host.map(host_of).unwrap_or_default();
         let literal = name.parse::<std::net::IpAddr>().is_ok();
@@ -199,34 +211,34 @@ mod tests {
             ("content-type", "application/json"),
             ("content-length", "2"),
         ];
-        assert!(check_browser(&open, &post, &headers(&json)).is_ok());
+        assert!(check_browser(&open, &post, &headers(&json), None).is_ok());
         let form = [
             ("host", "127.0.0.1:8080"),
             ("content-type", "application/x-www-form-urlencoded"),
             ("content-length", "5"),
         ];
         assert!(matches!(
-            check_browser(&open, &post, &headers(&form)),
+            check_browser(&open, &post, &headers(&form), None),
             Err(Error::UnsupportedMediaType(_))
         ));
         let untyped = [("host", "127.0.0.1:8080"), ("content-length", "5")];
-        assert!(check_browser(&open, &post, &headers(&untyped)).is_err());
+        assert!(check_browser(&open, &post, &headers(&untyped), None).is_err());
         // curl -X POST with no body.
-        assert!(check_browser(&open, &post, &headers(&[("host", "h:1")])).is_ok());
+        assert!(check_browser(&open, &post, &headers(&[("host", "h:1")]), None).is_ok());
         let evil = [
             ("host", "127.0.0.1:8080"),
             ("origin", "http://evil.example"),
             ("content-type", "application/json"),
         ];
-        let refused = check_browser(&open, &post, &headers(&evil)).unwrap_err();
+        let refused = check_browser(&open, &post, &headers(&evil), None).unwrap_err();
         assert!(refused.to_string().contains("evil.example"), "{refused}");
         let same = [
             ("host", "127.0.0.1:8080"),
             ("origin", "http://127.0.0.1:8080"),
             ("content-type", "application/json"),
         ];
-        assert!(check_browser(&open, &post, &headers(&same)).is_ok());
-        assert!(check_browser(&open, &Method::GET, &headers(&evil)).is_ok());
+        assert!(check_browser(&open, &post, &headers(&same), None).is_ok());
+        assert!(check_browser(&open, &Method::GET, &headers(&evil), None).is_ok());
     }
 
     #[test]
@@ -239,7 +251,7 @@ mod tests {
             "LOCALHOST",
         ] {
             assert!(
-                check_browser(&local, &Method::GET, &headers(&[("host", host)])).is_ok(),
+                check_browser(&local, &Method::GET, &headers(&[("host", host)]), None).is_ok(),
                 "{host}"
             );
         }
@@ -247,8 +259,17 @@ mod tests {
             &local,
             &Method::GET,
             &headers(&[("host", "evil.example:8080")]),
+            None,
         );
         assert!(rebound.is_err());
+        // HTTP/2: no Host header, the URI's authority instead.
+        let h2 = check_browser(
+            &local,
+            &Method::GET,
+            &HeaderMap::new(),
+            Some("127.0.0.1:8080"),
+        );
+        assert!(h2.is_ok());
     }
 
     #[test]
