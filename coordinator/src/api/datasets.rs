@@ -42,14 +42,19 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
 
 /// The body of `POST /api/v1/datasets` (the stored spec is this, `priority` aside, with
 /// every default filled in).
-#[derive(utoipa::ToSchema)]
+// Deserialize only so that `deny_unknown_fields` shows as `additionalProperties: false`; the
+// body is parsed by `DatasetSpec::from_json`, which refuses unknown fields the same way.
+#[derive(serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
 #[allow(dead_code)]
 pub(super) struct DatasetRequest {
     /// `qoc` (quadratic) or `toc` (time-optimal).
     objective: String,
     /// M, the number of trajectories, 1..=`--max-trajectories`.
+    #[schema(minimum = 1)]
     trajectories: u64,
     /// K, 3..=500; each trajectory has 2K−1 grid points.
+    #[schema(minimum = 3, maximum = 500)]
     nodes: u32,
     /// Seed of the initial-state sampler.
     seed: u64,
@@ -60,11 +65,17 @@ pub(super) struct DatasetRequest {
     #[schema(value_type = Option<Object>)]
     target: Option<Value>,
     /// Trajectories per shard, 1..=50000 (default 1000).
+    #[schema(minimum = 1, maximum = 50000)]
     shard_size: Option<u64>,
-    /// Trajectories per job, 1..=1000 (default 8).
+    /// Trajectories per job, 1..=1000 and at most `shard_size` (default 8, or `shard_size`
+    /// when smaller).
+    #[schema(minimum = 1, maximum = 1000)]
     job_size: Option<u64>,
     /// Queue priority, ±1000000 (default 0): higher first, oldest first within a priority.
+    #[schema(minimum = -1000000, maximum = 1000000)]
     priority: Option<i64>,
+    /// `demo` or `paper`: the preset's fields, which the others given override.
+    preset: Option<String>,
 }
 
 /// Creates a dataset: its initial states are drawn and its jobs queued.

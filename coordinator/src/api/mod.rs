@@ -404,8 +404,10 @@ pub fn priority_of(value: Option<&serde_json::Value>) -> crate::Result<i64> {
 
 /// The body of `POST .../priority`.
 #[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct PriorityRequest {
     /// Higher runs first; within a priority, oldest first. Range ±1000000.
+    #[schema(minimum = -1000000, maximum = 1000000)]
     pub priority: i64,
 }
 
@@ -595,9 +597,15 @@ mod tests {
         let mut documented: Vec<&str> = props.keys().map(String::as_str).collect();
         documented.sort();
         let mut parsed: Vec<&str> = crate::dataset::FIELDS.to_vec();
-        parsed.push("priority");
+        parsed.extend(["priority", "preset"]);
         parsed.sort();
         assert_eq!(documented, parsed);
+        let closed = &doc["components"]["schemas"]["DatasetRequest"]["additionalProperties"];
+        assert_eq!(
+            closed,
+            &serde_json::json!(false),
+            "unknown fields are refused"
+        );
     }
 
     #[test]

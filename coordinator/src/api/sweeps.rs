@@ -30,7 +30,9 @@ pub fn router() -> OpenApiRouter<AppState> {
 }
 
 /// The body of `POST /api/v1/sweeps` (docs/CONTRACTS.md has every field and default).
-#[derive(utoipa::ToSchema)]
+// Deserialize only so that `deny_unknown_fields` shows as `additionalProperties: false`.
+#[derive(serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
 #[allow(dead_code)]
 pub(super) struct SweepRequest {
     /// A label, at most 200 bytes.
@@ -50,7 +52,10 @@ pub(super) struct SweepRequest {
     evaluation: Option<Value>,
     /// Training-queue priority, ±1000000 (default 0): higher first, oldest first within a
     /// priority.
+    #[schema(minimum = -1000000, maximum = 1000000)]
     priority: Option<i64>,
+    /// `demo` or `paper`: the preset's fields, which the others given override.
+    preset: Option<String>,
 }
 
 /// Creates a sweep: one cell per dataset and grid point, each a queued training job.
