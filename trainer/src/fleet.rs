@@ -383,6 +383,13 @@ impl Trainer {
             (settings.training.clone(), self.device.clone(), out.clone());
         let task = tokio::task::spawn_blocking(move || -> Result<()> {
             let trained = train_cell(&data, &spec, &training, &device, |event| {
+                // Nobody reads the epochs any more: the job was given up (a stop, the
+                // coordinator gone). `train_cell` cannot be cancelled, so leave it by unwinding
+                // at the next minibatch instead of training on for minutes beside the next job;
+                // `resume_unwind` skips the panic hook, and nobody awaits the task by then.
+                if epochs_tx.is_closed() {
+                    std::panic::resume_unwind(Box::new(Abandoned));
+                }
                 if let TrainEvent::Epoch(m) = event {
                     let _ = epochs_tx.send(m.clone());
                 }
@@ -535,6 +542,9 @@ impl Trainer {
         Ok(())
     }
 }
+
+/// The payload that unwinds an abandoned training (see `Trainer::train`).
+struct Abandoned;
 
 /// Why a job did not complete: the coordinator refused a call (the lease moved on, or the
 /// coordinator is away), or the work itself failed (reported as a failed attempt).
