@@ -42,9 +42,10 @@ pub struct TrainSettings {
     pub plateau_patience: usize,
     pub plateau_factor: f64,
     /// Absolute decrease of the validation loss (on scaled targets) below which an epoch
-    /// does not count as progress for the plateau schedule: Keras' `ReduceLROnPlateau`
-    /// default, which the paper's training kept.
-    #[serde(default = "default_plateau_min_delta")]
+    /// does not count as progress for the plateau schedule. 0, as the paper's "no
+    /// improvement"; Keras' `ReduceLROnPlateau` default is 1e-4, which on this loss scale
+    /// halves the rate every 3 epochs from the third on (docs/ARCHITECTURE.md).
+    #[serde(default)]
     pub plateau_min_delta: f64,
     /// The same for early stopping: Keras' `EarlyStopping` default is 0.
     #[serde(default)]
@@ -56,9 +57,6 @@ pub struct TrainSettings {
     pub seed: u64,
 }
 
-fn default_plateau_min_delta() -> f64 {
-    1e-4
-}
 
 impl Default for TrainSettings {
     fn default() -> Self {
@@ -68,7 +66,7 @@ impl Default for TrainSettings {
             early_stopping_patience: 5,
             plateau_patience: 3,
             plateau_factor: 0.5,
-            plateau_min_delta: default_plateau_min_delta(),
+            plateau_min_delta: 0.0,
             early_stopping_min_delta: 0.0,
             learning_rate: LearningRate::Find(LrFinderSettings::default()),
             adam_epsilon: 1e-7,
@@ -176,10 +174,10 @@ pub struct TrainedModel {
 /// Early stopping, the plateau schedule and the best-parameter checkpoint, which watch the
 /// same validation loss, each as its Keras callback does (the paper trained with Keras):
 /// `ReduceLROnPlateau` counts an epoch as progress only if it beats its own best by more than
-/// the absolute `plateau_min_delta`, and only then moves that best; `EarlyStopping` and
-/// `ModelCheckpoint(save_best_only)` keep a best of their own that any strict improvement
-/// (beyond `early_stopping_min_delta`) moves. Cooldown 0 and no floor on the rate, as Keras'
-/// defaults.
+/// the absolute `plateau_min_delta`, and only then moves that best; `EarlyStopping` keeps a
+/// best of its own, moved by improvements beyond `early_stopping_min_delta`, and
+/// `ModelCheckpoint(save_best_only)` one moved by any strict improvement. Cooldown 0 and no
+/// floor on the rate, as Keras' defaults.
 #[derive(Clone, Debug)]
 pub struct Plateau {
     learning_rate: f64,

@@ -167,93 +167,67 @@ fn parse_net(text: &str) -> std::result::Result<MlpSpec, String> {
 
 pub async fn run(args: ReproduceArgs) -> Result<()> {
     let started = Instant::now();
-    if args.worker_threads == Some(0) {
-        return Err(Error::invalid("worker-threads", "must be at least 1"));
-    }
     let command = std::env::args().collect::<Vec<_>>().join(" ");
-    let config = args.serve.clone().into_config()?;
-    let plan = plan(&args, config.max_trajectories)?;
+    let plan = plan(&args, args.serve.max_trajectories)?;
+    let local =
+        standalone::Local::start(args.serve.clone(), args.worker_threads, args.backend).await?;
+    let c = local.coordinator.clone();
     let out = args
         .out
         .clone()
-        .unwrap_or_else(|| config.data_dir.join("reproduce"));
-    let data_dir = config.data_dir.clone();
-    let token = config.token.clone();
-    let mut served = crate::InProcess::start(config, crate::cli::shutdown_signal()).await?;
-    let c = served.coordinator.clone();
-    let (dashboard, grpc) = standalone::urls(&served.addresses);
-    let threads = args
-        .worker_threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let token_file = standalone::write_token(&data_dir, token.as_deref())?;
-    standalone::spawn_fleet(
-        &grpc,
-        threads,
-        token_file,
-        data_dir.join("trainer-cache"),
-        args.backend,
-    );
-
-    let mut datasets = Vec::new();
-    for &(objective, m) in &plan.datasets {
-        datasets.push(find_or_create_dataset(&c, objective, m).await?);
-    }
-    let mut sweeps = Vec::new();
-    for net in &plan.nets {
-        sweeps.push(find_or_create_sweep(&c, net, &datasets, args.evaluation_trajectories).await?);
-    }
-    println!(
-        "reproduce: datasets {datasets:?} ({}), one sweep per network {sweeps:?} ({}); {threads} solver threads and a {} trainer in this process",
-        plan.datasets
-            .iter()
-            .map(|(o, m)| format!("{o} M = {m}"))
-            .collect::<Vec<_>>()
-            .join(", "),
-        plan.nets
-            .iter()
-            .map(|n| n.to_string())
-            .collect::<Vec<_>>()
-            .join(", "),
-        args.backend
-    );
-    println!("dashboard: {dashboard}");
-    standalone::watch(&c, &datasets, &sweeps).await?;
-
-    let machine = Machine {
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        cpu: cpu_model(),
-        backend: args.backend.to_string(),
-        gpu: match args.backend {
-            Backend::Flex => "none".into(),
-            Backend::Wgpu => "wgpu default device".into(),
-        },
+        .unwrap_or_else(|| local.data_dir.join("reproduce"));
+    let (link, threads) = (local.link(), local.threads);
+    let pipeline = async move {
+        let mut datasets = Vec::new();
+        for &(objective, m) in &plan.datasets {
+            datasets.push(find_or_create_dataset(&c, objective, m).await?);
+        }
+        let mut sweeps = Vec::new();
+        for net in &plan.nets {
+            sweeps.push(
+                find_or_create_sweep(&c, net, &datasets, args.evaluation_trajectories).await?,
+            );
+        }
+        println!(
+            "reproduce: datasets {datasets:?} ({}), one sweep per network {sweeps:?} ({}); {threads} solver threads and a {} trainer in this process",
+            plan.datasets
+                .iter()
+                .map(|(o, m)| format!("{o} M = {m}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            plan.nets
+                .iter()
+                .map(|n| n.to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            args.backend
+        );
+        println!("dashboard: {link}");
+        standalone::watch(&c, &datasets, &sweeps).await?;
+        let machine = Machine {
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            cpu: cpu_model(),
+            backend: args.backend.to_string(),
+            gpu: match args.backend {
+                Backend::Flex => "none".into(),
+                Backend::Wgpu => "wgpu default device".into(),
+            },
+        };
+        let wall_s = started.elapsed().as_secs_f64();
+        let report = gather(&c, command, machine, wall_s, &datasets, &sweeps, &out).await?;
+        let files = report.write(&out)?;
+        println!("\n{}", report.to_markdown());
+        println!(
+            "wrote {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        Ok(())
     };
-    let report = gather(
-        &c,
-        command,
-        machine,
-        started.elapsed().as_secs_f64(),
-        &datasets,
-        &sweeps,
-        &out,
-    )
-    .await?;
-    let files = report.write(&out)?;
-    println!("\n{}", report.to_markdown());
-    println!(
-        "wrote {}",
-        files
-            .iter()
-            .map(|f| f.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    if args.exit_when_done {
-        served.stop();
-    } else {
-        println!("done; the dashboard stays up at {dashboard} (ctrl-c to stop)");
-    }
-    served.finished().await
+    local.run(pipeline, args.exit_when_done).await
 }
 
 /// The dataset of the `paper` preset with M trajectories: the one this data directory
