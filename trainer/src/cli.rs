@@ -86,13 +86,8 @@ pub struct TrainArgs {
     /// Directory holding shard-*.points.parquet and shard-*.trajectories.parquet.
     #[arg(long)]
     pub shards: PathBuf,
-    #[arg(long, default_value_t = 100)]
-    pub units: usize,
-    #[arg(long, default_value_t = 3)]
-    pub layers: usize,
-    /// relu or softplus.
-    #[arg(long, default_value = "relu")]
-    pub activation: Activation,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Epoch cap (early stopping usually ends the run first).
     #[arg(long, default_value_t = 100)]
     pub epochs: usize,
@@ -116,17 +111,35 @@ pub struct TrainArgs {
     pub backend: Backend,
 }
 
+/// The network of `train` and `lr-find`.
+#[derive(Debug, Args)]
+pub struct NetworkArgs {
+    #[arg(long, default_value_t = 100)]
+    pub units: usize,
+    #[arg(long, default_value_t = 3)]
+    pub layers: usize,
+    /// relu or softplus.
+    #[arg(long, default_value = "relu")]
+    pub activation: Activation,
+}
+
+impl NetworkArgs {
+    fn spec(&self) -> MlpSpec {
+        MlpSpec {
+            units: self.units,
+            layers: self.layers,
+            activation: self.activation,
+        }
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct LrFindArgs {
     /// Directory holding the sealed shards.
     #[arg(long)]
     pub shards: PathBuf,
-    #[arg(long, default_value_t = 100)]
-    pub units: usize,
-    #[arg(long, default_value_t = 3)]
-    pub layers: usize,
-    #[arg(long, default_value = "relu")]
-    pub activation: Activation,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Minibatches of the sweep [default: the finder's own].
     #[arg(long)]
     pub steps: Option<usize>,
@@ -170,11 +183,7 @@ pub fn run(cli: Cli) -> Result<()> {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
-    let spec = MlpSpec {
-        units: args.units,
-        layers: args.layers,
-        activation: args.activation,
-    };
+    let spec = args.network.spec();
     spec.validate()?;
     let settings = TrainSettings {
         batch_size: args.batch_size,
@@ -287,11 +296,7 @@ fn train(args: TrainArgs) -> Result<()> {
 }
 
 fn lr_find(args: LrFindArgs) -> Result<()> {
-    let spec = MlpSpec {
-        units: args.units,
-        layers: args.layers,
-        activation: args.activation,
-    };
+    let spec = args.network.spec();
     let finder = LrFinderSettings {
         steps: args.steps.unwrap_or(LrFinderSettings::default().steps),
         ..LrFinderSettings::default()

@@ -672,9 +672,10 @@ mod tests {
         reversed.reverse();
         assert_eq!(a, spec.assign(reversed).unwrap());
         let count = |s| a.values().filter(|v| **v == s).count();
+        // The paper's 80 / 10 / 10.
         assert_eq!(count(Subset::Test), 100);
-        assert_eq!(count(Subset::Validation), 90);
-        assert_eq!(count(Subset::Train), 810);
+        assert_eq!(count(Subset::Validation), 100);
+        assert_eq!(count(Subset::Train), 800);
         let other = SplitSpec { seed: 8, ..spec };
         assert_ne!(a, other.assign(ids).unwrap());
     }

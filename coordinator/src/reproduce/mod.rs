@@ -239,16 +239,24 @@ async fn find_or_create_dataset(c: &Arc<Coordinator>, objective: Objective, m: u
             .as_bytes(),
     )?;
     let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
-    let existing: Option<i64> = sqlx::query_scalar(
-        "SELECT id FROM datasets WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
-    )
-    .bind(spec.to_json().to_string())
-    .fetch_optional(&c.db.read)
-    .await?;
-    match existing {
+    match existing(c, FIND_DATASET, &spec.to_json()).await? {
         Some(id) => Ok(id),
         None => dataset::create(&c.db, &spec).await,
     }
+}
+
+const FIND_DATASET: &str =
+    "SELECT id FROM datasets WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1";
+const FIND_SWEEP: &str =
+    "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1";
+
+/// The oldest dataset or sweep (by `find`) stored with exactly this spec: both store the
+/// spec as the same serialisation of the validated request.
+async fn existing(c: &Coordinator, find: &'static str, spec: &Value) -> Result<Option<i64>> {
+    Ok(sqlx::query_scalar(find)
+        .bind(spec.to_string())
+        .fetch_optional(&c.db.read)
+        .await?)
 }
 
 /// One sweep per network over every dataset, with the `paper` preset's training.
@@ -270,13 +278,7 @@ async fn find_or_create_sweep(
         .as_bytes(),
     )?;
     let spec = SweepSpec::from_json(&body)?;
-    let existing: Option<i64> = sqlx::query_scalar(
-        "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
-    )
-    .bind(spec.to_json().to_string())
-    .fetch_optional(&c.db.read)
-    .await?;
-    match existing {
+    match existing(c, FIND_SWEEP, &spec.to_json()).await? {
         Some(id) => Ok(id),
         None => sweep::create(&c.db, &spec).await,
     }
