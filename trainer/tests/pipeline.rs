@@ -69,7 +69,8 @@ fn shards_become_pairs_with_failures_excluded_and_counted() {
             s.validation.trajectories,
             s.train.trajectories
         ),
-        (9, 8, 73)
+        // 10 % of 90 for test, 1/9 of the other 81 for validation: the paper's 80/10/10.
+        (9, 9, 72)
     );
 
     // Every pair is the written one, in f32.
