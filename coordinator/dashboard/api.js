@@ -11,7 +11,7 @@ export class ApiError extends Error {
   }
 }
 
-// `coordinator standalone` prints the dashboard's URL with its token in the fragment
+// `standalone` prints the dashboard's URL with its token in the fragment
 // (`#token=...`, never sent to a server): keep it, and take it out of the address bar.
 (function tokenFromUrl() {
   const m = /^#token=([^&]+)/.exec(location.hash);

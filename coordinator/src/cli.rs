@@ -21,12 +21,6 @@ pub struct Cli {
 pub enum Command {
     /// Serve the REST API, the dashboard and the fleet's gRPC services.
     Serve(ServeArgs),
-    /// Run the whole pipeline on this machine: coordinator, workers on every core and a
-    /// CPU trainer in one process, a preset's datasets and sweep, tables printed at the end.
-    Standalone(crate::standalone::StandaloneArgs),
-    /// Reproduce the paper's tables at its scale on this machine (the standalone pipeline
-    /// with the paper's settings) and write a report beside the published figures.
-    Reproduce(crate::reproduce::ReproduceArgs),
     /// Measure ingestion: simulated workers submit pre-solved results as fast as they can.
     BenchIngest(bench::BenchArgs),
 }
@@ -37,74 +31,76 @@ pub async fn run(cli: Cli) -> Result<()> {
             let config = args.into_config()?;
             crate::serve(config, |_, _| {}, shutdown_signal()).await
         }
-        Command::Standalone(args) => crate::standalone::run(args).await,
-        Command::Reproduce(args) => crate::reproduce::run(args).await,
         Command::BenchIngest(args) => bench::run(args).await,
     }
 }
 
 impl Cli {
-    /// Parses the command line, with a `--config` TOML file (or `COORDINATOR_CONFIG`) as the
-    /// lowest-precedence source: its values become the flags' defaults, so environment
-    /// variables and flags still win. Bad flags exit with clap's usage message.
+    /// Parses the command line, with a `--config` TOML file (or `COORDINATOR_CONFIG`) under
+    /// the flags ([`parse_with_config`]). Bad flags exit with clap's usage message.
     pub fn parse_with_config() -> Result<Self> {
-        let args: Vec<OsString> = std::env::args_os().collect();
-        let mut command = Self::command();
-        if let Some(path) = config_path(&args) {
-            let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-            let table: toml::Table = text
-                .parse()
-                .map_err(|e| Error::invalid("config", format!("{}: {e}", path.display())))?;
-            for (key, value) in &table {
-                let value = match value {
-                    toml::Value::String(s) => s.clone(),
-                    toml::Value::Integer(_) | toml::Value::Float(_) | toml::Value::Boolean(_) => {
-                        value.to_string()
-                    }
-                    _ => {
-                        return Err(Error::invalid(
-                            format!("config.{key}"),
-                            "expected a string, number or boolean",
-                        ));
-                    }
-                };
-                let mut known = false;
-                for sub in ["serve", "standalone", "reproduce"] {
-                    let has = command
-                        .find_subcommand(sub)
-                        .is_some_and(|s| s.get_arguments().any(|a| a.get_id() == key.as_str()));
-                    if has {
-                        known = true;
-                        let default: &'static str = value.clone().leak();
-                        command = command.mut_subcommand(sub, |s| {
-                            s.mut_arg(key.as_str(), |a| a.default_value(default))
-                        });
-                    }
+        parse_with_config(&[Some("serve")])
+    }
+}
+
+/// Parses the command line of `C`, with a `--config` TOML file (or `COORDINATOR_CONFIG`) as
+/// the lowest-precedence source: its values become the defaults of the flags of the given
+/// scopes (`None` for the top level, `Some(name)` for a subcommand), so environment
+/// variables and flags still win. A key that is no flag of any scope is refused by name.
+pub fn parse_with_config<C: CommandFactory + FromArgMatches>(scopes: &[Option<&str>]) -> Result<C> {
+    let args: Vec<OsString> = std::env::args_os().collect();
+    let mut command = C::command();
+    if let Some(path) = config_path(&args) {
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e| Error::invalid("config", format!("{}: {e}", path.display())))?;
+        for (key, value) in &table {
+            let value = match value {
+                toml::Value::String(s) => s.clone(),
+                toml::Value::Integer(_) | toml::Value::Float(_) | toml::Value::Boolean(_) => {
+                    value.to_string()
                 }
-                if !known || key == "config" {
+                _ => {
                     return Err(Error::invalid(
                         format!("config.{key}"),
-                        format!(
-                            "not a setting of coordinator serve or standalone ({})",
-                            path.display()
-                        ),
+                        "expected a string, number or boolean",
                     ));
                 }
+            };
+            let mut known = false;
+            for scope in scopes {
+                let has = |c: &clap::Command| c.get_arguments().any(|a| a.get_id() == key.as_str());
+                let default: &'static str = value.clone().leak();
+                let set = |a: clap::Arg| a.default_value(default);
+                match scope {
+                    None if has(&command) => {
+                        command = command.mut_arg(key.as_str(), set);
+                        known = true;
+                    }
+                    Some(sub) if command.find_subcommand(sub).is_some_and(has) => {
+                        command = command.mut_subcommand(sub, |s| s.mut_arg(key.as_str(), set));
+                        known = true;
+                    }
+                    _ => {}
+                }
+            }
+            if !known || key == "config" {
+                return Err(Error::invalid(
+                    format!("config.{key}"),
+                    format!(
+                        "not a setting of {} ({})",
+                        command.get_name(),
+                        path.display()
+                    ),
+                ));
             }
         }
-        let matches = command
-            .try_get_matches_from(args)
-            .unwrap_or_else(|e| e.exit());
-        Self::from_arg_matches(&matches).map_err(|e| e.exit())
     }
-
-    /// Log level when RUST_LOG is unset: progress bars own the terminal in standalone mode.
-    pub fn default_log_filter(&self) -> &'static str {
-        match self.command {
-            Command::Standalone(_) | Command::Reproduce(_) => "warn",
-            _ => "info",
-        }
-    }
+    let matches = command
+        .try_get_matches_from(args)
+        .unwrap_or_else(|e| e.exit());
+    C::from_arg_matches(&matches).map_err(|e| e.exit())
 }
 
 /// Resolves on ctrl-c or SIGTERM.

@@ -248,6 +248,17 @@ pub fn stored_spec(text: &str) -> Result<DatasetSpec> {
         .map_err(|e| Error::Internal(format!("stored dataset spec is unreadable: {e}")))
 }
 
+/// The oldest dataset (not cancelled) stored with exactly this spec: specs are stored as
+/// one serialisation of the validated request, so equal requests find each other.
+pub async fn find(db: &Db, spec: &DatasetSpec) -> Result<Option<i64>> {
+    Ok(sqlx::query_scalar(
+        "SELECT id FROM datasets WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
+    )
+    .bind(spec.to_json().to_string())
+    .fetch_optional(&db.read)
+    .await?)
+}
+
 /// Rows per multi-row insert: well under SQLite's limit of 32766 bound parameters.
 const INSERT_CHUNK: usize = 500;
 

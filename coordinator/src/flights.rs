@@ -3,10 +3,10 @@
 
 use crate::db::Db;
 use crate::{Error, Result};
+use fleet_types::evaluation::flight::{FlightSettings, fly};
+use fleet_types::evaluation::law::NetworkLaw;
 use serde::Serialize;
 use std::path::Path;
-use trainer::evaluation::flight::{FlightSettings, fly};
-use trainer::evaluation::law::NetworkLaw;
 use worker::dynamics::{NX, State};
 use worker::ocp::{self, OcpSettings, Solution};
 
@@ -73,15 +73,12 @@ pub async fn fly_cell(
     let dataset_id =
         dataset_id.ok_or_else(|| Error::NotFound(format!("cell {cell} of sweep {sweep_id}")))?;
     // Checks the cell is trained and its files exist.
-    crate::sweep::model_file(db, data_dir, sweep_id, cell, trainer::export::CARD_FILE).await?;
+    crate::sweep::model_file(db, data_dir, sweep_id, cell, fleet_types::model::CARD_FILE).await?;
     let spec = specs.spec(dataset_id).await?;
     let dir = crate::training_queue::model_dir(data_dir, sweep_id, cell);
     let (objective, target, nodes) = (spec.objective, spec.target, spec.nodes as usize);
     tokio::task::spawn_blocking(move || {
-        let policy = trainer::export::load_safetensors(&dir, &burn::tensor::Device::flex())
-            .map_err(|e| Error::Internal(format!("loading the model: {e}")))?;
-        let law = NetworkLaw::from_policy(&policy)
-            .map_err(|e| Error::Internal(format!("the model: {e}")))?;
+        let law = NetworkLaw::load(&dir).map_err(|e| Error::Internal(format!("the model: {e}")))?;
         let settings = OcpSettings {
             nodes,
             ..OcpSettings::default()

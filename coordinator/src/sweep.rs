@@ -3,16 +3,16 @@
 
 use crate::db::{Db, now_ms, value_rows};
 use crate::{Error, Result};
+use fleet_types::cell::CellSettings;
+use fleet_types::dataset::SplitSpec;
+use fleet_types::evaluation::EvaluationSettings;
+use fleet_types::lr_finder::LrFinderSettings;
+use fleet_types::mlp::{Activation, MlpSpec};
+use fleet_types::training::{LearningRate, TrainSettings};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use sqlx::AssertSqlSafe;
 use std::collections::HashMap;
-use trainer::dataset::SplitSpec;
-use trainer::evaluation::EvaluationSettings;
-use trainer::fleet::CellSettings;
-use trainer::lr_finder::LrFinderSettings;
-use trainer::mlp::{Activation, MlpSpec};
-use trainer::training::{LearningRate, TrainSettings};
 
 /// The paper's largest network is 1000 units × 10 layers; a little headroom, no more, so a
 /// typo cannot queue a network that no trainer can hold.
@@ -297,8 +297,8 @@ fn parse_training(t: &Map<String, Value>) -> Result<CellSettings> {
     split.seed = seed("split_seed")?;
     split.test_fraction = fraction("test_fraction", split.test_fraction)?;
     split.validation_fraction = fraction("validation_fraction", split.validation_fraction)?;
-    let named = |e: trainer::TrainerError| match e {
-        trainer::TrainerError::Setting { field, reason } => {
+    let named = |e: fleet_types::Error| match e {
+        fleet_types::Error::Setting { field, reason } => {
             Error::invalid(format!("training.{field}"), reason)
         }
         other => Error::invalid("training", other.to_string()),
@@ -337,6 +337,16 @@ fn parse_evaluation(e: &Map<String, Value>) -> Result<EvaluationSettings> {
 pub fn stored_spec(text: &str) -> Result<SweepSpec> {
     SweepSpec::from_json(text.as_bytes())
         .map_err(|e| Error::Internal(format!("stored sweep spec is unreadable: {e}")))
+}
+
+/// The oldest sweep (not cancelled) stored with exactly this spec (see `dataset::find`).
+pub async fn find(db: &Db, spec: &SweepSpec) -> Result<Option<i64>> {
+    Ok(sqlx::query_scalar(
+        "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
+    )
+    .bind(spec.to_json().to_string())
+    .fetch_optional(&db.read)
+    .await?)
 }
 
 /// Creates the sweep with its cells and their training jobs in one transaction. Every
@@ -737,10 +747,10 @@ fn cell_view(sweep_id: i64, row: &CellRow) -> CellView {
     let model_urls = report.as_ref().map(|_| {
         let url = |file: &str| format!("/api/v1/sweeps/{sweep_id}/cells/{}/model/{file}", row.idx);
         json!({
-            "safetensors": url(trainer::export::SAFETENSORS_FILE),
-            "card": url(trainer::export::CARD_FILE),
-            "record": url(trainer::export::RECORD_FILE),
-            "report": url(trainer::export::REPORT_FILE),
+            "safetensors": url(fleet_types::model::SAFETENSORS_FILE),
+            "card": url(fleet_types::model::CARD_FILE),
+            "record": url(fleet_types::model::RECORD_FILE),
+            "report": url(fleet_types::model::REPORT_FILE),
         })
     });
     CellView {
@@ -768,6 +778,37 @@ fn cell_view(sweep_id: i64, row: &CellRow) -> CellView {
             .map(|s| if s == "leased" { "running" } else { s }.to_owned()),
         model_urls,
     }
+}
+
+/// A cell's stored results with the wall time of its training and evaluation jobs.
+#[derive(Debug, sqlx::FromRow)]
+pub struct CellOutcome {
+    pub dataset_id: i64,
+    pub epochs: i64,
+    pub units: i64,
+    pub layers: i64,
+    pub activation: String,
+    /// The trainer's `TrainingReport` as JSON, its history moved to the epochs table.
+    pub report: Option<String>,
+    /// The `Evaluation` as JSON.
+    pub evaluation: Option<String>,
+    pub training_s: Option<f64>,
+    pub evaluation_s: Option<f64>,
+}
+
+/// Every cell of the sweep, by index, with what it measured.
+pub async fn outcomes(db: &Db, sweep_id: i64) -> Result<Vec<CellOutcome>> {
+    Ok(sqlx::query_as(
+        "SELECT c.dataset_id, c.epochs, c.units, c.layers, c.activation, c.report, c.evaluation, \
+         (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
+          WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'train' AND t.state = 'done') AS training_s, \
+         (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
+          WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'evaluate' AND t.state = 'done') AS evaluation_s \
+         FROM cells c WHERE c.sweep_id = ? ORDER BY c.idx",
+    )
+    .bind(sweep_id)
+    .fetch_all(&db.read)
+    .await?)
 }
 
 pub async fn cells(db: &Db, sweep_id: i64) -> Result<Vec<CellView>> {

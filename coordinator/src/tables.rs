@@ -6,12 +6,12 @@
 use crate::db::Db;
 use crate::sweep::objective_of;
 use crate::{Error, Result};
+use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
+use fleet_types::metrics::TestMetrics;
 use serde::Serialize;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::fmt::Write;
-use trainer::evaluation::{EquilibriumOutcome, Evaluation};
-use trainer::metrics::TestMetrics;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {

@@ -9,17 +9,17 @@ use crate::queue::FailureOutcome;
 use crate::sweep::stored_spec;
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
+use fleet_types::training::EpochMetrics;
 use sqlx::{Sqlite, Transaction};
 use std::path::{Path, PathBuf};
-use trainer::training::EpochMetrics;
 use worker::ocp::Objective;
 
-/// The model files a trained cell must upload, as `trainer::export::save` writes them.
+/// The model files a trained cell must upload, as `fleet_types::model::save` writes them.
 pub const MODEL_FILES: [&str; 4] = [
-    trainer::export::SAFETENSORS_FILE,
-    trainer::export::CARD_FILE,
-    trainer::export::RECORD_FILE,
-    trainer::export::REPORT_FILE,
+    fleet_types::model::SAFETENSORS_FILE,
+    fleet_types::model::CARD_FILE,
+    fleet_types::model::RECORD_FILE,
+    fleet_types::model::REPORT_FILE,
 ];
 
 /// Where a trained cell's model files live.
@@ -371,7 +371,7 @@ pub(crate) async fn finish_sweep_if_done(
 /// A trained cell: its uploaded files become the cell's model, its report its metrics,
 /// and its evaluation is queued.
 pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Result<()> {
-    let report: trainer::export::TrainingReport = serde_json::from_str(&r.report_json)
+    let report: fleet_types::model::TrainingReport = serde_json::from_str(&r.report_json)
         .map_err(|e| Error::invalid("report_json", format!("not a training report: {e}")))?;
     let mut tx = c.db.write.begin().await?;
     let job = current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;

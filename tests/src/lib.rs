@@ -1,6 +1,6 @@
-//! Harness for the system tests: builds and spawns the real `coordinator`, `worker` and
-//! `trainer` binaries on loopback with ephemeral ports and temporary data directories, and talks to
-//! them over REST and gRPC like any client would.
+//! Harness for the system tests: builds and spawns the real `coordinator`, `worker`,
+//! `trainer` and `standalone` binaries on loopback with ephemeral ports and temporary data
+//! directories, and talks to them over REST and gRPC like any client would.
 
 use arrow_array::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -17,6 +17,7 @@ pub struct Binaries {
     pub coordinator: PathBuf,
     pub worker: PathBuf,
     pub trainer: PathBuf,
+    pub standalone: PathBuf,
 }
 
 /// `cargo test` builds other packages' binaries only for their own integration tests, so
@@ -48,6 +49,8 @@ pub fn binaries() -> &'static Binaries {
                 "worker",
                 "-p",
                 "trainer",
+                "-p",
+                "standalone",
                 "--bins",
                 "--message-format=json-render-diagnostics",
             ])
@@ -58,9 +61,9 @@ pub fn binaries() -> &'static Binaries {
         let output = command.output().expect("cargo runs");
         assert!(
             output.status.success(),
-            "building the coordinator, worker and trainer binaries failed"
+            "building the coordinator, worker, trainer and standalone binaries failed"
         );
-        let mut found = (None, None, None);
+        let mut found = (None, None, None, None);
         for line in String::from_utf8_lossy(&output.stdout).lines() {
             let Ok(message) = serde_json::from_str::<Value>(line) else {
                 continue;
@@ -75,6 +78,7 @@ pub fn binaries() -> &'static Binaries {
                 "coordinator" => found.0 = Some(PathBuf::from(exe)),
                 "worker" => found.1 = Some(PathBuf::from(exe)),
                 "trainer" => found.2 = Some(PathBuf::from(exe)),
+                "standalone" => found.3 = Some(PathBuf::from(exe)),
                 _ => {}
             }
         }
@@ -82,6 +86,7 @@ pub fn binaries() -> &'static Binaries {
             coordinator: found.0.expect("cargo reported the coordinator executable"),
             worker: found.1.expect("cargo reported the worker executable"),
             trainer: found.2.expect("cargo reported the trainer executable"),
+            standalone: found.3.expect("cargo reported the standalone executable"),
         }
     })
 }

@@ -1,9 +1,9 @@
-//! `coordinator reproduce` on a CI-sized run: one objective, a few hundred trajectories and
+//! `standalone reproduce` on a CI-sized run: one objective, a few hundred trajectories and
 //! the 100-1 ReLU network, which has a row in every table of the paper. The report must set
 //! our figure beside the paper's for every cell that ran, its JSON must round-trip, and a
 //! second run must find the finished dataset and sweep instead of starting again. (The
 //! report's JSON round trip through its Rust types is a unit test of
-//! `coordinator::reproduce::report`.)
+//! `standalone::reproduce::report`.)
 
 use serde_json::Value;
 use std::path::Path;
@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use system_tests::{binaries, temp_dir};
 
 fn reproduce(data_dir: &Path, out: &Path) -> String {
-    let mut child = Command::new(&binaries().coordinator)
+    let mut child = Command::new(&binaries().standalone)
         .args(["reproduce", "--data-dir"])
         .arg(data_dir)
         .args([

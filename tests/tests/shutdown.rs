@@ -1,4 +1,4 @@
-//! SIGINT and SIGTERM stop `coordinator standalone` (coordinator, worker and trainer in one
+//! SIGINT and SIGTERM stop `standalone` (coordinator, worker and trainer in one
 //! process) promptly, in generation and in training, and a restart on the same data directory
 //! picks the run up with nothing lost; a trainer whose coordinator is gone stops too.
 
@@ -22,8 +22,8 @@ struct Standalone {
 
 impl Standalone {
     fn start(data_dir: &Path) -> Self {
-        let mut child = Command::new(&binaries().coordinator)
-            .args(["standalone", "--preset", "demo", "--worker-threads", "1"])
+        let mut child = Command::new(&binaries().standalone)
+            .args(["--preset", "demo", "--worker-threads", "1"])
             .arg("--data-dir")
             .arg(data_dir)
             .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])

@@ -12,13 +12,12 @@ use crate::backend::Backend;
 use crate::bench::throughput;
 use crate::dataset::{Dataset, SplitSpec};
 use crate::error::{Result, TrainerError};
-use crate::evaluation::law::NetworkLaw;
-use crate::evaluation::{EquilibriumOutcome, Evaluation, EvaluationInput, EvaluationSettings};
 use crate::export;
-use crate::lr_finder::LrFinderSettings;
 use crate::mlp::{Activation, MlpSpec};
 use crate::preprocessing::PreparedDataset;
 use crate::training::{LearningRate, TrainEvent, TrainSettings, train_cell};
+use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings};
+use fleet_types::lr_finder::LrFinderSettings;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -353,18 +352,18 @@ fn parse_target(text: &str) -> Result<[f64; 5]> {
 fn evaluate(args: EvaluateArgs) -> Result<()> {
     let target = parse_target(&args.target)?;
     let policy = export::load_safetensors(&args.model, &burn::tensor::Device::flex())?;
-    let law = NetworkLaw::from_policy(&policy)?;
+    let law = policy.law()?;
     let split = SplitSpec {
         seed: args.split_seed,
         ..SplitSpec::default()
     };
     let dataset = Dataset::from_shards(&args.shards, &split)?;
-    let input = EvaluationInput::from_dataset(&dataset, args.objective, target, args.nodes)?;
+    let input = dataset.evaluation_input(args.objective, target, args.nodes)?;
     drop(dataset);
     let settings = EvaluationSettings::default()
         .with_trajectories(args.trajectories)
         .with_threads(args.threads);
-    let evaluation = crate::evaluation::evaluate(&law, &input, &settings)?;
+    let evaluation = fleet_types::evaluation::evaluate(&law, &input, &settings)?;
     if args.json {
         let json = serde_json::to_string_pretty(&evaluation)
             .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))?;

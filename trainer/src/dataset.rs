@@ -21,13 +21,14 @@ use rand_core::{RngCore, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainerError};
-
-/// Network inputs: the state, in the order of the points table.
-pub const STATE_COLUMNS: [&str; INPUTS] = ["x", "vx", "z", "vz", "theta"];
-/// Network outputs: u1 = thrust (N), u2 = pitch rate (rad/s).
-pub const CONTROL_COLUMNS: [&str; OUTPUTS] = ["thrust", "pitch_rate"];
-pub const INPUTS: usize = 5;
-pub const OUTPUTS: usize = 2;
+pub use fleet_types::dataset::{
+    CONTROL_COLUMNS, DatasetSummary, INPUTS, OUTPUTS, STATE_COLUMNS, SplitSpec, Subset,
+    SubsetSummary,
+};
+use fleet_types::evaluation::EvaluationInput;
+use fleet_types::evaluation::optimality::TestTrajectory;
+use worker::dynamics::State;
+use worker::ocp::Objective;
 
 const POINTS_SUFFIX: &str = ".points.parquet";
 const TRAJECTORIES_SUFFIX: &str = ".trajectories.parquet";
@@ -62,37 +63,6 @@ const TRAJECTORIES_SCHEMA: [(&str, DataType); 12] = [
     ("solve_ms", DataType::Float64),
 ];
 
-/// How converged trajectories are divided: `test_fraction` of them are held out, then
-/// `validation_fraction` of the rest track training. The default is 80 / 10 / 10 of the
-/// whole (validation 1/9 of the rest): the paper holds out 10 % for test and "10 %" for
-/// validation, and its count of 9,440,000 training pairs is 160,000 of its 200,000
-/// trajectories × 59 points, which pins the validation share to 10 % of the whole rather
-/// than 10 % of the training set (that would leave 162,000).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct SplitSpec {
-    pub test_fraction: f64,
-    pub validation_fraction: f64,
-    pub seed: u64,
-}
-
-impl Default for SplitSpec {
-    fn default() -> Self {
-        Self {
-            test_fraction: 0.1,
-            validation_fraction: 1.0 / 9.0,
-            seed: 0,
-        }
-    }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Subset {
-    Train,
-    Validation,
-    Test,
-}
-
 /// The rows of one trajectory in the pair buffers.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TrajectoryRows {
@@ -111,25 +81,6 @@ pub struct TrajectoryInfo {
     pub cost: f64,
     /// T, s.
     pub final_time: f64,
-}
-
-#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct SubsetSummary {
-    pub trajectories: usize,
-    pub pairs: usize,
-}
-
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct DatasetSummary {
-    pub shards: usize,
-    /// Trajectory rows in the shards, converged or not.
-    pub trajectories: usize,
-    pub converged: usize,
-    /// Trajectories left out because they did not converge, by status.
-    pub excluded: BTreeMap<String, usize>,
-    pub train: SubsetSummary,
-    pub validation: SubsetSummary,
-    pub test: SubsetSummary,
 }
 
 /// All pairs of the converged trajectories: row `r` is `inputs[5r..5r+5]` → `targets[2r..2r+2]`.
@@ -180,7 +131,7 @@ impl Dataset {
                 *excluded.entry(status.clone()).or_insert(0) += 1;
             }
         }
-        let subsets = split.assign(converged)?;
+        let subsets = assign(split, converged)?;
 
         // Footers first, one file open at a time, so the buffers are allocated once and exactly.
         let mut rows = 0usize;
@@ -295,6 +246,39 @@ impl Dataset {
     }
 }
 
+impl Dataset {
+    /// What the evaluation needs of this dataset: the x0, cost and final time of its test
+    /// trajectories.
+    pub fn evaluation_input(
+        &self,
+        objective: Objective,
+        target: State,
+        nodes: usize,
+    ) -> Result<EvaluationInput> {
+        let trajectories = self
+            .trajectory_ids(Subset::Test)
+            .into_iter()
+            .map(|id| {
+                let info = self.trajectory_info(id).ok_or_else(|| {
+                    TrainerError::Dataset(format!("test trajectory {id} has no table row"))
+                })?;
+                Ok(TestTrajectory {
+                    id,
+                    x0: info.x0,
+                    final_time: info.final_time,
+                    cost: info.cost,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(EvaluationInput {
+            objective,
+            target,
+            nodes,
+            trajectories,
+        })
+    }
+}
+
 impl std::fmt::Debug for Dataset {
     // The buffers run to hundreds of megabytes.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -304,72 +288,34 @@ impl std::fmt::Debug for Dataset {
     }
 }
 
-impl DatasetSummary {
-    pub fn subset(&self, subset: Subset) -> &SubsetSummary {
-        match subset {
-            Subset::Train => &self.train,
-            Subset::Validation => &self.validation,
-            Subset::Test => &self.test,
-        }
+/// `split`'s subset of each id: deterministic in the seed and the set of ids, whatever order
+/// the shards list them in.
+fn assign(split: &SplitSpec, mut ids: Vec<i64>) -> Result<HashMap<i64, Subset>> {
+    ids.sort_unstable();
+    shuffle(&mut ids, &mut ChaCha8Rng::seed_from_u64(split.seed));
+    let n = ids.len();
+    let test = ((n as f64 * split.test_fraction).round() as usize).max(1);
+    let validation =
+        ((n.saturating_sub(test) as f64 * split.validation_fraction).round() as usize).max(1);
+    if n < test + validation + 1 {
+        return Err(TrainerError::Dataset(format!(
+            "{n} converged trajectories cannot be split into train, validation and test"
+        )));
     }
-
-    fn subset_mut(&mut self, subset: Subset) -> &mut SubsetSummary {
-        match subset {
-            Subset::Train => &mut self.train,
-            Subset::Validation => &mut self.validation,
-            Subset::Test => &mut self.test,
-        }
-    }
-
-    pub fn failed(&self) -> usize {
-        self.excluded.values().sum()
-    }
-}
-
-impl SplitSpec {
-    pub fn validate(&self) -> Result<()> {
-        for (field, value) in [
-            ("test_fraction", self.test_fraction),
-            ("validation_fraction", self.validation_fraction),
-        ] {
-            if !(value > 0.0 && value < 1.0) {
-                return Err(TrainerError::setting(
-                    field,
-                    format!("{value} is not strictly between 0 and 1"),
-                ));
-            }
-        }
-        Ok(())
-    }
-
-    /// Deterministic in the seed and the set of ids, whatever order the shards list them in.
-    fn assign(&self, mut ids: Vec<i64>) -> Result<HashMap<i64, Subset>> {
-        ids.sort_unstable();
-        shuffle(&mut ids, &mut ChaCha8Rng::seed_from_u64(self.seed));
-        let n = ids.len();
-        let test = ((n as f64 * self.test_fraction).round() as usize).max(1);
-        let validation =
-            ((n.saturating_sub(test) as f64 * self.validation_fraction).round() as usize).max(1);
-        if n < test + validation + 1 {
-            return Err(TrainerError::Dataset(format!(
-                "{n} converged trajectories cannot be split into train, validation and test"
-            )));
-        }
-        Ok(ids
-            .iter()
-            .enumerate()
-            .map(|(i, id)| {
-                let subset = if i < test {
-                    Subset::Test
-                } else if i < test + validation {
-                    Subset::Validation
-                } else {
-                    Subset::Train
-                };
-                (*id, subset)
-            })
-            .collect())
-    }
+    Ok(ids
+        .iter()
+        .enumerate()
+        .map(|(i, id)| {
+            let subset = if i < test {
+                Subset::Test
+            } else if i < test + validation {
+                Subset::Validation
+            } else {
+                Subset::Train
+            };
+            (*id, subset)
+        })
+        .collect())
 }
 
 /// Fisher–Yates with a multiply-shift bound: the bias is below n / 2^64 and, unlike rejection
@@ -667,23 +613,23 @@ mod tests {
             ..SplitSpec::default()
         };
         let ids: Vec<i64> = (0..1000).collect();
-        let a = spec.assign(ids.clone()).unwrap();
+        let a = assign(&spec, ids.clone()).unwrap();
         let mut reversed = ids.clone();
         reversed.reverse();
-        assert_eq!(a, spec.assign(reversed).unwrap());
+        assert_eq!(a, assign(&spec, reversed).unwrap());
         let count = |s| a.values().filter(|v| **v == s).count();
         // The paper's 80 / 10 / 10.
         assert_eq!(count(Subset::Test), 100);
         assert_eq!(count(Subset::Validation), 100);
         assert_eq!(count(Subset::Train), 800);
         let other = SplitSpec { seed: 8, ..spec };
-        assert_ne!(a, other.assign(ids).unwrap());
+        assert_ne!(a, assign(&other, ids).unwrap());
     }
 
     #[test]
     fn split_refuses_too_few_trajectories_and_bad_fractions() {
-        assert!(SplitSpec::default().assign(vec![1, 2]).is_err());
-        assert!(SplitSpec::default().assign(vec![1, 2, 3]).is_ok());
+        assert!(assign(&SplitSpec::default(), vec![1, 2]).is_err());
+        assert!(assign(&SplitSpec::default(), vec![1, 2, 3]).is_ok());
         let bad = SplitSpec {
             test_fraction: 1.0,
             ..SplitSpec::default()

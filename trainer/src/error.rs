@@ -67,3 +67,19 @@ impl TrainerError {
         }
     }
 }
+
+/// The shared types' errors keep their kind, so callers match the same variants whichever
+/// crate a check lives in.
+impl From<fleet_types::Error> for TrainerError {
+    fn from(e: fleet_types::Error) -> Self {
+        use fleet_types::Error as E;
+        match e {
+            E::Io { path, cause } => Self::Io { path, cause },
+            E::Setting { field, reason } => Self::Setting { field, reason },
+            E::Dataset(reason) => Self::Dataset(reason),
+            E::Diverged(reason) => Self::Diverged(reason),
+            E::Evaluation(reason) => Self::Evaluation(reason),
+            E::Model { path, reason } => Self::Export { path, reason },
+        }
+    }
+}

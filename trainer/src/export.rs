@@ -1,73 +1,23 @@
-//! A trained cell on disk:
-//!
-//! - `model.safetensors`: `hidden.{i}.weight` `[units, inputs]`, `hidden.{i}.bias`,
-//!   `output.weight` `[2, units]`, `output.bias`, float32, in `torch.nn.Linear` layout
-//!   (`y = x Wᵀ + b`), readable by numpy / PyTorch with no code of ours;
-//! - `model.json`: architecture and scalers ([`ModelCard`]), enough to rebuild the policy;
-//! - `model.bpk`: the same parameters as a burn record (burnpack);
-//! - `training.json`: the run ([`TrainingReport`]): settings, range-test curve, epoch history,
-//!   test metrics.
+//! Writes a trained cell in the format of `fleet_types::model` (plus the burn record
+//! `model.bpk`) and reads it back into burn.
 //!
 //! Each file is written to a scratch file and renamed, so a reader never sees half a model.
 
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::tensor::Device;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::dataset::{CONTROL_COLUMNS, DatasetSummary, STATE_COLUMNS};
 use crate::error::{Result, TrainerError};
-use crate::lr_finder::LrFinding;
-use crate::metrics::TestMetrics;
-use crate::mlp::{Activation, DenseLayer, Mlp, MlpSpec};
+use crate::mlp::Mlp;
 use crate::policy::Policy;
-use crate::preprocessing::Preprocessing;
-use crate::training::{EpochMetrics, StopReason, TrainSettings, TrainedModel};
-
-pub const SAFETENSORS_FILE: &str = "model.safetensors";
-pub const CARD_FILE: &str = "model.json";
-pub const RECORD_FILE: &str = "model.bpk";
-pub const REPORT_FILE: &str = "training.json";
-const FORMAT_VERSION: u32 = 1;
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Architecture {
-    pub inputs: Vec<String>,
-    pub outputs: Vec<String>,
-    pub units: usize,
-    pub layers: usize,
-    pub activation: Activation,
-    pub output_activation: String,
-    pub weight_layout: String,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ModelCard {
-    pub format_version: u32,
-    pub architecture: Architecture,
-    pub preprocessing: Preprocessing,
-    pub test: TestMetrics,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct TrainingReport {
-    pub spec: MlpSpec,
-    pub settings: TrainSettings,
-    pub dataset: DatasetSummary,
-    /// The scalers fitted on the training subset: their target ranges set what a
-    /// normalised MAE means in newtons and radians per second.
-    pub preprocessing: Preprocessing,
-    pub initial_learning_rate: f64,
-    pub lr_finder: Option<LrFinding>,
-    pub history: Vec<EpochMetrics>,
-    pub best_epoch: usize,
-    pub stop_reason: StopReason,
-    pub test: TestMetrics,
-}
+use crate::training::TrainedModel;
+pub use fleet_types::model::{
+    CARD_FILE, ModelCard, RECORD_FILE, REPORT_FILE, SAFETENSORS_FILE, TrainingReport, load_card,
+    load_layers, safetensors_bytes,
+};
 
 #[derive(Clone, Debug)]
 pub struct ExportedFiles {
@@ -86,24 +36,15 @@ pub fn save(trained: &TrainedModel, dir: &Path) -> Result<ExportedFiles> {
         report: dir.join(REPORT_FILE),
     };
 
-    let card = ModelCard {
-        format_version: FORMAT_VERSION,
-        architecture: Architecture {
-            inputs: STATE_COLUMNS.map(String::from).to_vec(),
-            outputs: CONTROL_COLUMNS.map(String::from).to_vec(),
-            units: trained.spec.units,
-            layers: trained.spec.layers,
-            activation: trained.spec.activation,
-            output_activation: "tanh".into(),
-            weight_layout: "[out, in], y = x @ weight.T + bias (torch.nn.Linear)".into(),
-        },
-        preprocessing: trained.preprocessing.clone(),
-        test: trained.test.clone(),
-    };
+    let card = ModelCard::new(
+        &trained.spec,
+        trained.preprocessing.clone(),
+        trained.test.clone(),
+    );
     write_atomically(&files.card, &to_json(&files.card, &card)?)?;
     write_atomically(
         &files.safetensors,
-        &safetensors_bytes(&trained.model, &files.safetensors)?,
+        &safetensors_bytes(&trained.model.layers(), &files.safetensors)?,
     )?;
 
     // burnpack writes through its own scratch file and rename.
@@ -129,65 +70,12 @@ pub fn save(trained: &TrainedModel, dir: &Path) -> Result<ExportedFiles> {
     Ok(files)
 }
 
-pub fn load_card(dir: &Path) -> Result<ModelCard> {
-    let path = dir.join(CARD_FILE);
-    let text = std::fs::read(&path).map_err(|e| TrainerError::io(&path, e))?;
-    let card: ModelCard =
-        serde_json::from_slice(&text).map_err(|e| TrainerError::export(&path, e))?;
-    if card.format_version != FORMAT_VERSION {
-        return Err(TrainerError::export(
-            &path,
-            format!(
-                "format_version {} is not the supported {FORMAT_VERSION}",
-                card.format_version
-            ),
-        ));
-    }
-    Ok(card)
-}
-
 /// Rebuilds the policy from `model.safetensors` + `model.json`, as a user without burn would.
 pub fn load_safetensors(dir: &Path, device: &Device) -> Result<Policy> {
     let card = load_card(dir)?;
-    let path = dir.join(SAFETENSORS_FILE);
-    let bytes = std::fs::read(&path).map_err(|e| TrainerError::io(&path, e))?;
-    let tensors = SafeTensors::deserialize(&bytes).map_err(|e| TrainerError::export(&path, e))?;
-    let spec = spec_of(&card);
-    let names = layer_names(spec.layers);
-    let expected: Vec<String> = names
-        .iter()
-        .flat_map(|n| [format!("{n}.weight"), format!("{n}.bias")])
-        .collect();
-    if let Some(extra) = tensors
-        .names()
-        .into_iter()
-        .find(|n| !expected.iter().any(|e| e == n))
-    {
-        return Err(TrainerError::export(
-            &path,
-            format!("unexpected tensor `{extra}` for a {spec} network"),
-        ));
-    }
-    let widths = spec.widths();
-    let mut layers = Vec::with_capacity(names.len());
-    for (name, w) in names.iter().zip(widths.windows(2)) {
-        let (inputs, outputs) = (w[0], w[1]);
-        let weight = read_f32(
-            &tensors,
-            &path,
-            &format!("{name}.weight"),
-            &[outputs, inputs],
-        )?;
-        let bias = read_f32(&tensors, &path, &format!("{name}.bias"), &[outputs])?;
-        layers.push(DenseLayer {
-            inputs,
-            outputs,
-            weight: transpose(&weight, outputs, inputs),
-            bias,
-        });
-    }
+    let layers = load_layers(dir, &card)?;
     Ok(Policy {
-        model: Mlp::from_layers(layers, spec.activation, device)?,
+        model: Mlp::from_layers(layers, card.architecture.activation, device)?,
         preprocessing: card.preprocessing,
     })
 }
@@ -197,91 +85,13 @@ pub fn load_record(dir: &Path, device: &Device) -> Result<Policy> {
     let card = load_card(dir)?;
     let path = dir.join(RECORD_FILE);
     // The skeleton's values are overwritten by the record, path by path.
-    let model = Mlp::init(&spec_of(&card), 0, device)?
+    let model = Mlp::init(&card.spec(), 0, device)?
         .try_load_file(&path)
         .map_err(|e| TrainerError::export(&path, e))?;
     Ok(Policy {
         model,
         preprocessing: card.preprocessing,
     })
-}
-
-fn spec_of(card: &ModelCard) -> MlpSpec {
-    MlpSpec {
-        units: card.architecture.units,
-        layers: card.architecture.layers,
-        activation: card.architecture.activation,
-    }
-}
-
-fn layer_names(hidden: usize) -> Vec<String> {
-    let mut names: Vec<String> = (0..hidden).map(|i| format!("hidden.{i}")).collect();
-    names.push("output".into());
-    names
-}
-
-fn safetensors_bytes(model: &Mlp, path: &Path) -> Result<Vec<u8>> {
-    let layers = model.layers();
-    let names = layer_names(layers.len() - 1);
-    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (name, l) in names.iter().zip(&layers) {
-        let weight = transpose(&l.weight, l.inputs, l.outputs);
-        owned.push((
-            format!("{name}.weight"),
-            vec![l.outputs, l.inputs],
-            le_bytes(&weight),
-        ));
-        owned.push((format!("{name}.bias"), vec![l.outputs], le_bytes(&l.bias)));
-    }
-    let mut views = Vec::with_capacity(owned.len());
-    for (name, shape, data) in &owned {
-        let view = TensorView::new(Dtype::F32, shape.clone(), data)
-            .map_err(|e| TrainerError::export(path, e))?;
-        views.push((name.clone(), view));
-    }
-    let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
-    safetensors::serialize(views, Some(metadata)).map_err(|e| TrainerError::export(path, e))
-}
-
-fn read_f32(
-    tensors: &SafeTensors<'_>,
-    path: &Path,
-    name: &str,
-    shape: &[usize],
-) -> Result<Vec<f32>> {
-    let view = tensors
-        .tensor(name)
-        .map_err(|e| TrainerError::export(path, format!("tensor `{name}`: {e}")))?;
-    if view.dtype() != Dtype::F32 || view.shape() != shape {
-        return Err(TrainerError::export(
-            path,
-            format!(
-                "tensor `{name}` is {:?} {:?}, expected F32 {shape:?}",
-                view.dtype(),
-                view.shape()
-            ),
-        ));
-    }
-    Ok(view
-        .data()
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
-}
-
-fn le_bytes(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
-/// Row-major `rows × cols` → row-major `cols × rows`.
-fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0.0; values.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = values[r * cols + c];
-        }
-    }
-    out
 }
 
 fn to_json(path: &Path, value: &impl Serialize) -> Result<Vec<u8>> {

@@ -15,27 +15,18 @@ use std::time::Duration;
 use clap::Args;
 use fleet_proto::v1::{self, TrainingJob, TrainingJobKind};
 use fleet_proto::{Backoff, PROTOCOL_VERSION, TrainingClient};
-use serde::{Deserialize, Serialize};
 use tokio::io::AsyncWriteExt;
 use tonic::Code;
 
 use crate::backend::Backend;
 use crate::dataset::{Dataset, SplitSpec};
 use crate::error::{Result, TrainerError};
-use crate::evaluation::law::NetworkLaw;
-use crate::evaluation::{EvaluationInput, EvaluationSettings, evaluate};
 use crate::export;
 use crate::mlp::MlpSpec;
 use crate::preprocessing::PreparedDataset;
-use crate::training::{TrainEvent, TrainSettings, train_cell};
-
-/// Everything a sweep fixes for each of its cells; travels as JSON in the job.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CellSettings {
-    pub training: TrainSettings,
-    pub split: SplitSpec,
-    pub evaluation: EvaluationSettings,
-}
+use crate::training::{TrainEvent, train_cell};
+use fleet_types::cell::CellSettings;
+use fleet_types::evaluation::evaluate;
 
 #[derive(Debug, Clone, Args)]
 pub struct FleetArgs {
@@ -521,8 +512,8 @@ impl Trainer {
         );
         let evaluation = tokio::task::spawn_blocking(move || -> Result<String> {
             let policy = export::load_safetensors(&dir, &burn::tensor::Device::flex())?;
-            let law = NetworkLaw::from_policy(&policy)?;
-            let input = EvaluationInput::from_dataset(data.dataset(), objective, target, nodes)?;
+            let law = policy.law()?;
+            let input = data.dataset().evaluation_input(objective, target, nodes)?;
             let evaluation = evaluate(&law, &input, &evaluation_settings)?;
             serde_json::to_string(&evaluation)
                 .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))
@@ -562,6 +553,12 @@ impl From<tonic::Status> for JobError {
 impl From<TrainerError> for JobError {
     fn from(e: TrainerError) -> Self {
         Self::Failed(e)
+    }
+}
+
+impl From<fleet_types::Error> for JobError {
+    fn from(e: fleet_types::Error) -> Self {
+        Self::Failed(e.into())
     }
 }
 

@@ -1,131 +1,16 @@
 //! The policy network: state (5) → `layers` × `units` hidden (ReLU or softplus) → control (2)
 //! through tanh, with Xavier-uniform weights and zero biases (Keras' defaults, as in the paper).
 
-use std::fmt;
-use std::str::FromStr;
-
 use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::activation::{relu, softplus, tanh};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
-use serde::{Deserialize, Serialize};
 
 use crate::dataset::{INPUTS, OUTPUTS};
-use crate::error::{Result, TrainerError};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Activation {
-    Relu,
-    Softplus,
-}
-
-impl fmt::Display for Activation {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Self::Relu => "relu",
-            Self::Softplus => "softplus",
-        })
-    }
-}
-
-impl FromStr for Activation {
-    type Err = TrainerError;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "relu" => Ok(Self::Relu),
-            "softplus" => Ok(Self::Softplus),
-            other => Err(TrainerError::setting(
-                "activation",
-                format!("`{other}` is not one of relu, softplus"),
-            )),
-        }
-    }
-}
-
-/// One cell of a sweep grid: `<units>-<layers>` in the paper's tables.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct MlpSpec {
-    pub units: usize,
-    pub layers: usize,
-    pub activation: Activation,
-}
-
-impl MlpSpec {
-    pub fn validate(&self) -> Result<()> {
-        if self.units == 0 {
-            return Err(TrainerError::setting("units", "must be at least 1"));
-        }
-        if self.layers == 0 {
-            return Err(TrainerError::setting("layers", "must be at least 1"));
-        }
-        Ok(())
-    }
-
-    /// Widths of every layer, input to output.
-    pub fn widths(&self) -> Vec<usize> {
-        let mut widths = vec![INPUTS];
-        widths.extend(std::iter::repeat_n(self.units, self.layers));
-        widths.push(OUTPUTS);
-        widths
-    }
-
-    pub fn parameters(&self) -> usize {
-        self.widths().windows(2).map(|w| (w[0] + 1) * w[1]).sum()
-    }
-}
-
-impl fmt::Display for MlpSpec {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}-{}-{}", self.units, self.layers, self.activation)
-    }
-}
-
-/// Weights of one dense layer as plain row-major data: `weight` is `[inputs, outputs]`
-/// (`y = x W + b`).
-#[derive(Clone, Debug, PartialEq)]
-pub struct DenseLayer {
-    pub inputs: usize,
-    pub outputs: usize,
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-impl DenseLayer {
-    /// Checks that `layers` chain from the state's inputs through at least one hidden layer to
-    /// the controls, each with as many weights and biases as its shape says.
-    pub fn check_chain(layers: &[DenseLayer]) -> Result<()> {
-        let mut previous = INPUTS;
-        for (i, l) in layers.iter().enumerate() {
-            if l.inputs != previous
-                || l.weight.len() != l.inputs * l.outputs
-                || l.bias.len() != l.outputs
-            {
-                return Err(TrainerError::setting(
-                    "layers",
-                    format!(
-                        "layer {i}: {}×{} weight with {} values and {} biases does not follow a {previous}-wide layer",
-                        l.inputs,
-                        l.outputs,
-                        l.weight.len(),
-                        l.bias.len()
-                    ),
-                ));
-            }
-            previous = l.outputs;
-        }
-        if layers.len() < 2 || previous != OUTPUTS {
-            return Err(TrainerError::setting(
-                "layers",
-                format!("need at least one hidden layer and {OUTPUTS} outputs"),
-            ));
-        }
-        Ok(())
-    }
-}
+use crate::error::Result;
+pub use fleet_types::mlp::{Activation, DenseLayer, MlpSpec};
 
 #[derive(Module, Debug)]
 pub struct Mlp {
@@ -258,24 +143,6 @@ fn unit_interval(rng: &mut impl RngCore) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_layer_chain_that_breaks_is_refused_naming_the_layer() {
-        let dense = |inputs: usize, outputs: usize| DenseLayer {
-            inputs,
-            outputs,
-            weight: vec![0.0; inputs * outputs],
-            bias: vec![0.0; outputs],
-        };
-        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), dense(8, OUTPUTS)]).is_ok());
-        let broken = DenseLayer::check_chain(&[dense(INPUTS, 8), dense(7, OUTPUTS)]);
-        assert!(format!("{}", broken.unwrap_err()).contains("layer 1: 7×2"));
-        let mut short_bias = dense(8, OUTPUTS);
-        short_bias.bias.pop();
-        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), short_bias]).is_err());
-        let no_hidden = DenseLayer::check_chain(&[dense(INPUTS, OUTPUTS)]);
-        assert!(format!("{}", no_hidden.unwrap_err()).contains("hidden layer"));
-    }
 
     #[test]
     fn xavier_uniform_bounds_zero_bias_and_shapes() {

@@ -1,8 +1,10 @@
 //! A trained network with its scalers: physical state in, physical control out.
 
 use crate::dataset::{INPUTS, OUTPUTS};
+use crate::error::Result;
 use crate::mlp::Mlp;
 use crate::preprocessing::Preprocessing;
+use fleet_types::evaluation::law::NetworkLaw;
 
 #[derive(Debug)]
 pub struct Policy {
@@ -23,5 +25,76 @@ impl Policy {
             .chunks_exact(OUTPUTS)
             .map(|u| std::array::from_fn(|c| p.unscale_target(c, f64::from(u[c]))))
             .collect()
+    }
+
+    /// The same network as a pure-f64 law, for flying.
+    pub fn law(&self) -> Result<NetworkLaw> {
+        Ok(NetworkLaw::new(
+            &self.model.layers(),
+            self.model.activation(),
+            self.preprocessing.clone(),
+        )?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mlp::{Activation, MlpSpec};
+    use burn::tensor::Device;
+    use fleet_types::evaluation::law::ControlLaw;
+    use worker::dynamics::State;
+
+    fn preprocessing() -> Preprocessing {
+        Preprocessing {
+            input_mean: [0.3, -0.1, 0.5, 0.2, 0.01],
+            input_std: [5.0, 2.0, 5.0, 2.5, 0.4],
+            target_mean: [4.0, 0.2],
+            target_std: [2.0, 8.0],
+            target_min: [-1.9, -4.0],
+            target_max: [2.6, 4.1],
+        }
+    }
+
+    #[test]
+    fn f64_forward_pass_matches_burn() {
+        let states: Vec<State> = (0..300)
+            .map(|i| {
+                let f = i as f64;
+                [
+                    10.0 * (0.37 * f).sin(),
+                    5.0 * (0.11 * f).cos(),
+                    10.0 * (0.23 * f + 1.0).sin(),
+                    5.0 * (0.07 * f).sin(),
+                    0.7 * (0.19 * f).cos(),
+                ]
+            })
+            .collect();
+        for activation in [Activation::Relu, Activation::Softplus] {
+            let spec = MlpSpec {
+                units: 32,
+                layers: 3,
+                activation,
+            };
+            let policy = Policy {
+                model: Mlp::init(&spec, 5, &Device::flex()).unwrap(),
+                preprocessing: preprocessing(),
+            };
+            let law = policy.law().unwrap();
+            let burn = policy.controls(&states);
+            let mut worst = 0.0f64;
+            for (s, b) in states.iter().zip(&burn) {
+                let u = law.control(0.0, s);
+                for c in 0..OUTPUTS {
+                    worst = worst.max((u[c] - b[c]).abs() / (1.0 + b[c].abs()));
+                }
+            }
+            eprintln!("{activation}: worst relative difference to burn {worst:.2e}");
+            // burn runs in f32 (inputs rounded to f32, f32 accumulation): measured 2e-6 (ReLU), 3e-7 (softplus).
+            assert!(
+                worst < 1e-5,
+                "{activation}: worst relative difference {worst:e}"
+            );
+        }
     }
 }

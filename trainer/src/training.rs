@@ -9,15 +9,15 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
-use serde::{Deserialize, Serialize};
 
 use crate::backprop::CpuStepper;
 use crate::dataset::{DatasetSummary, INPUTS, OUTPUTS, Subset, shuffle};
 use crate::error::{Result, TrainerError};
-use crate::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
 use crate::metrics::{TestMetrics, mse, test_metrics};
 use crate::mlp::{Activation, Mlp, MlpSpec};
 use crate::preprocessing::{Pairs, PreparedDataset, Preprocessing};
+use fleet_types::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
+pub use fleet_types::training::{EpochMetrics, LearningRate, StopReason, TrainSettings};
 
 /// ChaCha8 streams of one seed: independent draws for each random choice of a run.
 const INIT_STREAM: u64 = 0;
@@ -25,108 +25,6 @@ const SHUFFLE_STREAM: u64 = 1;
 const LR_FINDER_STREAM: u64 = 2;
 /// Streams from here on pick the cells' seeds, clear of the three above.
 const CELL_STREAMS: u64 = 1 << 8;
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum LearningRate {
-    /// Run the range test first and start from its suggestion.
-    Find(LrFinderSettings),
-    Fixed(f64),
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainSettings {
-    pub batch_size: usize,
-    pub max_epochs: usize,
-    pub early_stopping_patience: usize,
-    pub plateau_patience: usize,
-    pub plateau_factor: f64,
-    /// Absolute decrease of the validation loss (on scaled targets) below which an epoch
-    /// does not count as progress for the plateau schedule. 0, as the paper's "no
-    /// improvement"; Keras' `ReduceLROnPlateau` default is 1e-4, which on this loss scale
-    /// halves the rate every 3 epochs from the third on (docs/ARCHITECTURE.md).
-    #[serde(default)]
-    pub plateau_min_delta: f64,
-    /// The same for early stopping: Keras' `EarlyStopping` default is 0.
-    #[serde(default)]
-    pub early_stopping_min_delta: f64,
-    pub learning_rate: LearningRate,
-    /// Adam's ε; Keras' default, since the paper trained with Keras.
-    pub adam_epsilon: f32,
-    /// The sweep's seed; each cell draws its own from it and its network ([`cell_seed`]).
-    pub seed: u64,
-}
-
-impl Default for TrainSettings {
-    fn default() -> Self {
-        Self {
-            batch_size: 512,
-            max_epochs: 100,
-            early_stopping_patience: 5,
-            plateau_patience: 3,
-            plateau_factor: 0.5,
-            plateau_min_delta: 0.0,
-            early_stopping_min_delta: 0.0,
-            learning_rate: LearningRate::Find(LrFinderSettings::default()),
-            adam_epsilon: 1e-7,
-            seed: 0,
-        }
-    }
-}
-
-impl TrainSettings {
-    pub fn validate(&self) -> Result<()> {
-        if self.batch_size == 0 {
-            return Err(TrainerError::setting("batch_size", "must be at least 1"));
-        }
-        if self.max_epochs == 0 {
-            return Err(TrainerError::setting("max_epochs", "must be at least 1"));
-        }
-        if self.early_stopping_patience == 0 || self.plateau_patience == 0 {
-            return Err(TrainerError::setting(
-                "patience",
-                "early-stopping and plateau patience must be at least 1 epoch",
-            ));
-        }
-        if !(self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
-            return Err(TrainerError::setting(
-                "plateau_factor",
-                format!("{} is not strictly between 0 and 1", self.plateau_factor),
-            ));
-        }
-        for (field, value) in [
-            ("plateau_min_delta", self.plateau_min_delta),
-            ("early_stopping_min_delta", self.early_stopping_min_delta),
-        ] {
-            if !(value >= 0.0 && value.is_finite()) {
-                return Err(TrainerError::setting(
-                    field,
-                    format!("{value} is not a non-negative finite number"),
-                ));
-            }
-        }
-        if let LearningRate::Fixed(lr) = self.learning_rate
-            && !(lr > 0.0 && lr.is_finite())
-        {
-            return Err(TrainerError::setting(
-                "learning_rate",
-                format!("{lr} is not a positive finite number"),
-            ));
-        }
-        Ok(())
-    }
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EpochMetrics {
-    /// 1-based.
-    pub epoch: usize,
-    pub train_loss: f64,
-    pub validation_loss: f64,
-    pub learning_rate: f64,
-    pub seconds: f64,
-    pub improved: bool,
-}
 
 /// What a caller sees while a cell trains: per-epoch metrics for the coordinator, per-batch
 /// progress for a terminal.
@@ -143,15 +41,6 @@ pub enum TrainEvent<'a> {
         batches: usize,
     },
     Epoch(&'a EpochMetrics),
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StopReason {
-    EarlyStopping,
-    EpochCap,
-    /// The training loss became non-finite; the best epoch before it is kept.
-    Diverged,
 }
 
 #[derive(Debug)]
@@ -550,7 +439,7 @@ fn sweep_rates(
             }
         }
     }
-    sweep.finish()
+    Ok(sweep.finish()?)
 }
 
 /// The seed of one network of a sweep: the paper trains every network independently, so the

@@ -5,15 +5,13 @@ mod support;
 
 use std::time::Instant;
 
+use fleet_types::evaluation::equilibrium::{EquilibriumMethod, EquilibriumSettings, equilibrium};
+use fleet_types::evaluation::flight::FlightSettings;
+use fleet_types::evaluation::law::ControlLaw;
+use fleet_types::evaluation::optimality::{TestTrajectory, optimality};
+use fleet_types::evaluation::stability::{StabilitySettings, stability};
+use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings, evaluate};
 use trainer::dataset::{Dataset, SplitSpec};
-use trainer::evaluation::equilibrium::{EquilibriumMethod, EquilibriumSettings, equilibrium};
-use trainer::evaluation::flight::FlightSettings;
-use trainer::evaluation::law::ControlLaw;
-use trainer::evaluation::optimality::{TestTrajectory, optimality};
-use trainer::evaluation::stability::{StabilitySettings, stability};
-use trainer::evaluation::{
-    EquilibriumOutcome, Evaluation, EvaluationInput, EvaluationSettings, evaluate,
-};
 use worker::dynamics::{Control, QuadcopterParams, State};
 use worker::ocp::{Objective, OcpSettings, Solution, solve};
 
@@ -283,7 +281,9 @@ fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
     let dir = tempfile::tempdir().unwrap();
     let written = support::write_dataset(dir.path(), 40, 2, 0, 7);
     let dataset = Dataset::from_shards(dir.path(), &SplitSpec::default()).unwrap();
-    let input = EvaluationInput::from_dataset(&dataset, Objective::Qoc, TARGET, 30).unwrap();
+    let input = dataset
+        .evaluation_input(Objective::Qoc, TARGET, 30)
+        .unwrap();
     assert_eq!(input.trajectories.len(), 4);
     for t in &input.trajectories {
         let w = written.iter().find(|w| w.id == t.id).unwrap();
@@ -345,7 +345,6 @@ fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
 #[test]
 fn trained_network_is_evaluated_through_its_export() {
     use burn::tensor::Device;
-    use trainer::evaluation::law::NetworkLaw;
     use trainer::mlp::{Activation, MlpSpec};
     use trainer::preprocessing::PreparedDataset;
     use trainer::training::{LearningRate, TrainSettings, train_cell};
@@ -373,14 +372,17 @@ fn trained_network_is_evaluated_through_its_export() {
     let model = tempfile::tempdir().unwrap();
     trainer::export::save(&trained, model.path()).unwrap();
     let policy = trainer::export::load_safetensors(model.path(), &Device::flex()).unwrap();
-    let law = NetworkLaw::from_policy(&policy).unwrap();
+    let law = policy.law().unwrap();
     let probe = [[1.0, -0.5, 2.0, 0.3, 0.1], [0.0; 5]];
     for (s, u) in probe.iter().zip(policy.controls(&probe)) {
         let v = law.forward(s);
         assert!((v[0] - u[0]).abs() < 1e-4 && (v[1] - u[1]).abs() < 1e-4);
     }
 
-    let input = EvaluationInput::from_dataset(data.dataset(), Objective::Qoc, TARGET, 30).unwrap();
+    let input = data
+        .dataset()
+        .evaluation_input(Objective::Qoc, TARGET, 30)
+        .unwrap();
     let settings = EvaluationSettings::default().with_trajectories(n);
     let start = Instant::now();
     let evaluation = evaluate(&law, &input, &settings).unwrap();

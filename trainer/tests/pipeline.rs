@@ -8,9 +8,9 @@ use std::sync::Arc;
 
 use arrow_array::{ArrayRef, Int32Array, Int64Array, RecordBatch};
 use burn::tensor::Device;
+use fleet_types::lr_finder::LrFinderSettings;
 use trainer::dataset::{Dataset, SplitSpec, Subset};
 use trainer::export;
-use trainer::lr_finder::LrFinderSettings;
 use trainer::metrics::mse;
 use trainer::mlp::{Activation, MlpSpec};
 use trainer::preprocessing::PreparedDataset;

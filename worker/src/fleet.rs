@@ -50,7 +50,7 @@ pub fn run(args: FleetArgs) -> Result<(), WorkerError> {
 }
 
 /// Runs the worker until `stop` turns true, or, with `None`, until SIGTERM or ctrl-c. A host
-/// process that runs the worker among other things (`coordinator standalone`) passes its own
+/// process that runs the worker among other things (`standalone`) passes its own
 /// flag, so that it decides when the worker leaves: before the coordinator it talks to stops.
 pub fn run_until(args: FleetArgs, stop: Option<watch::Receiver<bool>>) -> Result<(), WorkerError> {
     let threads = match args.threads {

@@ -6,7 +6,6 @@ use worker::dynamics::{Control, State};
 use crate::dataset::{INPUTS, OUTPUTS};
 use crate::error::Result;
 use crate::mlp::{Activation, DenseLayer};
-use crate::policy::Policy;
 use crate::preprocessing::Preprocessing;
 
 /// u = π(t, x), before clipping: the flight clips to the actuator limits, as the vehicle would.
@@ -82,14 +81,6 @@ impl NetworkLaw {
         })
     }
 
-    pub fn from_policy(policy: &Policy) -> Result<Self> {
-        Self::new(
-            &policy.model.layers(),
-            policy.model.activation(),
-            policy.preprocessing.clone(),
-        )
-    }
-
     /// The network's tanh outputs in [−1, 1], before the target scalers are undone.
     pub fn scaled_output(&self, x: &State) -> [f64; OUTPUTS] {
         let mut a = vec![0.0; self.width];
@@ -138,8 +129,6 @@ impl ControlLaw for NetworkLaw {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mlp::{Mlp, MlpSpec};
-    use burn::tensor::Device;
 
     fn preprocessing() -> Preprocessing {
         Preprocessing {
@@ -149,48 +138,6 @@ mod tests {
             target_std: [2.0, 8.0],
             target_min: [-1.9, -4.0],
             target_max: [2.6, 4.1],
-        }
-    }
-
-    #[test]
-    fn f64_forward_pass_matches_burn() {
-        let states: Vec<State> = (0..300)
-            .map(|i| {
-                let f = i as f64;
-                [
-                    10.0 * (0.37 * f).sin(),
-                    5.0 * (0.11 * f).cos(),
-                    10.0 * (0.23 * f + 1.0).sin(),
-                    5.0 * (0.07 * f).sin(),
-                    0.7 * (0.19 * f).cos(),
-                ]
-            })
-            .collect();
-        for activation in [Activation::Relu, Activation::Softplus] {
-            let spec = MlpSpec {
-                units: 32,
-                layers: 3,
-                activation,
-            };
-            let policy = Policy {
-                model: Mlp::init(&spec, 5, &Device::flex()).unwrap(),
-                preprocessing: preprocessing(),
-            };
-            let law = NetworkLaw::from_policy(&policy).unwrap();
-            let burn = policy.controls(&states);
-            let mut worst = 0.0f64;
-            for (s, b) in states.iter().zip(&burn) {
-                let u = law.control(0.0, s);
-                for c in 0..OUTPUTS {
-                    worst = worst.max((u[c] - b[c]).abs() / (1.0 + b[c].abs()));
-                }
-            }
-            eprintln!("{activation}: worst relative difference to burn {worst:.2e}");
-            // burn runs in f32 (inputs rounded to f32, f32 accumulation): measured 2e-6 (ReLU), 3e-7 (softplus).
-            assert!(
-                worst < 1e-5,
-                "{activation}: worst relative difference {worst:e}"
-            );
         }
     }
 

@@ -18,7 +18,7 @@ use worker::dynamics::{Control, QuadcopterParams, State, idx};
 use super::flight::{FlightSettings, integrate};
 use super::law::ControlLaw;
 use super::optimality::distance;
-use crate::error::{Result, TrainerError};
+use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EquilibriumSettings {
@@ -184,7 +184,7 @@ pub fn equilibrium<L: ControlLaw + ?Sized>(
         .state(settings.fallback_horizon);
     match newton(law, params, [settled[idx::X], settled[idx::Z]], settings) {
         Ok((p, iterations)) => Ok(finish(p, EquilibriumMethod::FlightThenNewton, iterations)),
-        Err(second) => Err(TrainerError::Evaluation(format!(
+        Err(second) => Err(Error::Evaluation(format!(
             "no equilibrium: Newton from the target: {first}; from the state a {} s flight settled at ({settled:?}): {second}",
             settings.fallback_horizon
         ))),

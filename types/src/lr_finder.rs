@@ -10,7 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Result, TrainerError};
+use crate::error::{Error, Result};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LrFinderSettings {
@@ -67,7 +67,7 @@ impl LrSweep {
     pub fn new(settings: LrFinderSettings) -> Result<Self> {
         let steps = settings.steps;
         if !(settings.start_lr > 0.0 && settings.end_lr > settings.start_lr) {
-            return Err(TrainerError::setting(
+            return Err(Error::setting(
                 "lr_finder",
                 format!(
                     "needs 0 < start_lr < end_lr, got {} and {}",
@@ -76,7 +76,7 @@ impl LrSweep {
             ));
         }
         if steps < 2 {
-            return Err(TrainerError::setting(
+            return Err(Error::setting(
                 "lr_finder",
                 "needs at least two minibatches",
             ));
@@ -122,7 +122,7 @@ impl LrSweep {
     pub fn finish(self) -> Result<LrFinding> {
         let window = window(self.steps);
         if self.curve.len() < 2 * window + 2 {
-            return Err(TrainerError::Diverged(format!(
+            return Err(Error::Diverged(format!(
                 "learning-rate range test: the loss diverged after {} minibatches, before a trend could be read",
                 self.curve.len()
             )));
@@ -149,7 +149,7 @@ impl LrSweep {
             .min_by(|a, b| filtered[*a].total_cmp(&filtered[*b]))
             .filter(|i| filtered[*i] < 0.0)
             .ok_or_else(|| {
-                TrainerError::Diverged(format!(
+                Error::Diverged(format!(
                     "learning-rate range test: the loss did not fall at any rate from {:e} to {:e}",
                     curve[0].lr,
                     curve[curve.len() - 1].lr

@@ -377,7 +377,7 @@ mod tests {
             ),
         ];
         Report {
-            command: "coordinator reproduce".into(),
+            command: "standalone reproduce".into(),
             machine: Machine {
                 cores: 2,
                 cpu: "test CPU".into(),

@@ -23,8 +23,7 @@ use serde::{Deserialize, Serialize};
 use worker::dynamics::State;
 use worker::ocp::{Objective, OcpSettings};
 
-use crate::dataset::{Dataset, Subset};
-use crate::error::{Result, TrainerError};
+use crate::error::{Error, Result};
 use equilibrium::{Equilibrium, EquilibriumSettings};
 use flight::FlightSettings;
 use law::ControlLaw;
@@ -45,38 +44,6 @@ pub struct EvaluationInput {
     /// The test trajectories; the evaluation takes the `settings.trajectories` of them with
     /// the smallest ids.
     pub trajectories: Vec<TestTrajectory>,
-}
-
-impl EvaluationInput {
-    /// The test subset of `dataset` with the x0, cost and final time of its trajectory tables.
-    pub fn from_dataset(
-        dataset: &Dataset,
-        objective: Objective,
-        target: State,
-        nodes: usize,
-    ) -> Result<Self> {
-        let trajectories = dataset
-            .trajectory_ids(Subset::Test)
-            .into_iter()
-            .map(|id| {
-                let info = dataset.trajectory_info(id).ok_or_else(|| {
-                    TrainerError::Dataset(format!("test trajectory {id} has no table row"))
-                })?;
-                Ok(TestTrajectory {
-                    id,
-                    x0: info.x0,
-                    final_time: info.final_time,
-                    cost: info.cost,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            objective,
-            target,
-            nodes,
-            trajectories,
-        })
-    }
 }
 
 /// Settings of [`evaluate`]; `Default` is the paper's protocol where it states one.
@@ -144,7 +111,7 @@ impl EvaluationSettings {
 
     pub fn validate(&self) -> Result<()> {
         if self.trajectories == 0 {
-            return Err(TrainerError::setting("trajectories", "must be at least 1"));
+            return Err(Error::setting("trajectories", "must be at least 1"));
         }
         let positive = [
             ("flight.rtol", self.flight.rtol),
@@ -160,14 +127,11 @@ impl EvaluationSettings {
         ];
         for (field, value) in positive {
             if !(value > 0.0 && value.is_finite()) {
-                return Err(TrainerError::setting(
-                    field,
-                    format!("{value} is not positive"),
-                ));
+                return Err(Error::setting(field, format!("{value} is not positive")));
             }
         }
         if self.stability.radii.iter().any(|r| r.is_nan() || *r <= 0.0) {
-            return Err(TrainerError::setting(
+            return Err(Error::setting(
                 "stability.radii",
                 "every radius must be positive",
             ));
@@ -219,16 +183,14 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
     let start = Instant::now();
     settings.validate()?;
     if input.nodes < 2 {
-        return Err(TrainerError::setting("nodes", "must be at least 2"));
+        return Err(Error::setting("nodes", "must be at least 2"));
     }
     let mut chosen = input.trajectories.clone();
     chosen.sort_by_key(|t| t.id);
     chosen.dedup_by_key(|t| t.id);
     chosen.truncate(settings.trajectories);
     if chosen.is_empty() {
-        return Err(TrainerError::Dataset(
-            "no test trajectories to evaluate on".into(),
-        ));
+        return Err(Error::Dataset("no test trajectories to evaluate on".into()));
     }
     let threads = settings.thread_count();
     let ocp = OcpSettings {

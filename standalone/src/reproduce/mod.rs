@@ -1,4 +1,4 @@
-//! `coordinator reproduce`: the paper's experiment on this machine at the scale asked for,
+//! `standalone reproduce`: the paper's experiment on this machine at the scale asked for,
 //! and a report that sets every figure beside the published one.
 //!
 //! It is `standalone` with the `paper` preset: the coordinator on its embedded SQLite, the
@@ -10,20 +10,22 @@
 pub mod paper;
 pub mod report;
 
-use crate::config::ServeArgs;
-use crate::dataset::{self, DatasetSpec};
-use crate::sweep::{self, SweepSpec};
-use crate::{Coordinator, Error, Result, preset, standalone};
+use crate::local::{self, Local};
+use crate::{Error, Result};
 use clap::Args;
+use coordinator::config::ServeArgs;
+use coordinator::dataset::{self, DatasetSpec};
+use coordinator::sweep::{self, CellOutcome, SweepSpec};
+use coordinator::{Coordinator, preset};
+use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
+use fleet_types::mlp::{Activation, MlpSpec};
+use fleet_types::model::TrainingReport;
 use report::{DatasetFacts, Machine, Measured, NetworkFacts, Report, SubsetSize};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 use trainer::backend::Backend;
-use trainer::evaluation::{EquilibriumOutcome, Evaluation};
-use trainer::export::TrainingReport;
-use trainer::mlp::{Activation, MlpSpec};
 use worker::ocp::Objective;
 
 /// What a CPU trains at M = 200,000 within the run's time: the paper's reference network
@@ -169,8 +171,7 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
     let started = Instant::now();
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let plan = plan(&args, args.serve.max_trajectories)?;
-    let local =
-        standalone::Local::start(args.serve.clone(), args.worker_threads, args.backend).await?;
+    let local = Local::start(args.serve.clone(), args.worker_threads, args.backend).await?;
     let c = local.coordinator.clone();
     let out = args
         .out
@@ -203,7 +204,7 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
             args.backend
         );
         println!("dashboard: {link}");
-        standalone::watch(&c, &datasets, &sweeps).await?;
+        local::watch(&c, &datasets, &sweeps).await?;
         let machine = Machine {
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             cpu: cpu_model(),
@@ -239,24 +240,10 @@ async fn find_or_create_dataset(c: &Arc<Coordinator>, objective: Objective, m: u
             .as_bytes(),
     )?;
     let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
-    match existing(c, FIND_DATASET, &spec.to_json()).await? {
-        Some(id) => Ok(id),
-        None => dataset::create(&c.db, &spec).await,
-    }
-}
-
-const FIND_DATASET: &str =
-    "SELECT id FROM datasets WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1";
-const FIND_SWEEP: &str =
-    "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1";
-
-/// The oldest dataset or sweep (by `find`) stored with exactly this spec: both store the
-/// spec as the same serialisation of the validated request.
-async fn existing(c: &Coordinator, find: &'static str, spec: &Value) -> Result<Option<i64>> {
-    Ok(sqlx::query_scalar(find)
-        .bind(spec.to_string())
-        .fetch_optional(&c.db.read)
-        .await?)
+    Ok(match dataset::find(&c.db, &spec).await? {
+        Some(id) => id,
+        None => dataset::create(&c.db, &spec).await?,
+    })
 }
 
 /// One sweep per network over every dataset, with the `paper` preset's training.
@@ -278,23 +265,10 @@ async fn find_or_create_sweep(
         .as_bytes(),
     )?;
     let spec = SweepSpec::from_json(&body)?;
-    match existing(c, FIND_SWEEP, &spec.to_json()).await? {
-        Some(id) => Ok(id),
-        None => sweep::create(&c.db, &spec).await,
-    }
-}
-
-#[derive(sqlx::FromRow)]
-struct CellRow {
-    dataset_id: i64,
-    epochs: i64,
-    units: i64,
-    layers: i64,
-    activation: String,
-    report: Option<String>,
-    evaluation: Option<String>,
-    training_s: Option<f64>,
-    evaluation_s: Option<f64>,
+    Ok(match sweep::find(&c.db, &spec).await? {
+        Some(id) => id,
+        None => sweep::create(&c.db, &spec).await?,
+    })
 }
 
 /// The report from what the database holds for the run's datasets and sweeps; the range
@@ -332,17 +306,7 @@ async fn gather(
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut networks: Vec<(NetworkFacts, Measured)> = Vec::new();
     for &sweep_id in sweeps {
-        let rows: Vec<CellRow> = sqlx::query_as(
-            "SELECT c.dataset_id, c.epochs, c.units, c.layers, c.activation, c.report, c.evaluation, \
-             (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
-              WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'train' AND t.state = 'done') AS training_s, \
-             (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
-              WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'evaluate' AND t.state = 'done') AS evaluation_s \
-             FROM cells c WHERE c.sweep_id = ? ORDER BY c.idx",
-        )
-        .bind(sweep_id)
-        .fetch_all(&c.db.read)
-        .await?;
+        let rows = sweep::outcomes(&c.db, sweep_id).await?;
         for row in rows {
             let Some(text) = row.report.as_deref() else {
                 continue;
@@ -370,7 +334,7 @@ async fn gather(
 }
 
 fn network(
-    row: &CellRow,
+    row: &CellOutcome,
     report_json: &str,
     objective: &str,
     evaluation: Option<&Evaluation>,
@@ -401,7 +365,7 @@ fn network(
         None => None,
     };
     let d = &report.dataset;
-    let size = |s: &trainer::dataset::SubsetSummary| SubsetSize {
+    let size = |s: &fleet_types::dataset::SubsetSummary| SubsetSize {
         trajectories: s.trajectories,
         pairs: s.pairs,
     };

@@ -12,7 +12,7 @@ use worker::dynamics::{Control, NX, QuadcopterParams, State};
 use worker::ocp::Objective;
 
 use super::law::ControlLaw;
-use crate::error::{Result, TrainerError};
+use crate::error::{Error, Result};
 
 /// State, then `∫F² dt`, then `∫ω² dt`.
 type Augmented = SVector<f64, 7>;
@@ -160,12 +160,12 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     settings: &FlightSettings,
 ) -> Result<Trajectory<'a, L>> {
     if !(t_end > 0.0 && t_end.is_finite()) {
-        return Err(TrainerError::Evaluation(format!(
+        return Err(Error::Evaluation(format!(
             "flight duration {t_end} is not a positive finite number of seconds"
         )));
     }
     if x0.iter().any(|v| !v.is_finite()) {
-        return Err(TrainerError::Evaluation(format!(
+        return Err(Error::Evaluation(format!(
             "initial state {x0:?} is not finite"
         )));
     }
@@ -198,7 +198,7 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     let mut model = ContinuousOutputModel::default();
     let stats = solver
         .integrate_with_continuous_output_model(&mut model)
-        .map_err(|e| TrainerError::Evaluation(format!("flight from {x0:?}: {e}")))?;
+        .map_err(|e| Error::Evaluation(format!("flight from {x0:?}: {e}")))?;
     let trajectory = Trajectory {
         closed_loop,
         model,
@@ -207,7 +207,7 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     };
     let end = trajectory.augmented(t_end);
     if end.iter().any(|v| !v.is_finite()) {
-        return Err(TrainerError::Evaluation(format!(
+        return Err(Error::Evaluation(format!(
             "flight from {x0:?} left the finite numbers (the law returned NaN or ∞?)"
         )));
     }
@@ -225,7 +225,7 @@ pub fn fly<L: ControlLaw + ?Sized>(
     settings: &FlightSettings,
 ) -> Result<Flight> {
     if dt.is_nan() || dt <= 0.0 {
-        return Err(TrainerError::setting("dt", format!("{dt} is not positive")));
+        return Err(Error::setting("dt", format!("{dt} is not positive")));
     }
     let trajectory = integrate(law, params, x0, t_end, settings)?;
     Ok(trajectory.sample((t_end / dt).round().max(1.0) as usize))

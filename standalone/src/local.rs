@@ -1,15 +1,16 @@
-//! `coordinator standalone`: the whole pipeline on one machine with one command. The
+//! `standalone`: the whole pipeline on one machine with one command. The
 //! coordinator on its embedded SQLite, solver workers on every core and a CPU trainer, all
 //! in this process (the same fleet code that runs across machines, over loopback gRPC);
 //! it submits a preset's QOC and TOC datasets and its sweep, shows progress, and prints the
 //! paper's tables when the sweep is evaluated.
 
-use crate::config::ServeArgs;
-use crate::dataset::{self, DatasetSpec};
-use crate::sweep::{self, SweepSpec};
-use crate::tables::{self, Kind};
-use crate::{Addresses, Coordinator, Error, Result, preset};
+use crate::{Error, Result};
 use clap::Args;
+use coordinator::config::ServeArgs;
+use coordinator::dataset::{self, DatasetSpec};
+use coordinator::sweep::{self, SweepSpec};
+use coordinator::tables::{self, Kind};
+use coordinator::{Addresses, Coordinator, InProcess, preset};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use std::future::Future;
 use std::net::{Ipv4Addr, SocketAddr};
@@ -79,7 +80,7 @@ pub async fn run(args: StandaloneArgs) -> Result<()> {
 
 /// The coordinator, a solver worker and a trainer in this process, the one signal listener
 /// that stops them, and the order they stop in: what `standalone` and `reproduce` share.
-pub(crate) struct Local {
+pub struct Local {
     pub coordinator: Arc<Coordinator>,
     pub data_dir: PathBuf,
     /// The dashboard's URL.
@@ -89,11 +90,11 @@ pub(crate) struct Local {
     signal: watch::Receiver<bool>,
     stop_fleet: watch::Sender<bool>,
     fleet: Vec<std::thread::JoinHandle<()>>,
-    served: crate::InProcess,
+    served: InProcess,
 }
 
 impl Local {
-    pub(crate) async fn start(
+    pub async fn start(
         serve: ServeArgs,
         worker_threads: Option<usize>,
         backend: Backend,
@@ -111,7 +112,7 @@ impl Local {
         let config = serve.into_config()?;
         let data_dir = config.data_dir.clone();
         let token = config.token.clone();
-        let served = crate::InProcess::start(config, std::future::pending()).await?;
+        let served = InProcess::start(config, std::future::pending()).await?;
         let (dashboard, grpc) = urls(&served.addresses);
         let token_file = write_token(&data_dir, token.as_deref())?;
         let threads = worker_threads
@@ -140,7 +141,7 @@ impl Local {
 
     /// The dashboard's URL with the token in its fragment, which the browser never sends:
     /// the dashboard keeps it and drops it from the address bar.
-    pub(crate) fn link(&self) -> String {
+    pub fn link(&self) -> String {
         match &self.token {
             Some(t) => format!("{}#token={}", self.dashboard, fragment_encode(t)),
             None => self.dashboard.clone(),
@@ -149,7 +150,7 @@ impl Local {
 
     /// Runs `pipeline` until it ends or a signal comes; then, unless `exit_when_done`, keeps
     /// the dashboard up until a signal; then stops the fleet and the servers.
-    pub(crate) async fn run(
+    pub async fn run(
         mut self,
         pipeline: impl Future<Output = Result<()>>,
         exit_when_done: bool,
@@ -177,7 +178,7 @@ impl Local {
 async fn shut_down(
     stop_fleet: watch::Sender<bool>,
     fleet: Vec<std::thread::JoinHandle<()>>,
-    mut served: crate::InProcess,
+    mut served: InProcess,
 ) -> Result<()> {
     let _ = stop_fleet.send(true);
     let joined = tokio::task::spawn_blocking(move || {
@@ -190,7 +191,7 @@ async fn shut_down(
     }
     served.stop();
     match tokio::time::timeout(SERVERS_STOP, served.finished()).await {
-        Ok(result) => result,
+        Ok(result) => Ok(result?),
         Err(_) => {
             tracing::warn!("requests still open after {SERVERS_STOP:?}; exiting anyway");
             Ok(())
@@ -378,7 +379,7 @@ fn bar(progress: &MultiProgress, len: u64, label: &str) -> ProgressBar {
 }
 
 /// Progress bars until every sweep is completed (or cancelled from the dashboard).
-pub(crate) async fn watch(c: &Arc<Coordinator>, datasets: &[i64], sweeps: &[i64]) -> Result<()> {
+pub async fn watch(c: &Arc<Coordinator>, datasets: &[i64], sweeps: &[i64]) -> Result<()> {
     let progress = MultiProgress::new();
     let mut solve_bars = Vec::new();
     for &id in datasets {

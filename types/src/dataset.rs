@@ -1,0 +1,105 @@
+//! The columns a network learns from and the split of a dataset's trajectories, as the
+//! sweep states them and the training report records them (the Parquet reading itself is
+//! `trainer::dataset`).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Network inputs: the state, in the order of the points table.
+pub const STATE_COLUMNS: [&str; INPUTS] = ["x", "vx", "z", "vz", "theta"];
+/// Network outputs: u1 = thrust (N), u2 = pitch rate (rad/s).
+pub const CONTROL_COLUMNS: [&str; OUTPUTS] = ["thrust", "pitch_rate"];
+pub const INPUTS: usize = 5;
+pub const OUTPUTS: usize = 2;
+
+/// How converged trajectories are divided: `test_fraction` of them are held out, then
+/// `validation_fraction` of the rest track training. The default is 80 / 10 / 10 of the
+/// whole (validation 1/9 of the rest): the paper holds out 10 % for test and "10 %" for
+/// validation, and its count of 9,440,000 training pairs is 160,000 of its 200,000
+/// trajectories × 59 points, which pins the validation share to 10 % of the whole rather
+/// than 10 % of the training set (that would leave 162,000).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplitSpec {
+    pub test_fraction: f64,
+    pub validation_fraction: f64,
+    pub seed: u64,
+}
+
+impl Default for SplitSpec {
+    fn default() -> Self {
+        Self {
+            test_fraction: 0.1,
+            validation_fraction: 1.0 / 9.0,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Subset {
+    Train,
+    Validation,
+    Test,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SubsetSummary {
+    pub trajectories: usize,
+    pub pairs: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DatasetSummary {
+    pub shards: usize,
+    /// Trajectory rows in the shards, converged or not.
+    pub trajectories: usize,
+    pub converged: usize,
+    /// Trajectories left out because they did not converge, by status.
+    pub excluded: BTreeMap<String, usize>,
+    pub train: SubsetSummary,
+    pub validation: SubsetSummary,
+    pub test: SubsetSummary,
+}
+
+impl DatasetSummary {
+    pub fn subset(&self, subset: Subset) -> &SubsetSummary {
+        match subset {
+            Subset::Train => &self.train,
+            Subset::Validation => &self.validation,
+            Subset::Test => &self.test,
+        }
+    }
+
+    pub fn subset_mut(&mut self, subset: Subset) -> &mut SubsetSummary {
+        match subset {
+            Subset::Train => &mut self.train,
+            Subset::Validation => &mut self.validation,
+            Subset::Test => &mut self.test,
+        }
+    }
+
+    pub fn failed(&self) -> usize {
+        self.excluded.values().sum()
+    }
+}
+
+impl SplitSpec {
+    pub fn validate(&self) -> Result<()> {
+        for (field, value) in [
+            ("test_fraction", self.test_fraction),
+            ("validation_fraction", self.validation_fraction),
+        ] {
+            if !(value > 0.0 && value < 1.0) {
+                return Err(Error::setting(
+                    field,
+                    format!("{value} is not strictly between 0 and 1"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}

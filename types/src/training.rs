@@ -1,0 +1,118 @@
+//! How a cell trains (the paper's section "Deep neural network training", with Keras'
+//! defaults where the paper relies on them) and what each epoch reports.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::lr_finder::LrFinderSettings;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LearningRate {
+    /// Run the range test first and start from its suggestion.
+    Find(LrFinderSettings),
+    Fixed(f64),
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSettings {
+    pub batch_size: usize,
+    pub max_epochs: usize,
+    pub early_stopping_patience: usize,
+    pub plateau_patience: usize,
+    pub plateau_factor: f64,
+    /// Absolute decrease of the validation loss (on scaled targets) below which an epoch
+    /// does not count as progress for the plateau schedule. 0, as the paper's "no
+    /// improvement"; Keras' `ReduceLROnPlateau` default is 1e-4, which on this loss scale
+    /// halves the rate every 3 epochs from the third on (docs/ARCHITECTURE.md).
+    #[serde(default)]
+    pub plateau_min_delta: f64,
+    /// The same for early stopping: Keras' `EarlyStopping` default is 0.
+    #[serde(default)]
+    pub early_stopping_min_delta: f64,
+    pub learning_rate: LearningRate,
+    /// Adam's ε; Keras' default, since the paper trained with Keras.
+    pub adam_epsilon: f32,
+    /// The sweep's seed; each cell draws its own from it and its network (`trainer::training::cell_seed`).
+    pub seed: u64,
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self {
+            batch_size: 512,
+            max_epochs: 100,
+            early_stopping_patience: 5,
+            plateau_patience: 3,
+            plateau_factor: 0.5,
+            plateau_min_delta: 0.0,
+            early_stopping_min_delta: 0.0,
+            learning_rate: LearningRate::Find(LrFinderSettings::default()),
+            adam_epsilon: 1e-7,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainSettings {
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 {
+            return Err(Error::setting("batch_size", "must be at least 1"));
+        }
+        if self.max_epochs == 0 {
+            return Err(Error::setting("max_epochs", "must be at least 1"));
+        }
+        if self.early_stopping_patience == 0 || self.plateau_patience == 0 {
+            return Err(Error::setting(
+                "patience",
+                "early-stopping and plateau patience must be at least 1 epoch",
+            ));
+        }
+        if !(self.plateau_factor > 0.0 && self.plateau_factor < 1.0) {
+            return Err(Error::setting(
+                "plateau_factor",
+                format!("{} is not strictly between 0 and 1", self.plateau_factor),
+            ));
+        }
+        for (field, value) in [
+            ("plateau_min_delta", self.plateau_min_delta),
+            ("early_stopping_min_delta", self.early_stopping_min_delta),
+        ] {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(Error::setting(
+                    field,
+                    format!("{value} is not a non-negative finite number"),
+                ));
+            }
+        }
+        if let LearningRate::Fixed(lr) = self.learning_rate
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            return Err(Error::setting(
+                "learning_rate",
+                format!("{lr} is not a positive finite number"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    /// 1-based.
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub validation_loss: f64,
+    pub learning_rate: f64,
+    pub seconds: f64,
+    pub improved: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    EarlyStopping,
+    EpochCap,
+    /// The training loss became non-finite; the best epoch before it is kept.
+    Diverged,
+}
