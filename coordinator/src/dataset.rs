@@ -1,7 +1,7 @@
 //! A dataset: M initial states drawn reproducibly from a seed, solved for one objective,
 //! queued as small jobs and collected into shards.
 
-use crate::db::{Db, now_ms, value_rows};
+use crate::store::{Db, INSERT_CHUNK, now_ms, value_rows};
 use crate::{Error, Result};
 use serde::Serialize;
 use serde_json::{Map, Value, json};
@@ -259,9 +259,6 @@ pub async fn find(db: &Db, spec: &DatasetSpec) -> Result<Option<i64>> {
     .await?)
 }
 
-/// Rows per multi-row insert: well under SQLite's limit of 32766 bound parameters.
-const INSERT_CHUNK: usize = 500;
-
 /// Creates the dataset with its shards, jobs and initial states in one transaction, so a
 /// failure leaves nothing behind.
 pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
@@ -303,38 +300,8 @@ pub async fn create_in(
             job_first += n;
         }
     }
-    for chunk in shard_rows.chunks(INSERT_CHUNK) {
-        let sql = format!(
-            "INSERT INTO shards (dataset_id, idx, first_trajectory, trajectories, remaining) VALUES {}",
-            value_rows(chunk.len(), 5)
-        );
-        let mut q = sqlx::query(AssertSqlSafe(sql));
-        for [shard, first, count] in chunk {
-            q = q
-                .bind(id)
-                .bind(*shard as i64)
-                .bind(*first as i64)
-                .bind(*count as i64)
-                .bind(*count as i64);
-        }
-        q.execute(&mut **tx).await?;
-    }
-    for chunk in job_rows.chunks(INSERT_CHUNK) {
-        let sql = format!(
-            "INSERT INTO jobs (dataset_id, shard, first_trajectory, trajectories, state) VALUES {}",
-            value_rows(chunk.len(), 5)
-        );
-        let mut q = sqlx::query(AssertSqlSafe(sql));
-        for [shard, first, count] in chunk {
-            q = q
-                .bind(id)
-                .bind(*shard as i64)
-                .bind(*first as i64)
-                .bind(*count as i64)
-                .bind("queued");
-        }
-        q.execute(&mut **tx).await?;
-    }
+    crate::shard::create(tx, id, &shard_rows).await?;
+    crate::solver_queue::enqueue(tx, id, &job_rows).await?;
     // The sampler is a stream, so even a million states never sit in memory at once.
     let mut states = spec
         .bounds
@@ -425,7 +392,7 @@ pub async fn list(db: &Db) -> Result<Vec<DatasetView>> {
 
 /// The total count and one page of datasets, oldest first.
 pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<DatasetView>)> {
-    let (total, range) = crate::db::page_range(db, "datasets", limit, offset).await?;
+    let (total, range) = crate::store::page_range(db, "datasets", limit, offset).await?;
     Ok(match range {
         Some((first, last)) => (total, views_between(db, first, last).await?),
         None => (total, Vec::new()),
@@ -517,145 +484,6 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView
             })
         })
         .collect()
-}
-
-/// Changes the dataset's queue priority (any state: it only matters while jobs are queued).
-pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
-    crate::db::set_priority(db, crate::db::Cancellable::Dataset, id, priority).await
-}
-
-/// Stops handing out the dataset's jobs; sealed shards stay available.
-pub async fn cancel(db: &Db, id: i64) -> Result<()> {
-    crate::db::cancel(db, crate::db::Cancellable::Dataset, id).await
-}
-
-/// What a rerun of failed work put back in the queue.
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
-pub struct Rerun {
-    /// Jobs re-queued with a fresh attempt budget.
-    pub requeued_jobs: i64,
-    /// Their trajectories (datasets), whose `job_failed` records were dropped.
-    pub requeued_trajectories: i64,
-    /// Sealed shards reopened to take them (datasets); their Parquet files are withdrawn
-    /// and written again when the shard completes.
-    pub reopened_shards: i64,
-}
-
-/// Re-queues the dataset's jobs that ran out of attempts (`job_failed` trajectories).
-///
-/// Trajectories the solver finished without converging are not rerun: a result is a pure
-/// function of the job, so the same solver would give the same status again. A shard
-/// sealed with failed jobs is reopened: its staging file is rebuilt from its points file
-/// and it seals again when the re-queued jobs are done. Refused (409) for a cancelled
-/// dataset and for one that a sweep has started training on, whose data must not change
-/// under it.
-pub async fn rerun_failed(c: &crate::Coordinator, id: i64) -> Result<Rerun> {
-    let mut tx = c.db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM datasets WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("dataset {id}"))),
-        Some("cancelled") => {
-            return Err(Error::Conflict(format!(
-                "dataset {id} was cancelled; its jobs do not run again"
-            )));
-        }
-        Some(_) => {}
-    }
-    let jobs: Vec<(i64, i64, i64)> = sqlx::query_as(
-        "SELECT shard, first_trajectory, trajectories FROM jobs WHERE dataset_id = ? AND state = 'failed' ORDER BY id",
-    )
-    .bind(id)
-    .fetch_all(&mut *tx)
-    .await?;
-    if jobs.is_empty() {
-        return Ok(Rerun::default());
-    }
-    let trained: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM training_jobs j JOIN cells c ON c.sweep_id = j.sweep_id AND c.idx = j.cell \
-         WHERE c.dataset_id = ? AND j.kind = 'train' AND j.state IN ('leased', 'done', 'failed')",
-    )
-    .bind(id)
-    .fetch_one(&mut *tx)
-    .await?;
-    if trained > 0 {
-        return Err(Error::Conflict(format!(
-            "dataset {id} has {trained} sweep cells trained or training on it; rerunning its failed \
-             jobs would change their data (create a new dataset instead)"
-        )));
-    }
-    let mut per_shard: std::collections::BTreeMap<i64, i64> = Default::default();
-    let mut trajectories = 0;
-    for &(shard, first, count) in &jobs {
-        *per_shard.entry(shard).or_default() += count;
-        trajectories += count;
-        let dropped = sqlx::query(
-            "DELETE FROM results WHERE dataset_id = ? AND trajectory_id >= ? AND trajectory_id < ? AND status = ?",
-        )
-        .bind(id)
-        .bind(first)
-        .bind(first + count)
-        .bind(crate::queue::JOB_FAILED)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if dropped != count as u64 {
-            return Err(Error::Internal(format!(
-                "failed job of dataset {id} at trajectory {first}: {dropped} of {count} job_failed records"
-            )));
-        }
-    }
-    let mut reopened = 0;
-    for (&shard, &count) in &per_shard {
-        let sealed: Option<i64> =
-            sqlx::query_scalar("SELECT sealed_at FROM shards WHERE dataset_id = ? AND idx = ?")
-                .bind(id)
-                .bind(shard)
-                .fetch_one(&mut *tx)
-                .await?;
-        if sealed.is_some() {
-            crate::shard::restore_staging(c, &mut tx, id, shard).await?;
-            reopened += 1;
-        }
-        sqlx::query(
-            "UPDATE shards SET remaining = remaining + ?, sealed_at = NULL, points_rows = NULL, \
-             points_bytes = NULL, trajectories_bytes = NULL WHERE dataset_id = ? AND idx = ?",
-        )
-        .bind(count)
-        .bind(id)
-        .bind(shard)
-        .execute(&mut *tx)
-        .await?;
-    }
-    sqlx::query(
-        "UPDATE jobs SET state = 'queued', attempts = 0, last_error = NULL, worker_id = NULL, \
-         lease_expires_at = NULL WHERE dataset_id = ? AND state = 'failed'",
-    )
-    .bind(id)
-    .execute(&mut *tx)
-    .await?;
-    sqlx::query(
-        "UPDATE datasets SET failed = failed - ?, state = 'running', finished_at = NULL WHERE id = ?",
-    )
-    .bind(trajectories)
-    .bind(id)
-    .execute(&mut *tx)
-    .await?;
-    tx.commit().await?;
-    tracing::info!(
-        id,
-        jobs = jobs.len(),
-        trajectories,
-        reopened,
-        "failed jobs of dataset re-queued"
-    );
-    Ok(Rerun {
-        requeued_jobs: jobs.len() as i64,
-        requeued_trajectories: trajectories,
-        reopened_shards: reopened,
-    })
 }
 
 #[cfg(test)]

@@ -1,7 +1,7 @@
 //! A trained cell's policy flown from a chosen initial state next to the optimal trajectory
 //! from the same state, for the dashboard's flight page.
 
-use crate::db::Db;
+use crate::store::Db;
 use crate::{Error, Result};
 use fleet_types::evaluation::flight::{FlightSettings, fly};
 use fleet_types::evaluation::law::NetworkLaw;
@@ -75,7 +75,7 @@ pub async fn fly_cell(
     // Checks the cell is trained and its files exist.
     crate::sweep::model_file(db, data_dir, sweep_id, cell, fleet_types::model::CARD_FILE).await?;
     let spec = specs.spec(dataset_id).await?;
-    let dir = crate::training_queue::model_dir(data_dir, sweep_id, cell);
+    let dir = crate::paths::model_dir(data_dir, sweep_id, cell);
     let (objective, target, nodes) = (spec.objective, spec.target, spec.nodes as usize);
     tokio::task::spawn_blocking(move || {
         let law = NetworkLaw::load(&dir).map_err(|e| Error::Internal(format!("the model: {e}")))?;

@@ -1,6 +1,6 @@
 //! The gRPC services: `Fleet` for solver workers, `Training` for trainers.
 
-use crate::{Coordinator, Error, lease, queue, shard, training_queue};
+use crate::{Coordinator, Error, lease, shard, solver_queue, training_queue};
 use fleet_proto::PROTOCOL_VERSION;
 use fleet_proto::v1::fleet_server::Fleet;
 use fleet_proto::v1::training_server::Training;
@@ -55,7 +55,8 @@ impl Fleet for FleetService {
             )
             .into());
         }
-        let worker_id = queue::register(&self.coordinator, &r.host, r.threads, &r.instance).await?;
+        let worker_id =
+            solver_queue::register(&self.coordinator, &r.host, r.threads, &r.instance).await?;
         tracing::info!(
             worker_id,
             host = r.host,
@@ -73,7 +74,7 @@ impl Fleet for FleetService {
         request: Request<LeaseRequest>,
     ) -> Result<Response<LeaseResponse>, Status> {
         let r = request.into_inner();
-        let jobs = queue::lease(&self.coordinator, r.worker_id, r.max_jobs).await?;
+        let jobs = solver_queue::lease(&self.coordinator, r.worker_id, r.max_jobs).await?;
         Ok(Response::new(LeaseResponse {
             jobs,
             poll_interval_ms: self.poll_interval_ms(),
@@ -94,7 +95,7 @@ impl Fleet for FleetService {
     ) -> Result<Response<FailureAck>, Status> {
         let r = request.into_inner();
         check_reason(&r.reason)?;
-        let outcome = queue::report_failure(
+        let outcome = solver_queue::report_failure(
             &self.coordinator,
             r.worker_id,
             r.job_id,
@@ -264,13 +265,13 @@ impl Training for TrainingService {
         let Some(first) = stream.next().await.transpose()? else {
             return Err(Error::invalid("upload", "empty stream").into());
         };
-        if !training_queue::MODEL_FILES.contains(&first.name.as_str()) {
+        if !crate::paths::MODEL_FILES.contains(&first.name.as_str()) {
             return Err(Error::invalid(
                 "name",
                 format!(
                     "{:?} is not one of {}",
                     first.name,
-                    training_queue::MODEL_FILES.join(", ")
+                    crate::paths::MODEL_FILES.join(", ")
                 ),
             )
             .into());
@@ -285,7 +286,7 @@ impl Training for TrainingService {
         if job.kind != "train" {
             return Err(Error::invalid("job_id", "models belong to training jobs").into());
         }
-        let dir = training_queue::upload_dir(
+        let dir = crate::paths::upload_dir(
             &self.coordinator.config.data_dir,
             job.sweep_id,
             job.cell,
@@ -383,9 +384,8 @@ impl Training for TrainingService {
         request: Request<TrainingRelease>,
     ) -> Result<Response<ReleaseAck>, Status> {
         let r = request.into_inner();
-        let released = lease::TRAINERS
-            .release(&self.coordinator, r.trainer_id, &r.leases, r.leaving)
-            .await?;
+        let released =
+            training_queue::release(&self.coordinator, r.trainer_id, &r.leases, r.leaving).await?;
         Ok(Response::new(ReleaseAck { released }))
     }
 }

@@ -5,8 +5,8 @@
 //! per submission.
 
 use crate::dataset::DatasetSpec;
-use crate::db::{count_down_shard, now_ms, value_rows};
 use crate::shard::{self, StagingFiles};
+use crate::store::{now_ms, value_rows};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1::{self, SolveStatus};
 use sqlx::AssertSqlSafe;
@@ -548,7 +548,7 @@ async fn store(tx: &mut Transaction<'_, Sqlite>, jobs: &[Job]) -> Result<Vec<(i6
     }
     let mut completed = Vec::new();
     for ((dataset_id, shard), n) in per_shard {
-        if count_down_shard(tx, dataset_id, shard, n).await? {
+        if crate::shard::count_down(tx, dataset_id, shard, n).await? {
             completed.push((dataset_id, shard));
         }
     }

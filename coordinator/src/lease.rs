@@ -1,37 +1,46 @@
-//! What the two fleets that lease jobs (solver workers, trainers) share: liveness, the
-//! heartbeat, handing leases back, losing a silent member; and the periodic sweep of lease
-//! expiry and liveness.
+//! The lease table, generic over the two fleets that lease jobs (solver workers and their
+//! `jobs`, trainers and their `training_jobs`): registration, liveness and the heartbeat,
+//! the current-lease check, handing leases back, losing a silent member, expiry and the
+//! attempt budget. What a job that runs out of attempts means is each queue's own
+//! (`solver_queue`, `training_queue`); the periodic sweep that applies both is
+//! `lifecycle`'s.
 
-use crate::db::now_ms;
-use crate::{Coordinator, Error, Result, queue};
+use crate::store::{Db, now_ms};
+use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use sqlx::{AssertSqlSafe, Sqlite, Transaction};
-use std::sync::Arc;
-use std::time::Duration;
 
 /// A fleet: its members' table and the table of the jobs they lease.
 #[derive(Debug, Clone, Copy)]
 pub struct Fleet {
     /// One member, in messages.
     pub member: &'static str,
+    /// One job, in messages.
+    pub job: &'static str,
     members: &'static str,
     jobs: &'static str,
     /// The jobs' column naming the member that holds the lease.
     holder: &'static str,
+    /// The jobs' column naming what they belong to (a dataset, a sweep).
+    owner: &'static str,
 }
 
 pub const WORKERS: Fleet = Fleet {
     member: "worker",
+    job: "job",
     members: "workers",
     jobs: "jobs",
     holder: "worker_id",
+    owner: "dataset_id",
 };
 
 pub const TRAINERS: Fleet = Fleet {
     member: "trainer",
+    job: "training job",
     members: "trainers",
     jobs: "training_jobs",
     holder: "trainer_id",
+    owner: "sweep_id",
 };
 
 /// An id as the wire carries it; ids are SQLite rowids, so anything above i64 is unknown.
@@ -39,7 +48,149 @@ pub fn key(id: u64, what: &str) -> Result<i64> {
     i64::try_from(id).map_err(|_| Error::NotFound(format!("{what} {id}")))
 }
 
+/// One failed attempt counted against a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Attempt {
+    pub job_id: i64,
+    /// The budget is spent: the job is `failed` rather than back in the queue.
+    pub failed: bool,
+    pub attempts: u32,
+}
+
 impl Fleet {
+    /// A new member id; or, for a host and instance already registered (the same process
+    /// registering again after a coordinator restart or an outage), that member's id, alive
+    /// again, so it is counted once and its late results still match their leases.
+    /// `attributes` are the fleet's own columns (literals), set either way.
+    pub async fn register(
+        self,
+        tx: &mut Transaction<'_, Sqlite>,
+        host: &str,
+        threads: u32,
+        instance: &str,
+        attributes: &[(&'static str, &str)],
+    ) -> Result<i64> {
+        let now = now_ms();
+        let known: Option<i64> = if instance.is_empty() {
+            None
+        } else {
+            let sql = format!(
+                "SELECT id FROM {} WHERE host = ? AND instance = ? ORDER BY id DESC",
+                self.members
+            );
+            sqlx::query_scalar(AssertSqlSafe(sql))
+                .bind(host)
+                .bind(instance)
+                .fetch_optional(&mut **tx)
+                .await?
+        };
+        let id = match known {
+            Some(id) => {
+                let sql = format!(
+                    "UPDATE {} SET threads = ?, state = 'alive', last_poll_at = ? WHERE id = ?",
+                    self.members
+                );
+                sqlx::query(AssertSqlSafe(sql))
+                    .bind(threads as i64)
+                    .bind(now)
+                    .bind(id)
+                    .execute(&mut **tx)
+                    .await?;
+                id
+            }
+            None => {
+                let sql = format!(
+                    "INSERT INTO {} (host, threads, state, registered_at, last_poll_at, instance) \
+                     VALUES (?, ?, 'alive', ?, ?, NULLIF(?, '')) RETURNING id",
+                    self.members
+                );
+                sqlx::query_scalar(AssertSqlSafe(sql))
+                    .bind(host)
+                    .bind(threads as i64)
+                    .bind(now)
+                    .bind(now)
+                    .bind(instance)
+                    .fetch_one(&mut **tx)
+                    .await?
+            }
+        };
+        for (column, value) in attributes {
+            let sql = format!("UPDATE {} SET {column} = ? WHERE id = ?", self.members);
+            sqlx::query(AssertSqlSafe(sql))
+                .bind(*value)
+                .bind(id)
+                .execute(&mut **tx)
+                .await?;
+        }
+        Ok(id)
+    }
+
+    /// Refuses anything but the current lease of a live member (404 for an unknown job, 409
+    /// for a lease that is not current): a stale member must not overwrite the work of the
+    /// one that holds the job now. Returns the member's and the job's ids.
+    pub async fn current_lease(
+        self,
+        tx: &mut Transaction<'_, Sqlite>,
+        member_id: u64,
+        job_id: u64,
+        lease_id: u64,
+    ) -> Result<(i64, i64)> {
+        let member_id = key(member_id, self.member)?;
+        let job_id = key(job_id, self.job)?;
+        self.check_alive(tx, member_id).await?;
+        let sql = format!(
+            "SELECT state, lease_id, {} FROM {} WHERE id = ?",
+            self.holder, self.jobs
+        );
+        let job: Option<(String, i64, Option<i64>)> = sqlx::query_as(AssertSqlSafe(sql))
+            .bind(job_id)
+            .fetch_optional(&mut **tx)
+            .await?;
+        let Some((state, current, holder)) = job else {
+            return Err(Error::NotFound(format!("{} {job_id}", self.job)));
+        };
+        if state != "leased" || current as u64 != lease_id || holder != Some(member_id) {
+            return Err(Error::Conflict(format!(
+                "lease {lease_id} of {} {job_id} is not current (job is {state}, lease {current})",
+                self.job
+            )));
+        }
+        Ok((member_id, job_id))
+    }
+
+    /// Counts one failed attempt for each job: back to the queue, or, with `max_attempts`
+    /// spent, `failed`.
+    pub async fn add_attempts(
+        self,
+        tx: &mut Transaction<'_, Sqlite>,
+        job_ids: &[i64],
+        reason: &str,
+        max_attempts: u32,
+    ) -> Result<Vec<Attempt>> {
+        let sql = format!(
+            "UPDATE {jobs} SET attempts = attempts + 1, last_error = ?, {holder} = NULL, \
+             lease_expires_at = NULL, state = CASE WHEN attempts + 1 >= ? THEN 'failed' ELSE 'queued' END \
+             WHERE id = ? RETURNING state, attempts",
+            jobs = self.jobs,
+            holder = self.holder
+        );
+        let mut attempts = Vec::with_capacity(job_ids.len());
+        for &job_id in job_ids {
+            let (state, count): (String, i64) = sqlx::query_as(AssertSqlSafe(sql.clone()))
+                .bind(reason)
+                .bind(max_attempts as i64)
+                .bind(job_id)
+                .fetch_one(&mut **tx)
+                .await?;
+            attempts.push(Attempt {
+                job_id,
+                failed: state == "failed",
+                attempts: count as u32,
+            });
+        }
+        Ok(attempts)
+    }
+
     /// Refuses members that are unknown or were declared lost or gone: they must register
     /// again, since their leases were already released.
     pub async fn check_alive(self, tx: &mut Transaction<'_, Sqlite>, id: i64) -> Result<()> {
@@ -113,9 +264,6 @@ impl Fleet {
             released += self.release_member(&mut tx, member_id, "left").await?;
         }
         tx.commit().await?;
-        if released > 0 && self.jobs == TRAINERS.jobs {
-            crate::training_queue::prune_uploads(c).await?;
-        }
         Ok(released)
     }
 
@@ -148,7 +296,11 @@ impl Fleet {
 
     /// Declares lost every live member silent since `silent_since` (ms), releasing its
     /// leases; returns how many leases that released.
-    async fn lose_silent(self, tx: &mut Transaction<'_, Sqlite>, silent_since: i64) -> Result<u32> {
+    pub async fn lose_silent(
+        self,
+        tx: &mut Transaction<'_, Sqlite>,
+        silent_since: i64,
+    ) -> Result<u32> {
         let sql = format!(
             "SELECT id FROM {} WHERE state = 'alive' AND last_poll_at < ?",
             self.members
@@ -172,8 +324,33 @@ impl Fleet {
         Ok(all)
     }
 
+    /// (state, members, their threads) for each state members are in.
+    pub async fn census(self, db: &Db) -> Result<Vec<(String, i64, i64)>> {
+        let sql = format!(
+            "SELECT state, COUNT(*), SUM(threads) FROM {} GROUP BY state",
+            self.members
+        );
+        Ok(sqlx::query_as(AssertSqlSafe(sql))
+            .fetch_all(&db.read)
+            .await?)
+    }
+
+    /// Cancels the queued and leased jobs of one dataset (workers) or sweep (trainers); a
+    /// late result for one of them is then refused as not current.
+    pub async fn cancel_open(self, tx: &mut Transaction<'_, Sqlite>, owner_id: i64) -> Result<()> {
+        let sql = format!(
+            "UPDATE {} SET state = 'cancelled' WHERE {} = ? AND state IN ('queued', 'leased')",
+            self.jobs, self.owner
+        );
+        sqlx::query(AssertSqlSafe(sql))
+            .bind(owner_id)
+            .execute(&mut **tx)
+            .await?;
+        Ok(())
+    }
+
     /// Leased jobs whose lease ran out before `now` (ms).
-    async fn expired(self, tx: &mut Transaction<'_, Sqlite>, now: i64) -> Result<Vec<i64>> {
+    pub async fn expired(self, tx: &mut Transaction<'_, Sqlite>, now: i64) -> Result<Vec<i64>> {
         let sql = format!(
             "SELECT id FROM {} WHERE state = 'leased' AND lease_expires_at < ?",
             self.jobs
@@ -183,56 +360,4 @@ impl Fleet {
             .fetch_all(&mut **tx)
             .await?)
     }
-}
-
-/// How often the sweeper looks for silent workers and overdue leases.
-const SWEEP_INTERVAL: Duration = Duration::from_millis(500);
-
-pub async fn run_sweeper(c: Arc<Coordinator>) {
-    let mut tick = tokio::time::interval(SWEEP_INTERVAL);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        tick.tick().await;
-        if let Err(e) = sweep(&c).await {
-            tracing::error!(error = %e, "lease sweep failed");
-        }
-    }
-}
-
-/// Declares lost every worker and trainer silent for longer than the worker timeout
-/// (releasing its leases without using up attempts), then expires overdue leases of live
-/// ones (which does count an attempt: the job, not its holder, is the likely problem).
-pub async fn sweep(c: &Coordinator) -> Result<()> {
-    let now = now_ms();
-    // Workers get a full timeout after a coordinator restart to find it again.
-    let silent_since = now - c.config.worker_timeout.as_millis() as i64;
-    let mut tx = c.db.write.begin().await?;
-    let after_grace = c.started_at_ms < silent_since;
-    let mut training_released = 0;
-    if after_grace {
-        WORKERS.lose_silent(&mut tx, silent_since).await?;
-        training_released = TRAINERS.lose_silent(&mut tx, silent_since).await?;
-    }
-    let expired = WORKERS.expired(&mut tx, now).await?;
-    let mut completed = Vec::new();
-    if !expired.is_empty() {
-        tracing::warn!(jobs = expired.len(), "leases expired");
-        completed = queue::add_attempts(c, &mut tx, &expired, "lease expired").await?;
-        sqlx::query("UPDATE counters SET value = value + ? WHERE name = 'lease_expiries'")
-            .bind(expired.len() as i64)
-            .execute(&mut *tx)
-            .await?;
-    }
-    let expired = TRAINERS.expired(&mut tx, now).await?;
-    if !expired.is_empty() {
-        tracing::warn!(jobs = expired.len(), "training leases expired");
-        crate::training_queue::add_attempts(c, &mut tx, &expired, "lease expired").await?;
-        training_released += expired.len() as u32;
-    }
-    tx.commit().await?;
-    c.seal_completed(&completed);
-    if training_released > 0 {
-        crate::training_queue::prune_uploads(c).await?;
-    }
-    Ok(())
 }

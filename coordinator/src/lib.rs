@@ -9,16 +9,20 @@ pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod dataset;
-pub mod db;
 pub mod error;
 pub mod flights;
 pub mod grpc;
+pub mod idempotency;
 pub mod ingest;
 pub mod lease;
+pub mod lifecycle;
 pub mod metrics;
+pub mod paths;
 pub mod preset;
-pub mod queue;
+pub mod results;
 pub mod shard;
+pub mod solver_queue;
+pub mod store;
 pub mod sweep;
 pub mod tables;
 pub mod training_queue;
@@ -27,11 +31,11 @@ pub use config::Config;
 pub use error::{Error, Result};
 
 use dataset::DatasetSpec;
-use db::Db;
 use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::{Arc, RwLock};
+use store::Db;
 
 /// The shared state behind both APIs.
 pub struct Coordinator {
@@ -51,7 +55,7 @@ impl Coordinator {
     /// sweeper); shards left complete but unsealed by a crash are sealed now.
     pub async fn open(config: Config) -> Result<Arc<Self>> {
         std::fs::create_dir_all(&config.data_dir).map_err(|e| Error::io(&config.data_dir, e))?;
-        let db = Db::open(&config.data_dir.join("coordinator.db")).await?;
+        let db = Db::open(&paths::database(&config.data_dir)).await?;
         let (ingest, ingest_rx) = ingest::Ingest::channel();
         let (sealer, sealer_rx) = shard::Sealer::channel();
         let c = Arc::new(Self {
@@ -59,14 +63,14 @@ impl Coordinator {
             auth: auth::Auth::new(config.token.clone(), config.auth_reads)
                 .loopback_hosts_only(config.token.is_none() && config.http_addr.ip().is_loopback()),
             config,
-            started_at_ms: db::now_ms(),
+            started_at_ms: store::now_ms(),
             specs: RwLock::default(),
             ingest,
             sealer,
         });
         tokio::spawn(ingest::run_writer(c.clone(), ingest_rx));
         tokio::spawn(shard::run_sealer(c.clone(), sealer_rx));
-        tokio::spawn(lease::run_sweeper(c.clone()));
+        tokio::spawn(lifecycle::run_sweeper(c.clone()));
         c.seal_completed(&shard::unsealed_complete(&c).await?);
         // Uploads of leases that a crash or stop left behind.
         training_queue::prune_uploads(&c).await?;

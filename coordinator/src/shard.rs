@@ -3,7 +3,8 @@
 //! shard is done or failed, the shard is sealed into two Parquet files (see
 //! docs/CONTRACTS.md) ordered by trajectory, written to `*.tmp`, fsynced and renamed.
 
-use crate::db::now_ms;
+use crate::paths;
+use crate::store::now_ms;
 use crate::{Coordinator, Error, Result};
 use arrow_array::{ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
@@ -25,19 +26,6 @@ const POINT_VALUES: usize = 1 + NX + NU;
 
 /// Rows per Parquet row group, which bounds the writer's memory whatever the shard size.
 const ROW_GROUP_ROWS: usize = 64 * 1024;
-
-pub fn dataset_dir(data_dir: &Path, dataset_id: i64) -> PathBuf {
-    data_dir.join("datasets").join(dataset_id.to_string())
-}
-
-/// `kind` is `points` or `trajectories`.
-pub fn shard_path(data_dir: &Path, dataset_id: i64, index: i64, kind: &str) -> PathBuf {
-    dataset_dir(data_dir, dataset_id).join(format!("shard-{index:05}.{kind}.parquet"))
-}
-
-fn staging_path(data_dir: &Path, dataset_id: i64, index: i64) -> PathBuf {
-    dataset_dir(data_dir, dataset_id).join(format!("shard-{index:05}.staging"))
-}
 
 /// A converged grid as staged: per point, `POINT_VALUES` little-endian f64.
 pub fn encode_grid(t: &[f64], x: &[f64], u: &[f64]) -> Vec<u8> {
@@ -88,8 +76,8 @@ impl StagingFiles {
                 self.sync()?;
                 self.open.clear();
             }
-            let path = staging_path(data_dir, dataset_id, index);
-            let dir = dataset_dir(data_dir, dataset_id);
+            let path = paths::staging(data_dir, dataset_id, index);
+            let dir = paths::dataset_dir(data_dir, dataset_id);
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
             let file = OpenOptions::new()
                 .create(true)
@@ -103,7 +91,7 @@ impl StagingFiles {
         }
         let (file, len) = self.open.get_mut(&key).expect("inserted above");
         file.write_all(record)
-            .map_err(|e| Error::io(staging_path(data_dir, dataset_id, index), e))?;
+            .map_err(|e| Error::io(paths::staging(data_dir, dataset_id, index), e))?;
         let offset = *len;
         *len += record.len() as u64;
         if !self.dirty.contains(&key) {
@@ -264,7 +252,7 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
     .execute(&mut *tx)
     .await?;
     tx.commit().await?;
-    let staging = staging_path(&c.config.data_dir, dataset_id, index);
+    let staging = paths::staging(&c.config.data_dir, dataset_id, index);
     if let Err(e) = std::fs::remove_file(&staging)
         && e.kind() != std::io::ErrorKind::NotFound
     {
@@ -327,7 +315,7 @@ fn write_shard(
     points: usize,
     rows: &[Row],
 ) -> Result<Written> {
-    let staging_file = staging_path(data_dir, dataset_id, index);
+    let staging_file = paths::staging(data_dir, dataset_id, index);
     let staging = match File::open(&staging_file) {
         Ok(f) => Some(f),
         // A shard with no converged trajectory never created one.
@@ -335,9 +323,9 @@ fn write_shard(
         Err(e) => return Err(Error::io(&staging_file, e)),
     };
     // A shard without a converged trajectory staged nothing, so its directory may be new.
-    let dir = dataset_dir(data_dir, dataset_id);
+    let dir = paths::dataset_dir(data_dir, dataset_id);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let points_path = shard_path(data_dir, dataset_id, index, "points");
+    let points_path = paths::shard(data_dir, dataset_id, index, "points");
     let points_rows = write_atomically(&points_path, &POINTS_SCHEMA, |writer| {
         let mut written = 0;
         let per_batch = (ROW_GROUP_ROWS / points).max(1);
@@ -381,7 +369,7 @@ fn write_shard(
         }
         Ok(written)
     })?;
-    let trajectories_path = shard_path(data_dir, dataset_id, index, "trajectories");
+    let trajectories_path = paths::shard(data_dir, dataset_id, index, "trajectories");
     write_atomically(&trajectories_path, &TRAJECTORIES_SCHEMA, |writer| {
         let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
         let mut arrays: Vec<ArrayRef> = vec![Arc::new(Int64Array::from_iter_values(
@@ -513,11 +501,66 @@ pub async fn sealed_file(
             .fetch_optional(&c.db.read)
             .await?;
     match sealed {
-        Some(Some(_)) => Ok(shard_path(&c.config.data_dir, dataset_id, index, kind)),
+        Some(Some(_)) => Ok(paths::shard(&c.config.data_dir, dataset_id, index, kind)),
         _ => Err(Error::NotFound(format!(
             "sealed shard {index} of dataset {dataset_id}"
         ))),
     }
+}
+
+/// A new dataset's shards, each `[index, first trajectory, trajectories]`, all waiting.
+pub async fn create(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset_id: i64,
+    shards: &[[u64; 3]],
+) -> Result<()> {
+    for chunk in shards.chunks(crate::store::INSERT_CHUNK) {
+        let sql = format!(
+            "INSERT INTO shards (dataset_id, idx, first_trajectory, trajectories, remaining) VALUES {}",
+            crate::store::value_rows(chunk.len(), 5)
+        );
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for [index, first, count] in chunk {
+            q = q
+                .bind(dataset_id)
+                .bind(*index as i64)
+                .bind(*first as i64)
+                .bind(*count as i64)
+                .bind(*count as i64);
+        }
+        q.execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+/// Reopens a shard for `count` re-queued trajectories: a sealed one gets its staging file
+/// back (`restore_staging`) and its Parquet files withdrawn. True if it was sealed.
+pub async fn reopen(
+    c: &Coordinator,
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset_id: i64,
+    index: i64,
+    count: i64,
+) -> Result<bool> {
+    let sealed: Option<i64> =
+        sqlx::query_scalar("SELECT sealed_at FROM shards WHERE dataset_id = ? AND idx = ?")
+            .bind(dataset_id)
+            .bind(index)
+            .fetch_one(&mut **tx)
+            .await?;
+    if sealed.is_some() {
+        restore_staging(c, tx, dataset_id, index).await?;
+    }
+    sqlx::query(
+        "UPDATE shards SET remaining = remaining + ?, sealed_at = NULL, points_rows = NULL, \
+         points_bytes = NULL, trajectories_bytes = NULL WHERE dataset_id = ? AND idx = ?",
+    )
+    .bind(count)
+    .bind(dataset_id)
+    .bind(index)
+    .execute(&mut **tx)
+    .await?;
+    Ok(sealed.is_some())
 }
 
 /// Rebuilds a sealed shard's staging file from its points Parquet file and points the
@@ -586,10 +629,10 @@ fn rebuild_staging(
     use arrow_array::cast::AsArray;
     use arrow_array::types::{Float64Type, Int64Type};
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let points_path = shard_path(data_dir, dataset_id, index, "points");
+    let points_path = paths::shard(data_dir, dataset_id, index, "points");
     let file = File::open(&points_path).map_err(|e| Error::io(&points_path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
-    let staging = staging_path(data_dir, dataset_id, index);
+    let staging = paths::staging(data_dir, dataset_id, index);
     let tmp = staging.with_extension("staging.tmp");
     let out = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let mut writer = std::io::BufWriter::new(&out);
@@ -630,9 +673,27 @@ fn rebuild_staging(
     drop(writer);
     out.sync_all().map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, &staging).map_err(|e| Error::io(&staging, e))?;
-    let dir = dataset_dir(data_dir, dataset_id);
+    let dir = paths::dataset_dir(data_dir, dataset_id);
     File::open(&dir)
         .and_then(|d| d.sync_all())
         .map_err(|e| Error::io(&dir, e))?;
     Ok(offsets)
+}
+
+/// Count `n` trajectories of a shard as finished; true when that was the shard's last.
+pub async fn count_down(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    dataset_id: i64,
+    shard: i64,
+    n: i64,
+) -> Result<bool> {
+    let remaining: i64 = sqlx::query_scalar(
+        "UPDATE shards SET remaining = remaining - ? WHERE dataset_id = ? AND idx = ? RETURNING remaining",
+    )
+    .bind(n)
+    .bind(dataset_id)
+    .bind(shard)
+    .fetch_one(&mut **tx)
+    .await?;
+    Ok(remaining == 0)
 }

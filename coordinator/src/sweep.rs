@@ -1,7 +1,7 @@
 //! A sweep: one or more finished datasets × a grid of networks (units × layers ×
 //! activation), each cell trained by a trainer and then evaluated.
 
-use crate::db::{Db, now_ms, value_rows};
+use crate::store::{Db, now_ms, value_rows};
 use crate::{Error, Result};
 use fleet_types::cell::CellSettings;
 use fleet_types::dataset::SplitSpec;
@@ -413,19 +413,7 @@ pub async fn create_in(
                 .bind(cell.spec.activation.to_string());
         }
         q.execute(&mut **tx).await?;
-        let sql = format!(
-            "INSERT INTO training_jobs (sweep_id, cell, kind, state) VALUES {}",
-            value_rows(chunk.len(), 4)
-        );
-        let mut q = sqlx::query(AssertSqlSafe(sql));
-        for i in 0..chunk.len() {
-            q = q
-                .bind(id)
-                .bind((first + i) as i64)
-                .bind("train")
-                .bind("queued");
-        }
-        q.execute(&mut **tx).await?;
+        crate::training_queue::enqueue_training(tx, id, first as i64, chunk.len()).await?;
     }
     Ok(id)
 }
@@ -606,61 +594,11 @@ pub async fn list(db: &Db) -> Result<Vec<SweepView>> {
 
 /// The total count and one page of sweeps, oldest first.
 pub async fn list_page(db: &Db, limit: i64, offset: i64) -> Result<(i64, Vec<SweepView>)> {
-    let (total, range) = crate::db::page_range(db, "sweeps", limit, offset).await?;
+    let (total, range) = crate::store::page_range(db, "sweeps", limit, offset).await?;
     Ok(match range {
         Some((first, last)) => (total, views_between(db, first, last).await?),
         None => (total, Vec::new()),
     })
-}
-
-/// Changes the sweep's training-queue priority.
-pub async fn set_priority(db: &Db, id: i64, priority: i64) -> Result<()> {
-    crate::db::set_priority(db, crate::db::Cancellable::Sweep, id, priority).await
-}
-
-/// Re-queues the sweep's training and evaluation jobs that ran out of attempts, with a
-/// fresh attempt budget; a completed sweep runs again until they finish. Refused (409) for
-/// a cancelled sweep.
-pub async fn rerun_failed(db: &Db, id: i64) -> Result<crate::dataset::Rerun> {
-    let mut tx = db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("sweep {id}"))),
-        Some("cancelled") => {
-            return Err(Error::Conflict(format!(
-                "sweep {id} was cancelled; its jobs do not run again"
-            )));
-        }
-        Some(_) => {}
-    }
-    let requeued = sqlx::query(
-        "UPDATE training_jobs SET state = 'queued', attempts = 0, last_error = NULL, trainer_id = NULL, \
-         lease_expires_at = NULL, started_at = NULL, finished_at = NULL WHERE sweep_id = ? AND state = 'failed'",
-    )
-    .bind(id)
-    .execute(&mut *tx)
-    .await?
-    .rows_affected() as i64;
-    if requeued > 0 {
-        sqlx::query("UPDATE sweeps SET state = 'running', finished_at = NULL WHERE id = ?")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-    }
-    tx.commit().await?;
-    tracing::info!(id, requeued, "failed jobs of sweep re-queued");
-    Ok(crate::dataset::Rerun {
-        requeued_jobs: requeued,
-        ..Default::default()
-    })
-}
-
-/// Stops handing out the sweep's jobs; trained cells and their models stay.
-pub async fn cancel(db: &Db, id: i64) -> Result<()> {
-    crate::db::cancel(db, crate::db::Cancellable::Sweep, id).await
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
@@ -887,10 +825,10 @@ pub async fn model_file(
     cell: i64,
     name: &str,
 ) -> Result<std::path::PathBuf> {
-    if !crate::training_queue::MODEL_FILES.contains(&name) {
+    if !crate::paths::MODEL_FILES.contains(&name) {
         return Err(Error::NotFound(format!(
             "model file {name:?} (one of {})",
-            crate::training_queue::MODEL_FILES.join(", ")
+            crate::paths::MODEL_FILES.join(", ")
         )));
     }
     let trained: Option<Option<i64>> =
@@ -900,7 +838,7 @@ pub async fn model_file(
             .fetch_optional(&db.read)
             .await?;
     match trained {
-        Some(Some(_)) => Ok(crate::training_queue::model_dir(data_dir, sweep_id, cell).join(name)),
+        Some(Some(_)) => Ok(crate::paths::model_dir(data_dir, sweep_id, cell).join(name)),
         Some(None) => Err(Error::NotFound(format!(
             "model of cell {cell} of sweep {sweep_id} (not trained yet)"
         ))),

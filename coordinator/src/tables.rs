@@ -3,7 +3,7 @@
 //! profiles of Fig. 7 with smoothness figures. One [`Table`] shape renders as JSON, CSV or
 //! Markdown.
 
-use crate::db::Db;
+use crate::store::Db;
 use crate::sweep::objective_of;
 use crate::{Error, Result};
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};

@@ -3,40 +3,16 @@
 //! reports, model uploads and results. Like the solver queue, every mutation is one
 //! transaction on the single writer connection.
 
-use crate::db::now_ms;
-use crate::lease::{TRAINERS, key};
-use crate::queue::FailureOutcome;
+use crate::lease::{Attempt, TRAINERS, key};
+use crate::paths;
+use crate::solver_queue::FailureOutcome;
+use crate::store::{now_ms, value_rows};
 use crate::sweep::stored_spec;
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use fleet_types::training::EpochMetrics;
-use sqlx::{Sqlite, Transaction};
-use std::path::{Path, PathBuf};
+use sqlx::{AssertSqlSafe, Sqlite, Transaction};
 use worker::ocp::Objective;
-
-/// The model files a trained cell must upload, as `fleet_types::model::save` writes them.
-pub const MODEL_FILES: [&str; 4] = [
-    fleet_types::model::SAFETENSORS_FILE,
-    fleet_types::model::CARD_FILE,
-    fleet_types::model::RECORD_FILE,
-    fleet_types::model::REPORT_FILE,
-];
-
-/// Where a trained cell's model files live.
-pub fn model_dir(data_dir: &Path, sweep_id: i64, cell: i64) -> PathBuf {
-    data_dir
-        .join("sweeps")
-        .join(format!("sweep-{sweep_id:05}"))
-        .join(format!("cell-{cell:05}"))
-}
-
-/// Where an upload collects until its training result makes it the cell's model.
-pub fn upload_dir(data_dir: &Path, sweep_id: i64, cell: i64, lease_id: i64) -> PathBuf {
-    data_dir
-        .join("sweeps")
-        .join(format!("sweep-{sweep_id:05}"))
-        .join(format!("cell-{cell:05}.upload-{lease_id}"))
-}
 
 /// Removes the upload directories of leases that are no longer current (released, expired,
 /// lost with their trainer, or finished): an upload only becomes a model with its lease's
@@ -49,34 +25,24 @@ pub async fn prune_uploads(c: &Coordinator) -> Result<()> {
     .await?
     .into_iter()
     .collect();
-    let sweeps = c.config.data_dir.join("sweeps");
-    let Ok(entries) = std::fs::read_dir(&sweeps) else {
+    let Ok(sweeps) = std::fs::read_dir(paths::sweeps_dir(&c.config.data_dir)) else {
         return Ok(());
     };
-    for sweep in entries.flatten() {
-        let name = sweep.file_name();
-        let Some(sweep_id) = name
-            .to_str()
-            .and_then(|n| n.strip_prefix("sweep-"))
-            .and_then(|n| n.parse::<i64>().ok())
-        else {
+    for sweep in sweeps.flatten() {
+        let Ok(entries) = std::fs::read_dir(sweep.path()) else {
             continue;
         };
-        let Ok(cells) = std::fs::read_dir(sweep.path()) else {
-            continue;
-        };
-        for cell in cells.flatten() {
-            let name = cell.file_name();
-            let Some((cell_idx, lease_id)) = name
-                .to_str()
-                .and_then(|n| n.strip_prefix("cell-"))
-                .and_then(|n| n.split_once(".upload-"))
-                .and_then(|(c, l)| Some((c.parse::<i64>().ok()?, l.parse::<i64>().ok()?)))
-            else {
+        for entry in entries.flatten() {
+            let (Some(sweep_name), Some(name)) = (
+                sweep.file_name().to_str().map(str::to_owned),
+                entry.file_name().to_str().map(str::to_owned),
+            ) else {
                 continue;
             };
-            if !live.contains(&(sweep_id, cell_idx, lease_id)) {
-                let path = cell.path();
+            if let Some(upload) = paths::parse_upload(&sweep_name, &name)
+                && !live.contains(&upload)
+            {
+                let path = entry.path();
                 if let Err(e) = std::fs::remove_dir_all(&path) {
                     tracing::warn!(path = %path.display(), error = %e, "could not remove a stale upload");
                 }
@@ -86,19 +52,28 @@ pub async fn prune_uploads(c: &Coordinator) -> Result<()> {
     Ok(())
 }
 
+/// Hands leases back (see `lease::Fleet::release`); the uploads of released leases go.
+pub async fn release(
+    c: &Coordinator,
+    trainer_id: u64,
+    leases: &[v1::JobLease],
+    leaving: bool,
+) -> Result<u32> {
+    let released = TRAINERS.release(c, trainer_id, leases, leaving).await?;
+    if released > 0 {
+        prune_uploads(c).await?;
+    }
+    Ok(released)
+}
+
+/// See `lease::Fleet::register`; trainers send no instance, so each registration is new.
 pub async fn register(c: &Coordinator, host: &str, backend: &str, threads: u32) -> Result<i64> {
-    let now = now_ms();
-    Ok(sqlx::query_scalar(
-        "INSERT INTO trainers (host, backend, threads, state, registered_at, last_poll_at) \
-         VALUES (?, ?, ?, 'alive', ?, ?) RETURNING id",
-    )
-    .bind(host)
-    .bind(backend)
-    .bind(threads as i64)
-    .bind(now)
-    .bind(now)
-    .fetch_one(&c.db.write)
-    .await?)
+    let mut tx = c.db.write.begin().await?;
+    let id = TRAINERS
+        .register(&mut tx, host, threads, "", &[("backend", backend)])
+        .await?;
+    tx.commit().await?;
+    Ok(id)
 }
 
 /// A heartbeat, and with `want_job` the next job: sweeps by priority (higher first), then
@@ -215,36 +190,26 @@ pub struct LeasedJob {
     pub lease_id: i64,
 }
 
-/// Refuses anything but the current lease of a live trainer: a stale trainer must not
-/// overwrite the work of the one that holds the job now.
+/// The current lease of a live trainer (`lease::Fleet::current_lease`) and what it names.
 async fn current_lease(
     tx: &mut Transaction<'_, Sqlite>,
     trainer_id: u64,
     job_id: u64,
     lease_id: u64,
 ) -> Result<LeasedJob> {
-    let trainer_id = key(trainer_id, "trainer")?;
-    let job_id = key(job_id, "training job")?;
-    TRAINERS.check_alive(tx, trainer_id).await?;
-    let job: Option<(String, i64, Option<i64>, i64, i64, String)> = sqlx::query_as(
-        "SELECT state, lease_id, trainer_id, sweep_id, cell, kind FROM training_jobs WHERE id = ?",
-    )
-    .bind(job_id)
-    .fetch_optional(&mut **tx)
-    .await?;
-    let Some((state, current, holder, sweep_id, cell, kind)) = job else {
-        return Err(Error::NotFound(format!("training job {job_id}")));
-    };
-    if state != "leased" || current as u64 != lease_id || holder != Some(trainer_id) {
-        return Err(Error::Conflict(format!(
-            "lease {lease_id} of training job {job_id} is not current (job is {state}, lease {current})"
-        )));
-    }
+    let (_, job_id) = TRAINERS
+        .current_lease(tx, trainer_id, job_id, lease_id)
+        .await?;
+    let (sweep_id, cell, kind): (i64, i64, String) =
+        sqlx::query_as("SELECT sweep_id, cell, kind FROM training_jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_one(&mut **tx)
+            .await?;
     Ok(LeasedJob {
         sweep_id,
         cell,
         kind,
-        lease_id: current,
+        lease_id: lease_id as i64,
     })
 }
 
@@ -346,10 +311,7 @@ async fn insert_epoch(
 }
 
 /// Marks the sweep completed once none of its jobs is left to run.
-pub(crate) async fn finish_sweep_if_done(
-    tx: &mut Transaction<'_, Sqlite>,
-    sweep_id: i64,
-) -> Result<()> {
+pub async fn finish_sweep_if_done(tx: &mut Transaction<'_, Sqlite>, sweep_id: i64) -> Result<()> {
     let open: i64 = sqlx::query_scalar(
         "SELECT COUNT(*) FROM training_jobs WHERE sweep_id = ? AND state IN ('queued', 'leased')",
     )
@@ -378,8 +340,8 @@ pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Resul
     if job.kind != "train" {
         return Err(Error::invalid("job_id", "not a training job"));
     }
-    let upload = upload_dir(&c.config.data_dir, job.sweep_id, job.cell, job.lease_id);
-    for file in MODEL_FILES {
+    let upload = paths::upload_dir(&c.config.data_dir, job.sweep_id, job.cell, job.lease_id);
+    for file in paths::MODEL_FILES {
         if !upload.join(file).is_file() {
             return Err(Error::invalid(
                 "model",
@@ -387,7 +349,7 @@ pub async fn complete_training(c: &Coordinator, r: &v1::TrainingResult) -> Resul
             ));
         }
     }
-    let dest = model_dir(&c.config.data_dir, job.sweep_id, job.cell);
+    let dest = paths::model_dir(&c.config.data_dir, job.sweep_id, job.cell);
     if dest.exists() {
         std::fs::remove_dir_all(&dest).map_err(|e| Error::io(&dest, e))?;
     }
@@ -447,6 +409,29 @@ async fn mark_done(tx: &mut Transaction<'_, Sqlite>, job_id: u64, now: i64) -> R
     Ok(())
 }
 
+/// Queues the train jobs of `count` new cells of a sweep from cell `first`.
+pub async fn enqueue_training(
+    tx: &mut Transaction<'_, Sqlite>,
+    sweep_id: i64,
+    first: i64,
+    count: usize,
+) -> Result<()> {
+    let sql = format!(
+        "INSERT INTO training_jobs (sweep_id, cell, kind, state) VALUES {}",
+        value_rows(count, 4)
+    );
+    let mut q = sqlx::query(AssertSqlSafe(sql));
+    for i in 0..count as i64 {
+        q = q
+            .bind(sweep_id)
+            .bind(first + i)
+            .bind("train")
+            .bind("queued");
+    }
+    q.execute(&mut **tx).await?;
+    Ok(())
+}
+
 /// Queues (or re-queues, replacing the old result) the evaluation of a trained cell.
 pub async fn queue_evaluation(
     tx: &mut Transaction<'_, Sqlite>,
@@ -494,49 +479,85 @@ pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> R
 /// A failure report counts against the job's attempts.
 pub async fn report_failure(c: &Coordinator, r: &v1::TrainingFailure) -> Result<FailureOutcome> {
     let mut tx = c.db.write.begin().await?;
-    current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
-    let outcome = add_attempts(c, &mut tx, &[r.job_id as i64], &r.reason).await?;
+    let (_, job_id) = TRAINERS
+        .current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id)
+        .await?;
+    let attempts = add_attempts(c, &mut tx, &[job_id], &r.reason).await?;
     tx.commit().await?;
-    Ok(outcome.into_iter().next().unwrap_or(FailureOutcome {
-        job_failed: false,
-        attempts: 0,
-    }))
+    Ok(FailureOutcome::of(&attempts))
 }
 
-/// One failed attempt per job: back to the queue, or failed with the budget spent.
+/// One failed attempt per job (`lease::Fleet::add_attempts`); a sweep whose last open job
+/// failed is completed.
 pub async fn add_attempts(
     c: &Coordinator,
     tx: &mut Transaction<'_, Sqlite>,
     job_ids: &[i64],
     reason: &str,
-) -> Result<Vec<FailureOutcome>> {
-    let mut outcomes = Vec::with_capacity(job_ids.len());
-    for &job_id in job_ids {
-        let (state, attempts, sweep_id, cell): (String, i64, i64, i64) = sqlx::query_as(
-            "UPDATE training_jobs SET attempts = attempts + 1, last_error = ?, trainer_id = NULL, \
-             lease_expires_at = NULL, state = CASE WHEN attempts + 1 >= ? THEN 'failed' ELSE 'queued' END \
-             WHERE id = ? RETURNING state, attempts, sweep_id, cell",
-        )
-        .bind(reason)
-        .bind(c.config.max_attempts as i64)
-        .bind(job_id)
-        .fetch_one(&mut **tx)
+) -> Result<Vec<Attempt>> {
+    let attempts = TRAINERS
+        .add_attempts(tx, job_ids, reason, c.config.max_attempts)
         .await?;
-        if state == "failed" {
-            tracing::warn!(
-                sweep_id,
-                cell,
-                reason,
-                "training job failed after its last attempt"
-            );
-            finish_sweep_if_done(tx, sweep_id).await?;
-        }
-        outcomes.push(FailureOutcome {
-            job_failed: state == "failed",
-            attempts: attempts as u32,
-        });
+    for attempt in attempts.iter().filter(|a| a.failed) {
+        let (sweep_id, cell): (i64, i64) =
+            sqlx::query_as("SELECT sweep_id, cell FROM training_jobs WHERE id = ?")
+                .bind(attempt.job_id)
+                .fetch_one(&mut **tx)
+                .await?;
+        tracing::warn!(
+            sweep_id,
+            cell,
+            reason,
+            "training job failed after its last attempt"
+        );
+        finish_sweep_if_done(tx, sweep_id).await?;
     }
-    Ok(outcomes)
+    Ok(attempts)
+}
+
+/// Cells waiting for a cancelled dataset would wait forever: their train jobs are
+/// cancelled, and a sweep left with nothing else to run completes. (Their jobs can only be
+/// queued: cells are leased once their dataset is completed.)
+pub async fn cancel_waiting_on(tx: &mut Transaction<'_, Sqlite>, dataset: i64) -> Result<()> {
+    let mut sweeps: Vec<i64> = sqlx::query_scalar(
+        "UPDATE training_jobs SET state = 'cancelled', last_error = 'its dataset was cancelled' \
+         WHERE state = 'queued' AND kind = 'train' AND EXISTS (SELECT 1 FROM cells c \
+         WHERE c.sweep_id = training_jobs.sweep_id AND c.idx = training_jobs.cell AND c.dataset_id = ?) \
+         RETURNING sweep_id",
+    )
+    .bind(dataset)
+    .fetch_all(&mut **tx)
+    .await?;
+    sweeps.sort_unstable();
+    sweeps.dedup();
+    for sweep in sweeps {
+        finish_sweep_if_done(tx, sweep).await?;
+    }
+    Ok(())
+}
+
+/// Train jobs on `dataset_id` that have started (leased, done or failed): its data must not
+/// change under them.
+pub async fn cells_started_on(tx: &mut Transaction<'_, Sqlite>, dataset_id: i64) -> Result<i64> {
+    Ok(sqlx::query_scalar(
+        "SELECT COUNT(*) FROM training_jobs j JOIN cells c ON c.sweep_id = j.sweep_id AND c.idx = j.cell \
+         WHERE c.dataset_id = ? AND j.kind = 'train' AND j.state IN ('leased', 'done', 'failed')",
+    )
+    .bind(dataset_id)
+    .fetch_one(&mut **tx)
+    .await?)
+}
+
+/// Puts a sweep's failed jobs back in the queue with a fresh attempt budget; how many.
+pub async fn requeue_failed(tx: &mut Transaction<'_, Sqlite>, sweep_id: i64) -> Result<i64> {
+    Ok(sqlx::query(
+        "UPDATE training_jobs SET state = 'queued', attempts = 0, last_error = NULL, trainer_id = NULL, \
+         lease_expires_at = NULL, started_at = NULL, finished_at = NULL WHERE sweep_id = ? AND state = 'failed'",
+    )
+    .bind(sweep_id)
+    .execute(&mut **tx)
+    .await?
+    .rows_affected() as i64)
 }
 
 #[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]

@@ -1,10 +1,11 @@
 //! `/api/v1/datasets`: create, list, inspect, cancel, rerun failed jobs, change priority,
 //! and the sealed shards.
 
-use super::idempotency::{self, Claim};
 use super::{AppState, Page};
-use crate::dataset::{self, DatasetSpec, DatasetView, Rerun};
+use crate::dataset::{self, DatasetSpec, DatasetView};
 use crate::error::ErrorBody;
+use crate::idempotency::{self, Claim};
+use crate::lifecycle::{self, Cancellable, Rerun};
 use crate::shard::ShardView;
 use crate::{Error, Result, shard};
 use axum::Json;
@@ -165,7 +166,7 @@ async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl
 )]
 async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     let id = id(&raw, "dataset")?;
-    dataset::cancel(&c.db, id).await?;
+    lifecycle::cancel(&c.db, Cancellable::Dataset, id).await?;
     Ok(Json(dataset::view(&c.db, id).await?))
 }
 
@@ -192,7 +193,7 @@ async fn rerun_failed(
     Path(raw): Path<String>,
 ) -> Result<impl IntoResponse> {
     let id = id(&raw, "dataset")?;
-    Ok(Json(dataset::rerun_failed(&c, id).await?))
+    Ok(Json(lifecycle::rerun_dataset(&c, id).await?))
 }
 
 /// Changes the dataset's queue priority.
@@ -216,7 +217,7 @@ async fn set_priority(
 ) -> Result<impl IntoResponse> {
     let id = id(&raw, "dataset")?;
     let priority = super::parse_priority_request(&body)?;
-    dataset::set_priority(&c.db, id, priority).await?;
+    lifecycle::set_priority(&c.db, Cancellable::Dataset, id, priority).await?;
     Ok(Json(dataset::view(&c.db, id).await?))
 }
 

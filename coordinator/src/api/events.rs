@@ -20,7 +20,7 @@
 use super::AppState;
 use crate::Result;
 use crate::dataset;
-use crate::db::now_ms;
+use crate::store::now_ms;
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::header;
@@ -96,10 +96,7 @@ pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
             shards_total: v.progress.shards_total,
         })
         .collect();
-    let by_state: Vec<(String, i64, i64)> =
-        sqlx::query_as("SELECT state, COUNT(*), SUM(threads) FROM workers GROUP BY state")
-            .fetch_all(&c.db.read)
-            .await?;
+    let by_state = crate::lease::WORKERS.census(&c.db).await?;
     let count = |s: &str| by_state.iter().find(|(k, ..)| k == s);
     Ok(Snapshot {
         at_ms: now_ms(),

@@ -16,11 +16,11 @@ mod dashboard;
 mod dataset_views;
 mod datasets;
 mod events;
-mod idempotency;
 mod sweeps;
 mod tables;
 mod workers;
 
+use crate::idempotency::IDEMPOTENCY_KEY;
 use crate::{Coordinator, Error, auth};
 use axum::Router;
 use axum::body::Body;
@@ -371,8 +371,6 @@ pub fn idempotency_key(headers: &HeaderMap) -> crate::Result<Option<String>> {
     }
     Ok(Some(String::from_utf8_lossy(bytes).into_owned()))
 }
-
-pub const IDEMPOTENCY_KEY: &str = "Idempotency-Key";
 
 /// A JSON body of a small mutating call such as `{"priority": 3}`, parsed as an object.
 pub fn json_object(body: &[u8]) -> crate::Result<serde_json::Map<String, serde_json::Value>> {

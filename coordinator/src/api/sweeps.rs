@@ -2,10 +2,10 @@
 //! cells with their epoch histories, and the trained models.
 
 use super::datasets::id;
-use super::idempotency::{self, Claim};
 use super::{AppState, Page};
-use crate::dataset::Rerun;
 use crate::error::ErrorBody;
+use crate::idempotency::{self, Claim};
+use crate::lifecycle::{self, Cancellable, Rerun};
 use crate::sweep::{self, CellDetail, CellView, SweepSpec, SweepView};
 use crate::{Error, Result};
 use axum::Json;
@@ -145,7 +145,7 @@ async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl
 )]
 async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     let id = id(&raw, "sweep")?;
-    sweep::cancel(&c.db, id).await?;
+    lifecycle::cancel(&c.db, Cancellable::Sweep, id).await?;
     Ok(Json(sweep::view(&c.db, id).await?))
 }
 
@@ -168,7 +168,7 @@ async fn rerun_failed(
     Path(raw): Path<String>,
 ) -> Result<impl IntoResponse> {
     let id = id(&raw, "sweep")?;
-    Ok(Json(sweep::rerun_failed(&c.db, id).await?))
+    Ok(Json(lifecycle::rerun_sweep(&c.db, id).await?))
 }
 
 /// Changes the sweep's training-queue priority.
@@ -192,7 +192,7 @@ async fn set_priority(
 ) -> Result<impl IntoResponse> {
     let id = id(&raw, "sweep")?;
     let priority = super::parse_priority_request(&body)?;
-    sweep::set_priority(&c.db, id, priority).await?;
+    lifecycle::set_priority(&c.db, Cancellable::Sweep, id, priority).await?;
     Ok(Json(sweep::view(&c.db, id).await?))
 }
 

@@ -5,10 +5,12 @@
 //! same key with a different request is a 409 naming the header. Records live in SQLite
 //! (`idempotency_keys`), so they survive restarts.
 
-use super::IDEMPOTENCY_KEY;
-use crate::db::now_ms;
+use crate::store::now_ms;
 use crate::{Error, Result};
 use sqlx::{Sqlite, SqlitePool, Transaction};
+
+/// The header that names a creating request.
+pub const IDEMPOTENCY_KEY: &str = "Idempotency-Key";
 
 /// Where a creating request stands: a retry of one that already created its resource, or a
 /// fresh one with the transaction to create it in.
