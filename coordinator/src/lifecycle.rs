@@ -80,6 +80,28 @@ pub async fn cancel(db: &Db, what: Cancellable, id: i64) -> Result<()> {
     Ok(())
 }
 
+/// A rerun's precondition: the dataset or sweep exists (404) and was not cancelled (409).
+async fn refuse_if_cancelled(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    what: Cancellable,
+    id: i64,
+) -> Result<()> {
+    let (noun, table) = what.names();
+    let state: Option<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+        "SELECT state FROM {table} WHERE id = ?"
+    )))
+    .bind(id)
+    .fetch_optional(&mut **tx)
+    .await?;
+    match state.as_deref() {
+        None => Err(Error::NotFound(format!("{noun} {id}"))),
+        Some("cancelled") => Err(Error::Conflict(format!(
+            "{noun} {id} was cancelled; its jobs do not run again"
+        ))),
+        Some(_) => Ok(()),
+    }
+}
+
 /// What a rerun of failed work put back in the queue.
 #[derive(Debug, Clone, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
 pub struct Rerun {
@@ -102,19 +124,7 @@ pub struct Rerun {
 /// under it.
 pub async fn rerun_dataset(c: &Coordinator, id: i64) -> Result<Rerun> {
     let mut tx = c.db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM datasets WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("dataset {id}"))),
-        Some("cancelled") => {
-            return Err(Error::Conflict(format!(
-                "dataset {id} was cancelled; its jobs do not run again"
-            )));
-        }
-        Some(_) => {}
-    }
+    refuse_if_cancelled(&mut tx, Cancellable::Dataset, id).await?;
     let jobs = solver_queue::failed_jobs(&mut tx, id).await?;
     if jobs.is_empty() {
         return Ok(Rerun::default());
@@ -172,19 +182,7 @@ pub async fn rerun_dataset(c: &Coordinator, id: i64) -> Result<Rerun> {
 /// a cancelled sweep.
 pub async fn rerun_sweep(db: &Db, id: i64) -> Result<Rerun> {
     let mut tx = db.write.begin().await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM sweeps WHERE id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
-    match state.as_deref() {
-        None => return Err(Error::NotFound(format!("sweep {id}"))),
-        Some("cancelled") => {
-            return Err(Error::Conflict(format!(
-                "sweep {id} was cancelled; its jobs do not run again"
-            )));
-        }
-        Some(_) => {}
-    }
+    refuse_if_cancelled(&mut tx, Cancellable::Sweep, id).await?;
     let requeued = training_queue::requeue_failed(&mut tx, id).await?;
     if requeued > 0 {
         sqlx::query("UPDATE sweeps SET state = 'running', finished_at = NULL WHERE id = ?")

@@ -45,15 +45,16 @@ mod tests {
     use fleet_types::evaluation::law::ControlLaw;
     use worker::dynamics::State;
 
+    /// Scalers fitted on a spread of states and controls.
     fn preprocessing() -> Preprocessing {
-        Preprocessing {
-            input_mean: [0.3, -0.1, 0.5, 0.2, 0.01],
-            input_std: [5.0, 2.0, 5.0, 2.5, 0.4],
-            target_mean: [4.0, 0.2],
-            target_std: [2.0, 8.0],
-            target_min: [-1.9, -4.0],
-            target_max: [2.6, 4.1],
-        }
+        let rows = 50;
+        let inputs: Vec<f32> = (0..rows * INPUTS)
+            .map(|i| (0.37 * i as f32).sin() * 5.0)
+            .collect();
+        let targets: Vec<f32> = (0..rows * OUTPUTS)
+            .map(|i| 4.0 + (0.23 * i as f32).cos() * 3.0)
+            .collect();
+        Preprocessing::fit(&inputs, &targets, &(0..rows as u32).collect::<Vec<_>>()).unwrap()
     }
 
     #[test]

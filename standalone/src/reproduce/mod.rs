@@ -342,10 +342,10 @@ fn network(
 ) -> Result<(NetworkFacts, Measured)> {
     // The stored report is the trainer's with its history moved to cell_epochs.
     let mut value: Value = serde_json::from_str(report_json)
-        .map_err(|e| Error::Internal(format!("stored training report: {e}")))?;
+        .map_err(|e| Error::internal(format!("stored training report: {e}")))?;
     value["history"] = json!([]);
     let report: TrainingReport = serde_json::from_value(value)
-        .map_err(|e| Error::Internal(format!("stored training report: {e}")))?;
+        .map_err(|e| Error::internal(format!("stored training report: {e}")))?;
     let pre = &report.preprocessing;
     let target_range = [0, 1].map(|c| pre.target_std[c] * (pre.target_max[c] - pre.target_min[c]));
     let lr_curve = match &report.lr_finder {

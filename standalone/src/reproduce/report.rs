@@ -143,7 +143,7 @@ impl Report {
         };
         put("report.md", self.to_markdown())?;
         let json =
-            serde_json::to_string_pretty(self).map_err(|e| Error::Internal(e.to_string()))?;
+            serde_json::to_string_pretty(self).map_err(|e| Error::internal(e.to_string()))?;
         put("report.json", json + "\n")?;
         for table in PaperTable::ALL {
             let mut csv = String::from(
