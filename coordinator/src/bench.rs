@@ -7,7 +7,8 @@
 //! where hovering in place for T seconds solves the problem exactly.
 
 use crate::config::Config;
-use crate::dataset::{self, DatasetSpec};
+use crate::dataset;
+use crate::spec::{Body, DatasetSpec};
 use crate::{Coordinator, Error, Result};
 use clap::Args;
 use fleet_proto::v1::{
@@ -60,7 +61,7 @@ pub async fn run(args: BenchArgs) -> Result<()> {
     };
     let mut served = crate::InProcess::start(config, std::future::pending()).await?;
     let (c, addresses) = (served.coordinator.clone(), served.addresses);
-    let spec = DatasetSpec::from_json(
+    let spec = Body::<DatasetSpec>::parse(
         serde_json::json!({
             "objective": "qoc", "trajectories": args.trajectories, "nodes": args.nodes, "seed": 1,
             "job_size": args.job_size, "shard_size": args.shard_size,
@@ -68,8 +69,9 @@ pub async fn run(args: BenchArgs) -> Result<()> {
         })
         .to_string()
         .as_bytes(),
-        u64::MAX,
-    )?;
+        &u64::MAX,
+    )?
+    .spec;
     let created = Instant::now();
     let dataset_id = dataset::create(&c.db, &spec).await?;
     println!(

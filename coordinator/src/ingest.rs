@@ -4,9 +4,9 @@
 //! transaction. Throughput then grows with load instead of paying an fsync and a commit
 //! per submission.
 
-use crate::dataset::DatasetSpec;
 use crate::db::{count_down_shard, now_ms, value_rows};
 use crate::shard::{self, StagingFiles};
+use crate::spec::DatasetSpec;
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1::{self, SolveStatus};
 use sqlx::AssertSqlSafe;

@@ -19,6 +19,7 @@ pub mod metrics;
 pub mod preset;
 pub mod queue;
 pub mod shard;
+pub mod spec;
 pub mod sweep;
 pub mod tables;
 pub mod training_queue;
@@ -26,8 +27,8 @@ pub mod training_queue;
 pub use config::Config;
 pub use error::{Error, Result};
 
-use dataset::DatasetSpec;
 use db::Db;
+use spec::DatasetSpec;
 use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -82,7 +83,7 @@ impl Coordinator {
             .fetch_optional(&self.db.read)
             .await?;
         let text = text.ok_or_else(|| Error::NotFound(format!("dataset {dataset_id}")))?;
-        let spec = Arc::new(dataset::stored_spec(&text)?);
+        let spec = Arc::new(spec::from_stored::<DatasetSpec>(&text)?);
         self.specs
             .write()
             .expect("spec cache lock")

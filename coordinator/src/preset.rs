@@ -8,7 +8,8 @@ use serde_json::{Map, Value, json};
 
 pub const NAMES: [&str; 2] = ["demo", "paper"];
 
-fn dataset(name: &str) -> Option<Value> {
+/// The fields of the named dataset preset.
+pub fn dataset(name: &str) -> Option<Value> {
     Some(match name {
         // Hundreds of trajectories: enough for the networks to beat a constant predictor
         // clearly and for Algorithm 1 to have test trajectories, in seconds per dataset.
@@ -18,7 +19,8 @@ fn dataset(name: &str) -> Option<Value> {
     })
 }
 
-fn sweep(name: &str) -> Option<Value> {
+/// The fields of the named sweep preset.
+pub fn sweep(name: &str) -> Option<Value> {
     Some(match name {
         "demo" => json!({
             "name": "demo",
@@ -52,18 +54,12 @@ fn merge(base: &mut Map<String, Value>, override_: Map<String, Value>) {
     }
 }
 
-/// Expands a `"preset"` in a request body, or returns the body unchanged without one.
-fn expand(body: &[u8], preset: fn(&str) -> Option<Value>) -> Result<Vec<u8>> {
-    let Ok(Value::Object(mut fields)) = serde_json::from_slice::<Value>(body) else {
-        // Malformed bodies are left to the spec parser, which names the problem.
-        return Ok(body.to_vec());
-    };
-    let Some(name) = fields.remove("preset") else {
-        return Ok(body.to_vec());
-    };
-    let name = name
-        .as_str()
-        .ok_or_else(|| Error::invalid("preset", "expected a string"))?;
+/// The named preset's fields with `fields` merged over them.
+pub fn expand(
+    name: &str,
+    preset: fn(&str) -> Option<Value>,
+    fields: Map<String, Value>,
+) -> Result<Map<String, Value>> {
     let Some(Value::Object(mut base)) = preset(name) else {
         return Err(Error::invalid(
             "preset",
@@ -71,54 +67,38 @@ fn expand(body: &[u8], preset: fn(&str) -> Option<Value>) -> Result<Vec<u8>> {
         ));
     };
     merge(&mut base, fields);
-    Ok(Value::Object(base).to_string().into_bytes())
-}
-
-pub fn expand_dataset(body: &[u8]) -> Result<Vec<u8>> {
-    expand(body, dataset)
-}
-
-pub fn expand_sweep(body: &[u8]) -> Result<Vec<u8>> {
-    expand(body, sweep)
+    Ok(base)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::DatasetSpec;
-    use crate::sweep::SweepSpec;
+    use crate::spec::{Body, DatasetSpec, SweepSpec};
+
+    fn dataset(body: &str) -> crate::Result<DatasetSpec> {
+        Body::parse(body.as_bytes(), &u64::MAX).map(|b| b.spec)
+    }
+
+    fn sweep(body: &str) -> crate::Result<SweepSpec> {
+        Body::parse(body.as_bytes(), &()).map(|b| b.spec)
+    }
 
     #[test]
     fn presets_expand_to_valid_specs_and_fields_override_them() {
         for name in NAMES {
-            let body =
-                expand_dataset(format!(r#"{{"preset":"{name}","objective":"toc"}}"#).as_bytes())
-                    .unwrap();
-            let spec = DatasetSpec::from_json(&body, u64::MAX).unwrap();
+            let spec = dataset(&format!(r#"{{"preset":"{name}","objective":"toc"}}"#)).unwrap();
             assert_eq!(spec.nodes, 30);
-            let body =
-                expand_sweep(format!(r#"{{"preset":"{name}","datasets":[1,2]}}"#).as_bytes())
-                    .unwrap();
-            SweepSpec::from_json(&body).unwrap();
+            sweep(&format!(r#"{{"preset":"{name}","datasets":[1,2]}}"#)).unwrap();
         }
-        let paper = expand_sweep(br#"{"preset":"paper","datasets":[1,2]}"#).unwrap();
-        let paper = SweepSpec::from_json(&paper).unwrap();
+        let paper = sweep(r#"{"preset":"paper","datasets":[1,2]}"#).unwrap();
         assert_eq!(
             paper.cells().len(),
             2 * 5 * 10 * 2,
             "the paper's grid, per objective"
         );
-        let body =
-            expand_dataset(br#"{"preset":"paper","objective":"qoc","trajectories":7}"#).unwrap();
-        assert_eq!(
-            DatasetSpec::from_json(&body, u64::MAX)
-                .unwrap()
-                .trajectories,
-            7
-        );
-        let body =
-            expand_sweep(br#"{"preset":"demo","datasets":[1],"grid":{"units":[8]}}"#).unwrap();
-        let spec = SweepSpec::from_json(&body).unwrap();
+        let spec = dataset(r#"{"preset":"paper","objective":"qoc","trajectories":7}"#).unwrap();
+        assert_eq!(spec.trajectories, 7);
+        let spec = sweep(r#"{"preset":"demo","datasets":[1],"grid":{"units":[8]}}"#).unwrap();
         assert_eq!(spec.grid.units, vec![8]);
         assert_eq!(
             spec.grid.layers,
@@ -129,13 +109,14 @@ mod tests {
 
     #[test]
     fn an_unknown_preset_names_the_field() {
-        match expand_dataset(br#"{"preset":"huge","objective":"qoc"}"#) {
-            Err(Error::Invalid { field, .. }) => assert_eq!(field, "preset"),
-            other => panic!("{other:?}"),
-        }
-        match expand_sweep(br#"{"preset":3}"#) {
-            Err(Error::Invalid { field, .. }) => assert_eq!(field, "preset"),
-            other => panic!("{other:?}"),
+        for result in [
+            dataset(r#"{"preset":"huge","objective":"qoc"}"#).map(drop),
+            sweep(r#"{"preset":3}"#).map(drop),
+        ] {
+            match result {
+                Err(Error::Invalid { field, .. }) => assert_eq!(field, "preset"),
+                other => panic!("{other:?}"),
+            }
         }
     }
 }

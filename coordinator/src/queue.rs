@@ -9,7 +9,6 @@ use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
-use worker::ocp::Objective;
 
 /// Cap on jobs per lease call, whatever the worker registered.
 pub const MAX_JOBS_PER_LEASE: u32 = 64;
@@ -121,10 +120,7 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
             job_id: job_id as u64,
             lease_id: lease_id as u64,
             dataset_id: dataset_id as u64,
-            objective: match spec.objective {
-                Objective::Qoc => v1::Objective::Qoc,
-                Objective::Toc => v1::Objective::Toc,
-            } as i32,
+            objective: v1::Objective::from(spec.objective) as i32,
             nodes: spec.nodes,
             target: spec.target.to_vec(),
             initial_states: states

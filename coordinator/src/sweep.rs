@@ -2,349 +2,20 @@
 //! activation), each cell trained by a trainer and then evaluated.
 
 use crate::db::{Db, now_ms, value_rows};
+use crate::spec::sweep::{Grid, Training};
+use crate::spec::{self, SweepSpec};
 use crate::{Error, Result};
-use fleet_types::cell::CellSettings;
-use fleet_types::dataset::SplitSpec;
-use fleet_types::evaluation::EvaluationSettings;
-use fleet_types::lr_finder::LrFinderSettings;
-use fleet_types::mlp::{Activation, MlpSpec};
-use fleet_types::training::{LearningRate, TrainSettings};
 use serde::{Deserialize, Serialize};
-use serde_json::{Map, Value, json};
+use serde_json::{Value, json};
 use sqlx::AssertSqlSafe;
 use std::collections::HashMap;
-
-/// The paper's largest network is 1000 units × 10 layers; a little headroom, no more, so a
-/// typo cannot queue a network that no trainer can hold.
-pub const MAX_UNITS: u64 = 4096;
-pub const MAX_LAYERS: u64 = 32;
-/// More cells than the paper's full grid (5 × 10 × 2 per objective) by a wide margin.
-pub const MAX_CELLS: usize = 2000;
-const MAX_NAME_LEN: usize = 200;
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Grid {
-    pub units: Vec<usize>,
-    pub layers: Vec<usize>,
-    pub activations: Vec<Activation>,
-}
-
-/// A validated sweep request, every default filled in.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SweepSpec {
-    pub name: String,
-    pub datasets: Vec<i64>,
-    pub grid: Grid,
-    pub settings: CellSettings,
-}
-
-/// One cell of the grid, in the order cells are numbered: dataset-major, then units,
-/// layers, activation.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CellKey {
-    pub dataset_id: i64,
-    pub spec: MlpSpec,
-}
-
-impl SweepSpec {
-    /// Parses and validates a JSON request body; the error names the first bad field.
-    pub fn from_json(body: &[u8]) -> Result<Self> {
-        let value: Value = serde_json::from_slice(body)
-            .map_err(|e| Error::invalid("body", format!("not valid JSON: {e}")))?;
-        let Value::Object(fields) = value else {
-            return Err(Error::invalid("body", "expected a JSON object"));
-        };
-        known_fields(
-            &fields,
-            "",
-            &["name", "datasets", "grid", "training", "evaluation"],
-        )?;
-        let name = match fields.get("name") {
-            None => String::new(),
-            Some(Value::String(s)) if s.len() <= MAX_NAME_LEN => s.clone(),
-            Some(_) => {
-                return Err(Error::invalid(
-                    "name",
-                    format!("expected a string of at most {MAX_NAME_LEN} bytes"),
-                ));
-            }
-        };
-        let datasets = distinct_list(&fields, "datasets", |v, field| {
-            v.as_i64()
-                .filter(|&id| id > 0)
-                .ok_or_else(|| Error::invalid(field, format!("expected a dataset id, got {v}")))
-        })?;
-        if let Some(i) = (1..datasets.len()).find(|&i| datasets[..i].contains(&datasets[i])) {
-            return Err(Error::invalid(
-                format!("datasets[{i}]"),
-                format!("dataset {} is listed twice", datasets[i]),
-            ));
-        }
-        let grid = match fields.get("grid") {
-            Some(Value::Object(grid)) => parse_grid(grid)?,
-            Some(_) => return Err(Error::invalid("grid", "expected an object")),
-            None => return Err(Error::invalid("grid", "missing")),
-        };
-        let cells = datasets.len() * grid.units.len() * grid.layers.len() * grid.activations.len();
-        if cells > MAX_CELLS {
-            return Err(Error::invalid(
-                "grid",
-                format!("{cells} cells is more than the {MAX_CELLS} a sweep may have"),
-            ));
-        }
-        let mut settings = match fields.get("training") {
-            None => parse_training(&Map::new())?,
-            Some(Value::Object(t)) => parse_training(t)?,
-            Some(_) => return Err(Error::invalid("training", "expected an object")),
-        };
-        settings.evaluation = match fields.get("evaluation") {
-            None => EvaluationSettings::default(),
-            Some(Value::Object(e)) => parse_evaluation(e)?,
-            Some(_) => return Err(Error::invalid("evaluation", "expected an object")),
-        };
-        Ok(Self {
-            name,
-            datasets,
-            grid,
-            settings,
-        })
-    }
-
-    /// The same JSON shape the API accepts, with defaults made explicit.
-    pub fn to_json(&self) -> Value {
-        let t = &self.settings.training;
-        json!({
-            "name": self.name,
-            "datasets": self.datasets,
-            "grid": self.grid,
-            "training": {
-                "batch_size": t.batch_size,
-                "max_epochs": t.max_epochs,
-                "early_stopping_patience": t.early_stopping_patience,
-                "plateau_patience": t.plateau_patience,
-                "plateau_factor": t.plateau_factor,
-                "plateau_min_delta": t.plateau_min_delta,
-                "early_stopping_min_delta": t.early_stopping_min_delta,
-                "learning_rate": match t.learning_rate {
-                    LearningRate::Fixed(lr) => json!(lr),
-                    LearningRate::Find(_) => json!("find"),
-                },
-                "seed": t.seed,
-                "split_seed": self.settings.split.seed,
-                "test_fraction": self.settings.split.test_fraction,
-                "validation_fraction": self.settings.split.validation_fraction,
-            },
-            "evaluation": {
-                "trajectories": self.settings.evaluation.trajectories,
-                "horizon_s": self.settings.evaluation.stability.horizon,
-            },
-        })
-    }
-
-    /// Every cell, numbered by position in this list.
-    pub fn cells(&self) -> Vec<CellKey> {
-        let mut cells = Vec::new();
-        for &dataset_id in &self.datasets {
-            for &units in &self.grid.units {
-                for &layers in &self.grid.layers {
-                    for &activation in &self.grid.activations {
-                        cells.push(CellKey {
-                            dataset_id,
-                            spec: MlpSpec {
-                                units,
-                                layers,
-                                activation,
-                            },
-                        });
-                    }
-                }
-            }
-        }
-        cells
-    }
-}
-
-fn known_fields(fields: &Map<String, Value>, prefix: &str, known: &[&str]) -> Result<()> {
-    match fields.keys().find(|k| !known.contains(&k.as_str())) {
-        Some(unknown) => Err(Error::invalid(
-            format!("{prefix}{unknown}"),
-            "unknown field",
-        )),
-        None => Ok(()),
-    }
-}
-
-/// A non-empty list of distinct items.
-fn distinct_list<T: PartialEq>(
-    fields: &Map<String, Value>,
-    name: &str,
-    item: impl Fn(&Value, String) -> Result<T>,
-) -> Result<Vec<T>> {
-    let Some(value) = fields.get(name) else {
-        return Err(Error::invalid(name, "missing"));
-    };
-    let Some(values) = value.as_array().filter(|a| !a.is_empty()) else {
-        return Err(Error::invalid(name, "expected a non-empty list"));
-    };
-    let mut items: Vec<T> = Vec::with_capacity(values.len());
-    for (i, v) in values.iter().enumerate() {
-        let parsed = item(v, format!("{name}[{i}]"))?;
-        if items.contains(&parsed) {
-            return Err(Error::invalid(format!("{name}[{i}]"), "listed twice"));
-        }
-        items.push(parsed);
-    }
-    Ok(items)
-}
-
-fn bounded(v: &Value, field: String, max: u64) -> Result<usize> {
-    match v.as_u64() {
-        Some(n) if (1..=max).contains(&n) => Ok(n as usize),
-        _ => Err(Error::invalid(
-            field,
-            format!("expected an integer in 1..={max}, got {v}"),
-        )),
-    }
-}
-
-fn parse_grid(grid: &Map<String, Value>) -> Result<Grid> {
-    known_fields(grid, "grid.", &["units", "layers", "activations"])?;
-    let prefixed = |e: Error| match e {
-        Error::Invalid { field, reason } => Error::invalid(format!("grid.{field}"), reason),
-        other => other,
-    };
-    let units = distinct_list(grid, "units", |v, f| bounded(v, f, MAX_UNITS)).map_err(prefixed)?;
-    let layers =
-        distinct_list(grid, "layers", |v, f| bounded(v, f, MAX_LAYERS)).map_err(prefixed)?;
-    let activations = distinct_list(grid, "activations", |v, f| match v.as_str() {
-        Some(s) => s
-            .parse::<Activation>()
-            .map_err(|e| Error::invalid(f, e.to_string())),
-        None => Err(Error::invalid(f, "expected \"relu\" or \"softplus\"")),
-    })
-    .map_err(prefixed)?;
-    Ok(Grid {
-        units,
-        layers,
-        activations,
-    })
-}
-
-/// The paper's training settings unless overridden, field by field.
-fn parse_training(t: &Map<String, Value>) -> Result<CellSettings> {
-    const KNOWN: [&str; 12] = [
-        "batch_size",
-        "max_epochs",
-        "early_stopping_patience",
-        "plateau_patience",
-        "plateau_factor",
-        "plateau_min_delta",
-        "early_stopping_min_delta",
-        "learning_rate",
-        "seed",
-        "split_seed",
-        "test_fraction",
-        "validation_fraction",
-    ];
-    known_fields(t, "training.", &KNOWN)?;
-    let mut training = TrainSettings::default();
-    let mut split = SplitSpec::default();
-    let count = |name: &str, default: usize, max: u64| -> Result<usize> {
-        t.get(name)
-            .map_or(Ok(default), |v| bounded(v, format!("training.{name}"), max))
-    };
-    let fraction = |name: &str, default: f64| -> Result<f64> {
-        t.get(name).map_or(Ok(default), |v| {
-            v.as_f64()
-                .ok_or_else(|| Error::invalid(format!("training.{name}"), "expected a number"))
-        })
-    };
-    let seed = |name: &str| -> Result<u64> {
-        t.get(name).map_or(Ok(0), |v| {
-            v.as_u64().ok_or_else(|| {
-                Error::invalid(
-                    format!("training.{name}"),
-                    format!("expected a non-negative integer, got {v}"),
-                )
-            })
-        })
-    };
-    training.batch_size = count("batch_size", training.batch_size, 1 << 20)?;
-    training.max_epochs = count("max_epochs", training.max_epochs, 10_000)?;
-    training.early_stopping_patience = count(
-        "early_stopping_patience",
-        training.early_stopping_patience,
-        1000,
-    )?;
-    training.plateau_patience = count("plateau_patience", training.plateau_patience, 1000)?;
-    training.plateau_factor = fraction("plateau_factor", training.plateau_factor)?;
-    training.plateau_min_delta = fraction("plateau_min_delta", training.plateau_min_delta)?;
-    training.early_stopping_min_delta = fraction(
-        "early_stopping_min_delta",
-        training.early_stopping_min_delta,
-    )?;
-    training.learning_rate = match t.get("learning_rate") {
-        None => training.learning_rate,
-        Some(Value::String(s)) if s == "find" => LearningRate::Find(LrFinderSettings::default()),
-        Some(v) => LearningRate::Fixed(v.as_f64().ok_or_else(|| {
-            Error::invalid(
-                "training.learning_rate",
-                format!("expected a number or \"find\", got {v}"),
-            )
-        })?),
-    };
-    training.seed = seed("seed")?;
-    split.seed = seed("split_seed")?;
-    split.test_fraction = fraction("test_fraction", split.test_fraction)?;
-    split.validation_fraction = fraction("validation_fraction", split.validation_fraction)?;
-    let named = |e: fleet_types::Error| match e {
-        fleet_types::Error::Setting { field, reason } => {
-            Error::invalid(format!("training.{field}"), reason)
-        }
-        other => Error::invalid("training", other.to_string()),
-    };
-    training.validate().map_err(named)?;
-    split.validate().map_err(named)?;
-    Ok(CellSettings {
-        training,
-        split,
-        evaluation: EvaluationSettings::default(),
-    })
-}
-
-/// Algorithm 1's N and the stability horizon; the rest keeps the paper's protocol.
-fn parse_evaluation(e: &Map<String, Value>) -> Result<EvaluationSettings> {
-    known_fields(e, "evaluation.", &["trajectories", "horizon_s"])?;
-    let mut settings = EvaluationSettings::default();
-    if let Some(v) = e.get("trajectories") {
-        settings.trajectories = bounded(v, "evaluation.trajectories".into(), 100_000)?;
-    }
-    if let Some(v) = e.get("horizon_s") {
-        settings.stability.horizon =
-            v.as_f64()
-                .filter(|h| *h > 0.0 && *h <= 3600.0)
-                .ok_or_else(|| {
-                    Error::invalid(
-                        "evaluation.horizon_s",
-                        format!("expected a number of seconds in (0, 3600], got {v}"),
-                    )
-                })?;
-    }
-    Ok(settings)
-}
-
-/// Parses a spec stored by [`create`]; it was validated then, so any error is corruption.
-pub fn stored_spec(text: &str) -> Result<SweepSpec> {
-    SweepSpec::from_json(text.as_bytes())
-        .map_err(|e| Error::Internal(format!("stored sweep spec is unreadable: {e}")))
-}
 
 /// The oldest sweep (not cancelled) stored with exactly this spec (see `dataset::find`).
 pub async fn find(db: &Db, spec: &SweepSpec) -> Result<Option<i64>> {
     Ok(sqlx::query_scalar(
         "SELECT id FROM sweeps WHERE spec = ? AND state != 'cancelled' ORDER BY id LIMIT 1",
     )
-    .bind(spec.to_json().to_string())
+    .bind(spec::stored(spec)?)
     .fetch_optional(&db.read)
     .await?)
 }
@@ -390,7 +61,7 @@ pub async fn create_in(
         "INSERT INTO sweeps (name, spec, state, created_at, priority) VALUES (?, ?, 'running', ?, ?) RETURNING id",
     )
     .bind(&spec.name)
-    .bind(spec.to_json().to_string())
+    .bind(spec::stored(spec)?)
     .bind(now_ms())
     .bind(priority)
     .fetch_one(&mut **tx)
@@ -464,10 +135,8 @@ pub struct SweepView {
     pub created_at: i64,
     pub finished_at: Option<i64>,
     pub datasets: Vec<i64>,
-    #[schema(value_type = Object)]
-    pub grid: Value,
-    #[schema(value_type = Object)]
-    pub training: Value,
+    pub grid: Grid,
+    pub training: Training,
     pub cells: CellCounts,
     /// Lowest test MAE so far, per dataset and activation.
     pub best: Vec<BestCell>,
@@ -572,8 +241,7 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<SweepView>>
     }
     rows.into_iter()
         .map(|row| {
-            let spec: Value =
-                serde_json::from_str(&row.spec).map_err(|e| Error::Internal(e.to_string()))?;
+            let spec: SweepSpec = spec::from_stored(&row.spec)?;
             Ok(SweepView {
                 id: row.id,
                 name: row.name,
@@ -581,10 +249,9 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<SweepView>>
                 priority: row.priority,
                 created_at: row.created_at,
                 finished_at: row.finished_at,
-                datasets: serde_json::from_value(spec["datasets"].clone())
-                    .map_err(|e| Error::Internal(e.to_string()))?,
-                grid: spec["grid"].clone(),
-                training: spec["training"].clone(),
+                datasets: spec.datasets,
+                grid: spec.grid,
+                training: spec.training,
                 cells: counts.remove(&row.id).unwrap_or_default(),
                 best: best.remove(&row.id).unwrap_or_default(),
             })
@@ -905,113 +572,5 @@ pub async fn model_file(
             "model of cell {cell} of sweep {sweep_id} (not trained yet)"
         ))),
         None => Err(Error::NotFound(format!("cell {cell} of sweep {sweep_id}"))),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn field_of(body: &str) -> String {
-        match SweepSpec::from_json(body.as_bytes()) {
-            Err(Error::Invalid { field, .. }) => field,
-            other => panic!("{body}: expected a field error, got {other:?}"),
-        }
-    }
-
-    const GRID: &str =
-        r#""grid":{"units":[32,64],"layers":[1,2],"activations":["relu","softplus"]}"#;
-
-    #[test]
-    fn defaults_fill_a_minimal_spec_and_round_trip() {
-        let spec =
-            SweepSpec::from_json(format!(r#"{{"datasets":[1,2],{GRID}}}"#).as_bytes()).unwrap();
-        assert_eq!(spec.settings.training, TrainSettings::default());
-        assert_eq!(spec.settings.split, SplitSpec::default());
-        let cells = spec.cells();
-        assert_eq!(cells.len(), 16);
-        assert_eq!(cells[0].dataset_id, 1);
-        assert_eq!(cells[8].dataset_id, 2);
-        assert_eq!(cells[1].spec.activation, Activation::Softplus);
-        let again = SweepSpec::from_json(spec.to_json().to_string().as_bytes()).unwrap();
-        assert_eq!(again, spec);
-        let fixed = SweepSpec::from_json(
-            format!(
-                r#"{{"datasets":[1],{GRID},"training":{{"learning_rate":0.001,"max_epochs":3}}}}"#
-            )
-            .as_bytes(),
-        )
-        .unwrap();
-        assert_eq!(
-            fixed.settings.training.learning_rate,
-            LearningRate::Fixed(0.001)
-        );
-        assert_eq!(
-            SweepSpec::from_json(fixed.to_json().to_string().as_bytes()).unwrap(),
-            fixed
-        );
-    }
-
-    #[test]
-    fn bad_specs_name_their_field() {
-        assert_eq!(field_of(&format!(r#"{{{GRID}}}"#)), "datasets");
-        assert_eq!(
-            field_of(&format!(r#"{{"datasets":[],{GRID}}}"#)),
-            "datasets"
-        );
-        assert_eq!(
-            field_of(&format!(r#"{{"datasets":[1,1],{GRID}}}"#)),
-            "datasets[1]"
-        );
-        assert_eq!(
-            field_of(&format!(r#"{{"datasets":["a"],{GRID}}}"#)),
-            "datasets[0]"
-        );
-        assert_eq!(field_of(r#"{"datasets":[1]}"#), "grid");
-        assert_eq!(
-            field_of(
-                r#"{"datasets":[1],"grid":{"units":[0],"layers":[1],"activations":["relu"]}}"#
-            ),
-            "grid.units[0]"
-        );
-        assert_eq!(
-            field_of(
-                r#"{"datasets":[1],"grid":{"units":[5],"layers":[99],"activations":["relu"]}}"#
-            ),
-            "grid.layers[0]"
-        );
-        assert_eq!(
-            field_of(
-                r#"{"datasets":[1],"grid":{"units":[5],"layers":[1],"activations":["tanh"]}}"#
-            ),
-            "grid.activations[0]"
-        );
-        assert_eq!(
-            field_of(r#"{"datasets":[1],"grid":{"units":[5],"layers":[1]}}"#),
-            "grid.activations"
-        );
-        assert_eq!(
-            field_of(
-                r#"{"datasets":[1],"grid":{"units":[5],"layers":[1],"activations":["relu"],"x":1}}"#
-            ),
-            "grid.x"
-        );
-        let t = |training: &str| {
-            field_of(&format!(
-                r#"{{"datasets":[1],{GRID},"training":{training}}}"#
-            ))
-        };
-        assert_eq!(t(r#"{"batch_size":0}"#), "training.batch_size");
-        assert_eq!(t(r#"{"learning_rate":-1}"#), "training.learning_rate");
-        assert_eq!(t(r#"{"learning_rate":"fast"}"#), "training.learning_rate");
-        assert_eq!(t(r#"{"plateau_factor":2}"#), "training.plateau_factor");
-        assert_eq!(t(r#"{"test_fraction":1.5}"#), "training.test_fraction");
-        assert_eq!(t(r#"{"epochs":5}"#), "training.epochs");
-        assert_eq!(t("3"), "training");
-        assert_eq!(
-            field_of(&format!(r#"{{"datasets":[1],{GRID},"colour":1}}"#)),
-            "colour"
-        );
-        assert_eq!(field_of("[1]"), "body");
     }
 }

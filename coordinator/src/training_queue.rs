@@ -6,13 +6,11 @@
 use crate::db::now_ms;
 use crate::lease::{TRAINERS, key};
 use crate::queue::FailureOutcome;
-use crate::sweep::stored_spec;
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use fleet_types::training::EpochMetrics;
 use sqlx::{Sqlite, Transaction};
 use std::path::{Path, PathBuf};
-use worker::ocp::Objective;
 
 /// The model files a trained cell must upload, as `fleet_types::model::save` writes them.
 pub const MODEL_FILES: [&str; 4] = [
@@ -163,7 +161,7 @@ pub async fn lease(
     .await?;
     tx.commit().await?;
     let dataset = c.spec(dataset_id).await?;
-    let settings = stored_spec(&sweep_spec)?.settings;
+    let settings = crate::spec::from_stored::<crate::spec::SweepSpec>(&sweep_spec)?.settings();
     tracing::info!(
         job_id,
         trainer_id,
@@ -183,10 +181,7 @@ pub async fn lease(
         sweep_id: sweep_id as u64,
         cell: cell as u32,
         dataset_id: dataset_id as u64,
-        objective: match dataset.objective {
-            Objective::Qoc => v1::Objective::Qoc,
-            Objective::Toc => v1::Objective::Toc,
-        } as i32,
+        objective: v1::Objective::from(dataset.objective) as i32,
         nodes: dataset.nodes,
         target: dataset.target.to_vec(),
         shards: shards

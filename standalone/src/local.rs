@@ -7,8 +7,9 @@
 use crate::{Error, Result};
 use clap::Args;
 use coordinator::config::ServeArgs;
-use coordinator::dataset::{self, DatasetSpec};
-use coordinator::sweep::{self, SweepSpec};
+use coordinator::dataset;
+use coordinator::spec::{Body, DatasetSpec, SweepSpec};
+use coordinator::sweep;
 use coordinator::tables::{self, Kind};
 use coordinator::{Addresses, Coordinator, InProcess, preset};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
@@ -350,20 +351,16 @@ async fn resume_or_submit(
 async fn submit(c: &Arc<Coordinator>, name: &str) -> Result<([i64; 2], i64)> {
     let mut datasets = [0; 2];
     for (slot, objective) in datasets.iter_mut().zip(["qoc", "toc"]) {
-        let body = preset::expand_dataset(
-            format!(r#"{{"preset":"{name}","objective":"{objective}"}}"#).as_bytes(),
-        )?;
-        let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
+        let body = format!(r#"{{"preset":"{name}","objective":"{objective}"}}"#);
+        let spec = Body::<DatasetSpec>::parse(body.as_bytes(), &c.config.max_trajectories)?.spec;
         *slot = dataset::create(&c.db, &spec).await?;
     }
-    let body = preset::expand_sweep(
-        format!(
-            r#"{{"preset":"{name}","datasets":[{},{}]}}"#,
-            datasets[0], datasets[1]
-        )
-        .as_bytes(),
-    )?;
-    let sweep_id = sweep::create(&c.db, &SweepSpec::from_json(&body)?).await?;
+    let body = format!(
+        r#"{{"preset":"{name}","datasets":[{},{}]}}"#,
+        datasets[0], datasets[1]
+    );
+    let spec = Body::<SweepSpec>::parse(body.as_bytes(), &())?.spec;
+    let sweep_id = sweep::create(&c.db, &spec).await?;
     Ok((datasets, sweep_id))
 }
 
@@ -386,10 +383,7 @@ pub async fn watch(c: &Arc<Coordinator>, datasets: &[i64], sweeps: &[i64]) -> Re
         let view = dataset::view(&c.db, id).await?;
         let label = format!(
             "{} trajectories",
-            view.spec["objective"]
-                .as_str()
-                .unwrap_or_default()
-                .to_uppercase()
+            view.spec.objective.to_string().to_uppercase()
         );
         solve_bars.push(bar(&progress, view.progress.total as u64, &label));
     }

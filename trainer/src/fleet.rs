@@ -472,16 +472,12 @@ impl Trainer {
         job: &TrainingJob,
         settings: &CellSettings,
     ) -> Result<(), JobError> {
-        let objective = match v1::Objective::try_from(job.objective) {
-            Ok(v1::Objective::Qoc) => worker::ocp::Objective::Qoc,
-            Ok(v1::Objective::Toc) => worker::ocp::Objective::Toc,
-            _ => {
-                return Err(JobError::Failed(TrainerError::Fleet(format!(
-                    "unknown objective {}",
-                    job.objective
-                ))));
-            }
-        };
+        let objective = worker::ocp::Objective::try_from(job.objective).map_err(|_| {
+            JobError::Failed(TrainerError::Fleet(format!(
+                "unknown objective {}",
+                job.objective
+            )))
+        })?;
         let target: worker::dynamics::State = job.target.as_slice().try_into().map_err(|_| {
             TrainerError::Fleet(format!("target has {} values, not 5", job.target.len()))
         })?;

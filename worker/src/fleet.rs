@@ -284,10 +284,9 @@ impl Worker {
     /// Queues a job's trajectories for the solver threads, or reports it failed if it
     /// cannot be solved as sent.
     async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, WorkerError>> {
-        let objective = match v1::Objective::try_from(job.objective) {
-            Ok(v1::Objective::Qoc) => Objective::Qoc,
-            Ok(v1::Objective::Toc) => Objective::Toc,
-            _ => {
+        let objective = match Objective::try_from(job.objective) {
+            Ok(objective) => objective,
+            Err(_) => {
                 return self
                     .report_failure(
                         job.job_id,

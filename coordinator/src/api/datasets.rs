@@ -3,16 +3,16 @@
 
 use super::idempotency::{self, Claim};
 use super::{AppState, Page};
-use crate::dataset::{self, DatasetSpec, DatasetView, Rerun};
+use crate::dataset::{self, DatasetView, Rerun};
 use crate::error::ErrorBody;
 use crate::shard::ShardView;
+use crate::spec::{Body, DatasetRequest};
 use crate::{Error, Result, shard};
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::{OriginalUri, Path, State};
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
-use serde_json::Value;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -40,44 +40,6 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
     })
 }
 
-/// The body of `POST /api/v1/datasets` (the stored spec is this, `priority` aside, with
-/// every default filled in).
-// Deserialize only so that `deny_unknown_fields` shows as `additionalProperties: false`; the
-// body is parsed by `DatasetSpec::from_json`, which refuses unknown fields the same way.
-#[derive(serde::Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-#[allow(dead_code)]
-pub(super) struct DatasetRequest {
-    /// `qoc` (quadratic) or `toc` (time-optimal).
-    objective: String,
-    /// M, the number of trajectories, 1..=`--max-trajectories`.
-    #[schema(minimum = 1)]
-    trajectories: u64,
-    /// K, 3..=500; each trajectory has 2K−1 grid points.
-    #[schema(minimum = 3, maximum = 500)]
-    nodes: u32,
-    /// Seed of the initial-state sampler.
-    seed: u64,
-    /// Per-state `[lower, upper]` overrides of the paper's box, e.g. `{"z": [-3, 3]}`.
-    #[schema(value_type = Option<Object>)]
-    bounds: Option<Value>,
-    /// Per-state target overrides (default the origin), e.g. `{"x": 1}`.
-    #[schema(value_type = Option<Object>)]
-    target: Option<Value>,
-    /// Trajectories per shard, 1..=50000 (default 1000).
-    #[schema(minimum = 1, maximum = 50000)]
-    shard_size: Option<u64>,
-    /// Trajectories per job, 1..=1000 and at most `shard_size` (default 8, or `shard_size`
-    /// when smaller).
-    #[schema(minimum = 1, maximum = 1000)]
-    job_size: Option<u64>,
-    /// Queue priority, ±1000000 (default 0): higher first, oldest first within a priority.
-    #[schema(minimum = -1000000, maximum = 1000000)]
-    priority: Option<i64>,
-    /// `demo` or `paper`: the preset's fields, which the others given override.
-    preset: Option<String>,
-}
-
 /// Creates a dataset: its initial states are drawn and its jobs queued.
 ///
 /// With an `Idempotency-Key`, a retry of the same request returns the dataset the first
@@ -98,14 +60,14 @@ pub(super) struct DatasetRequest {
 )]
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
-    let body = crate::preset::expand_dataset(&body)?;
-    let (body, priority) = super::split_priority(&body)?;
-    let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
-    let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
-    let mut fresh = match idempotency::claim(&c.db.write, "datasets", key, request).await? {
+    let body = DatasetRequest::parse(&body, &c.config.max_trajectories)?;
+    let mut fresh = match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?)
+        .await?
+    {
         Claim::Replayed(id) => return Ok(super::creation(true, dataset::view(&c.db, id).await?)),
         Claim::Fresh(fresh) => fresh,
     };
+    let Body { spec, priority } = body;
     let id = dataset::create_in(&mut fresh.tx, &spec, priority).await?;
     fresh.commit(id).await?;
     tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, priority, "dataset created");

@@ -83,7 +83,7 @@ pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
             id: v.id,
             state: v.state,
             priority: v.priority,
-            objective: v.spec["objective"].as_str().unwrap_or("").to_owned(),
+            objective: v.spec.objective.to_string(),
             total: v.progress.total,
             done: v.progress.done,
             failed: v.progress.failed,
@@ -247,11 +247,12 @@ mod tests {
         let first = next_snapshot(&mut lines).await;
         assert_eq!(first["datasets"], serde_json::json!([]));
 
-        let spec = dataset::DatasetSpec::from_json(
+        let spec = crate::spec::Body::<crate::spec::DatasetSpec>::parse(
             br#"{"objective":"toc","trajectories":10,"nodes":5,"seed":1}"#,
-            1000,
+            &1000,
         )
-        .unwrap();
+        .unwrap()
+        .spec;
         let id = dataset::create(&c.db, &spec).await.unwrap();
         let pushed = tokio::time::timeout(Duration::from_secs(5), next_snapshot(&mut lines))
             .await

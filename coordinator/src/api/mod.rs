@@ -374,25 +374,10 @@ pub fn idempotency_key(headers: &HeaderMap) -> crate::Result<Option<String>> {
 
 pub const IDEMPOTENCY_KEY: &str = "Idempotency-Key";
 
-/// A JSON body of a small mutating call such as `{"priority": 3}`, parsed as an object.
-pub fn json_object(body: &[u8]) -> crate::Result<serde_json::Map<String, serde_json::Value>> {
-    match serde_json::from_slice(body) {
-        Ok(serde_json::Value::Object(map)) => Ok(map),
-        Ok(_) => Err(Error::invalid("body", "expected a JSON object")),
-        Err(e) => Err(Error::invalid("body", format!("not valid JSON: {e}"))),
-    }
-}
-
 /// `{"priority": n}` of the priority routes and of creation bodies.
 pub const MAX_PRIORITY: i64 = 1_000_000;
 
-pub fn priority_of(value: Option<&serde_json::Value>) -> crate::Result<i64> {
-    let Some(v) = value else {
-        return Ok(0);
-    };
-    let n = v
-        .as_i64()
-        .ok_or_else(|| Error::invalid("priority", format!("expected an integer, got {v}")))?;
+pub fn check_priority(n: i64) -> crate::Result<i64> {
     if !(-MAX_PRIORITY..=MAX_PRIORITY).contains(&n) {
         return Err(Error::invalid(
             "priority",
@@ -412,14 +397,8 @@ pub struct PriorityRequest {
 }
 
 pub fn parse_priority_request(body: &[u8]) -> crate::Result<i64> {
-    let fields = json_object(body)?;
-    if let Some(unknown) = fields.keys().find(|k| k.as_str() != "priority") {
-        return Err(Error::invalid(unknown.as_str(), "unknown field"));
-    }
-    match fields.get("priority") {
-        None => Err(Error::invalid("priority", "missing")),
-        v => priority_of(v),
-    }
+    let request: PriorityRequest = crate::spec::typed(crate::spec::object(body)?)?;
+    check_priority(request.priority)
 }
 
 /// A file streamed from disk as a download, never read into memory whole.
@@ -455,20 +434,6 @@ pub fn created_status(replayed: bool) -> StatusCode {
         StatusCode::OK
     } else {
         StatusCode::CREATED
-    }
-}
-
-/// Takes `priority` out of a creation body: it is not part of the stored spec (it can
-/// change). A body that is not a JSON object is left for the spec parser to reject.
-pub fn split_priority(body: &[u8]) -> crate::Result<(Vec<u8>, i64)> {
-    match serde_json::from_slice::<serde_json::Value>(body) {
-        Ok(serde_json::Value::Object(mut fields)) => {
-            let priority = priority_of(fields.get("priority"))?;
-            fields.remove("priority");
-            let rest = serde_json::to_vec(&fields).map_err(|e| Error::Internal(e.to_string()))?;
-            Ok((rest, priority))
-        }
-        _ => Ok((body.to_vec(), 0)),
     }
 }
 
@@ -588,24 +553,59 @@ mod tests {
         }
     }
 
+    /// The creation bodies are documented from the types they are parsed into: every field
+    /// of the spec and of the envelope, closed to others, with a type (no bare `Object`).
     #[test]
-    fn the_documented_dataset_body_has_the_parser_s_fields() {
+    fn the_documented_creation_bodies_are_the_parsed_types() {
+        use utoipa::PartialSchema;
         let doc = serde_json::to_value(openapi()).unwrap();
-        let props = doc["components"]["schemas"]["DatasetRequest"]["properties"]
-            .as_object()
-            .unwrap();
-        let mut documented: Vec<&str> = props.keys().map(String::as_str).collect();
-        documented.sort();
-        let mut parsed: Vec<&str> = crate::dataset::FIELDS.to_vec();
-        parsed.extend(["priority", "preset"]);
-        parsed.sort();
-        assert_eq!(documented, parsed);
-        let closed = &doc["components"]["schemas"]["DatasetRequest"]["additionalProperties"];
-        assert_eq!(
-            closed,
-            &serde_json::json!(false),
-            "unknown fields are refused"
-        );
+        let schemas = &doc["components"]["schemas"];
+        let keys = |schema: &serde_json::Value| -> Vec<String> {
+            let mut keys: Vec<String> = schema["properties"]
+                .as_object()
+                .unwrap_or_else(|| panic!("{schema}"))
+                .keys()
+                .cloned()
+                .collect();
+            keys.sort();
+            keys
+        };
+        let of = |schema| serde_json::to_value::<utoipa::openapi::RefOr<_>>(schema).unwrap();
+        for (name, spec) in [
+            ("DatasetRequest", of(crate::spec::DatasetSpec::schema())),
+            ("SweepRequest", of(crate::spec::SweepSpec::schema())),
+        ] {
+            let body = &schemas[name];
+            let mut parsed = keys(&spec);
+            parsed.extend(keys(&of(crate::spec::Envelope::schema())));
+            parsed.sort();
+            assert_eq!(keys(body), parsed, "{name}");
+            assert_eq!(
+                body["additionalProperties"],
+                serde_json::json!(false),
+                "{name}: unknown fields are refused"
+            );
+        }
+        for (name, field) in [
+            ("SweepRequest", "grid"),
+            ("SweepRequest", "training"),
+            ("SweepRequest", "evaluation"),
+            ("Grid", "activations"),
+            ("Training", "learning_rate"),
+            ("DatasetRequest", "objective"),
+            ("DatasetRequest", "bounds"),
+            ("DatasetRequest", "target"),
+        ] {
+            let property = &schemas[name]["properties"][field];
+            assert!(
+                property.get("$ref").is_some()
+                    || property.get("items").is_some()
+                    || property.get("properties").is_some()
+                    || property.get("oneOf").is_some()
+                    || property.get("enum").is_some(),
+                "{name}.{field} is documented without its shape: {property}"
+            );
+        }
     }
 
     #[test]

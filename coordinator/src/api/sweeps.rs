@@ -6,14 +6,14 @@ use super::idempotency::{self, Claim};
 use super::{AppState, Page};
 use crate::dataset::Rerun;
 use crate::error::ErrorBody;
-use crate::sweep::{self, CellDetail, CellView, SweepSpec, SweepView};
+use crate::spec::{Body, SweepRequest};
+use crate::sweep::{self, CellDetail, CellView, SweepView};
 use crate::{Error, Result};
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::{OriginalUri, Path, State};
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
-use serde_json::Value;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -27,35 +27,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(cells))
         .routes(routes!(cell))
         .routes(routes!(model))
-}
-
-/// The body of `POST /api/v1/sweeps` (docs/CONTRACTS.md has every field and default).
-// Deserialize only so that `deny_unknown_fields` shows as `additionalProperties: false`.
-#[derive(serde::Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-#[allow(dead_code)]
-pub(super) struct SweepRequest {
-    /// A label, at most 200 bytes.
-    name: Option<String>,
-    /// Ids of the datasets to train on (not cancelled; running ones are waited for).
-    datasets: Vec<i64>,
-    /// `{"units": [..], "layers": [..], "activations": ["relu" | "softplus", ..]}`.
-    #[schema(value_type = Object)]
-    grid: Value,
-    /// Training settings: batch_size, max_epochs, early_stopping_patience, plateau_patience,
-    /// plateau_factor, plateau_min_delta, early_stopping_min_delta, learning_rate (a number or "find"), seed, split_seed, test_fraction,
-    /// validation_fraction.
-    #[schema(value_type = Option<Object>)]
-    training: Option<Value>,
-    /// Evaluation settings: trajectories, horizon_s.
-    #[schema(value_type = Option<Object>)]
-    evaluation: Option<Value>,
-    /// Training-queue priority, ±1000000 (default 0): higher first, oldest first within a
-    /// priority.
-    #[schema(minimum = -1000000, maximum = 1000000)]
-    priority: Option<i64>,
-    /// `demo` or `paper`: the preset's fields, which the others given override.
-    preset: Option<String>,
 }
 
 /// Creates a sweep: one cell per dataset and grid point, each a queued training job.
@@ -78,14 +49,12 @@ pub(super) struct SweepRequest {
 )]
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
-    let body = crate::preset::expand_sweep(&body)?;
-    let (body, priority) = super::split_priority(&body)?;
-    let spec = SweepSpec::from_json(&body)?;
-    let request = serde_json::json!({ "spec": spec.to_json(), "priority": priority }).to_string();
-    let mut fresh = match idempotency::claim(&c.db.write, "sweeps", key, request).await? {
+    let body = SweepRequest::parse(&body, &())?;
+    let mut fresh = match idempotency::claim(&c.db.write, "sweeps", key, body.canonical()?).await? {
         Claim::Replayed(id) => return Ok(super::creation(true, sweep::view(&c.db, id).await?)),
         Claim::Fresh(fresh) => fresh,
     };
+    let Body { spec, priority } = body;
     let id = sweep::create_in(&mut fresh.tx, &spec, priority).await?;
     fresh.commit(id).await?;
     tracing::info!(id, cells = spec.cells().len(), priority, "sweep created");

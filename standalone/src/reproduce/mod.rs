@@ -13,10 +13,11 @@ pub mod report;
 use crate::local::{self, Local};
 use crate::{Error, Result};
 use clap::Args;
+use coordinator::Coordinator;
 use coordinator::config::ServeArgs;
-use coordinator::dataset::{self, DatasetSpec};
-use coordinator::sweep::{self, CellOutcome, SweepSpec};
-use coordinator::{Coordinator, preset};
+use coordinator::dataset;
+use coordinator::spec::{Body, DatasetSpec, SweepSpec};
+use coordinator::sweep::{self, CellOutcome};
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
 use fleet_types::mlp::{Activation, MlpSpec};
 use fleet_types::model::TrainingReport;
@@ -234,12 +235,9 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
 /// The dataset of the `paper` preset with M trajectories: the one this data directory
 /// already has (not cancelled), or a new one.
 async fn find_or_create_dataset(c: &Arc<Coordinator>, objective: Objective, m: u64) -> Result<i64> {
-    let body = preset::expand_dataset(
-        json!({"preset": "paper", "objective": objective.to_string(), "trajectories": m})
-            .to_string()
-            .as_bytes(),
-    )?;
-    let spec = DatasetSpec::from_json(&body, c.config.max_trajectories)?;
+    let body = json!({"preset": "paper", "objective": objective.to_string(), "trajectories": m});
+    let spec =
+        Body::<DatasetSpec>::parse(body.to_string().as_bytes(), &c.config.max_trajectories)?.spec;
     Ok(match dataset::find(&c.db, &spec).await? {
         Some(id) => id,
         None => dataset::create(&c.db, &spec).await?,
@@ -253,18 +251,14 @@ async fn find_or_create_sweep(
     datasets: &[i64],
     evaluation_trajectories: usize,
 ) -> Result<i64> {
-    let body = preset::expand_sweep(
-        json!({
+    let body = json!({
             "preset": "paper",
             "name": format!("reproduce {net}"),
             "datasets": datasets,
             "grid": {"units": [net.units], "layers": [net.layers], "activations": [net.activation.to_string()]},
             "evaluation": {"trajectories": evaluation_trajectories},
-        })
-        .to_string()
-        .as_bytes(),
-    )?;
-    let spec = SweepSpec::from_json(&body)?;
+    });
+    let spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec;
     Ok(match sweep::find(&c.db, &spec).await? {
         Some(id) => id,
         None => sweep::create(&c.db, &spec).await?,
@@ -285,16 +279,13 @@ async fn gather(
     let mut facts = Vec::new();
     for &id in datasets {
         let view = dataset::view(&c.db, id).await?;
-        let objective = view.spec["objective"]
-            .as_str()
-            .unwrap_or_default()
-            .to_owned();
+        let objective = view.spec.objective.to_string();
         let p = &view.progress;
         facts.push(DatasetFacts {
             id,
             objective,
             trajectories: p.total,
-            nodes: view.spec["nodes"].as_u64().unwrap_or_default() as u32,
+            nodes: view.spec.nodes,
             converged: p.done,
             failed: p.failed,
             converged_fraction: p.done as f64 / p.total.max(1) as f64,
