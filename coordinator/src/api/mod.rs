@@ -586,26 +586,28 @@ mod tests {
                 "{name}: unknown fields are refused"
             );
         }
-        for (name, field) in [
-            ("SweepRequest", "grid"),
-            ("SweepRequest", "training"),
-            ("SweepRequest", "evaluation"),
-            ("Grid", "activations"),
-            ("Training", "learning_rate"),
-            ("DatasetRequest", "objective"),
-            ("DatasetRequest", "bounds"),
-            ("DatasetRequest", "target"),
-        ] {
-            let property = &schemas[name]["properties"][field];
-            assert!(
-                property.get("$ref").is_some()
-                    || property.get("items").is_some()
-                    || property.get("properties").is_some()
-                    || property.get("oneOf").is_some()
-                    || property.get("enum").is_some(),
-                "{name}.{field} is documented without its shape: {property}"
-            );
+        // Every property of the bodies and of what they refer to has a shape: a type, a
+        // reference or alternatives, and an object says what it holds.
+        let mut pending = vec!["DatasetRequest".to_owned(), "SweepRequest".to_owned()];
+        let mut seen = std::collections::HashSet::new();
+        while let Some(name) = pending.pop() {
+            if !seen.insert(name.clone()) {
+                continue;
+            }
+            let schema = &schemas[&name];
+            let text = schema.to_string();
+            for reference in text.split("\"#/components/schemas/").skip(1) {
+                pending.push(reference.split('"').next().unwrap().to_owned());
+            }
+            for (field, property) in schema["properties"].as_object().into_iter().flatten() {
+                let shaped = ["$ref", "oneOf", "enum", "items", "properties"]
+                    .iter()
+                    .any(|k| property.get(k).is_some())
+                    || property["type"].as_str().is_some_and(|t| t != "object");
+                assert!(shaped, "{name}.{field} has no shape: {property}");
+            }
         }
+        assert!(seen.len() >= 6, "{seen:?}");
     }
 
     #[test]

@@ -181,7 +181,7 @@ impl<'de> Deserialize<'de> for Interval {
 /// Reads a map keyed by state variable over `start`, each value set by `set`.
 fn named_map<'de, D, V, T>(
     d: D,
-    mut start: T,
+    start: T,
     set: fn(&mut T, usize, V),
     expecting: &'static str,
 ) -> Result<T, D::Error>
@@ -206,12 +206,11 @@ where
             Ok(self.start)
         }
     }
-    start = d.deserialize_map(Named {
+    d.deserialize_map(Named {
         start,
         set,
         expecting,
-    })?;
-    Ok(start)
+    })
 }
 
 /// `bounds` as `{"x": [lower, upper], ...}`, the paper's box where a variable is not given.
@@ -352,6 +351,11 @@ mod tests {
         assert!(
             !text.contains("priority") && !text.contains("preset"),
             "{text}"
+        );
+        // Recorded `Idempotency-Key`s hold this form, so it must not change either.
+        assert_eq!(
+            body.canonical().unwrap(),
+            format!(r#"{{"priority":-3,"spec":{text}}}"#)
         );
     }
 
