@@ -4,8 +4,8 @@
 //! transaction. Throughput then grows with load instead of paying an fsync and a commit
 //! per submission.
 
-use crate::dataset::DatasetSpec;
 use crate::shard::{self, StagingFiles};
+use crate::spec::DatasetSpec;
 use crate::store::{now_ms, value_rows};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1::{self, SolveStatus};

@@ -22,6 +22,7 @@ pub mod preset;
 pub mod results;
 pub mod shard;
 pub mod solver_queue;
+pub mod spec;
 pub mod store;
 pub mod sweep;
 pub mod tables;
@@ -30,7 +31,7 @@ pub mod training_queue;
 pub use config::Config;
 pub use error::{Error, Result};
 
-use dataset::DatasetSpec;
+use spec::DatasetSpec;
 use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -86,7 +87,7 @@ impl Coordinator {
             .fetch_optional(&self.db.read)
             .await?;
         let text = text.ok_or_else(|| Error::NotFound(format!("dataset {dataset_id}")))?;
-        let spec = Arc::new(dataset::stored_spec(&text)?);
+        let spec = Arc::new(spec::from_stored::<DatasetSpec>(&text)?);
         self.specs
             .write()
             .expect("spec cache lock")

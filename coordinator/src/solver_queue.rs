@@ -357,7 +357,8 @@ pub async fn workers_page(
 mod tests {
     use super::*;
     use crate::config::Config;
-    use crate::dataset::{self, DatasetSpec};
+    use crate::dataset;
+    use crate::spec::DatasetSpec;
     use std::sync::Arc;
     use std::time::Duration;
 
@@ -383,7 +384,9 @@ mod tests {
         let body = format!(
             r#"{{"objective":"qoc","trajectories":{m},"nodes":10,"seed":3,"shard_size":{m},"job_size":1}}"#
         );
-        let spec = DatasetSpec::from_json(body.as_bytes(), 1000).unwrap();
+        let spec = crate::spec::Body::<DatasetSpec>::parse(body.as_bytes(), &1000)
+            .unwrap()
+            .spec;
         dataset::create(&c.db, &spec).await.unwrap()
     }
 

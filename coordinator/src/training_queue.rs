@@ -7,12 +7,10 @@ use crate::lease::{Attempt, TRAINERS, key};
 use crate::paths;
 use crate::solver_queue::FailureOutcome;
 use crate::store::{now_ms, value_rows};
-use crate::sweep::stored_spec;
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1;
 use fleet_types::training::EpochMetrics;
 use sqlx::{AssertSqlSafe, Sqlite, Transaction};
-use worker::ocp::Objective;
 
 /// Removes the upload directories of leases that are no longer current (released, expired,
 /// lost with their trainer, or finished): an upload only becomes a model with its lease's
@@ -138,7 +136,7 @@ pub async fn lease(
     .await?;
     tx.commit().await?;
     let dataset = c.spec(dataset_id).await?;
-    let settings = stored_spec(&sweep_spec)?.settings;
+    let settings = crate::spec::from_stored::<crate::spec::SweepSpec>(&sweep_spec)?.settings();
     tracing::info!(
         job_id,
         trainer_id,
@@ -158,10 +156,7 @@ pub async fn lease(
         sweep_id: sweep_id as u64,
         cell: cell as u32,
         dataset_id: dataset_id as u64,
-        objective: match dataset.objective {
-            Objective::Qoc => v1::Objective::Qoc,
-            Objective::Toc => v1::Objective::Toc,
-        } as i32,
+        objective: v1::Objective::from(dataset.objective) as i32,
         nodes: dataset.nodes,
         target: dataset.target.to_vec(),
         shards: shards
