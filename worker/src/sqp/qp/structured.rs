@@ -379,39 +379,44 @@ impl StructuredQp {
     }
 }
 
-/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused).
-fn cholesky(a: &mut [f64], n: usize) -> bool {
+/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused),
+/// with the reciprocals of its diagonal on the diagonal: every use of a pivot divides by it,
+/// and the divisions were a third of the factorisation's time.
+#[inline(always)]
+fn cholesky_sized(a: &mut [f64], n: usize) -> bool {
     for i in 0..n {
         let (above, rest) = a.split_at_mut(i * n);
         let row = &mut rest[..n];
         for j in 0..i {
             let other = &above[j * n..j * n + j + 1];
             let sum = row[j] - dot(&row[..j], &other[..j]);
-            row[j] = sum / other[j];
+            row[j] = sum * other[j];
         }
         let sum = row[i] - dot(&row[..i], &row[..i]);
         if !(sum > 0.0 && sum.is_finite()) {
             return false;
         }
-        row[i] = sum.sqrt();
+        row[i] = sum.sqrt().recip();
     }
     true
 }
 
-/// `v ← L⁻¹ v` for the lower factor `l` (row-major, leading dimension n), where the first
-/// `from` entries of v are zero (and stay so).
-fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+/// `v ← L⁻¹ v` for the lower factor `l` of [`cholesky`] (row-major, leading dimension n),
+/// where the first `from` entries of v are zero (and stay so).
+#[inline(always)]
+fn forward_sized(l: &[f64], n: usize, v: &mut [f64], from: usize) {
     for i in from..n {
         let row = &l[i * n..i * n + i + 1];
-        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) / row[i];
+        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) * row[i];
     }
 }
 
 /// `v ← L⁻ᵀ v`, by rows of L: once x_i is known, its terms leave the equations above it.
-fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+#[inline(always)]
+fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
     for i in (0..n).rev() {
         let row = &l[i * n..i * n + i + 1];
-        let x = v[i] / row[i];
+        let x = v[i] * row[i];
         v[i] = x;
         for (vk, lk) in v[..i].iter_mut().zip(&row[..i]) {
             *vk -= lk * x;
@@ -420,16 +425,18 @@ fn backward(l: &[f64], n: usize, v: &mut [f64]) {
 }
 
 /// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
-fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+#[inline(always)]
+fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
     for r in 0..rows {
-        forward(l, n, &mut x[r * n..(r + 1) * n], from);
+        forward_sized(l, n, &mut x[r * n..(r + 1) * n], from);
     }
 }
 
 /// `T −= A Bᵀ` for row-major `A` (t_rows × inner) and `B` (cols × inner) whose first `from`
 /// columns are zero, T having t_rows rows of `T.len() / t_rows` columns; only the lower
 /// triangle when `lower`.
-fn subtract_products(
+#[inline(always)]
+fn subtract_products_sized(
     t: &mut [f64],
     t_rows: usize,
     (a, b): (&[f64], &[f64]),
@@ -447,6 +454,58 @@ fn subtract_products(
         for (j, tij) in t[i * cols..i * cols + last].iter_mut().enumerate() {
             *tij -= dot(ai, &b[j * inner + from..(j + 1) * inner]);
         }
+    }
+}
+
+/// The transcription's stages are 14 wide (a midpoint and an end point, 7 each) after a
+/// first one of 7, and the next stage's coupling skips the midpoint: the kernels are
+/// compiled for these sizes as constants, so that their loops unroll.
+fn cholesky(a: &mut [f64], n: usize) -> bool {
+    match n {
+        14 => cholesky_sized(a, 14),
+        7 => cholesky_sized(a, 7),
+        _ => cholesky_sized(a, n),
+    }
+}
+
+fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+    match (n, from) {
+        (14, 0) => forward_sized(l, 14, v, 0),
+        (7, 0) => forward_sized(l, 7, v, 0),
+        _ => forward_sized(l, n, v, from),
+    }
+}
+
+fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+    match n {
+        14 => backward_sized(l, 14, v),
+        7 => backward_sized(l, 7, v),
+        _ => backward_sized(l, n, v),
+    }
+}
+
+fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    match (n, from) {
+        (14, 7) => solve_rows_sized(l, 14, x, rows, 7),
+        (14, 0) => solve_rows_sized(l, 14, x, rows, 0),
+        (7, 0) => solve_rows_sized(l, 7, x, rows, 0),
+        _ => solve_rows_sized(l, n, x, rows, from),
+    }
+}
+
+fn subtract_products(
+    t: &mut [f64],
+    t_rows: usize,
+    (a, b): (&[f64], &[f64]),
+    inner: usize,
+    from: usize,
+    lower: bool,
+) {
+    match (inner, from) {
+        (14, 7) => subtract_products_sized(t, t_rows, (a, b), 14, 7, lower),
+        (14, 0) => subtract_products_sized(t, t_rows, (a, b), 14, 0, lower),
+        (7, 0) => subtract_products_sized(t, t_rows, (a, b), 7, 0, lower),
+        _ => subtract_products_sized(t, t_rows, (a, b), inner, from, lower),
     }
 }
 
@@ -502,7 +561,7 @@ impl StructuredQp {
         w.dx.copy_from_slice(&w.rhs_x);
         if plain {
             for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                w.dx[c] += v * w.rhs_y[r] / DUAL_REGULARIZATION;
+                w.dx[c] += v * w.rhs_y[r] * (1.0 / DUAL_REGULARIZATION);
             }
         }
         for (p, &v) in self.layout.order.iter().enumerate() {
@@ -520,7 +579,8 @@ impl StructuredQp {
             for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
                 w.dy[r] += v * w.dx[c];
             }
-            w.dy.iter_mut().for_each(|y| *y /= DUAL_REGULARIZATION);
+            w.dy.iter_mut()
+                .for_each(|y| *y *= 1.0 / DUAL_REGULARIZATION);
         }
     }
 }
@@ -777,6 +837,7 @@ fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
 
 /// Four partial sums: the dense kernels' dot products are 7 to 14 long, and one running sum
 /// serialises them on the adder's latency.
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
