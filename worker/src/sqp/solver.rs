@@ -2,8 +2,10 @@
 
 use super::hessian::{Hessian, convexify, shared_variables};
 use super::merit::merit_along;
+use super::qp::structured::StructuredQp;
 use super::qp::{Backends, QpMode, Subproblem};
-use super::{KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use super::{HessianLayout, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use std::cell::RefCell;
 use std::time::Instant;
 
 /// Solve `nlp` from the starting point `z0` (projected into the bounds).
@@ -96,315 +98,390 @@ fn solve_counting(
         stalls: 0,
     };
 
-    let mut hessian = Hessian::new(n, &layout, &jac_pattern);
+    let cached = STRUCTURE
+        .with(|cache| cache.borrow_mut().take())
+        .filter(|s| s.n == n && s.m == m && s.layout == layout && s.jac_pattern == jac_pattern);
+    let (mut hessian, plain, penalty) = match cached {
+        Some(s) => (s.hessian, s.plain, s.penalty),
+        None => (Hessian::new(n, &layout, &jac_pattern), None, None),
+    };
     let mut q = vec![0.0; n];
     let mut step_lower = vec![0.0; n];
     let mut step_upper = vec![0.0; n];
-    let mut qp = Backends::new(QpMode::Plain, n, m);
-    let mut elastic_qp = Backends::new(QpMode::Elastic, n, m);
-    let mut penalty_qp = Backends::new(QpMode::Penalty, n, m);
+    let mut qp = Backends::new(QpMode::Plain, n, m, plain);
+    let mut elastic_qp = Backends::new(QpMode::Elastic, n, m, None);
+    let mut penalty_qp = Backends::new(QpMode::Penalty, n, m, penalty);
     let mut trial_z = vec![0.0; n];
     let mut trial_c = vec![0.0; m];
     let mut extended_z = vec![0.0; n];
     let mut extended_c = vec![0.0; m];
-    for iteration in 0..settings.max_iterations {
-        nlp.hessian_values(&it.z, 1.0, &it.lambda, &mut blocks);
-        // Exact Hessian plus ρJᵀJ, with ρ raised to its cap until a Cholesky factorisation
-        // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
-        // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
-        let mut exact = true;
-        let mut delta_try = glob.delta;
-        loop {
-            hessian.assemble(
-                &blocks,
-                &it.jac,
-                glob.rho_augmentation,
-                settings.min_curvature + delta_try,
-            );
-            let definite = qp.is_positive_definite(&hessian, settings);
-            if definite.unwrap_or_else(|| hessian.is_positive_definite()) {
-                break;
-            }
-            if glob.rho_augmentation < settings.augmentation_max {
-                glob.rho_augmentation =
-                    (10.0 * glob.rho_augmentation).min(settings.augmentation_max);
-            } else if delta_try < settings.regularization_max {
-                delta_try = if delta_try == 0.0 {
-                    (glob.delta / settings.regularization_decay)
-                        .max(settings.regularization_initial)
-                } else {
-                    settings.regularization_growth * delta_try
+    let result = 'solve: {
+        for iteration in 0..settings.max_iterations {
+            nlp.hessian_values(&it.z, 1.0, &it.lambda, &mut blocks);
+            // Exact Hessian plus ρJᵀJ, with ρ raised to its cap until a Cholesky factorisation
+            // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
+            // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
+            let mut exact = true;
+            let mut delta_try = glob.delta;
+            let mut definite =
+                |hessian: &mut Hessian, blocks: &[Vec<f64>], rho: f64, delta: f64| {
+                    hessian.assemble(blocks, &it.jac, rho, settings.min_curvature + delta);
+                    qp.is_positive_definite(hessian, settings)
+                        .unwrap_or_else(|| hessian.is_positive_definite())
                 };
-            } else {
-                exact = false;
-                for (block, shared) in blocks.iter_mut().zip(&shared) {
-                    convexify(
-                        block,
-                        shared.len(),
-                        shared,
-                        settings.convexification,
+            let mut passed = definite(&mut hessian, &blocks, glob.rho_augmentation, delta_try);
+            if !passed && glob.rho_augmentation < settings.augmentation_max {
+                // P grows with ρ (JᵀJ ⪰ 0), so along the ladder ρ, 10ρ, … up to the cap the
+                // factorisations fail up to some rung and succeed from there: the cap says
+                // whether any rung will do, and bisection finds the first, as climbing rung by
+                // rung would, in a few tests instead of up to seven.
+                let rung = |k: usize| {
+                    (0..k).fold(glob.rho_augmentation, |r, _| {
+                        (10.0 * r).min(settings.augmentation_max)
+                    })
+                };
+                let top = (1..)
+                    .find(|&k| rung(k) >= settings.augmentation_max)
+                    .expect("the ladder reaches its cap");
+                if definite(&mut hessian, &blocks, rung(top), delta_try) {
+                    let (mut failing, mut passing) = (0, top);
+                    let mut assembled = top;
+                    while passing - failing > 1 {
+                        let mid = (failing + passing) / 2;
+                        assembled = mid;
+                        if definite(&mut hessian, &blocks, rung(mid), delta_try) {
+                            passing = mid;
+                        } else {
+                            failing = mid;
+                        }
+                    }
+                    if assembled != passing {
+                        hessian.assemble(
+                            &blocks,
+                            &it.jac,
+                            rung(passing),
+                            settings.min_curvature + delta_try,
+                        );
+                    }
+                    passed = true;
+                    glob.rho_augmentation = rung(passing);
+                } else {
+                    glob.rho_augmentation = settings.augmentation_max;
+                }
+            }
+            while !passed {
+                if delta_try < settings.regularization_max {
+                    delta_try = if delta_try == 0.0 {
+                        (glob.delta / settings.regularization_decay)
+                            .max(settings.regularization_initial)
+                    } else {
+                        settings.regularization_growth * delta_try
+                    };
+                    passed = definite(&mut hessian, &blocks, glob.rho_augmentation, delta_try);
+                } else {
+                    exact = false;
+                    for (block, shared) in blocks.iter_mut().zip(&shared) {
+                        convexify(
+                            block,
+                            shared.len(),
+                            shared,
+                            settings.convexification,
+                            settings.min_curvature,
+                        );
+                    }
+                    hessian.assemble(
+                        &blocks,
+                        &it.jac,
+                        glob.rho_augmentation,
                         settings.min_curvature,
                     );
-                }
-                hessian.assemble(
-                    &blocks,
-                    &it.jac,
-                    glob.rho_augmentation,
-                    settings.min_curvature,
-                );
-                break;
-            }
-        }
-        glob.rho_augmentation = (0.5 * glob.rho_augmentation).max(settings.augmentation_initial);
-        // A fraction of δ carries over: measured, restarting δ from zero each iteration
-        // loses convergence (QOC 96% vs 100% first try, TOC 80% vs 100%).
-        glob.delta = if delta_try > settings.regularization_initial {
-            delta_try / settings.regularization_decay
-        } else {
-            0.0
-        };
-        let kkt = it
-            .residuals
-            .feasibility
-            .max(it.residuals.stationarity)
-            .max(it.residuals.complementarity);
-        let qp_tol =
-            (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
-        // ½ρ‖Jd + it.c‖² vanishes on the QP's feasible set, so adding it changes neither the
-        // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
-        q.copy_from_slice(&it.grad);
-        for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
-            q[col] += hessian.rho * v * it.c[row];
-        }
-        // A first step inside a small trust region from a guess that violates the
-        // constraints is infeasible as a rule; proving it costs a QP solve.
-        // The step box: the bounds, and the trust region on variables bounded both sides.
-        for i in 0..n {
-            let limit = glob.radius * (upper[i] - lower[i]);
-            step_lower[i] = -(it.z[i] - lower[i]).min(limit);
-            step_upper[i] = (upper[i] - it.z[i]).min(limit);
-        }
-        let subproblem = |weight: f64| Subproblem {
-            hessian: &hessian,
-            jac_pattern: &jac_pattern,
-            jac: &it.jac,
-            q: &q,
-            c: &it.c,
-            lower: &step_lower,
-            upper: &step_upper,
-            tol: qp_tol,
-            weight,
-            trust_region_active: glob.radius < 1.0,
-        };
-        let restore_now = iteration == 0
-            && glob.radius < 1.0
-            && it.residuals.feasibility > settings.tol_feasibility;
-        let plain = if restore_now {
-            Err(SqpStatus::Infeasible)
-        } else {
-            qp.solve(&subproblem(0.0), settings, &mut counters.qp_fallbacks)
-        };
-        let step = match plain {
-            Ok(step) => {
-                glob.restorations = 0;
-                step
-            }
-            Err(SqpStatus::Infeasible) => {
-                // Gauss–Newton restoration first; the elastic QP once that has not reached a
-                // feasible linearisation after a few steps (a fixed quadratic penalty can
-                // stall where it.c = −λ/w).
-                // A restoration step that left ‖it.c‖ nearly where the last one did has stalled.
-                let penalty = settings.restoration_penalty > 0.0;
-                if penalty
-                    && glob.restorations > 0
-                    && it.residuals.feasibility > 0.9 * glob.restoration_feasibility
-                {
-                    glob.stalls += 1;
-                    if glob.stalls >= settings.restoration_stalls {
-                        counters.stalled = true;
-                        return it.finish(SqpStatus::Infeasible, iteration, start);
-                    }
-                }
-                glob.restoration_feasibility = it.residuals.feasibility;
-                let (workspace, weight) = if penalty {
-                    (
-                        &mut penalty_qp,
-                        settings.restoration_penalty * norm_inf(&it.grad).max(1.0),
-                    )
-                } else {
-                    (
-                        &mut elastic_qp,
-                        settings.elastic_weight * norm_inf(&it.grad).max(1.0),
-                    )
-                };
-                match workspace.solve(&subproblem(weight), settings, &mut counters.qp_fallbacks) {
-                    Ok(mut step) => {
-                        if penalty && settings.restoration_keeps_multipliers {
-                            step.lambda.copy_from_slice(&it.lambda);
-                        }
-                        glob.restorations += 1;
-                        step
-                    }
-                    Err(status) => {
-                        return it.finish(status, iteration, start);
-                    }
+                    break;
                 }
             }
-            Err(status) => {
-                return it.finish(status, iteration, start);
-            }
-        };
-
-        counters.qp_iterations += step.iterations;
-
-        // Merit φ(it.z, λ) = it.f + λᵀc + ρ/2 ‖it.c‖², searched along (d, λ_qp − λ). Its slope is
-        // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −it.c except after an elastic step.
-        let d = &step.d;
-        let mut jd = vec![0.0; m];
-        if step.elastic {
+            glob.rho_augmentation =
+                (0.5 * glob.rho_augmentation).max(settings.augmentation_initial);
+            // A fraction of δ carries over: measured, restarting δ from zero each iteration
+            // loses convergence (QOC 96% vs 100% first try, TOC 80% vs 100%).
+            glob.delta = if delta_try > settings.regularization_initial {
+                delta_try / settings.regularization_decay
+            } else {
+                0.0
+            };
+            let kkt = it
+                .residuals
+                .feasibility
+                .max(it.residuals.stationarity)
+                .max(it.residuals.complementarity);
+            let qp_tol =
+                (settings.qp_tol_factor * kkt).clamp(settings.qp_tol_tight, settings.qp_tol_loose);
+            // ½ρ‖Jd + it.c‖² vanishes on the QP's feasible set, so adding it changes neither the
+            // step nor the multipliers: P gains ρJᵀJ and the linear term ρJᵀc.
+            q.copy_from_slice(&it.grad);
             for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
-                jd[row] += v * d[col];
+                q[col] += hessian.rho * v * it.c[row];
             }
-        } else {
-            for (jd, ci) in jd.iter_mut().zip(&it.c) {
-                *jd = -ci;
+            // A first step inside a small trust region from a guess that violates the
+            // constraints is infeasible as a rule; proving it costs a QP solve.
+            // The step box: the bounds, and the trust region on variables bounded both sides.
+            for i in 0..n {
+                let limit = glob.radius * (upper[i] - lower[i]);
+                step_lower[i] = -(it.z[i] - lower[i]).min(limit);
+                step_upper[i] = (upper[i] - it.z[i]).min(limit);
             }
-        }
-        let c_sq: f64 = it.c.iter().map(|v| v * v).sum();
-        let c_jd = dot(&it.c, &jd);
-        let slope_without_rho = dot(&it.grad, d)
-            + dot(&it.lambda, &jd)
-            + it.c
-                .iter()
-                .zip(&step.lambda)
-                .zip(&it.lambda)
-                .map(|((ci, lq), l)| (lq - l) * ci)
-                .sum::<f64>();
-        let curvature = hessian.quadratic_form(d).max(0.0);
-        // The smallest ρ that makes (d, λ_qp − λ) a descent direction, doubled. ρ is halved
-        // only when far more than needed, since a ρ kept at its largest past value makes the
-        // merit all about feasibility and the steps tiny, while one that follows every
-        // iteration's need oscillates and glob.stalls the line search.
-        let needed = if c_jd < 0.0 {
-            2.0 * (slope_without_rho + 0.5 * curvature) / -c_jd
-        } else {
-            0.0
-        };
-        if needed > glob.rho {
-            glob.rho = needed;
-        } else if needed < 0.25 * glob.rho {
-            glob.rho *= 0.5;
-        }
-        glob.rho = glob
-            .rho
-            .max(settings.merit_penalty_min * it.f.abs().max(1.0));
-        let slope = slope_without_rho + glob.rho * c_jd;
-        let merit0 = it.f + dot(&it.lambda, &it.c) + 0.5 * glob.rho * c_sq;
-
-        let mut alpha = 1.0;
-        // A step at rounding level (a start at the solution) cannot show a merit decrease.
-        let negligible = norm_inf(d) <= 1e-12 * norm_inf(&it.z).max(1.0);
-        let accepted = loop {
-            let (trial_f, merit) = merit_along(
-                nlp,
-                &it.z,
-                d,
-                alpha,
-                (&lower, &upper),
-                (&it.lambda, &step.lambda),
-                glob.rho,
-                (&mut trial_z, &mut trial_c),
-            );
-            if negligible
-                || (merit.is_finite() && merit <= merit0 + settings.armijo * alpha * slope.min(0.0))
-            {
-                break Some((trial_f, merit));
-            }
-            alpha *= 0.5;
-            if alpha < settings.min_step {
-                break None;
-            }
-        };
-        // A full step that the model trusts but that stops short (flat directions, such as a
-        // bang-bang thrust walking to its bound under δ) is tried longer, bounds clamping it.
-        let accepted = match accepted {
-            Some((mut best_f, mut best_merit))
-                if alpha == 1.0 && glob.radius >= 1.0 && !negligible =>
-            {
-                let mut longer = 2.0;
-                while longer <= settings.max_step_extension {
-                    let (ext_f, ext_merit) = merit_along(
-                        nlp,
-                        &it.z,
-                        d,
-                        longer,
-                        (&lower, &upper),
-                        (&it.lambda, &step.lambda),
-                        glob.rho,
-                        (&mut extended_z, &mut extended_c),
-                    );
-                    // NaN counts as no better.
-                    if ext_merit.partial_cmp(&best_merit) != Some(std::cmp::Ordering::Less) {
-                        break;
-                    }
-                    std::mem::swap(&mut trial_z, &mut extended_z);
-                    std::mem::swap(&mut trial_c, &mut extended_c);
-                    (best_f, best_merit, alpha) = (ext_f, ext_merit, longer);
-                    longer *= 2.0;
+            let subproblem = |weight: f64| Subproblem {
+                hessian: &hessian,
+                jac_pattern: &jac_pattern,
+                jac: &it.jac,
+                q: &q,
+                c: &it.c,
+                lower: &step_lower,
+                upper: &step_upper,
+                tol: qp_tol,
+                weight,
+                trust_region_active: glob.radius < 1.0,
+            };
+            let restore_now = iteration == 0
+                && glob.radius < 1.0
+                && it.residuals.feasibility > settings.tol_feasibility;
+            let plain = if restore_now {
+                Err(SqpStatus::Infeasible)
+            } else {
+                qp.solve(&subproblem(0.0), settings, &mut counters.qp_fallbacks)
+            };
+            let step = match plain {
+                Ok(step) => {
+                    glob.restorations = 0;
+                    step
                 }
-                Some((best_f, best_merit))
-            }
-            other => other,
-        };
-        let Some((trial_f, trial_merit)) = accepted else {
-            return it.finish(SqpStatus::LineSearchFailure, iteration + 1, start);
-        };
+                Err(SqpStatus::Infeasible) => {
+                    // Gauss–Newton restoration first; the elastic QP once that has not reached a
+                    // feasible linearisation after a few steps (a fixed quadratic penalty can
+                    // stall where it.c = −λ/w).
+                    // A restoration step that left ‖it.c‖ nearly where the last one did has stalled.
+                    let penalty = settings.restoration_penalty > 0.0;
+                    if penalty
+                        && glob.restorations > 0
+                        && it.residuals.feasibility > 0.9 * glob.restoration_feasibility
+                    {
+                        glob.stalls += 1;
+                        if glob.stalls >= settings.restoration_stalls {
+                            counters.stalled = true;
+                            break 'solve it.finish(SqpStatus::Infeasible, iteration, start);
+                        }
+                    }
+                    glob.restoration_feasibility = it.residuals.feasibility;
+                    let (workspace, weight) = if penalty {
+                        (
+                            &mut penalty_qp,
+                            settings.restoration_penalty * norm_inf(&it.grad).max(1.0),
+                        )
+                    } else {
+                        (
+                            &mut elastic_qp,
+                            settings.elastic_weight * norm_inf(&it.grad).max(1.0),
+                        )
+                    };
+                    match workspace.solve(&subproblem(weight), settings, &mut counters.qp_fallbacks)
+                    {
+                        Ok(mut step) => {
+                            if penalty && settings.restoration_keeps_multipliers {
+                                step.lambda.copy_from_slice(&it.lambda);
+                            }
+                            glob.restorations += 1;
+                            step
+                        }
+                        Err(status) => {
+                            break 'solve it.finish(status, iteration, start);
+                        }
+                    }
+                }
+                Err(status) => {
+                    break 'solve it.finish(status, iteration, start);
+                }
+            };
 
-        tracing::trace!(
-            iteration,
-            qp_iterations = step.iterations,
-            alpha,
-            glob.rho,
-            exact,
-            augmentation = hessian.rho,
-            glob.delta,
-            glob.radius,
-            elastic = step.elastic,
-            feasibility = it.residuals.feasibility,
-            stationarity = it.residuals.stationarity,
-            ratio = (merit0 - trial_merit) / (-alpha * slope),
-            step = norm_inf(d),
-            "sqp step"
-        );
-        let at_limit = (0..n).any(|i| {
-            lower[i].is_finite()
-                && upper[i].is_finite()
-                && d[i].abs() >= 0.99 * glob.radius * (upper[i] - lower[i])
-        });
-        if alpha == 1.0 && at_limit {
-            glob.radius *= 2.0;
+            counters.qp_iterations += step.iterations;
+
+            // Merit φ(it.z, λ) = it.f + λᵀc + ρ/2 ‖it.c‖², searched along (d, λ_qp − λ). Its slope is
+            // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −it.c except after an elastic step.
+            let d = &step.d;
+            let mut jd = vec![0.0; m];
+            if step.elastic {
+                for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
+                    jd[row] += v * d[col];
+                }
+            } else {
+                for (jd, ci) in jd.iter_mut().zip(&it.c) {
+                    *jd = -ci;
+                }
+            }
+            let c_sq: f64 = it.c.iter().map(|v| v * v).sum();
+            let c_jd = dot(&it.c, &jd);
+            let slope_without_rho = dot(&it.grad, d)
+                + dot(&it.lambda, &jd)
+                + it.c
+                    .iter()
+                    .zip(&step.lambda)
+                    .zip(&it.lambda)
+                    .map(|((ci, lq), l)| (lq - l) * ci)
+                    .sum::<f64>();
+            let curvature = hessian.quadratic_form(d).max(0.0);
+            // The smallest ρ that makes (d, λ_qp − λ) a descent direction, doubled. ρ is halved
+            // only when far more than needed, since a ρ kept at its largest past value makes the
+            // merit all about feasibility and the steps tiny, while one that follows every
+            // iteration's need oscillates and glob.stalls the line search.
+            let needed = if c_jd < 0.0 {
+                2.0 * (slope_without_rho + 0.5 * curvature) / -c_jd
+            } else {
+                0.0
+            };
+            if needed > glob.rho {
+                glob.rho = needed;
+            } else if needed < 0.25 * glob.rho {
+                glob.rho *= 0.5;
+            }
+            glob.rho = glob
+                .rho
+                .max(settings.merit_penalty_min * it.f.abs().max(1.0));
+            let slope = slope_without_rho + glob.rho * c_jd;
+            let merit0 = it.f + dot(&it.lambda, &it.c) + 0.5 * glob.rho * c_sq;
+
+            let mut alpha = 1.0;
+            // A step at rounding level (a start at the solution) cannot show a merit decrease.
+            let negligible = norm_inf(d) <= 1e-12 * norm_inf(&it.z).max(1.0);
+            let accepted = loop {
+                let (trial_f, merit) = merit_along(
+                    nlp,
+                    &it.z,
+                    d,
+                    alpha,
+                    (&lower, &upper),
+                    (&it.lambda, &step.lambda),
+                    glob.rho,
+                    (&mut trial_z, &mut trial_c),
+                );
+                if negligible
+                    || (merit.is_finite()
+                        && merit <= merit0 + settings.armijo * alpha * slope.min(0.0))
+                {
+                    break Some((trial_f, merit));
+                }
+                alpha *= 0.5;
+                if alpha < settings.min_step {
+                    break None;
+                }
+            };
+            // A full step that the model trusts but that stops short (flat directions, such as a
+            // bang-bang thrust walking to its bound under δ) is tried longer, bounds clamping it.
+            let accepted = match accepted {
+                Some((mut best_f, mut best_merit))
+                    if alpha == 1.0 && glob.radius >= 1.0 && !negligible =>
+                {
+                    let mut longer = 2.0;
+                    while longer <= settings.max_step_extension {
+                        let (ext_f, ext_merit) = merit_along(
+                            nlp,
+                            &it.z,
+                            d,
+                            longer,
+                            (&lower, &upper),
+                            (&it.lambda, &step.lambda),
+                            glob.rho,
+                            (&mut extended_z, &mut extended_c),
+                        );
+                        // NaN counts as no better.
+                        if ext_merit.partial_cmp(&best_merit) != Some(std::cmp::Ordering::Less) {
+                            break;
+                        }
+                        std::mem::swap(&mut trial_z, &mut extended_z);
+                        std::mem::swap(&mut trial_c, &mut extended_c);
+                        (best_f, best_merit, alpha) = (ext_f, ext_merit, longer);
+                        longer *= 2.0;
+                    }
+                    Some((best_f, best_merit))
+                }
+                other => other,
+            };
+            let Some((trial_f, trial_merit)) = accepted else {
+                break 'solve it.finish(SqpStatus::LineSearchFailure, iteration + 1, start);
+            };
+
+            tracing::trace!(
+                iteration,
+                qp_iterations = step.iterations,
+                alpha,
+                glob.rho,
+                exact,
+                augmentation = hessian.rho,
+                glob.delta,
+                glob.radius,
+                elastic = step.elastic,
+                feasibility = it.residuals.feasibility,
+                stationarity = it.residuals.stationarity,
+                ratio = (merit0 - trial_merit) / (-alpha * slope),
+                step = norm_inf(d),
+                "sqp step"
+            );
+            let at_limit = (0..n).any(|i| {
+                lower[i].is_finite()
+                    && upper[i].is_finite()
+                    && d[i].abs() >= 0.99 * glob.radius * (upper[i] - lower[i])
+            });
+            if alpha == 1.0 && at_limit {
+                glob.radius *= 2.0;
+            }
+            std::mem::swap(&mut it.z, &mut trial_z);
+            std::mem::swap(&mut it.c, &mut trial_c);
+            it.f = trial_f;
+            let multiplier_step = alpha.min(1.0);
+            for (l, lq) in it.lambda.iter_mut().zip(&step.lambda) {
+                *l += multiplier_step * (lq - *l);
+            }
+            for (v, vq) in it.nu.iter_mut().zip(&step.nu) {
+                *v += multiplier_step * (vq - *v);
+            }
+            nlp.gradient(&it.z, &mut it.grad);
+            nlp.jacobian_values(&it.z, &mut it.jac);
+            it.update_residuals(&jac_pattern, &lower, &upper);
+            if it.residuals.feasibility <= settings.tol_feasibility
+                && it.residuals.stationarity <= settings.tol_stationarity
+                && it.residuals.complementarity <= settings.tol_complementarity
+            {
+                break 'solve it.finish(SqpStatus::Converged, iteration + 1, start);
+            }
         }
-        std::mem::swap(&mut it.z, &mut trial_z);
-        std::mem::swap(&mut it.c, &mut trial_c);
-        it.f = trial_f;
-        let multiplier_step = alpha.min(1.0);
-        for (l, lq) in it.lambda.iter_mut().zip(&step.lambda) {
-            *l += multiplier_step * (lq - *l);
-        }
-        for (v, vq) in it.nu.iter_mut().zip(&step.nu) {
-            *v += multiplier_step * (vq - *v);
-        }
-        nlp.gradient(&it.z, &mut it.grad);
-        nlp.jacobian_values(&it.z, &mut it.jac);
-        it.update_residuals(&jac_pattern, &lower, &upper);
-        if it.residuals.feasibility <= settings.tol_feasibility
-            && it.residuals.stationarity <= settings.tol_stationarity
-            && it.residuals.complementarity <= settings.tol_complementarity
-        {
-            return it.finish(SqpStatus::Converged, iteration + 1, start);
-        }
-    }
-    it.finish(SqpStatus::IterationLimit, settings.max_iterations, start)
+        it.finish(SqpStatus::IterationLimit, settings.max_iterations, start)
+    };
+    STRUCTURE.with(|cache| {
+        *cache.borrow_mut() = Some(Structure {
+            n,
+            m,
+            layout,
+            jac_pattern,
+            hessian,
+            plain: qp.into_structured(),
+            penalty: penalty_qp.into_structured(),
+        })
+    });
+    result
+}
+
+/// What a solve builds from the problem's structure alone: the Hessian's pattern and the
+/// structured QP solvers. The next solve on the same thread takes it over when its structure
+/// is the same (every transcription of one K has the same): building it anew was 5% of a QOC
+/// solve.
+struct Structure {
+    n: usize,
+    m: usize,
+    layout: HessianLayout,
+    jac_pattern: Vec<(usize, usize)>,
+    hessian: Hessian,
+    plain: Option<Option<StructuredQp>>,
+    penalty: Option<Option<StructuredQp>>,
+}
+
+thread_local! {
+    static STRUCTURE: RefCell<Option<Structure>> = const { RefCell::new(None) };
 }
 
 /// The current point and everything evaluated there.

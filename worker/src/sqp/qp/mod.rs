@@ -82,14 +82,25 @@ pub(super) struct Backends {
 }
 
 impl Backends {
-    pub(super) fn new(mode: QpMode, n: usize, m: usize) -> Self {
+    /// `structured`: the structured solver of an earlier problem of the same structure, as
+    /// [`Backends::into_structured`] gave it back.
+    pub(super) fn new(
+        mode: QpMode,
+        n: usize,
+        m: usize,
+        structured: Option<Option<structured::StructuredQp>>,
+    ) -> Self {
         Self {
             mode,
             n,
             m,
-            structured: None,
+            structured,
             clarabel: None,
         }
+    }
+
+    pub(super) fn into_structured(self) -> Option<Option<structured::StructuredQp>> {
+        self.structured
     }
 
     /// Whether the Hessian is positive definite, by the structured factorisation when the
