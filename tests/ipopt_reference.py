@@ -397,9 +397,10 @@ def cmd_crosscheck(args):
           f"{'dJ/J':>9} | {'T worker':>8} {'T ipopt':>8} {'dT':>9} | {'status worker':>16} "
           f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9} {'restart':>9}")
     rel_dj, abs_dt, both, different, reeval_err, defects = [], [], 0, [], [], []
-    restarted, stayed = 0, 0
+    restarted, stayed, refs = 0, 0, []
     for i, (x0, row) in enumerate(zip(cases, rows)):
         ref = tr.solve(args.objective, x0, target)
+        refs.append(ref)
         defect, j_re = worker_consistency(tr, args.objective, row, target)
         w_ok = row["status"] == "converged"
         r_ok = ref["status"] == "converged"
@@ -438,6 +439,11 @@ def cmd_crosscheck(args):
         print(f"  worker trajectory in this transcription: max defect {max(defects):.3e}, "
               f"max |J reported - J re-evaluated|/J {max(reeval_err):.3e}")
     print(f"  worker solutions IPOPT stays at when restarted there: {stayed}/{restarted}")
+    if args.dump:
+        # For the reverse restart (the worker started at IPOPT's solution): sqp_lab's LAB_STARTS.
+        with open(args.dump, "w") as f:
+            json.dump([{"x0": x0.tolist(), "w": ref["w"].tolist(), "J": ref["J"],
+                        "J_worker": row["J"]} for x0, row, ref in zip(cases, rows, refs)], f)
     print(f"  different local optima (|dJ|/J > {args.optimum_tol:g}): {len(different)}"
           + "".join(f"\n    case {i}: J worker {a:.6f}, J ipopt {b:.6f} "
                     f"({'worker lower' if a < b else 'ipopt lower'}); IPOPT restarted at the worker's: "
@@ -544,6 +550,8 @@ def main():
     common(cc, True)
     cc.add_argument("--optimum-tol", type=float, default=1e-4,
                     help="|dJ|/J above which two converged solutions count as different local optima")
+    cc.add_argument("--dump", help="write each case's x0 and IPOPT's solution w and J to this JSON "
+                                   "file (worker/examples/sqp_lab.rs LAB_STARTS restarts the worker there)")
     bench = sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases")
     common(bench, True)
     bench.add_argument("--chunk", type=int, default=10,

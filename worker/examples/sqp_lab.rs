@@ -8,6 +8,7 @@ use worker::dynamics::NX;
 use worker::ocp::{self, Objective, OcpSettings};
 use worker::sqp::{QpBackend, SqpSettings};
 use worker::state_space::StateSpace;
+use worker::transcription::HermiteSimpson;
 
 fn env<T: FromStr>(name: &str, default: T) -> T {
     std::env::var(name)
@@ -79,6 +80,10 @@ fn main() {
         Some(backend) => settings.with_qp_backend(backend),
         None => settings,
     };
+    if let Ok(file) = std::env::var("LAB_STARTS") {
+        restart_at(&file, objective, &settings);
+        return;
+    }
     let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
         Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
         Err(_) => StateSpace::paper().sample(seed, n),
@@ -119,5 +124,57 @@ fn main() {
         qp_its as f64 / n as f64,
         ms[n / 2],
         ms.iter().sum::<f64>()
+    );
+}
+
+/// One case of `ipopt_reference.py crosscheck --dump`: IPOPT's solution and J, and the worker's
+/// J from its own start.
+#[derive(serde::Deserialize)]
+struct Dumped {
+    x0: [f64; NX],
+    w: Vec<f64>,
+    #[serde(rename = "J")]
+    j: f64,
+    #[serde(rename = "J_worker")]
+    j_worker: Option<f64>,
+}
+
+/// The final stage started at IPOPT's solution (no trust region, as the warm final stage): a
+/// local optimum of the worker's NLP keeps the worker there.
+fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
+    let cases: Vec<Dumped> = serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
+    let sqp_settings = match objective {
+        Objective::Qoc => settings.sqp,
+        Objective::Toc => settings.toc_final,
+    };
+    let warm = SqpSettings {
+        trust_radius_initial: 1.0,
+        ..sqp_settings
+    };
+    let (mut stays, mut worse_own, mut converged) = (0, 0, 0);
+    for (i, case) in cases.iter().enumerate() {
+        let nlp = HermiteSimpson::new(
+            settings.params,
+            settings.nodes,
+            case.x0,
+            [0.0; NX],
+            ocp::cost_weights(objective, settings),
+            settings.final_time,
+        );
+        let r = worker::sqp::solve(&nlp, &case.w, &warm);
+        let ok = r.status == worker::sqp::SqpStatus::Converged;
+        converged += ok as usize;
+        let rel = (r.objective - case.j) / case.j.abs();
+        let own = case.j_worker.map_or(f64::NAN, |j| (j - case.j) / case.j.abs());
+        stays += (ok && rel.abs() <= 1e-6) as usize;
+        worse_own += (own > 1e-6) as usize;
+        println!(
+            "case {i}: from IPOPT's solution {:?} its {} J {:.8} (dJ/J vs IPOPT {rel:.2e}); worker's own start dJ/J {own:.2e}",
+            r.status, r.iterations, r.objective
+        );
+    }
+    println!(
+        "{} cases: worker converged from IPOPT's solution {converged}, stays (|dJ|/J <= 1e-6) {stays}; worker's own J worse than IPOPT's on {worse_own}",
+        cases.len()
     );
 }

@@ -201,6 +201,12 @@ struct Work {
     affine_dz_upper: Vec<f64>,
     /// A right-hand side in factorisation order.
     permuted: Vec<f64>,
+    /// 1/(x − l) and 1/(u − x) at the current point (0 on an unbounded side): each is used
+    /// five times an iteration.
+    inv_lower: Vec<f64>,
+    inv_upper: Vec<f64>,
+    /// `Jᵀ rhs_y / δ`, shared by the predictor's and the corrector's Newton solve.
+    dual_push: Vec<f64>,
 }
 
 impl Work {
@@ -230,6 +236,9 @@ impl Work {
             affine_dz_lower: v(n),
             affine_dz_upper: v(n),
             permuted: v(n),
+            inv_lower: v(n),
+            inv_upper: v(n),
+            dual_push: v(n),
         }
     }
 }
@@ -299,15 +308,31 @@ impl StructuredQp {
     }
 
     /// Φ = base + diag(σ + ε), factorised in place; false if not positive definite.
+    ///
+    /// Each stage's blocks are copied from `base` just before the previous stage updates them,
+    /// so that they are factorised while still in cache: the whole factor does not fit in L1.
     fn factorise(&mut self) -> bool {
-        self.factor.copy_from_slice(&self.base);
-        for (p, &v) in self.layout.order.iter().enumerate() {
-            self.factor[self.diagonal[p]] += self.work.sigma[v] + PRIMAL_REGULARIZATION;
-        }
         let l = &self.layout;
         let f = &mut self.factor;
         let nb = l.border;
+        let border_at = l.order.len() - nb;
+        let load =
+            |f: &mut [f64], range: std::ops::Range<usize>, positions: std::ops::Range<usize>| {
+                f[range.clone()].copy_from_slice(&self.base[range]);
+                for p in positions {
+                    f[self.diagonal[p]] += self.work.sigma[l.order[p]] + PRIMAL_REGULARIZATION;
+                }
+            };
+        load(f, l.corner..l.len, border_at..l.order.len());
+        let stage_range = |k: usize| l.diag[k]..l.diag.get(k + 1).copied().unwrap_or(l.corner);
+        let stage_positions = |k: usize| l.stages[k].0..l.stages[k].0 + l.stages[k].1;
+        if !l.stages.is_empty() {
+            load(f, stage_range(0), stage_positions(0));
+        }
         for k in 0..l.stages.len() {
+            if k + 1 < l.stages.len() {
+                load(f, stage_range(k + 1), stage_positions(k + 1));
+            }
             let b = l.stages[k].1;
             let (head, tail) = f.split_at_mut(l.next[k]);
             let d = &mut head[l.diag[k]..l.diag[k] + b * b];
@@ -555,13 +580,16 @@ impl StructuredQp {
     /// rhs_y)` through Φ. No iterative refinement: the regularisation only perturbs the
     /// direction, while every iterate's residuals are the exact ones, so the QP's solution is
     /// unperturbed (refinement changed no iteration count; docs/TUNING.md).
-    fn newton_solve(&mut self, qp: &Subproblem<'_>) {
+    ///
+    /// `dual_push` must hold `Jᵀ rhs_y / δ`; `dy` is computed only `with_dy` (the predictor's
+    /// is never used).
+    fn newton_solve(&mut self, qp: &Subproblem<'_>, with_dy: bool) {
         let plain = self.mode == QpMode::Plain;
         let w = &mut self.work;
         w.dx.copy_from_slice(&w.rhs_x);
         if plain {
-            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                w.dx[c] += v * w.rhs_y[r] * (1.0 / DUAL_REGULARIZATION);
+            for (dx, push) in w.dx.iter_mut().zip(&w.dual_push) {
+                *dx += push;
             }
         }
         for (p, &v) in self.layout.order.iter().enumerate() {
@@ -574,7 +602,7 @@ impl StructuredQp {
             w.dx[v] = permuted[p];
         }
         w.permuted = permuted;
-        if plain {
+        if plain && with_dy {
             w.dy.iter_mut().zip(&w.rhs_y).for_each(|(y, r)| *y = -r);
             for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
                 w.dy[r] += v * w.dx[c];
@@ -698,12 +726,25 @@ impl QpSolver for StructuredQp {
             }
             iterations += 1;
             for i in 0..n {
-                w.sigma[i] = 0.0;
-                if lo[i].is_finite() {
-                    w.sigma[i] += w.z_lower[i] / (w.x[i] - lo[i]);
-                }
-                if hi[i].is_finite() {
-                    w.sigma[i] += w.z_upper[i] / (hi[i] - w.x[i]);
+                w.inv_lower[i] = if lo[i].is_finite() {
+                    1.0 / (w.x[i] - lo[i])
+                } else {
+                    0.0
+                };
+                w.inv_upper[i] = if hi[i].is_finite() {
+                    1.0 / (hi[i] - w.x[i])
+                } else {
+                    0.0
+                };
+                w.sigma[i] = w.z_lower[i] * w.inv_lower[i] + w.z_upper[i] * w.inv_upper[i];
+            }
+            for i in 0..w.rhs_y.len() {
+                w.rhs_y[i] = -w.r_primal[i];
+            }
+            if plain {
+                w.dual_push.fill(0.0);
+                for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                    w.dual_push[c] += v * w.rhs_y[r] * (1.0 / DUAL_REGULARIZATION);
                 }
             }
             if !self.factorise() {
@@ -726,7 +767,7 @@ impl QpSolver for StructuredQp {
                             0.0
                         };
                         w.comp_lower[i] = target - s * w.z_lower[i] - second;
-                        rhs += w.comp_lower[i] / s;
+                        rhs += w.comp_lower[i] * w.inv_lower[i];
                     }
                     if hi[i].is_finite() {
                         let s = hi[i] - w.x[i];
@@ -736,23 +777,20 @@ impl QpSolver for StructuredQp {
                             0.0
                         };
                         w.comp_upper[i] = target - s * w.z_upper[i] - second;
-                        rhs -= w.comp_upper[i] / s;
+                        rhs -= w.comp_upper[i] * w.inv_upper[i];
                     }
                     w.rhs_x[i] = rhs;
                 }
-                for i in 0..w.rhs_y.len() {
-                    w.rhs_y[i] = -w.r_primal[i];
-                }
-                self.newton_solve(qp);
+                self.newton_solve(qp, corrector);
                 let w = &mut self.work;
                 for i in 0..n {
                     w.dz_lower[i] = if lo[i].is_finite() {
-                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) / (w.x[i] - lo[i])
+                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) * w.inv_lower[i]
                     } else {
                         0.0
                     };
                     w.dz_upper[i] = if hi[i].is_finite() {
-                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) / (hi[i] - w.x[i])
+                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) * w.inv_upper[i]
                     } else {
                         0.0
                     };
