@@ -165,7 +165,9 @@ fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
         let ok = r.status == worker::sqp::SqpStatus::Converged;
         converged += ok as usize;
         let rel = (r.objective - case.j) / case.j.abs();
-        let own = case.j_worker.map_or(f64::NAN, |j| (j - case.j) / case.j.abs());
+        let own = case
+            .j_worker
+            .map_or(f64::NAN, |j| (j - case.j) / case.j.abs());
         stays += (ok && rel.abs() <= 1e-6) as usize;
         worse_own += (own > 1e-6) as usize;
         println!(
