@@ -412,7 +412,18 @@ fn cholesky_sized(a: &mut [f64], n: usize) -> bool {
     for i in 0..n {
         let (above, rest) = a.split_at_mut(i * n);
         let row = &mut rest[..n];
-        for j in 0..i {
+        // Two entries of the row at a time: their dot products share the row's loads.
+        let mut j = 0;
+        while j + 2 <= i {
+            let l0 = &above[j * n..j * n + j + 1];
+            let l1 = &above[(j + 1) * n..(j + 1) * n + j + 2];
+            let (s0, s1) = dot2(&row[..j], &l0[..j], &l1[..j]);
+            let v0 = (row[j] - s0) * l0[j];
+            row[j] = v0;
+            row[j + 1] = (row[j + 1] - s1 - v0 * l1[j]) * l1[j + 1];
+            j += 2;
+        }
+        if j < i {
             let other = &above[j * n..j * n + j + 1];
             let sum = row[j] - dot(&row[..j], &other[..j]);
             row[j] = sum * other[j];
@@ -452,7 +463,19 @@ fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
 /// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
 #[inline(always)]
 fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
-    for r in 0..rows {
+    // Two rows at a time: they share the factor's loads and their substitutions interleave.
+    let mut r = 0;
+    while r + 2 <= rows {
+        let (x0, x1) = x[r * n..(r + 2) * n].split_at_mut(n);
+        for i in from..n {
+            let row = &l[i * n..i * n + i + 1];
+            let (s0, s1) = dot2(&row[from..i], &x0[from..i], &x1[from..i]);
+            x0[i] = (x0[i] - s0) * row[i];
+            x1[i] = (x1[i] - s1) * row[i];
+        }
+        r += 2;
+    }
+    if r < rows {
         forward_sized(l, n, &mut x[r * n..(r + 1) * n], from);
     }
 }
@@ -871,6 +894,27 @@ fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
         }
     }
     alpha
+}
+
+/// `(a·b0, a·b1)` over the length of `a`, two partial sums each.
+#[inline(always)]
+fn dot2(a: &[f64], b0: &[f64], b1: &[f64]) -> (f64, f64) {
+    let n = a.len();
+    let (b0, b1) = (&b0[..n], &b1[..n]);
+    let (mut s0, mut s1, mut t0, mut t1) = (0.0, 0.0, 0.0, 0.0);
+    let mut k = 0;
+    while k + 2 <= n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+        t0 += a[k + 1] * b0[k + 1];
+        t1 += a[k + 1] * b1[k + 1];
+        k += 2;
+    }
+    if k < n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+    }
+    (s0 + t0, s1 + t1)
 }
 
 /// Four partial sums: the dense kernels' dot products are 7 to 14 long, and one running sum
