@@ -241,9 +241,10 @@ class Transcription:
         w0 = self.initial_guess(x0, target, fixed_t)
         stages = ["qoc"] if objective == "qoc" else ["toc1", "toc2"]
         total_s, iterations, stage_status = 0.0, 0, []
-        w = w0
+        w, stage_w = w0, []
         for name in stages:
             w, cost, stats = self._run(name, w, p)
+            stage_w.append(w)
             total_s += stats["t_wall_total"]
             iterations += stats["iter_count"]
             stage_status.append(stats["return_status"])
@@ -255,6 +256,7 @@ class Transcription:
             "iterations": iterations,
             "solve_ms": 1e3 * total_s,
             "w": w,
+            "w_stage1": stage_w[0],
         }
 
 
@@ -443,6 +445,7 @@ def cmd_crosscheck(args):
         # For the reverse restart (the worker started at IPOPT's solution): sqp_lab's LAB_STARTS.
         with open(args.dump, "w") as f:
             json.dump([{"x0": x0.tolist(), "w": ref["w"].tolist(), "J": ref["J"],
+                        "w_stage1": ref["w_stage1"].tolist(),
                         "J_worker": row["J"]} for x0, row, ref in zip(cases, rows, refs)], f)
     print(f"  different local optima (|dJ|/J > {args.optimum_tol:g}): {len(different)}"
           + "".join(f"\n    case {i}: J worker {a:.6f}, J ipopt {b:.6f} "
@@ -550,8 +553,9 @@ def main():
     common(cc, True)
     cc.add_argument("--optimum-tol", type=float, default=1e-4,
                     help="|dJ|/J above which two converged solutions count as different local optima")
-    cc.add_argument("--dump", help="write each case's x0 and IPOPT's solution w and J to this JSON "
-                                   "file (worker/examples/sqp_lab.rs LAB_STARTS restarts the worker there)")
+    cc.add_argument("--dump", help="write each case's x0, IPOPT's solution w and J and its stage-1 "
+                                   "solution w_stage1 to this JSON file (worker/examples/sqp_lab.rs "
+                                   "LAB_STARTS restarts the worker there)")
     bench = sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases")
     common(bench, True)
     bench.add_argument("--chunk", type=int, default=10,

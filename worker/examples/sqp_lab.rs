@@ -133,6 +133,8 @@ fn main() {
 struct Dumped {
     x0: [f64; NX],
     w: Vec<f64>,
+    /// TOC: IPOPT's stage-1 solution (J = T), started from with LAB_FROM_STAGE1.
+    w_stage1: Vec<f64>,
     #[serde(rename = "J")]
     j: f64,
     #[serde(rename = "J_worker")]
@@ -140,7 +142,8 @@ struct Dumped {
 }
 
 /// The final stage started at IPOPT's solution (no trust region, as the warm final stage): a
-/// local optimum of the worker's NLP keeps the worker there.
+/// local optimum of the worker's NLP keeps the worker there. With LAB_FROM_STAGE1, from
+/// IPOPT's stage-1 solution instead: whether stage 1's solution picks stage 2's optimum.
 fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
     let cases: Vec<Dumped> = serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
     let sqp_settings = match objective {
@@ -161,7 +164,12 @@ fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
             ocp::cost_weights(objective, settings),
             settings.final_time,
         );
-        let r = worker::sqp::solve(&nlp, &case.w, &warm);
+        let start = if env("LAB_FROM_STAGE1", false) {
+            &case.w_stage1
+        } else {
+            &case.w
+        };
+        let r = worker::sqp::solve(&nlp, start, &warm);
         let ok = r.status == worker::sqp::SqpStatus::Converged;
         converged += ok as usize;
         let rel = (r.objective - case.j) / case.j.abs();
