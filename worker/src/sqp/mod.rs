@@ -14,7 +14,8 @@
 //!   full Newton steps near a solution that an ℓ1 merit can (the Maratos effect).
 //! * QPs go to a backend chosen in [`SqpSettings::qp_backend`] (`qp`): by default an interior
 //!   point that factorises stage by stage, with clarabel as the general fallback. Their
-//!   sparsity never changes, so each backend is built once per NLP and only values change.
+//!   sparsity never changes, so each backend is built once per structure and thread (a solve
+//!   takes over the previous solve's when its structure is the same) and only values change.
 //!   QP tolerances tighten with the KKT residual: rough early, exact at the end.
 //!
 //! Layout, as Clarabel's solver: `settings`, `hessian` (assembly, inertia correction,
