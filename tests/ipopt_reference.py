@@ -23,7 +23,9 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
 bench gives IPOPT its best start by default (--guess best): each case is solved from both
 final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
 counts (its time alone, not the two together). It prints the worker/IPOPT ratio of the median
-times next to both solvers' iteration counts and J agreement.
+times next to both solvers' iteration counts and J agreement; --compare OLD_WORKER times a second
+worker binary in the same alternation (on a loaded machine the ratio moves with the load, so two
+builds compare only inside one run).
 
 The NLP (paper eq. 2, Tables 2 and 3):
   * state [x, vx, z, vz, theta], control [F, omega],
@@ -482,10 +484,13 @@ def cmd_bench(args):
     cases = worker_sample(worker, args.n, args.seed)
     # Alternate chunks between the two solvers so that load from other processes on
     # this shared machine falls on both sides alike.
-    rows, refs = [], []
+    rows, refs, compared = [], [], []
     for start in range(0, args.n, args.chunk):
         chunk = cases[start : start + args.chunk]
         rows += worker_solve(worker, args.objective, chunk, args.nodes, target, args.qp)
+        if args.compare:
+            compared += worker_solve(find_worker(args.compare), args.objective, chunk, args.nodes,
+                                     target, args.qp)
         refs += [ipopt_best(tr, args.objective, x0, target, args.guess) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
@@ -503,6 +508,13 @@ def cmd_bench(args):
     print(timing_line("ipopt", r_ms, r_conv, args.n))
     print(f"time ratio worker/ipopt: median {statistics.median(w_ms) / statistics.median(r_ms):.3f} "
           f"(target <= 0.333), p90 {percentile(w_ms, 90) / percentile(r_ms, 90):.3f}")
+    if args.compare:
+        # A second worker binary (an older build, say) timed in the same alternation: ratios of
+        # two builds are comparable only inside one run on a loaded machine.
+        c_ms = [float(r["solve_ms"]) for r in compared]
+        c_conv = sum(r["status"] == "converged" for r in compared)
+        print(timing_line("compare", c_ms, c_conv, args.n) + f"  ({args.compare})")
+        print(f"time ratio compare/ipopt: median {statistics.median(c_ms) / statistics.median(r_ms):.3f}")
     w_it = [r["iterations"] for r in rows]
     r_it = [r["iterations"] for r in refs]
     print(f"iterations (worker SQP, all stages and rungs | ipopt, all stages): "
@@ -565,6 +577,7 @@ def main():
                             "(both, keeping the faster converged run case by case; default)")
     bench.add_argument("--qp", choices=["default", "structured", "clarabel"], default="default",
                        help="the worker's QP backend (default: the worker's own per objective)")
+    bench.add_argument("--compare", help="a second worker binary, timed in the same alternation")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")
