@@ -23,7 +23,9 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
 bench gives IPOPT its best start by default (--guess best): each case is solved from both
 final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
 counts (its time alone, not the two together). It prints the worker/IPOPT ratio of the median
-times next to both solvers' iteration counts and J agreement.
+times next to both solvers' iteration counts and J agreement; --compare OLD_WORKER times a second
+worker binary in the same alternation (on a loaded machine the ratio moves with the load, so two
+builds compare only inside one run).
 
 The NLP (paper eq. 2, Tables 2 and 3):
   * state [x, vx, z, vz, theta], control [F, omega],
@@ -241,9 +243,10 @@ class Transcription:
         w0 = self.initial_guess(x0, target, fixed_t)
         stages = ["qoc"] if objective == "qoc" else ["toc1", "toc2"]
         total_s, iterations, stage_status = 0.0, 0, []
-        w = w0
+        w, stage_w = w0, []
         for name in stages:
             w, cost, stats = self._run(name, w, p)
+            stage_w.append(w)
             total_s += stats["t_wall_total"]
             iterations += stats["iter_count"]
             stage_status.append(stats["return_status"])
@@ -255,6 +258,7 @@ class Transcription:
             "iterations": iterations,
             "solve_ms": 1e3 * total_s,
             "w": w,
+            "w_stage1": stage_w[0],
         }
 
 
@@ -397,9 +401,10 @@ def cmd_crosscheck(args):
           f"{'dJ/J':>9} | {'T worker':>8} {'T ipopt':>8} {'dT':>9} | {'status worker':>16} "
           f"{'status ipopt':>16} | {'defect w':>8} {'J re-eval':>9} {'restart':>9}")
     rel_dj, abs_dt, both, different, reeval_err, defects = [], [], 0, [], [], []
-    restarted, stayed = 0, 0
+    restarted, stayed, refs = 0, 0, []
     for i, (x0, row) in enumerate(zip(cases, rows)):
         ref = tr.solve(args.objective, x0, target)
+        refs.append(ref)
         defect, j_re = worker_consistency(tr, args.objective, row, target)
         w_ok = row["status"] == "converged"
         r_ok = ref["status"] == "converged"
@@ -438,6 +443,12 @@ def cmd_crosscheck(args):
         print(f"  worker trajectory in this transcription: max defect {max(defects):.3e}, "
               f"max |J reported - J re-evaluated|/J {max(reeval_err):.3e}")
     print(f"  worker solutions IPOPT stays at when restarted there: {stayed}/{restarted}")
+    if args.dump:
+        # For the reverse restart (the worker started at IPOPT's solution): sqp_lab's LAB_STARTS.
+        with open(args.dump, "w") as f:
+            json.dump([{"x0": x0.tolist(), "w": ref["w"].tolist(), "J": ref["J"],
+                        "w_stage1": ref["w_stage1"].tolist(),
+                        "J_worker": row["J"]} for x0, row, ref in zip(cases, rows, refs)], f)
     print(f"  different local optima (|dJ|/J > {args.optimum_tol:g}): {len(different)}"
           + "".join(f"\n    case {i}: J worker {a:.6f}, J ipopt {b:.6f} "
                     f"({'worker lower' if a < b else 'ipopt lower'}); IPOPT restarted at the worker's: "
@@ -473,10 +484,13 @@ def cmd_bench(args):
     cases = worker_sample(worker, args.n, args.seed)
     # Alternate chunks between the two solvers so that load from other processes on
     # this shared machine falls on both sides alike.
-    rows, refs = [], []
+    rows, refs, compared = [], [], []
     for start in range(0, args.n, args.chunk):
         chunk = cases[start : start + args.chunk]
         rows += worker_solve(worker, args.objective, chunk, args.nodes, target, args.qp)
+        if args.compare:
+            compared += worker_solve(find_worker(args.compare), args.objective, chunk, args.nodes,
+                                     target, args.qp)
         refs += [ipopt_best(tr, args.objective, x0, target, args.guess) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
@@ -494,6 +508,13 @@ def cmd_bench(args):
     print(timing_line("ipopt", r_ms, r_conv, args.n))
     print(f"time ratio worker/ipopt: median {statistics.median(w_ms) / statistics.median(r_ms):.3f} "
           f"(target <= 0.333), p90 {percentile(w_ms, 90) / percentile(r_ms, 90):.3f}")
+    if args.compare:
+        # A second worker binary (an older build, say) timed in the same alternation: ratios of
+        # two builds are comparable only inside one run on a loaded machine.
+        c_ms = [float(r["solve_ms"]) for r in compared]
+        c_conv = sum(r["status"] == "converged" for r in compared)
+        print(timing_line("compare", c_ms, c_conv, args.n) + f"  ({args.compare})")
+        print(f"time ratio compare/ipopt: median {statistics.median(c_ms) / statistics.median(r_ms):.3f}")
     w_it = [r["iterations"] for r in rows]
     r_it = [r["iterations"] for r in refs]
     print(f"iterations (worker SQP, all stages and rungs | ipopt, all stages): "
@@ -544,6 +565,9 @@ def main():
     common(cc, True)
     cc.add_argument("--optimum-tol", type=float, default=1e-4,
                     help="|dJ|/J above which two converged solutions count as different local optima")
+    cc.add_argument("--dump", help="write each case's x0, IPOPT's solution w and J and its stage-1 "
+                                   "solution w_stage1 to this JSON file (worker/examples/sqp_lab.rs "
+                                   "LAB_STARTS restarts the worker there)")
     bench = sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases")
     common(bench, True)
     bench.add_argument("--chunk", type=int, default=10,
@@ -553,6 +577,7 @@ def main():
                             "(both, keeping the faster converged run case by case; default)")
     bench.add_argument("--qp", choices=["default", "structured", "clarabel"], default="default",
                        help="the worker's QP backend (default: the worker's own per objective)")
+    bench.add_argument("--compare", help="a second worker binary, timed in the same alternation")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")

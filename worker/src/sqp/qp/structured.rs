@@ -201,6 +201,12 @@ struct Work {
     affine_dz_upper: Vec<f64>,
     /// A right-hand side in factorisation order.
     permuted: Vec<f64>,
+    /// 1/(x − l) and 1/(u − x) at the current point (0 on an unbounded side): each is used
+    /// five times an iteration.
+    inv_lower: Vec<f64>,
+    inv_upper: Vec<f64>,
+    /// `Jᵀ rhs_y / δ`, shared by the predictor's and the corrector's Newton solve.
+    dual_push: Vec<f64>,
 }
 
 impl Work {
@@ -230,6 +236,9 @@ impl Work {
             affine_dz_lower: v(n),
             affine_dz_upper: v(n),
             permuted: v(n),
+            inv_lower: v(n),
+            inv_upper: v(n),
+            dual_push: v(n),
         }
     }
 }
@@ -299,15 +308,31 @@ impl StructuredQp {
     }
 
     /// Φ = base + diag(σ + ε), factorised in place; false if not positive definite.
+    ///
+    /// Each stage's blocks are copied from `base` just before the previous stage updates them,
+    /// so that they are factorised while still in cache: the whole factor does not fit in L1.
     fn factorise(&mut self) -> bool {
-        self.factor.copy_from_slice(&self.base);
-        for (p, &v) in self.layout.order.iter().enumerate() {
-            self.factor[self.diagonal[p]] += self.work.sigma[v] + PRIMAL_REGULARIZATION;
-        }
         let l = &self.layout;
         let f = &mut self.factor;
         let nb = l.border;
+        let border_at = l.order.len() - nb;
+        let load =
+            |f: &mut [f64], range: std::ops::Range<usize>, positions: std::ops::Range<usize>| {
+                f[range.clone()].copy_from_slice(&self.base[range]);
+                for p in positions {
+                    f[self.diagonal[p]] += self.work.sigma[l.order[p]] + PRIMAL_REGULARIZATION;
+                }
+            };
+        load(f, l.corner..l.len, border_at..l.order.len());
+        let stage_range = |k: usize| l.diag[k]..l.diag.get(k + 1).copied().unwrap_or(l.corner);
+        let stage_positions = |k: usize| l.stages[k].0..l.stages[k].0 + l.stages[k].1;
+        if !l.stages.is_empty() {
+            load(f, stage_range(0), stage_positions(0));
+        }
         for k in 0..l.stages.len() {
+            if k + 1 < l.stages.len() {
+                load(f, stage_range(k + 1), stage_positions(k + 1));
+            }
             let b = l.stages[k].1;
             let (head, tail) = f.split_at_mut(l.next[k]);
             let d = &mut head[l.diag[k]..l.diag[k] + b * b];
@@ -379,39 +404,55 @@ impl StructuredQp {
     }
 }
 
-/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused).
-fn cholesky(a: &mut [f64], n: usize) -> bool {
+/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused),
+/// with the reciprocals of its diagonal on the diagonal: every use of a pivot divides by it,
+/// and the divisions were a third of the factorisation's time.
+#[inline(always)]
+fn cholesky_sized(a: &mut [f64], n: usize) -> bool {
     for i in 0..n {
         let (above, rest) = a.split_at_mut(i * n);
         let row = &mut rest[..n];
-        for j in 0..i {
+        // Two entries of the row at a time: their dot products share the row's loads.
+        let mut j = 0;
+        while j + 2 <= i {
+            let l0 = &above[j * n..j * n + j + 1];
+            let l1 = &above[(j + 1) * n..(j + 1) * n + j + 2];
+            let (s0, s1) = dot2(&row[..j], &l0[..j], &l1[..j]);
+            let v0 = (row[j] - s0) * l0[j];
+            row[j] = v0;
+            row[j + 1] = (row[j + 1] - s1 - v0 * l1[j]) * l1[j + 1];
+            j += 2;
+        }
+        if j < i {
             let other = &above[j * n..j * n + j + 1];
             let sum = row[j] - dot(&row[..j], &other[..j]);
-            row[j] = sum / other[j];
+            row[j] = sum * other[j];
         }
         let sum = row[i] - dot(&row[..i], &row[..i]);
         if !(sum > 0.0 && sum.is_finite()) {
             return false;
         }
-        row[i] = sum.sqrt();
+        row[i] = sum.sqrt().recip();
     }
     true
 }
 
-/// `v ← L⁻¹ v` for the lower factor `l` (row-major, leading dimension n), where the first
-/// `from` entries of v are zero (and stay so).
-fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+/// `v ← L⁻¹ v` for the lower factor `l` of [`cholesky`] (row-major, leading dimension n),
+/// where the first `from` entries of v are zero (and stay so).
+#[inline(always)]
+fn forward_sized(l: &[f64], n: usize, v: &mut [f64], from: usize) {
     for i in from..n {
         let row = &l[i * n..i * n + i + 1];
-        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) / row[i];
+        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) * row[i];
     }
 }
 
 /// `v ← L⁻ᵀ v`, by rows of L: once x_i is known, its terms leave the equations above it.
-fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+#[inline(always)]
+fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
     for i in (0..n).rev() {
         let row = &l[i * n..i * n + i + 1];
-        let x = v[i] / row[i];
+        let x = v[i] * row[i];
         v[i] = x;
         for (vk, lk) in v[..i].iter_mut().zip(&row[..i]) {
             *vk -= lk * x;
@@ -420,16 +461,30 @@ fn backward(l: &[f64], n: usize, v: &mut [f64]) {
 }
 
 /// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
-fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
-    for r in 0..rows {
-        forward(l, n, &mut x[r * n..(r + 1) * n], from);
+#[inline(always)]
+fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    // Two rows at a time: they share the factor's loads and their substitutions interleave.
+    let mut r = 0;
+    while r + 2 <= rows {
+        let (x0, x1) = x[r * n..(r + 2) * n].split_at_mut(n);
+        for i in from..n {
+            let row = &l[i * n..i * n + i + 1];
+            let (s0, s1) = dot2(&row[from..i], &x0[from..i], &x1[from..i]);
+            x0[i] = (x0[i] - s0) * row[i];
+            x1[i] = (x1[i] - s1) * row[i];
+        }
+        r += 2;
+    }
+    if r < rows {
+        forward_sized(l, n, &mut x[r * n..(r + 1) * n], from);
     }
 }
 
 /// `T −= A Bᵀ` for row-major `A` (t_rows × inner) and `B` (cols × inner) whose first `from`
 /// columns are zero, T having t_rows rows of `T.len() / t_rows` columns; only the lower
 /// triangle when `lower`.
-fn subtract_products(
+#[inline(always)]
+fn subtract_products_sized(
     t: &mut [f64],
     t_rows: usize,
     (a, b): (&[f64], &[f64]),
@@ -447,6 +502,58 @@ fn subtract_products(
         for (j, tij) in t[i * cols..i * cols + last].iter_mut().enumerate() {
             *tij -= dot(ai, &b[j * inner + from..(j + 1) * inner]);
         }
+    }
+}
+
+/// The transcription's stages are 14 wide (a midpoint and an end point, 7 each) after a
+/// first one of 7, and the next stage's coupling skips the midpoint: the kernels are
+/// compiled for these sizes as constants, so that their loops unroll.
+fn cholesky(a: &mut [f64], n: usize) -> bool {
+    match n {
+        14 => cholesky_sized(a, 14),
+        7 => cholesky_sized(a, 7),
+        _ => cholesky_sized(a, n),
+    }
+}
+
+fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+    match (n, from) {
+        (14, 0) => forward_sized(l, 14, v, 0),
+        (7, 0) => forward_sized(l, 7, v, 0),
+        _ => forward_sized(l, n, v, from),
+    }
+}
+
+fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+    match n {
+        14 => backward_sized(l, 14, v),
+        7 => backward_sized(l, 7, v),
+        _ => backward_sized(l, n, v),
+    }
+}
+
+fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    match (n, from) {
+        (14, 7) => solve_rows_sized(l, 14, x, rows, 7),
+        (14, 0) => solve_rows_sized(l, 14, x, rows, 0),
+        (7, 0) => solve_rows_sized(l, 7, x, rows, 0),
+        _ => solve_rows_sized(l, n, x, rows, from),
+    }
+}
+
+fn subtract_products(
+    t: &mut [f64],
+    t_rows: usize,
+    (a, b): (&[f64], &[f64]),
+    inner: usize,
+    from: usize,
+    lower: bool,
+) {
+    match (inner, from) {
+        (14, 7) => subtract_products_sized(t, t_rows, (a, b), 14, 7, lower),
+        (14, 0) => subtract_products_sized(t, t_rows, (a, b), 14, 0, lower),
+        (7, 0) => subtract_products_sized(t, t_rows, (a, b), 7, 0, lower),
+        _ => subtract_products_sized(t, t_rows, (a, b), inner, from, lower),
     }
 }
 
@@ -496,13 +603,16 @@ impl StructuredQp {
     /// rhs_y)` through Φ. No iterative refinement: the regularisation only perturbs the
     /// direction, while every iterate's residuals are the exact ones, so the QP's solution is
     /// unperturbed (refinement changed no iteration count; docs/TUNING.md).
-    fn newton_solve(&mut self, qp: &Subproblem<'_>) {
+    ///
+    /// `dual_push` must hold `Jᵀ rhs_y / δ`; `dy` is computed only `with_dy` (the predictor's
+    /// is never used).
+    fn newton_solve(&mut self, qp: &Subproblem<'_>, with_dy: bool) {
         let plain = self.mode == QpMode::Plain;
         let w = &mut self.work;
         w.dx.copy_from_slice(&w.rhs_x);
         if plain {
-            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                w.dx[c] += v * w.rhs_y[r] / DUAL_REGULARIZATION;
+            for (dx, push) in w.dx.iter_mut().zip(&w.dual_push) {
+                *dx += push;
             }
         }
         for (p, &v) in self.layout.order.iter().enumerate() {
@@ -515,12 +625,13 @@ impl StructuredQp {
             w.dx[v] = permuted[p];
         }
         w.permuted = permuted;
-        if plain {
+        if plain && with_dy {
             w.dy.iter_mut().zip(&w.rhs_y).for_each(|(y, r)| *y = -r);
             for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
                 w.dy[r] += v * w.dx[c];
             }
-            w.dy.iter_mut().for_each(|y| *y /= DUAL_REGULARIZATION);
+            w.dy.iter_mut()
+                .for_each(|y| *y *= 1.0 / DUAL_REGULARIZATION);
         }
     }
 }
@@ -638,12 +749,25 @@ impl QpSolver for StructuredQp {
             }
             iterations += 1;
             for i in 0..n {
-                w.sigma[i] = 0.0;
-                if lo[i].is_finite() {
-                    w.sigma[i] += w.z_lower[i] / (w.x[i] - lo[i]);
-                }
-                if hi[i].is_finite() {
-                    w.sigma[i] += w.z_upper[i] / (hi[i] - w.x[i]);
+                w.inv_lower[i] = if lo[i].is_finite() {
+                    1.0 / (w.x[i] - lo[i])
+                } else {
+                    0.0
+                };
+                w.inv_upper[i] = if hi[i].is_finite() {
+                    1.0 / (hi[i] - w.x[i])
+                } else {
+                    0.0
+                };
+                w.sigma[i] = w.z_lower[i] * w.inv_lower[i] + w.z_upper[i] * w.inv_upper[i];
+            }
+            for i in 0..w.rhs_y.len() {
+                w.rhs_y[i] = -w.r_primal[i];
+            }
+            if plain {
+                w.dual_push.fill(0.0);
+                for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
+                    w.dual_push[c] += v * w.rhs_y[r] * (1.0 / DUAL_REGULARIZATION);
                 }
             }
             if !self.factorise() {
@@ -666,7 +790,7 @@ impl QpSolver for StructuredQp {
                             0.0
                         };
                         w.comp_lower[i] = target - s * w.z_lower[i] - second;
-                        rhs += w.comp_lower[i] / s;
+                        rhs += w.comp_lower[i] * w.inv_lower[i];
                     }
                     if hi[i].is_finite() {
                         let s = hi[i] - w.x[i];
@@ -676,23 +800,20 @@ impl QpSolver for StructuredQp {
                             0.0
                         };
                         w.comp_upper[i] = target - s * w.z_upper[i] - second;
-                        rhs -= w.comp_upper[i] / s;
+                        rhs -= w.comp_upper[i] * w.inv_upper[i];
                     }
                     w.rhs_x[i] = rhs;
                 }
-                for i in 0..w.rhs_y.len() {
-                    w.rhs_y[i] = -w.r_primal[i];
-                }
-                self.newton_solve(qp);
+                self.newton_solve(qp, corrector);
                 let w = &mut self.work;
                 for i in 0..n {
                     w.dz_lower[i] = if lo[i].is_finite() {
-                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) / (w.x[i] - lo[i])
+                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) * w.inv_lower[i]
                     } else {
                         0.0
                     };
                     w.dz_upper[i] = if hi[i].is_finite() {
-                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) / (hi[i] - w.x[i])
+                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) * w.inv_upper[i]
                     } else {
                         0.0
                     };
@@ -775,8 +896,30 @@ fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
     alpha
 }
 
+/// `(a·b0, a·b1)` over the length of `a`, two partial sums each.
+#[inline(always)]
+fn dot2(a: &[f64], b0: &[f64], b1: &[f64]) -> (f64, f64) {
+    let n = a.len();
+    let (b0, b1) = (&b0[..n], &b1[..n]);
+    let (mut s0, mut s1, mut t0, mut t1) = (0.0, 0.0, 0.0, 0.0);
+    let mut k = 0;
+    while k + 2 <= n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+        t0 += a[k + 1] * b0[k + 1];
+        t1 += a[k + 1] * b1[k + 1];
+        k += 2;
+    }
+    if k < n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+    }
+    (s0 + t0, s1 + t1)
+}
+
 /// Four partial sums: the dense kernels' dot products are 7 to 14 long, and one running sum
 /// serialises them on the adder's latency.
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
