@@ -12,6 +12,10 @@ use std::time::{Duration, Instant};
 use system_tests::{binaries, temp_dir};
 
 fn reproduce(data_dir: &Path, out: &Path) -> String {
+    reproduce_with(data_dir, out, "--exit-when-done")
+}
+
+fn reproduce_with(data_dir: &Path, out: &Path, mode: &str) -> String {
     let mut child = Command::new(&binaries().standalone)
         .args(["reproduce", "--data-dir"])
         .arg(data_dir)
@@ -30,7 +34,7 @@ fn reproduce(data_dir: &Path, out: &Path) -> String {
             "4",
             "--worker-threads",
             "2",
-            "--exit-when-done",
+            mode,
             "--out",
         ])
         .arg(out)
@@ -157,4 +161,11 @@ fn a_small_run_reports_every_figure_beside_the_papers_and_resumes() {
     let second: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(second["comparisons"], report["comparisons"]);
+
+    // The report alone, from the stored results, as for a run going on in another process.
+    let only = dir.path().join("report-only");
+    reproduce_with(&data, &only, "--report-only");
+    let third: Value =
+        serde_json::from_str(&std::fs::read_to_string(only.join("report.json")).unwrap()).unwrap();
+    assert_eq!(third["comparisons"], report["comparisons"]);
 }

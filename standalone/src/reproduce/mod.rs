@@ -17,6 +17,7 @@ use coordinator::Coordinator;
 use coordinator::config::ServeArgs;
 use coordinator::dataset;
 use coordinator::spec::{Body, DatasetSpec, SweepSpec};
+use coordinator::store::Db;
 use coordinator::sweep::{self, CellOutcome};
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
 use fleet_types::mlp::{Activation, MlpSpec};
@@ -62,6 +63,11 @@ pub struct ReproduceArgs {
     /// Exit once the report is written instead of keeping the dashboard up.
     #[arg(long)]
     pub exit_when_done: bool,
+    /// Write the report from what the data directory holds now, without starting the
+    /// pipeline or waiting for it: for a run going on in another process, or one stopped part
+    /// way. Networks not yet trained are left out, and the report says which.
+    #[arg(long, conflicts_with = "exit_when_done")]
+    pub report_only: bool,
 }
 
 /// The validated request.
@@ -172,6 +178,9 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
     let started = Instant::now();
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let plan = plan(&args, args.serve.max_trajectories)?;
+    if args.report_only {
+        return report_now(&args, &plan, command).await;
+    }
     let local = Local::start(args.serve.clone(), args.worker_threads, args.backend).await?;
     let c = local.coordinator.clone();
     let out = args
@@ -206,38 +215,122 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
         );
         println!("dashboard: {link}");
         local::watch(&c, &datasets, &sweeps).await?;
-        let machine = Machine {
-            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            cpu: cpu_model(),
-            backend: args.backend.to_string(),
-            gpu: match args.backend {
-                Backend::Flex => "none".into(),
-                Backend::Wgpu => "wgpu default device".into(),
-            },
-        };
         let wall_s = started.elapsed().as_secs_f64();
-        let report = gather(&c, command, machine, wall_s, &datasets, &sweeps, &out).await?;
-        let files = report.write(&out)?;
-        println!("\n{}", report.to_markdown());
-        println!(
-            "wrote {}",
-            files
-                .iter()
-                .map(|f| f.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-        Ok(())
+        let report = gather(
+            &c.db,
+            command,
+            machine(args.backend),
+            wall_s,
+            &datasets,
+            &sweeps,
+            &out,
+        )
+        .await?;
+        write(&report, &out)
     };
     local.run(pipeline, args.exit_when_done).await
+}
+
+/// `--report-only`: the report of the plan's datasets and sweeps as the data directory holds
+/// them, read without starting anything. The wall time is from the first dataset's creation.
+async fn report_now(args: &ReproduceArgs, plan: &Plan, command: String) -> Result<()> {
+    let data_dir = &args.serve.data_dir;
+    let path = coordinator::paths::database(data_dir);
+    if !path.is_file() {
+        return Err(Error::invalid(
+            "data-dir",
+            format!("{} has no coordinator database", data_dir.display()),
+        ));
+    }
+    let db = Db::open(&path).await?;
+    let mut datasets = Vec::new();
+    for &(objective, m) in &plan.datasets {
+        let spec = dataset_spec(objective, m, args.serve.max_trajectories)?;
+        datasets.push(dataset::find(&db, &spec).await?.ok_or_else(|| {
+            Error::invalid(
+                "trajectories",
+                format!("{} has no {objective} dataset of M = {m}: run reproduce without --report-only first", data_dir.display()),
+            )
+        })?);
+    }
+    let mut sweeps = Vec::new();
+    let mut pending = Vec::new();
+    for net in &plan.nets {
+        let spec = sweep_spec(net, &datasets, args.evaluation_trajectories)?;
+        match sweep::find(&db, &spec).await? {
+            Some(id) => {
+                if sweep::view(&db, id).await?.state != "completed" {
+                    pending.push(net.to_string());
+                }
+                sweeps.push(id);
+            }
+            None => pending.push(net.to_string()),
+        }
+    }
+    let mut first = i64::MAX;
+    for &id in &datasets {
+        first = first.min(dataset::view(&db, id).await?.created_at_ms);
+    }
+    let wall_s = (coordinator::store::now_ms() - first) as f64 / 1e3;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| data_dir.join("reproduce"));
+    let report = gather(
+        &db,
+        command,
+        machine(args.backend),
+        wall_s,
+        &datasets,
+        &sweeps,
+        &out,
+    )
+    .await?;
+    if !pending.is_empty() {
+        println!(
+            "still running or not started (trained cells of them are in the report): {}",
+            pending.join(", ")
+        );
+    }
+    write(&report, &out)
+}
+
+fn machine(backend: Backend) -> Machine {
+    Machine {
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        cpu: cpu_model(),
+        backend: backend.to_string(),
+        gpu: match backend {
+            Backend::Flex => "none".into(),
+            Backend::Wgpu => "wgpu default device".into(),
+        },
+    }
+}
+
+fn write(report: &Report, out: &Path) -> Result<()> {
+    let files = report.write(out)?;
+    println!("\n{}", report.to_markdown());
+    println!(
+        "wrote {}",
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
+/// The dataset of the `paper` preset with M trajectories.
+fn dataset_spec(objective: Objective, m: u64, max_trajectories: u64) -> Result<DatasetSpec> {
+    let body = json!({"preset": "paper", "objective": objective.to_string(), "trajectories": m});
+    Ok(Body::<DatasetSpec>::parse(body.to_string().as_bytes(), &max_trajectories)?.spec)
 }
 
 /// The dataset of the `paper` preset with M trajectories: the one this data directory
 /// already has (not cancelled), or a new one.
 async fn find_or_create_dataset(c: &Arc<Coordinator>, objective: Objective, m: u64) -> Result<i64> {
-    let body = json!({"preset": "paper", "objective": objective.to_string(), "trajectories": m});
-    let spec =
-        Body::<DatasetSpec>::parse(body.to_string().as_bytes(), &c.config.max_trajectories)?.spec;
+    let spec = dataset_spec(objective, m, c.config.max_trajectories)?;
     Ok(match dataset::find(&c.db, &spec).await? {
         Some(id) => id,
         None => dataset::create(&c.db, &spec).await?,
@@ -251,6 +344,19 @@ async fn find_or_create_sweep(
     datasets: &[i64],
     evaluation_trajectories: usize,
 ) -> Result<i64> {
+    let spec = sweep_spec(net, datasets, evaluation_trajectories)?;
+    Ok(match sweep::find(&c.db, &spec).await? {
+        Some(id) => id,
+        None => sweep::create(&c.db, &spec).await?,
+    })
+}
+
+/// One network's sweep over every dataset, with the `paper` preset's training.
+fn sweep_spec(
+    net: &MlpSpec,
+    datasets: &[i64],
+    evaluation_trajectories: usize,
+) -> Result<SweepSpec> {
     let body = json!({
             "preset": "paper",
             "name": format!("reproduce {net}"),
@@ -258,17 +364,13 @@ async fn find_or_create_sweep(
             "grid": {"units": [net.units], "layers": [net.layers], "activations": [net.activation.to_string()]},
             "evaluation": {"trajectories": evaluation_trajectories},
     });
-    let spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec;
-    Ok(match sweep::find(&c.db, &spec).await? {
-        Some(id) => id,
-        None => sweep::create(&c.db, &spec).await?,
-    })
+    Ok(Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec)
 }
 
 /// The report from what the database holds for the run's datasets and sweeps; the range
 /// tests' curves are written beside it in `out`.
 async fn gather(
-    c: &Arc<Coordinator>,
+    db: &Db,
     command: String,
     machine: Machine,
     wall_s: f64,
@@ -278,7 +380,7 @@ async fn gather(
 ) -> Result<Report> {
     let mut facts = Vec::new();
     for &id in datasets {
-        let view = dataset::view(&c.db, id).await?;
+        let view = dataset::view(db, id).await?;
         let objective = view.spec.objective.to_string();
         let p = &view.progress;
         facts.push(DatasetFacts {
@@ -297,7 +399,7 @@ async fn gather(
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut networks: Vec<(NetworkFacts, Measured)> = Vec::new();
     for &sweep_id in sweeps {
-        let rows = sweep::outcomes(&c.db, sweep_id).await?;
+        let rows = sweep::outcomes(db, sweep_id).await?;
         for row in rows {
             let Some(text) = row.report.as_deref() else {
                 continue;
