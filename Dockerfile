@@ -35,10 +35,13 @@ COPY --from=planner /src/recipe.json recipe.json
 RUN cargo chef cook --release --recipe-path recipe.json \
         ${TRAINER_FEATURES:+--features trainer/${TRAINER_FEATURES}}
 COPY . .
+# The release profile keeps line tables for backtraces (133 of the coordinator's 157 MB); the
+# images carry symbols only.
 RUN cargo build --release --locked --bins \
         ${TRAINER_FEATURES:+--features trainer/${TRAINER_FEATURES}} \
     && mkdir -p /out \
-    && cp target/release/coordinator target/release/worker target/release/trainer /out/
+    && cp target/release/coordinator target/release/worker target/release/trainer /out/ \
+    && strip --strip-debug /out/coordinator /out/worker /out/trainer
 
 # What every runtime image shares: curl for the coordinator's health check (GET /metrics), CA
 # certificates, and an unprivileged user whose directories seed the compose volumes.

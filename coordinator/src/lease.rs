@@ -99,19 +99,23 @@ impl Fleet {
                 id
             }
             None => {
+                let columns: String = attributes.iter().map(|(c, _)| format!(", {c}")).collect();
+                let values = ", ?".repeat(attributes.len());
                 let sql = format!(
-                    "INSERT INTO {} (host, threads, state, registered_at, last_poll_at, instance) \
-                     VALUES (?, ?, 'alive', ?, ?, NULLIF(?, '')) RETURNING id",
+                    "INSERT INTO {} (host, threads, state, registered_at, last_poll_at, instance{columns}) \
+                     VALUES (?, ?, 'alive', ?, ?, NULLIF(?, ''){values}) RETURNING id",
                     self.members
                 );
-                sqlx::query_scalar(AssertSqlSafe(sql))
+                let mut q = sqlx::query_scalar(AssertSqlSafe(sql))
                     .bind(host)
                     .bind(threads as i64)
                     .bind(now)
                     .bind(now)
-                    .bind(instance)
-                    .fetch_one(&mut **tx)
-                    .await?
+                    .bind(instance);
+                for (_, value) in attributes {
+                    q = q.bind(*value);
+                }
+                return Ok(q.fetch_one(&mut **tx).await?);
             }
         };
         for (column, value) in attributes {

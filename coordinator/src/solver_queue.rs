@@ -412,6 +412,31 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn trainers_register_through_the_same_lease_table_with_their_backend() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = coordinator(dir.path(), Duration::from_secs(60)).await;
+        let a = crate::training_queue::register(&c, "gpu", "wgpu", 4)
+            .await
+            .unwrap();
+        let b = crate::training_queue::register(&c, "gpu", "wgpu", 4)
+            .await
+            .unwrap();
+        assert_ne!(a, b, "a trainer without an instance registers afresh");
+        let backend: String = sqlx::query_scalar("SELECT backend FROM trainers WHERE id = ?")
+            .bind(a)
+            .fetch_one(&c.db.read)
+            .await
+            .unwrap();
+        assert_eq!(backend, "wgpu");
+        assert!(
+            crate::training_queue::lease(&c, a as u64, true)
+                .await
+                .unwrap()
+                .is_none()
+        );
+    }
+
+    #[tokio::test]
     async fn failures_use_up_attempts_and_a_stale_lease_changes_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let c = coordinator(dir.path(), Duration::from_secs(60)).await;
