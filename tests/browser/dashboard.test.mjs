@@ -10,7 +10,8 @@
 //
 // Environment: CARGO_TARGET_DIR (where the binaries are; default <repo>/target),
 // COORDINATOR_BIN / WORKER_BIN (explicit binaries), CHROMIUM (default /usr/bin/chromium),
-// TRAJECTORIES (default 200).
+// TRAJECTORIES (default 800: one solver thread must take long enough for the page to show
+// several counts on the way; 200 QOC trajectories now take about 2 s).
 
 import { chromium } from 'playwright-core';
 import { spawn } from 'node:child_process';
@@ -26,7 +27,7 @@ const ROOT = path.resolve(HERE, '../..');
 const TARGET = process.env.CARGO_TARGET_DIR || path.join(ROOT, 'target');
 const ARTIFACTS = path.join(HERE, 'artifacts');
 const CHROMIUM = process.env.CHROMIUM || '/usr/bin/chromium';
-const TRAJECTORIES = Number(process.env.TRAJECTORIES || 200);
+const TRAJECTORIES = Number(process.env.TRAJECTORIES || 800);
 const started = Date.now();
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 const log = (...a) => console.log(`[${((Date.now() - started) / 1000).toFixed(1).padStart(6)} s]`, ...a);
