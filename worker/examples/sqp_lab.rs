@@ -33,6 +33,7 @@ fn tune(mut s: SqpSettings) -> SqpSettings {
     s.augmentation_max = env("LAB_RHOMAX", s.augmentation_max);
     s.min_curvature = env("LAB_MINCURV", s.min_curvature);
     s.max_step_extension = env("LAB_EXTEND", s.max_step_extension);
+    s.active_bound_curvature = env("LAB_HELD", s.active_bound_curvature);
     s.max_iterations = env("LAB_MAXIT", s.max_iterations);
     s
 }

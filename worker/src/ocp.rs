@@ -91,9 +91,7 @@ pub struct OcpSettings {
     pub final_time: FinalTimeBounds,
     /// Settings of QOC's solves.
     pub sqp: SqpSettings,
-    /// Settings of TOC's final stage (stage 2). Its QPs (and stage 1's) go to clarabel by
-    /// default: the structured backend is faster on TOC but converged on the first try less
-    /// often (docs/TUNING.md), and a default backend must be both.
+    /// Settings of TOC's final stage (stage 2).
     pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, which only has to produce a starting point.
     pub toc_stage1: SqpSettings,
@@ -118,7 +116,6 @@ impl Default for OcpSettings {
             toc_final: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
-                .qp_backend(QpBackend::Clarabel)
                 .build()
                 .expect("valid by construction"),
             // Stage 1 (J = T) chatters and mostly runs to its cap. Solved to the default
@@ -135,7 +132,6 @@ impl Default for OcpSettings {
                 // elastic QP.
                 .restoration_penalty(0.0)
                 .restoration_keeps_multipliers(false)
-                .qp_backend(QpBackend::Clarabel)
                 .build()
                 .expect("valid by construction"),
             retry_ladder: true,

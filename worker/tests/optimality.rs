@@ -4,7 +4,7 @@
 use ode_solvers::{Dopri5, System, Vector5};
 use worker::dynamics::{NX, QuadcopterParams, State};
 use worker::ocp::{self, Objective, OcpSettings, Solution};
-use worker::sqp::Nlp;
+use worker::sqp::{self, Nlp, SqpSettings, SqpStatus};
 use worker::state_space::StateSpace;
 use worker::transcription::HermiteSimpson;
 
@@ -317,4 +317,41 @@ fn a_toc_start_whose_qoc_solve_fails_falls_back_to_the_straight_line() {
         toc.iterations
     );
     assert_eq!(toc.attempts, 1);
+}
+
+/// Restarted at a converged solution with its multipliers forgotten (λ = 0, as when starting
+/// from another solver's point), the SQP certifies it within a few iterations. Near a feasible
+/// point the merit penalty that would cover a rough QP's slope error grows as 1/‖c‖²; if it is
+/// let grow, every step is cut to α ≈ 1e-6 and the multipliers never reach the QP's.
+#[test]
+fn a_restart_at_a_solution_without_its_multipliers_converges_in_a_few_iterations() {
+    let s = settings();
+    let warm = SqpSettings {
+        trust_radius_initial: 1.0,
+        ..s.toc_final
+    };
+    for x0 in StateSpace::paper().sample(7, 4) {
+        let toc = ocp::solve(Objective::Toc, &x0, &ORIGIN, &s);
+        assert!(toc.converged(), "{x0:?}: {:?}", toc.status);
+        let nlp = nlp_for(Objective::Toc, &x0, &ORIGIN);
+        let restart = sqp::solve(&nlp, &decision_vector(&nlp, &toc), &warm);
+        assert_eq!(
+            restart.status,
+            SqpStatus::Converged,
+            "{x0:?}: {:?} after {} iterations",
+            restart.residuals,
+            restart.iterations
+        );
+        assert!(
+            restart.iterations <= 6,
+            "{x0:?}: {} iterations",
+            restart.iterations
+        );
+        assert!(
+            (restart.objective - toc.cost).abs() <= 1e-6 * toc.cost,
+            "{x0:?}: J {} after the restart, {} before",
+            restart.objective,
+            toc.cost
+        );
+    }
 }

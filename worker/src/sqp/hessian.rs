@@ -210,6 +210,9 @@ pub(super) struct Hessian {
     diagonal: Vec<usize>,
     pub(super) values: Vec<f64>,
     pub(super) rho: f64,
+    /// Curvature added on each variable's diagonal besides the uniform one, set by the
+    /// caller before [`Hessian::assemble`] (on variables held at a bound).
+    pub(super) held: Vec<f64>,
     /// The layout's blocks without their shared variables, as variable lists in order of
     /// their first variable (variables in no block alone), and which variables are shared.
     atoms: Vec<Vec<usize>>,
@@ -317,6 +320,7 @@ impl Hessian {
             diagonal,
             values,
             rho: 0.0,
+            held: vec![0.0; n],
             first,
             offset,
             factor,
@@ -360,7 +364,7 @@ impl Hessian {
         }
     }
 
-    /// P = Σ blocks + ρJᵀJ + diagonal·I.
+    /// P = Σ blocks + ρJᵀJ + diagonal·I + diag(held).
     pub(super) fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, diagonal: f64) {
         self.rho = rho;
         self.values.fill(0.0);
@@ -373,8 +377,8 @@ impl Hessian {
             // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
             self.values[pos] += rho * jac[a] * jac[b];
         }
-        for &pos in &self.diagonal {
-            self.values[pos] += diagonal;
+        for (&pos, held) in self.diagonal.iter().zip(&self.held) {
+            self.values[pos] += diagonal + held;
         }
     }
 

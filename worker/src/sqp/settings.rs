@@ -97,9 +97,14 @@ pub struct SqpSettings {
     /// end game a thrust near a switch otherwise walks to its bound by short full steps,
     /// damped by the δ that P needs there.
     pub max_step_extension: f64,
-    /// Default [`QpBackend::Structured`]: on QOC fewer instructions and a lower time ratio to
-    /// IPOPT than clarabel at the same convergence; `OcpSettings` gives TOC clarabel, on which
-    /// the structured backend converged on the first try less often (docs/TUNING.md).
+    /// Curvature added on the diagonal of each variable that its bound holds (at the bound,
+    /// with a multiplier pushing against it). The Lagrangian's curvature in a held variable
+    /// does not change the QP's step while the bound holds, but where it is negative the
+    /// inertia correction would add δ on every variable and damp the free ones; the held
+    /// variables' own curvature makes that correction unnecessary. Default 1.
+    pub active_bound_curvature: f64,
+    /// Default [`QpBackend::Structured`]: fewer instructions and a lower time ratio to IPOPT
+    /// than clarabel at the same convergence, on QOC and TOC alike (docs/TUNING.md).
     pub qp_backend: QpBackend,
 }
 
@@ -133,6 +138,7 @@ impl Default for SqpSettings {
             qp_max_step_fraction: 0.999,
             qp_tol_factor: 0.1,
             max_step_extension: 16.0,
+            active_bound_curvature: 1.0,
             qp_backend: QpBackend::Structured,
         }
     }
@@ -182,6 +188,7 @@ impl SqpSettingsBuilder {
         qp_tol_loose: f64,
         qp_tol_tight: f64,
         max_step_extension: f64,
+        active_bound_curvature: f64,
         qp_backend: QpBackend,
     );
 
@@ -270,11 +277,13 @@ impl SqpSettingsBuilder {
                 ),
             ));
         }
-        if !(s.merit_penalty_min >= 0.0 && s.merit_penalty_min.is_finite()) {
-            return Err(invalid(
-                "merit_penalty_min",
-                format!("must be non-negative, got {}", s.merit_penalty_min),
-            ));
+        for (field, v) in [
+            ("merit_penalty_min", s.merit_penalty_min),
+            ("active_bound_curvature", s.active_bound_curvature),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(invalid(field, format!("must be non-negative, got {v}")));
+            }
         }
         for (field, v) in [
             ("max_iterations", s.max_iterations),

@@ -3,7 +3,7 @@
 use super::hessian::{Hessian, convexify, shared_variables};
 use super::merit::merit_along;
 use super::qp::structured::StructuredQp;
-use super::qp::{Backends, QpMode, Subproblem};
+use super::qp::{Backends, QpMode, QpStep, Subproblem};
 use super::{HessianLayout, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
 use std::cell::RefCell;
 use std::time::Instant;
@@ -118,6 +118,21 @@ fn solve_counting(
     let result = 'solve: {
         for iteration in 0..settings.max_iterations {
             nlp.hessian_values(&it.z, 1.0, &it.lambda, &mut blocks);
+            // While a bound holds its variable, the QP keeps that variable's step at zero, so
+            // the Lagrangian's curvature there (TOC's thrust against pitch) does not matter;
+            // left negative, it makes the inertia correction add δ on every variable, which
+            // damps the free ones into slow, zig-zagging end games. Curvature on the held
+            // variables alone leaves the step as it is while the bounds hold.
+            for i in 0..n {
+                let near = |distance: f64| distance <= BOUND_HOLD * (upper[i] - lower[i]).min(1.0);
+                let held = (it.nu[i] > 0.0 && near(upper[i] - it.z[i]))
+                    || (it.nu[i] < 0.0 && near(it.z[i] - lower[i]));
+                hessian.held[i] = if held {
+                    settings.active_bound_curvature
+                } else {
+                    0.0
+                };
+            }
             // Exact Hessian plus ρJᵀJ, with ρ raised to its cap until a Cholesky factorisation
             // succeeds; then δ on every variable (the inertia correction of IPOPT); convexified
             // blocks only when even the largest δ fails. ρ and δ start the next iteration lower.
@@ -228,7 +243,7 @@ fn solve_counting(
                 step_lower[i] = -(it.z[i] - lower[i]).min(limit);
                 step_upper[i] = (upper[i] - it.z[i]).min(limit);
             }
-            let subproblem = |weight: f64| Subproblem {
+            let subproblem = |weight: f64, qp_tol: f64| Subproblem {
                 hessian: &hessian,
                 jac_pattern: &jac_pattern,
                 jac: &it.jac,
@@ -246,9 +261,14 @@ fn solve_counting(
             let plain = if restore_now {
                 Err(SqpStatus::Infeasible)
             } else {
-                qp.solve(&subproblem(0.0), settings, &mut counters.qp_fallbacks)
+                qp.solve(
+                    &subproblem(0.0, qp_tol),
+                    settings,
+                    &mut counters.qp_fallbacks,
+                )
             };
-            let step = match plain {
+            let plain_step = plain.is_ok();
+            let mut step = match plain {
                 Ok(step) => {
                     glob.restorations = 0;
                     step
@@ -281,8 +301,11 @@ fn solve_counting(
                             settings.elastic_weight * norm_inf(&it.grad).max(1.0),
                         )
                     };
-                    match workspace.solve(&subproblem(weight), settings, &mut counters.qp_fallbacks)
-                    {
+                    match workspace.solve(
+                        &subproblem(weight, qp_tol),
+                        settings,
+                        &mut counters.qp_fallbacks,
+                    ) {
                         Ok(mut step) => {
                             if penalty && settings.restoration_keeps_multipliers {
                                 step.lambda.copy_from_slice(&it.lambda);
@@ -304,37 +327,34 @@ fn solve_counting(
 
             // Merit φ(it.z, λ) = it.f + λᵀc + ρ/2 ‖it.c‖², searched along (d, λ_qp − λ). Its slope is
             // gᵀd + λᵀJd + (λ_qp − λ)ᵀc + ρ cᵀJd, with Jd = −it.c except after an elastic step.
-            let d = &step.d;
-            let mut jd = vec![0.0; m];
-            if step.elastic {
-                for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
-                    jd[row] += v * d[col];
-                }
-            } else {
-                for (jd, ci) in jd.iter_mut().zip(&it.c) {
-                    *jd = -ci;
+            let c_sq: f64 = it.c.iter().map(|v| v * v).sum();
+            let mut slope = MeritSlope::along(&it, &step, &jac_pattern, &hessian);
+            // The exact plain QP step has gᵀd + dᵀPd − ρ_a‖c‖² − λ_qpᵀc = −νᵀd ≤ 0 (P and q
+            // carry ρ_aJᵀJ and ρ_aJᵀc, and ν pushes d towards the bound it holds). An interior
+            // point stops short of its bounds by its gap, which can make this positive and the
+            // merit's slope with it; near feasibility the penalty that covers it grows as
+            // 1/‖c‖² and then cuts every step to nothing (docs/TUNING.md). A QP whose surplus
+            // would raise ρ is solved again at the tight tolerance.
+            let surplus = dot(&it.grad, &step.d) + slope.curvature
+                - hessian.rho * c_sq
+                - dot(&step.lambda, &it.c);
+            if plain_step
+                && qp_tol > settings.qp_tol_tight
+                && surplus > 0.0
+                && slope.needed() > glob.rho
+            {
+                let exact = subproblem(0.0, settings.qp_tol_tight);
+                if let Ok(tighter) = qp.solve(&exact, settings, &mut counters.qp_fallbacks) {
+                    counters.qp_iterations += tighter.iterations;
+                    step = tighter;
+                    slope = MeritSlope::along(&it, &step, &jac_pattern, &hessian);
                 }
             }
-            let c_sq: f64 = it.c.iter().map(|v| v * v).sum();
-            let c_jd = dot(&it.c, &jd);
-            let slope_without_rho = dot(&it.grad, d)
-                + dot(&it.lambda, &jd)
-                + it.c
-                    .iter()
-                    .zip(&step.lambda)
-                    .zip(&it.lambda)
-                    .map(|((ci, lq), l)| (lq - l) * ci)
-                    .sum::<f64>();
-            let curvature = hessian.quadratic_form(d).max(0.0);
-            // The smallest ρ that makes (d, λ_qp − λ) a descent direction, doubled. ρ is halved
-            // only when far more than needed, since a ρ kept at its largest past value makes the
-            // merit all about feasibility and the steps tiny, while one that follows every
-            // iteration's need oscillates and glob.stalls the line search.
-            let needed = if c_jd < 0.0 {
-                2.0 * (slope_without_rho + 0.5 * curvature) / -c_jd
-            } else {
-                0.0
-            };
+            let d = &step.d;
+            // ρ is halved only when far more than needed, since a ρ kept at its largest past
+            // value makes the merit all about feasibility and the steps tiny, while one that
+            // follows every iteration's need oscillates and stalls the line search.
+            let needed = slope.needed();
             if needed > glob.rho {
                 glob.rho = needed;
             } else if needed < 0.25 * glob.rho {
@@ -343,7 +363,7 @@ fn solve_counting(
             glob.rho = glob
                 .rho
                 .max(settings.merit_penalty_min * it.f.abs().max(1.0));
-            let slope = slope_without_rho + glob.rho * c_jd;
+            let slope = slope.without_rho + glob.rho * slope.c_jd;
             let merit0 = it.f + dot(&it.lambda, &it.c) + 0.5 * glob.rho * c_sq;
 
             let mut alpha = 1.0;
@@ -482,6 +502,65 @@ struct Structure {
 
 thread_local! {
     static STRUCTURE: RefCell<Option<Structure>> = const { RefCell::new(None) };
+}
+
+/// A variable within this fraction of its range (at most 1) of a bound that its multiplier
+/// pushes it against is held there (gets `active_bound_curvature`).
+const BOUND_HOLD: f64 = 1e-6;
+
+/// The merit's slope along a QP step, in its parts.
+#[derive(Debug, Clone, Copy)]
+struct MeritSlope {
+    /// gᵀd + λᵀJd + (λ_qp − λ)ᵀc: the slope without the penalty's ρcᵀJd.
+    without_rho: f64,
+    /// cᵀJd: negative when the step reduces the linearised violation.
+    c_jd: f64,
+    /// dᵀPd, clamped at zero.
+    curvature: f64,
+}
+
+impl MeritSlope {
+    fn along(
+        it: &Iterate,
+        step: &QpStep,
+        jac_pattern: &[(usize, usize)],
+        hessian: &Hessian,
+    ) -> Self {
+        let d = &step.d;
+        let mut jd = vec![0.0; it.c.len()];
+        if step.elastic {
+            for (&(row, col), v) in jac_pattern.iter().zip(&it.jac) {
+                jd[row] += v * d[col];
+            }
+        } else {
+            for (jd, ci) in jd.iter_mut().zip(&it.c) {
+                *jd = -ci;
+            }
+        }
+        let without_rho = dot(&it.grad, d)
+            + dot(&it.lambda, &jd)
+            + it.c
+                .iter()
+                .zip(&step.lambda)
+                .zip(&it.lambda)
+                .map(|((ci, lq), l)| (lq - l) * ci)
+                .sum::<f64>();
+        Self {
+            without_rho,
+            c_jd: dot(&it.c, &jd),
+            curvature: hessian.quadratic_form(d).max(0.0),
+        }
+    }
+
+    /// The smallest ρ for which the merit falls at least by ½dᵀPd along the step, doubled;
+    /// 0 when the step does not reduce the linearised violation.
+    fn needed(&self) -> f64 {
+        if self.c_jd < 0.0 {
+            2.0 * (self.without_rho + 0.5 * self.curvature) / -self.c_jd
+        } else {
+            0.0
+        }
+    }
 }
 
 /// The current point and everything evaluated there.
