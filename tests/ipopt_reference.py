@@ -514,24 +514,31 @@ def cmd_bench(args):
         c_ms = [float(r["solve_ms"]) for r in compared]
         c_conv = sum(r["status"] == "converged" for r in compared)
         print(timing_line("compare", c_ms, c_conv, args.n) + f"  ({args.compare})")
+        if all("attempts" in r for r in compared):
+            first = sum(r["status"] == "converged" and r["attempts"] == 1 for r in compared)
+            print(f"         converged on the first try {first}/{args.n} ({100 * first / args.n:.1f}%)")
         print(f"time ratio compare/ipopt: median {statistics.median(c_ms) / statistics.median(r_ms):.3f}")
-    w_it = [r["iterations"] for r in rows]
     r_it = [r["iterations"] for r in refs]
-    print(f"iterations (worker SQP, all stages and rungs | ipopt, all stages): "
-          f"mean {statistics.mean(w_it):.1f} | {statistics.mean(r_it):.1f}, "
-          f"median {statistics.median(w_it):.1f} | {statistics.median(r_it):.1f}")
-    both = [(w, r) for w, r in zip(rows, refs)
-            if w["status"] == "converged" and r["status"] == "converged"]
-    if both:
-        rel = [(w["J"] - r["J"]) / abs(r["J"]) for w, r in both]
-        rel_t = [abs(w["T"] - r["T"]) / abs(r["T"]) for w, r in both]
-        print(f"J over both-converged ({len(both)}): worker no worse than ipopt (dJ/J <= 1e-6) "
-              f"{sum(d <= 1e-6 for d in rel)}/{len(both)} "
-              f"({100 * sum(d <= 1e-6 for d in rel) / len(both):.1f}%), "
-              f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
-              f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
-              f"dJ/J min {min(rel):.2e} max {max(rel):.2e}")
-    for name, results in (("worker", rows), ("ipopt", refs)):
+    for name, results in (("worker", rows), ("compare", compared)):
+        if not results:
+            continue
+        w_it = [r["iterations"] for r in results]
+        print(f"iterations ({name} SQP, all stages and rungs | ipopt, all stages): "
+              f"mean {statistics.mean(w_it):.1f} | {statistics.mean(r_it):.1f}, "
+              f"median {statistics.median(w_it):.1f} | {statistics.median(r_it):.1f}")
+        both = [(w, r) for w, r in zip(results, refs)
+                if w["status"] == "converged" and r["status"] == "converged"]
+        if both:
+            rel = [(w["J"] - r["J"]) / abs(r["J"]) for w, r in both]
+            rel_t = [abs(w["T"] - r["T"]) / abs(r["T"]) for w, r in both]
+            defect = max(worker_consistency(tr, args.objective, w, target)[0] for w, _ in both)
+            print(f"J over both-converged ({name}, {len(both)}): no worse than ipopt (dJ/J <= 1e-6) "
+                  f"{sum(d <= 1e-6 for d in rel)}/{len(both)} "
+                  f"({100 * sum(d <= 1e-6 for d in rel) / len(both):.1f}%), "
+                  f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
+                  f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
+                  f"dJ/J min {min(rel):.2e} max {max(rel):.2e}; max collocation defect {defect:.1e}")
+    for name, results in (("worker", rows), ("compare", compared), ("ipopt", refs)):
         for i, r in enumerate(results):
             if r["status"] != "converged":
                 print(f"  not converged, {name}: case {i} x0 {np.round(cases[i], 4).tolist()} "
