@@ -128,9 +128,9 @@ impl Default for OcpSettings {
                 .tol_feasibility(1e-5)
                 .tol_stationarity(1e-3)
                 .tol_complementarity(1e-3)
-                // The penalty restoration makes stage 1 a worse start, so stage 1 keeps the
-                // elastic QP.
-                .restoration_penalty(0.0)
+                // The penalty restoration's QPs take the structured backend, where the elastic
+                // QP's doubled variables go to clarabel; with the restoration's multipliers
+                // w(Jd + c) stage 2 starts as well as from the elastic QP (docs/TUNING.md).
                 .restoration_keeps_multipliers(false)
                 .build()
                 .expect("valid by construction"),
