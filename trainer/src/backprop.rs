@@ -318,7 +318,7 @@ fn activate(activation: Activation, z: &mut [f32]) {
         // ln(1 + eᶻ) without overflow.
         Activation::Softplus => z
             .iter_mut()
-            .for_each(|z| *z = z.max(0.0) + (-z.abs()).exp().ln_1p()),
+            .for_each(|z| *z = z.max(0.0) + ln_1p_unit(exp_non_positive(-z.abs()))),
     }
 }
 
@@ -331,11 +331,54 @@ fn derivative(activation: Activation, delta: &mut [f32], a: &[f32]) {
             .iter_mut()
             .zip(a)
             .for_each(|(d, a)| *d = if *a > 0.0 { *d } else { 0.0 }),
+        // a ≥ ln 2 > 0, so e⁻ᵃ ≤ ½ and 1 − e⁻ᵃ loses no digits.
         Activation::Softplus => delta
             .iter_mut()
             .zip(a)
-            .for_each(|(d, a)| *d *= -(-a).exp_m1()),
+            .for_each(|(d, a)| *d *= 1.0 - exp_non_positive(-a)),
     }
+}
+
+/// eˣ for x ≤ 0 in straight-line arithmetic, so that a loop over a slice vectorises (libm's
+/// `expf` is a call per element, and softplus's two of them per unit cost more than the matrix
+/// products of a step). Relative error below 3e-7 on [−87, 0]; below that it returns e⁻⁸⁷
+/// (≈ 1.6e-38), which every caller adds to something of order one. No `mul_add`: without FMA
+/// in the target's baseline it is a libm call.
+#[inline(always)]
+fn exp_non_positive(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 split so that n·LN2_HI is exact for |n| < 2¹⁰ (Cody and Waite).
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2²³: adding it rounds to the nearest integer and leaves that integer in the low bits.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let shifted = x * LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // Cephes expf's minimax polynomial on |r| ≤ ln2/2.
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e_r = p * (r * r) + r + 1.0;
+    let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) as u32;
+    e_r * f32::from_bits(exponent << 23)
+}
+
+/// ln(1 + t) for t in [0, 1], as 2·atanh(s) with s = t / (2 + t) ≤ ⅓, by the odd series up to
+/// s¹³ (the first term left out is below 2e-8 of the sum): straight-line arithmetic, like
+/// [`exp_non_positive`], and exact in relative terms as t → 0.
+#[inline(always)]
+fn ln_1p_unit(t: f32) -> f32 {
+    let s = t / (2.0 + t);
+    let s2 = s * s;
+    let series =
+        (((((s2 / 13.0 + 1.0 / 11.0) * s2 + 1.0 / 9.0) * s2 + 1.0 / 7.0) * s2 + 1.0 / 5.0) * s2
+            + 1.0 / 3.0)
+            * s2
+            + 1.0;
+    2.0 * s * series
 }
 
 /// A matrix operand over a slice: `Operand::rows(data, cols)` reads `data` as a row-major
@@ -509,5 +552,33 @@ mod tests {
         let (short_x, short_t) = batch(70);
         let loss = s.step(&short_x, &short_t, 1e-3);
         assert!(loss.is_finite() && s.active <= s.shares.len());
+    }
+
+    #[test]
+    fn the_vectorised_exp_and_ln_1p_match_libm() {
+        let mut worst_exp = 0.0f64;
+        let mut worst_ln = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let exact = f64::from(x).exp();
+            worst_exp = worst_exp.max((f64::from(exp_non_positive(x)) - exact).abs() / exact);
+            let t = i as f32 / 200_000.0;
+            let exact = f64::from(t).ln_1p();
+            if t > 0.0 {
+                worst_ln = worst_ln.max((f64::from(ln_1p_unit(t)) - exact).abs() / exact);
+            }
+        }
+        assert!(worst_exp < 3e-7, "exp: relative error {worst_exp:e}");
+        assert!(worst_ln < 3e-7, "ln_1p: relative error {worst_ln:e}");
+        assert_eq!(ln_1p_unit(0.0), 0.0);
+        assert!(exp_non_positive(-1e4) > 0.0 && exp_non_positive(-1e4) < 1e-37);
+        assert_eq!(exp_non_positive(0.0), 1.0);
+        // Softplus through them, against ln(1 + eᶻ) in f64, over the range a layer sees.
+        let mut z: Vec<f32> = (-4000..=4000).map(|i| i as f32 * 0.01).collect();
+        let exact: Vec<f64> = z.iter().map(|&z| f64::from(z).exp().ln_1p()).collect();
+        activate(Activation::Softplus, &mut z);
+        for (a, e) in z.iter().zip(&exact) {
+            assert!((f64::from(*a) - e).abs() <= 4e-7 * e, "softplus {a} vs {e}");
+        }
     }
 }

@@ -43,7 +43,7 @@ pub enum Command {
     /// Fly an exported model on its dataset's test trajectories: relative optimality
     /// (Algorithm 1), equilibrium, stability time, control profiles and smoothness.
     Evaluate(EvaluateArgs),
-    /// Print training throughput (samples/s) for the 100-3 and 1000-10 networks.
+    /// Print training throughput (samples/s) for the 100-3 (ReLU and softplus) and 1000-10 networks.
     Bench(BenchArgs),
     /// Run the learning-rate range test alone and print its curve and choice.
     LrFind(LrFindArgs),
@@ -484,15 +484,19 @@ fn bench(args: BenchArgs) -> Result<()> {
         args.batch_size,
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
-    for (units, layers, samples) in [(100, 3, args.small_samples), (1000, 10, args.large_samples)] {
+    for (units, layers, activation, samples) in [
+        (100, 3, Activation::Relu, args.small_samples),
+        (100, 3, Activation::Softplus, args.small_samples),
+        (1000, 10, Activation::Relu, args.large_samples),
+    ] {
         let spec = MlpSpec {
             units,
             layers,
-            activation: Activation::Relu,
+            activation,
         };
         let r = throughput(&spec, samples, args.batch_size, &device)?;
         println!(
-            "{units}-{layers}: {:.0} samples/s ({} samples in {:.2} s)",
+            "{units}-{layers} {activation}: {:.0} samples/s ({} samples in {:.2} s)",
             r.samples_per_second, r.samples, r.seconds
         );
     }
