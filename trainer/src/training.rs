@@ -280,8 +280,8 @@ pub fn train_cell(
     device: &Device,
     mut on_event: impl FnMut(TrainEvent<'_>),
 ) -> Result<TrainedModel> {
-    let (seed, initial) = initial_network(spec, settings, device)?;
     let train = data.pairs(Subset::Train);
+    let (seed, initial) = initial_network(spec, settings, &train, device)?;
     let validation = data.pairs(Subset::Validation);
 
     let (lr_finder, initial_learning_rate) = match &settings.learning_rate {
@@ -383,8 +383,8 @@ pub fn range_test(
     device: &Device,
     mut on_event: impl FnMut(TrainEvent<'_>),
 ) -> Result<LrFinding> {
-    let (seed, initial) = initial_network(spec, settings, device)?;
     let train = data.pairs(Subset::Train);
+    let (seed, initial) = initial_network(spec, settings, &train, device)?;
     sweep_rates(
         &initial,
         &train,
@@ -400,15 +400,53 @@ pub fn range_test(
 fn initial_network(
     spec: &MlpSpec,
     settings: &TrainSettings,
+    train: &Pairs<'_>,
     device: &Device,
 ) -> Result<(u64, Mlp)> {
     settings.validate()?;
     spec.validate()?;
     let seed = cell_seed(settings.seed, spec);
-    Ok((
-        seed,
-        Mlp::init(spec, seed_stream(seed, INIT_STREAM), device)?,
-    ))
+    let model = Mlp::init(spec, seed_stream(seed, INIT_STREAM), device)?;
+    Ok((seed, centre_output(model, train, device)?))
+}
+
+/// Training rows whose mean output [`centre_output`] matches to the targets' mean.
+const CENTRING_ROWS: usize = 4096;
+
+/// Shifts the output layer's bias so that, over the first training rows, the mean
+/// pre-activation of each output is atanh of its targets' mean. With Glorot weights and zero
+/// biases a softplus network's hidden units are all positive, so its outputs start offset by
+/// O(1) before tanh; removing that offset is the first thing training does, at any rate,
+/// and the range test would read that fall as the steepest descent.
+fn centre_output(model: Mlp, train: &Pairs<'_>, device: &Device) -> Result<Mlp> {
+    let rows = &train.rows[..train.rows.len().min(CENTRING_ROWS)];
+    if rows.is_empty() {
+        return Ok(model);
+    }
+    let mut inputs = Vec::with_capacity(rows.len() * INPUTS);
+    for &r in rows {
+        let r = r as usize;
+        inputs.extend_from_slice(&train.inputs[r * INPUTS..(r + 1) * INPUTS]);
+    }
+    let outputs = model.predict(&inputs);
+    let atanh = |y: f64| y.clamp(-0.999_999, 0.999_999).atanh();
+    let mut shift = [0.0f64; OUTPUTS];
+    for o in 0..OUTPUTS {
+        let (mut pre, mut target) = (0.0f64, 0.0f64);
+        for (k, &r) in rows.iter().enumerate() {
+            pre += atanh(f64::from(outputs[k * OUTPUTS + o]));
+            target += f64::from(train.targets[r as usize * OUTPUTS + o]);
+        }
+        let n = rows.len() as f64;
+        shift[o] = atanh(target / n) - pre / n;
+    }
+    let activation = model.activation();
+    let mut layers = model.layers();
+    let output = layers.last_mut().expect("a network has an output layer");
+    for (b, s) in output.bias.iter_mut().zip(shift) {
+        *b += s as f32;
+    }
+    Mlp::from_layers(layers, activation, device)
 }
 
 fn sweep_rates(
@@ -466,6 +504,60 @@ fn seed_stream(seed: u64, stream: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn centring_moves_only_the_output_bias_onto_the_targets_mean() {
+        let rows = 5000;
+        let inputs: Vec<f32> = (0..rows * INPUTS)
+            .map(|i| (i as f32 * 0.731).sin() * 1.5)
+            .collect();
+        // Means 0.3 and −0.2, spread ±0.4.
+        let targets: Vec<f32> = (0..rows * OUTPUTS)
+            .map(|i| [0.3, -0.2][i % 2] + 0.4 * (i as f32 * 0.377).cos())
+            .collect();
+        let order: Vec<u32> = (0..rows as u32).collect();
+        let pairs = Pairs {
+            inputs: &inputs,
+            targets: &targets,
+            rows: &order,
+        };
+        let flex = Device::flex();
+        for activation in [Activation::Relu, Activation::Softplus] {
+            let spec = MlpSpec {
+                units: 32,
+                layers: 3,
+                activation,
+            };
+            let initial = Mlp::init(&spec, 11, &flex).unwrap();
+            let before = initial.layers();
+            let centred = centre_output(initial, &pairs, &flex).unwrap();
+            let after = centred.layers();
+            let last = after.len() - 1;
+            for (l, (a, b)) in after.iter().zip(&before).enumerate() {
+                assert_eq!(a.weight, b.weight, "layer {l}: weights unchanged");
+                if l < last {
+                    assert_eq!(a.bias, b.bias, "layer {l}: hidden biases unchanged");
+                }
+            }
+            let y = centred.predict(&inputs[..CENTRING_ROWS * INPUTS]);
+            for (o, mean) in [0.3f64, -0.2].into_iter().enumerate() {
+                let target: f64 = (0..CENTRING_ROWS)
+                    .map(|k| f64::from(targets[k * OUTPUTS + o]))
+                    .sum::<f64>()
+                    / CENTRING_ROWS as f64;
+                assert!((target - mean).abs() < 0.02, "fixture: {target}");
+                let pre: f64 = (0..CENTRING_ROWS)
+                    .map(|k| f64::from(y[k * OUTPUTS + o]).atanh())
+                    .sum::<f64>()
+                    / CENTRING_ROWS as f64;
+                assert!(
+                    (pre - target.atanh()).abs() < 1e-4,
+                    "{activation} output {o}: mean pre-activation {pre} vs atanh {}",
+                    target.atanh()
+                );
+            }
+        }
+    }
 
     /// The CPU step is burn's autodiff and Adam written out: the same updates, step by step.
     #[test]

@@ -139,12 +139,12 @@ impl LrSweep {
             .map(|w| w[1].smoothed - w[0].smoothed)
             .collect();
         let filtered = centred_mean(&slopes, window);
-        // The fall that matters ends where the smoothed loss bottoms out: past it Adam's
-        // bounded steps keep the loss noisy rather than exploding, and the recovery after a
-        // spike would read as a steep descent. Only where both windows lie inside the curve.
-        let bottom = (0..curve.len())
-            .min_by(|a, b| curve[*a].smoothed.total_cmp(&curve[*b].smoothed))
-            .expect("the curve is not empty");
+        // The fall that matters ends where the smoothed loss bottoms out before it first turns
+        // ragged: past that point Adam's bounded steps keep the loss noisy rather than
+        // exploding (the outputs are bounded by tanh), a later dip can even undercut the
+        // bottom, and the recovery after a spike would read as a steep descent. Only where
+        // both windows lie inside the curve.
+        let bottom = end_of_fall(&curve);
         let steepest = (window..bottom.min(slopes.len() - window))
             .min_by(|a, b| filtered[*a].total_cmp(&filtered[*b]))
             .filter(|i| filtered[*i] < 0.0)
@@ -162,6 +162,24 @@ impl LrSweep {
             curve,
         })
     }
+}
+
+/// A smoothed loss this many times its lowest value so far has turned ragged.
+const RAGGED: f64 = 1.2;
+
+/// Index of the lowest smoothed loss before it first rises past [`RAGGED`] times the lowest
+/// so far; of the lowest of all if it never does.
+fn end_of_fall(curve: &[LrPoint]) -> usize {
+    let mut lowest = 0;
+    for (i, p) in curve.iter().enumerate() {
+        if p.smoothed < curve[lowest].smoothed {
+            lowest = i;
+        }
+        if p.smoothed > RAGGED * curve[lowest].smoothed {
+            return lowest;
+        }
+    }
+    lowest
 }
 
 /// Width of the moving averages: a twentieth of the sweep, so that it spans the same fraction
@@ -246,25 +264,51 @@ mod tests {
         }
     }
 
+    /// The sweep of `steps` minibatches over `loss(step, lr)`, read off.
+    fn sweep_over(steps: usize, loss: impl Fn(usize, f64) -> f64) -> LrFinding {
+        let mut sweep = LrSweep::new(settings(steps)).unwrap();
+        for step in 0..steps {
+            if !sweep.record(loss(step, sweep.lr(step))) {
+                break;
+            }
+        }
+        sweep.finish().unwrap()
+    }
+
     #[test]
     fn recovery_from_a_spike_past_the_bottom_is_not_the_answer() {
         // Adam at high rates: the loss stops falling at 1e-3 and then spikes and recovers
         // without ever exploding, as seen on the quadcopter data.
-        let steps = 264;
-        let mut sweep = LrSweep::new(settings(steps)).unwrap();
-        for step in 0..steps {
-            let lr = sweep.lr(step);
-            let base = synthetic_loss(lr.min(3e-3), 3e-4);
+        let finding = sweep_over(264, |step, lr| {
             let spike = if step % 40 == 39 && lr > 2e-3 {
                 5.0
             } else {
                 1.0
             };
-            if !sweep.record(base * spike) {
-                break;
+            synthetic_loss(lr.min(3e-3), 3e-4) * spike
+        });
+        assert_eq!(
+            finding.suggested_lr, 1e-3,
+            "steepest {:e}",
+            finding.steepest_lr
+        );
+    }
+
+    #[test]
+    fn a_dip_after_the_loss_turned_ragged_is_not_the_answer() {
+        // Softplus at high rates: the loss bottoms out at 1.5e-3, jumps, and at 1.5e-2 drops
+        // sharply below that bottom, where it stays to the end of the sweep. Read up to the
+        // lowest point of all, that drop would be the steepest descent (1.5e-2, rate 1e-1).
+        let bottom = synthetic_loss(1.5e-3, 3e-4);
+        let finding = sweep_over(250, |_, lr| {
+            if lr < 1.5e-3 {
+                synthetic_loss(lr, 3e-4)
+            } else if lr < 1.5e-2 {
+                bottom + 0.3
+            } else {
+                0.8 * bottom
             }
-        }
-        let finding = sweep.finish().unwrap();
+        });
         assert_eq!(
             finding.suggested_lr, 1e-3,
             "steepest {:e}",
