@@ -22,8 +22,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainerError};
 pub use fleet_types::dataset::{
-    CONTROL_COLUMNS, DatasetSummary, INPUTS, OUTPUTS, STATE_COLUMNS, SplitSpec, Subset,
-    SubsetSummary,
+    CONTROL_COLUMNS, ControlSpread, DatasetSummary, INPUTS, OUTPUTS, STATE_COLUMNS, SplitSpec,
+    Subset, SubsetSummary,
 };
 use fleet_types::evaluation::EvaluationInput;
 use fleet_types::evaluation::optimality::TestTrajectory;
@@ -187,6 +187,15 @@ impl Dataset {
             train: SubsetSummary::default(),
             validation: SubsetSummary::default(),
             test: SubsetSummary::default(),
+            final_control: ControlSpread::of(
+                trajectories
+                    .iter()
+                    .filter(|t| t.subset == Subset::Train && t.len > 0)
+                    .map(|t| {
+                        let last = (t.start + t.len - 1) * OUTPUTS;
+                        [0, 1].map(|c| f64::from(targets[last + c]))
+                    }),
+            ),
         };
         for t in &trajectories {
             let s = summary.subset_mut(t.subset);

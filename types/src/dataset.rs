@@ -52,7 +52,7 @@ pub struct SubsetSummary {
     pub pairs: usize,
 }
 
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DatasetSummary {
     pub shards: usize,
     /// Trajectory rows in the shards, converged or not.
@@ -63,6 +63,38 @@ pub struct DatasetSummary {
     pub train: SubsetSummary,
     pub validation: SubsetSummary,
     pub test: SubsetSummary,
+    /// The training trajectories' controls at their last point, the target. Every one of
+    /// them is a pair with the same input, so a network fits their mean there, and the paper
+    /// ties the distance of the policy's equilibrium from the target to it. `None` in
+    /// summaries stored before it was recorded.
+    #[serde(default)]
+    pub final_control: Option<ControlSpread>,
+}
+
+/// Mean and standard deviation of a set of controls (N, rad/s).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ControlSpread {
+    pub mean: [f64; 2],
+    pub std: [f64; 2],
+}
+
+impl ControlSpread {
+    /// `None` for no controls.
+    pub fn of(controls: impl Iterator<Item = [f64; 2]>) -> Option<Self> {
+        let (mut n, mut sum, mut sum_sq) = (0usize, [0.0f64; 2], [0.0f64; 2]);
+        for u in controls {
+            n += 1;
+            for c in 0..2 {
+                sum[c] += u[c];
+                sum_sq[c] += u[c] * u[c];
+            }
+        }
+        (n > 0).then(|| {
+            let mean = sum.map(|s| s / n as f64);
+            let std = [0, 1].map(|c| (sum_sq[c] / n as f64 - mean[c] * mean[c]).max(0.0).sqrt());
+            Self { mean, std }
+        })
+    }
 }
 
 impl DatasetSummary {

@@ -22,12 +22,13 @@ use coordinator::sweep::{self, CellOutcome};
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
 use fleet_types::mlp::{Activation, MlpSpec};
 use fleet_types::model::TrainingReport;
-use report::{DatasetFacts, Machine, Measured, NetworkFacts, Report, SubsetSize};
+use report::{DatasetFacts, EquilibriumFacts, Machine, Measured, NetworkFacts, Report, SubsetSize};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 use trainer::backend::Backend;
+use worker::dynamics::{QuadcopterParams, idx};
 use worker::ocp::Objective;
 
 /// What a CPU trains at M = 200,000 within the run's time: the paper's reference network
@@ -469,12 +470,20 @@ fn network(
     ];
     let mut never_entered = Vec::new();
     let mut stability_horizon_s = None;
+    let mut equilibrium = None;
     if let Some(e) = evaluation {
         if let Some(spread) = &e.optimality.relative_error {
             measured.push(("optimality_pct".into(), 100.0 * spread.mean));
         }
         if let EquilibriumOutcome::Found(eq) = &e.equilibrium {
             measured.push(("equilibrium_distance_m".into(), eq.distance_from_target));
+            equilibrium = Some(EquilibriumFacts {
+                position: [eq.state[idx::X], eq.state[idx::Z]],
+                hover_thrust: QuadcopterParams::default().hover_thrust(),
+                control_at_target: eq.control_at_target,
+                final_control_mean: d.final_control.map(|f| f.mean),
+                slowest_decay_rate: eq.slowest_decay_rate,
+            });
         }
         if let Some(s) = &e.stability {
             stability_horizon_s = Some(s.horizon);
@@ -509,6 +518,7 @@ fn network(
         evaluated_trajectories: evaluation.map_or(0, |e| e.trajectory_ids.len()),
         never_entered,
         stability_horizon_s,
+        equilibrium,
     };
     Ok((facts, measured))
 }

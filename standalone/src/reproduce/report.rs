@@ -73,6 +73,24 @@ pub struct NetworkFacts {
     /// the horizon; they are left out of the mean stability time.
     pub never_entered: Vec<(f64, usize)>,
     pub stability_horizon_s: Option<f64>,
+    /// What explains Table 1's figures; `None` without an equilibrium.
+    #[serde(default)]
+    pub equilibrium: Option<EquilibriumFacts>,
+}
+
+/// The figures behind Table 1 (module docs of `fleet_types::evaluation::equilibrium`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EquilibriumFacts {
+    /// x_e's position (x, z), m.
+    pub position: [f64; 2],
+    /// m g, N: the thrust that holds the quadcopter at rest.
+    pub hover_thrust: f64,
+    /// clip(π(x_f)) (N, rad/s).
+    pub control_at_target: Option<[f64; 2]>,
+    /// Mean of the training trajectories' final controls (N, rad/s), which π(x_f) is fitted to.
+    pub final_control_mean: Option<[f64; 2]>,
+    /// Decay rate of the closed loop's slowest mode at x_e, 1/s.
+    pub slowest_decay_rate: Option<f64>,
 }
 
 /// One figure: the paper's, ours and (ours − paper) / paper.
@@ -259,6 +277,57 @@ impl Report {
                 )
             })
             .collect();
+        let explained: Vec<(&NetworkFacts, &EquilibriumFacts)> = self
+            .networks
+            .iter()
+            .filter_map(|n| n.equilibrium.as_ref().map(|e| (n, e)))
+            .collect();
+        if !explained.is_empty() {
+            out.push_str("\n## Behind Table 1: the equilibrium and the slowest mode\n\nThe paper ties x_e's distance from the target to the control the policy gives at the target, which the data fit to the mean of the trajectories' final controls; the hover control is [m g, 0]. Once the closed loop's slowest mode at x_e dominates, each tenfold smaller ball costs ln 10 / rate more seconds: compare it with the measured spacing of the two smallest radii.\n\n| objective | network | x_e (x, z) (m) | π(x_f) − [m g, 0] (N, rad/s) | training final controls' mean − [m g, 0] | slowest mode (1/s) | ln 10 / rate (s) | t(1e-5) − t(1e-4): ours, paper (s) |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n");
+            for (n, e) in explained {
+                let offset = |u: Option<[f64; 2]>| {
+                    u.map_or("–".into(), |u| {
+                        format!("{:+.4}, {:+.4}", u[0] - e.hover_thrust, u[1])
+                    })
+                };
+                let spacing = |figures: &dyn Fn(&str) -> Option<f64>| match (
+                    figures("stability_time_s_r1e-5"),
+                    figures("stability_time_s_r1e-4"),
+                ) {
+                    (Some(a), Some(b)) => format!("{:.2}", a - b),
+                    _ => "–".into(),
+                };
+                let find = |metric: &str| {
+                    self.comparisons.iter().find(|c| {
+                        c.objective == n.objective
+                            && c.activation == n.activation
+                            && c.units == n.units
+                            && c.layers == n.layers
+                            && c.metric == metric
+                    })
+                };
+                let _ = writeln!(
+                    out,
+                    "| {} | {} | {:+.4}, {:+.4} | {} | {} | {} | {} | {}, {} |",
+                    n.objective,
+                    net_name(n.units, n.layers, &n.activation),
+                    e.position[0],
+                    e.position[1],
+                    offset(e.control_at_target),
+                    offset(e.final_control_mean),
+                    e.slowest_decay_rate
+                        .map_or("–".into(), |r| format!("{r:.3}")),
+                    e.slowest_decay_rate
+                        .filter(|r| *r > 0.0)
+                        .map_or("–".into(), |r| format!(
+                            "{:.2}",
+                            std::f64::consts::LN_10 / r
+                        )),
+                    spacing(&|m| find(m).and_then(|c| c.ours)),
+                    spacing(&|m| find(m).map(|c| c.paper)),
+                );
+            }
+        }
         out.push_str("\nStability time is the mean entry time of the flights that entered the ball within the horizon");
         if never.is_empty() {
             out.push_str("; every flight entered every ball.\n");
@@ -359,6 +428,13 @@ mod tests {
             evaluated_trajectories: 100,
             never_entered: vec![(1e-1, 0), (1e-5, 3)],
             stability_horizon_s: Some(30.0),
+            equilibrium: (activation == "relu").then_some(EquilibriumFacts {
+                position: [-0.0012, 0.003],
+                hover_thrust: 3.8,
+                control_at_target: Some([3.81, 0.002]),
+                final_control_mean: Some([3.8125, 0.001]),
+                slowest_decay_rate: Some(2.9),
+            }),
         }
     }
 
@@ -368,6 +444,8 @@ mod tests {
             ("mae_u1".into(), 0.0496),
             ("optimality_pct".into(), 0.08),
             ("stability_time_s_r1e-1".into(), 2.449),
+            ("stability_time_s_r1e-4".into(), 3.9),
+            ("stability_time_s_r1e-5".into(), 4.7),
         ];
         let networks = vec![
             (network(100, 3, "relu"), measured.clone()),
@@ -452,6 +530,12 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("3 at r = 1e-5"), "{md}");
+        // The equilibrium's explanation: offsets from hover, ln 10 / 2.9 = 0.79 s against the
+        // measured spacing 4.7 − 3.9 and the paper's 4.421 − 3.634.
+        assert!(
+            md.contains("| qoc | 100-3 relu | -0.0012, +0.0030 | +0.0100, +0.0020 | +0.0125, +0.0010 | 2.900 | 0.79 | 0.80, 0.79 |"),
+            "{md}"
+        );
         let dir = tempfile::tempdir().unwrap();
         let files = r.write(dir.path()).unwrap();
         assert_eq!(files.len(), 2 + PaperTable::ALL.len());

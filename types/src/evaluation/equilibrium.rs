@@ -11,9 +11,15 @@
 //! law is a black box: a network, or a test fixture). If Newton fails, the closed loop is
 //! flown from the target for `fallback_horizon` seconds and Newton restarts from where it
 //! settled: a stable equilibrium, which is the one the stability time measures.
+//!
+//! Two figures explain the Table 1 columns beside it. The paper ties x_e's distance from the
+//! target to the control the policy gives *at* the target, clip(π(x_f)), which the data set
+//! there to the mean of the trajectories' final controls. And the stability time at small radii
+//! is set by the slowest mode of the closed loop linearised at x_e: once that mode dominates,
+//! each tenfold smaller ball costs ln 10 / rate more seconds.
 
 use serde::{Deserialize, Serialize};
-use worker::dynamics::{Control, QuadcopterParams, State, idx};
+use worker::dynamics::{Control, NX, QuadcopterParams, State, idx};
 
 use super::flight::{FlightSettings, integrate};
 use super::law::ControlLaw;
@@ -62,6 +68,45 @@ pub struct Equilibrium {
     pub residual: f64,
     pub method: EquilibriumMethod,
     pub iterations: usize,
+    /// clip(π(target)) (N, rad/s): against [m g, 0] it says how far the policy is from resting
+    /// at the target. `None` in evaluations stored before it was recorded.
+    #[serde(default)]
+    pub control_at_target: Option<Control>,
+    /// min over the eigenvalues λ of ∂/∂x f(x, clip(π(x))) at x_e of −Re λ, 1/s: the decay
+    /// rate of the closed loop's slowest mode (negative when x_e is unstable). `None` in
+    /// evaluations stored before it was recorded.
+    #[serde(default)]
+    pub slowest_decay_rate: Option<f64>,
+}
+
+/// Central-difference Jacobian of the closed loop f(x, clip(π(x))) at `x` (1/s).
+fn closed_loop_jacobian<L: ControlLaw + ?Sized>(
+    law: &L,
+    params: &QuadcopterParams,
+    x: &State,
+    h: f64,
+) -> [[f64; NX]; NX] {
+    let closed = |x: &State| params.f(x, &params.clip_control(&law.control(0.0, x)));
+    let mut j = [[0.0; NX]; NX];
+    for c in 0..NX {
+        let (mut plus, mut minus) = (*x, *x);
+        plus[c] += h;
+        minus[c] -= h;
+        let (fp, fm) = (closed(&plus), closed(&minus));
+        for r in 0..NX {
+            j[r][c] = (fp[r] - fm[r]) / (2.0 * h);
+        }
+    }
+    j
+}
+
+/// min −Re λ over the eigenvalues of `j`.
+fn slowest_decay_rate(j: &[[f64; NX]; NX]) -> f64 {
+    let m = nalgebra::SMatrix::<f64, NX, NX>::from_fn(|r, c| j[r][c]);
+    m.complex_eigenvalues()
+        .iter()
+        .map(|l| -l.re)
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// `[F/m − g, ω]` at `[x, 0, z, 0, 0]`.
@@ -165,6 +210,7 @@ pub fn equilibrium<L: ControlLaw + ?Sized>(
         let state = rest(p);
         let control = params.clip_control(&law.control(0.0, &state));
         let f = params.f(&state, &control);
+        let jacobian = closed_loop_jacobian(law, params, &state, settings.fd_step);
         Equilibrium {
             state,
             control,
@@ -172,6 +218,8 @@ pub fn equilibrium<L: ControlLaw + ?Sized>(
             residual: f.iter().fold(0.0f64, |m, v| m.max(v.abs())),
             method,
             iterations,
+            control_at_target: Some(params.clip_control(&law.control(0.0, target))),
+            slowest_decay_rate: Some(slowest_decay_rate(&jacobian)),
         }
     };
     let start = [target[idx::X], target[idx::Z]];
@@ -227,5 +275,67 @@ mod tests {
         let law = |_t: f64, _s: &State| -> Control { [1.0, 0.0] };
         let err = newton(&law, &params, [0.0, 0.0], &EquilibriumSettings::default());
         assert!(err.unwrap_err().contains("singular"));
+    }
+
+    /// A linear state feedback u = [m g, 0] − K x on the linearised quadcopter at rest: the
+    /// closed loop's Jacobian is A − B K, so its finite differences and eigenvalues can be
+    /// checked against the ones computed from A and B by hand.
+    #[test]
+    fn the_closed_loop_jacobian_and_its_slowest_mode_match_the_linear_feedback() {
+        let params = QuadcopterParams::default();
+        let (m, g, beta) = (params.mass, params.gravity, params.drag);
+        // Hover thrust kept away from the bounds; F reacts to z and vz, ω to θ only.
+        let (kz, kvz, kth) = (2.0, 3.0, 4.0);
+        let law = move |_t: f64, s: &State| -> Control {
+            [
+                m * g - kz * s[idx::Z] - kvz * s[idx::VZ],
+                -kth * s[idx::THETA],
+            ]
+        };
+        let x_e = [0.0; NX];
+        let j = closed_loop_jacobian(&law, &params, &x_e, 1e-6);
+        // ẋ = vx; v̇x = F/m sin θ − β vx ≈ g θ − β vx; ż = vz; v̇z = F/m cos θ − g − β vz;
+        // θ̇ = ω.
+        let mut expected = [[0.0; NX]; NX];
+        expected[idx::X][idx::VX] = 1.0;
+        expected[idx::VX][idx::VX] = -beta;
+        expected[idx::VX][idx::THETA] = g;
+        expected[idx::Z][idx::VZ] = 1.0;
+        expected[idx::VZ][idx::Z] = -kz / m;
+        expected[idx::VZ][idx::VZ] = -kvz / m - beta;
+        expected[idx::THETA][idx::THETA] = -kth;
+        for r in 0..NX {
+            for c in 0..NX {
+                assert!(
+                    (j[r][c] - expected[r][c]).abs() < 1e-6,
+                    "({r}, {c}): {} vs {}",
+                    j[r][c],
+                    expected[r][c]
+                );
+            }
+        }
+        // Block triangular: the eigenvalues are 0 (x has no feedback), −β, −kθ and those of
+        // the z block, λ² + (kvz/m + β) λ + kz/m = 0. The slowest is the undamped x.
+        assert!(slowest_decay_rate(&j).abs() < 1e-6);
+        // The z block alone.
+        let mut z_block = [[0.0; NX]; NX];
+        z_block[0][1] = 1.0;
+        z_block[1][0] = -kz / m;
+        z_block[1][1] = -kvz / m - beta;
+        for (i, row) in z_block.iter_mut().enumerate().skip(2) {
+            row[i] = -10.0;
+        }
+        let b = kvz / m + beta;
+        let disc = b * b - 4.0 * kz / m;
+        let slowest = if disc >= 0.0 {
+            (b - disc.sqrt()) / 2.0
+        } else {
+            b / 2.0
+        };
+        assert!(
+            (slowest_decay_rate(&z_block) - slowest).abs() < 1e-9,
+            "{} vs {slowest}",
+            slowest_decay_rate(&z_block)
+        );
     }
 }
