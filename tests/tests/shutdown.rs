@@ -145,8 +145,14 @@ fn standalone_stops_on_sigint_and_sigterm_and_resumes_its_run() {
     let generated = run.done();
     run.stop("-TERM");
 
+    // The other dataset may still be generating while a cell trains, so results can land
+    // between the count and the signal: nothing counted may be lost.
     let run = Standalone::start(&data);
-    assert_eq!(run.done(), generated, "the datasets are as they were");
+    let resumed = run.done();
+    assert!(
+        resumed >= generated,
+        "the datasets kept their results: {resumed} done after the restart, {generated} before"
+    );
     assert_eq!(run.get("/api/v1/sweeps").as_array().unwrap().len(), 1);
     assert!(
         run.get("/api/v1/sweeps")[0]["cells"]["done"].as_u64() >= trained_before.as_u64(),
