@@ -505,16 +505,22 @@ fn seed_stream(seed: u64, stream: u64) -> u64 {
 mod tests {
     use super::*;
 
+    /// `rows` inputs spread over ±1.5 and their targets, entry `i` of the flat target array
+    /// being `target(i)`.
+    fn synthetic(rows: usize, target: impl Fn(usize) -> f32) -> (Vec<f32>, Vec<f32>) {
+        let inputs = (0..rows * INPUTS)
+            .map(|i| (i as f32 * 0.731).sin() * 1.5)
+            .collect();
+        (inputs, (0..rows * OUTPUTS).map(target).collect())
+    }
+
     #[test]
     fn centring_moves_only_the_output_bias_onto_the_targets_mean() {
         let rows = 5000;
-        let inputs: Vec<f32> = (0..rows * INPUTS)
-            .map(|i| (i as f32 * 0.731).sin() * 1.5)
-            .collect();
         // Means 0.3 and −0.2, spread ±0.4.
-        let targets: Vec<f32> = (0..rows * OUTPUTS)
-            .map(|i| [0.3, -0.2][i % 2] + 0.4 * (i as f32 * 0.377).cos())
-            .collect();
+        let (inputs, targets) = synthetic(rows, |i| {
+            [0.3, -0.2][i % 2] + 0.4 * (i as f32 * 0.377).cos()
+        });
         let order: Vec<u32> = (0..rows as u32).collect();
         let pairs = Pairs {
             inputs: &inputs,
@@ -563,12 +569,7 @@ mod tests {
     #[test]
     fn the_cpu_step_follows_burn_autodiff_and_adam() {
         let rows = 300;
-        let inputs: Vec<f32> = (0..rows * INPUTS)
-            .map(|i| (i as f32 * 0.731).sin() * 1.5)
-            .collect();
-        let targets: Vec<f32> = (0..rows * OUTPUTS)
-            .map(|i| (i as f32 * 0.377).cos() * 0.8)
-            .collect();
+        let (inputs, targets) = synthetic(rows, |i| (i as f32 * 0.377).cos() * 0.8);
         let order: Vec<u32> = (0..rows as u32).rev().collect();
         let pairs = Pairs {
             inputs: &inputs,

@@ -290,22 +290,7 @@ impl Report {
                         format!("{:+.4}, {:+.4}", u[0] - e.hover_thrust, u[1])
                     })
                 };
-                let spacing = |figures: &dyn Fn(&str) -> Option<f64>| match (
-                    figures("stability_time_s_r1e-5"),
-                    figures("stability_time_s_r1e-4"),
-                ) {
-                    (Some(a), Some(b)) => format!("{:.2}", a - b),
-                    _ => "–".into(),
-                };
-                let find = |metric: &str| {
-                    self.comparisons.iter().find(|c| {
-                        c.objective == n.objective
-                            && c.activation == n.activation
-                            && c.units == n.units
-                            && c.layers == n.layers
-                            && c.metric == metric
-                    })
-                };
+                let [ours, published] = self.smallest_radii_spacing(n);
                 let _ = writeln!(
                     out,
                     "| {} | {} | {:+.4}, {:+.4} | {} | {} | {} | {} | {}, {} |",
@@ -323,8 +308,8 @@ impl Report {
                             "{:.2}",
                             std::f64::consts::LN_10 / r
                         )),
-                    spacing(&|m| find(m).and_then(|c| c.ours)),
-                    spacing(&|m| find(m).map(|c| c.paper)),
+                    ours.map_or("–".into(), |s| format!("{s:.2}")),
+                    published.map_or("–".into(), |s| format!("{s:.2}")),
                 );
             }
         }
@@ -360,6 +345,31 @@ impl Report {
             }
         }
         out
+    }
+}
+
+impl Report {
+    /// t(1e-5) − t(1e-4) of a network's Table 1 rows, ours and the paper's (s): the seconds
+    /// the slowest mode costs a tenfold smaller ball.
+    fn smallest_radii_spacing(&self, n: &NetworkFacts) -> [Option<f64>; 2] {
+        let row = |metric: &str| {
+            self.comparisons.iter().find(|c| {
+                c.objective == n.objective
+                    && c.activation == n.activation
+                    && c.units == n.units
+                    && c.layers == n.layers
+                    && c.metric == metric
+            })
+        };
+        let (Some(small), Some(large)) =
+            (row("stability_time_s_r1e-5"), row("stability_time_s_r1e-4"))
+        else {
+            return [None, None];
+        };
+        [
+            small.ours.zip(large.ours).map(|(a, b)| a - b),
+            Some(small.paper - large.paper),
+        ]
     }
 }
 
