@@ -224,9 +224,18 @@ async fn load(db: &Db, sweep_id: i64) -> Result<(Vec<String>, Vec<Cell>)> {
                     .as_deref()
                     .and_then(|r| serde_json::from_str::<Value>(r).ok())
                     .and_then(|r| serde_json::from_value(r["test"].clone()).ok()),
-                evaluation: evaluation
-                    .as_deref()
-                    .and_then(|e| serde_json::from_str(e).ok()),
+                evaluation: evaluation.as_deref().and_then(|e| {
+                    serde_json::from_str(e)
+                        .map_err(|error| {
+                            tracing::warn!(
+                                sweep_id,
+                                cell = idx,
+                                %error,
+                                "stored evaluation does not read; left out of the tables"
+                            )
+                        })
+                        .ok()
+                }),
             },
         )
         .collect();

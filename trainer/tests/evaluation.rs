@@ -338,6 +338,28 @@ fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
     let json = serde_json::to_string(&evaluation).unwrap();
     let back: Evaluation = serde_json::from_str(&json).unwrap();
     assert_eq!(back, evaluation);
+
+    // An evaluation stored before a settings field existed still reads, the field at its
+    // default: sessions' stored evaluations vanished from the tables once the SQP gained one.
+    let mut older: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let settings = &mut older["settings"];
+    settings["ocp"]["sqp"]
+        .as_object_mut()
+        .unwrap()
+        .remove("active_bound_curvature")
+        .unwrap();
+    settings["ocp"]
+        .as_object_mut()
+        .unwrap()
+        .remove("toc_final")
+        .unwrap();
+    settings["stability"]
+        .as_object_mut()
+        .unwrap()
+        .remove("radii")
+        .unwrap();
+    let back: Evaluation = serde_json::from_value(older).unwrap();
+    assert_eq!(back, evaluation);
 }
 
 /// N from `EVAL_TRAJECTORIES` (default 2): `EVAL_TRAJECTORIES=20 cargo test -p trainer --test

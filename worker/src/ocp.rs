@@ -82,6 +82,7 @@ impl TryFrom<i32> for Objective {
 pub type SolveStatus = SqpStatus;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct OcpSettings {
     /// Hermite–Simpson nodes K (2K−1 grid points). The paper: 30.
     pub nodes: usize,

@@ -409,10 +409,20 @@ async fn gather(
                 .iter()
                 .find(|d| d.id == row.dataset_id)
                 .map_or_else(String::new, |d| d.objective.clone());
-            let evaluation: Option<Evaluation> = row
-                .evaluation
-                .as_deref()
-                .and_then(|e| serde_json::from_str(e).ok());
+            let evaluation: Option<Evaluation> = row.evaluation.as_deref().and_then(|e| {
+                serde_json::from_str(e)
+                    .map_err(|error| {
+                        tracing::warn!(
+                            sweep_id,
+                            units = row.units,
+                            layers = row.layers,
+                            activation = %row.activation,
+                            %error,
+                            "stored evaluation does not read; left out of the report"
+                        )
+                    })
+                    .ok()
+            });
             networks.push(network(&row, text, &objective, evaluation.as_ref(), out)?);
         }
     }

@@ -27,6 +27,7 @@ use super::optimality::distance;
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct EquilibriumSettings {
     /// Converged when max |f(x_e, u)| (m/s², rad/s) is below this.
     pub tolerance: f64,

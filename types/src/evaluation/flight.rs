@@ -22,6 +22,7 @@ type Augmented = SVector<f64, 7>;
 /// the flown final state and cost far below the discretisation error of the optimiser's
 /// 30-node transcription that they are compared with.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct FlightSettings {
     pub rtol: f64,
     pub atol: f64,

@@ -46,8 +46,11 @@ pub struct EvaluationInput {
     pub trajectories: Vec<TestTrajectory>,
 }
 
-/// Settings of [`evaluate`]; `Default` is the paper's protocol where it states one.
+/// Settings of [`evaluate`]; `Default` is the paper's protocol where it states one. Every
+/// evaluation stores them; a field missing from a stored one (it predates the field) reads as
+/// its default, as in the nested settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct EvaluationSettings {
     /// N, test trajectories flown (the smallest ids; fewer if the test set is smaller).
     pub trajectories: usize,

@@ -8,6 +8,7 @@ use super::flight::Flight;
 use super::law::ControlLaw;
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct ProfileSettings {
     /// The sweeps run over target ± `half_width` (m).
     pub half_width: f64,

@@ -18,6 +18,7 @@ use super::optimality::Spread;
 use super::parallel_map;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct StabilitySettings {
     /// Ball radii, in the state's mixed units (m, m/s, rad).
     pub radii: Vec<f64>,

@@ -24,8 +24,10 @@ pub enum Convexification {
 }
 
 /// Solver settings. [`Default`] gives the documented defaults; [`SqpSettings::builder`]
-/// changes a few of them.
+/// changes a few of them. A field missing from JSON reads as its default, so that the
+/// evaluations stored before the field existed (they record these settings) still load.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct SqpSettings {
     /// Iteration cap (QP solves).
     pub max_iterations: usize,
