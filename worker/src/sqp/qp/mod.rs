@@ -298,6 +298,32 @@ mod tests {
                 close(&a.d, &b.d, "d");
                 close(&a.lambda, &b.lambda, "lambda");
                 close(&a.nu, &b.nu, "nu");
+                if mode == QpMode::Plain {
+                    // The same QP again starts hot from the bounds the first solve held.
+                    let again = structured.solve(&qp, &settings).expect("hot solve");
+                    assert!(
+                        structured.hot,
+                        "seed {seed}: the re-solve took no hot start"
+                    );
+                    close(&again.d, &b.d, "hot d");
+                    close(&again.lambda, &b.lambda, "hot lambda");
+                    close(&again.nu, &b.nu, "hot nu");
+                    // A QP whose minimiser leaves a held bound: the hot start must give way.
+                    let mut lower = r.lower.clone();
+                    if let Some(i) = (0..n).find(|&i| a.d[i] < r.lower[i] + 1e-9) {
+                        lower[i] -= 1.0;
+                        let moved = Subproblem {
+                            lower: &lower,
+                            ..qp
+                        };
+                        let cold = clarabel::ClarabelQp::new(n, m, &moved, mode)
+                            .solve(&moved, &settings)
+                            .expect("clarabel solve");
+                        let hot = structured.solve(&moved, &settings).expect("moved solve");
+                        close(&hot.d, &cold.d, "moved d");
+                        close(&hot.nu, &cold.nu, "moved nu");
+                    }
+                }
                 let active =
                     a.d.iter()
                         .zip(&r.upper)

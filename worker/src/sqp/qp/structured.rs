@@ -17,6 +17,15 @@
 //!
 //! Storage and work vectors are sized when the backend is built; an interior-point
 //! iteration allocates nothing.
+//!
+//! **Hot start.** In the SQP's end game consecutive QPs hold the same bounds, and a cold
+//! interior point spends 5 to 10 factorisations finding them again. A plain solve that
+//! converged leaves the sides it held (a multiplier above its slack); the next plain solve
+//! first fixes those variables at their new bounds and solves the equality-constrained QP that
+//! remains: one factorisation, with `1/ε` on the fixed variables' diagonal in place of Σ, and
+//! Newton solves on the exact residuals. The point stands when every free variable lies in its
+//! box and every fixed one's multiplier pushes against its bound, which makes it the QP's
+//! solution; otherwise the interior point starts cold (docs/TUNING.md, issue 14, fourth pass).
 
 use super::{QpMode, QpSolver, QpStep, Subproblem, penalty_multipliers};
 use crate::sqp::SqpStatus;
@@ -38,6 +47,14 @@ const STALL_PROGRESS: f64 = 0.5;
 const STALL_START: usize = 6;
 /// Fraction of the step to the boundary of the box and of the multipliers' orthant.
 const STEP_FRACTION: f64 = 0.995;
+/// Regularisation of the bound rows a hot start fixes (ε of its Newton system, as δ for J's).
+const FIXED_REGULARIZATION: f64 = 1e-8;
+/// Newton solves a hot start may take before it gives way to the interior point, and the
+/// relative residual it solves to: the interior point's last iterations overshoot its
+/// tolerance, and a step that stops at the tolerance leaves a component along a flat
+/// direction that the SQP cannot converge past.
+const HOT_START_SOLVES: usize = 5;
+const HOT_START_TOL: f64 = 1e-11;
 
 /// Where Φ's stages and border lie in the flat factor storage.
 #[derive(Debug, Clone)]
@@ -170,8 +187,13 @@ pub(in crate::sqp) struct StructuredQp {
     base: Vec<f64>,
     factor: Vec<f64>,
     work: Work,
-    /// Interior-point iterations of the last solve.
+    /// The sides held by the last plain solve: −1 at the lower bound, +1 at the upper, 0 free;
+    /// empty when there is no guess.
+    active: Vec<i8>,
+    /// Interior-point iterations of the last solve (a hot start counts its Newton solves).
     pub(super) iterations: usize,
+    /// Whether the last solve was a hot start.
+    pub(super) hot: bool,
 }
 
 /// Vectors of one subproblem solve, in the problem's variable order.
@@ -207,6 +229,16 @@ struct Work {
     inv_upper: Vec<f64>,
     /// `Jᵀ rhs_y / δ`, shared by the predictor's and the corrector's Newton solve.
     dual_push: Vec<f64>,
+    /// The variables with a finite lower (upper) bound in this solve: the complementarity
+    /// terms run over these only, as the transcription bounds fewer than half its variables.
+    lower_side: Vec<u32>,
+    upper_side: Vec<u32>,
+    /// The Jacobian's pattern as rows and columns, in u32: its four products an iteration are
+    /// bound by their index loads.
+    jac_rows: Vec<u32>,
+    jac_cols: Vec<u32>,
+    /// A hot start's multipliers of the bounds it fixes (z_upper − z_lower, 0 where free).
+    fixed_nu: Vec<f64>,
 }
 
 impl Work {
@@ -239,6 +271,11 @@ impl Work {
             inv_lower: v(n),
             inv_upper: v(n),
             dual_push: v(n),
+            lower_side: Vec::with_capacity(n),
+            upper_side: Vec::with_capacity(n),
+            jac_rows: Vec::new(),
+            jac_cols: Vec::new(),
+            fixed_nu: v(n),
         }
     }
 }
@@ -292,7 +329,9 @@ impl StructuredQp {
             base: vec![0.0; storage],
             factor: vec![0.0; storage],
             work: Work::new(n, if mode == QpMode::Plain { m } else { 0 }, m),
+            active: Vec::new(),
             iterations: 0,
+            hot: false,
         })
     }
 
@@ -589,12 +628,12 @@ impl StructuredQp {
         w.hx.fill(0.0);
         qp.hessian.multiply(x, &mut w.hx);
         w.jx.fill(0.0);
-        for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-            w.jx[r] += v * x[c];
+        for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+            w.jx[r as usize] += v * x[c as usize];
         }
         if self.mode == QpMode::Penalty {
-            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                w.hx[c] += qp.weight * v * w.jx[r];
+            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+                w.hx[c as usize] += qp.weight * v * w.jx[r as usize];
             }
         }
     }
@@ -609,14 +648,8 @@ impl StructuredQp {
     fn newton_solve(&mut self, qp: &Subproblem<'_>, with_dy: bool) {
         let plain = self.mode == QpMode::Plain;
         let w = &mut self.work;
-        w.dx.copy_from_slice(&w.rhs_x);
-        if plain {
-            for (dx, push) in w.dx.iter_mut().zip(&w.dual_push) {
-                *dx += push;
-            }
-        }
         for (p, &v) in self.layout.order.iter().enumerate() {
-            w.permuted[p] = w.dx[v];
+            w.permuted[p] = w.rhs_x[v] + if plain { w.dual_push[v] } else { 0.0 };
         }
         let mut permuted = std::mem::take(&mut self.work.permuted);
         self.substitute(&mut permuted);
@@ -627,12 +660,175 @@ impl StructuredQp {
         w.permuted = permuted;
         if plain && with_dy {
             w.dy.iter_mut().zip(&w.rhs_y).for_each(|(y, r)| *y = -r);
-            for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                w.dy[r] += v * w.dx[c];
+            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+                w.dy[r as usize] += v * w.dx[c as usize];
             }
             w.dy.iter_mut()
                 .for_each(|y| *y *= 1.0 / DUAL_REGULARIZATION);
         }
+    }
+
+    /// The finite sides of the step box and, on the first solve, the Jacobian's indices.
+    fn prepare(&mut self, qp: &Subproblem<'_>) {
+        let w = &mut self.work;
+        if w.jac_rows.len() != qp.jac_pattern.len() {
+            w.jac_rows = qp.jac_pattern.iter().map(|&(r, _)| r as u32).collect();
+            w.jac_cols = qp.jac_pattern.iter().map(|&(_, c)| c as u32).collect();
+        }
+        debug_assert!(
+            qp.jac_pattern
+                .iter()
+                .zip(w.jac_rows.iter().zip(&w.jac_cols))
+                .all(|(&(r, c), (&r32, &c32))| r == r32 as usize && c == c32 as usize),
+            "one structured solver serves one Jacobian pattern"
+        );
+        w.lower_side.clear();
+        w.upper_side.clear();
+        for i in 0..qp.lower.len() {
+            if qp.lower[i].is_finite() {
+                w.lower_side.push(i as u32);
+            }
+            if qp.upper[i].is_finite() {
+                w.upper_side.push(i as u32);
+            }
+        }
+        // Zero on the unbounded sides for the whole solve.
+        for v in [
+            &mut w.z_lower,
+            &mut w.z_upper,
+            &mut w.inv_lower,
+            &mut w.inv_upper,
+            &mut w.dz_lower,
+            &mut w.dz_upper,
+            &mut w.comp_lower,
+            &mut w.comp_upper,
+            &mut w.affine_dz_lower,
+            &mut w.affine_dz_upper,
+        ] {
+            v.fill(0.0);
+        }
+    }
+
+    /// The QP solved on the sides the last plain solve held, as an equality-constrained QP:
+    /// those variables fixed at their (new) bounds, one factorisation, and Newton solves on
+    /// the exact residuals until they meet the tolerance. It stands when the free variables
+    /// lie inside their box and the fixed ones' multipliers push against their bounds; `None`
+    /// sends the QP to the interior point. In the end game consecutive QPs hold the same
+    /// bounds, and a cold interior point takes 5 to 10 factorisations to find them again.
+    fn hot_start(
+        &mut self,
+        qp: &Subproblem<'_>,
+        q: &[f64],
+        q_scale: f64,
+        c_scale: f64,
+    ) -> Option<QpStep> {
+        let (lo, hi) = (qp.lower, qp.upper);
+        let n = lo.len();
+        let w = &mut self.work;
+        w.sigma.fill(0.0);
+        w.x.fill(0.0);
+        for (i, &side) in self.active.iter().enumerate() {
+            let bound = match side {
+                -1 => lo[i],
+                1 => hi[i],
+                _ => continue,
+            };
+            if !bound.is_finite() {
+                return None;
+            }
+            w.sigma[i] = 1.0 / FIXED_REGULARIZATION;
+            w.x[i] = bound;
+        }
+        if !self.factorise() {
+            return None;
+        }
+        let w = &mut self.work;
+        w.y.fill(0.0);
+        w.fixed_nu.fill(0.0);
+        for solves in 1..=HOT_START_SOLVES {
+            self.multiply(qp);
+            let w = &mut self.work;
+            for i in 0..n {
+                w.r_dual[i] = w.hx[i] + q[i] + w.fixed_nu[i];
+            }
+            for i in 0..w.r_primal.len() {
+                w.r_primal[i] = w.jx[i] + qp.c[i];
+            }
+            w.dual_push.fill(0.0);
+            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+                let (r, c) = (r as usize, c as usize);
+                w.r_dual[c] += v * w.y[r];
+                w.dual_push[c] -= v * w.r_primal[r] * (1.0 / DUAL_REGULARIZATION);
+            }
+            // rhs_x = −r_dual − (x − bound)/ε on the fixed sides; comp_lower holds x − bound.
+            let mut fixed_residual: f64 = 0.0;
+            for i in 0..n {
+                w.rhs_x[i] = -w.r_dual[i];
+                w.comp_lower[i] = match self.active[i] {
+                    -1 => w.x[i] - lo[i],
+                    1 => w.x[i] - hi[i],
+                    _ => 0.0,
+                };
+                fixed_residual = fixed_residual.max(w.comp_lower[i].abs());
+                w.rhs_x[i] -= w.comp_lower[i] * w.sigma[i];
+            }
+            let tol = qp.tol.min(HOT_START_TOL);
+            if norm_inf(&w.r_primal) <= tol * c_scale
+                && norm_inf(&w.r_dual) <= tol * q_scale
+                && fixed_residual <= tol * c_scale
+            {
+                return self.hot_step(qp, solves - 1);
+            }
+            for i in 0..w.rhs_y.len() {
+                w.rhs_y[i] = -w.r_primal[i];
+            }
+            self.newton_solve(qp, true);
+            let w = &mut self.work;
+            for i in 0..n {
+                w.x[i] += w.dx[i];
+                if self.active[i] != 0 {
+                    w.fixed_nu[i] += (w.dx[i] + w.comp_lower[i]) * w.sigma[i];
+                }
+            }
+            for (y, dy) in w.y.iter_mut().zip(&w.dy) {
+                *y += dy;
+            }
+        }
+        None
+    }
+
+    /// The hot start's point as a step, if it is the QP's solution: free variables inside
+    /// their box, fixed ones' multipliers pushing against their bounds. The sign is strict: a
+    /// bound held against its multiplier, however slightly, is one the QP's minimiser leaves,
+    /// and its step is no descent direction for the SQP's merit.
+    fn hot_step(&mut self, qp: &Subproblem<'_>, solves: usize) -> Option<QpStep> {
+        let (lo, hi) = (qp.lower, qp.upper);
+        let w = &mut self.work;
+        for (i, &side) in self.active.iter().enumerate() {
+            let fits = match side {
+                -1 => w.fixed_nu[i] <= 0.0,
+                1 => w.fixed_nu[i] >= 0.0,
+                _ => lo[i] <= w.x[i] && w.x[i] <= hi[i],
+            };
+            if !fits {
+                return None;
+            }
+            match side {
+                -1 => w.x[i] = lo[i],
+                1 => w.x[i] = hi[i],
+                _ => {}
+            }
+        }
+        self.iterations = solves.max(1);
+        self.hot = true;
+        tracing::trace!(solves, "structured qp hot start");
+        Some(QpStep {
+            d: w.x.clone(),
+            lambda: w.y.clone(),
+            nu: w.fixed_nu.clone(),
+            elastic: false,
+            iterations: self.iterations,
+        })
     }
 }
 
@@ -641,6 +837,13 @@ impl QpSolver for StructuredQp {
         let plain = self.mode == QpMode::Plain;
         let (lo, hi) = (qp.lower, qp.upper);
         let n = lo.len();
+        self.hot = false;
+        for i in 0..n {
+            if lo[i] >= hi[i] || lo[i].is_nan() || hi[i].is_nan() {
+                return Err(SqpStatus::QpFailure);
+            }
+        }
+        self.prepare(qp);
         // Φ without Σ: the Hessian, the mode's JᵀJ, scattered into the stage blocks.
         self.scratch.copy_from_slice(&qp.hessian.values);
         let jtj_weight = if plain {
@@ -663,35 +866,41 @@ impl QpSolver for StructuredQp {
         }
         let q_scale = norm_inf(&q).max(1.0);
         let c_scale = norm_inf(qp.c).max(1.0);
-        let w = &mut self.work;
-        let mut bounds = 0usize;
-        for i in 0..n {
-            if lo[i] >= hi[i] || lo[i].is_nan() || hi[i].is_nan() {
-                return Err(SqpStatus::QpFailure);
+        if plain && self.active.len() == n {
+            let hot = self.hot_start(qp, &q, q_scale, c_scale);
+            if let Some(step) = hot {
+                self.work.q = q;
+                return Ok(step);
             }
+        }
+        let w = &mut self.work;
+        for i in 0..n {
             // Start at the SQP's current point where it lies well inside the box.
             let margin = (0.25 * (hi[i] - lo[i])).min(1.0);
             w.x[i] = 0.0_f64.clamp(lo[i] + margin, hi[i] - margin);
-            bounds += lo[i].is_finite() as usize + hi[i].is_finite() as usize;
         }
+        let bounds = w.lower_side.len() + w.upper_side.len();
         // Bound multipliers that balance the gradient at the start, as far as a bounded side
         // can: a start with unit multipliers against gradients in the hundreds takes steps of
         // 1% for its first iterations.
         self.multiply(qp);
         let w = &mut self.work;
-        for i in 0..n {
+        for &i in &w.lower_side {
+            let i = i as usize;
             let g = w.hx[i] + q[i];
-            let (has_lower, has_upper) = (lo[i].is_finite(), hi[i].is_finite());
-            let push_down = g > 0.0;
-            w.z_lower[i] = match (has_lower, push_down || !has_upper) {
-                (false, _) => 0.0,
-                (true, true) => 1.0 + g.max(0.0),
-                (true, false) => 1.0,
+            w.z_lower[i] = if g > 0.0 || !hi[i].is_finite() {
+                1.0 + g.max(0.0)
+            } else {
+                1.0
             };
-            w.z_upper[i] = match (has_upper, !push_down || !has_lower) {
-                (false, _) => 0.0,
-                (true, true) => 1.0 + (-g).max(0.0),
-                (true, false) => 1.0,
+        }
+        for &i in &w.upper_side {
+            let i = i as usize;
+            let g = w.hx[i] + q[i];
+            w.z_upper[i] = if g <= 0.0 || !lo[i].is_finite() {
+                1.0 + (-g).max(0.0)
+            } else {
+                1.0
             };
         }
         w.y.fill(0.0);
@@ -704,22 +913,29 @@ impl QpSolver for StructuredQp {
             // Residuals at the current point.
             self.multiply(qp);
             let w = &mut self.work;
-            let mut gap = 0.0;
             for i in 0..n {
                 w.r_dual[i] = w.hx[i] + q[i] - w.z_lower[i] + w.z_upper[i];
-                if lo[i].is_finite() {
-                    gap += (w.x[i] - lo[i]) * w.z_lower[i];
-                }
-                if hi[i].is_finite() {
-                    gap += (hi[i] - w.x[i]) * w.z_upper[i];
-                }
+            }
+            let mut gap = 0.0;
+            for &i in &w.lower_side {
+                let i = i as usize;
+                gap += (w.x[i] - lo[i]) * w.z_lower[i];
+            }
+            for &i in &w.upper_side {
+                let i = i as usize;
+                gap += (hi[i] - w.x[i]) * w.z_upper[i];
             }
             if plain {
-                for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                    w.r_dual[c] += v * w.y[r];
-                }
                 for i in 0..w.r_primal.len() {
                     w.r_primal[i] = w.jx[i] + qp.c[i];
+                }
+                // Jᵀy joins the dual residual, and Jᵀ rhs_y / δ (rhs_y = −r_primal) is the
+                // Newton systems' push: one pass over the pattern for both.
+                w.dual_push.fill(0.0);
+                for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+                    let (r, c) = (r as usize, c as usize);
+                    w.r_dual[c] += v * w.y[r];
+                    w.dual_push[c] -= v * w.r_primal[r] * (1.0 / DUAL_REGULARIZATION);
                 }
             }
             let objective = 0.5 * dot(&w.x, &w.hx) + dot(&q, &w.x);
@@ -748,27 +964,19 @@ impl QpSolver for StructuredQp {
                 break;
             }
             iterations += 1;
-            for i in 0..n {
-                w.inv_lower[i] = if lo[i].is_finite() {
-                    1.0 / (w.x[i] - lo[i])
-                } else {
-                    0.0
-                };
-                w.inv_upper[i] = if hi[i].is_finite() {
-                    1.0 / (hi[i] - w.x[i])
-                } else {
-                    0.0
-                };
-                w.sigma[i] = w.z_lower[i] * w.inv_lower[i] + w.z_upper[i] * w.inv_upper[i];
+            w.sigma.fill(0.0);
+            for &i in &w.lower_side {
+                let i = i as usize;
+                w.inv_lower[i] = 1.0 / (w.x[i] - lo[i]);
+                w.sigma[i] += w.z_lower[i] * w.inv_lower[i];
+            }
+            for &i in &w.upper_side {
+                let i = i as usize;
+                w.inv_upper[i] = 1.0 / (hi[i] - w.x[i]);
+                w.sigma[i] += w.z_upper[i] * w.inv_upper[i];
             }
             for i in 0..w.rhs_y.len() {
                 w.rhs_y[i] = -w.r_primal[i];
-            }
-            if plain {
-                w.dual_push.fill(0.0);
-                for (&(r, c), v) in qp.jac_pattern.iter().zip(qp.jac) {
-                    w.dual_push[c] += v * w.rhs_y[r] * (1.0 / DUAL_REGULARIZATION);
-                }
             }
             if !self.factorise() {
                 break;
@@ -781,55 +989,50 @@ impl QpSolver for StructuredQp {
                 let corrector = pass == 1;
                 let w = &mut self.work;
                 for i in 0..n {
-                    let mut rhs = -w.r_dual[i];
-                    if lo[i].is_finite() {
-                        let s = w.x[i] - lo[i];
-                        let second = if corrector {
-                            w.affine_dx[i] * w.affine_dz_lower[i]
-                        } else {
-                            0.0
-                        };
-                        w.comp_lower[i] = target - s * w.z_lower[i] - second;
-                        rhs += w.comp_lower[i] * w.inv_lower[i];
-                    }
-                    if hi[i].is_finite() {
-                        let s = hi[i] - w.x[i];
-                        let second = if corrector {
-                            -w.affine_dx[i] * w.affine_dz_upper[i]
-                        } else {
-                            0.0
-                        };
-                        w.comp_upper[i] = target - s * w.z_upper[i] - second;
-                        rhs -= w.comp_upper[i] * w.inv_upper[i];
-                    }
-                    w.rhs_x[i] = rhs;
+                    w.rhs_x[i] = -w.r_dual[i];
+                }
+                for &i in &w.lower_side {
+                    let i = i as usize;
+                    let second = if corrector {
+                        w.affine_dx[i] * w.affine_dz_lower[i]
+                    } else {
+                        0.0
+                    };
+                    w.comp_lower[i] = target - (w.x[i] - lo[i]) * w.z_lower[i] - second;
+                    w.rhs_x[i] += w.comp_lower[i] * w.inv_lower[i];
+                }
+                for &i in &w.upper_side {
+                    let i = i as usize;
+                    let second = if corrector {
+                        -w.affine_dx[i] * w.affine_dz_upper[i]
+                    } else {
+                        0.0
+                    };
+                    w.comp_upper[i] = target - (hi[i] - w.x[i]) * w.z_upper[i] - second;
+                    w.rhs_x[i] -= w.comp_upper[i] * w.inv_upper[i];
                 }
                 self.newton_solve(qp, corrector);
                 let w = &mut self.work;
-                for i in 0..n {
-                    w.dz_lower[i] = if lo[i].is_finite() {
-                        (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) * w.inv_lower[i]
-                    } else {
-                        0.0
-                    };
-                    w.dz_upper[i] = if hi[i].is_finite() {
-                        (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) * w.inv_upper[i]
-                    } else {
-                        0.0
-                    };
+                for &i in &w.lower_side {
+                    let i = i as usize;
+                    w.dz_lower[i] = (w.comp_lower[i] - w.z_lower[i] * w.dx[i]) * w.inv_lower[i];
+                }
+                for &i in &w.upper_side {
+                    let i = i as usize;
+                    w.dz_upper[i] = (w.comp_upper[i] + w.z_upper[i] * w.dx[i]) * w.inv_upper[i];
                 }
                 alpha = step_to_boundary(w, lo, hi);
                 if !corrector {
                     let mut gap_affine = 0.0;
-                    for i in 0..n {
-                        if lo[i].is_finite() {
-                            gap_affine += (w.x[i] + alpha * w.dx[i] - lo[i])
-                                * (w.z_lower[i] + alpha * w.dz_lower[i]);
-                        }
-                        if hi[i].is_finite() {
-                            gap_affine += (hi[i] - w.x[i] - alpha * w.dx[i])
-                                * (w.z_upper[i] + alpha * w.dz_upper[i]);
-                        }
+                    for &i in &w.lower_side {
+                        let i = i as usize;
+                        gap_affine += (w.x[i] + alpha * w.dx[i] - lo[i])
+                            * (w.z_lower[i] + alpha * w.dz_lower[i]);
+                    }
+                    for &i in &w.upper_side {
+                        let i = i as usize;
+                        gap_affine += (hi[i] - w.x[i] - alpha * w.dx[i])
+                            * (w.z_upper[i] + alpha * w.dz_upper[i]);
                     }
                     target = (gap_affine / gap).clamp(0.0, 1.0).powi(3) * mu;
                     w.affine_dx.copy_from_slice(&w.dx);
@@ -841,7 +1044,13 @@ impl QpSolver for StructuredQp {
             let alpha = (STEP_FRACTION * alpha).min(1.0);
             for i in 0..n {
                 w.x[i] += alpha * w.dx[i];
+            }
+            for &i in &w.lower_side {
+                let i = i as usize;
                 w.z_lower[i] += alpha * w.dz_lower[i];
+            }
+            for &i in &w.upper_side {
+                let i = i as usize;
                 w.z_upper[i] += alpha * w.dz_upper[i];
             }
             for (y, dy) in w.y.iter_mut().zip(&w.dy) {
@@ -851,6 +1060,7 @@ impl QpSolver for StructuredQp {
         self.work.q = q;
         self.iterations = iterations;
         tracing::trace!(?self.mode, iterations, converged, "structured qp solve");
+        self.active.clear();
         if stalled {
             return Err(SqpStatus::Infeasible);
         }
@@ -858,6 +1068,18 @@ impl QpSolver for StructuredQp {
             return Err(SqpStatus::QpFailure);
         }
         let w = &self.work;
+        if plain {
+            // A side is held where its multiplier exceeds its slack.
+            self.active.extend((0..n).map(|i| {
+                if lo[i].is_finite() && w.z_lower[i] > w.x[i] - lo[i] {
+                    -1
+                } else if hi[i].is_finite() && w.z_upper[i] > hi[i] - w.x[i] {
+                    1
+                } else {
+                    0
+                }
+            }));
+        }
         let d = w.x.clone();
         let nu: Vec<f64> = (0..n).map(|i| w.z_upper[i] - w.z_lower[i]).collect();
         let lambda = if plain {
@@ -883,15 +1105,15 @@ fn step_to_boundary(w: &Work, lo: &[f64], hi: &[f64]) -> f64 {
             alpha = alpha.min(-value / change);
         }
     };
-    for i in 0..lo.len() {
-        if lo[i].is_finite() {
-            limit(w.x[i] - lo[i], w.dx[i]);
-            limit(w.z_lower[i], w.dz_lower[i]);
-        }
-        if hi[i].is_finite() {
-            limit(hi[i] - w.x[i], -w.dx[i]);
-            limit(w.z_upper[i], w.dz_upper[i]);
-        }
+    for &i in &w.lower_side {
+        let i = i as usize;
+        limit(w.x[i] - lo[i], w.dx[i]);
+        limit(w.z_lower[i], w.dz_lower[i]);
+    }
+    for &i in &w.upper_side {
+        let i = i as usize;
+        limit(hi[i] - w.x[i], -w.dx[i]);
+        limit(w.z_upper[i], w.dz_upper[i]);
     }
     alpha
 }
