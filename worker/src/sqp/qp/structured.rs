@@ -748,8 +748,8 @@ impl StructuredQp {
         for solves in 1..=HOT_START_SOLVES {
             self.multiply(qp);
             let w = &mut self.work;
-            for i in 0..n {
-                w.r_dual[i] = w.hx[i] + q[i] + w.fixed_nu[i];
+            for (((r, hx), q), nu) in w.r_dual.iter_mut().zip(&w.hx).zip(q).zip(&w.fixed_nu) {
+                *r = hx + q + nu;
             }
             for i in 0..w.r_primal.len() {
                 w.r_primal[i] = w.jx[i] + qp.c[i];
@@ -913,8 +913,8 @@ impl QpSolver for StructuredQp {
             // Residuals at the current point.
             self.multiply(qp);
             let w = &mut self.work;
-            for i in 0..n {
-                w.r_dual[i] = w.hx[i] + q[i] - w.z_lower[i] + w.z_upper[i];
+            for (i, (r, q)) in w.r_dual.iter_mut().zip(&q).enumerate() {
+                *r = w.hx[i] + q - w.z_lower[i] + w.z_upper[i];
             }
             let mut gap = 0.0;
             for &i in &w.lower_side {
