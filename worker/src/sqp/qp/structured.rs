@@ -280,6 +280,22 @@ impl Work {
     }
 }
 
+impl Work {
+    /// `r_primal = Jx + c` (from `jx`), `r_dual += Jᵀy`, and `dual_push = Jᵀ rhs_y / δ` for
+    /// the Newton systems' `rhs_y = −r_primal`: one pass over the pattern for both products.
+    fn equality_residuals(&mut self, c: &[f64], jac: &[f64]) {
+        for ((r, jx), c) in self.r_primal.iter_mut().zip(&self.jx).zip(c) {
+            *r = jx + c;
+        }
+        self.dual_push.fill(0.0);
+        for ((&row, &col), v) in self.jac_rows.iter().zip(&self.jac_cols).zip(jac) {
+            let (row, col) = (row as usize, col as usize);
+            self.r_dual[col] += v * self.y[row];
+            self.dual_push[col] -= v * self.r_primal[row] * (1.0 / DUAL_REGULARIZATION);
+        }
+    }
+}
+
 impl StructuredQp {
     /// `None` when the problem's structure does not fit (see [`Layout::new`]); clarabel then
     /// solves its QPs.
@@ -751,15 +767,7 @@ impl StructuredQp {
             for (((r, hx), q), nu) in w.r_dual.iter_mut().zip(&w.hx).zip(q).zip(&w.fixed_nu) {
                 *r = hx + q + nu;
             }
-            for i in 0..w.r_primal.len() {
-                w.r_primal[i] = w.jx[i] + qp.c[i];
-            }
-            w.dual_push.fill(0.0);
-            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
-                let (r, c) = (r as usize, c as usize);
-                w.r_dual[c] += v * w.y[r];
-                w.dual_push[c] -= v * w.r_primal[r] * (1.0 / DUAL_REGULARIZATION);
-            }
+            w.equality_residuals(qp.c, qp.jac);
             // rhs_x = −r_dual − (x − bound)/ε on the fixed sides; comp_lower holds x − bound.
             let mut fixed_residual: f64 = 0.0;
             for i in 0..n {
@@ -926,17 +934,7 @@ impl QpSolver for StructuredQp {
                 gap += (hi[i] - w.x[i]) * w.z_upper[i];
             }
             if plain {
-                for i in 0..w.r_primal.len() {
-                    w.r_primal[i] = w.jx[i] + qp.c[i];
-                }
-                // Jᵀy joins the dual residual, and Jᵀ rhs_y / δ (rhs_y = −r_primal) is the
-                // Newton systems' push: one pass over the pattern for both.
-                w.dual_push.fill(0.0);
-                for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
-                    let (r, c) = (r as usize, c as usize);
-                    w.r_dual[c] += v * w.y[r];
-                    w.dual_push[c] -= v * w.r_primal[r] * (1.0 / DUAL_REGULARIZATION);
-                }
+                w.equality_residuals(qp.c, qp.jac);
             }
             let objective = 0.5 * dot(&w.x, &w.hx) + dot(&q, &w.x);
             let mu = gap / bounds;
