@@ -1,6 +1,7 @@
 //! Learning-rate range test (Smith 2017, as in the paper): train with the rate rising
 //! exponentially every minibatch from 1e-6, smooth the loss, take the rate where the smoothed
-//! loss falls fastest, and round it up to a power of ten.
+//! loss falls fastest, and round it up to a power of ten, or down where the sweep saw the loss
+//! turn ragged before that power.
 //!
 //! The sweep is a fixed number of minibatches whatever the dataset's size, where the paper
 //! says "a single epoch": over an epoch of M = 200,000 trajectories (18,000 minibatches) the
@@ -48,7 +49,8 @@ pub struct LrFinding {
     pub curve: Vec<LrPoint>,
     /// Rate at the minimum of the moving-averaged change in smoothed loss per minibatch.
     pub steepest_lr: f64,
-    /// `steepest_lr` rounded up to a power of ten: the initial rate of the full run.
+    /// `steepest_lr` rounded up to a power of ten, or down where the loss had turned ragged
+    /// below that power: the initial rate of the full run.
     pub suggested_lr: f64,
 }
 
@@ -144,8 +146,8 @@ impl LrSweep {
         // exploding (the outputs are bounded by tanh), a later dip can even undercut the
         // bottom, and the recovery after a spike would read as a steep descent. Only where
         // both windows lie inside the curve.
-        let bottom = end_of_fall(&curve);
-        let steepest = (window..bottom.min(slopes.len() - window))
+        let fall = end_of_fall(&curve);
+        let steepest = (window..fall.bottom.min(slopes.len() - window))
             .min_by(|a, b| filtered[*a].total_cmp(&filtered[*b]))
             .filter(|i| filtered[*i] < 0.0)
             .ok_or_else(|| {
@@ -156,8 +158,14 @@ impl LrSweep {
                 ))
             })?;
         let steepest_lr = curve[steepest].lr;
+        // Rounding up may carry the rate past the bottom, which is harmless while the loss
+        // there is still near its low (QOC softplus: bottom 9.7e-4, 1e-3), but not once the
+        // sweep saw it turn ragged or never tried it (TOC softplus at M = 50,000: steepest
+        // 2.4e-2, bottom 4.2e-2, and at 1e-1 the network saturated in its first epoch).
+        let up = round_up_to_power_of_ten(steepest_lr);
+        let suggested_lr = if up < fall.ragged_lr { up } else { up / 10.0 };
         Ok(LrFinding {
-            suggested_lr: round_up_to_power_of_ten(steepest_lr),
+            suggested_lr,
             steepest_lr,
             curve,
         })
@@ -165,21 +173,35 @@ impl LrSweep {
 }
 
 /// A smoothed loss this many times its lowest value so far has turned ragged.
-const RAGGED: f64 = 1.2;
+const RAGGED: f64 = 1.1;
 
-/// Index of the lowest smoothed loss before it first rises past [`RAGGED`] times the lowest
-/// so far; of the lowest of all if it never does.
-fn end_of_fall(curve: &[LrPoint]) -> usize {
+/// Where the fall of the smoothed loss ends.
+struct Fall {
+    /// Index of the lowest smoothed loss before it first rises past [`RAGGED`] times the
+    /// lowest so far; of the lowest of all if it never does.
+    bottom: usize,
+    /// The first rate at which it did rise past that; the sweep's last rate if it never did,
+    /// since no higher rate was tried.
+    ragged_lr: f64,
+}
+
+fn end_of_fall(curve: &[LrPoint]) -> Fall {
     let mut lowest = 0;
     for (i, p) in curve.iter().enumerate() {
         if p.smoothed < curve[lowest].smoothed {
             lowest = i;
         }
         if p.smoothed > RAGGED * curve[lowest].smoothed {
-            return lowest;
+            return Fall {
+                bottom: lowest,
+                ragged_lr: p.lr,
+            };
         }
     }
-    lowest
+    Fall {
+        bottom: lowest,
+        ragged_lr: curve[curve.len() - 1].lr,
+    }
 }
 
 /// Width of the moving averages: a twentieth of the sweep, so that it spans the same fraction
@@ -314,6 +336,71 @@ mod tests {
             "steepest {:e}",
             finding.steepest_lr
         );
+    }
+
+    /// A fall steepest near 2.4e-2 that bottoms out at 4.2e-2, after which the loss is
+    /// `after(lr)` times the bottom.
+    fn fall_to_4e_2(after: impl Fn(f64) -> f64) -> LrFinding {
+        sweep_over(250, |_, lr| {
+            let bottom = synthetic_loss(4.2e-2, 2.4e-2);
+            if lr < 4.2e-2 {
+                synthetic_loss(lr, 2.4e-2)
+            } else {
+                bottom * after(lr)
+            }
+        })
+    }
+
+    #[test]
+    fn rounding_up_stops_short_of_where_the_loss_turned_ragged() {
+        // TOC softplus at M = 50,000: rounded up to 1e-1, the rate saturated the network.
+        let ragged = fall_to_4e_2(|lr| 1.0 + 10.0 * (lr / 4.2e-2 - 1.0));
+        assert!(
+            (1.5e-2..4.2e-2).contains(&ragged.steepest_lr),
+            "steepest {:e}",
+            ragged.steepest_lr
+        );
+        assert_eq!(ragged.suggested_lr, 1e-2);
+        // Still near its low at 1e-1, the loss keeps the power above.
+        let calm = fall_to_4e_2(|lr| 1.0 + 0.05 * (lr / 4.2e-2 - 1.0).min(1.0));
+        assert!(
+            (1.5e-2..4.2e-2).contains(&calm.steepest_lr),
+            "steepest {:e}",
+            calm.steepest_lr
+        );
+        assert_eq!(calm.suggested_lr, 1e-1);
+    }
+
+    /// The stored range tests of docs/reproduce (losses as recorded) read off again: the
+    /// rates the full-scale runs trained from, and 1e-3 for TOC softplus, whose loss turns
+    /// ragged at 2e-3 and drops again at 2e-2 (trained from 1e-2, the network saturated).
+    #[test]
+    fn stored_range_tests_read_off_as_expected() {
+        let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/reproduce");
+        for (file, trained_from) in [
+            ("qoc/lr-qoc-100x3-relu.csv", 1e-3),
+            ("qoc/lr-qoc-100x3-softplus.csv", 1e-3),
+            ("qoc/lr-qoc-100x1-relu.csv", 1e-3),
+            ("qoc/lr-qoc-100x2-relu.csv", 1e-3),
+            ("toc/lr-toc-100x3-relu.csv", 1e-3),
+            ("toc/lr-toc-100x1-relu.csv", 1e-2),
+            ("toc/lr-toc-100x2-relu.csv", 1e-2),
+            ("toc-10k/lr-toc-100x3-softplus.csv", 1e-3),
+        ] {
+            let text = std::fs::read_to_string(docs.join(file)).unwrap();
+            let mut sweep = LrSweep::new(LrFinderSettings::default()).unwrap();
+            for (step, line) in text.lines().skip(1).enumerate() {
+                let mut fields = line.split(',').map(|f| f.parse::<f64>().unwrap());
+                let (lr, loss) = (fields.next().unwrap(), fields.next().unwrap());
+                assert!(
+                    (sweep.lr(step) / lr - 1.0).abs() < 1e-9,
+                    "{file}: step {step}"
+                );
+                sweep.record(loss);
+            }
+            let finding = sweep.finish().unwrap();
+            assert_eq!(finding.suggested_lr, trained_from, "{file}");
+        }
     }
 
     #[test]
