@@ -20,6 +20,20 @@ pub async fn find(db: &Db, spec: &SweepSpec) -> Result<Option<i64>> {
     .await?)
 }
 
+/// The sweep stored with exactly this spec that [`find`] returns, or else the latest cancelled
+/// one: what a report on the spec's cells reads.
+pub async fn find_including_cancelled(db: &Db, spec: &SweepSpec) -> Result<Option<i64>> {
+    Ok(match find(db, spec).await? {
+        Some(id) => Some(id),
+        None => sqlx::query_scalar(
+            "SELECT id FROM sweeps WHERE spec = ? AND state = 'cancelled' ORDER BY id DESC LIMIT 1",
+        )
+        .bind(spec::stored(spec)?)
+        .fetch_optional(&db.read)
+        .await?,
+    })
+}
+
 /// Creates the sweep with its cells and their training jobs in one transaction. Every
 /// dataset must exist and not be cancelled; cells of a dataset still running wait for it.
 pub async fn create(db: &Db, spec: &SweepSpec) -> Result<i64> {

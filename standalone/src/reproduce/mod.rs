@@ -22,7 +22,10 @@ use coordinator::sweep::{self, CellOutcome};
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation};
 use fleet_types::mlp::{Activation, MlpSpec};
 use fleet_types::model::TrainingReport;
-use report::{DatasetFacts, EquilibriumFacts, Machine, Measured, NetworkFacts, Report, SubsetSize};
+use report::{
+    DatasetFacts, EquilibriumFacts, Machine, Measured, NetworkFacts, Report, SubsetSize, Untrained,
+    net_name,
+};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -217,13 +220,19 @@ pub async fn run(args: ReproduceArgs) -> Result<()> {
         println!("dashboard: {link}");
         local::watch(&c, &datasets, &sweeps).await?;
         let wall_s = started.elapsed().as_secs_f64();
+        let planned: Vec<(MlpSpec, Option<i64>)> = plan
+            .nets
+            .iter()
+            .copied()
+            .zip(sweeps.iter().copied().map(Some))
+            .collect();
         let report = gather(
             &c.db,
             command,
             machine(args.backend),
             wall_s,
             &datasets,
-            &sweeps,
+            &planned,
             &out,
         )
         .await?;
@@ -255,18 +264,9 @@ async fn report_now(args: &ReproduceArgs, plan: &Plan, command: String) -> Resul
         })?);
     }
     let mut sweeps = Vec::new();
-    let mut pending = Vec::new();
     for net in &plan.nets {
         let spec = sweep_spec(net, &datasets, args.evaluation_trajectories)?;
-        match sweep::find(&db, &spec).await? {
-            Some(id) => {
-                if sweep::view(&db, id).await?.state != "completed" {
-                    pending.push(net.to_string());
-                }
-                sweeps.push(id);
-            }
-            None => pending.push(net.to_string()),
-        }
+        sweeps.push((*net, sweep::find_including_cancelled(&db, &spec).await?));
     }
     let mut first = i64::MAX;
     for &id in &datasets {
@@ -287,12 +287,6 @@ async fn report_now(args: &ReproduceArgs, plan: &Plan, command: String) -> Resul
         &out,
     )
     .await?;
-    if !pending.is_empty() {
-        println!(
-            "still running or not started (trained cells of them are in the report): {}",
-            pending.join(", ")
-        );
-    }
     write(&report, &out)
 }
 
@@ -368,15 +362,16 @@ fn sweep_spec(
     Ok(Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec)
 }
 
-/// The report from what the database holds for the run's datasets and sweeps; the range
-/// tests' curves are written beside it in `out`.
+/// The report from what the database holds for the run's datasets and the sweep of each
+/// planned network (`None` where there is none); the range tests' curves are written beside
+/// it in `out`.
 async fn gather(
     db: &Db,
     command: String,
     machine: Machine,
     wall_s: f64,
     datasets: &[i64],
-    sweeps: &[i64],
+    sweeps: &[(MlpSpec, Option<i64>)],
     out: &Path,
 ) -> Result<Report> {
     let mut facts = Vec::new();
@@ -399,10 +394,31 @@ async fn gather(
     }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut networks: Vec<(NetworkFacts, Measured)> = Vec::new();
-    for &sweep_id in sweeps {
+    let mut untrained = Vec::new();
+    for (net, sweep_id) in sweeps {
+        let Some(sweep_id) = *sweep_id else {
+            untrained.extend(facts.iter().map(|d| Untrained {
+                objective: d.objective.clone(),
+                network: net_name(net.units, net.layers, &net.activation.to_string()),
+                sweep_id: None,
+                state: "not started".into(),
+                epochs: 0,
+                last_error: None,
+            }));
+            continue;
+        };
         let rows = sweep::outcomes(db, sweep_id).await?;
-        for row in rows {
+        let cells = sweep::cells(db, sweep_id).await?;
+        for (row, cell) in rows.into_iter().zip(cells) {
             let Some(text) = row.report.as_deref() else {
+                untrained.push(Untrained {
+                    objective: cell.objective,
+                    network: net_name(net.units, net.layers, &net.activation.to_string()),
+                    sweep_id: Some(sweep_id),
+                    state: cell.state,
+                    epochs: cell.epochs,
+                    last_error: cell.last_error,
+                });
                 continue;
             };
             let objective = facts
@@ -433,6 +449,7 @@ async fn gather(
         wall_s,
         datasets: facts,
         networks: networks.into_iter().map(|(n, _)| n).collect(),
+        untrained,
         comparisons,
     })
 }
@@ -514,6 +531,7 @@ fn network(
         validation: size(&d.validation),
         test: size(&d.test),
         target_range,
+        plateau_min_delta: report.settings.plateau_min_delta,
         epochs: row.epochs as usize,
         best_epoch: report.best_epoch,
         stop_reason: serde_json::to_value(report.stop_reason)

@@ -57,6 +57,11 @@ pub struct NetworkFacts {
     /// pitch rate in rad/s. The normalised MAE is the mean over both controls of
     /// 2 · MAE / range.
     pub target_range: [f64; 2],
+    /// The plateau schedule's `min_delta` (absolute, on the scaled validation MSE): 0 halves
+    /// the rate after 3 epochs without any improvement, Keras's 1e-4 after 3 without one
+    /// larger than it.
+    #[serde(default)]
+    pub plateau_min_delta: f64,
     pub epochs: usize,
     pub best_epoch: usize,
     pub stop_reason: String,
@@ -107,6 +112,20 @@ pub struct Comparison {
     pub relative_difference: Option<f64>,
 }
 
+/// A network of the run with no figure in the tables: its training cell did not finish, or
+/// its sweep never started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Untrained {
+    pub objective: String,
+    /// `100-3 softplus`.
+    pub network: String,
+    pub sweep_id: Option<i64>,
+    /// The training job's state (queued, running, failed, cancelled), or `not started`.
+    pub state: String,
+    pub epochs: i64,
+    pub last_error: Option<String>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub command: String,
@@ -114,6 +133,8 @@ pub struct Report {
     pub wall_s: f64,
     pub datasets: Vec<DatasetFacts>,
     pub networks: Vec<NetworkFacts>,
+    #[serde(default)]
+    pub untrained: Vec<Untrained>,
     pub comparisons: Vec<Comparison>,
 }
 
@@ -215,11 +236,11 @@ impl Report {
                 duration(d.generation_s)
             );
         }
-        out.push_str("\n## Networks\n\n| objective | network | train / validation / test trajectories (pairs) | target ranges (N, rad/s) | steepest descent | initial rate | epochs (best) | stop | training | evaluation (N) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        out.push_str("\n## Networks\n\n| objective | network | train / validation / test trajectories (pairs) | target ranges (N, rad/s) | steepest descent | initial rate | plateau min_delta | epochs (best) | stop | training | evaluation (N) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
         for n in &self.networks {
             let _ = writeln!(
                 out,
-                "| {} | {} | {} ({}) / {} ({}) / {} ({}) | {:.3}, {:.3} | {} | {:.0e} | {} ({}) | {} | {} | {} ({}) |",
+                "| {} | {} | {} ({}) / {} ({}) / {} ({}) | {:.3}, {:.3} | {} | {:.0e} | {:e} | {} ({}) | {} | {} | {} ({}) |",
                 n.objective,
                 net_name(n.units, n.layers, &n.activation),
                 n.train.trajectories,
@@ -233,6 +254,7 @@ impl Report {
                 n.steepest_lr
                     .map_or("set by hand".into(), |lr| format!("{lr:.2e}")),
                 n.initial_lr,
+                n.plateau_min_delta,
                 n.epochs,
                 n.best_epoch,
                 n.stop_reason,
@@ -240,6 +262,23 @@ impl Report {
                 duration(n.evaluation_s),
                 n.evaluated_trajectories
             );
+        }
+        if !self.untrained.is_empty() {
+            out.push_str("\nNot in the tables:\n\n| objective | network | sweep | state | epochs | last error |\n| --- | --- | --- | --- | --- | --- |\n");
+            for u in &self.untrained {
+                let _ = writeln!(
+                    out,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    u.objective,
+                    u.network,
+                    u.sweep_id.map_or("–".into(), |id| id.to_string()),
+                    u.state,
+                    u.epochs,
+                    u.last_error
+                        .as_deref()
+                        .map_or("–".into(), |e| e.replace('|', "/").replace('\n', " ")),
+                );
+            }
         }
         let curves: Vec<&NetworkFacts> = self
             .networks
@@ -427,6 +466,7 @@ mod tests {
             validation: size(20),
             test: size(20),
             target_range: [9.1, 66.0],
+            plateau_min_delta: 1e-4,
             epochs: 40,
             best_epoch: 35,
             stop_reason: "early_stopping".into(),
@@ -485,6 +525,14 @@ mod tests {
             }],
             comparisons: Report::compare(&networks),
             networks: networks.into_iter().map(|(n, _)| n).collect(),
+            untrained: vec![Untrained {
+                objective: "toc".into(),
+                network: "100-3 softplus".into(),
+                sweep_id: Some(5),
+                state: "cancelled".into(),
+                epochs: 6,
+                last_error: None,
+            }],
         }
     }
 
@@ -540,6 +588,10 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("3 at r = 1e-5"), "{md}");
+        assert!(
+            md.contains("| toc | 100-3 softplus | 5 | cancelled | 6 | – |"),
+            "{md}"
+        );
         // The equilibrium's explanation: offsets from hover, ln 10 / 2.9 = 0.79 s against the
         // measured spacing 4.7 − 3.9 and the paper's 4.421 − 3.634.
         assert!(
