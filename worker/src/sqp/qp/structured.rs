@@ -239,6 +239,8 @@ struct Work {
     jac_cols: Vec<u32>,
     /// A hot start's multipliers of the bounds it fixes (z_upper − z_lower, 0 where free).
     fixed_nu: Vec<f64>,
+    /// A hot start's x − bound on the sides it fixes (0 where free).
+    fixed_gap: Vec<f64>,
 }
 
 impl Work {
@@ -276,6 +278,7 @@ impl Work {
             jac_rows: Vec::new(),
             jac_cols: Vec::new(),
             fixed_nu: v(n),
+            fixed_gap: v(n),
         }
     }
 }
@@ -768,17 +771,16 @@ impl StructuredQp {
                 *r = hx + q + nu;
             }
             w.equality_residuals(qp.c, qp.jac);
-            // rhs_x = −r_dual − (x − bound)/ε on the fixed sides; comp_lower holds x − bound.
+            // rhs_x = −r_dual − (x − bound)/ε on the fixed sides.
             let mut fixed_residual: f64 = 0.0;
             for i in 0..n {
-                w.rhs_x[i] = -w.r_dual[i];
-                w.comp_lower[i] = match self.active[i] {
+                w.fixed_gap[i] = match self.active[i] {
                     -1 => w.x[i] - lo[i],
                     1 => w.x[i] - hi[i],
                     _ => 0.0,
                 };
-                fixed_residual = fixed_residual.max(w.comp_lower[i].abs());
-                w.rhs_x[i] -= w.comp_lower[i] * w.sigma[i];
+                fixed_residual = fixed_residual.max(w.fixed_gap[i].abs());
+                w.rhs_x[i] = -w.r_dual[i] - w.fixed_gap[i] * w.sigma[i];
             }
             let tol = qp.tol.min(HOT_START_TOL);
             if norm_inf(&w.r_primal) <= tol * c_scale
@@ -795,7 +797,7 @@ impl StructuredQp {
             for i in 0..n {
                 w.x[i] += w.dx[i];
                 if self.active[i] != 0 {
-                    w.fixed_nu[i] += (w.dx[i] + w.comp_lower[i]) * w.sigma[i];
+                    w.fixed_nu[i] += (w.dx[i] + w.fixed_gap[i]) * w.sigma[i];
                 }
             }
             for (y, dy) in w.y.iter_mut().zip(&w.dy) {
