@@ -35,7 +35,9 @@ pub fn sweep(name: &str) -> Option<Value> {
                 "layers": [1, 2, 3, 4, 5, 6, 7, 8, 9, 10],
                 "activations": ["relu", "softplus"],
             },
-            "training": {"max_epochs": 1000},
+            // Keras's `ReduceLROnPlateau` default `min_delta`, which the paper's training ran
+            // with (docs/ARCHITECTURE.md, "Plateau schedule").
+            "training": {"max_epochs": 1000, "plateau_min_delta": 1e-4},
             "evaluation": {"trajectories": 100},
         }),
         _ => return None,

@@ -387,7 +387,7 @@ mod tests {
             ),
             (
                 r#"{"preset":"paper","datasets":[1,2],"name":"reproduce 100-3-relu","evaluation":{"trajectories":100}}"#,
-                r#"{"datasets":[1,2],"evaluation":{"horizon_s":30.0,"trajectories":100},"grid":{"activations":["relu","softplus"],"layers":[1,2,3,4,5,6,7,8,9,10],"units":[50,100,200,500,1000]},"name":"reproduce 100-3-relu","training":{"batch_size":512,"early_stopping_min_delta":0.0,"early_stopping_patience":5,"learning_rate":"find","max_epochs":1000,"plateau_factor":0.5,"plateau_min_delta":0.0,"plateau_patience":3,"seed":0,"split_seed":0,"test_fraction":0.1,"validation_fraction":0.1111111111111111}}"#,
+                r#"{"datasets":[1,2],"evaluation":{"horizon_s":30.0,"trajectories":100},"grid":{"activations":["relu","softplus"],"layers":[1,2,3,4,5,6,7,8,9,10],"units":[50,100,200,500,1000]},"name":"reproduce 100-3-relu","training":{"batch_size":512,"early_stopping_min_delta":0.0,"early_stopping_patience":5,"learning_rate":"find","max_epochs":1000,"plateau_factor":0.5,"plateau_min_delta":0.0001,"plateau_patience":3,"seed":0,"split_seed":0,"test_fraction":0.1,"validation_fraction":0.1111111111111111}}"#,
             ),
         ] {
             assert_eq!(stored(&parse(body).unwrap()).unwrap(), text, "{body}");
