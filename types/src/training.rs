@@ -22,9 +22,10 @@ pub struct TrainSettings {
     pub plateau_patience: usize,
     pub plateau_factor: f64,
     /// Absolute decrease of the validation loss (on scaled targets) below which an epoch
-    /// does not count as progress for the plateau schedule. 0, as the paper's "no
-    /// improvement"; Keras' `ReduceLROnPlateau` default is 1e-4, which on this loss scale
-    /// halves the rate every 3 epochs from the third on (docs/ARCHITECTURE.md).
+    /// does not count as progress for the plateau schedule. 0 by default; the `paper` preset
+    /// sets Keras' `ReduceLROnPlateau` default of 1e-4, which the paper trained with and which
+    /// on this loss scale halves the rate every third epoch from about the sixth
+    /// (docs/ARCHITECTURE.md).
     #[serde(default)]
     pub plateau_min_delta: f64,
     /// The same for early stopping: Keras' `EarlyStopping` default is 0.
