@@ -380,6 +380,8 @@ mod tests {
         for (file, trained_from) in [
             ("qoc/lr-qoc-100x3-relu.csv", 1e-3),
             ("qoc/lr-qoc-100x3-softplus.csv", 1e-3),
+            ("qoc/lr-qoc-100x1-relu.csv", 1e-3),
+            ("qoc/lr-qoc-100x2-relu.csv", 1e-3),
             ("qoc-min-delta-0/lr-qoc-100x3-relu.csv", 1e-3),
             ("qoc-min-delta-0/lr-qoc-100x3-softplus.csv", 1e-3),
             ("qoc-min-delta-0/lr-qoc-100x1-relu.csv", 1e-3),
