@@ -413,6 +413,9 @@ pub struct CellOutcome {
     pub evaluation: Option<String>,
     pub training_s: Option<f64>,
     pub evaluation_s: Option<f64>,
+    /// The training job's state: queued, running, done, failed or cancelled.
+    pub state: String,
+    pub last_error: Option<String>,
 }
 
 /// Every cell of the sweep, by index, with what it measured.
@@ -422,8 +425,10 @@ pub async fn outcomes(db: &Db, sweep_id: i64) -> Result<Vec<CellOutcome>> {
          (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
           WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'train' AND t.state = 'done') AS training_s, \
          (SELECT (t.finished_at - t.started_at) / 1e3 FROM training_jobs t \
-          WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'evaluate' AND t.state = 'done') AS evaluation_s \
-         FROM cells c WHERE c.sweep_id = ? ORDER BY c.idx",
+          WHERE t.sweep_id = c.sweep_id AND t.cell = c.idx AND t.kind = 'evaluate' AND t.state = 'done') AS evaluation_s, \
+         j.state, j.last_error \
+         FROM cells c JOIN training_jobs j ON j.sweep_id = c.sweep_id AND j.cell = c.idx AND j.kind = 'train' \
+         WHERE c.sweep_id = ? ORDER BY c.idx",
     )
     .bind(sweep_id)
     .fetch_all(&db.read)

@@ -159,9 +159,8 @@ impl LrSweep {
             })?;
         let steepest_lr = curve[steepest].lr;
         // Rounding up may carry the rate past the bottom, which is harmless while the loss
-        // there is still near its low (QOC softplus: bottom 9.7e-4, 1e-3), but not once the
-        // sweep saw it turn ragged or never tried it (TOC softplus at M = 50,000: steepest
-        // 2.4e-2, bottom 4.2e-2, and at 1e-1 the network saturated in its first epoch).
+        // there is still near its low, but not at a rate where the sweep saw it turn ragged or
+        // that it never tried: from such a rate a fresh network saturates (docs/ARCHITECTURE.md).
         let up = round_up_to_power_of_ten(steepest_lr);
         let suggested_lr = if up < fall.ragged_lr { up } else { up / 10.0 };
         Ok(LrFinding {
@@ -355,20 +354,16 @@ mod tests {
     fn rounding_up_stops_short_of_where_the_loss_turned_ragged() {
         // TOC softplus at M = 50,000: rounded up to 1e-1, the rate saturated the network.
         let ragged = fall_to_4e_2(|lr| 1.0 + 10.0 * (lr / 4.2e-2 - 1.0));
-        assert!(
-            (1.5e-2..4.2e-2).contains(&ragged.steepest_lr),
-            "steepest {:e}",
-            ragged.steepest_lr
-        );
-        assert_eq!(ragged.suggested_lr, 1e-2);
         // Still near its low at 1e-1, the loss keeps the power above.
         let calm = fall_to_4e_2(|lr| 1.0 + 0.05 * (lr / 4.2e-2 - 1.0).min(1.0));
-        assert!(
-            (1.5e-2..4.2e-2).contains(&calm.steepest_lr),
-            "steepest {:e}",
-            calm.steepest_lr
-        );
-        assert_eq!(calm.suggested_lr, 1e-1);
+        for (finding, suggested) in [(ragged, 1e-2), (calm, 1e-1)] {
+            assert!(
+                (1.5e-2..4.2e-2).contains(&finding.steepest_lr),
+                "steepest {:e}",
+                finding.steepest_lr
+            );
+            assert_eq!(finding.suggested_lr, suggested);
+        }
     }
 
     /// The stored range tests of docs/reproduce (losses as recorded) read off again: the

@@ -396,10 +396,11 @@ async fn gather(
     let mut networks: Vec<(NetworkFacts, Measured)> = Vec::new();
     let mut untrained = Vec::new();
     for (net, sweep_id) in sweeps {
+        let name = net_name(net.units, net.layers, &net.activation.to_string());
         let Some(sweep_id) = *sweep_id else {
             untrained.extend(facts.iter().map(|d| Untrained {
                 objective: d.objective.clone(),
-                network: net_name(net.units, net.layers, &net.activation.to_string()),
+                network: name.clone(),
                 sweep_id: None,
                 state: "not started".into(),
                 epochs: 0,
@@ -407,24 +408,22 @@ async fn gather(
             }));
             continue;
         };
-        let rows = sweep::outcomes(db, sweep_id).await?;
-        let cells = sweep::cells(db, sweep_id).await?;
-        for (row, cell) in rows.into_iter().zip(cells) {
-            let Some(text) = row.report.as_deref() else {
-                untrained.push(Untrained {
-                    objective: cell.objective,
-                    network: net_name(net.units, net.layers, &net.activation.to_string()),
-                    sweep_id: Some(sweep_id),
-                    state: cell.state,
-                    epochs: cell.epochs,
-                    last_error: cell.last_error,
-                });
-                continue;
-            };
+        for row in sweep::outcomes(db, sweep_id).await? {
             let objective = facts
                 .iter()
                 .find(|d| d.id == row.dataset_id)
                 .map_or_else(String::new, |d| d.objective.clone());
+            let Some(text) = row.report.as_deref() else {
+                untrained.push(Untrained {
+                    objective,
+                    network: name.clone(),
+                    sweep_id: Some(sweep_id),
+                    state: row.state,
+                    epochs: row.epochs,
+                    last_error: row.last_error,
+                });
+                continue;
+            };
             let evaluation: Option<Evaluation> = row.evaluation.as_deref().and_then(|e| {
                 serde_json::from_str(e)
                     .map_err(|error| {
