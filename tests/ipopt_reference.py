@@ -19,10 +19,12 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
     tests/.venv/bin/python tests/ipopt_reference.py crosscheck --n 30 --seed 1 --objective toc
     tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective qoc
     tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective toc
+    tests/.venv/bin/python tests/ipopt_reference.py reference --n 200 --seed 0 --objective toc --out F
 
 bench gives IPOPT its best start by default (--guess best): each case is solved from both
 final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
-counts (its time alone, not the two together). It prints the worker/IPOPT ratio of the median
+counts (its time alone, not the two together); on TOC each start also runs both continuations,
+the paper's and the worker's smoothed one (--continuation best), so four runs compete. It prints the worker/IPOPT ratio of the median
 times next to both solvers' iteration counts and J agreement; --compare OLD_WORKER times a second
 worker binary in the same alternation (on a loaded machine the ratio moves with the load, so two
 builds compare only inside one run).
@@ -39,10 +41,11 @@ The NLP (paper eq. 2, Tables 2 and 3):
   * Bounds at every point: 0 <= F <= F_max, |omega| <= omega_max,
     |theta| <= theta_max; 0.2 <= T <= 10 s.
   * Running costs by Simpson quadrature, sum_k h/6 (L_k + 4 L_m + L_k1).
-  * QOC: J = int F^2 + omega^2. TOC: stage 1 J = T from the initial guess, then
-    stage 2 J = T + 0.1 int omega^2, warm started from stage 1's primal solution
-    only (no multipliers: IPOPT re-initialises them, as for a cold start). The
-    TOC figures are stage 2's J and T; its time is the sum of both stages.
+  * QOC: J = int F^2 + omega^2. TOC: stage 1 from the initial guess, J = T (the
+    paper's continuation) or J = T + 0.1 int omega^2 + 1e-3 int F^2 (the worker's
+    smoothed one), then stage 2 J = T + 0.1 int omega^2, warm started from stage 1's
+    primal solution only (no multipliers: IPOPT re-initialises them, as for a cold
+    start). The TOC figures are stage 2's J and T; its time is the sum of both stages.
   * Initial guess: states linear from x0 to target over the points, F = m g,
     omega = 0, T0 = 1 + 0.15 |pos0 - pos_f| + 0.1 |vel0 - vel_f|, clamped into the
     bounds.
@@ -86,6 +89,8 @@ F_MAX = 9.1
 OMEGA_MAX = 35.0
 T_MIN, T_MAX = 0.2, 10.0  # worker::transcription::FinalTimeBounds::default()
 ALPHA = 0.1
+# Weight of int F^2 in the smoothed TOC stage 1 (s/N^2), the worker's toc_thrust_smoothing.
+TOC_SMOOTHING = 1e-3
 
 # Table 3 of the paper: [x, vx, z, vz, theta].
 STATE_SPACE_LOW = np.array([-10.0, -5.0, -10.0, -5.0, -math.pi / 4])
@@ -160,10 +165,12 @@ class Transcription:
             )
 
         omega_sq = [u[1] ** 2 for u in controls]
+        thrust_sq = [u[0] ** 2 for u in controls]
         control_sq = [u[0] ** 2 + u[1] ** 2 for u in controls]
         self.costs = {
             "qoc": simpson(control_sq),
             "toc1": big_t,
+            "toc1_smoothed": big_t + ALPHA * simpson(omega_sq) + TOC_SMOOTHING * simpson(thrust_sq),
             "toc2": big_t + ALPHA * simpson(omega_sq),
         }
         self._nlp = {name: {"x": w, "p": p, "f": f, "g": g} for name, f in self.costs.items()}
@@ -238,10 +245,13 @@ class Transcription:
         return {"status": "converged" if status == "Solve_Succeeded" else status, "J": cost,
                 "iterations": stats["iter_count"]}
 
-    def solve(self, objective, x0, target, fixed_t=None):
+    def solve(self, objective, x0, target, fixed_t=None, continuation="paper"):
+        """TOC's continuation: "paper" (stage 1 J = T) or "smoothed" (stage 1 the regularised
+        J plus TOC_SMOOTHING int F^2, as the worker's)."""
         p = np.concatenate([x0, target])
         w0 = self.initial_guess(x0, target, fixed_t)
-        stages = ["qoc"] if objective == "qoc" else ["toc1", "toc2"]
+        stage1 = "toc1" if continuation == "paper" else "toc1_smoothed"
+        stages = ["qoc"] if objective == "qoc" else [stage1, "toc2"]
         total_s, iterations, stage_status = 0.0, 0, []
         w, stage_w = w0, []
         for name in stages:
@@ -468,11 +478,23 @@ def timing_line(name, times, converged, n):
 GUESSES = {"distance": None, "fixed-3s": 3.0}
 
 
-def ipopt_best(tr, objective, x0, target, guess):
-    """IPOPT from the guess named, or with --guess best from both, keeping the faster run
-    among the converged ones (the peer at its best, case by case)."""
+# TOC's continuations IPOPT is given in bench: the paper's (stage 1 J = T) and the worker's
+# smoothed stage 1, which takes IPOPT about a third of the time on TOC (issue 14, fifth pass).
+CONTINUATIONS = ("paper", "smoothed")
+
+
+def ipopt_best(tr, objective, x0, target, guess, continuation="best"):
+    """IPOPT from the guess named, or with --guess best from both, and on TOC with the
+    continuation named or with best both, keeping the fastest run among the converged ones
+    (the peer at its best, case by case)."""
     names = list(GUESSES) if guess == "best" else [guess]
-    runs = [dict(tr.solve(objective, x0, target, GUESSES[name]), guess=name) for name in names]
+    if objective == "qoc":
+        continuations = ["paper"]
+    else:
+        continuations = list(CONTINUATIONS) if continuation == "best" else [continuation]
+    runs = [dict(tr.solve(objective, x0, target, GUESSES[name], cont), guess=name,
+                 continuation=cont)
+            for name in names for cont in continuations]
     converged = [r for r in runs if r["status"] == "converged"]
     return min(converged or runs, key=lambda r: r["solve_ms"])
 
@@ -491,7 +513,8 @@ def cmd_bench(args):
         if args.compare:
             compared += worker_solve(find_worker(args.compare), args.objective, chunk, args.nodes,
                                      target, args.qp)
-        refs += [ipopt_best(tr, args.objective, x0, target, args.guess) for x0 in chunk]
+        refs += [ipopt_best(tr, args.objective, x0, target, args.guess, args.continuation)
+                 for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
     r_ms = [r["solve_ms"] for r in refs]
@@ -501,6 +524,10 @@ def cmd_bench(args):
           f"one thread each, alternating in chunks of {args.chunk}, worker {worker} --qp {args.qp}")
     chosen = {name: sum(r["guess"] == name for r in refs) for name in GUESSES}
     print(f"IPOPT's guess: {args.guess} (" + ", ".join(f"{k} {v}" for k, v in chosen.items()) + ")")
+    if args.objective == "toc":
+        used = {name: sum(r["continuation"] == name for r in refs) for name in CONTINUATIONS}
+        print(f"IPOPT's TOC continuation: {args.continuation} ("
+              + ", ".join(f"{k} {v}" for k, v in used.items()) + ")")
     print(timing_line("worker", w_ms, w_conv, args.n))
     if all("attempts" in r for r in rows):
         first = sum(r["status"] == "converged" and r["attempts"] == 1 for r in rows)
@@ -546,6 +573,24 @@ def cmd_bench(args):
     return 0
 
 
+def cmd_reference(args):
+    """IPOPT at its best for each sampled case, written as JSON for worker/examples/sqp_lab.rs
+    (LAB_REFERENCE), which compares its own J case by case without running IPOPT again."""
+    worker = find_worker(args.worker)
+    tr = Transcription(args.nodes)
+    target = np.asarray(args.target, float)
+    cases = worker_sample(worker, args.n, args.seed)
+    refs = [ipopt_best(tr, args.objective, x0, target, args.guess, args.continuation)
+            for x0 in cases]
+    with open(args.out, "w") as f:
+        json.dump([{"x0": x0.tolist(), "J": r["J"], "T": r["T"], "status": r["status"]}
+                   for x0, r in zip(cases, refs)], f)
+    converged = sum(r["status"] == "converged" for r in refs)
+    print(f"reference {args.objective}: n = {args.n}, seed = {args.seed}, IPOPT converged "
+          f"{converged}/{args.n}, written to {args.out}")
+    return 0
+
+
 def parse_state(text):
     values = [float(v) for v in text.split(",")]
     if len(values) != NX:
@@ -576,12 +621,20 @@ def main():
                                    "solution w_stage1 to this JSON file (worker/examples/sqp_lab.rs "
                                    "LAB_STARTS restarts the worker there)")
     bench = sub.add_parser("bench", help="time IPOPT and `worker solve` on the same cases")
-    common(bench, True)
-    bench.add_argument("--chunk", type=int, default=10,
-                       help="cases per alternation between worker and IPOPT (default 10)")
-    bench.add_argument("--guess", choices=["best", *GUESSES], default="best",
+    reference = sub.add_parser("reference", help="write IPOPT's J and T of each sampled case "
+                                                 "for sqp_lab's LAB_REFERENCE")
+    for p in (bench, reference):
+        common(p, True)
+        p.add_argument("--guess", choices=["best", *GUESSES], default="best",
                        help="IPOPT's final-time guess: distance-based, a fixed 3 s, or best "
                             "(both, keeping the faster converged run case by case; default)")
+        p.add_argument("--continuation", choices=["best", *CONTINUATIONS], default="best",
+                       help="TOC's continuation for IPOPT: paper (stage 1 J = T), smoothed (the "
+                            "worker's stage 1), or best: both, the faster run case by case "
+                            "(default)")
+    reference.add_argument("--out", required=True, help="the JSON file to write")
+    bench.add_argument("--chunk", type=int, default=10,
+                       help="cases per alternation between worker and IPOPT (default 10)")
     bench.add_argument("--qp", choices=["default", "structured", "clarabel"], default="default",
                        help="the worker's QP backend (default: the worker's own per objective)")
     bench.add_argument("--compare", help="a second worker binary, timed in the same alternation")
@@ -590,7 +643,8 @@ def main():
         parser.error(f"--n: must be at least 1, got {args.n}")
     if getattr(args, "chunk", 1) < 1:
         parser.error(f"--chunk: must be at least 1, got {args.chunk}")
-    modes = {"check-example": cmd_check_example, "crosscheck": cmd_crosscheck, "bench": cmd_bench}
+    modes = {"check-example": cmd_check_example, "crosscheck": cmd_crosscheck, "bench": cmd_bench,
+             "reference": cmd_reference}
     return modes[args.mode](args)
 
 

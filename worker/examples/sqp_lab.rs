@@ -2,6 +2,9 @@
 //! variables (LAB_*), and prints convergence, SQP and interior-point iteration counts.
 //!
 //! `LAB_OBJ=qoc LAB_N=100 LAB_SEED=0 cargo run --release -p worker --example sqp_lab`
+//!
+//! With `LAB_REFERENCE=F` (from `tests/ipopt_reference.py reference --out F`) it solves F's
+//! cases and counts those whose J is no worse than IPOPT's (1e-6 relative).
 
 use std::str::FromStr;
 use worker::dynamics::NX;
@@ -75,6 +78,7 @@ fn main() {
         },
         retry_ladder: ladder,
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
+        toc_thrust_smoothing: env("LAB_SMOOTH", defaults.toc_thrust_smoothing),
         ..defaults
     };
     let settings = match backend {
@@ -85,16 +89,31 @@ fn main() {
         restart_at(&file, objective, &settings);
         return;
     }
-    let states: Vec<[f64; NX]> = match std::env::var("LAB_CASES") {
-        Ok(file) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
-        Err(_) => StateSpace::paper().sample(seed, n),
+    let reference: Option<Vec<Reference>> = std::env::var("LAB_REFERENCE")
+        .ok()
+        .map(|file| serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap());
+    let states: Vec<[f64; NX]> = match (&reference, std::env::var("LAB_CASES")) {
+        (Some(cases), _) => cases.iter().map(|c| c.x0).collect(),
+        (None, Ok(file)) => serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap(),
+        (None, Err(_)) => StateSpace::paper().sample(seed, n),
     };
     let n = states.len();
     let (mut first, mut any, mut its, mut qp_its) = (0, 0, 0, 0);
     let mut ms = Vec::new();
     let mut per_case = Vec::new();
-    for x0 in &states {
+    let (mut no_worse, mut better, mut worse) = (0, 0, Vec::new());
+    for (i, x0) in states.iter().enumerate() {
         let s = ocp::solve(objective, x0, &[0.0; NX], &settings);
+        if let Some(r) = reference.as_ref().map(|cases| &cases[i]) {
+            let rel = (s.cost - r.j) / r.j.abs();
+            if s.converged() && r.status == "converged" {
+                no_worse += (rel <= 1e-6) as usize;
+                better += (rel < -1e-6) as usize;
+                if rel > 1e-6 {
+                    worse.push(i);
+                }
+            }
+        }
         its += s.iterations;
         qp_its += s.qp_iterations;
         ms.push(s.solve_ms);
@@ -114,6 +133,11 @@ fn main() {
             );
         }
     }
+    if reference.is_some() {
+        println!(
+            "J against IPOPT's: no worse {no_worse}/{n} (better {better}), worse on {worse:?}"
+        );
+    }
     ms.sort_by(f64::total_cmp);
     per_case.sort_unstable();
     if verbose {
@@ -126,6 +150,15 @@ fn main() {
         ms[n / 2],
         ms.iter().sum::<f64>()
     );
+}
+
+/// One case of `ipopt_reference.py reference`: IPOPT's J at its best start.
+#[derive(serde::Deserialize)]
+struct Reference {
+    x0: [f64; NX],
+    #[serde(rename = "J")]
+    j: f64,
+    status: String,
 }
 
 /// One case of `ipopt_reference.py crosscheck --dump`: IPOPT's solution and J, and the worker's

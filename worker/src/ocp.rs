@@ -1,9 +1,13 @@
 //! The paper's two optimal control problems and how they are solved.
 //!
 //! * QOC: `J = ∫ (F² + ω²) dt`.
-//! * TOC: stage 1 `J = T`, then stage 2 `J = T + α ∫ ω² dt` (α = 0.1) started from stage 1,
-//!   the paper's continuation: pure time-optimal trajectories chatter, and the regularised
-//!   problem converges far more reliably from a near time-optimal start.
+//! * TOC: `J = T + α ∫ ω² dt` (α = 0.1), by continuation as in the paper, but through a
+//!   smoothed problem rather than the pure time-optimal one: stage 1 adds `ε ∫ F² dt`, which
+//!   gives the bang-bang thrust smooth switches that can slide between grid points, and
+//!   stage 2 (the final stage) starts from its solution. With the paper's stage 1 (`J = T`)
+//!   the SQP kept the switch placement of a chattering start and ended in a worse local
+//!   optimum than IPOPT's on 24 % of 1,000 cases; from the smoothed stage on 8 %, in a
+//!   quarter fewer iterations (docs/TUNING.md, issue 14, fifth pass).
 //!
 //! Both are transcribed by [`HermiteSimpson`] and solved by [`crate::sqp`]. A failed solve
 //! climbs a ladder of other initial guesses; a failure after the ladder is returned as a
@@ -94,13 +98,16 @@ pub struct OcpSettings {
     pub sqp: SqpSettings,
     /// Settings of TOC's final stage (stage 2).
     pub toc_final: SqpSettings,
-    /// Settings of TOC's stage 1, which only has to produce a starting point.
+    /// Settings of TOC's stage 1, the smoothed problem solved from the straight line.
     pub toc_stage1: SqpSettings,
+    /// Weight ε of `∫F²` in TOC's stage 1, s/N². Large enough that thrust switches are smooth
+    /// over a few grid points, small enough that stage 1's switches lie where stage 2's do.
+    pub toc_thrust_smoothing: f64,
     /// Try the other initial guesses of the ladder when the first fails.
     pub retry_ladder: bool,
     /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
-    /// and fall back to the paper's continuation (stage 1, J = T, from the straight line).
-    /// Default false (the paper's method; docs/TUNING.md has the comparison).
+    /// and fall back to the continuation (stage 1, the smoothed problem, from the straight line).
+    /// Default false (docs/TUNING.md has the comparison).
     pub toc_start_from_qoc: bool,
 }
 
@@ -119,22 +126,16 @@ impl Default for OcpSettings {
                 .regularization_decay(2.0)
                 .build()
                 .expect("valid by construction"),
-            // Stage 1 (J = T) chatters and mostly runs to its cap. Solved to the default
-            // tolerances it costs 3.4× the iterations and leads stage 2 to no better optimum
-            // (docs/TUNING.md, issue 14), so it is capped: a start, not a solution.
+            // Stage 1 is solved to the final stage's tolerances, and its multipliers start
+            // stage 2. From the straight line it needs no trust region, which takes a tenth
+            // of the iterations off (docs/TUNING.md).
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
-                .max_iterations(20)
-                .tol_feasibility(1e-5)
-                .tol_stationarity(1e-3)
-                .tol_complementarity(1e-3)
-                // The penalty restoration's QPs take the structured backend, where the elastic
-                // QP's doubled variables go to clarabel; with the restoration's multipliers
-                // w(Jd + c) stage 2 starts as well as from the elastic QP (docs/TUNING.md).
-                .restoration_keeps_multipliers(false)
+                .trust_radius_initial(1.0)
                 .build()
                 .expect("valid by construction"),
+            toc_thrust_smoothing: 1e-3,
             retry_ladder: true,
             toc_start_from_qoc: false,
         }
@@ -373,9 +374,8 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
                 let guess = initial_guess(&nlp, scale);
                 let stage1 = transcription(
                     CostWeights {
-                        time: 1.0,
-                        thrust_sq: 0.0,
-                        pitch_rate_sq: 0.0,
+                        thrust_sq: settings.toc_thrust_smoothing,
+                        ..cost_weights(objective, settings)
                     },
                     x0,
                     target,
