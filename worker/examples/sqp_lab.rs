@@ -62,7 +62,12 @@ fn main() {
     let defaults = OcpSettings::default();
     let settings = OcpSettings {
         sqp: tune(defaults.sqp),
-        toc_final: tune(defaults.toc_final),
+        // LAB_FINAL=false (LAB_STAGE1=false) leaves TOC's final stage (stage 1) at its defaults.
+        toc_final: if env("LAB_FINAL", true) {
+            tune(defaults.toc_final)
+        } else {
+            defaults.toc_final
+        },
         toc_stage1: {
             let mut s1 = if env("LAB_STAGE1", true) {
                 tune(defaults.toc_stage1)

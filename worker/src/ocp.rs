@@ -127,7 +127,7 @@ impl Default for OcpSettings {
                 .build()
                 .expect("valid by construction"),
             // Stage 1 is solved to the final stage's tolerances, and its multipliers start
-            // stage 2. From the straight line it needs no trust region, which takes a tenth
+            // stage 2. From the straight line it needs no trust region, which takes a sixth
             // of the iterations off (docs/TUNING.md).
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)

@@ -71,6 +71,23 @@ fn paper_example_matches_the_reference_optimum() {
     );
 }
 
+/// Sample 17 of seed 1. From the pure time-optimal stage 1 (`J = T`) the SQP ended in the
+/// local optimum J = 3.26511, with a thrust switch one grid point off; IPOPT reaches J =
+/// 3.2632127 from either continuation (`tests/ipopt_reference.py reference --n 18 --seed 1
+/// --objective toc`). The smoothed stage 1 must lead the final stage to IPOPT's optimum.
+#[test]
+fn toc_from_the_smoothed_stage_reaches_ipopts_optimum_where_a_time_optimal_start_did_not() {
+    const IPOPT_J: f64 = 3.263_212_7;
+    let x0 = StateSpace::paper().sample(1, 18)[17];
+    let toc = ocp::solve(Objective::Toc, &x0, &ORIGIN, &settings());
+    assert!(toc.converged(), "{:?}", toc.status);
+    assert!(
+        toc.cost <= IPOPT_J * (1.0 + 1e-6),
+        "TOC J = {} against IPOPT's {IPOPT_J}",
+        toc.cost
+    );
+}
+
 #[test]
 fn converged_solutions_satisfy_kkt_defects_and_bounds() {
     let p = QuadcopterParams::default();
