@@ -23,11 +23,12 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
 
 bench gives IPOPT its best start by default (--guess best): each case is solved from both
 final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
-counts (its time alone, not the two together); on TOC each start also runs both continuations,
-the paper's and the worker's smoothed one (--continuation best), so four runs compete. It prints the worker/IPOPT ratio of the median
-times next to both solvers' iteration counts and J agreement; --compare OLD_WORKER times a second
-worker binary in the same alternation (on a loaded machine the ratio moves with the load, so two
-builds compare only inside one run).
+counts (its time alone, not the two together); on TOC each start also runs both
+continuations, the paper's and the worker's smoothed one (--continuation best), so four runs
+compete. It prints the worker/IPOPT ratio of the median times next to both solvers' iteration
+counts and J agreement; --compare OLD_WORKER times a second worker binary in the same
+alternation (on a loaded machine the ratio moves with the load, so two builds compare only
+inside one run).
 
 The NLP (paper eq. 2, Tables 2 and 3):
   * state [x, vx, z, vz, theta], control [F, omega],
@@ -167,11 +168,12 @@ class Transcription:
         omega_sq = [u[1] ** 2 for u in controls]
         thrust_sq = [u[0] ** 2 for u in controls]
         control_sq = [u[0] ** 2 + u[1] ** 2 for u in controls]
+        regularised = big_t + ALPHA * simpson(omega_sq)
         self.costs = {
             "qoc": simpson(control_sq),
             "toc1": big_t,
-            "toc1_smoothed": big_t + ALPHA * simpson(omega_sq) + TOC_SMOOTHING * simpson(thrust_sq),
-            "toc2": big_t + ALPHA * simpson(omega_sq),
+            "toc1_smoothed": regularised + TOC_SMOOTHING * simpson(thrust_sq),
+            "toc2": regularised,
         }
         self._nlp = {name: {"x": w, "p": p, "f": f, "g": g} for name, f in self.costs.items()}
         self.solvers = {

@@ -5,9 +5,9 @@
 //!   smoothed problem rather than the pure time-optimal one: stage 1 adds `ε ∫ F² dt`, which
 //!   gives the bang-bang thrust smooth switches that can slide between grid points, and
 //!   stage 2 (the final stage) starts from its solution. With the paper's stage 1 (`J = T`)
-//!   the SQP kept the switch placement of a chattering start and ended in a worse local
-//!   optimum than IPOPT's on 24 % of 1,000 cases; from the smoothed stage on 8 %, in a
-//!   quarter fewer iterations (docs/TUNING.md, issue 14, fifth pass).
+//!   the SQP keeps the switch placement of a chattering start and ends in a worse local
+//!   optimum than IPOPT's far more often, in more iterations (docs/TUNING.md, issue 14,
+//!   fifth pass).
 //!
 //! Both are transcribed by [`HermiteSimpson`] and solved by [`crate::sqp`]. A failed solve
 //! climbs a ladder of other initial guesses; a failure after the ladder is returned as a
@@ -127,8 +127,7 @@ impl Default for OcpSettings {
                 .build()
                 .expect("valid by construction"),
             // Stage 1 is solved to the final stage's tolerances, and its multipliers start
-            // stage 2. From the straight line it needs no trust region, which takes a sixth
-            // of the iterations off (docs/TUNING.md).
+            // stage 2. From the straight line it needs no trust region (docs/TUNING.md).
             toc_stage1: SqpSettings::builder()
                 .regularization_growth(1.5)
                 .regularization_decay(2.0)
