@@ -3,7 +3,7 @@
 
 The same NLP as the Rust side (issue 2), transcribed afresh with CasADi and solved
 by IPOPT: exact Hessian (CasADi's default), MUMPS, one thread. It is used to
-cross-check J and T of `worker solve` and to time the Rust SQP against IPOPT on
+cross-check J and T of `worker solve` and to time the Rust optimiser against IPOPT on
 the same cases, the same K and the same initial guess. Not part of CI.
 
 Setup (once; tests/.venv is gitignored):
@@ -552,7 +552,7 @@ def cmd_bench(args):
         if not results:
             continue
         w_it = [r["iterations"] for r in results]
-        print(f"iterations ({name} SQP, all stages and rungs | ipopt, all stages): "
+        print(f"iterations ({name}, NLP iterations of all stages and rungs | ipopt, all stages): "
               f"mean {statistics.mean(w_it):.1f} | {statistics.mean(r_it):.1f}, "
               f"median {statistics.median(w_it):.1f} | {statistics.median(r_it):.1f}")
         both = [(w, r) for w, r in zip(results, refs)

@@ -82,6 +82,9 @@ fn main() {
             s1
         },
         retry_ladder: ladder,
+        // LAB_IP=true tries the interior point on the NLP first, as the defaults do; unset,
+        // the SQP alone is tuned.
+        interior_point: defaults.interior_point.filter(|_| env("LAB_IP", false)),
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
         toc_thrust_smoothing: env("LAB_SMOOTH", defaults.toc_thrust_smoothing),
         ..defaults

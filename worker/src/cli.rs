@@ -210,6 +210,9 @@ pub fn write_summary_line(out: &mut impl Write, s: &Solution) -> std::io::Result
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub objective: Objective,
+    /// The first try's NLP method: "interior-point" or "sqp".
+    pub method: &'static str,
+    /// The SQP's QP backend (the interior point factorises its own Newton systems).
     pub qp_backend: QpBackend,
     pub n: usize,
     pub seed: u64,
@@ -221,8 +224,10 @@ pub struct BenchReport {
     pub median_ms: f64,
     pub p90_ms: f64,
     pub max_ms: f64,
+    /// NLP iterations (interior-point Newton steps and SQP iterations), per trajectory.
     pub mean_iterations: f64,
-    /// Interior-point iterations over all QPs, per trajectory.
+    /// The SQP's QP interior-point iterations and the interior point's factorisations, per
+    /// trajectory.
     pub mean_qp_iterations: f64,
     /// QPs per trajectory that the structured backend failed and clarabel solved.
     pub mean_qp_fallbacks: f64,
@@ -269,6 +274,11 @@ pub fn bench(
     let n_f = n.max(1) as f64;
     BenchReport {
         objective,
+        method: if settings.interior_point.is_some() {
+            "interior-point"
+        } else {
+            "sqp"
+        },
         qp_backend: backend,
         n,
         seed,
@@ -289,8 +299,8 @@ impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "objective {}  QP backend {:?}  n {}  seed {}  K {}",
-            self.objective, self.qp_backend, self.n, self.seed, self.nodes
+            "objective {}  method {}  QP backend {:?}  n {}  seed {}  K {}",
+            self.objective, self.method, self.qp_backend, self.n, self.seed, self.nodes
         )?;
         writeln!(
             f,
@@ -305,7 +315,7 @@ impl std::fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "per trajectory: {:.1} SQP iterations, {:.1} QP interior-point iterations, {:.2} QPs handed to clarabel",
+            "per trajectory: {:.1} NLP iterations, {:.1} QP iterations or Newton factorisations, {:.2} QPs handed to clarabel",
             self.mean_iterations, self.mean_qp_iterations, self.mean_qp_fallbacks
         )
     }

@@ -3,7 +3,7 @@ use clap::{Parser, Subcommand};
 use std::io::Write;
 use worker::cli::{self, CaseResult};
 use worker::ocp::{Objective, OcpSettings};
-use worker::sqp::QpBackend;
+use worker::sqp::{InteriorPointSettings, QpBackend};
 
 /// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
 ///
@@ -47,10 +47,14 @@ enum Command {
         /// Solver threads (cases are solved in parallel, printed in input order).
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// QP backend of every SQP iteration; default: the settings' own (structured for QOC,
-        /// clarabel for TOC).
+        /// QP backend of every SQP iteration (the interior point on the NLP factorises its own
+        /// Newton systems); default: the settings' own.
         #[arg(long, default_value = "default", value_parser = ["default", "structured", "clarabel"])]
         qp: String,
+        /// NLP method of the first try: the SQP, or the interior point on the NLP (the SQP's
+        /// ladder follows a failure).
+        #[arg(long, default_value = "interior-point", value_parser = ["interior-point", "sqp"])]
+        method: String,
     },
     /// Solve N uniform samples on one thread and print convergence and timing.
     Bench {
@@ -62,9 +66,15 @@ enum Command {
         seed: u64,
         #[arg(long, default_value_t = 30)]
         nodes: usize,
-        /// QP backend: structured, clarabel, or both (one after the other, same cases).
+        /// The SQP's QP backend: structured, clarabel, or both (one after the other, same
+        /// cases). The interior point, whose QP backend serves only its fallback ladder, runs
+        /// once, with the structured one where both are asked for.
         #[arg(long, default_value = "both", value_parser = ["both", "structured", "clarabel"])]
         qp: String,
+        /// NLP method of the first try: the interior point on the NLP (the SQP's ladder
+        /// follows a failure), the SQP, or both (one after the other, same cases).
+        #[arg(long, default_value = "both", value_parser = ["both", "interior-point", "sqp"])]
+        method: String,
         #[arg(long)]
         json: bool,
     },
@@ -90,13 +100,14 @@ fn backend(name: &str) -> QpBackend {
     }
 }
 
-fn settings(nodes: usize) -> anyhow::Result<OcpSettings> {
+fn settings(nodes: usize, method: &str) -> anyhow::Result<OcpSettings> {
     anyhow::ensure!(
         nodes >= 3,
         "invalid --nodes: Hermite-Simpson needs at least 3 nodes, got {nodes}"
     );
     Ok(OcpSettings {
         nodes,
+        interior_point: (method == "interior-point").then(InteriorPointSettings::default),
         ..OcpSettings::default()
     })
 }
@@ -125,10 +136,11 @@ fn main() -> anyhow::Result<()> {
             json,
             threads,
             qp,
+            method,
         } => {
             let settings = match qp.as_str() {
-                "default" => settings(nodes)?,
-                one => settings(nodes)?.with_qp_backend(backend(one)),
+                "default" => settings(nodes, &method)?,
+                one => settings(nodes, &method)?.with_qp_backend(backend(one)),
             };
             let target = cli::parse_state(&target, "--target")?;
             let cases = match (x0, cases) {
@@ -160,14 +172,26 @@ fn main() -> anyhow::Result<()> {
             seed,
             nodes,
             qp,
+            method,
             json,
         } => {
             let backends = match qp.as_str() {
                 "both" => vec![QpBackend::Structured, QpBackend::Clarabel],
                 one => vec![backend(one)],
             };
-            for backend in backends {
-                let report = cli::bench(objective, n, seed, &settings(nodes)?, backend);
+            let methods = match method.as_str() {
+                "both" => vec!["interior-point", "sqp"],
+                one => vec![one],
+            };
+            let runs = methods.iter().flat_map(|&method| {
+                let backends = match method {
+                    "interior-point" => &backends[..1],
+                    _ => &backends[..],
+                };
+                backends.iter().map(move |&backend| (method, backend))
+            });
+            for (method, backend) in runs {
+                let report = cli::bench(objective, n, seed, &settings(nodes, method)?, backend);
                 if json {
                     println!("{}", serde_json::to_string(&report)?);
                 } else {

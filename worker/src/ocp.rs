@@ -9,13 +9,15 @@
 //!   optimum than IPOPT's far more often, in more iterations (docs/TUNING.md, issue 14,
 //!   fifth pass).
 //!
-//! Both are transcribed by [`HermiteSimpson`] and solved by [`crate::sqp`]. A failed solve
-//! climbs a ladder of other initial guesses; a failure after the ladder is returned as a
+//! Both are transcribed by [`HermiteSimpson`] and solved first by the interior point on the
+//! NLP ([`interior_point`]) from a straight line; a failed first try climbs the SQP's ladder
+//! of other initial guesses ([`crate::sqp`]); a failure after the ladder is returned as a
 //! [`Solution`] with its status, never a panic.
 
 use crate::dynamics::{NX, NXU, QuadcopterParams, State};
 use crate::sqp::{
-    self, Convexification, KktResiduals, Nlp, QpBackend, SqpResult, SqpSettings, SqpStatus,
+    self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
+    SqpSettings, SqpStatus, interior_point,
 };
 use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
 use serde::{Deserialize, Serialize};
@@ -103,6 +105,14 @@ pub struct OcpSettings {
     /// Weight ε of `∫F²` in TOC's stage 1, s/N². Large enough that thrust switches are smooth
     /// over a few grid points, small enough that stage 1's switches lie where stage 2's do.
     pub toc_thrust_smoothing: f64,
+    /// First try with the interior point on the NLP ([`interior_point`]), before the SQP's
+    /// ladder; `None`: the SQP only. These settings serve the solves from the straight line
+    /// (QOC, and TOC's stage 1).
+    pub interior_point: Option<InteriorPointSettings>,
+    /// The interior point's settings of TOC's final stage, started afresh from stage 1's
+    /// point as IPOPT is: without a step radius, which gives IPOPT's optimum (docs/TUNING.md,
+    /// issue 14, sixth pass).
+    pub toc_final_interior_point: InteriorPointSettings,
     /// Try the other initial guesses of the ladder when the first fails.
     pub retry_ladder: bool,
     /// TOC: start the final stage from the QOC solution first (the ladder's second rung),
@@ -135,6 +145,11 @@ impl Default for OcpSettings {
                 .build()
                 .expect("valid by construction"),
             toc_thrust_smoothing: 1e-3,
+            interior_point: Some(InteriorPointSettings::default()),
+            toc_final_interior_point: InteriorPointSettings {
+                step_radius_initial: 1.0,
+                ..InteriorPointSettings::default()
+            },
             retry_ladder: true,
             toc_start_from_qoc: false,
         }
@@ -162,11 +177,13 @@ pub struct Solution {
     pub cost: f64,
     /// T, s.
     pub final_time: f64,
-    /// SQP iterations over all stages and ladder rungs.
+    /// NLP iterations (interior-point Newton steps and SQP iterations) over all stages and
+    /// ladder rungs.
     pub iterations: usize,
     /// Ladder rungs tried; 1 means the first guess succeeded.
     pub attempts: usize,
-    /// Interior-point iterations over all QPs, stages and rungs.
+    /// The SQP's QP interior-point iterations and the interior point's factorisations, over
+    /// all stages and rungs.
     #[serde(skip)]
     pub qp_iterations: usize,
     /// QPs that the structured backend failed and clarabel solved instead.
@@ -284,6 +301,15 @@ fn transcription(
     )
 }
 
+/// TOC's stage 1: the regularised problem smoothed by `ε ∫ F² dt`.
+fn smoothed_stage(x0: &State, target: &State, settings: &OcpSettings) -> HermiteSimpson {
+    let weights = CostWeights {
+        thrust_sq: settings.toc_thrust_smoothing,
+        ..cost_weights(Objective::Toc, settings)
+    };
+    transcription(weights, x0, target, settings)
+}
+
 /// The cost weights of an objective's final stage.
 pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights {
     match objective {
@@ -304,6 +330,9 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
     let start = Instant::now();
     let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
+    if let Some(result) = outside_the_bounds(&nlp) {
+        return to_solution(objective, &nlp, &result);
+    }
     let own_backend = match objective {
         Objective::Qoc => settings.sqp.qp_backend,
         Objective::Toc => settings.toc_final.qp_backend,
@@ -328,7 +357,33 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     let mut qp_fallbacks = 0;
     let mut last: Option<SqpResult> = None;
     let mut attempts = 0;
-    let last_rung = rungs.len() - 1;
+    if let Some(ip) = &settings.interior_point {
+        let guess = initial_guess(&nlp, 1.0);
+        let result = match objective {
+            Objective::Qoc => interior_point::solve(&nlp, &guess, ip),
+            Objective::Toc => {
+                let stage1 = smoothed_stage(x0, target, settings);
+                let first = interior_point::solve(&stage1, &guess, ip);
+                tracing::debug!(status = ?first.status, iterations = first.iterations, "interior point, toc stage 1");
+                iterations += first.iterations;
+                qp_iterations += first.qp_iterations;
+                if first.status == SqpStatus::Converged {
+                    interior_point::solve(&nlp, &first.z, &settings.toc_final_interior_point)
+                } else {
+                    first
+                }
+            }
+        };
+        attempts += 1;
+        iterations += result.iterations;
+        qp_iterations += result.qp_iterations;
+        tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point");
+        if result.status == SqpStatus::Converged || !settings.retry_ladder {
+            rungs.clear();
+        }
+        last = Some(result);
+    }
+    let last_rung = rungs.len().saturating_sub(1);
     for (i, &rung) in rungs.iter().enumerate() {
         let mut sqp_settings = match objective {
             Objective::Qoc => settings.sqp,
@@ -371,15 +426,7 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
             }
             (Objective::Toc, Start::StraightLine(scale)) => {
                 let guess = initial_guess(&nlp, scale);
-                let stage1 = transcription(
-                    CostWeights {
-                        thrust_sq: settings.toc_thrust_smoothing,
-                        ..cost_weights(objective, settings)
-                    },
-                    x0,
-                    target,
-                    settings,
-                );
+                let stage1 = smoothed_stage(x0, target, settings);
                 let mut stage1_settings = settings.toc_stage1;
                 stage1_settings.convexification = rung.convexification;
                 stage1_settings.qp_backend = rung.qp_backend.unwrap_or(stage1_settings.qp_backend);
@@ -424,6 +471,35 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     solution.qp_fallbacks = qp_fallbacks;
     solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
     solution
+}
+
+/// An infeasible result, without a solve, where x0 or the target lies outside the state's
+/// bounds (a pitch beyond θ_max): no iterate can meet both the boundary condition and the
+/// bound, and the solvers would take hundreds of iterations to say so (the evaluation's
+/// re-solves towards states that a poor network flew to).
+fn outside_the_bounds(nlp: &HermiteSimpson) -> Option<SqpResult> {
+    let n = nlp.num_variables();
+    let (mut lower, mut upper) = (vec![0.0; n], vec![0.0; n]);
+    nlp.bounds(&mut lower, &mut upper);
+    let last = NXU * (nlp.points() - 1);
+    let outside = |state: &State, offset: usize| {
+        (0..NX).any(|i| !(lower[offset + i]..=upper[offset + i]).contains(&state[i]))
+    };
+    if !(outside(&nlp.x0, 0) || outside(&nlp.target, last)) {
+        return None;
+    }
+    Some(SqpResult {
+        status: SqpStatus::Infeasible,
+        z: initial_guess(nlp, 1.0),
+        lambda: vec![0.0; nlp.num_constraints()],
+        bound_multipliers: vec![0.0; n],
+        objective: f64::NAN,
+        iterations: 0,
+        qp_iterations: 0,
+        qp_fallbacks: 0,
+        residuals: KktResiduals::default(),
+        solve_ms: 0.0,
+    })
 }
 
 fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -> Solution {

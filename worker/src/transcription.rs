@@ -347,10 +347,11 @@ impl Nlp for HermiteSimpson {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn problem() -> HermiteSimpson {
+    /// A small transcription (K = 5) with every cost term and a target off the origin.
+    pub(crate) fn problem() -> HermiteSimpson {
         HermiteSimpson::new(
             QuadcopterParams::default(),
             5,
@@ -379,131 +380,12 @@ mod tests {
     }
 
     #[test]
-    fn gradient_matches_central_differences() {
+    fn derivatives_match_central_differences() {
         let nlp = problem();
-        let z = point(&nlp);
-        let mut g = vec![0.0; z.len()];
-        nlp.gradient(&z, &mut g);
-        for i in 0..z.len() {
-            let (mut zp, mut zm) = (z.clone(), z.clone());
-            zp[i] += 1e-6;
-            zm[i] -= 1e-6;
-            let fd = (nlp.objective(&zp) - nlp.objective(&zm)) / 2e-6;
-            assert!(
-                (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
-                "var {i}: {} vs {fd}",
-                g[i]
-            );
-        }
-    }
-
-    #[test]
-    fn jacobian_matches_central_differences() {
-        let nlp = problem();
-        let z = point(&nlp);
-        let pattern = nlp.jacobian_pattern();
-        let mut values = vec![0.0; pattern.len()];
-        nlp.jacobian_values(&z, &mut values);
-        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
-        let mut dense = vec![0.0; n * m];
-        for (&(r, c), v) in pattern.iter().zip(&values) {
-            assert_eq!(dense[r * n + c], 0.0, "duplicate entry ({r},{c})");
-            dense[r * n + c] = *v;
-        }
-        let (mut cp, mut cm) = (vec![0.0; m], vec![0.0; m]);
-        for col in 0..n {
-            let (mut zp, mut zm) = (z.clone(), z.clone());
-            zp[col] += 1e-6;
-            zm[col] -= 1e-6;
-            nlp.constraints(&zp, &mut cp);
-            nlp.constraints(&zm, &mut cm);
-            for row in 0..m {
-                let fd = (cp[row] - cm[row]) / 2e-6;
-                let an = dense[row * n + col];
-                assert!(
-                    (fd - an).abs() < 1e-6 * (1.0 + fd.abs()),
-                    "({row},{col}): {an} vs {fd}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn lagrangian_hessian_matches_differences_of_the_gradient() {
-        let nlp = problem();
-        let z = point(&nlp);
-        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
-        let lambda: Vec<f64> = (0..m).map(|i| ((i as f64) * 1.37).cos()).collect();
-        let sigma = 0.8;
-        let layout = nlp.hessian_layout();
-        let mut blocks: Vec<Vec<f64>> = layout
-            .blocks
-            .iter()
-            .map(|b| vec![0.0; b.len() * b.len()])
-            .collect();
-        nlp.hessian_values(&z, sigma, &lambda, &mut blocks);
-        let mut dense = vec![0.0; n * n];
-        for (block, vars) in blocks.iter().zip(&layout.blocks) {
-            let k = vars.len();
-            for r in 0..k {
-                for s in 0..k {
-                    dense[vars[r] * n + vars[s]] += block[r * k + s];
-                }
-            }
-        }
-        // ∇L = σ∇f + Jᵀλ, differenced.
-        let pattern = nlp.jacobian_pattern();
-        let grad_lagrangian = |z: &[f64]| -> Vec<f64> {
-            let mut g = vec![0.0; n];
-            nlp.gradient(z, &mut g);
-            g.iter_mut().for_each(|v| *v *= sigma);
-            let mut jv = vec![0.0; pattern.len()];
-            nlp.jacobian_values(z, &mut jv);
-            for (&(r, c), v) in pattern.iter().zip(&jv) {
-                g[c] += v * lambda[r];
-            }
-            g
-        };
-        for col in 0..n {
-            let (mut zp, mut zm) = (z.clone(), z.clone());
-            zp[col] += 1e-6;
-            zm[col] -= 1e-6;
-            let (gp, gm) = (grad_lagrangian(&zp), grad_lagrangian(&zm));
-            for row in 0..n {
-                let fd = (gp[row] - gm[row]) / 2e-6;
-                let an = dense[row * n + col];
-                assert!(
-                    (fd - an).abs() < 1e-5 * (1.0 + fd.abs()),
-                    "({row},{col}): {an} vs {fd}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn hessian_blocks_fill_only_their_declared_nonzeros() {
-        let nlp = problem();
-        let z = point(&nlp);
         let lambda: Vec<f64> = (0..nlp.num_constraints())
             .map(|i| ((i as f64) * 1.37).cos())
             .collect();
-        let layout = nlp.hessian_layout();
-        let nonzeros = layout.nonzeros.as_ref().expect("sparse layout");
-        let mut blocks: Vec<Vec<f64>> = layout
-            .blocks
-            .iter()
-            .map(|b| vec![0.0; b.len() * b.len()])
-            .collect();
-        nlp.hessian_values(&z, 0.8, &lambda, &mut blocks);
-        for (b, block) in blocks.iter().enumerate() {
-            let k = layout.blocks[b].len();
-            for r in 0..k {
-                for s in 0..k {
-                    let declared = nonzeros[b].contains(&(r.min(s), r.max(s)));
-                    assert!(declared || block[r * k + s] == 0.0, "block {b} ({r},{s})");
-                }
-            }
-        }
+        crate::sqp::assert_derivatives(&nlp, &point(&nlp), &lambda, 0.8);
     }
 
     #[test]

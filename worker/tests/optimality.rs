@@ -4,7 +4,7 @@
 use ode_solvers::{Dopri5, System, Vector5};
 use worker::dynamics::{NX, QuadcopterParams, State};
 use worker::ocp::{self, Objective, OcpSettings, Solution};
-use worker::sqp::{self, Nlp, SqpSettings, SqpStatus};
+use worker::sqp::{self, InteriorPointSettings, Nlp, SqpSettings, SqpStatus};
 use worker::state_space::StateSpace;
 use worker::transcription::HermiteSimpson;
 
@@ -315,14 +315,42 @@ fn an_unreachable_target_is_a_failed_status_not_a_panic() {
     assert_eq!(s.x.len(), 2 * settings().nodes - 1);
 }
 
-/// Started from the QOC solution alone (no retry ladder), a TOC solve whose QOC start fails
-/// still answers, from the straight line, instead of having nothing to report.
+/// A target pitched beyond θ_max (where a poor network's flight may end) is infeasible at
+/// once, for both objectives, where the solvers would spend hundreds of iterations to say so.
+#[test]
+fn a_target_beyond_the_pitch_bound_is_infeasible_without_a_solve() {
+    let theta_max = QuadcopterParams::default().theta_max;
+    for objective in [Objective::Qoc, Objective::Toc] {
+        for (x0, target) in [
+            (PAPER_X0, [0.0, 0.0, 0.0, 0.0, 1.5 * theta_max]),
+            ([0.0, 0.0, 0.0, 0.0, -1.01 * theta_max], ORIGIN),
+        ] {
+            let s = ocp::solve(objective, &x0, &target, &settings());
+            assert_eq!(
+                s.status,
+                SqpStatus::Infeasible,
+                "{objective} {x0:?} -> {target:?}"
+            );
+            assert_eq!(s.iterations, 0);
+            assert!(s.cost.is_nan());
+            assert_eq!(s.x.len(), 2 * settings().nodes - 1);
+        }
+    }
+    // Just inside the bound the problem is solved as any other.
+    let inside = [0.0, 0.0, 0.0, 0.0, 0.99 * theta_max];
+    let edge = ocp::solve(Objective::Qoc, &PAPER_X0, &inside, &settings());
+    assert!(edge.converged(), "{:?}", edge.status);
+}
+
+/// Started from the QOC solution alone (the SQP, no retry ladder), a TOC solve whose QOC
+/// start fails still answers, from the straight line, instead of having nothing to report.
 #[test]
 fn a_toc_start_whose_qoc_solve_fails_falls_back_to_the_straight_line() {
     let mut s = OcpSettings {
         nodes: 12,
         retry_ladder: false,
         toc_start_from_qoc: true,
+        interior_point: None,
         ..settings()
     };
     s.sqp.max_iterations = 1;
@@ -369,6 +397,69 @@ fn a_restart_at_a_solution_without_its_multipliers_converges_in_a_few_iterations
             "{x0:?}: J {} after the restart, {} before",
             restart.objective,
             toc.cost
+        );
+    }
+}
+
+/// The SQP, which takes over where the interior point on the NLP fails, reaches the same QOC
+/// optimum as the interior point, and the same TOC optimum on the paper's example.
+#[test]
+fn the_sqp_fallback_reaches_the_interior_points_optimum() {
+    let sqp_only = OcpSettings {
+        interior_point: None,
+        ..settings()
+    };
+    let mut cases: Vec<(Objective, State)> = StateSpace::paper()
+        .sample(5, 4)
+        .into_iter()
+        .map(|x0| (Objective::Qoc, x0))
+        .collect();
+    cases.push((Objective::Toc, PAPER_X0));
+    for (objective, x0) in cases {
+        let ip = ocp::solve(objective, &x0, &ORIGIN, &settings());
+        let sqp = ocp::solve(objective, &x0, &ORIGIN, &sqp_only);
+        assert!(ip.converged() && sqp.converged(), "{objective} {x0:?}");
+        assert_eq!(
+            ip.attempts, 1,
+            "{objective} {x0:?}: the interior point failed"
+        );
+        let relative = (ip.cost - sqp.cost).abs() / ip.cost;
+        assert!(
+            relative <= 1e-6,
+            "{objective} {x0:?}: interior point J {} against the SQP's {}",
+            ip.cost,
+            sqp.cost
+        );
+    }
+}
+
+/// An interior point that stops short (here at its iteration cap) is answered by the SQP's
+/// ladder, which reaches the optimum the interior point reaches when it is not cut off.
+#[test]
+fn a_failed_interior_point_is_answered_by_the_sqps_ladder() {
+    let defaults = settings();
+    let cut_off = OcpSettings {
+        interior_point: defaults.interior_point.map(|ip| InteriorPointSettings {
+            max_iterations: 2,
+            ..ip
+        }),
+        ..defaults
+    };
+    for objective in [Objective::Qoc, Objective::Toc] {
+        let full = ocp::solve(objective, &PAPER_X0, &ORIGIN, &defaults);
+        let s = ocp::solve(objective, &PAPER_X0, &ORIGIN, &cut_off);
+        assert!(
+            full.converged() && s.converged(),
+            "{objective}: {:?}",
+            s.status
+        );
+        assert!(s.attempts >= 2, "{objective}: the ladder was not climbed");
+        let relative = (s.cost - full.cost).abs() / full.cost;
+        assert!(
+            relative <= 1e-6,
+            "{objective}: J {} after the ladder against {}",
+            s.cost,
+            full.cost
         );
     }
 }

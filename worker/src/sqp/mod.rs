@@ -1,7 +1,11 @@
-//! A sparse SQP method for `min f(z) s.t. c(z) = 0, l ≤ z ≤ u`.
+//! Two methods for the sparse NLP `min f(z) s.t. c(z) = 0, l ≤ z ≤ u`: an interior point on
+//! the NLP itself ([`interior_point`], IPOPT's method, the first try of every solve) and an
+//! SQP ([`solve`], the fallback and its retry ladder). Both factorise the problem's stage
+//! structure with the same code (`qp::structured`).
 //!
 //! Nothing here knows about quadcopters: a problem implements [`Nlp`].
 //!
+//! The SQP:
 //! * Exact second derivatives, given as a sum of small dense blocks ([`HessianLayout`]).
 //!   Each block is made positive definite on its own (eigenvalue projection or mirroring,
 //!   as acados does); a sum of positive definite blocks is positive definite, so every QP
@@ -22,13 +26,19 @@
 //! convexification), `qp` (the backends), `merit` (merit function), `solver` (the main loop).
 //! * Termination on scaled KKT residuals ([`SqpSettings`] documents the tolerances).
 
+#[cfg(test)]
+mod derivative_check;
 mod hessian;
+pub mod interior_point;
 mod merit;
 mod qp;
 mod settings;
 mod solver;
 
+#[cfg(test)]
+pub(crate) use derivative_check::assert_derivatives;
 pub use hessian::convexify;
+pub use interior_point::InteriorPointSettings;
 pub use settings::{Convexification, QpBackend, SqpSettings, SqpSettingsBuilder};
 pub use solver::{solve, solve_warm};
 
@@ -112,7 +122,8 @@ pub struct SqpResult {
     pub bound_multipliers: Vec<f64>,
     pub objective: f64,
     pub iterations: usize,
-    /// Interior-point iterations over all QPs.
+    /// Interior-point iterations over all QPs (the interior point on the NLP: its
+    /// factorisations).
     pub qp_iterations: usize,
     /// QPs the structured backend failed and clarabel solved instead.
     pub qp_fallbacks: usize,
@@ -184,6 +195,27 @@ mod tests {
         let l = result.lambda[0];
         assert!((g[0] + 2.0 * z[0] * l + result.bound_multipliers[0]).abs() < 1e-5);
         assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_interior_point_reaches_a_local_minimum_of_the_small_nonconvex_problem() {
+        let ip = interior_point::solve(&Circle, &[4.0, -3.0], &InteriorPointSettings::default());
+        assert_eq!(ip.status, SqpStatus::Converged, "{ip:?}");
+        let z = &ip.z;
+        assert!((z[0] * z[0] + z[1] * z[1] - 4.0).abs() < 1e-9, "{ip:?}");
+        let mut g = [0.0; 2];
+        Circle.gradient(z, &mut g);
+        let l = ip.lambda[0];
+        assert!((g[0] + 2.0 * z[0] * l + ip.bound_multipliers[0]).abs() < 1e-6);
+        assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-6);
+        // Not a saddle or a maximum: no feasible point nearby on the circle is lower.
+        let angle = z[1].atan2(z[0]);
+        for step in [-1e-3, 1e-3] {
+            let near = [2.0 * (angle + step).cos(), 2.0 * (angle + step).sin()];
+            if near[0] >= 0.0 {
+                assert!(Circle.objective(&near) >= ip.objective - 1e-9, "{ip:?}");
+            }
+        }
     }
 
     /// min −ln z0 s.t. z0 − z1 = 0, 1 ≤ z0 ≤ 100: each Newton step only doubles z0 (the

@@ -284,6 +284,14 @@ impl Work {
 }
 
 impl Work {
+    /// The Jacobian's indices, on the first solve of the pattern.
+    fn index_jacobian(&mut self, pattern: &[(usize, usize)]) {
+        if self.jac_rows.len() != pattern.len() {
+            self.jac_rows = pattern.iter().map(|&(r, _)| r as u32).collect();
+            self.jac_cols = pattern.iter().map(|&(_, c)| c as u32).collect();
+        }
+    }
+
     /// `r_primal = Jx + c` (from `jx`), `r_dual += Jᵀy`, and `dual_push = Jᵀ rhs_y / δ` for
     /// the Newton systems' `rhs_y = −r_primal`: one pass over the pattern for both products.
     fn equality_residuals(&mut self, c: &[f64], jac: &[f64]) {
@@ -363,6 +371,55 @@ impl StructuredQp {
         }
         self.work.sigma.fill(0.0);
         self.factorise()
+    }
+
+    /// Φ without Σ: the Hessian plus `jtj_weight`·JᵀJ, scattered into the stage blocks.
+    fn load_base(&mut self, hessian: &Hessian, jac: &[f64], jtj_weight: f64) {
+        self.scratch.copy_from_slice(&hessian.values);
+        hessian.add_jtj(&mut self.scratch, jac, jtj_weight);
+        self.base.fill(0.0);
+        for (&pos, v) in self.map.iter().zip(&self.scratch) {
+            self.base[pos] += v;
+        }
+    }
+
+    /// Factorise the Newton system `[H + Σ + εI, Jᵀ; J, −δI]` of another interior point (the
+    /// NLP's, [`crate::sqp::interior_point`]) with this backend's reduction; false when
+    /// `H + Σ` is not positive definite on the null space of J, i.e. when the system's
+    /// inertia is not (n, m, 0): Φ is the Schur complement of its −δI block.
+    pub(in crate::sqp) fn factorise_newton(
+        &mut self,
+        hessian: &Hessian,
+        jac: &[f64],
+        sigma: &[f64],
+        jac_pattern: &[(usize, usize)],
+    ) -> bool {
+        self.work.index_jacobian(jac_pattern);
+        self.load_base(hessian, jac, 1.0 / DUAL_REGULARIZATION);
+        self.work.sigma.copy_from_slice(sigma);
+        self.factorise()
+    }
+
+    /// Solve the system of the last [`StructuredQp::factorise_newton`] for the right-hand
+    /// side `(rhs_x, rhs_y)`.
+    pub(in crate::sqp) fn solve_newton(
+        &mut self,
+        jac: &[f64],
+        rhs_x: &[f64],
+        rhs_y: &[f64],
+        dx: &mut [f64],
+        dy: &mut [f64],
+    ) {
+        let w = &mut self.work;
+        w.rhs_x.copy_from_slice(rhs_x);
+        w.rhs_y.copy_from_slice(rhs_y);
+        w.dual_push.fill(0.0);
+        for ((&row, &col), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(jac) {
+            w.dual_push[col as usize] += v * rhs_y[row as usize] * (1.0 / DUAL_REGULARIZATION);
+        }
+        self.newton_solve(jac, true);
+        dx.copy_from_slice(&self.work.dx);
+        dy.copy_from_slice(&self.work.dy);
     }
 
     /// Φ = base + diag(σ + ε), factorised in place; false if not positive definite.
@@ -664,7 +721,7 @@ impl StructuredQp {
     ///
     /// `dual_push` must hold `Jᵀ rhs_y / δ`; `dy` is computed only `with_dy` (the predictor's
     /// is never used).
-    fn newton_solve(&mut self, qp: &Subproblem<'_>, with_dy: bool) {
+    fn newton_solve(&mut self, jac: &[f64], with_dy: bool) {
         let plain = self.mode == QpMode::Plain;
         let w = &mut self.work;
         for (p, &v) in self.layout.order.iter().enumerate() {
@@ -679,7 +736,7 @@ impl StructuredQp {
         w.permuted = permuted;
         if plain && with_dy {
             w.dy.iter_mut().zip(&w.rhs_y).for_each(|(y, r)| *y = -r);
-            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(qp.jac) {
+            for ((&r, &c), v) in w.jac_rows.iter().zip(&w.jac_cols).zip(jac) {
                 w.dy[r as usize] += v * w.dx[c as usize];
             }
             w.dy.iter_mut()
@@ -689,11 +746,8 @@ impl StructuredQp {
 
     /// The finite sides of the step box and, on the first solve, the Jacobian's indices.
     fn prepare(&mut self, qp: &Subproblem<'_>) {
+        self.work.index_jacobian(qp.jac_pattern);
         let w = &mut self.work;
-        if w.jac_rows.len() != qp.jac_pattern.len() {
-            w.jac_rows = qp.jac_pattern.iter().map(|&(r, _)| r as u32).collect();
-            w.jac_cols = qp.jac_pattern.iter().map(|&(_, c)| c as u32).collect();
-        }
         debug_assert!(
             qp.jac_pattern
                 .iter()
@@ -792,7 +846,7 @@ impl StructuredQp {
             for i in 0..w.rhs_y.len() {
                 w.rhs_y[i] = -w.r_primal[i];
             }
-            self.newton_solve(qp, true);
+            self.newton_solve(qp.jac, true);
             let w = &mut self.work;
             for i in 0..n {
                 w.x[i] += w.dx[i];
@@ -854,18 +908,12 @@ impl QpSolver for StructuredQp {
             }
         }
         self.prepare(qp);
-        // Φ without Σ: the Hessian, the mode's JᵀJ, scattered into the stage blocks.
-        self.scratch.copy_from_slice(&qp.hessian.values);
         let jtj_weight = if plain {
             1.0 / DUAL_REGULARIZATION
         } else {
             qp.weight
         };
-        qp.hessian.add_jtj(&mut self.scratch, qp.jac, jtj_weight);
-        self.base.fill(0.0);
-        for (&pos, v) in self.map.iter().zip(&self.scratch) {
-            self.base[pos] += v;
-        }
+        self.load_base(qp.hessian, qp.jac, jtj_weight);
         // The linear term: q, plus wJᵀc in penalty mode.
         let mut q = std::mem::take(&mut self.work.q);
         q.copy_from_slice(qp.q);
@@ -1011,7 +1059,7 @@ impl QpSolver for StructuredQp {
                     w.comp_upper[i] = target - (hi[i] - w.x[i]) * w.z_upper[i] - second;
                     w.rhs_x[i] -= w.comp_upper[i] * w.inv_upper[i];
                 }
-                self.newton_solve(qp, corrector);
+                self.newton_solve(qp.jac, corrector);
                 let w = &mut self.work;
                 for &i in &w.lower_side {
                     let i = i as usize;

@@ -1,0 +1,230 @@
+//! The interior point's Newton systems on the structured backend's stage factorisation:
+//! inertia correction, refinement against the unregularised system, and least-squares
+//! multipliers.
+
+use crate::sqp::hessian::Hessian;
+use crate::sqp::qp::QpMode;
+use crate::sqp::qp::structured::StructuredQp;
+use crate::sqp::{HessianLayout, Nlp};
+use std::cell::RefCell;
+
+/// Inertia correction (IPOPT's δ_w): the first δ_w, its growth while the factorisation fails
+/// (the first time it is needed, later), its decay from the last iteration's, and limits.
+const DELTA_W_FIRST: f64 = 1e-4;
+const DELTA_W_GROWTH_FIRST: f64 = 100.0;
+const DELTA_W_GROWTH: f64 = 8.0;
+const DELTA_W_DECAY: f64 = 1.0 / 3.0;
+const DELTA_W_MIN: f64 = 1e-20;
+const DELTA_W_MAX: f64 = 1e40;
+/// Least-squares multipliers larger than this are dropped for zeros.
+const MULTIPLIER_INIT_MAX: f64 = 1e3;
+/// Refinement passes of a Newton solve, and the relative residual at which they stop.
+const REFINEMENT_PASSES: usize = 3;
+const REFINEMENT_TOL: f64 = 1e-12;
+
+/// `[W + Σ + δ_w I, Jᵀ; J, 0]` of the current iterate, factorised as its regularisation
+/// `[W + Σ + δ_w I, Jᵀ; J, −δ_c I]`.
+pub(super) struct NewtonSystem {
+    layout: HessianLayout,
+    kkt: StructuredQp,
+    hessian: Hessian,
+    blocks: Vec<Vec<f64>>,
+    pattern: Vec<(usize, usize)>,
+    sigma: Vec<f64>,
+    /// Work vectors of the refinement.
+    residual_x: Vec<f64>,
+    residual_y: Vec<f64>,
+    correction_x: Vec<f64>,
+    correction_y: Vec<f64>,
+    product: Vec<f64>,
+    /// δ_w of the last iteration that needed one; 0 while none has.
+    delta_w_last: f64,
+    pub(super) factorisations: usize,
+}
+
+thread_local! {
+    /// The last solve's system: the next solve on the thread takes it over when the
+    /// structure is the same (every transcription of one K has the same), as building the
+    /// Hessian's pattern and the stage layout was a tenth of a TOC solve.
+    static LAST: RefCell<Option<NewtonSystem>> = const { RefCell::new(None) };
+}
+
+impl NewtonSystem {
+    /// The system of `nlp`'s structure, the last solve's on this thread if it has the same;
+    /// `None` when the problem lacks the stage structure.
+    pub(super) fn take(nlp: &dyn Nlp) -> Option<Self> {
+        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
+        let (pattern, layout) = (nlp.jacobian_pattern(), nlp.hessian_layout());
+        let last = LAST.with(|cell| cell.borrow_mut().take());
+        match last {
+            Some(mut system)
+                if system.sigma.len() == n
+                    && system.residual_y.len() == m
+                    && system.pattern == pattern
+                    && system.layout == layout =>
+            {
+                system.delta_w_last = 0.0;
+                system.factorisations = 0;
+                Some(system)
+            }
+            _ => Self::new(n, m, pattern, layout),
+        }
+    }
+
+    /// Leave the system for the thread's next solve.
+    pub(super) fn give_back(self) {
+        LAST.with(|cell| *cell.borrow_mut() = Some(self));
+    }
+
+    fn new(
+        n: usize,
+        m: usize,
+        pattern: Vec<(usize, usize)>,
+        layout: HessianLayout,
+    ) -> Option<Self> {
+        let hessian = Hessian::new(n, &layout, &pattern);
+        let kkt = StructuredQp::new(n, m, &hessian, QpMode::Plain)?;
+        let blocks = layout
+            .blocks
+            .iter()
+            .map(|b| vec![0.0; b.len() * b.len()])
+            .collect();
+        Some(Self {
+            layout,
+            kkt,
+            hessian,
+            blocks,
+            pattern,
+            sigma: vec![0.0; n],
+            residual_x: vec![0.0; n],
+            residual_y: vec![0.0; m],
+            correction_x: vec![0.0; n],
+            correction_y: vec![0.0; m],
+            product: vec![0.0; n],
+            delta_w_last: 0.0,
+            factorisations: 0,
+        })
+    }
+
+    pub(super) fn pattern(&self) -> &[(usize, usize)] {
+        &self.pattern
+    }
+
+    /// Factorise at `z` with multipliers `y` and barrier term `sigma`, δ_w raised until the
+    /// inertia is right; the δ_w used, or `None` when no δ_w up to its limit gives it.
+    pub(super) fn factorise(
+        &mut self,
+        nlp: &dyn Nlp,
+        z: &[f64],
+        y: &[f64],
+        jac: &[f64],
+        sigma: &[f64],
+    ) -> Option<f64> {
+        nlp.hessian_values(z, 1.0, y, &mut self.blocks);
+        self.sigma.copy_from_slice(sigma);
+        let mut delta_w = 0.0;
+        loop {
+            self.hessian.assemble(&self.blocks, jac, 0.0, delta_w);
+            self.factorisations += 1;
+            if self
+                .kkt
+                .factorise_newton(&self.hessian, jac, &self.sigma, &self.pattern)
+            {
+                break;
+            }
+            delta_w = if delta_w > 0.0 {
+                delta_w
+                    * if self.delta_w_last == 0.0 {
+                        DELTA_W_GROWTH_FIRST
+                    } else {
+                        DELTA_W_GROWTH
+                    }
+            } else if self.delta_w_last == 0.0 {
+                DELTA_W_FIRST
+            } else {
+                (DELTA_W_DECAY * self.delta_w_last).max(DELTA_W_MIN)
+            };
+            if delta_w > DELTA_W_MAX {
+                return None;
+            }
+        }
+        if delta_w > 0.0 {
+            self.delta_w_last = delta_w;
+        }
+        Some(delta_w)
+    }
+
+    /// Solve the last factorised system for `(rhs_x, rhs_y)`, refined against the exact one:
+    /// the regularisation's error, δ_c times the multipliers' step, is as large as the
+    /// step's own components along the constraints' null space.
+    pub(super) fn solve(
+        &mut self,
+        jac: &[f64],
+        (rhs_x, rhs_y): (&[f64], &[f64]),
+        dx: &mut [f64],
+        dy: &mut [f64],
+    ) {
+        self.kkt.solve_newton(jac, rhs_x, rhs_y, dx, dy);
+        let scale = norm_inf(rhs_x).max(norm_inf(rhs_y)).max(1.0);
+        for _ in 0..REFINEMENT_PASSES {
+            let (rx, ry) = (&mut self.residual_x, &mut self.residual_y);
+            rx.copy_from_slice(rhs_x);
+            ry.copy_from_slice(rhs_y);
+            self.product.fill(0.0);
+            self.hessian.multiply(dx, &mut self.product);
+            for i in 0..rx.len() {
+                rx[i] -= self.product[i] + self.sigma[i] * dx[i];
+            }
+            for (&(row, col), v) in self.pattern.iter().zip(jac) {
+                rx[col] -= v * dy[row];
+                ry[row] -= v * dx[col];
+            }
+            if norm_inf(rx).max(norm_inf(ry)) <= REFINEMENT_TOL * scale {
+                break;
+            }
+            self.kkt
+                .solve_newton(jac, rx, ry, &mut self.correction_x, &mut self.correction_y);
+            dx.iter_mut()
+                .zip(&self.correction_x)
+                .for_each(|(d, c)| *d += c);
+            dy.iter_mut()
+                .zip(&self.correction_y)
+                .for_each(|(d, c)| *d += c);
+        }
+    }
+
+    /// Least-squares multipliers of c(z) = 0 at the gradient `grad` and the bound
+    /// multipliers: `[I, Jᵀ; J, 0] (w, y) = (z_l − z_u − ∇f, 0)`; zeros when they come out
+    /// larger than [`MULTIPLIER_INIT_MAX`].
+    pub(super) fn least_squares_multipliers(
+        &mut self,
+        jac: &[f64],
+        grad: &[f64],
+        (z_lower, z_upper): (&[f64], &[f64]),
+        y: &mut [f64],
+    ) {
+        let n = grad.len();
+        self.hessian.values.fill(0.0);
+        y.fill(0.0);
+        let ones = vec![1.0; n];
+        self.factorisations += 1;
+        if !self
+            .kkt
+            .factorise_newton(&self.hessian, jac, &ones, &self.pattern)
+        {
+            return;
+        }
+        let rhs: Vec<f64> = (0..n).map(|i| z_lower[i] - z_upper[i] - grad[i]).collect();
+        let (mut w, mut estimate) = (vec![0.0; n], vec![0.0; y.len()]);
+        let zeros = vec![0.0; y.len()];
+        self.kkt
+            .solve_newton(jac, &rhs, &zeros, &mut w, &mut estimate);
+        if norm_inf(&estimate) <= MULTIPLIER_INIT_MAX && estimate.iter().all(|v| v.is_finite()) {
+            y.copy_from_slice(&estimate);
+        }
+    }
+}
+
+pub(super) fn norm_inf(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
