@@ -9,7 +9,7 @@
 use std::str::FromStr;
 use worker::dynamics::NX;
 use worker::ocp::{self, Objective, OcpSettings};
-use worker::sqp::{QpBackend, SqpSettings};
+use worker::sqp::{InteriorPointSettings, QpBackend, SqpSettings};
 use worker::state_space::StateSpace;
 use worker::transcription::HermiteSimpson;
 
@@ -84,7 +84,14 @@ fn main() {
         retry_ladder: ladder,
         // LAB_IP=true tries the interior point on the NLP first, as the defaults do; unset,
         // the SQP alone is tuned.
-        interior_point: defaults.interior_point.filter(|_| env("LAB_IP", false)),
+        interior_point: defaults
+            .interior_point
+            .filter(|_| env("LAB_IP", false))
+            .map(|ip| InteriorPointSettings {
+                step_radius_initial: env("LAB_IP_RADIUS", ip.step_radius_initial),
+                mu_initial: env("LAB_IP_MU0", ip.mu_initial),
+                ..ip
+            }),
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
         toc_thrust_smoothing: env("LAB_SMOOTH", defaults.toc_thrust_smoothing),
         ..defaults
