@@ -15,6 +15,17 @@ fn settings() -> OcpSettings {
     OcpSettings::default()
 }
 
+/// `s`'s J equals `reference`'s within 1e-6 relative.
+fn assert_same_cost(s: &Solution, reference: &Solution, what: &str) {
+    let relative = (s.cost - reference.cost).abs() / reference.cost;
+    assert!(
+        relative <= 1e-6,
+        "{what}: J {} against {}",
+        s.cost,
+        reference.cost
+    );
+}
+
 fn solve_with_nodes(objective: Objective, x0: &State, nodes: usize) -> Solution {
     ocp::solve(
         objective,
@@ -423,13 +434,7 @@ fn the_sqp_fallback_reaches_the_interior_points_optimum() {
             ip.attempts, 1,
             "{objective} {x0:?}: the interior point failed"
         );
-        let relative = (ip.cost - sqp.cost).abs() / ip.cost;
-        assert!(
-            relative <= 1e-6,
-            "{objective} {x0:?}: interior point J {} against the SQP's {}",
-            ip.cost,
-            sqp.cost
-        );
+        assert_same_cost(&sqp, &ip, &format!("{objective} {x0:?}, the SQP"));
     }
 }
 
@@ -454,12 +459,6 @@ fn a_failed_interior_point_is_answered_by_the_sqps_ladder() {
             s.status
         );
         assert!(s.attempts >= 2, "{objective}: the ladder was not climbed");
-        let relative = (s.cost - full.cost).abs() / full.cost;
-        assert!(
-            relative <= 1e-6,
-            "{objective}: J {} after the ladder against {}",
-            s.cost,
-            full.cost
-        );
+        assert_same_cost(&s, &full, &format!("{objective}, after the ladder"));
     }
 }

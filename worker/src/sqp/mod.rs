@@ -44,6 +44,14 @@ pub use solver::{solve, solve_warm};
 
 use serde::{Deserialize, Serialize};
 
+pub(in crate::sqp) fn norm_inf(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+pub(in crate::sqp) fn norm_1(v: &[f64]) -> f64 {
+    v.iter().map(|x| x.abs()).sum()
+}
+
 /// A smooth nonlinear program with simple bounds and equality constraints.
 pub trait Nlp {
     /// Number of variables n.

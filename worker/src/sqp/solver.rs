@@ -4,7 +4,7 @@ use super::hessian::{Hessian, convexify, shared_variables};
 use super::merit::merit_along;
 use super::qp::structured::StructuredQp;
 use super::qp::{Backends, QpMode, QpStep, Subproblem};
-use super::{HessianLayout, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus};
+use super::{HessianLayout, KktResiduals, Nlp, SqpResult, SqpSettings, SqpStatus, norm_inf};
 use std::cell::RefCell;
 use std::time::Instant;
 
@@ -624,10 +624,6 @@ struct Globalisation {
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(a, b)| a * b).sum()
-}
-
-fn norm_inf(v: &[f64]) -> f64 {
-    v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
 /// Residuals of the first-order conditions at (z, λ, ν).

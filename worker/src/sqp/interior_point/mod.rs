@@ -23,9 +23,9 @@ mod newton;
 mod restoration;
 
 use super::solver::kkt_residuals;
-use super::{Nlp, SqpResult, SqpStatus};
+use super::{Nlp, SqpResult, SqpStatus, norm_1, norm_inf};
 use filter::{Filter, Rejection};
-use newton::{NewtonSystem, norm_inf};
+use newton::NewtonSystem;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -149,10 +149,6 @@ fn multiplier_step(z: &[f64], dz: &[f64], sides: &[usize], tau: f64) -> f64 {
         .iter()
         .filter(|&&i| dz[i] < 0.0)
         .fold(1.0, |alpha: f64, &i| alpha.min(-tau * z[i] / dz[i]))
-}
-
-fn norm_1(v: &[f64]) -> f64 {
-    v.iter().map(|x| x.abs()).sum()
 }
 
 /// The primal-dual iterate: the point, the multipliers of c(z) = 0 and of the bounds, and

@@ -5,7 +5,7 @@
 use crate::sqp::hessian::Hessian;
 use crate::sqp::qp::QpMode;
 use crate::sqp::qp::structured::StructuredQp;
-use crate::sqp::{HessianLayout, Nlp};
+use crate::sqp::{HessianLayout, Nlp, norm_inf};
 use std::cell::RefCell;
 
 /// Inertia correction (IPOPT's δ_w): the first δ_w, its growth while the factorisation fails
@@ -223,8 +223,4 @@ impl NewtonSystem {
             y.copy_from_slice(&estimate);
         }
     }
-}
-
-pub(super) fn norm_inf(v: &[f64]) -> f64 {
-    v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }

@@ -33,6 +33,8 @@ struct Restoration<'a> {
     /// carries its proximity term.
     diagonal_in: Vec<(usize, usize)>,
     layout: HessianLayout,
+    /// Blocks of the original problem's layout, the first of `layout`'s.
+    original_blocks: usize,
 }
 
 impl<'a> Restoration<'a> {
@@ -113,6 +115,7 @@ impl<'a> Restoration<'a> {
             pattern,
             diagonal_in,
             layout: HessianLayout { blocks, nonzeros },
+            original_blocks: base.blocks.len(),
         }
     }
 
@@ -185,7 +188,7 @@ impl Nlp for Restoration<'_> {
         self.layout.clone()
     }
     fn hessian_values(&self, w: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]) {
-        let own = self.nlp.hessian_layout().blocks.len();
+        let own = self.original_blocks;
         self.nlp
             .hessian_values(&self.original(w), 0.0, lambda, &mut blocks[..own]);
         for block in &mut blocks[own..] {

@@ -28,9 +28,9 @@
 //! solution; otherwise the interior point starts cold (docs/TUNING.md, issue 14, fourth pass).
 
 use super::{QpMode, QpSolver, QpStep, Subproblem, penalty_multipliers};
-use crate::sqp::SqpStatus;
 use crate::sqp::hessian::Hessian;
 use crate::sqp::settings::SqpSettings;
+use crate::sqp::{SqpStatus, norm_inf};
 
 /// Largest border (variables shared by several Hessian blocks): its rows are dense, so a
 /// wide border is a dense matrix, which clarabel's sparse LDLᵀ handles better.
@@ -690,10 +690,6 @@ fn transpose_multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize)
             *yi -= a * xr;
         }
     }
-}
-
-fn norm_inf(v: &[f64]) -> f64 {
-    v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
 impl StructuredQp {
