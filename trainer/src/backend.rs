@@ -1,5 +1,6 @@
 //! Which burn device trains: the pure-Rust `flex` CPU backend by default, `wgpu` (Vulkan on the
-//! GPU nodes) when the binary is built with the `wgpu` feature.
+//! GPU nodes, or Mesa's software Vulkan, lavapipe, where there is no GPU) when the binary is
+//! built with the `wgpu` feature.
 
 use std::fmt;
 use std::str::FromStr;
@@ -24,9 +25,30 @@ impl Backend {
     }
 }
 
+/// The Vulkan device, brought up once per process (burn's runtime cannot be set up twice).
+///
+/// Pinned to Vulkan, the API of the GPU nodes and of lavapipe in CI, so that both run the same
+/// path and a machine without a Vulkan driver is told so, instead of the device coming up
+/// quietly on another API or panicking at the first tensor.
 #[cfg(feature = "wgpu")]
 fn wgpu_device() -> Result<Device> {
-    Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
+    use burn::tensor::wgpu::WgpuBackend;
+    static DEVICE: std::sync::OnceLock<std::result::Result<Device, String>> =
+        std::sync::OnceLock::new();
+    DEVICE
+        .get_or_init(|| {
+            Device::wgpu_options()
+                .graphics_api(WgpuBackend::Vulkan)
+                .init()
+                .map_err(|e| e.to_string())
+        })
+        .clone()
+        .map_err(|reason| TrainerError::Device {
+            backend: "wgpu",
+            reason: format!(
+                "{reason} (a Vulkan driver is needed: the GPU's, or Mesa's lavapipe from Debian's mesa-vulkan-drivers)"
+            ),
+        })
 }
 
 #[cfg(not(feature = "wgpu"))]

@@ -30,6 +30,12 @@ pub enum TrainerError {
     Shard { path: PathBuf, reason: String },
     #[error("dataset: {0}")]
     Dataset(String),
+    /// The training device could not be brought up.
+    #[error("backend {backend}: {reason}")]
+    Device {
+        backend: &'static str,
+        reason: String,
+    },
     #[error("invalid setting `{field}`: {reason}")]
     Setting { field: &'static str, reason: String },
     #[error("training diverged: {0}")]
