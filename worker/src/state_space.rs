@@ -64,8 +64,7 @@ impl StateSpace {
         std::iter::repeat_with(move || {
             let mut x = [0.0; NX];
             for i in 0..NX {
-                let unit = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-                x[i] = lower[i] + (upper[i] - lower[i]) * unit;
+                x[i] = lower[i] + (upper[i] - lower[i]) * unit_uniform(&mut rng);
             }
             x
         })
@@ -75,6 +74,12 @@ impl StateSpace {
     pub fn sample(&self, seed: u64, count: usize) -> Vec<State> {
         self.sampler(seed).take(count).collect()
     }
+}
+
+/// A uniform draw from [0, 1) with a 53-bit mantissa: the one mapping from the generator's
+/// words to numbers, shared by every sampler so that each is as reproducible as this one.
+pub(crate) fn unit_uniform(rng: &mut impl RngCore) -> f64 {
+    (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 #[cfg(test)]
