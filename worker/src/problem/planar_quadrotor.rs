@@ -1,0 +1,211 @@
+//! `planar-quadrotor`: GCImOpt's "drone2d" (gcimopt `experiments/drone2d.py`) on
+//! safe-control-gym's `QuadType.TWO_D` model (`gym_pybullet_drones/quadrotor.py` l.493-511) of
+//! the Crazyflie ([`super::cf2x`]); docs/gcimopt-sources.md §3 cites every line.
+//!
+//! State `[x, x_dot, z, z_dot, theta, theta_dot]` (m, m/s, m, m/s, rad, rad/s; θ the pitch),
+//! controls `[T1, T2]`, each the thrust of one side's two motors (N). As coded in scg
+//! quadrotor.py l.506-509, with no drag, ground or motor dynamics:
+//!
+//! ```text
+//! ẍ = sin θ (T1 + T2) / m
+//! z̈ = cos θ (T1 + T2) / m − g
+//! θ̈ = L (T2 − T1) / Iyy / √2
+//! ```
+
+use super::cf2x::{ARM, GRAVITY, IYY, MASS, thrust_bounds};
+use super::dual::{self, Dynamics, Scalar};
+use super::{
+    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup,
+    Variable,
+};
+use crate::transcription::FinalTimeBounds;
+use std::f64::consts::{PI, SQRT_2};
+
+pub(super) const NX: usize = 6;
+pub(super) const N: usize = NX + 2;
+
+pub(super) struct PlanarQuadrotor {
+    spec: ProblemSpec,
+}
+
+impl PlanarQuadrotor {
+    pub(super) fn safe_control_gym() -> Self {
+        // Each control is one side: n_mot = 4 / action_dim = 2 motors (scg quadrotor.py l.622).
+        let [low, high] = thrust_bounds(2.0);
+        // Every state in [−30, 30] except θ in [−π, π] (gc drone2d.py l.30-32).
+        let bound = 30.0;
+        let interval = |lower, upper| GoalRange::Interval { lower, upper };
+        Self {
+            spec: ProblemSpec {
+                name: "planar-quadrotor",
+                summary: "GCImOpt's planar quadrotor (drone2d) on safe-control-gym's Crazyflie \
+                          model: pitch plane, two side thrusts; fly to hover at a goal position",
+                states: vec![
+                    Variable::new("x", "m", -bound, bound),
+                    Variable::new("x_dot", "m/s", -bound, bound),
+                    Variable::new("z", "m", -bound, bound),
+                    Variable::new("z_dot", "m/s", -bound, bound),
+                    Variable::new("theta", "rad", -PI, PI),
+                    Variable::new("theta_dot", "rad/s", -bound, bound),
+                ],
+                controls: vec![
+                    Variable::new("T1", "N", low, high),
+                    Variable::new("T2", "N", low, high),
+                ],
+                // ALPHA = 1: L = T1² + T2², Φ = 0 (gc drone2d.py l.25-27); T ∈ [0.01, 10] s
+                // (l.29); 40 intervals (experiment/drone2d.yaml l.4).
+                objectives: vec![ObjectiveSpec {
+                    name: "energy",
+                    formula: "J = ∫ (T1² + T2²) dt",
+                    control_weights: vec![1.0, 1.0],
+                    control_reference: vec![0.0, 0.0],
+                    time_weight: 0.0,
+                    final_time: FinalTimeBounds {
+                        min: 0.01,
+                        max: 10.0,
+                    },
+                    nodes: 41,
+                }],
+                // gen.uniform([-5,-5,-5,-5,-π,-1], [5,5,5,5,π,1]) (gc drone2d.py l.38-43).
+                initial: StateBox {
+                    lower: vec![-5.0, -5.0, -5.0, -5.0, -PI, -1.0],
+                    upper: vec![5.0, 5.0, 5.0, 5.0, PI, 1.0],
+                },
+                // Hover at (x, z) ∈ [−5, 5]², no ground (same lines).
+                goal: Goal::Sampled {
+                    components: vec![
+                        interval(-5.0, 5.0),
+                        interval(0.0, 0.0),
+                        interval(-5.0, 5.0),
+                        interval(0.0, 0.0),
+                        interval(0.0, 0.0),
+                        interval(0.0, 0.0),
+                    ],
+                },
+                // ‖Δ(x, z)‖ ≤ 0.05 m, ‖Δ(ẋ, ż)‖ ≤ 0.05 m/s, |Δθ| ≤ 0.1, |Δθ̇| ≤ 0.1, first
+                // reached at or after t_min (gc drone2d.py l.112-130, policies.py l.265-293).
+                arrival: Arrival {
+                    groups: vec![
+                        ToleranceGroup {
+                            states: vec![0, 2],
+                            tolerance: 0.05,
+                        },
+                        ToleranceGroup {
+                            states: vec![1, 3],
+                            tolerance: 0.05,
+                        },
+                        ToleranceGroup::one(4, 0.1),
+                        ToleranceGroup::one(5, 0.1),
+                    ],
+                    not_before_s: 0.01,
+                },
+            },
+        }
+    }
+}
+
+impl Dynamics<NX, N> for PlanarQuadrotor {
+    fn rhs<D: Scalar>(&self, v: &[D; N]) -> [D; NX] {
+        let [_, x_dot, _, z_dot, theta, theta_dot, t1, t2] = *v;
+        let (s, c) = theta.sin_cos();
+        let thrust = (t1 + t2) / MASS;
+        [
+            x_dot,
+            s * thrust,
+            z_dot,
+            c * thrust - GRAVITY,
+            theta_dot,
+            (t2 - t1) * (ARM / IYY / SQRT_2),
+        ]
+    }
+}
+
+impl Problem for PlanarQuadrotor {
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn dynamics(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        dual::value(self, x, u, out);
+    }
+
+    // Hand-written: only θ and the thrusts enter nonlinearly, and num-dual's Hessian costs
+    // over 100 times these few lines (docs/TUNING.md, issue 25); the tests hold both to
+    // num-dual's derivatives of `rhs`.
+    fn jacobian(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        let (s, c) = x[THETA].sin_cos();
+        let a = (u[0] + u[1]) / MASS;
+        let k = ARM / IYY / SQRT_2;
+        out.fill(0.0);
+        let mut set = |row: usize, col: usize, v: f64| out[row * N + col] = v;
+        set(0, 1, 1.0);
+        set(1, THETA, c * a);
+        set(1, T1, s / MASS);
+        set(1, T2, s / MASS);
+        set(2, 3, 1.0);
+        set(3, THETA, -s * a);
+        set(3, T1, c / MASS);
+        set(3, T2, c / MASS);
+        set(4, 5, 1.0);
+        set(5, T1, -k);
+        set(5, T2, k);
+    }
+
+    fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]) {
+        let (s, c) = x[THETA].sin_cos();
+        let a = (u[0] + u[1]) / MASS;
+        out.fill(0.0);
+        out[THETA * N + THETA] = -(psi[1] * s + psi[3] * c) * a;
+        let cross = (psi[1] * c - psi[3] * s) / MASS;
+        for t in [T1, T2] {
+            out[THETA * N + t] = cross;
+            out[t * N + THETA] = cross;
+        }
+    }
+}
+
+/// Columns of θ and the thrusts in `[x, u]`.
+const THETA: usize = 4;
+const T1: usize = 6;
+const T2: usize = 7;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::problem::by_name;
+
+    fn f(x: [f64; 6], u: [f64; 2]) -> [f64; 6] {
+        let mut out = [f64::NAN; 6];
+        by_name("planar-quadrotor")
+            .unwrap()
+            .dynamics(&x, &u, &mut out);
+        out
+    }
+
+    /// Level with T1 = T2 = m g / 2 = 0.1323 N hovers (scg quadrotor.py l.506-509).
+    #[test]
+    fn hover_thrust_is_an_equilibrium() {
+        let hover = MASS * GRAVITY / 2.0;
+        assert!((hover - 0.1323).abs() < 1e-15);
+        let out = f([1.0, 0.0, -2.0, 0.0, 0.0, 0.0], [hover, hover]);
+        assert!(out.iter().all(|v| v.abs() < 1e-12), "{out:?}");
+    }
+
+    /// Same lines: a thrust difference of 0.01 N pitches at L · 0.01 / Iyy / √2 =
+    /// 0.0397 · 0.01 / 1.4e-5 / √2 = 20.0515… rad/s²; at θ = π/2 the thrust is all horizontal.
+    #[test]
+    fn thrust_difference_pitches_and_tilt_turns_thrust_sideways() {
+        let out = f([0.0, 0.5, 0.0, -0.5, PI / 2.0, 0.3], [0.1, 0.11]);
+        let expected = [0.5, 0.21 / MASS, -0.5, -GRAVITY, 0.3, 20.051528009361384];
+        assert!(
+            out.iter().zip(&expected).all(|(a, b)| (a - b).abs() < 1e-9),
+            "{out:?} vs {expected:?}"
+        );
+    }
+
+    #[test]
+    fn hand_written_derivatives_are_num_duals() {
+        let p = PlanarQuadrotor::safe_control_gym();
+        crate::problem::tests::assert_matches_dual::<_, NX, N>(&p, 40);
+    }
+}

@@ -1,0 +1,239 @@
+//! `quadcopter`: the paper's 2-D quadcopter, an adapter over [`crate::dynamics`] (eq. 2,
+//! Table 2), [`crate::state_space`] (Table 3) and [`crate::ocp`] (QOC, TOC with α = 0.1). Every
+//! number is read from those modules, so the problem cannot drift from the figures they give;
+//! the derivatives are their hand-written ones.
+
+use super::{
+    Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup, Variable,
+};
+use crate::dynamics::{Control, NU, NX, NXU, QuadcopterParams, State, idx};
+use crate::ocp::{Objective, OcpSettings, cost_weights};
+use crate::state_space::{STATE_NAMES, StateSpace};
+
+pub(super) struct Quadcopter {
+    params: QuadcopterParams,
+    spec: ProblemSpec,
+}
+
+impl Quadcopter {
+    /// Table 2's vehicle, Table 3's box, the origin as the target, and [`OcpSettings`]'s
+    /// defaults for the objectives (nodes, final-time bounds, α).
+    pub(super) fn paper() -> Self {
+        let settings = OcpSettings::default();
+        let params = settings.params;
+        let units = ["m", "m/s", "m", "m/s", "rad"];
+        let states = (0..NX)
+            .map(|i| {
+                if i == idx::THETA {
+                    Variable::new(
+                        STATE_NAMES[i],
+                        units[i],
+                        -params.theta_max,
+                        params.theta_max,
+                    )
+                } else {
+                    Variable::free(STATE_NAMES[i], units[i])
+                }
+            })
+            .collect();
+        let controls = vec![
+            Variable::new("thrust", "N", 0.0, params.thrust_max),
+            Variable::new("pitch_rate", "rad/s", -params.omega_max, params.omega_max),
+        ];
+        let objective = |objective: Objective, formula| {
+            let w = cost_weights(objective, &settings);
+            ObjectiveSpec {
+                name: match objective {
+                    Objective::Qoc => "qoc",
+                    Objective::Toc => "toc",
+                },
+                formula,
+                control_weights: vec![w.thrust_sq, w.pitch_rate_sq],
+                control_reference: vec![0.0; NU],
+                time_weight: w.time,
+                final_time: settings.final_time,
+                nodes: settings.nodes,
+            }
+        };
+        let space = StateSpace::paper();
+        Self {
+            params,
+            spec: ProblemSpec {
+                name: "quadcopter",
+                summary: "the paper's 2-D quadcopter (Tailor & Izzo, eq. 2, Tables 2 and 3): \
+                          Parrot Bebop with linear drag, pitch-rate control",
+                states,
+                controls,
+                objectives: vec![
+                    objective(Objective::Qoc, "J = ∫ (F² + ω²) dt"),
+                    // TOC's continuation (a smoothed first stage) is how ocp solves it, not
+                    // part of the problem.
+                    objective(Objective::Toc, "J = T + 0.1 ∫ ω² dt"),
+                ],
+                initial: StateBox {
+                    lower: space.lower.to_vec(),
+                    upper: space.upper.to_vec(),
+                },
+                goal: Goal::Fixed {
+                    target: vec![0.0; NX],
+                },
+                // The paper has no success test; its stability time (Table 1) counts entry into
+                // balls around the target, the loosest of radius 0.1 in the state's mixed units.
+                arrival: Arrival {
+                    groups: vec![ToleranceGroup {
+                        states: (0..NX).collect(),
+                        tolerance: 0.1,
+                    }],
+                    not_before_s: 0.0,
+                },
+            },
+        }
+    }
+}
+
+fn split(x: &[f64], u: &[f64]) -> (State, Control) {
+    (
+        x.try_into().expect("the quadcopter has 5 states"),
+        u.try_into().expect("the quadcopter has 2 controls"),
+    )
+}
+
+impl Problem for Quadcopter {
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn dynamics(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        let (x, u) = split(x, u);
+        out.copy_from_slice(&self.params.f(&x, &u));
+    }
+
+    fn jacobian(&self, x: &[f64], u: &[f64], out: &mut [f64]) {
+        let (x, u) = split(x, u);
+        for (row, j) in out.chunks_exact_mut(NXU).zip(self.params.jacobian(&x, &u)) {
+            row.copy_from_slice(&j);
+        }
+    }
+
+    fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]) {
+        let (x, u) = split(x, u);
+        let psi: State = psi.try_into().expect("one multiplier per state");
+        let h = self.params.contracted_hessian(&x, &u, &psi);
+        out.fill(0.0);
+        out[idx::THETA * NXU + idx::THETA] = h.theta_theta;
+        out[idx::THETA * NXU + idx::THRUST] = h.theta_thrust;
+        out[idx::THRUST * NXU + idx::THETA] = h.theta_thrust;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::problem::by_name;
+    use crate::transcription::FinalTimeBounds;
+
+    fn problem() -> &'static dyn Problem {
+        by_name("quadcopter").unwrap()
+    }
+
+    /// f, the Jacobian and the Hessian are dynamics.rs's, bit for bit.
+    #[test]
+    fn derivatives_are_exactly_the_dynamics_modules() {
+        let (p, q) = (QuadcopterParams::default(), problem());
+        let psi = [0.3, -1.7, 0.9, 2.2, -0.4];
+        for x0 in StateSpace::paper().sample(5, 20) {
+            let u = [4.1, -3.3];
+            let mut f = [0.0; NX];
+            q.dynamics(&x0, &u, &mut f);
+            assert_eq!(f, p.f(&x0, &u));
+            let mut j = [0.0; NX * NXU];
+            q.jacobian(&x0, &u, &mut j);
+            assert_eq!(j.to_vec(), p.jacobian(&x0, &u).concat());
+            let mut h = [f64::NAN; NXU * NXU];
+            q.contracted_hessian(&x0, &u, &psi, &mut h);
+            let hd = p.contracted_hessian(&x0, &u, &psi);
+            for r in 0..NXU {
+                for c in 0..NXU {
+                    let expected = match (r.min(c), r.max(c)) {
+                        (idx::THETA, idx::THETA) => hd.theta_theta,
+                        (idx::THETA, idx::THRUST) => hd.theta_thrust,
+                        _ => 0.0,
+                    };
+                    assert_eq!(h[r * NXU + c], expected, "({r},{c})");
+                }
+            }
+        }
+    }
+
+    /// Hover at θ = 0 with F = m g is an equilibrium (eq. 2).
+    #[test]
+    fn hover_is_an_equilibrium() {
+        let p = QuadcopterParams::default();
+        let mut f = [1.0; NX];
+        problem().dynamics(
+            &[3.0, 0.0, -4.0, 0.0, 0.0],
+            &[p.hover_thrust(), 0.0],
+            &mut f,
+        );
+        assert!(f.iter().all(|v| v.abs() < 1e-12), "{f:?}");
+    }
+
+    /// The objectives are ocp.rs's: weights, final-time bounds, nodes, names.
+    #[test]
+    fn objectives_are_the_ocp_modules() {
+        let settings = OcpSettings::default();
+        let spec = problem().spec();
+        assert_eq!(spec.objectives.len(), 2);
+        for (o, objective) in spec.objectives.iter().zip([Objective::Qoc, Objective::Toc]) {
+            let w = cost_weights(objective, &settings);
+            assert_eq!(o.name, objective.to_string());
+            assert_eq!(o.name.parse::<Objective>().unwrap(), objective);
+            assert_eq!(o.control_weights, [w.thrust_sq, w.pitch_rate_sq]);
+            assert_eq!(o.control_reference, [0.0, 0.0]);
+            assert_eq!(o.time_weight, w.time);
+            assert_eq!(o.final_time, FinalTimeBounds::default());
+            assert_eq!(o.final_time, settings.final_time);
+            assert_eq!(o.nodes, settings.nodes);
+        }
+        assert_eq!(spec.objectives[0].control_weights, [1.0, 1.0]);
+        assert_eq!(spec.objectives[1].control_weights, [0.0, 0.1]);
+        assert_eq!(spec.objectives[1].time_weight, 1.0);
+    }
+
+    /// Table 2's bounds as the transcription applies them, Table 3's box, the origin.
+    #[test]
+    fn bounds_box_and_target_are_the_papers() {
+        let p = QuadcopterParams::default();
+        let spec = problem().spec();
+        let theta = &spec.states[idx::THETA];
+        assert_eq!((theta.lower, theta.upper), (-p.theta_max, p.theta_max));
+        assert!(spec.states.iter().filter(|s| s.lower.is_finite()).count() == 1);
+        let names: Vec<&str> = spec.states.iter().map(|s| s.name).collect();
+        assert_eq!(names, STATE_NAMES);
+        assert_eq!((spec.controls[0].lower, spec.controls[0].upper), (0.0, 9.1));
+        assert_eq!(
+            (spec.controls[1].lower, spec.controls[1].upper),
+            (-35.0, 35.0)
+        );
+        let space = StateSpace::paper();
+        assert_eq!(spec.initial.lower, space.lower);
+        assert_eq!(spec.initial.upper, space.upper);
+        assert_eq!(
+            spec.goal,
+            Goal::Fixed {
+                target: vec![0.0; NX]
+            }
+        );
+    }
+
+    /// The tasks' starts are the datasets' states for the same seed.
+    #[test]
+    fn tasks_start_where_the_state_space_sampler_does() {
+        let tasks = problem().spec().sample_tasks(42, 100);
+        let states = StateSpace::paper().sample(42, 100);
+        for (t, x) in tasks.iter().zip(&states) {
+            assert_eq!(t.x0, x);
+            assert_eq!(t.goal, [0.0; NX]);
+        }
+    }
+}
