@@ -1,8 +1,10 @@
-//! The `worker solve`, `worker bench` and `worker sample` commands, as library functions.
+//! The `worker solve`, `worker bench`, `worker sample` and `worker problems` commands, as
+//! library functions.
 
 use crate::WorkerError;
 use crate::dynamics::{NX, State};
 use crate::ocp::{self, Objective, OcpSettings, Solution};
+use crate::problem;
 use crate::sqp::QpBackend;
 use crate::state_space::{STATE_NAMES, StateSpace};
 use serde::{Deserialize, Serialize};
@@ -318,5 +320,98 @@ impl std::fmt::Display for BenchReport {
             "per trajectory: {:.1} NLP iterations, {:.1} QP iterations or Newton factorisations, {:.2} QPs handed to clarabel",
             self.mean_iterations, self.mean_qp_iterations, self.mean_qp_fallbacks
         )
+    }
+}
+
+/// `worker problems`: every registered problem with its states, controls (name, unit,
+/// bounds), objectives and final-time bounds; `json`: one JSON list of the specs.
+pub fn write_problems(out: &mut impl Write, json: bool) -> std::io::Result<()> {
+    let specs: Vec<&problem::ProblemSpec> = problem::registry().map(|p| p.spec()).collect();
+    if json {
+        serde_json::to_writer(&mut *out, &specs).map_err(std::io::Error::other)?;
+        return writeln!(out);
+    }
+    let bound = |v: f64| {
+        if v.is_finite() {
+            format!("{v}")
+        } else if v > 0.0 {
+            "∞".into()
+        } else {
+            "-∞".into()
+        }
+    };
+    for (i, s) in specs.iter().enumerate() {
+        let default = if s.name == problem::DEFAULT {
+            " (default)"
+        } else {
+            ""
+        };
+        // A blank line between problems.
+        if i > 0 {
+            writeln!(out)?;
+        }
+        writeln!(out, "{}{default}", s.name)?;
+        writeln!(out, "  {}", s.summary)?;
+        for (what, vars) in [("states", &s.states), ("controls", &s.controls)] {
+            writeln!(out, "  {what}:")?;
+            for v in vars {
+                writeln!(
+                    out,
+                    "    {:10} {:6} [{}, {}]",
+                    v.name,
+                    v.unit,
+                    bound(v.lower),
+                    bound(v.upper)
+                )?;
+            }
+        }
+        writeln!(out, "  objectives:")?;
+        for o in &s.objectives {
+            writeln!(
+                out,
+                "    {:12} {}   T in [{}, {}] s, K = {} nodes",
+                o.name, o.formula, o.final_time.min, o.final_time.max, o.nodes
+            )?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn problems_are_listed_as_json_with_their_variables_and_objectives() {
+        let mut out = Vec::new();
+        write_problems(&mut out, true).unwrap();
+        let list: Vec<serde_json::Value> = serde_json::from_slice(&out).unwrap();
+        let names: Vec<&str> = list.iter().map(|p| p["name"].as_str().unwrap()).collect();
+        assert_eq!(
+            names,
+            ["quadcopter", "cartpole", "planar-quadrotor", "quadrotor3d"]
+        );
+        let drone = &list[3];
+        assert_eq!(drone["states"].as_array().unwrap().len(), 12);
+        assert_eq!(drone["controls"][0]["unit"], "N");
+        assert_eq!(drone["objectives"][0]["final_time"]["max"], 6.0);
+        // JSON has no infinity: the quadcopter's unbounded position reads as null.
+        assert!(list[0]["states"][0]["lower"].is_null());
+        assert_eq!(list[0]["states"][4]["upper"], std::f64::consts::FRAC_PI_4);
+    }
+
+    #[test]
+    fn problems_are_listed_as_text_with_the_default_marked() {
+        let mut out = Vec::new();
+        write_problems(&mut out, false).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert!(text.starts_with("quadcopter (default)\n"), "{text}");
+        assert!(text.contains("    x          m      [-∞, ∞]"), "{text}");
+        assert!(
+            text.contains(
+                "energy-time  J = ∫ 0.05 u² dt + 0.95 T   T in [0.5, 20] s, K = 36 nodes"
+            ),
+            "{text}"
+        );
     }
 }

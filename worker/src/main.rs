@@ -78,6 +78,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// List the problems (states, controls, objectives, final-time bounds).
+    Problems {
+        /// One JSON list of the problems' specs.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print N initial states drawn uniformly from the paper's state space, as JSON.
     Sample {
         #[arg(long)]
@@ -121,7 +127,7 @@ fn main() -> anyhow::Result<()> {
     let Some(command) = cli.command else {
         let Some(fleet) = cli.fleet else {
             anyhow::bail!(
-                "give a subcommand (solve, bench, sample) or --coordinator URL to join a fleet; see --help"
+                "give a subcommand (solve, bench, sample, problems) or --coordinator URL to join a fleet; see --help"
             );
         };
         return Ok(worker::fleet::run(fleet)?);
@@ -198,6 +204,10 @@ fn main() -> anyhow::Result<()> {
                     print!("{report}");
                 }
             }
+        }
+        Command::Problems { json } => {
+            let mut out = std::io::stdout().lock();
+            cli::write_problems(&mut out, json).context("writing stdout")?;
         }
         Command::Sample { n, seed } => {
             let states = worker::state_space::StateSpace::paper().sample(seed, n);
