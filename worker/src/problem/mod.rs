@@ -13,9 +13,9 @@
 //! * `cartpole`, `planar-quadrotor`, `quadrotor3d`: GCImOpt's benchmark systems with
 //!   safe-control-gym's parameters (docs/gcimopt-sources.md has every value with its source).
 //!
-//! Adding a problem: a module here implementing [`Problem`], and one line in [`REGISTRY`]. The
-//! shared tests below (derivatives against finite differences, boxes inside the bounds,
-//! dimensions) then cover it without another line.
+//! Adding a problem: a module here implementing [`Problem`] (with its `mod` line), and one line
+//! in `REGISTRY`. The shared tests below (derivatives against finite differences, boxes inside
+//! the bounds, dimensions, sampling) then cover it without another line.
 //!
 //! Not yet wired in: the transcription, the fleet and the evaluation still use
 //! [`crate::dynamics`] directly (the next slice of issue 25).
@@ -77,6 +77,8 @@ pub struct ProblemSpec {
     /// One line: what the system is and where its values come from.
     pub summary: &'static str,
     /// Bounds are path bounds, held at every grid point (±∞ where the system has none).
+    /// GCImOpt bounds only the interior nodes, but its starts and goals lie inside the bounds,
+    /// so the two agree.
     pub states: Vec<Variable>,
     /// Bounds are the actuators' box.
     pub controls: Vec<Variable>,
@@ -291,7 +293,8 @@ impl ProblemSpec {
                                 lower + (upper - lower) * unit_uniform(&mut rng)
                             }
                             GoalRange::OneOf { values } => {
-                                // floor(n·U) is uniform over the n indices; min guards U = 1 − ε.
+                                // floor(n·U) is uniform over the n indices; min guards
+                                // against n·U rounding up to n.
                                 let i = (unit_uniform(&mut rng) * values.len() as f64) as usize;
                                 values[i.min(values.len() - 1)]
                             }
