@@ -377,9 +377,60 @@ pub fn write_problems(out: &mut impl Write, json: bool) -> std::io::Result<()> {
     Ok(())
 }
 
+/// `worker sample --problem NAME`: the problem's first `n` tasks of `seed` (start and goal,
+/// [`problem::ProblemSpec::sample_tasks`]) as a cases file, `{"problem", "states", "cases":
+/// [{"id", "x0", "target"}]}`, each vector in the problem's own state order.
+pub fn write_tasks(
+    out: &mut impl Write,
+    problem: &dyn problem::Problem,
+    n: usize,
+    seed: u64,
+) -> std::io::Result<()> {
+    let spec = problem.spec();
+    let cases: Vec<serde_json::Value> = spec
+        .sample_tasks(seed, n)
+        .into_iter()
+        .enumerate()
+        .map(|(id, t)| serde_json::json!({"id": id, "x0": t.x0, "target": t.goal}))
+        .collect();
+    let states: Vec<&str> = spec.states.iter().map(|v| v.name).collect();
+    let file = serde_json::json!({"problem": spec.name, "states": states, "cases": cases});
+    serde_json::to_writer(&mut *out, &file).map_err(std::io::Error::other)?;
+    writeln!(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tasks_are_a_cases_file_in_the_problems_own_order() {
+        let cartpole = problem::by_name("cartpole").unwrap();
+        let mut out = Vec::new();
+        write_tasks(&mut out, cartpole, 3, 7).unwrap();
+        let file: serde_json::Value = serde_json::from_slice(&out).unwrap();
+        assert_eq!(file["problem"], "cartpole");
+        assert_eq!(file["states"][2], "theta");
+        let cases = file["cases"].as_array().unwrap();
+        let tasks = cartpole.spec().sample_tasks(7, 3);
+        assert_eq!(cases.len(), 3);
+        for (i, (case, task)) in cases.iter().zip(&tasks).enumerate() {
+            assert_eq!(case["id"], i);
+            let read = |v: &serde_json::Value| -> Vec<f64> {
+                v.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect()
+            };
+            // serde_json writes f64 exactly, so the file reads back bit for bit.
+            assert_eq!(read(&case["x0"]), task.x0);
+            assert_eq!(read(&case["target"]), task.goal);
+            assert!(cartpole.spec().initial.contains(&task.x0));
+        }
+        // Goals vary between tasks (the cart-pole's goal position is drawn per task).
+        assert_ne!(tasks[0].goal, tasks[1].goal);
+    }
 
     #[test]
     fn problems_are_listed_as_json_with_their_variables_and_objectives() {

@@ -84,12 +84,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Print N initial states drawn uniformly from the paper's state space, as JSON.
+    /// Print N initial states drawn uniformly from the paper's state space, as JSON; with
+    /// `--problem`, N start → goal tasks of that problem as a cases file.
     Sample {
         #[arg(long)]
         n: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// A registered problem (`worker problems` lists them).
+        #[arg(long)]
+        problem: Option<String>,
     },
 }
 
@@ -209,7 +213,20 @@ fn main() -> anyhow::Result<()> {
             let mut out = std::io::stdout().lock();
             cli::write_problems(&mut out, json).context("writing stdout")?;
         }
-        Command::Sample { n, seed } => {
+        Command::Sample {
+            n,
+            seed,
+            problem: Some(name),
+        } => {
+            let problem = worker::problem::by_name(&name)?;
+            let mut out = std::io::stdout().lock();
+            cli::write_tasks(&mut out, problem, n, seed).context("writing stdout")?;
+        }
+        Command::Sample {
+            n,
+            seed,
+            problem: None,
+        } => {
             let states = worker::state_space::StateSpace::paper().sample(seed, n);
             println!("{}", serde_json::to_string(&states)?);
         }
