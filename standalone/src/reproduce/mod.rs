@@ -389,6 +389,19 @@ async fn report_now(args: &ReproduceArgs, plan: &Plan) -> Result<()> {
     for &(_, id) in &datasets {
         first = first.min(dataset::view(&db, id).await?.created_at_ms);
     }
+    // A finished run is timed to its last sweep's end, so that a report rewritten later says
+    // how long the run took; one still going, to now.
+    let mut last = Some(i64::MIN);
+    for p in &sweeps {
+        let finished = match p.sweep_id {
+            Some(id) => sweep::view(&db, id).await?.finished_at,
+            None => None,
+        };
+        last = last.zip(finished).map(|(a, b)| a.max(b));
+    }
+    let end = last
+        .filter(|_| !sweeps.is_empty())
+        .unwrap_or_else(coordinator::store::now_ms);
     let out = args
         .out
         .clone()
@@ -398,7 +411,7 @@ async fn report_now(args: &ReproduceArgs, plan: &Plan) -> Result<()> {
         data_dir,
         command: plan.command_line(true),
         machine: machine(args.backend),
-        wall_s: (coordinator::store::now_ms() - first) as f64 / 1e3,
+        wall_s: (end - first) as f64 / 1e3,
         seeds: plan.seeds,
     };
     let report = gather(&run, &datasets, &sweeps, &out).await?;
@@ -587,9 +600,11 @@ async fn dataset_facts(run: &Run<'_>, seed: u32, id: i64) -> Result<DatasetFacts
         converged: p.done,
         failed: p.failed,
         converged_fraction: p.done as f64 / p.total.max(1) as f64,
+        // From the first result, not from creation: the seeds' datasets are all created at
+        // the start and each waits for the one before it.
         generation_s: view
             .finished_at_ms
-            .map(|f| (f - view.created_at_ms) as f64 / 1e3),
+            .map(|f| (f - view.first_done_at_ms.unwrap_or(view.created_at_ms)) as f64 / 1e3),
         target_ranges: Vec::new(),
     })
 }

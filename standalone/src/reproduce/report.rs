@@ -40,7 +40,8 @@ pub struct DatasetFacts {
     pub converged: i64,
     pub failed: i64,
     pub converged_fraction: f64,
-    /// From creation to the last trajectory; `None` while it runs.
+    /// From the first trajectory recorded to the last (from creation where none is recorded);
+    /// `None` while it runs.
     pub generation_s: Option<f64>,
     /// Per control, the training pairs at the ends of its min–max scaling range; empty
     /// before a network has trained on the dataset.
