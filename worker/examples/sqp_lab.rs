@@ -205,11 +205,12 @@ fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
     };
     let (mut stays, mut worse_own, mut converged) = (0, 0, 0);
     for (i, case) in cases.iter().enumerate() {
+        let quadcopter = worker::problem::Quadcopter::new(settings);
         let nlp = HermiteSimpson::new(
-            settings.params,
+            &quadcopter,
             settings.nodes,
-            case.x0,
-            [0.0; NX],
+            &case.x0,
+            &[0.0; NX],
             ocp::cost_weights(objective, settings),
             settings.final_time,
         );

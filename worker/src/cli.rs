@@ -2,64 +2,85 @@
 //! library functions.
 
 use crate::WorkerError;
-use crate::dynamics::{NX, State};
-use crate::ocp::{self, Objective, OcpSettings, Solution};
-use crate::problem;
+use crate::ocp::{self, OcpSettings, TaskSolution};
+use crate::problem::{self, Goal, ObjectiveSpec, Problem, Task};
 use crate::sqp::QpBackend;
-use crate::state_space::{STATE_NAMES, StateSpace};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 
-/// Parse `x,vx,z,vz,theta`; `field` names the flag in errors.
-pub fn parse_state(text: &str, field: &str) -> Result<State, WorkerError> {
+/// Parse a state given as comma-separated numbers in `problem`'s state order; `field` names
+/// the flag in errors.
+pub fn parse_state(
+    text: &str,
+    field: &str,
+    problem: &dyn Problem,
+) -> Result<Vec<f64>, WorkerError> {
+    let names: Vec<&str> = problem.spec().states.iter().map(|v| v.name).collect();
     let values: Vec<&str> = text.split(',').map(str::trim).collect();
-    if values.len() != NX {
+    if values.len() != names.len() {
         return Err(WorkerError::invalid(
             field,
             format!(
-                "expected {NX} comma-separated numbers x,vx,z,vz,theta, got {}",
+                "expected {} comma-separated numbers {} ({}), got {}",
+                names.len(),
+                names.join(","),
+                problem.name(),
                 values.len()
             ),
         ));
     }
-    let mut x = [0.0; NX];
-    for (i, v) in values.iter().enumerate() {
-        x[i] = v.parse::<f64>().map_err(|_| {
-            WorkerError::invalid(
-                format!("{field}.{}", STATE_NAMES[i]),
-                format!("{v:?} is not a number"),
-            )
-        })?;
-    }
-    check_state(&x, field)?;
+    let x = values
+        .iter()
+        .zip(&names)
+        .map(|(v, name)| {
+            v.parse::<f64>().map_err(|_| {
+                WorkerError::invalid(format!("{field}.{name}"), format!("{v:?} is not a number"))
+            })
+        })
+        .collect::<Result<Vec<f64>, _>>()?;
+    check_state(&x, field, problem)?;
     Ok(x)
 }
 
-fn check_state(x: &State, field: &str) -> Result<(), WorkerError> {
-    for (i, v) in x.iter().enumerate() {
-        if !v.is_finite() {
-            return Err(WorkerError::invalid(
-                format!("{field}.{}", STATE_NAMES[i]),
-                "must be a finite number",
-            ));
-        }
+fn check_state(x: &[f64], field: &str, problem: &dyn Problem) -> Result<(), WorkerError> {
+    let states = &problem.spec().states;
+    if x.len() != states.len() {
+        return Err(WorkerError::invalid(
+            field,
+            format!(
+                "expected {} numbers ({}'s states), got {}",
+                states.len(),
+                problem.name(),
+                x.len()
+            ),
+        ));
     }
-    Ok(())
+    match x.iter().zip(states).find(|(v, _)| !v.is_finite()) {
+        Some((_, s)) => Err(WorkerError::invalid(
+            format!("{field}.{}", s.name),
+            "must be a finite number",
+        )),
+        None => Ok(()),
+    }
 }
 
-/// One initial state to solve from, with the caller's id if it gave one.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One task to solve: a start, the goal where the case gives its own, and the caller's id if
+/// it gave one.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Case {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub id: Option<serde_json::Value>,
-    pub x0: State,
+    pub x0: Vec<f64>,
+    /// The case's own goal; `None`: `--target`, or the problem's fixed target.
+    pub target: Option<Vec<f64>>,
 }
 
-/// Read a cases file: a JSON list of 5-vectors, or `{"cases": [{"id": .., "x0": [..]}]}`.
-pub fn read_cases(path: &str) -> Result<Vec<Case>, WorkerError> {
+/// Read a cases file for `problem`: a JSON list of states, or `{"problem": .., "cases":
+/// [{"id": .., "x0": [..], "target": [..]}]}` as `worker sample --problem` writes it (`id`,
+/// `target` and `problem` optional; a `problem` must be this one).
+pub fn read_cases(path: &str, problem: &dyn Problem) -> Result<Vec<Case>, WorkerError> {
     let text = std::fs::read_to_string(path).map_err(|e| WorkerError::io(path, e))?;
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|cause| WorkerError::Json {
@@ -69,15 +90,28 @@ pub fn read_cases(path: &str) -> Result<Vec<Case>, WorkerError> {
         })?;
     let (items, wrapped) = match &value {
         serde_json::Value::Array(items) => (items.as_slice(), false),
-        serde_json::Value::Object(map) => match map.get("cases") {
-            Some(serde_json::Value::Array(items)) => (items.as_slice(), true),
-            _ => {
+        serde_json::Value::Object(map) => {
+            if let Some(named) = map.get("problem")
+                && named.as_str() != Some(problem.name())
+            {
                 return Err(WorkerError::invalid(
-                    "cases",
-                    format!("{path}: expected a list under \"cases\""),
+                    "problem",
+                    format!(
+                        "{path} holds cases of problem {named}, not {}",
+                        problem.name()
+                    ),
                 ));
             }
-        },
+            match map.get("cases") {
+                Some(serde_json::Value::Array(items)) => (items.as_slice(), true),
+                _ => {
+                    return Err(WorkerError::invalid(
+                        "cases",
+                        format!("{path}: expected a list under \"cases\""),
+                    ));
+                }
+            }
+        }
         _ => {
             return Err(WorkerError::invalid(
                 "cases",
@@ -85,89 +119,104 @@ pub fn read_cases(path: &str) -> Result<Vec<Case>, WorkerError> {
             ));
         }
     };
+    let vector = |value: &serde_json::Value, field: String| -> Result<Vec<f64>, WorkerError> {
+        let x: Vec<f64> = serde_json::from_value(value.clone())
+            .map_err(|_| WorkerError::invalid(&field, "expected a list of numbers"))?;
+        check_state(&x, &field, problem)?;
+        Ok(x)
+    };
     items
         .iter()
         .enumerate()
         .map(|(i, item)| {
             let field = format!("cases[{i}]");
-            let (id, x0) = if wrapped {
-                let x0 = item
-                    .get("x0")
-                    .ok_or_else(|| WorkerError::invalid(&field, "missing \"x0\""))?;
-                (item.get("id").cloned(), x0)
-            } else {
-                (None, item)
-            };
-            let x0: Vec<f64> = serde_json::from_value(x0.clone()).map_err(|_| {
-                WorkerError::invalid(format!("{field}.x0"), "expected a list of 5 numbers")
-            })?;
-            let x0: State = x0.try_into().map_err(|v: Vec<f64>| {
-                WorkerError::invalid(
-                    format!("{field}.x0"),
-                    format!("expected 5 numbers, got {}", v.len()),
-                )
-            })?;
-            check_state(&x0, &format!("{field}.x0"))?;
-            Ok(Case { id, x0 })
+            if !wrapped {
+                return Ok(Case {
+                    id: None,
+                    x0: vector(item, format!("{field}.x0"))?,
+                    target: None,
+                });
+            }
+            let x0 = item
+                .get("x0")
+                .ok_or_else(|| WorkerError::invalid(&field, "missing \"x0\""))?;
+            Ok(Case {
+                id: item.get("id").cloned(),
+                x0: vector(x0, format!("{field}.x0"))?,
+                target: item
+                    .get("target")
+                    .map(|t| vector(t, format!("{field}.target")))
+                    .transpose()?,
+            })
         })
         .collect()
 }
 
-/// What `worker solve --json` prints for one case: the solution and its inputs.
+/// The goal every case without its own goes to: `--target` where given, else the problem's
+/// fixed target; a problem whose goals vary has none, and the error says so.
+pub fn default_target(
+    problem: &dyn Problem,
+    target: Option<&str>,
+) -> Result<Option<Vec<f64>>, WorkerError> {
+    match (target, &problem.spec().goal) {
+        (Some(text), _) => parse_state(text, "--target", problem).map(Some),
+        (None, Goal::Fixed { target }) => Ok(Some(target.clone())),
+        (None, Goal::Sampled { .. }) => Ok(None),
+    }
+}
+
+/// Each case's start and goal; a case without a goal, where there is no default one, is an
+/// error naming it.
+pub fn tasks(cases: &[Case], default: Option<&[f64]>) -> Result<Vec<Task>, WorkerError> {
+    cases
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let goal = c.target.as_deref().or(default).ok_or_else(|| {
+                WorkerError::invalid(
+                    format!("cases[{i}].target"),
+                    "this problem's goals vary: give each case a target (as `worker sample --problem` does) or --target",
+                )
+            })?;
+            Ok(Task {
+                x0: c.x0.clone(),
+                goal: goal.to_vec(),
+            })
+        })
+        .collect()
+}
+
+/// What `worker solve --json` prints for one case: the solution, its inputs and the case's id.
 #[derive(Debug, Serialize)]
 pub struct CaseResult<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub id: Option<&'a serde_json::Value>,
-    pub x0: State,
-    pub target: State,
-    pub objective: Objective,
-    pub status: ocp::SolveStatus,
-    #[serde(rename = "J")]
-    pub cost: f64,
-    #[serde(rename = "T")]
-    pub final_time: f64,
-    pub iterations: usize,
-    pub attempts: usize,
-    pub solve_ms: f64,
-    pub kkt: crate::sqp::KktResiduals,
-    pub t: &'a [f64],
-    pub x: &'a [State],
-    pub u: &'a [[f64; 2]],
+    #[serde(flatten)]
+    pub solution: &'a TaskSolution,
 }
 
 impl<'a> CaseResult<'a> {
-    pub fn new(case: &'a Case, s: &'a Solution) -> Self {
+    pub fn new(case: &'a Case, solution: &'a TaskSolution) -> Self {
         Self {
             id: case.id.as_ref(),
-            x0: s.x0,
-            target: s.target,
-            objective: s.objective,
-            status: s.status,
-            cost: s.cost,
-            final_time: s.final_time,
-            iterations: s.iterations,
-            attempts: s.attempts,
-            solve_ms: s.solve_ms,
-            kkt: s.kkt,
-            t: &s.t,
-            x: &s.x,
-            u: &s.u,
+            solution,
         }
     }
 }
 
-/// Solve every case on `threads` threads and hand each solution to `emit` in input order,
+/// Solve every task on `threads` threads and hand each solution to `emit` in input order,
 /// as soon as it and all before it are done (so memory stays bounded by the threads' lag).
 pub fn solve_cases(
-    objective: Objective,
-    cases: &[Case],
-    target: &State,
+    problem: &dyn Problem,
+    objective: &ObjectiveSpec,
+    tasks: &[Task],
+    nodes: usize,
     settings: &OcpSettings,
     threads: usize,
-    mut emit: impl FnMut(&Case, &Solution) -> Result<(), WorkerError>,
+    mut emit: impl FnMut(usize, &TaskSolution) -> Result<(), WorkerError>,
 ) -> Result<(), WorkerError> {
     let next = AtomicUsize::new(0);
-    let (tx, rx) = mpsc::sync_channel::<(usize, Solution)>(4 * threads.max(1));
+    let (tx, rx) = mpsc::sync_channel::<(usize, TaskSolution)>(4 * threads.max(1));
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             let tx = tx.clone();
@@ -175,10 +224,11 @@ pub fn solve_cases(
             scope.spawn(move || {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= cases.len() {
+                    if i >= tasks.len() {
                         break;
                     }
-                    let s = ocp::solve(objective, &cases[i].x0, target, settings);
+                    let Task { x0, goal } = &tasks[i];
+                    let s = ocp::solve_task(problem, objective, x0, goal, nodes, settings);
                     if tx.send((i, s)).is_err() {
                         break;
                     }
@@ -191,7 +241,7 @@ pub fn solve_cases(
         for (i, s) in rx {
             pending.insert(i, s);
             while let Some(s) = pending.remove(&expected) {
-                emit(&cases[expected], &s)?;
+                emit(expected, &s)?;
                 expected += 1;
             }
         }
@@ -200,7 +250,7 @@ pub fn solve_cases(
 }
 
 /// Write one human-readable line per solution.
-pub fn write_summary_line(out: &mut impl Write, s: &Solution) -> std::io::Result<()> {
+pub fn write_summary_line(out: &mut impl Write, s: &TaskSolution) -> std::io::Result<()> {
     writeln!(
         out,
         "{} x0={:?} status={:?} J={:.6} T={:.6} s iterations={} attempts={} {:.1} ms",
@@ -211,7 +261,8 @@ pub fn write_summary_line(out: &mut impl Write, s: &Solution) -> std::io::Result
 /// Statistics of `worker bench`.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
-    pub objective: Objective,
+    pub problem: &'static str,
+    pub objective: &'static str,
     /// The first try's NLP method: "interior-point" or "sqp".
     pub method: &'static str,
     /// The SQP's QP backend (the interior point factorises its own Newton systems).
@@ -235,33 +286,39 @@ pub struct BenchReport {
     pub mean_qp_fallbacks: f64,
     /// Trajectories per second on one thread, over the whole run.
     pub rate_per_s: f64,
+    /// The tasks (index among the `n` of `seed`) that did not converge after the ladder.
+    pub failed: Vec<usize>,
 }
 
-/// Solve `n` uniform samples one after another on this thread, every QP solved by `backend`.
+/// Solve the first `n` tasks of `seed` ([`problem::ProblemSpec::sample_tasks`]; the
+/// quadcopter's are its datasets' states) one after another on this thread, every QP solved
+/// by `backend`.
 pub fn bench(
-    objective: Objective,
+    problem: &dyn Problem,
+    objective: &ObjectiveSpec,
     n: usize,
     seed: u64,
+    nodes: usize,
     settings: &OcpSettings,
     backend: QpBackend,
 ) -> BenchReport {
     let settings = settings.with_qp_backend(backend);
     let started = std::time::Instant::now();
-    let states = StateSpace::paper().sample(seed, n);
+    let tasks = problem.spec().sample_tasks(seed, n);
     let mut ms = Vec::with_capacity(n);
-    let (mut first, mut any, mut iterations) = (0usize, 0usize, 0usize);
+    let (mut first, mut iterations) = (0usize, 0usize);
     let (mut qp_iterations, mut fallbacks) = (0usize, 0usize);
-    for x0 in &states {
-        let s = ocp::solve(objective, x0, &[0.0; NX], &settings);
+    let mut failed = Vec::new();
+    for (i, task) in tasks.iter().enumerate() {
+        let s = ocp::solve_task(problem, objective, &task.x0, &task.goal, nodes, &settings);
         ms.push(s.solve_ms);
         iterations += s.iterations;
         qp_iterations += s.qp_iterations;
         fallbacks += s.qp_fallbacks;
-        if s.converged() {
-            any += 1;
-            if s.attempts == 1 {
-                first += 1;
-            }
+        if !s.converged() {
+            failed.push(i);
+        } else if s.attempts == 1 {
+            first += 1;
         }
     }
     let elapsed = started.elapsed().as_secs_f64();
@@ -275,7 +332,8 @@ pub fn bench(
     };
     let n_f = n.max(1) as f64;
     BenchReport {
-        objective,
+        problem: problem.name(),
+        objective: objective.name,
         method: if settings.interior_point.is_some() {
             "interior-point"
         } else {
@@ -284,9 +342,9 @@ pub fn bench(
         qp_backend: backend,
         n,
         seed,
-        nodes: settings.nodes,
+        nodes,
         converged_first_try: first as f64 / n_f,
-        converged: any as f64 / n_f,
+        converged: (n - failed.len()) as f64 / n_f,
         median_ms: quantile(0.5),
         p90_ms: quantile(0.9),
         max_ms: quantile(1.0),
@@ -294,6 +352,7 @@ pub fn bench(
         mean_qp_iterations: qp_iterations as f64 / n_f,
         mean_qp_fallbacks: fallbacks as f64 / n_f,
         rate_per_s: n as f64 / elapsed,
+        failed,
     }
 }
 
@@ -301,8 +360,14 @@ impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "objective {}  method {}  QP backend {:?}  n {}  seed {}  K {}",
-            self.objective, self.method, self.qp_backend, self.n, self.seed, self.nodes
+            "problem {}  objective {}  method {}  QP backend {:?}  n {}  seed {}  K {}",
+            self.problem,
+            self.objective,
+            self.method,
+            self.qp_backend,
+            self.n,
+            self.seed,
+            self.nodes
         )?;
         writeln!(
             f,
@@ -319,7 +384,11 @@ impl std::fmt::Display for BenchReport {
             f,
             "per trajectory: {:.1} NLP iterations, {:.1} QP iterations or Newton factorisations, {:.2} QPs handed to clarabel",
             self.mean_iterations, self.mean_qp_iterations, self.mean_qp_fallbacks
-        )
+        )?;
+        if !self.failed.is_empty() {
+            writeln!(f, "not converged after the ladder: tasks {:?}", self.failed)?;
+        }
+        Ok(())
     }
 }
 
@@ -430,6 +499,51 @@ mod tests {
         }
         // Goals vary between tasks (the cart-pole's goal position is drawn per task).
         assert_ne!(tasks[0].goal, tasks[1].goal);
+    }
+
+    fn file(name: &str, text: &str) -> String {
+        let path = std::env::temp_dir().join(format!("worker-cli-{}-{name}", std::process::id()));
+        std::fs::write(&path, text).unwrap();
+        path.to_string_lossy().into_owned()
+    }
+
+    /// `worker sample --problem` writes what `worker solve --cases` reads, goals included.
+    #[test]
+    fn sampled_tasks_read_back_as_cases_with_their_goals() {
+        let cartpole = problem::by_name("cartpole").unwrap();
+        let mut out = Vec::new();
+        write_tasks(&mut out, cartpole, 4, 2).unwrap();
+        let path = file("sampled.json", std::str::from_utf8(&out).unwrap());
+        let cases = read_cases(&path, cartpole).unwrap();
+        let default = default_target(cartpole, None).unwrap();
+        assert_eq!(default, None, "the cart-pole's goals vary");
+        let read = tasks(&cases, default.as_deref()).unwrap();
+        assert_eq!(read, cartpole.spec().sample_tasks(2, 4));
+        // Another problem's cases file is refused by name.
+        let err = read_cases(&path, problem::by_name("quadcopter").unwrap()).unwrap_err();
+        assert!(err.to_string().starts_with("invalid problem:"), "{err}");
+    }
+
+    #[test]
+    fn a_bad_case_names_its_field() {
+        let cartpole = problem::by_name("cartpole").unwrap();
+        let short = file(
+            "short.json",
+            r#"{"cases": [{"x0": [0, 0, 1, 0], "target": [0, 0, 0]}]}"#,
+        );
+        let err = read_cases(&short, cartpole).unwrap_err().to_string();
+        assert!(err.starts_with("invalid cases[0].target:"), "{err}");
+        let list = file("list.json", "[[0, 0, 1, 0]]");
+        let cases = read_cases(&list, cartpole).unwrap();
+        let err = tasks(&cases, None).unwrap_err().to_string();
+        assert!(err.starts_with("invalid cases[0].target:"), "{err}");
+        let err = parse_state("1,0,x,0", "--x0", cartpole)
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("invalid --x0.theta:"), "{err}");
+        let quadcopter = problem::by_name("quadcopter").unwrap();
+        let origin = default_target(quadcopter, None).unwrap();
+        assert_eq!(origin, Some(vec![0.0; 5]));
     }
 
     #[test]

@@ -2,10 +2,12 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::io::Write;
 use worker::cli::{self, CaseResult};
-use worker::ocp::{Objective, OcpSettings};
+use worker::ocp::OcpSettings;
+use worker::problem::{ObjectiveSpec, Problem};
 use worker::sqp::{InteriorPointSettings, QpBackend};
 
-/// Trajectory optimiser for the 2-D quadcopter of Tailor & Izzo, and the solver fleet's worker.
+/// Trajectory optimiser for the registered problems (the default: the 2-D quadcopter of Tailor
+/// & Izzo), and the solver fleet's worker.
 ///
 /// With --coordinator (and no subcommand) it joins the fleet: it pulls trajectory jobs from
 /// the coordinator and solves them on its threads until stopped.
@@ -22,9 +24,10 @@ struct Cli {
 enum Command {
     /// Solve optimal control problems and print the trajectories.
     Solve {
-        #[arg(long, value_parser = parse_objective)]
-        objective: Objective,
-        /// Initial state x,vx,z,vz,theta (m, m/s, m, m/s, rad).
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Initial state, comma-separated in the problem's state order (the quadcopter's:
+        /// x,vx,z,vz,theta in m, m/s, m, m/s, rad).
         #[arg(
             long,
             conflicts_with = "cases",
@@ -32,15 +35,14 @@ enum Command {
             allow_hyphen_values = true
         )]
         x0: Option<String>,
-        /// JSON file: a list of 5-vectors, or {"cases": [{"id": .., "x0": [..]}]}.
+        /// JSON file: a list of states, or {"cases": [{"id": .., "x0": [..], "target": [..]}]}
+        /// as `worker sample --problem` writes it (a case's target overrides --target).
         #[arg(long)]
         cases: Option<String>,
-        /// Target state x,vx,z,vz,theta.
-        #[arg(long, default_value = "0,0,0,0,0", allow_hyphen_values = true)]
-        target: String,
-        /// Hermite-Simpson nodes K (2K-1 grid points).
-        #[arg(long, default_value_t = 30)]
-        nodes: usize,
+        /// Goal state, in the problem's state order; default: the problem's fixed target (the
+        /// quadcopter's origin). A problem whose goals vary needs it, or a target per case.
+        #[arg(long, allow_hyphen_values = true)]
+        target: Option<String>,
         /// One JSON object per case per line, in input order.
         #[arg(long)]
         json: bool,
@@ -56,16 +58,15 @@ enum Command {
         #[arg(long, default_value = "interior-point", value_parser = ["interior-point", "sqp"])]
         method: String,
     },
-    /// Solve N uniform samples on one thread and print convergence and timing.
+    /// Solve N tasks drawn from the problem's start (and goal) boxes on one thread and print
+    /// convergence and timing.
     Bench {
-        #[arg(long, value_parser = parse_objective)]
-        objective: Objective,
+        #[command(flatten)]
+        task: TaskArgs,
         #[arg(long, default_value_t = 1000)]
         n: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, default_value_t = 30)]
-        nodes: usize,
         /// The SQP's QP backend: structured, clarabel, or both (one after the other, same
         /// cases). The interior point, whose QP backend serves only its fallback ladder, runs
         /// once, with the structured one where both are asked for.
@@ -97,8 +98,36 @@ enum Command {
     },
 }
 
-fn parse_objective(s: &str) -> Result<Objective, String> {
-    s.parse().map_err(|e: worker::WorkerError| e.to_string())
+/// Which problem, objective and grid a solve or bench is for.
+#[derive(clap::Args)]
+struct TaskArgs {
+    /// A registered problem (`worker problems` lists them).
+    #[arg(long, default_value = worker::problem::DEFAULT)]
+    problem: String,
+    /// One of the problem's objectives; default: its first (the quadcopter's qoc).
+    #[arg(long)]
+    objective: Option<String>,
+    /// Hermite-Simpson nodes K (2K-1 grid points); default: the objective's (the
+    /// quadcopter's 30).
+    #[arg(long)]
+    nodes: Option<usize>,
+}
+
+impl TaskArgs {
+    fn resolve(&self) -> anyhow::Result<(&'static dyn Problem, &'static ObjectiveSpec, usize)> {
+        let problem = worker::problem::by_name(&self.problem)?;
+        let spec = problem.spec();
+        let objective = match &self.objective {
+            Some(name) => spec.objective(name)?,
+            None => &spec.objectives[0],
+        };
+        let nodes = self.nodes.unwrap_or(objective.nodes);
+        anyhow::ensure!(
+            nodes >= 3,
+            "invalid --nodes: Hermite-Simpson needs at least 3 nodes, got {nodes}"
+        );
+        Ok((problem, objective, nodes))
+    }
 }
 
 /// A `--qp` value that clap has already checked.
@@ -110,16 +139,12 @@ fn backend(name: &str) -> QpBackend {
     }
 }
 
-fn settings(nodes: usize, method: &str) -> anyhow::Result<OcpSettings> {
-    anyhow::ensure!(
-        nodes >= 3,
-        "invalid --nodes: Hermite-Simpson needs at least 3 nodes, got {nodes}"
-    );
-    Ok(OcpSettings {
+fn settings(nodes: usize, method: &str) -> OcpSettings {
+    OcpSettings {
         nodes,
         interior_point: (method == "interior-point").then(InteriorPointSettings::default),
         ..OcpSettings::default()
-    })
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -138,53 +163,62 @@ fn main() -> anyhow::Result<()> {
     };
     match command {
         Command::Solve {
-            objective,
+            task,
             x0,
             cases,
             target,
-            nodes,
             json,
             threads,
             qp,
             method,
         } => {
+            let (problem, objective, nodes) = task.resolve()?;
             let settings = match qp.as_str() {
-                "default" => settings(nodes, &method)?,
-                one => settings(nodes, &method)?.with_qp_backend(backend(one)),
+                "default" => settings(nodes, &method),
+                one => settings(nodes, &method).with_qp_backend(backend(one)),
             };
-            let target = cli::parse_state(&target, "--target")?;
+            let default_target = cli::default_target(problem, target.as_deref())?;
+            if x0.is_some() && default_target.is_none() {
+                anyhow::bail!(
+                    "invalid --target: problem {}'s goals vary, so a solve from --x0 needs one",
+                    problem.name()
+                );
+            }
             let cases = match (x0, cases) {
                 (Some(x0), _) => vec![cli::Case {
                     id: None,
-                    x0: cli::parse_state(&x0, "--x0")?,
+                    x0: cli::parse_state(&x0, "--x0", problem)?,
+                    target: None,
                 }],
-                (None, Some(path)) => cli::read_cases(&path)?,
+                (None, Some(path)) => cli::read_cases(&path, problem)?,
                 (None, None) => unreachable!("clap requires --x0 or --cases"),
             };
+            let tasks = cli::tasks(&cases, default_target.as_deref())?;
             anyhow::ensure!(threads >= 1, "invalid --threads: must be at least 1");
             let stdout = std::io::stdout();
             let mut out = std::io::BufWriter::new(stdout.lock());
-            cli::solve_cases(objective, &cases, &target, &settings, threads, |case, s| {
+            let emit = |i: usize, s: &worker::ocp::TaskSolution| {
                 let written = if json {
-                    serde_json::to_writer(&mut out, &CaseResult::new(case, s))
+                    serde_json::to_writer(&mut out, &CaseResult::new(&cases[i], s))
                         .map_err(std::io::Error::other)
                         .and_then(|_| writeln!(out))
                 } else {
                     cli::write_summary_line(&mut out, s)
                 };
                 written.map_err(|e| worker::WorkerError::io("stdout", e))
-            })?;
+            };
+            cli::solve_cases(problem, objective, &tasks, nodes, &settings, threads, emit)?;
             out.flush().context("writing stdout")?;
         }
         Command::Bench {
-            objective,
+            task,
             n,
             seed,
-            nodes,
             qp,
             method,
             json,
         } => {
+            let (problem, objective, nodes) = task.resolve()?;
             let backends = match qp.as_str() {
                 "both" => vec![QpBackend::Structured, QpBackend::Clarabel],
                 one => vec![backend(one)],
@@ -201,7 +235,8 @@ fn main() -> anyhow::Result<()> {
                 backends.iter().map(move |&backend| (method, backend))
             });
             for (method, backend) in runs {
-                let report = cli::bench(objective, n, seed, &settings(nodes, method)?, backend);
+                let settings = settings(nodes, method);
+                let report = cli::bench(problem, objective, n, seed, nodes, &settings, backend);
                 if json {
                     println!("{}", serde_json::to_string(&report)?);
                 } else {

@@ -9,12 +9,16 @@
 //!   optimum than IPOPT's far more often, in more iterations (docs/TUNING.md, issue 14,
 //!   fifth pass).
 //!
-//! Both are transcribed by [`HermiteSimpson`] and solved first by the interior point on the
-//! NLP ([`interior_point`]) from a straight line; a failed first try climbs the SQP's ladder
-//! of other initial guesses ([`crate::sqp`]); a failure after the ladder is returned as a
-//! [`Solution`] with its status, never a panic.
+//! Any problem's objective is transcribed by [`HermiteSimpson`] and solved first by the
+//! interior point on the NLP ([`interior_point`]) from a straight line; a failed first try
+//! climbs the SQP's ladder of other initial guesses ([`crate::sqp`]); a failure after the ladder
+//! is returned with its status, never a panic. [`solve_task`] solves a [`Problem`]'s task;
+//! [`solve`] is the quadcopter's, typed by its [`Objective`] and giving its [`Solution`]. TOC's
+//! continuation is the quadcopter's objective's data ([`ObjectiveSpec::continuation`]), so any
+//! problem may declare one.
 
-use crate::dynamics::{NX, NXU, QuadcopterParams, State};
+use crate::dynamics::{QuadcopterParams, State};
+use crate::problem::{ObjectiveSpec, Problem, Quadcopter};
 use crate::sqp::{
     self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
     SqpSettings, SqpStatus, interior_point,
@@ -206,26 +210,73 @@ impl Solution {
     }
 }
 
-/// The straight-line initial guess: states linear from x0 to the target over the grid,
-/// hover thrust, no pitch rate, and a final time growing with the distance to cover,
-/// `T0 = (1 + 0.15‖Δ(x, z)‖ + 0.1‖Δ(vx, vz)‖) · time_scale` seconds.
-pub fn initial_guess(nlp: &HermiteSimpson, time_scale: f64) -> Vec<f64> {
-    let (x0, xf) = (nlp.x0, nlp.target);
-    let d_pos = ((xf[0] - x0[0]).powi(2) + (xf[2] - x0[2]).powi(2)).sqrt();
-    let d_vel = ((xf[1] - x0[1]).powi(2) + (xf[3] - x0[3]).powi(2)).sqrt();
-    let t0 = (1.0 + 0.15 * d_pos + 0.1 * d_vel) * time_scale;
-    let points = nlp.points();
-    let mut z = vec![0.0; nlp.num_variables()];
-    for j in 0..points {
-        let s = j as f64 / (points - 1) as f64;
-        for r in 0..NX {
-            z[NXU * j + r] = x0[r] + s * (xf[r] - x0[r]);
-        }
-        z[NXU * j + NX] = nlp.params.hover_thrust();
-        z[NXU * j + NX + 1] = 0.0;
+/// A problem's optimum (or, with a failed status, last iterate) on the 2K−1 grid points, in
+/// its own state and control order.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TaskSolution {
+    pub problem: &'static str,
+    pub objective: &'static str,
+    pub x0: Vec<f64>,
+    pub target: Vec<f64>,
+    pub status: SolveStatus,
+    /// J of the objective, in its own units.
+    #[serde(rename = "J")]
+    pub cost: f64,
+    /// T, s.
+    #[serde(rename = "T")]
+    pub final_time: f64,
+    /// NLP iterations over all stages and ladder rungs, as [`Solution::iterations`].
+    pub iterations: usize,
+    /// Ladder rungs tried; 1 means the first guess succeeded.
+    pub attempts: usize,
+    #[serde(skip)]
+    pub qp_iterations: usize,
+    #[serde(skip)]
+    pub qp_fallbacks: usize,
+    pub solve_ms: f64,
+    pub kkt: KktResiduals,
+    pub t: Vec<f64>,
+    /// Per grid point, the nx states.
+    pub x: Vec<Vec<f64>>,
+    /// Per grid point, the nu controls.
+    pub u: Vec<Vec<f64>>,
+    /// Multipliers of the final NLP's constraints, as [`Solution::multipliers`].
+    #[serde(skip)]
+    pub multipliers: Vec<f64>,
+}
+
+impl TaskSolution {
+    pub fn converged(&self) -> bool {
+        self.status == SolveStatus::Converged
     }
-    z[nlp.time_index()] = t0;
-    z
+}
+
+/// The straight-line initial guess: states linear from x0 to the target over the grid, the
+/// problem's nominal control, and its final-time guess scaled by `time_scale`.
+pub fn initial_guess(nlp: &HermiteSimpson, time_scale: f64) -> Vec<f64> {
+    guess_through(nlp, &[], time_scale)
+}
+
+/// [`initial_guess`] along the polygon x0 → each of `via` → target, its legs over equal
+/// shares of the grid.
+fn guess_through(nlp: &HermiteSimpson, via: &[Vec<f64>], time_scale: f64) -> Vec<f64> {
+    let problem = nlp.problem();
+    let t0 = problem.time_guess(&nlp.x0, &nlp.target, &nlp.final_time) * time_scale;
+    let corners: Vec<&[f64]> = std::iter::once(nlp.x0.as_slice())
+        .chain(via.iter().map(Vec::as_slice))
+        .chain([nlp.target.as_slice()])
+        .collect();
+    let legs = (corners.len() - 1) as f64;
+    let points = nlp.points();
+    let x: Vec<Vec<f64>> = (0..points)
+        .map(|j| {
+            let s = legs * j as f64 / (points - 1) as f64;
+            let leg = (s as usize).min(corners.len() - 2);
+            let (a, b, s) = (corners[leg], corners[leg + 1], s - leg as f64);
+            a.iter().zip(b).map(|(a, b)| a + s * (b - a)).collect()
+        })
+        .collect();
+    nlp.pack(&x, &vec![problem.nominal_control(); points], t0)
 }
 
 /// Where a rung of the retry ladder starts from.
@@ -233,8 +284,9 @@ pub fn initial_guess(nlp: &HermiteSimpson, time_scale: f64) -> Vec<f64> {
 enum Start {
     /// [`initial_guess`] with this final-time scale.
     StraightLine(f64),
-    /// TOC only: the QOC solution of the same problem, smooth and feasible.
-    QocSolution,
+    /// The optimum of the objective's [`ObjectiveSpec::warm_start_from`] (TOC: QOC's), smooth
+    /// and feasible.
+    WarmStart,
 }
 
 /// One rung of the retry ladder.
@@ -253,7 +305,7 @@ const LADDER: [Rung; 7] = [
         qp_backend: None,
     },
     Rung {
-        start: Start::QocSolution,
+        start: Start::WarmStart,
         convexification: Convexification::Mirror,
         qp_backend: None,
     },
@@ -285,99 +337,149 @@ const LADDER: [Rung; 7] = [
     },
 ];
 
-fn transcription(
-    objective_weights: CostWeights,
-    x0: &State,
-    target: &State,
-    settings: &OcpSettings,
-) -> HermiteSimpson {
-    HermiteSimpson::new(
-        settings.params,
-        settings.nodes,
-        *x0,
-        *target,
-        objective_weights,
-        settings.final_time,
-    )
-}
-
-/// TOC's stage 1: the regularised problem smoothed by `ε ∫ F² dt`.
-fn smoothed_stage(x0: &State, target: &State, settings: &OcpSettings) -> HermiteSimpson {
-    let weights = CostWeights {
-        thrust_sq: settings.toc_thrust_smoothing,
-        ..cost_weights(Objective::Toc, settings)
-    };
-    transcription(weights, x0, target, settings)
-}
-
-/// The cost weights of an objective's final stage.
+/// The cost weights of the quadcopter's objectives' final stages.
 pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights {
     match objective {
         Objective::Qoc => CostWeights {
             time: 0.0,
-            thrust_sq: 1.0,
-            pitch_rate_sq: 1.0,
+            control_sq: vec![1.0, 1.0],
+            control_reference: vec![0.0, 0.0],
         },
         Objective::Toc => CostWeights {
             time: 1.0,
-            thrust_sq: 0.0,
-            pitch_rate_sq: settings.toc_alpha,
+            control_sq: vec![0.0, settings.toc_alpha],
+            control_reference: vec![0.0, 0.0],
         },
     }
 }
 
-/// Solve one optimal control problem from `x0` to `target`.
-pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
+/// One task of a problem as the ladder solves it: the objective's NLP, its continuation's
+/// smoothed first stage, and the objective that can warm-start it.
+struct Ocp<'p> {
+    problem: &'p dyn Problem,
+    objective: &'p ObjectiveSpec,
+    nlp: HermiteSimpson<'p>,
+    smoothed: Option<HermiteSimpson<'p>>,
+    warm_start_from: Option<&'p ObjectiveSpec>,
+    nodes: usize,
+    settings: &'p OcpSettings,
+}
+
+impl<'p> Ocp<'p> {
+    fn new(
+        problem: &'p dyn Problem,
+        objective: &'p ObjectiveSpec,
+        x0: &[f64],
+        goal: &[f64],
+        nodes: usize,
+        settings: &'p OcpSettings,
+    ) -> Self {
+        let transcribe =
+            |cost| HermiteSimpson::new(problem, nodes, x0, goal, cost, objective.final_time);
+        let smoothed = objective.continuation.as_ref().map(|weights| {
+            transcribe(CostWeights {
+                control_sq: weights.clone(),
+                ..CostWeights::of(objective)
+            })
+        });
+        // A name that the problem does not have starts nothing (the spec tests forbid it).
+        let warm_start_from = objective
+            .warm_start_from
+            .and_then(|name| problem.spec().objective(name).ok());
+        Self {
+            problem,
+            objective,
+            nlp: transcribe(CostWeights::of(objective)),
+            smoothed,
+            warm_start_from,
+            nodes,
+            settings,
+        }
+    }
+
+    /// The SQP's settings of the final stage: a continuation's end game needs some δ every
+    /// iteration, and has its own.
+    fn final_sqp(&self) -> SqpSettings {
+        if self.smoothed.is_some() {
+            self.settings.toc_final
+        } else {
+            self.settings.sqp
+        }
+    }
+
+    /// The rungs this objective climbs, in order.
+    fn rungs(&self) -> Vec<&'static Rung> {
+        let own_backend = self.final_sqp().qp_backend;
+        let mut rungs: Vec<&Rung> = LADDER
+            .iter()
+            .filter(|r| self.warm_start_from.is_some() || !matches!(r.start, Start::WarmStart))
+            // A clarabel rung repeats the first one when every QP is clarabel's already.
+            .filter(|r| r.qp_backend.is_none_or(|b| b != own_backend))
+            .collect();
+        if self.warm_start_from.is_some() && self.settings.toc_start_from_qoc {
+            rungs.swap(0, 1);
+        }
+        rungs.truncate(if self.settings.retry_ladder {
+            rungs.len()
+        } else {
+            1
+        });
+        rungs
+    }
+}
+
+/// What the stages and rungs of one solve spent, summed.
+#[derive(Debug, Default)]
+struct Effort {
+    iterations: usize,
+    qp_iterations: usize,
+    qp_fallbacks: usize,
+    attempts: usize,
+}
+
+impl Effort {
+    fn add(&mut self, result: &SqpResult) {
+        self.iterations += result.iterations;
+        self.qp_iterations += result.qp_iterations;
+        self.qp_fallbacks += result.qp_fallbacks;
+    }
+}
+
+/// Solve one task of a problem: from `x0` to `goal` for `objective` on `nodes` nodes.
+pub fn solve_task(
+    problem: &dyn Problem,
+    objective: &ObjectiveSpec,
+    x0: &[f64],
+    goal: &[f64],
+    nodes: usize,
+    settings: &OcpSettings,
+) -> TaskSolution {
     let start = Instant::now();
-    let nlp = transcription(cost_weights(objective, settings), x0, target, settings);
-    if let Some(result) = outside_the_bounds(&nlp) {
-        return to_solution(objective, &nlp, &result);
-    }
-    let own_backend = match objective {
-        Objective::Qoc => settings.sqp.qp_backend,
-        Objective::Toc => settings.toc_final.qp_backend,
-    };
-    // QOC has no QOC solution to start from; TOC may start from it first.
-    let mut rungs: Vec<&Rung> = LADDER
-        .iter()
-        .filter(|r| objective == Objective::Toc || !matches!(r.start, Start::QocSolution))
-        // A clarabel rung repeats the first one when every QP is clarabel's already.
-        .filter(|r| r.qp_backend.is_none_or(|b| b != own_backend))
-        .collect();
-    if objective == Objective::Toc && settings.toc_start_from_qoc {
-        rungs.swap(0, 1);
-    }
-    rungs.truncate(if settings.retry_ladder {
-        rungs.len()
-    } else {
-        1
-    });
-    let mut iterations = 0;
-    let mut qp_iterations = 0;
-    let mut qp_fallbacks = 0;
-    let mut last: Option<SqpResult> = None;
-    let mut attempts = 0;
-    if let Some(ip) = &settings.interior_point {
-        let guess = initial_guess(&nlp, 1.0);
-        let result = match objective {
-            Objective::Qoc => interior_point::solve(&nlp, &guess, ip),
-            Objective::Toc => {
-                let stage1 = smoothed_stage(x0, target, settings);
-                let first = interior_point::solve(&stage1, &guess, ip);
-                tracing::debug!(status = ?first.status, iterations = first.iterations, "interior point, toc stage 1");
-                iterations += first.iterations;
-                qp_iterations += first.qp_iterations;
-                if first.status == SqpStatus::Converged {
-                    interior_point::solve(&nlp, &first.z, &settings.toc_final_interior_point)
-                } else {
-                    first
-                }
-            }
+    let ocp = Ocp::new(problem, objective, x0, goal, nodes, settings);
+    if let Some(result) = outside_the_bounds(&ocp.nlp) {
+        let effort = Effort {
+            attempts: 1,
+            ..Effort::default()
         };
-        attempts += 1;
-        iterations += result.iterations;
-        qp_iterations += result.qp_iterations;
-        tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point");
+        return to_task_solution(&ocp, &result, effort, start);
+    }
+    let mut effort = Effort::default();
+    let mut rungs = ocp.rungs();
+    let mut last = None;
+    if let Some(ip) = &settings.interior_point {
+        let mut paths = problem.guess_paths(x0, goal).into_iter();
+        let first = paths.next().unwrap_or_default();
+        let mut result =
+            interior_point_first(&ocp, &guess_through(&ocp.nlp, &first, 1.0), ip, &mut effort);
+        if settings.retry_ladder {
+            for via in paths {
+                if result.status == SqpStatus::Converged {
+                    break;
+                }
+                let guess = guess_through(&ocp.nlp, &via, 1.0);
+                result = interior_point_first(&ocp, &guess, ip, &mut effort);
+            }
+        }
         if result.status == SqpStatus::Converged || !settings.retry_ladder {
             rungs.clear();
         }
@@ -385,78 +487,12 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
     }
     let last_rung = rungs.len().saturating_sub(1);
     for (i, &rung) in rungs.iter().enumerate() {
-        let mut sqp_settings = match objective {
-            Objective::Qoc => settings.sqp,
-            Objective::Toc => settings.toc_final,
+        let Some(result) = climb(&ocp, rung, i < last_rung, &mut effort) else {
+            continue;
         };
-        sqp_settings.convexification = rung.convexification;
-        sqp_settings.qp_backend = rung.qp_backend.unwrap_or(sqp_settings.qp_backend);
-        let result = match (objective, rung.start) {
-            (Objective::Qoc, Start::QocSolution) => continue,
-            (Objective::Qoc, Start::StraightLine(scale)) => {
-                sqp::solve(&nlp, &initial_guess(&nlp, scale), &sqp_settings)
-            }
-            (Objective::Toc, Start::QocSolution) => {
-                let qoc_settings = OcpSettings {
-                    retry_ladder: false,
-                    ..*settings
-                };
-                let qoc = solve(Objective::Qoc, x0, target, &qoc_settings);
-                iterations += qoc.iterations;
-                qp_iterations += qoc.qp_iterations;
-                qp_fallbacks += qoc.qp_fallbacks;
-                if qoc.converged() {
-                    let qoc_nlp =
-                        transcription(cost_weights(Objective::Qoc, settings), x0, target, settings);
-                    let z = qoc_nlp.pack(&qoc.x, &qoc.u, qoc.final_time);
-                    sqp::solve(
-                        &nlp,
-                        &z,
-                        &SqpSettings {
-                            trust_radius_initial: 1.0,
-                            ..sqp_settings
-                        },
-                    )
-                } else if i < last_rung {
-                    continue;
-                } else {
-                    // No rung follows to answer instead: the straight line, without stage 1.
-                    sqp::solve(&nlp, &initial_guess(&nlp, 1.0), &sqp_settings)
-                }
-            }
-            (Objective::Toc, Start::StraightLine(scale)) => {
-                let guess = initial_guess(&nlp, scale);
-                let stage1 = smoothed_stage(x0, target, settings);
-                let mut stage1_settings = settings.toc_stage1;
-                stage1_settings.convexification = rung.convexification;
-                stage1_settings.qp_backend = rung.qp_backend.unwrap_or(stage1_settings.qp_backend);
-                let first = sqp::solve(&stage1, &guess, &stage1_settings);
-                iterations += first.iterations;
-                qp_iterations += first.qp_iterations;
-                qp_fallbacks += first.qp_fallbacks;
-                tracing::debug!(status = ?first.status, iterations = first.iterations, "toc stage 1");
-                // Stage 1's iterate helps whenever it is near feasible, and then needs no
-                // trust region; its multipliers only help when it converged.
-                let near =
-                    first.z.iter().all(|v| v.is_finite()) && first.residuals.feasibility < 1e-2;
-                let warm = SqpSettings {
-                    trust_radius_initial: 1.0,
-                    ..sqp_settings
-                };
-                if first.status == SqpStatus::Converged {
-                    sqp::solve_warm(&nlp, &first.z, Some(&first.lambda), &warm)
-                } else if near {
-                    sqp::solve(&nlp, &first.z, &warm)
-                } else {
-                    sqp::solve(&nlp, &guess, &sqp_settings)
-                }
-            }
-        };
-        attempts += 1;
-        iterations += result.iterations;
-        qp_iterations += result.qp_iterations;
-        qp_fallbacks += result.qp_fallbacks;
-        tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = attempts, "final stage");
+        effort.attempts += 1;
+        effort.add(&result);
+        tracing::debug!(status = ?result.status, iterations = result.iterations, attempt = effort.attempts, "final stage");
         let done = result.status == SqpStatus::Converged;
         last = Some(result);
         if done {
@@ -464,13 +500,128 @@ pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSet
         }
     }
     let result = last.expect("the ladder has at least one rung");
-    let mut solution = to_solution(objective, &nlp, &result);
-    solution.iterations = iterations;
-    solution.attempts = attempts;
-    solution.qp_iterations = qp_iterations;
-    solution.qp_fallbacks = qp_fallbacks;
-    solution.solve_ms = start.elapsed().as_secs_f64() * 1e3;
-    solution
+    to_task_solution(&ocp, &result, effort, start)
+}
+
+/// The interior point from `guess` (the first try: the straight line), through the
+/// continuation's smoothed stage where the objective has one.
+fn interior_point_first(
+    ocp: &Ocp,
+    guess: &[f64],
+    ip: &InteriorPointSettings,
+    effort: &mut Effort,
+) -> SqpResult {
+    let result = match &ocp.smoothed {
+        None => interior_point::solve(&ocp.nlp, guess, ip),
+        Some(stage1) => {
+            let first = interior_point::solve(stage1, guess, ip);
+            tracing::debug!(status = ?first.status, iterations = first.iterations, "interior point, stage 1");
+            effort.iterations += first.iterations;
+            effort.qp_iterations += first.qp_iterations;
+            if first.status == SqpStatus::Converged {
+                interior_point::solve(&ocp.nlp, &first.z, &ocp.settings.toc_final_interior_point)
+            } else {
+                first
+            }
+        }
+    };
+    effort.attempts += 1;
+    effort.iterations += result.iterations;
+    effort.qp_iterations += result.qp_iterations;
+    tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point");
+    result
+}
+
+/// One rung of the SQP's ladder; `None` where it has nothing to try and a later rung answers.
+fn climb(ocp: &Ocp, rung: &Rung, more_follow: bool, effort: &mut Effort) -> Option<SqpResult> {
+    let mut sqp_settings = ocp.final_sqp();
+    sqp_settings.convexification = rung.convexification;
+    sqp_settings.qp_backend = rung.qp_backend.unwrap_or(sqp_settings.qp_backend);
+    let nlp = &ocp.nlp;
+    let warm = SqpSettings {
+        trust_radius_initial: 1.0,
+        ..sqp_settings
+    };
+    match (rung.start, &ocp.smoothed) {
+        (Start::WarmStart, _) => {
+            let from = ocp.warm_start_from?;
+            let settings = OcpSettings {
+                retry_ladder: false,
+                ..*ocp.settings
+            };
+            let other = solve_task(
+                ocp.problem,
+                from,
+                &nlp.x0,
+                &nlp.target,
+                ocp.nodes,
+                &settings,
+            );
+            effort.iterations += other.iterations;
+            effort.qp_iterations += other.qp_iterations;
+            effort.qp_fallbacks += other.qp_fallbacks;
+            if other.converged() {
+                let z = nlp.pack(&other.x, &other.u, other.final_time);
+                Some(sqp::solve(nlp, &z, &warm))
+            } else if more_follow {
+                None
+            } else {
+                // No rung follows to answer instead: the straight line, without stage 1.
+                Some(sqp::solve(nlp, &initial_guess(nlp, 1.0), &sqp_settings))
+            }
+        }
+        (Start::StraightLine(scale), None) => {
+            Some(sqp::solve(nlp, &initial_guess(nlp, scale), &sqp_settings))
+        }
+        (Start::StraightLine(scale), Some(stage1)) => {
+            let guess = initial_guess(nlp, scale);
+            let mut stage1_settings = ocp.settings.toc_stage1;
+            stage1_settings.convexification = rung.convexification;
+            stage1_settings.qp_backend = rung.qp_backend.unwrap_or(stage1_settings.qp_backend);
+            let first = sqp::solve(stage1, &guess, &stage1_settings);
+            effort.add(&first);
+            tracing::debug!(status = ?first.status, iterations = first.iterations, "stage 1");
+            // Stage 1's iterate helps whenever it is near feasible, and then needs no
+            // trust region; its multipliers only help when it converged.
+            let near = first.z.iter().all(|v| v.is_finite()) && first.residuals.feasibility < 1e-2;
+            Some(if first.status == SqpStatus::Converged {
+                sqp::solve_warm(nlp, &first.z, Some(&first.lambda), &warm)
+            } else if near {
+                sqp::solve(nlp, &first.z, &warm)
+            } else {
+                sqp::solve(nlp, &guess, &sqp_settings)
+            })
+        }
+    }
+}
+
+/// Solve the quadcopter's optimal control problem from `x0` to `target`.
+pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
+    let quadcopter = Quadcopter::new(settings);
+    let spec = quadcopter
+        .spec()
+        .objective(&objective.to_string())
+        .expect("the quadcopter has both objectives");
+    let s = solve_task(&quadcopter, spec, x0, target, settings.nodes, settings);
+    let state = |x: &[f64]| -> State { x.try_into().expect("the quadcopter has 5 states") };
+    Solution {
+        objective,
+        x0: *x0,
+        target: *target,
+        status: s.status,
+        cost: s.cost,
+        final_time: s.final_time,
+        iterations: s.iterations,
+        attempts: s.attempts,
+        qp_iterations: s.qp_iterations,
+        qp_fallbacks: s.qp_fallbacks,
+        solve_ms: s.solve_ms,
+        kkt: s.kkt,
+        t: s.t,
+        x: s.x.iter().map(|x| state(x)).collect(),
+        u: s.u.iter().map(|u| [u[0], u[1]]).collect(),
+        multipliers: s.multipliers,
+    }
 }
 
 /// An infeasible result, without a solve, where x0 or the target lies outside the state's
@@ -481,9 +632,12 @@ fn outside_the_bounds(nlp: &HermiteSimpson) -> Option<SqpResult> {
     let n = nlp.num_variables();
     let (mut lower, mut upper) = (vec![0.0; n], vec![0.0; n]);
     nlp.bounds(&mut lower, &mut upper);
-    let last = NXU * (nlp.points() - 1);
-    let outside = |state: &State, offset: usize| {
-        (0..NX).any(|i| !(lower[offset + i]..=upper[offset + i]).contains(&state[i]))
+    let last = nlp.point_offset(nlp.points() - 1);
+    let outside = |state: &[f64], offset: usize| {
+        state
+            .iter()
+            .enumerate()
+            .any(|(i, v)| !(lower[offset + i]..=upper[offset + i]).contains(v))
     };
     if !(outside(&nlp.x0, 0) || outside(&nlp.target, last)) {
         return None;
@@ -502,14 +656,16 @@ fn outside_the_bounds(nlp: &HermiteSimpson) -> Option<SqpResult> {
     })
 }
 
-fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -> Solution {
+fn to_task_solution(ocp: &Ocp, result: &SqpResult, effort: Effort, start: Instant) -> TaskSolution {
+    let nlp = &ocp.nlp;
     let z = &result.z;
     let final_time = z[nlp.time_index()];
     let points = nlp.points();
-    Solution {
-        objective,
-        x0: nlp.x0,
-        target: nlp.target,
+    TaskSolution {
+        problem: ocp.problem.name(),
+        objective: ocp.objective.name,
+        x0: nlp.x0.clone(),
+        target: nlp.target.clone(),
         status: result.status,
         cost: if result.status == SqpStatus::Converged {
             result.objective
@@ -517,15 +673,15 @@ fn to_solution(objective: Objective, nlp: &HermiteSimpson, result: &SqpResult) -
             f64::NAN
         },
         final_time,
-        iterations: result.iterations,
-        attempts: 1,
-        qp_iterations: result.qp_iterations,
-        qp_fallbacks: result.qp_fallbacks,
-        solve_ms: result.solve_ms,
+        iterations: effort.iterations,
+        attempts: effort.attempts,
+        qp_iterations: effort.qp_iterations,
+        qp_fallbacks: effort.qp_fallbacks,
+        solve_ms: start.elapsed().as_secs_f64() * 1e3,
         kkt: result.residuals,
         t: nlp.grid(final_time),
-        x: (0..points).map(|j| nlp.state(z, j)).collect(),
-        u: (0..points).map(|j| nlp.control(z, j)).collect(),
+        x: (0..points).map(|j| nlp.state(z, j).to_vec()).collect(),
+        u: (0..points).map(|j| nlp.control(z, j).to_vec()).collect(),
         multipliers: result.lambda.clone(),
     }
 }

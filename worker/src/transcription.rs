@@ -1,8 +1,10 @@
-//! Hermite–Simpson direct collocation (separated form) of the quadcopter's optimal control problem.
+//! Hermite–Simpson direct collocation (separated form) of a [`Problem`]'s optimal control
+//! problem.
 //!
 //! K nodes give 2K−1 uniformly spaced grid points `j = 0..2K−2`: node k is point 2k and the
 //! midpoint of interval k is point 2k+1; the interval length is h = T/(K−1). The decision
-//! vector is `[x, vx, z, vz, θ, F, ω]` at every point, then the free final time T.
+//! vector is `[x, u]` (the problem's nx states and nu controls) at every point, then the free
+//! final time T.
 //!
 //! Every defect row block is linear in the point states plus h times the dynamics:
 //! `Σ_p (a_p x_p + b_p h f(x_p, u_p)) = 0` over the three points of an interval, with
@@ -15,15 +17,29 @@
 //! which makes the constraint Jacobian and the Lagrangian Hessian a few lines each.
 //! Running costs use the same Simpson quadrature.
 
-use crate::dynamics::{DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State};
+use crate::problem::{ObjectiveSpec, Problem};
 use crate::sqp::{HessianLayout, Nlp};
 
-/// `J = time·T + ∫ (thrust_sq·F² + pitch_rate_sq·ω²) dt`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// `J = time·T + ∫ Σᵢ control_sq[i] (uᵢ − control_reference[i])² dt`.
+#[derive(Debug, Clone, PartialEq)]
 pub struct CostWeights {
+    /// Weight of T, J's unit per s.
     pub time: f64,
-    pub thrust_sq: f64,
-    pub pitch_rate_sq: f64,
+    /// Weight of each control's square, J's unit per (control unit² · s).
+    pub control_sq: Vec<f64>,
+    /// The control values the squares are taken from, in the controls' units.
+    pub control_reference: Vec<f64>,
+}
+
+impl CostWeights {
+    /// The weights of one of a problem's objectives.
+    pub fn of(objective: &ObjectiveSpec) -> Self {
+        Self {
+            time: objective.time_weight,
+            control_sq: objective.control_weights.clone(),
+            control_reference: objective.control_reference.clone(),
+        }
+    }
 }
 
 /// Coefficients `(a, b)` of the three points of an interval in each defect block.
@@ -49,29 +65,58 @@ impl Default for FinalTimeBounds {
 }
 
 /// The NLP of one optimal control problem: from `x0` to `target` with `nodes` nodes.
-#[derive(Debug, Clone)]
-pub struct HermiteSimpson {
-    pub params: QuadcopterParams,
+#[derive(Clone)]
+pub struct HermiteSimpson<'p> {
+    problem: &'p dyn Problem,
     pub nodes: usize,
-    pub x0: State,
-    pub target: State,
+    pub x0: Vec<f64>,
+    pub target: Vec<f64>,
     pub cost: CostWeights,
     pub final_time: FinalTimeBounds,
     /// Simpson weight of each grid point, ∫L dt ≈ h Σ_j w_j L_j.
     weights: Vec<f64>,
+    nx: usize,
+    nu: usize,
+    /// Entries `(r, c)` of a defect block `a I + b h [∂f/∂x | ∂f/∂u]`, row-major: the
+    /// problem's Jacobian pattern with the identity on the states.
+    block_pattern: Vec<(usize, usize)>,
+    /// The problem's contracted-Hessian entries `(r, c)`, `r ≤ c`.
+    hessian_pattern: Vec<(usize, usize)>,
 }
 
-impl HermiteSimpson {
-    /// `nodes ≥ 2`.
+impl std::fmt::Debug for HermiteSimpson<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HermiteSimpson")
+            .field("problem", &self.problem.name())
+            .field("nodes", &self.nodes)
+            .field("x0", &self.x0)
+            .field("target", &self.target)
+            .field("cost", &self.cost)
+            .field("final_time", &self.final_time)
+            .finish()
+    }
+}
+
+impl<'p> HermiteSimpson<'p> {
+    /// `nodes ≥ 2`; `x0` and `target` hold the problem's nx states, `cost` its nu controls.
     pub fn new(
-        params: QuadcopterParams,
+        problem: &'p dyn Problem,
         nodes: usize,
-        x0: State,
-        target: State,
+        x0: &[f64],
+        target: &[f64],
         cost: CostWeights,
         final_time: FinalTimeBounds,
     ) -> Self {
         assert!(nodes >= 2, "Hermite-Simpson needs at least two nodes");
+        let (nx, nu) = (problem.nx(), problem.nu());
+        assert!(
+            x0.len() == nx && target.len() == nx,
+            "x0 and target need {nx} states"
+        );
+        assert!(
+            cost.control_sq.len() == nu && cost.control_reference.len() == nu,
+            "the cost needs {nu} control weights and references"
+        );
         let points = 2 * nodes - 1;
         let weights = (0..points)
             .map(|j| match j {
@@ -81,15 +126,32 @@ impl HermiteSimpson {
                 _ => 2.0 / 6.0,
             })
             .collect();
+        let mut block_pattern = problem.jacobian_pattern();
+        block_pattern.extend((0..nx).map(|r| (r, r)));
+        block_pattern.sort_unstable();
+        block_pattern.dedup();
         Self {
-            params,
+            problem,
             nodes,
-            x0,
-            target,
+            x0: x0.to_vec(),
+            target: target.to_vec(),
             cost,
             final_time,
             weights,
+            nx,
+            nu,
+            block_pattern,
+            hessian_pattern: problem.hessian_pattern(),
         }
+    }
+
+    pub fn problem(&self) -> &'p dyn Problem {
+        self.problem
+    }
+
+    /// States and controls per grid point.
+    fn nxu(&self) -> usize {
+        self.nx + self.nu
     }
 
     pub fn points(&self) -> usize {
@@ -98,7 +160,7 @@ impl HermiteSimpson {
 
     /// Index of T in the decision vector.
     pub fn time_index(&self) -> usize {
-        NXU * self.points()
+        self.nxu() * self.points()
     }
 
     pub fn intervals(&self) -> usize {
@@ -107,26 +169,39 @@ impl HermiteSimpson {
 
     /// Rows of the initial and then the terminal boundary conditions.
     pub fn boundary_rows(&self) -> (usize, usize) {
-        let first = 2 * NX * self.intervals();
-        (first, first + NX)
+        let first = 2 * self.nx * self.intervals();
+        (first, first + self.nx)
     }
 
-    pub fn state(&self, z: &[f64], point: usize) -> State {
-        let o = NXU * point;
-        [z[o], z[o + 1], z[o + 2], z[o + 3], z[o + 4]]
+    /// Where a grid point's states start in the decision vector.
+    pub fn point_offset(&self, point: usize) -> usize {
+        self.nxu() * point
     }
 
-    pub fn control(&self, z: &[f64], point: usize) -> [f64; 2] {
-        let o = NXU * point + NX;
-        [z[o], z[o + 1]]
+    /// The nx states at a grid point.
+    pub fn state<'z>(&self, z: &'z [f64], point: usize) -> &'z [f64] {
+        let o = self.nxu() * point;
+        &z[o..o + self.nx]
     }
 
-    /// The decision vector of a trajectory on this grid.
-    pub fn pack(&self, x: &[State], u: &[[f64; 2]], t_final: f64) -> Vec<f64> {
+    /// The nu controls at a grid point.
+    pub fn control<'z>(&self, z: &'z [f64], point: usize) -> &'z [f64] {
+        let o = self.nxu() * point + self.nx;
+        &z[o..o + self.nu]
+    }
+
+    /// The decision vector of a trajectory on this grid: per point its states and controls.
+    pub fn pack<X: AsRef<[f64]>, U: AsRef<[f64]>>(
+        &self,
+        x: &[X],
+        u: &[U],
+        t_final: f64,
+    ) -> Vec<f64> {
+        let (nx, nxu) = (self.nx, self.nxu());
         let mut z = vec![0.0; self.time_index() + 1];
         for (j, (x, u)) in x.iter().zip(u).enumerate() {
-            z[NXU * j..NXU * j + NX].copy_from_slice(x);
-            z[NXU * j + NX..NXU * (j + 1)].copy_from_slice(u);
+            z[nxu * j..nxu * j + nx].copy_from_slice(x.as_ref());
+            z[nxu * j + nx..nxu * (j + 1)].copy_from_slice(u.as_ref());
         }
         z[self.time_index()] = t_final;
         z
@@ -140,41 +215,57 @@ impl HermiteSimpson {
             .collect()
     }
 
-    /// Running cost integrand at a point and its gradient in (F, ω).
-    fn running_cost(&self, u: &[f64; 2]) -> (f64, [f64; 2]) {
-        let (a, b) = (self.cost.thrust_sq, self.cost.pitch_rate_sq);
-        (
-            a * u[0] * u[0] + b * u[1] * u[1],
-            [2.0 * a * u[0], 2.0 * b * u[1]],
-        )
+    /// Running cost integrand at a point, and its gradient in u into `grad` (nu values).
+    fn running_cost(&self, u: &[f64], grad: &mut [f64]) -> f64 {
+        let w = &self.cost;
+        let mut l = 0.0;
+        for i in 0..self.nu {
+            let d = u[i] - w.control_reference[i];
+            l += w.control_sq[i] * d * d;
+            grad[i] = 2.0 * w.control_sq[i] * d;
+        }
+        l
     }
 
     fn interval_points(k: usize) -> [usize; 3] {
         [2 * k, 2 * k + 1, 2 * k + 2]
     }
+
+    /// f at every grid point, nx values per point.
+    fn dynamics_at_points(&self, z: &[f64]) -> Vec<f64> {
+        let nx = self.nx;
+        let mut f = vec![0.0; nx * self.points()];
+        for (j, out) in f.chunks_exact_mut(nx).enumerate() {
+            self.problem
+                .dynamics(self.state(z, j), self.control(z, j), out);
+        }
+        f
+    }
+
+    /// `[∂f/∂x | ∂f/∂u]` at a grid point into `out` (nx × nxu, row-major).
+    fn jacobian_at(&self, z: &[f64], point: usize, out: &mut [f64]) {
+        self.problem
+            .jacobian(self.state(z, point), self.control(z, point), out);
+    }
 }
 
-impl Nlp for HermiteSimpson {
+impl Nlp for HermiteSimpson<'_> {
     fn num_variables(&self) -> usize {
         self.time_index() + 1
     }
 
     fn num_constraints(&self) -> usize {
-        2 * NX * self.intervals() + 2 * NX
+        2 * self.nx * self.intervals() + 2 * self.nx
     }
 
     fn bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
-        lower.fill(f64::NEG_INFINITY);
-        upper.fill(f64::INFINITY);
-        let p = &self.params;
+        let spec = self.problem.spec();
+        let nxu = self.nxu();
         for j in 0..self.points() {
-            let o = NXU * j;
-            lower[o + 4] = -p.theta_max;
-            upper[o + 4] = p.theta_max;
-            lower[o + 5] = 0.0;
-            upper[o + 5] = p.thrust_max;
-            lower[o + 6] = -p.omega_max;
-            upper[o + 6] = p.omega_max;
+            for (i, v) in spec.states.iter().chain(&spec.controls).enumerate() {
+                lower[nxu * j + i] = v.lower;
+                upper[nxu * j + i] = v.upper;
+            }
         }
         let t = self.time_index();
         lower[t] = self.final_time.min;
@@ -184,163 +275,185 @@ impl Nlp for HermiteSimpson {
     fn objective(&self, z: &[f64]) -> f64 {
         let t_final = z[self.time_index()];
         let h = t_final / self.intervals() as f64;
+        let mut grad = vec![0.0; self.nu];
         let running: f64 = (0..self.points())
-            .map(|j| self.weights[j] * self.running_cost(&self.control(z, j)).0)
+            .map(|j| self.weights[j] * self.running_cost(self.control(z, j), &mut grad))
             .sum();
         self.cost.time * t_final + h * running
     }
 
     fn gradient(&self, z: &[f64], grad: &mut [f64]) {
         grad.fill(0.0);
+        let (nx, nxu) = (self.nx, self.nxu());
         let ti = self.time_index();
         let intervals = self.intervals() as f64;
         let h = z[ti] / intervals;
+        let mut dl = vec![0.0; self.nu];
         let mut running = 0.0;
         for j in 0..self.points() {
-            let (l, dl) = self.running_cost(&self.control(z, j));
-            running += self.weights[j] * l;
-            grad[NXU * j + 5] = h * self.weights[j] * dl[0];
-            grad[NXU * j + 6] = h * self.weights[j] * dl[1];
+            running += self.weights[j] * self.running_cost(self.control(z, j), &mut dl);
+            for (i, d) in dl.iter().enumerate() {
+                grad[nxu * j + nx + i] = h * self.weights[j] * d;
+            }
         }
         grad[ti] = self.cost.time + running / intervals;
     }
 
     fn constraints(&self, z: &[f64], c: &mut [f64]) {
+        let (nx, nxu) = (self.nx, self.nxu());
         let h = z[self.time_index()] / self.intervals() as f64;
-        let f: Vec<State> = (0..self.points())
-            .map(|j| self.params.f(&self.state(z, j), &self.control(z, j)))
-            .collect();
+        let f = self.dynamics_at_points(z);
         for k in 0..self.intervals() {
             let pts = Self::interval_points(k);
             for (blk, coef) in DEFECT_BLOCKS.iter().enumerate() {
-                let base = 2 * NX * k + NX * blk;
-                for r in 0..NX {
+                let base = 2 * nx * k + nx * blk;
+                for r in 0..nx {
                     c[base + r] = pts
                         .iter()
                         .zip(coef)
-                        .map(|(&p, &(a, b))| a * z[NXU * p + r] + b * h * f[p][r])
+                        .map(|(&p, &(a, b))| a * z[nxu * p + r] + b * h * f[nx * p + r])
                         .sum();
                 }
             }
         }
         let (first, last) = self.boundary_rows();
         let end = self.points() - 1;
-        for r in 0..NX {
+        for r in 0..nx {
             c[first + r] = z[r] - self.x0[r];
-            c[last + r] = z[NXU * end + r] - self.target[r];
+            c[last + r] = z[nxu * end + r] - self.target[r];
         }
     }
 
     fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+        let (nx, nxu) = (self.nx, self.nxu());
         let ti = self.time_index();
         let mut pattern = Vec::new();
         for k in 0..self.intervals() {
             for blk in 0..2 {
-                let base = 2 * NX * k + NX * blk;
+                let base = 2 * nx * k + nx * blk;
                 for p in Self::interval_points(k) {
                     pattern.extend(
-                        DEFECT_BLOCK_PATTERN
+                        self.block_pattern
                             .iter()
-                            .map(|&(r, c)| (base + r, NXU * p + c)),
+                            .map(|&(r, c)| (base + r, nxu * p + c)),
                     );
                 }
-                pattern.extend((0..NX).map(|r| (base + r, ti)));
+                pattern.extend((0..nx).map(|r| (base + r, ti)));
             }
         }
         let (first, last) = self.boundary_rows();
         let end = self.points() - 1;
-        pattern.extend((0..NX).map(|r| (first + r, r)));
-        pattern.extend((0..NX).map(|r| (last + r, NXU * end + r)));
+        pattern.extend((0..nx).map(|r| (first + r, r)));
+        pattern.extend((0..nx).map(|r| (last + r, nxu * end + r)));
         pattern
     }
 
     fn jacobian_values(&self, z: &[f64], values: &mut [f64]) {
+        let (nx, nxu) = (self.nx, self.nxu());
         let intervals = self.intervals() as f64;
         let h = z[self.time_index()] / intervals;
+        let f = self.dynamics_at_points(z);
+        let mut jac = vec![0.0; 3 * nx * nxu];
         let mut v = 0;
-        let mut fs = [[0.0; NX]; 3];
         for k in 0..self.intervals() {
             let pts = Self::interval_points(k);
-            let jac = pts.map(|p| self.params.jacobian(&self.state(z, p), &self.control(z, p)));
             for (i, &p) in pts.iter().enumerate() {
-                fs[i] = self.params.f(&self.state(z, p), &self.control(z, p));
+                self.jacobian_at(z, p, &mut jac[i * nx * nxu..(i + 1) * nx * nxu]);
             }
             for coef in &DEFECT_BLOCKS {
                 for (i, &(a, b)) in coef.iter().enumerate() {
-                    for &(r, c) in &DEFECT_BLOCK_PATTERN {
+                    let jac = &jac[i * nx * nxu..(i + 1) * nx * nxu];
+                    for &(r, c) in &self.block_pattern {
                         let identity = if r == c { a } else { 0.0 };
-                        values[v] = identity + b * h * jac[i][r][c];
+                        values[v] = identity + b * h * jac[r * nxu + c];
                         v += 1;
                     }
                 }
-                for r in 0..NX {
+                for r in 0..nx {
                     values[v] = coef
                         .iter()
-                        .zip(&fs)
-                        .map(|(&(_, b), f)| b * f[r])
+                        .zip(&pts)
+                        .map(|(&(_, b), &p)| b * f[nx * p + r])
                         .sum::<f64>()
                         / intervals;
                     v += 1;
                 }
             }
         }
-        values[v..v + 2 * NX].fill(1.0);
+        values[v..v + 2 * nx].fill(1.0);
     }
 
     fn hessian_layout(&self) -> HessianLayout {
+        let (nx, nxu) = (self.nx, self.nxu());
         let ti = self.time_index();
-        // Per point [x, vx, z, vz, θ, F, ω, T]: the dynamics fill θθ and θF, the running
-        // costs FF and ωω, and T couples with everything (hessian_values fills no more).
-        const T: usize = NXU;
-        let mut local = vec![(4, 4), (4, 5), (5, 5), (6, 6)];
-        local.extend((0..=T).map(|c| (c, T)));
+        // Per point [x, u, T]: the dynamics fill the problem's Hessian pattern, the running
+        // costs the controls' diagonal, and T couples with everything (hessian_values fills
+        // no more).
+        let t = nxu;
+        let mut local = self.hessian_pattern.clone();
+        local.extend((nx..nxu).map(|c| (c, c)));
+        local.sort_unstable();
+        local.dedup();
+        local.extend((0..=t).map(|c| (c, t)));
         HessianLayout {
             blocks: (0..self.points())
-                .map(|j| (NXU * j..NXU * (j + 1)).chain([ti]).collect())
+                .map(|j| (nxu * j..nxu * (j + 1)).chain([ti]).collect())
                 .collect(),
             nonzeros: Some(vec![local; self.points()]),
         }
     }
 
     fn hessian_values(&self, z: &[f64], sigma: f64, lambda: &[f64], blocks: &mut [Vec<f64>]) {
-        const K: usize = NXU + 1;
-        const T: usize = NXU;
+        let (nx, nu, nxu) = (self.nx, self.nu, self.nxu());
+        let k_ = nxu + 1;
+        let t = nxu;
         let intervals = self.intervals() as f64;
         let h = z[self.time_index()] / intervals;
         // ψ_p = Σ b_p λ_block over the defect blocks that contain point p.
-        let mut psi = vec![[0.0; NX]; self.points()];
+        let mut psi = vec![0.0; nx * self.points()];
         for k in 0..self.intervals() {
             for (blk, coef) in DEFECT_BLOCKS.iter().enumerate() {
-                let base = 2 * NX * k + NX * blk;
+                let base = 2 * nx * k + nx * blk;
                 for (&p, &(_, b)) in Self::interval_points(k).iter().zip(coef) {
-                    for r in 0..NX {
-                        psi[p][r] += b * lambda[base + r];
+                    for r in 0..nx {
+                        psi[nx * p + r] += b * lambda[base + r];
                     }
                 }
             }
         }
+        let mut hf = vec![0.0; nxu * nxu];
+        let mut jac = vec![0.0; nx * nxu];
+        let mut cross = vec![0.0; nxu];
+        let mut dl = vec![0.0; nu];
         for (j, block) in blocks.iter_mut().enumerate() {
             block.fill(0.0);
             let (x, u) = (self.state(z, j), self.control(z, j));
+            let psi = &psi[nx * j..nx * (j + 1)];
             // Dynamics: h ∇²(ψᵀf) and the cross term with T, ψᵀ∇f / (K−1).
-            let hf = self.params.contracted_hessian(&x, &u, &psi[j]);
-            block[4 * K + 4] = h * hf.theta_theta;
-            block[4 * K + 5] = h * hf.theta_thrust;
-            block[5 * K + 4] = h * hf.theta_thrust;
-            let jac = self.params.jacobian(&x, &u);
-            for col in 0..NXU {
-                let cross: f64 = (0..NX).map(|r| psi[j][r] * jac[r][col]).sum::<f64>() / intervals;
-                block[col * K + T] = cross;
-                block[T * K + col] = cross;
+            self.problem.contracted_hessian(x, u, psi, &mut hf);
+            for &(r, c) in &self.hessian_pattern {
+                block[r * k_ + c] = h * hf[r * nxu + c];
+                block[c * k_ + r] = h * hf[r * nxu + c];
+            }
+            // Over the Jacobian's pattern only, row by row within each column as a dense sum
+            // would add them: its other entries are exact zeros.
+            self.problem.jacobian(x, u, &mut jac);
+            cross.fill(0.0);
+            for &(r, c) in &self.block_pattern {
+                cross[c] += psi[r] * jac[r * nxu + c];
+            }
+            for (col, sum) in cross.iter().enumerate() {
+                block[col * k_ + t] = sum / intervals;
+                block[t * k_ + col] = sum / intervals;
             }
             // Running cost σ h w_j L(u_j).
             let w = sigma * self.weights[j];
-            let (_, dl) = self.running_cost(&u);
-            block[5 * K + 5] += w * h * 2.0 * self.cost.thrust_sq;
-            block[6 * K + 6] += w * h * 2.0 * self.cost.pitch_rate_sq;
+            self.running_cost(u, &mut dl);
             for (i, d) in dl.iter().enumerate() {
-                block[(5 + i) * K + T] += w * d / intervals;
-                block[T * K + 5 + i] += w * d / intervals;
+                let c = nx + i;
+                block[c * k_ + c] += w * h * 2.0 * self.cost.control_sq[i];
+                block[c * k_ + t] += w * d / intervals;
+                block[t * k_ + c] += w * d / intervals;
             }
         }
     }
@@ -350,17 +463,18 @@ impl Nlp for HermiteSimpson {
 pub(crate) mod tests {
     use super::*;
 
-    /// A small transcription (K = 5) with every cost term and a target off the origin.
-    pub(crate) fn problem() -> HermiteSimpson {
+    /// A small transcription (K = 5) of the quadcopter with every cost term and a target off
+    /// the origin.
+    pub(crate) fn problem() -> HermiteSimpson<'static> {
         HermiteSimpson::new(
-            QuadcopterParams::default(),
+            crate::problem::by_name("quadcopter").unwrap(),
             5,
-            [-5.0, 2.0, 0.0, 2.0, 0.1],
-            [0.5, 0.0, -0.3, 0.0, 0.0],
+            &[-5.0, 2.0, 0.0, 2.0, 0.1],
+            &[0.5, 0.0, -0.3, 0.0, 0.0],
             CostWeights {
                 time: 0.7,
-                thrust_sq: 1.0,
-                pitch_rate_sq: 0.3,
+                control_sq: vec![1.0, 0.3],
+                control_reference: vec![0.0, 0.0],
             },
             FinalTimeBounds::default(),
         )
@@ -386,6 +500,40 @@ pub(crate) mod tests {
             .map(|i| ((i as f64) * 1.37).cos())
             .collect();
         crate::sqp::assert_derivatives(&nlp, &point(&nlp), &lambda, 0.8);
+    }
+
+    /// Every registered problem's transcription, with a reference control and a time weight,
+    /// so that each term of the objective and every block of the Jacobian and Hessian is
+    /// checked against differences.
+    #[test]
+    fn every_problems_transcription_matches_central_differences() {
+        for p in crate::problem::registry() {
+            let spec = p.spec();
+            let task = &spec.sample_tasks(3, 1)[0];
+            let cost = CostWeights {
+                time: 0.4,
+                control_sq: (0..p.nu()).map(|i| 0.5 + 0.25 * i as f64).collect(),
+                control_reference: p.nominal_control(),
+            };
+            let nlp =
+                HermiteSimpson::new(p, 4, &task.x0, &task.goal, cost, FinalTimeBounds::default());
+            let z: Vec<f64> = (0..nlp.num_variables())
+                .map(|i| {
+                    if i == nlp.time_index() {
+                        1.3
+                    } else {
+                        ((i as f64) * 0.7311).sin() * 0.4 + 0.1
+                    }
+                })
+                .collect();
+            let lambda: Vec<f64> = (0..nlp.num_constraints())
+                .map(|i| ((i as f64) * 1.37).cos())
+                .collect();
+            let check = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                crate::sqp::assert_derivatives(&nlp, &z, &lambda, 0.8)
+            }));
+            assert!(check.is_ok(), "{}", p.name());
+        }
     }
 
     #[test]

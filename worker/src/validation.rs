@@ -16,6 +16,7 @@
 use crate::WorkerError;
 use crate::dynamics::{Control, NU, NX, NXU, State};
 use crate::ocp::{Objective, OcpSettings, cost_weights};
+use crate::problem::Quadcopter;
 use crate::sqp::Nlp;
 use crate::state_space::STATE_NAMES;
 use crate::transcription::HermiteSimpson;
@@ -83,11 +84,12 @@ pub fn check(problem: &Problem, claim: &Claim<'_>, tol: &Tolerances) -> Result<(
         nodes: problem.nodes,
         ..OcpSettings::default()
     };
+    let quadcopter = Quadcopter::new(&settings);
     let nlp = HermiteSimpson::new(
-        settings.params,
+        &quadcopter,
         settings.nodes,
-        problem.x0,
-        problem.target,
+        &problem.x0,
+        &problem.target,
         cost_weights(problem.objective, &settings),
         settings.final_time,
     );

@@ -11,6 +11,11 @@ use worker::transcription::HermiteSimpson;
 const PAPER_X0: State = [-5.0, 2.0, 0.0, 2.0, 0.0];
 const ORIGIN: State = [0.0; NX];
 
+/// The paper's quadcopter, as [`settings`] make it.
+fn quadcopter() -> &'static dyn worker::problem::Problem {
+    worker::problem::by_name("quadcopter").unwrap()
+}
+
 fn settings() -> OcpSettings {
     OcpSettings::default()
 }
@@ -38,13 +43,13 @@ fn solve_with_nodes(objective: Objective, x0: &State, nodes: usize) -> Solution 
     )
 }
 
-fn nlp_for(objective: Objective, x0: &State, target: &State) -> HermiteSimpson {
+fn nlp_for(objective: Objective, x0: &State, target: &State) -> HermiteSimpson<'static> {
     let s = settings();
     HermiteSimpson::new(
-        s.params,
+        quadcopter(),
         s.nodes,
-        *x0,
-        *target,
+        x0,
+        target,
         ocp::cost_weights(objective, &s),
         s.final_time,
     )
@@ -252,10 +257,10 @@ fn boundary_hamiltonians(objective: Objective, s: &Solution, nodes: usize) -> [f
         ..settings()
     };
     let nlp = HermiteSimpson::new(
-        c.params,
+        quadcopter(),
         nodes,
-        s.x0,
-        s.target,
+        &s.x0,
+        &s.target,
         ocp::cost_weights(objective, &c),
         c.final_time,
     );
@@ -264,9 +269,10 @@ fn boundary_hamiltonians(objective: Objective, s: &Solution, nodes: usize) -> [f
     let w = ocp::cost_weights(objective, &c);
     let end = nlp.points() - 1;
     [(0, first, -1.0), (end, last, 1.0)].map(|(point, row, sign)| {
-        let (x, u) = (nlp.state(&z, point), nlp.control(&z, point));
-        let f = params.f(&x, &u);
-        let l = w.time + w.thrust_sq * u[0] * u[0] + w.pitch_rate_sq * u[1] * u[1];
+        let x: State = nlp.state(&z, point).try_into().unwrap();
+        let u = nlp.control(&z, point);
+        let f = params.f(&x, &[u[0], u[1]]);
+        let l = w.time + w.control_sq[0] * u[0] * u[0] + w.control_sq[1] * u[1] * u[1];
         let costate_term: f64 = (0..NX).map(|i| sign * s.multipliers[row + i] * f[i]).sum();
         (l + costate_term) / l
     })

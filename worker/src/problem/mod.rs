@@ -9,7 +9,8 @@
 //! [`Variable`]).
 //!
 //! The problems, by name ([`by_name`], [`registry`]):
-//! * `quadcopter` (default): the paper's, an adapter over [`crate::dynamics`] and [`crate::ocp`];
+//! * `quadcopter` (default): the paper's, an adapter over [`crate::dynamics`] and [`crate::ocp`]'s
+//!   settings;
 //! * `cartpole`, `planar-quadrotor`, `quadrotor3d`: GCImOpt's benchmark systems with
 //!   safe-control-gym's parameters (docs/gcimopt-sources.md has every value with its source).
 //!
@@ -17,8 +18,9 @@
 //! in `REGISTRY`. The shared tests below (derivatives against finite differences, boxes inside
 //! the bounds, dimensions, sampling) then cover it without another line.
 //!
-//! Not yet wired in: the transcription, the fleet and the evaluation still use
-//! [`crate::dynamics`] directly (the next slice of issue 25).
+//! The transcription ([`crate::transcription::HermiteSimpson`]) and the solver
+//! ([`crate::ocp::solve_task`]) take any problem; the fleet and the evaluation still use the
+//! quadcopter's [`crate::dynamics`] directly (the next slice of issue 25).
 
 mod cartpole;
 mod cf2x;
@@ -26,6 +28,8 @@ mod dual;
 mod planar_quadrotor;
 mod quadcopter;
 mod quadrotor3d;
+
+pub use quadcopter::Quadcopter;
 
 use crate::error::WorkerError;
 use crate::state_space::unit_uniform;
@@ -52,6 +56,47 @@ pub trait Problem: Send + Sync {
     /// `out = ∇²_{(x,u)} (ψᵀ f(x, u))`, dense, symmetric and row-major: (nx + nu)², for the
     /// defect multipliers ψ (nx values) of the collocation's Lagrangian Hessian.
     fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]);
+
+    /// The entries `(row, column)` of `[∂f/∂x | ∂f/∂u]` that may be nonzero; the others must
+    /// stay exactly zero (the shared test checks it). The collocation's Jacobian and the QP
+    /// backends' matrices keep only these. Default: dense.
+    fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+        let n = self.nx() + self.nu();
+        (0..self.nx())
+            .flat_map(|r| (0..n).map(move |c| (r, c)))
+            .collect()
+    }
+
+    /// The entries `(r, c)`, `r ≤ c`, of the contracted Hessian that may be nonzero for some
+    /// ψ; the others must stay exactly zero. Default: the dense upper triangle.
+    fn hessian_pattern(&self) -> Vec<(usize, usize)> {
+        let n = self.nx() + self.nu();
+        (0..n).flat_map(|r| (r..n).map(move |c| (r, c))).collect()
+    }
+
+    /// The control of the straight-line initial guess, in the controls' units. Default:
+    /// GCImOpt's u = 0, moved into the control box.
+    fn nominal_control(&self) -> Vec<f64> {
+        self.spec()
+            .controls
+            .iter()
+            .map(|c| 0.0f64.clamp(c.lower, c.upper))
+            .collect()
+    }
+
+    /// The final time of the straight-line initial guess from `x0` to `goal`, s. Default:
+    /// GCImOpt's, the middle of the objective's final-time bounds.
+    fn time_guess(&self, _x0: &[f64], _goal: &[f64], final_time: &FinalTimeBounds) -> f64 {
+        0.5 * (final_time.min + final_time.max)
+    }
+
+    /// The initial guesses the interior point tries from `x0` to `goal`, in order, each as
+    /// the states its path passes through on the way (none: the straight line). The first is
+    /// the first try; the others follow a failure, before the SQP's ladder. Default: the
+    /// straight line alone.
+    fn guess_paths(&self, _x0: &[f64], _goal: &[f64]) -> Vec<Vec<Vec<f64>>> {
+        vec![Vec::new()]
+    }
 
     fn name(&self) -> &'static str {
         self.spec().name
@@ -137,6 +182,13 @@ pub struct ObjectiveSpec {
     pub final_time: FinalTimeBounds,
     /// Default Hermite–Simpson nodes K (K − 1 intervals).
     pub nodes: usize,
+    /// A continuation: the control weights of a smoothed first stage, solved from the straight
+    /// line before this objective is solved from its optimum (the quadcopter's TOC, whose
+    /// bang-bang thrust a straight line starts badly). `None`: solved directly.
+    pub continuation: Option<Vec<f64>>,
+    /// Another objective of the problem whose optimum starts a second try at this one when the
+    /// first fails (the quadcopter's TOC from its QOC optimum).
+    pub warm_start_from: Option<&'static str>,
 }
 
 /// A closed box `lower ≤ x ≤ upper` over the states, in their units; `lower = upper` fixes a
@@ -498,6 +550,61 @@ mod tests {
         }
     }
 
+    /// Entries outside a problem's declared Jacobian and Hessian patterns are exactly zero at
+    /// 25 random points, and the patterns hold no duplicates (the collocation keeps only the
+    /// declared entries, so a missing one would be a wrong derivative).
+    #[test]
+    fn every_problems_derivatives_stay_inside_their_patterns() {
+        for p in registry() {
+            let (nx, n) = (p.nx(), p.nx() + p.nu());
+            let (jp, hp) = (p.jacobian_pattern(), p.hessian_pattern());
+            let mut in_j = vec![false; nx * n];
+            for &(r, c) in &jp {
+                assert!(
+                    r < nx && c < n && !in_j[r * n + c],
+                    "{} Jacobian ({r},{c})",
+                    p.name()
+                );
+                in_j[r * n + c] = true;
+            }
+            let mut in_h = vec![false; n * n];
+            for &(r, c) in &hp {
+                assert!(
+                    r <= c && c < n && !in_h[r * n + c],
+                    "{} Hessian ({r},{c})",
+                    p.name()
+                );
+                in_h[r * n + c] = true;
+                in_h[c * n + r] = true;
+            }
+            for (z, psi) in random_points(p, 17, 25) {
+                let (x, u) = z.split_at(nx);
+                let mut j = vec![f64::NAN; nx * n];
+                p.jacobian(x, u, &mut j);
+                let mut h = vec![f64::NAN; n * n];
+                p.contracted_hessian(x, u, &psi, &mut h);
+                for (i, v) in j.iter().enumerate() {
+                    assert!(
+                        in_j[i] || *v == 0.0,
+                        "{} Jacobian ({}, {}) = {v}",
+                        p.name(),
+                        i / n,
+                        i % n
+                    );
+                }
+                for (i, v) in h.iter().enumerate() {
+                    assert!(
+                        in_h[i] || *v == 0.0,
+                        "{} Hessian ({}, {}) = {v}",
+                        p.name(),
+                        i / n,
+                        i % n
+                    );
+                }
+            }
+        }
+    }
+
     /// The Hessian is symmetric and its dimensions are the spec's.
     #[test]
     fn every_problems_hessian_is_symmetric() {
@@ -529,6 +636,25 @@ mod tests {
                 assert_eq!(o.control_reference.len(), nu, "{} {}", s.name, o.name);
                 assert!(0.0 < o.final_time.min && o.final_time.min < o.final_time.max);
                 assert!(o.nodes >= 3, "{} {}", s.name, o.name);
+                if let Some(weights) = &o.continuation {
+                    assert_eq!(weights.len(), nu, "{} {}", s.name, o.name);
+                }
+                if let Some(from) = o.warm_start_from {
+                    assert!(
+                        from != o.name && s.objective(from).is_ok(),
+                        "{} {}",
+                        s.name,
+                        o.name
+                    );
+                }
+            }
+            assert_eq!(p.nominal_control().len(), nu, "{}", s.name);
+            for (i, (c, v)) in s.controls.iter().zip(p.nominal_control()).enumerate() {
+                assert!(
+                    c.lower <= v && v <= c.upper,
+                    "{} nominal control {i}",
+                    s.name
+                );
             }
             assert!(!s.arrival.groups.is_empty(), "{}", s.name);
             for g in &s.arrival.groups {

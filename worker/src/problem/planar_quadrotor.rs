@@ -65,6 +65,8 @@ impl PlanarQuadrotor {
                         max: 10.0,
                     },
                     nodes: 41,
+                    continuation: None,
+                    warm_start_from: None,
                 }],
                 // gen.uniform([-5,-5,-5,-5,-π,-1], [5,5,5,5,π,1]) (gc drone2d.py l.38-43).
                 initial: StateBox {
@@ -123,6 +125,34 @@ impl Dynamics<NX, N> for PlanarQuadrotor {
 impl Problem for PlanarQuadrotor {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
+    }
+
+    /// Hover: the weight shared by the two thrusts (GCImOpt's u = 0 lies outside their box).
+    fn nominal_control(&self) -> Vec<f64> {
+        vec![MASS * GRAVITY / 2.0; self.nu()]
+    }
+
+    /// Positions and pitch integrate their rates; the accelerations turn with θ and scale
+    /// with the thrusts.
+    fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+        vec![
+            (0, 1),
+            (1, THETA),
+            (1, T1),
+            (1, T2),
+            (2, 3),
+            (3, THETA),
+            (3, T1),
+            (3, T2),
+            (4, 5),
+            (5, T1),
+            (5, T2),
+        ]
+    }
+
+    /// θ with itself and with each thrust.
+    fn hessian_pattern(&self) -> Vec<(usize, usize)> {
+        vec![(THETA, THETA), (THETA, T1), (THETA, T2)]
     }
 
     fn dynamics(&self, x: &[f64], u: &[f64], out: &mut [f64]) {

@@ -6,11 +6,12 @@
 use super::{
     Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup, Variable,
 };
-use crate::dynamics::{Control, NU, NX, NXU, QuadcopterParams, State, idx};
+use crate::dynamics::{Control, DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State, idx};
 use crate::ocp::{Objective, OcpSettings, cost_weights};
 use crate::state_space::{STATE_NAMES, StateSpace};
+use crate::transcription::FinalTimeBounds;
 
-pub(super) struct Quadcopter {
+pub struct Quadcopter {
     params: QuadcopterParams,
     spec: ProblemSpec,
 }
@@ -19,7 +20,12 @@ impl Quadcopter {
     /// Table 2's vehicle, Table 3's box, the origin as the target, and [`OcpSettings`]'s
     /// defaults for the objectives (nodes, final-time bounds, α).
     pub(super) fn paper() -> Self {
-        let settings = OcpSettings::default();
+        Self::new(&OcpSettings::default())
+    }
+
+    /// The quadcopter as `settings` make it: their vehicle (`params`), nodes, final-time
+    /// bounds, TOC's α and its continuation's thrust smoothing ε.
+    pub fn new(settings: &OcpSettings) -> Self {
         let params = settings.params;
         let units = ["m", "m/s", "m", "m/s", "rad"];
         let states = (0..NX)
@@ -41,18 +47,22 @@ impl Quadcopter {
             Variable::new("pitch_rate", "rad/s", -params.omega_max, params.omega_max),
         ];
         let objective = |objective: Objective, formula| {
-            let w = cost_weights(objective, &settings);
+            let w = cost_weights(objective, settings);
+            let toc = objective == Objective::Toc;
             ObjectiveSpec {
                 name: match objective {
                     Objective::Qoc => "qoc",
                     Objective::Toc => "toc",
                 },
                 formula,
-                control_weights: vec![w.thrust_sq, w.pitch_rate_sq],
-                control_reference: vec![0.0; NU],
+                control_weights: w.control_sq.clone(),
+                control_reference: w.control_reference.clone(),
                 time_weight: w.time,
                 final_time: settings.final_time,
                 nodes: settings.nodes,
+                // TOC from the straight line: first `T + ε ∫F² + α ∫ω²` (module ocp's doc).
+                continuation: toc.then(|| vec![settings.toc_thrust_smoothing, w.control_sq[1]]),
+                warm_start_from: toc.then_some("qoc"),
             }
         };
         let space = StateSpace::paper();
@@ -66,9 +76,7 @@ impl Quadcopter {
                 controls,
                 objectives: vec![
                     objective(Objective::Qoc, "J = ∫ (F² + ω²) dt"),
-                    // TOC's continuation (a smoothed first stage) is how ocp solves it, not
-                    // part of the problem.
-                    objective(Objective::Toc, "J = T + 0.1 ∫ ω² dt"),
+                    objective(Objective::Toc, "J = T + α ∫ ω² dt (α = 0.1)"),
                 ],
                 initial: StateBox {
                     lower: space.lower.to_vec(),
@@ -113,6 +121,27 @@ impl Problem for Quadcopter {
         for (row, j) in out.chunks_exact_mut(NXU).zip(self.params.jacobian(&x, &u)) {
             row.copy_from_slice(&j);
         }
+    }
+
+    /// dynamics.rs's pattern (with the identity on the states, which the collocation adds).
+    fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+        DEFECT_BLOCK_PATTERN.to_vec()
+    }
+
+    /// θθ and θF: the thrust's direction turns with the pitch.
+    fn hessian_pattern(&self) -> Vec<(usize, usize)> {
+        vec![(idx::THETA, idx::THETA), (idx::THETA, idx::THRUST)]
+    }
+
+    /// Hover: F = m g, ω = 0.
+    fn nominal_control(&self) -> Vec<f64> {
+        vec![self.params.hover_thrust(), 0.0]
+    }
+
+    /// `1 + 0.15‖Δ(x, z)‖ + 0.1‖Δ(vx, vz)‖` seconds: longer the farther there is to go.
+    fn time_guess(&self, x0: &[f64], goal: &[f64], _: &FinalTimeBounds) -> f64 {
+        let distance = |a: usize, b: usize| (goal[a] - x0[a]).hypot(goal[b] - x0[b]);
+        1.0 + 0.15 * distance(idx::X, idx::Z) + 0.1 * distance(idx::VX, idx::VZ)
     }
 
     fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]) {
@@ -188,7 +217,7 @@ mod tests {
             let w = cost_weights(objective, &settings);
             assert_eq!(o.name, objective.to_string());
             assert_eq!(o.name.parse::<Objective>().unwrap(), objective);
-            assert_eq!(o.control_weights, [w.thrust_sq, w.pitch_rate_sq]);
+            assert_eq!(o.control_weights, w.control_sq);
             assert_eq!(o.control_reference, [0.0, 0.0]);
             assert_eq!(o.time_weight, w.time);
             assert_eq!(o.final_time, FinalTimeBounds::default());

@@ -89,6 +89,8 @@ impl Quadrotor3d {
                         max: 6.0,
                     },
                     nodes: 41,
+                    continuation: None,
+                    warm_start_from: None,
                 }],
                 initial: StateBox {
                     lower: (0..NX).map(|i| -at_rest(i)).collect(),
@@ -234,6 +236,46 @@ fn torque_rows() -> [[f64; 4]; 3] {
 impl Problem for Quadrotor3d {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
+    }
+
+    /// Hover: the weight shared by the four thrusts (GCImOpt's u = 0 lies outside their box).
+    fn nominal_control(&self) -> Vec<f64> {
+        vec![MASS * GRAVITY / 4.0; self.nu()]
+    }
+
+    /// Positions integrate velocities; the accelerations turn with (φ, θ, ψ) and scale with
+    /// the thrusts; the Euler rates are W(φ, θ) ω; ω̇ couples the rates and the torques.
+    fn jacobian_pattern(&self) -> Vec<(usize, usize)> {
+        let thrusts = F1..N;
+        let mut pattern = Vec::new();
+        for row in [1, 3, 5] {
+            pattern.push((row - 1, row));
+            pattern.extend([PHI, THETA, PSI].map(|c| (row, c)));
+            pattern.extend(thrusts.clone().map(|c| (row, c)));
+        }
+        pattern.extend([PHI, THETA, P, Q, R].map(|c| (6, c)));
+        pattern.extend([PHI, Q, R].map(|c| (7, c)));
+        pattern.extend([PHI, THETA, Q, R].map(|c| (8, c)));
+        for (row, rates) in [(9, [Q, R]), (10, [P, R]), (11, [P, Q])] {
+            pattern.extend(rates.map(|c| (row, c)));
+            pattern.extend(thrusts.clone().map(|c| (row, c)));
+        }
+        pattern
+    }
+
+    /// The attitude's trigonometry, among the angles and with the thrusts and the rates; the
+    /// gyroscopic products of the rates.
+    fn hessian_pattern(&self) -> Vec<(usize, usize)> {
+        let angles = [PHI, THETA, PSI];
+        let mut pattern = Vec::new();
+        for (i, &a) in angles.iter().enumerate() {
+            pattern.extend(angles[i..].iter().map(|&b| (a, b)));
+            pattern.extend((F1..N).map(|c| (a, c)));
+        }
+        pattern.extend([(PHI, Q), (PHI, R), (THETA, Q), (THETA, R)]);
+        pattern.extend([(P, Q), (P, R), (Q, R)]);
+        pattern.sort_unstable();
+        pattern
     }
 
     fn dynamics(&self, x: &[f64], u: &[f64], out: &mut [f64]) {

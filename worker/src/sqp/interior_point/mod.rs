@@ -692,11 +692,12 @@ mod tests {
         // takes no step.
         let x0 = StateSpace::paper().sample(0, 11)[10];
         let settings = OcpSettings::default();
+        let quadcopter = crate::problem::Quadcopter::new(&settings);
         let nlp = HermiteSimpson::new(
-            settings.params,
+            &quadcopter,
             settings.nodes,
-            x0,
-            [0.0; 5],
+            &x0,
+            &[0.0; 5],
             cost_weights(Objective::Qoc, &settings),
             settings.final_time,
         );

@@ -251,7 +251,7 @@ mod tests {
     /// The restoration problem about a generic point, and a point of it with every elastic
     /// variable positive; small ones, so that ρ Σ (p + n) leaves the objective's central
     /// differences their accuracy.
-    fn restoration(nlp: &HermiteSimpson) -> (Restoration<'_>, Vec<f64>) {
+    fn restoration<'a>(nlp: &'a HermiteSimpson) -> (Restoration<'a>, Vec<f64>) {
         let reference: Vec<f64> = (0..nlp.num_variables())
             .map(|i| ((i as f64) * 0.7311).sin() * 2.0 + 0.5)
             .collect();

@@ -161,7 +161,6 @@ impl Backends {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::QuadcopterParams;
     use crate::sqp::Nlp;
     use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
     use rand_chacha::ChaCha8Rng;
@@ -188,14 +187,14 @@ mod tests {
     fn random_subproblem(seed: u64) -> Random {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let nlp = HermiteSimpson::new(
-            QuadcopterParams::default(),
+            crate::problem::by_name("quadcopter").unwrap(),
             8,
-            [-5.0, 2.0, 0.0, 2.0, 0.1],
-            [0.0; 5],
+            &[-5.0, 2.0, 0.0, 2.0, 0.1],
+            &[0.0; 5],
             CostWeights {
                 time: 1.0,
-                thrust_sq: 0.5,
-                pitch_rate_sq: 0.1,
+                control_sq: vec![0.5, 0.1],
+                control_reference: vec![0.0, 0.0],
             },
             FinalTimeBounds::default(),
         );
