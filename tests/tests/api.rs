@@ -515,7 +515,8 @@ fn openapi_documents_every_route_and_each_answers() {
                 .replace("{cell}", "0")
                 .replace("{index}", "0")
                 .replace("{kind}", "points")
-                .replace("{file}", "model.safetensors");
+                .replace("{file}", "model.safetensors")
+                .replace("{name}", "cartpole");
             let (status, _, body) = call(&c, &method.to_uppercase(), &concrete, Some(""), &[]);
             assert_ne!(status, 405, "{method} {concrete}: {body}");
             assert!(
@@ -577,6 +578,49 @@ fn errors_share_one_json_shape_even_from_the_router() {
         assert!(body["error"].is_string(), "{method} {path}: {body}");
         assert_eq!(body["field"].as_str(), field, "{method} {path}: {body}");
     }
+}
+
+/// The registry the workers solve from, over REST: each problem's variables with units and
+/// bounds, objectives, boxes and goal, as `worker problems --json` prints them.
+#[test]
+fn problems_are_listed_with_their_variables_and_found_by_name() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &[]);
+    let (status, headers, all) = call(&c, "GET", "/api/v1/problems", None, &[]);
+    assert_eq!(status, 200, "{all}");
+    assert_eq!(header(&headers, "x-total-count"), Some("4"));
+    let names: Vec<&str> = all
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["quadcopter", "cartpole", "planar-quadrotor", "quadrotor3d"]
+    );
+    let cartpole = c.get("/api/v1/problems/cartpole");
+    assert_eq!(cartpole, all[1]);
+    assert_eq!(cartpole["controls"][0]["name"], "force");
+    assert_eq!(cartpole["controls"][0]["unit"], "N");
+    assert_eq!(cartpole["objectives"][0]["time_weight"], 0.95);
+    assert_eq!(cartpole["goal"]["kind"], "sampled");
+    let drone = c.get("/api/v1/problems/quadrotor3d");
+    assert_eq!(drone["states"].as_array().unwrap().len(), 12);
+    // The quadcopter's unbounded position: null, as JSON has no infinity.
+    assert!(all[0]["states"][0]["lower"].is_null(), "{}", all[0]);
+    let (status, body) = c.request("GET", "/api/v1/problems/pendulum", None, None);
+    assert_eq!(status, 404, "{body}");
+    let error = body["error"].as_str().unwrap();
+    assert!(
+        error.contains("pendulum") && error.contains("cartpole"),
+        "{error}"
+    );
+    let (status, _, page) = call(&c, "GET", "/api/v1/problems?limit=1&offset=2", None, &[]);
+    assert_eq!(
+        (status, page[0]["name"].as_str()),
+        (200, Some("planar-quadrotor"))
+    );
 }
 
 #[test]

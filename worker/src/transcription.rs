@@ -49,6 +49,7 @@ const DEFECT_BLOCKS: [[(f64, f64); 3]; 2] = [
 ];
 
 /// Bounds on the free final time, s.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FinalTimeBounds {
     pub min: f64,

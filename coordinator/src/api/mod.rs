@@ -16,6 +16,7 @@ mod dashboard;
 mod dataset_views;
 mod datasets;
 mod events;
+mod problems;
 mod sweeps;
 mod tables;
 mod workers;
@@ -73,6 +74,7 @@ fn documented() -> OpenApiRouter<AppState> {
         .nest("/workers", workers::router())
         .nest("/trainers", workers::trainers_router())
         .nest("/events", events::router())
+        .nest("/problems", problems::router())
         .routes(routes!(openapi_json));
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .nest("/api/v1", api)
@@ -501,6 +503,8 @@ mod tests {
             "GET /api/v1/datasets/{id}/timeline",
             "GET /api/v1/events",
             "GET /api/v1/openapi.json",
+            "GET /api/v1/problems",
+            "GET /api/v1/problems/{name}",
             "GET /api/v1/sweeps",
             "GET /api/v1/sweeps/{id}",
             "GET /api/v1/sweeps/{id}/cells",

@@ -115,6 +115,7 @@ pub trait Problem: Send + Sync {
 
 /// Everything about a problem that is data. Serialised as `worker problems --json` prints it
 /// (an infinite bound is `null`, as JSON has no infinity).
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ProblemSpec {
     /// The registry's name, e.g. `cartpole`.
@@ -136,6 +137,7 @@ pub struct ProblemSpec {
 }
 
 /// A state or a control.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Variable {
     pub name: &'static str,
@@ -166,6 +168,7 @@ impl Variable {
 /// `J = time_weight · T + ∫₀ᵀ Σᵢ control_weights[i] (uᵢ − control_reference[i])² dt` with the
 /// final time T free in `final_time`. A constant running cost c is the final-time term with
 /// weight c; no problem here has a terminal state cost, as the goal is reached exactly.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ObjectiveSpec {
     /// Short name, e.g. `qoc`.
@@ -193,6 +196,7 @@ pub struct ObjectiveSpec {
 
 /// A closed box `lower ≤ x ≤ upper` over the states, in their units; `lower = upper` fixes a
 /// component.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StateBox {
     pub lower: Vec<f64>,
@@ -209,6 +213,7 @@ impl StateBox {
 }
 
 /// Where the trajectories go.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Goal {
@@ -219,6 +224,7 @@ pub enum Goal {
 }
 
 /// How one component of a sampled goal is drawn.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum GoalRange {
@@ -277,6 +283,7 @@ impl Goal {
 
 /// When a flown state has arrived at its goal: every group's Euclidean distance from the goal,
 /// over the group's states, is within its tolerance (a group of one state is `|Δ| ≤ tol`).
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Arrival {
     pub groups: Vec<ToleranceGroup>,
@@ -286,6 +293,7 @@ pub struct Arrival {
 }
 
 /// States whose joint distance from the goal is bounded, e.g. the position's three axes.
+#[cfg_attr(feature = "utoipa", derive(utoipa::ToSchema))]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ToleranceGroup {
     /// Indices into the state.
