@@ -15,7 +15,8 @@ IPOPT at its best (MUMPS, exact Hessian, tol 1e-8, one thread) gets every start 
 may use, case by case, and counts the fastest converged one: the straight line with the
 worker's control (hover for the quadrotors) and with GCImOpt's u = 0 clipped into the box, at
 T = the middle of the final-time bounds (GCImOpt's guess) and at the worker's own guess where
-it differs (the cart-pole's 3 s), and for the cart-pole each also through the hanging pole. The worker's time is its solve_ms (every guess and rung it
+it differs (3 s for the cart-pole, 2 s and 1.5 s for the quadrotors), and for the cart-pole
+each also through the hanging pole. The worker's time is its solve_ms (every guess and rung it
 tried); IPOPT's is t_wall_total of the converged run it is credited with.
 """
 
@@ -88,7 +89,7 @@ def quadrotor3d(s, u):
 DYNAMICS = {"cartpole": cartpole, "planar-quadrotor": planar_quadrotor, "quadrotor3d": quadrotor3d}
 HOVER = {"planar-quadrotor": CF_MASS * CF_G / 2, "quadrotor3d": CF_MASS * CF_G / 4}
 # The worker's own final-time guesses where they are not the middle of the bounds (s).
-TIME_GUESS = {"cartpole": 3.0}
+TIME_GUESS = {"cartpole": 3.0, "planar-quadrotor": 2.0, "quadrotor3d": 1.5}
 
 
 def bound(v, default):

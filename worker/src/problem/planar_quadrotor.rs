@@ -127,6 +127,13 @@ impl Problem for PlanarQuadrotor {
         &self.spec
     }
 
+    /// 2.0 s, about the optimal T's median (2.04 s over 300 tasks; 10 % below 1.29 s, 10 % above
+    /// 2.72 s): from the middle of the bounds (GCImOpt's guess) the interior point's first step
+    /// radius holds T back, and it converged less often and slower (docs/TUNING.md, issue 25).
+    fn time_guess(&self, _x0: &[f64], _goal: &[f64], _: &FinalTimeBounds) -> f64 {
+        2.0
+    }
+
     /// Hover: the weight shared by the two thrusts (GCImOpt's u = 0 lies outside their box).
     fn nominal_control(&self) -> Vec<f64> {
         vec![MASS * GRAVITY / 2.0; self.nu()]

@@ -238,6 +238,13 @@ impl Problem for Quadrotor3d {
         &self.spec
     }
 
+    /// 1.5 s, about the optimal T's median (1.34 s over 100 tasks; 10 % below 0.98 s, 10 % above
+    /// 1.71 s): from the middle of the bounds (GCImOpt's guess) the interior point's first step
+    /// radius holds T back, and it converged less often and slower (docs/TUNING.md, issue 25).
+    fn time_guess(&self, _x0: &[f64], _goal: &[f64], _: &FinalTimeBounds) -> f64 {
+        1.5
+    }
+
     /// Hover: the weight shared by the four thrusts (GCImOpt's u = 0 lies outside their box).
     fn nominal_control(&self) -> Vec<f64> {
         vec![MASS * GRAVITY / 4.0; self.nu()]
