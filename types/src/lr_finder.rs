@@ -367,8 +367,9 @@ mod tests {
     }
 
     /// The stored range tests of docs/reproduce (losses as recorded) read off again: the
-    /// rates the full-scale runs trained from, and 1e-3 for TOC softplus, whose loss turns
-    /// ragged at 2e-3 and drops again at 2e-2 (trained from 1e-2, the network saturated).
+    /// rates the full-scale runs trained from, and 1e-3 for TOC softplus (at M = 10,000 and
+    /// 200,000), whose loss turns ragged at 2e-3 and drops again at 2e-2 (trained from 1e-2,
+    /// the network saturated).
     #[test]
     fn stored_range_tests_read_off_as_expected() {
         let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/reproduce");
@@ -387,6 +388,7 @@ mod tests {
             ("toc/lr-toc-100x3-relu.csv", 1e-3),
             ("toc/lr-toc-100x1-relu.csv", 1e-2),
             ("toc/lr-toc-100x2-relu.csv", 1e-2),
+            ("toc/lr-toc-100x3-softplus.csv", 1e-3),
             ("toc-10k/lr-toc-100x3-softplus.csv", 1e-3),
         ] {
             let text = std::fs::read_to_string(docs.join(file)).unwrap();
