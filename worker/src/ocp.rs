@@ -356,12 +356,10 @@ pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights
 /// One task of a problem as the ladder solves it: the objective's NLP, its continuation's
 /// smoothed first stage, and the objective that can warm-start it.
 struct Ocp<'p> {
-    problem: &'p dyn Problem,
     objective: &'p ObjectiveSpec,
     nlp: HermiteSimpson<'p>,
     smoothed: Option<HermiteSimpson<'p>>,
     warm_start_from: Option<&'p ObjectiveSpec>,
-    nodes: usize,
     settings: &'p OcpSettings,
 }
 
@@ -387,12 +385,10 @@ impl<'p> Ocp<'p> {
             .warm_start_from
             .and_then(|name| problem.spec().objective(name).ok());
         Self {
-            problem,
             objective,
             nlp: transcribe(CostWeights::of(objective)),
             smoothed,
             warm_start_from,
-            nodes,
             settings,
         }
     }
@@ -550,11 +546,11 @@ fn climb(ocp: &Ocp, rung: &Rung, more_follow: bool, effort: &mut Effort) -> Opti
                 ..*ocp.settings
             };
             let other = solve_task(
-                ocp.problem,
+                nlp.problem(),
                 from,
                 &nlp.x0,
                 &nlp.target,
-                ocp.nodes,
+                nlp.nodes,
                 &settings,
             );
             effort.iterations += other.iterations;
@@ -662,7 +658,7 @@ fn to_task_solution(ocp: &Ocp, result: &SqpResult, effort: Effort, start: Instan
     let final_time = z[nlp.time_index()];
     let points = nlp.points();
     TaskSolution {
-        problem: ocp.problem.name(),
+        problem: nlp.problem().name(),
         objective: ocp.objective.name,
         x0: nlp.x0.clone(),
         target: nlp.target.clone(),

@@ -216,16 +216,23 @@ impl<'p> HermiteSimpson<'p> {
             .collect()
     }
 
-    /// Running cost integrand at a point, and its gradient in u into `grad` (nu values).
-    fn running_cost(&self, u: &[f64], grad: &mut [f64]) -> f64 {
+    /// Running cost integrand at a point.
+    fn running_cost(&self, u: &[f64]) -> f64 {
         let w = &self.cost;
-        let mut l = 0.0;
-        for i in 0..self.nu {
-            let d = u[i] - w.control_reference[i];
-            l += w.control_sq[i] * d * d;
-            grad[i] = 2.0 * w.control_sq[i] * d;
+        (0..self.nu)
+            .map(|i| {
+                let d = u[i] - w.control_reference[i];
+                w.control_sq[i] * d * d
+            })
+            .fold(0.0, |l, term| l + term)
+    }
+
+    /// The running cost's gradient in u at a point into `grad` (nu values).
+    fn running_cost_gradient(&self, u: &[f64], grad: &mut [f64]) {
+        let w = &self.cost;
+        for (i, g) in grad.iter_mut().enumerate() {
+            *g = 2.0 * w.control_sq[i] * (u[i] - w.control_reference[i]);
         }
-        l
     }
 
     fn interval_points(k: usize) -> [usize; 3] {
@@ -276,9 +283,8 @@ impl Nlp for HermiteSimpson<'_> {
     fn objective(&self, z: &[f64]) -> f64 {
         let t_final = z[self.time_index()];
         let h = t_final / self.intervals() as f64;
-        let mut grad = vec![0.0; self.nu];
         let running: f64 = (0..self.points())
-            .map(|j| self.weights[j] * self.running_cost(self.control(z, j), &mut grad))
+            .map(|j| self.weights[j] * self.running_cost(self.control(z, j)))
             .sum();
         self.cost.time * t_final + h * running
     }
@@ -292,7 +298,9 @@ impl Nlp for HermiteSimpson<'_> {
         let mut dl = vec![0.0; self.nu];
         let mut running = 0.0;
         for j in 0..self.points() {
-            running += self.weights[j] * self.running_cost(self.control(z, j), &mut dl);
+            let u = self.control(z, j);
+            running += self.weights[j] * self.running_cost(u);
+            self.running_cost_gradient(u, &mut dl);
             for (i, d) in dl.iter().enumerate() {
                 grad[nxu * j + nx + i] = h * self.weights[j] * d;
             }
@@ -449,7 +457,7 @@ impl Nlp for HermiteSimpson<'_> {
             }
             // Running cost σ h w_j L(u_j).
             let w = sigma * self.weights[j];
-            self.running_cost(u, &mut dl);
+            self.running_cost_gradient(u, &mut dl);
             for (i, d) in dl.iter().enumerate() {
                 let c = nx + i;
                 block[c * k_ + c] += w * h * 2.0 * self.cost.control_sq[i];
