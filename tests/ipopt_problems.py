@@ -15,9 +15,10 @@ IPOPT at its best (MUMPS, exact Hessian, tol 1e-8, one thread) gets every start 
 may use, case by case, and counts the fastest converged one: the straight line with the
 worker's control (hover for the quadrotors) and with GCImOpt's u = 0 clipped into the box, at
 T = the middle of the final-time bounds (GCImOpt's guess) and at the worker's own guess where
-it differs (3 s for the cart-pole, 2 s and 1.5 s for the quadrotors), and for the cart-pole
-each also through the hanging pole. The worker's time is its solve_ms (every guess and rung it
-tried); IPOPT's is t_wall_total of the converged run it is credited with.
+it differs (3 s towards an upright pole, 2.2 s towards a hanging one, 2 s and 1.5 s for the
+quadrotors), and for the cart-pole each also through the hanging pole. The worker's time is
+its solve_ms (every guess and rung it tried); IPOPT's is t_wall_total of the converged run it
+is credited with.
 """
 
 import os
@@ -89,7 +90,12 @@ def quadrotor3d(s, u):
 DYNAMICS = {"cartpole": cartpole, "planar-quadrotor": planar_quadrotor, "quadrotor3d": quadrotor3d}
 HOVER = {"planar-quadrotor": CF_MASS * CF_G / 2, "quadrotor3d": CF_MASS * CF_G / 4}
 # The worker's own final-time guesses where they are not the middle of the bounds (s).
-TIME_GUESS = {"cartpole": 3.0, "planar-quadrotor": 2.0, "quadrotor3d": 1.5}
+# The worker's time guesses (`Problem::time_guess`), s: the cart-pole's by the goal's kind.
+TIME_GUESS = {
+    "cartpole": lambda goal: 3.0 if goal[2] == 0.0 else 2.2,
+    "planar-quadrotor": lambda goal: 2.0,
+    "quadrotor3d": lambda goal: 1.5,
+}
 
 
 def bound(v, default):
@@ -155,7 +161,7 @@ class Transcription:
         zero = np.clip(np.zeros(self.nu), lows, highs)
         controls = [zero] + ([np.full(self.nu, HOVER[name])] if name in HOVER else [])
         paths = [()] + ([[[0.5 * (x0[0] + goal[0]), 0.0, math.pi, 0.0]]] if name == "cartpole" else [])
-        times = [None] + ([TIME_GUESS[name]] if name in TIME_GUESS else [])
+        times = [None] + ([TIME_GUESS[name](goal)] if name in TIME_GUESS else [])
         return [self.guess(x0, goal, u, via, t0) for u in controls for via in paths for t0 in times]
 
     def solve(self, x0, goal):

@@ -462,7 +462,7 @@ pub fn solve_task(
     let mut effort = Effort::default();
     let mut rungs = ocp.rungs();
     let mut last = None;
-    if let Some(ip) = &settings.interior_point {
+    if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {
         let mut paths = problem.guess_paths(x0, goal).into_iter();
         let first = paths.next().unwrap_or_default();
         let mut result =

@@ -201,39 +201,32 @@ impl Cartpole {
     }
 }
 
+/// Whether the pole angle θ (rad) is upright: a multiple of 2π, as θ is never wrapped.
+fn upright(theta: f64) -> bool {
+    (theta / TAU).round() * TAU == theta
+}
+
 impl Problem for Cartpole {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
     }
 
-    /// 3 s, about the optimal T's median (2.7 s over 1,000 tasks; 10 % below 1.6 s, 10 % above
-    /// 4.3 s). From the middle of the bounds (10.25 s, GCImOpt's guess) the interior point's
-    /// first step radius holds T back, and 30 of 100 tasks ended in a local optimum worse than
-    /// IPOPT's; from 3 s none did (docs/TUNING.md, issue 25).
-    fn time_guess(&self, _x0: &[f64], _goal: &[f64], _: &FinalTimeBounds) -> f64 {
-        3.0
+    /// About the optimal T's median for the goal's kind: 3 s towards an upright goal (2.8 s over
+    /// 501 of 1,000 tasks), 2.2 s towards a hanging one (2.25 s over the other 499). From the
+    /// middle of the bounds (10.25 s, GCImOpt's guess) the interior point's first step radius
+    /// holds T back, and 30 of 100 tasks ended in a local optimum worse than IPOPT's; from 3 s
+    /// none did (docs/TUNING.md, issue 25).
+    fn time_guess(&self, _x0: &[f64], goal: &[f64], _: &FinalTimeBounds) -> f64 {
+        if upright(goal[2]) { 3.0 } else { 2.2 }
     }
 
-    /// The straight line, and a path through the pole hanging at rest halfway between the
-    /// start's and the goal's cart positions. The straight line goes first only towards an
-    /// upright goal that it reaches by pushing: from within `atan(F_max / ((M + m) g))`
-    /// (0.75 rad) of upright, or across the bottom anyway. A pole tilted further cannot be
-    /// pushed up with 10 N and must swing down and back, and towards a hanging goal the
-    /// hanging path is the better start too (docs/TUNING.md, issue 25).
+    /// A path through the pole hanging at rest halfway between the start's and the goal's cart
+    /// positions, then the straight line. From the hanging path the interior point converges
+    /// on 960 of 1,000 tasks, from the straight line on 781 (IPOPT from the hanging path: 972);
+    /// the straight line is the better start only where the hanging one fails (docs/TUNING.md,
+    /// issue 25).
     fn guess_paths(&self, x0: &[f64], goal: &[f64]) -> Vec<Vec<Vec<f64>>> {
-        let hanging = vec![vec![0.5 * (x0[0] + goal[0]), 0.0, PI, 0.0]];
-        let force = self.spec.controls[0].upper;
-        let push_limit = (force / ((self.cart_mass + self.pole_mass) * self.gravity)).atan();
-        // Upright goals sit at multiples of 2π; the straight line stays on one side of the
-        // bottom (π modulo 2π) when it does not cross it.
-        let upright = (goal[2] / TAU).round() * TAU == goal[2];
-        let crosses_bottom = ((x0[2] - PI) / TAU).floor() != ((goal[2] - PI) / TAU).floor();
-        let tilted = (x0[2] - goal[2]).abs() > push_limit;
-        if upright && (!tilted || crosses_bottom) {
-            vec![Vec::new(), hanging]
-        } else {
-            vec![hanging, Vec::new()]
-        }
+        vec![vec![vec![0.5 * (x0[0] + goal[0]), 0.0, PI, 0.0]], Vec::new()]
     }
 
     /// x and θ integrate their rates; both accelerations depend on (θ, θ̇, U) only.

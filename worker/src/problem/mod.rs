@@ -32,6 +32,7 @@ mod quadrotor3d;
 pub use quadcopter::Quadcopter;
 
 use crate::error::WorkerError;
+use crate::sqp::interior_point::InteriorPointSettings;
 use crate::state_space::unit_uniform;
 use crate::transcription::FinalTimeBounds;
 use rand_chacha::ChaCha8Rng;
@@ -96,6 +97,13 @@ pub trait Problem: Send + Sync {
     /// straight line alone.
     fn guess_paths(&self, _x0: &[f64], _goal: &[f64]) -> Vec<Vec<Vec<f64>>> {
         vec![Vec::new()]
+    }
+
+    /// The interior point's settings for this problem's first try, from the caller's. Default:
+    /// as given. A problem overrides a setting where its own measurements show another works
+    /// better (the 3-D quadrotor drops the step radius).
+    fn interior_point(&self, settings: InteriorPointSettings) -> InteriorPointSettings {
+        settings
     }
 
     fn name(&self) -> &'static str {

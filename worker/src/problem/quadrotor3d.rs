@@ -22,6 +22,7 @@ use super::{
     Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup,
     Variable,
 };
+use crate::sqp::interior_point::InteriorPointSettings;
 use crate::transcription::FinalTimeBounds;
 use std::f64::consts::SQRT_2;
 
@@ -243,6 +244,17 @@ impl Problem for Quadrotor3d {
     /// radius holds T back, and it converged less often and slower (docs/TUNING.md, issue 25).
     fn time_guess(&self, _x0: &[f64], _goal: &[f64], _: &FinalTimeBounds) -> f64 {
         1.5
+    }
+
+    /// Without the step radius: from the hover guess the full Newton steps do not run into the
+    /// bounds (±30 on every state, far from the starts), and the radius only slows them: on
+    /// 1,000 tasks of seed 0, 100 % first try at 25.5 NLP iterations per task, against 99.4 %
+    /// at 30.2 with it (docs/TUNING.md, issue 25).
+    fn interior_point(&self, settings: InteriorPointSettings) -> InteriorPointSettings {
+        InteriorPointSettings {
+            step_radius_initial: 1.0,
+            ..settings
+        }
     }
 
     /// Hover: the weight shared by the four thrusts (GCImOpt's u = 0 lies outside their box).

@@ -33,7 +33,8 @@ use std::time::Instant;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct InteriorPointSettings {
-    /// Iteration cap (Newton steps). Default 500.
+    /// Iteration cap (Newton steps). Default 1000 (IPOPT's is 3000): the planar quadrotor's
+    /// task 402 of seed 0, a pole upside down and rising at 3 m/s, takes 523 (IPOPT 236-285).
     pub max_iterations: usize,
     /// Tolerance of the scaled NLP error (IPOPT's `tol` on its E₀, multipliers scaled
     /// beyond 100). Default 1e-8.
@@ -57,7 +58,7 @@ pub struct InteriorPointSettings {
 impl Default for InteriorPointSettings {
     fn default() -> Self {
         Self {
-            max_iterations: 500,
+            max_iterations: 1000,
             tol: 1e-8,
             tol_feasibility: 1e-9,
             mu_initial: 0.1,
