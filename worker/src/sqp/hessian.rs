@@ -206,8 +206,14 @@ pub(super) struct Hessian {
     /// For block k, each structural upper-triangle entry: (r·size + s, its position in P).
     block_map: Vec<Vec<(usize, usize)>>,
     /// Pairs of Jacobian entries in one row, (entry a, entry b, position of their product).
-    jtj: Vec<(usize, usize, usize)>,
+    /// u32, as the list is long (every pair of entries of every row: 147,000 on the
+    /// quadcopter's K = 30) and is streamed once per factorisation.
+    jtj: Vec<[u32; 3]>,
     diagonal: Vec<usize>,
+    /// The entries (row, column, position) that the blocks or the diagonal may fill, in
+    /// storage order: the whole pattern less the JᵀJ-only entries, which stay zero while
+    /// ρ = 0 (the interior point's Newton systems), so that [`Hessian::multiply`] skips them.
+    lagrangian: Vec<(u32, u32, u32)>,
     pub(super) values: Vec<f64>,
     pub(super) rho: f64,
     /// Curvature added on each variable's diagonal besides the uniform one, set by the
@@ -257,7 +263,7 @@ impl Hessian {
             }
         }
         let pattern = csc_from_entries(n, n, &mut entries);
-        let block_map = layout
+        let block_map: Vec<Vec<(usize, usize)>> = layout
             .blocks
             .iter()
             .zip(&local)
@@ -276,11 +282,21 @@ impl Hessian {
         for row in &rows {
             for (i, &(ka, a)) in row.iter().enumerate() {
                 for &(kb, b) in &row[i..] {
-                    jtj.push((ka, kb, pattern.position(a.min(b), a.max(b))));
+                    let pos = pattern.position(a.min(b), a.max(b));
+                    jtj.push([ka, kb, pos].map(|i| i as u32));
                 }
             }
         }
-        let diagonal = (0..n).map(|i| pattern.position(i, i)).collect();
+        let diagonal: Vec<usize> = (0..n).map(|i| pattern.position(i, i)).collect();
+        let mut filled = vec![false; pattern.nnz()];
+        for &pos in block_map.iter().flatten().map(|(_, pos)| pos).chain(&diagonal) {
+            filled[pos] = true;
+        }
+        let lagrangian = (0..pattern.cols)
+            .flat_map(|c| (pattern.colptr[c]..pattern.colptr[c + 1]).map(move |idx| (idx, c)))
+            .filter(|&(idx, _)| filled[idx])
+            .map(|(idx, c)| (pattern.rowval[idx] as u32, c as u32, idx as u32))
+            .collect();
         // Column j of the upper triangle is row j of the lower one; its first row index
         // is where that row's profile starts.
         let first: Vec<usize> = (0..n).map(|j| pattern.rowval[pattern.colptr[j]]).collect();
@@ -318,6 +334,7 @@ impl Hessian {
             block_map,
             jtj,
             diagonal,
+            lagrangian,
             values,
             rho: 0.0,
             held: vec![0.0; n],
@@ -351,6 +368,17 @@ impl Hessian {
 
     /// `y += P x`.
     pub(super) fn multiply(&self, x: &[f64], y: &mut [f64]) {
+        if self.rho == 0.0 {
+            for &(r, c, pos) in &self.lagrangian {
+                let (r, c) = (r as usize, c as usize);
+                let v = self.values[pos as usize];
+                y[r] += v * x[c];
+                if r != c {
+                    y[c] += v * x[r];
+                }
+            }
+            return;
+        }
         let p = &self.pattern;
         for c in 0..p.cols {
             for idx in p.colptr[c]..p.colptr[c + 1] {
@@ -373,9 +401,9 @@ impl Hessian {
                 self.values[pos] += block[e];
             }
         }
-        for &(a, b, pos) in &self.jtj {
-            // Off-diagonal pairs appear once in the upper triangle, as JᵀJ's symmetric entry.
-            self.values[pos] += rho * jac[a] * jac[b];
+        // Without ρ the JᵀJ entries stay zero (the interior point's Newton systems).
+        if rho != 0.0 {
+            self.add_jtj_to_values(jac, rho);
         }
         for (&pos, held) in self.diagonal.iter().zip(&self.held) {
             self.values[pos] += diagonal + held;
@@ -413,11 +441,24 @@ impl Hessian {
         true
     }
 
-    /// `values += w JᵀJ` on P's pattern.
+    fn add_jtj_to_values(&mut self, jac: &[f64], w: f64) {
+        let mut values = std::mem::take(&mut self.values);
+        self.add_jtj(&mut values, jac, w);
+        self.values = values;
+    }
+
+    /// `values += w JᵀJ` on P's pattern (off-diagonal pairs appear once in the upper triangle,
+    /// as JᵀJ's symmetric entry).
     pub(super) fn add_jtj(&self, values: &mut [f64], jac: &[f64], w: f64) {
-        for &(a, b, pos) in &self.jtj {
-            values[pos] += w * jac[a] * jac[b];
+        for &[a, b, pos] in &self.jtj {
+            values[pos as usize] += w * jac[a as usize] * jac[b as usize];
         }
+    }
+
+    /// The pairs of Jacobian entries in one row, (entry a, entry b, position in P of their
+    /// product), as [`Hessian::add_jtj`] adds them.
+    pub(super) fn jtj_pairs(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        self.jtj.iter().map(|p| p.map(|i| i as usize)).map(|[a, b, pos]| (a, b, pos))
     }
 
     /// dᵀPd.

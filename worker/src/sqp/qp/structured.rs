@@ -180,10 +180,12 @@ pub(in crate::sqp) struct StructuredQp {
     layout: Layout,
     /// For each entry of the Hessian's upper-triangle storage, its position in the factor.
     map: Vec<usize>,
+    /// The Hessian's JᵀJ pairs with their stage slots: (entry a, entry b, slot), so that
+    /// [`StructuredQp::load_base`] streams one compact list.
+    jtj: Vec<[u32; 3]>,
     /// Factor positions of the diagonal, in `layout.order`.
     diagonal: Vec<usize>,
     /// The Hessian's values with the JᵀJ term of this mode, and Φ without Σ.
-    scratch: Vec<f64>,
     base: Vec<f64>,
     factor: Vec<f64>,
     work: Work,
@@ -329,6 +331,10 @@ impl StructuredQp {
         let diagonal = (0..n)
             .map(|p| layout.position(p, p, &stage_of))
             .collect::<Option<Vec<usize>>>()?;
+        let jtj = hessian
+            .jtj_pairs()
+            .map(|(a, b, pos)| [a, b, map[pos]].map(|i| i as u32))
+            .collect();
         let mut layout = layout;
         layout.lead = layout.stages.iter().map(|&(_, b)| b).collect();
         for (r, c) in hessian.pattern_entries() {
@@ -351,8 +357,8 @@ impl StructuredQp {
             mode,
             layout,
             map,
+            jtj,
             diagonal,
-            scratch: vec![0.0; hessian.values.len()],
             base: vec![0.0; storage],
             factor: vec![0.0; storage],
             work: Work::new(n, if mode == QpMode::Plain { m } else { 0 }, m),
@@ -365,21 +371,27 @@ impl StructuredQp {
     /// Whether the Hessian alone is positive definite, by the stage factorisation (far cheaper
     /// than a profile Cholesky over the arrow).
     pub(super) fn is_positive_definite(&mut self, hessian: &Hessian) -> bool {
-        self.base.fill(0.0);
-        for (&pos, v) in self.map.iter().zip(&hessian.values) {
-            self.base[pos] += v;
-        }
+        self.scatter(hessian);
         self.work.sigma.fill(0.0);
         self.factorise()
     }
 
-    /// Φ without Σ: the Hessian plus `jtj_weight`·JᵀJ, scattered into the stage blocks.
-    fn load_base(&mut self, hessian: &Hessian, jac: &[f64], jtj_weight: f64) {
-        self.scratch.copy_from_slice(&hessian.values);
-        hessian.add_jtj(&mut self.scratch, jac, jtj_weight);
+    /// `base` = the Hessian's values in their stage slots, zero elsewhere.
+    fn scatter(&mut self, hessian: &Hessian) {
         self.base.fill(0.0);
-        for (&pos, v) in self.map.iter().zip(&self.scratch) {
+        for (&pos, v) in self.map.iter().zip(&hessian.values) {
             self.base[pos] += v;
+        }
+    }
+
+    /// Φ without Σ: the Hessian plus `jtj_weight`·JᵀJ, scattered into the stage blocks.
+    ///
+    /// Every entry of P has a slot of its own (`map` is one-to-one), so the sums are P's entry
+    /// then its JᵀJ terms in order, as if P and JᵀJ were added first.
+    fn load_base(&mut self, hessian: &Hessian, jac: &[f64], jtj_weight: f64) {
+        self.scatter(hessian);
+        for &[a, b, slot] in &self.jtj {
+            self.base[slot as usize] += jtj_weight * jac[a as usize] * jac[b as usize];
         }
     }
 
