@@ -284,7 +284,7 @@ impl Worker {
     /// Queues a job's trajectories for the solver threads, or reports it failed if it
     /// cannot be solved as sent.
     async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, WorkerError>> {
-        let objective = match Objective::try_from(job.objective) {
+        let objective = match job.objective.parse::<Objective>() {
             Ok(objective) => objective,
             Err(_) => {
                 return self
