@@ -5,15 +5,93 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
+use worker::problem::{self, Goal, ProblemSpec};
 
 use crate::error::{Error, Result};
+use crate::mlp::NetworkShape;
 
-/// Network inputs: the state, in the order of the points table.
-pub const STATE_COLUMNS: [&str; INPUTS] = ["x", "vx", "z", "vz", "theta"];
-/// Network outputs: u1 = thrust (N), u2 = pitch rate (rad/s).
-pub const CONTROL_COLUMNS: [&str; OUTPUTS] = ["thrust", "pitch_rate"];
-pub const INPUTS: usize = 5;
-pub const OUTPUTS: usize = 2;
+/// Prefix of the columns that hold a trajectory's goal, one per state (`goal_x`), where the
+/// problem's goals are sampled (docs/CONTRACTS.md, the shard contract).
+pub const GOAL_PREFIX: &str = "goal_";
+/// Prefix of the trajectories table's initial-state columns (`x0_x`).
+pub const X0_PREFIX: &str = "x0_";
+
+/// The columns a network of one problem learns from, derived from its [`ProblemSpec`]: the
+/// input is the state, then the goal (`goal_<state>`) where the problem's goals are sampled,
+/// since one network then serves every goal; the output is the controls. With a fixed target
+/// the input is the state alone, as for the paper's quadcopter.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Columns {
+    /// The problem's registry name.
+    pub problem: String,
+    /// State names, in the problem's order.
+    pub states: Vec<String>,
+    /// Control names, in the problem's order.
+    pub controls: Vec<String>,
+    /// Whether the goal follows the state in the input.
+    pub goal_inputs: bool,
+}
+
+impl Columns {
+    pub fn of(spec: &ProblemSpec) -> Self {
+        Self {
+            problem: spec.name.to_owned(),
+            states: spec.states.iter().map(|v| v.name.to_owned()).collect(),
+            controls: spec.controls.iter().map(|v| v.name.to_owned()).collect(),
+            goal_inputs: matches!(spec.goal, Goal::Sampled { .. }),
+        }
+    }
+
+    /// The columns of the problem registered as `name`; the error names the field `problem`.
+    pub fn for_problem(name: &str) -> Result<Self> {
+        let problem =
+            problem::by_name(name).map_err(|e| Error::setting("problem", e.to_string()))?;
+        Ok(Self::of(problem.spec()))
+    }
+
+    /// Number of states, nx.
+    pub fn nx(&self) -> usize {
+        self.states.len()
+    }
+
+    /// The network's input names: the states, then `goal_<state>` where goals are sampled.
+    pub fn inputs(&self) -> Vec<String> {
+        let goals = self.goal_columns();
+        self.states.iter().cloned().chain(goals).collect()
+    }
+
+    /// `goal_<state>` per state where goals are sampled, else none.
+    pub fn goal_columns(&self) -> Vec<String> {
+        if self.goal_inputs {
+            self.states
+                .iter()
+                .map(|s| format!("{GOAL_PREFIX}{s}"))
+                .collect()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// `x0_<state>` per state: the trajectories table's initial state.
+    pub fn x0_columns(&self) -> Vec<String> {
+        self.states
+            .iter()
+            .map(|s| format!("{X0_PREFIX}{s}"))
+            .collect()
+    }
+
+    /// The network's output names: the controls.
+    pub fn outputs(&self) -> Vec<String> {
+        self.controls.clone()
+    }
+
+    pub fn shape(&self) -> NetworkShape {
+        NetworkShape {
+            inputs: self.states.len() * if self.goal_inputs { 2 } else { 1 },
+            outputs: self.controls.len(),
+        }
+    }
+}
 
 /// How converged trajectories are divided: `test_fraction` of them are held out, then
 /// `validation_fraction` of the rest track training. The default is 80 / 10 / 10 of the
@@ -77,22 +155,23 @@ pub struct DatasetSummary {
 }
 
 /// The smallest and largest value of one control over the training pairs.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TargetRange {
     pub min: TargetExtreme,
     pub max: TargetExtreme,
 }
 
 /// One training pair at an end of a control's range, and where it comes from.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TargetExtreme {
-    /// The control's value (N, rad/s).
+    /// The control's value, in its unit.
     pub value: f64,
     pub trajectory_id: i64,
     /// Grid point of the trajectory, from 0 at its initial state.
     pub point: usize,
-    /// The state of that point ([`STATE_COLUMNS`]).
-    pub state: [f64; INPUTS],
+    /// The network input of that point ([`Columns::inputs`]: the state, then the goal where
+    /// goals are sampled).
+    pub state: Vec<f64>,
 }
 
 impl TargetRange {
@@ -107,10 +186,10 @@ impl TargetRange {
                 value: f64::from(control[c]),
                 trajectory_id,
                 point,
-                state: std::array::from_fn(|i| f64::from(state[i])),
+                state: state.iter().map(|v| f64::from(*v)).collect(),
             };
             if ranges.is_empty() {
-                ranges = (0..OUTPUTS)
+                ranges = (0..control.len())
                     .map(|c| TargetRange {
                         min: extreme(c),
                         max: extreme(c),
@@ -132,27 +211,35 @@ impl TargetRange {
     }
 }
 
-/// Mean and standard deviation of a set of controls (N, rad/s).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// Mean and standard deviation of a set of controls, per control in its unit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ControlSpread {
-    pub mean: [f64; 2],
-    pub std: [f64; 2],
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
 }
 
 impl ControlSpread {
-    /// `None` for no controls.
-    pub fn of(controls: impl Iterator<Item = [f64; 2]>) -> Option<Self> {
-        let (mut n, mut sum, mut sum_sq) = (0usize, [0.0f64; 2], [0.0f64; 2]);
+    /// `None` for no controls; every control vector has the first one's length.
+    pub fn of(controls: impl Iterator<Item = Vec<f64>>) -> Option<Self> {
+        let (mut n, mut sum, mut sum_sq) = (0usize, Vec::<f64>::new(), Vec::<f64>::new());
         for u in controls {
+            if n == 0 {
+                sum = vec![0.0; u.len()];
+                sum_sq = vec![0.0; u.len()];
+            }
             n += 1;
-            for c in 0..2 {
-                sum[c] += u[c];
-                sum_sq[c] += u[c] * u[c];
+            for (c, v) in u.iter().enumerate() {
+                sum[c] += v;
+                sum_sq[c] += v * v;
             }
         }
         (n > 0).then(|| {
-            let mean = sum.map(|s| s / n as f64);
-            let std = [0, 1].map(|c| (sum_sq[c] / n as f64 - mean[c] * mean[c]).max(0.0).sqrt());
+            let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
+            let std = sum_sq
+                .iter()
+                .zip(&mean)
+                .map(|(sq, m)| (sq / n as f64 - m * m).max(0.0).sqrt())
+                .collect();
             Self { mean, std }
         })
     }

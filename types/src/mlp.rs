@@ -6,7 +6,6 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{INPUTS, OUTPUTS};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -41,6 +40,14 @@ impl FromStr for Activation {
     }
 }
 
+/// The widths a problem gives a network: its inputs (the state, and the goal where goals are
+/// sampled) and its outputs (the controls); see [`crate::dataset::Columns::shape`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct NetworkShape {
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
 /// One cell of a sweep grid: `<units>-<layers>` in the paper's tables.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct MlpSpec {
@@ -60,16 +67,19 @@ impl MlpSpec {
         Ok(())
     }
 
-    /// Widths of every layer, input to output.
-    pub fn widths(&self) -> Vec<usize> {
-        let mut widths = vec![INPUTS];
+    /// Widths of every layer, input to output, for a problem's `shape`.
+    pub fn widths(&self, shape: NetworkShape) -> Vec<usize> {
+        let mut widths = vec![shape.inputs];
         widths.extend(std::iter::repeat_n(self.units, self.layers));
-        widths.push(OUTPUTS);
+        widths.push(shape.outputs);
         widths
     }
 
-    pub fn parameters(&self) -> usize {
-        self.widths().windows(2).map(|w| (w[0] + 1) * w[1]).sum()
+    pub fn parameters(&self, shape: NetworkShape) -> usize {
+        self.widths(shape)
+            .windows(2)
+            .map(|w| (w[0] + 1) * w[1])
+            .sum()
     }
 }
 
@@ -90,10 +100,10 @@ pub struct DenseLayer {
 }
 
 impl DenseLayer {
-    /// Checks that `layers` chain from the state's inputs through at least one hidden layer to
-    /// the controls, each with as many weights and biases as its shape says.
-    pub fn check_chain(layers: &[DenseLayer]) -> Result<()> {
-        let mut previous = INPUTS;
+    /// Checks that `layers` chain from `shape`'s inputs through at least one hidden layer to
+    /// its outputs, each with as many weights and biases as its shape says.
+    pub fn check_chain(layers: &[DenseLayer], shape: NetworkShape) -> Result<()> {
+        let mut previous = shape.inputs;
         for (i, l) in layers.iter().enumerate() {
             if l.inputs != previous
                 || l.weight.len() != l.inputs * l.outputs
@@ -112,19 +122,39 @@ impl DenseLayer {
             }
             previous = l.outputs;
         }
-        if layers.len() < 2 || previous != OUTPUTS {
+        if layers.len() < 2 || previous != shape.outputs {
             return Err(Error::setting(
                 "layers",
-                format!("need at least one hidden layer and {OUTPUTS} outputs"),
+                format!(
+                    "need at least one hidden layer and {} outputs",
+                    shape.outputs
+                ),
             ));
         }
         Ok(())
+    }
+
+    /// The shape of a chain: the first layer's inputs and the last one's outputs (not
+    /// checked: [`DenseLayer::check_chain`] does that).
+    pub fn shape_of(layers: &[DenseLayer]) -> NetworkShape {
+        NetworkShape {
+            inputs: layers.first().map_or(0, |l| l.inputs),
+            outputs: layers.last().map_or(0, |l| l.outputs),
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The quadcopter's network: 5 states in, 2 controls out.
+    const INPUTS: usize = 5;
+    const OUTPUTS: usize = 2;
+    const SHAPE: NetworkShape = NetworkShape {
+        inputs: INPUTS,
+        outputs: OUTPUTS,
+    };
 
     #[test]
     fn a_layer_chain_that_breaks_is_refused_naming_the_layer() {
@@ -134,13 +164,20 @@ mod tests {
             weight: vec![0.0; inputs * outputs],
             bias: vec![0.0; outputs],
         };
-        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), dense(8, OUTPUTS)]).is_ok());
-        let broken = DenseLayer::check_chain(&[dense(INPUTS, 8), dense(7, OUTPUTS)]);
+        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), dense(8, OUTPUTS)], SHAPE).is_ok());
+        let broken = DenseLayer::check_chain(&[dense(INPUTS, 8), dense(7, OUTPUTS)], SHAPE);
         assert!(format!("{}", broken.unwrap_err()).contains("layer 1: 7×2"));
         let mut short_bias = dense(8, OUTPUTS);
         short_bias.bias.pop();
-        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), short_bias]).is_err());
-        let no_hidden = DenseLayer::check_chain(&[dense(INPUTS, OUTPUTS)]);
+        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), short_bias], SHAPE).is_err());
+        let no_hidden = DenseLayer::check_chain(&[dense(INPUTS, OUTPUTS)], SHAPE);
         assert!(format!("{}", no_hidden.unwrap_err()).contains("hidden layer"));
+        // The cart-pole with goals: 4 + 4 inputs, 1 output; a 5-input chain does not fit it.
+        let cartpole = NetworkShape {
+            inputs: 8,
+            outputs: 1,
+        };
+        assert!(DenseLayer::check_chain(&[dense(8, 8), dense(8, 1)], cartpole).is_ok());
+        assert!(DenseLayer::check_chain(&[dense(INPUTS, 8), dense(8, 1)], cartpole).is_err());
     }
 }

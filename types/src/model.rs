@@ -3,7 +3,9 @@
 //! - `model.safetensors`: `hidden.{i}.weight` `[units, inputs]`, `hidden.{i}.bias`,
 //!   `output.weight` `[2, units]`, `output.bias`, float32, in `torch.nn.Linear` layout
 //!   (`y = x Wᵀ + b`), readable by numpy / PyTorch with no code of ours;
-//! - `model.json`: architecture and scalers ([`ModelCard`]), enough to rebuild the policy;
+//! - `model.json`: the problem, architecture (input and output columns) and scalers
+//!   ([`ModelCard`]), enough to rebuild the policy; a card without `problem` (written before
+//!   problems were data) is the quadcopter's;
 //! - `model.bpk`: the same parameters as a burn record (burnpack; the trainer's alone);
 //! - `training.json`: the run ([`TrainingReport`]): settings, range-test curve, epoch history,
 //!   test metrics.
@@ -14,7 +16,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{CONTROL_COLUMNS, DatasetSummary, STATE_COLUMNS};
+use crate::dataset::{Columns, DatasetSummary};
 use crate::error::{Error, Result};
 use crate::evaluation::law::NetworkLaw;
 use crate::lr_finder::LrFinding;
@@ -43,6 +45,10 @@ pub struct Architecture {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelCard {
     pub format_version: u32,
+    /// The registry name of the problem the network controls; its states, goal and controls
+    /// are `architecture.inputs` and `outputs`.
+    #[serde(default = "default_problem")]
+    pub problem: String,
     pub architecture: Architecture,
     pub preprocessing: Preprocessing,
     pub test: TestMetrics,
@@ -51,6 +57,10 @@ pub struct ModelCard {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainingReport {
     pub spec: MlpSpec,
+    /// The problem's columns the network learnt; `None` in reports written before problems
+    /// were data (the quadcopter's).
+    #[serde(default)]
+    pub columns: Option<Columns>,
     pub settings: TrainSettings,
     pub dataset: DatasetSummary,
     /// The scalers fitted on the training subset: their target ranges set what a
@@ -67,13 +77,24 @@ pub struct TrainingReport {
     pub test: TestMetrics,
 }
 
+/// Cards written before problems were data are the quadcopter's.
+fn default_problem() -> String {
+    worker::problem::DEFAULT.to_owned()
+}
+
 impl ModelCard {
-    pub fn new(spec: &MlpSpec, preprocessing: Preprocessing, test: TestMetrics) -> Self {
+    pub fn new(
+        spec: &MlpSpec,
+        columns: &Columns,
+        preprocessing: Preprocessing,
+        test: TestMetrics,
+    ) -> Self {
         Self {
             format_version: FORMAT_VERSION,
+            problem: columns.problem.clone(),
             architecture: Architecture {
-                inputs: STATE_COLUMNS.map(String::from).to_vec(),
-                outputs: CONTROL_COLUMNS.map(String::from).to_vec(),
+                inputs: columns.inputs(),
+                outputs: columns.outputs(),
                 units: spec.units,
                 layers: spec.layers,
                 activation: spec.activation,
@@ -92,8 +113,50 @@ impl ModelCard {
             activation: self.architecture.activation,
         }
     }
+
+    /// The card's problem's columns, checked against the card's inputs, outputs and scalers:
+    /// a network is only flown on the problem whose columns it learnt.
+    pub fn columns(&self, path: &Path) -> Result<Columns> {
+        let columns = Columns::for_problem(&self.problem)
+            .map_err(|e| Error::model(path, format!("problem: {e}")))?;
+        for (field, card, problem) in [
+            (
+                "architecture.inputs",
+                &self.architecture.inputs,
+                columns.inputs(),
+            ),
+            (
+                "architecture.outputs",
+                &self.architecture.outputs,
+                columns.outputs(),
+            ),
+        ] {
+            if *card != problem {
+                return Err(Error::model(
+                    path,
+                    format!(
+                        "{field} {card:?} are not problem {:?}'s {problem:?}",
+                        self.problem
+                    ),
+                ));
+            }
+        }
+        if !self.preprocessing.fits(columns.shape()) {
+            return Err(Error::model(
+                path,
+                format!(
+                    "preprocessing: scalers for {:?} do not fit problem {:?}'s {:?}",
+                    self.preprocessing.shape(),
+                    self.problem,
+                    columns.shape()
+                ),
+            ));
+        }
+        Ok(columns)
+    }
 }
 
+/// The card in `dir`, its columns checked against its problem ([`ModelCard::columns`]).
 pub fn load_card(dir: &Path) -> Result<ModelCard> {
     let path = dir.join(CARD_FILE);
     let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
@@ -107,6 +170,7 @@ pub fn load_card(dir: &Path) -> Result<ModelCard> {
             ),
         ));
     }
+    card.columns(&path)?;
     Ok(card)
 }
 
@@ -116,6 +180,7 @@ pub fn load_layers(dir: &Path, card: &ModelCard) -> Result<Vec<DenseLayer>> {
     let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
     let tensors = SafeTensors::deserialize(&bytes).map_err(|e| Error::model(&path, e))?;
     let spec = card.spec();
+    let shape = card.preprocessing.shape();
     let names = layer_names(spec.layers);
     let expected: Vec<String> = names
         .iter()
@@ -131,7 +196,7 @@ pub fn load_layers(dir: &Path, card: &ModelCard) -> Result<Vec<DenseLayer>> {
             format!("unexpected tensor `{extra}` for a {spec} network"),
         ));
     }
-    let widths = spec.widths();
+    let widths = spec.widths(shape);
     let mut layers = Vec::with_capacity(names.len());
     for (name, w) in names.iter().zip(widths.windows(2)) {
         let (inputs, outputs) = (w[0], w[1]);
@@ -153,11 +218,29 @@ pub fn load_layers(dir: &Path, card: &ModelCard) -> Result<Vec<DenseLayer>> {
 }
 
 impl NetworkLaw {
-    /// The f64 law of the model in `dir` (`model.safetensors` + `model.json`).
-    pub fn load(dir: &Path) -> Result<Self> {
+    /// The f64 law of the model in `dir` (`model.safetensors` + `model.json`), with the
+    /// problem it was trained on.
+    pub fn load(dir: &Path) -> Result<(Self, Columns)> {
         let card = load_card(dir)?;
+        let columns = card.columns(&dir.join(CARD_FILE))?;
         let layers = load_layers(dir, &card)?;
-        Self::new(&layers, card.architecture.activation, card.preprocessing)
+        let law = Self::new(&layers, card.architecture.activation, card.preprocessing)?;
+        Ok((law, columns))
+    }
+
+    /// [`NetworkLaw::load`], refused unless the model is `problem`'s.
+    pub fn load_for(dir: &Path, problem: &str) -> Result<Self> {
+        let (law, columns) = Self::load(dir)?;
+        if columns.problem != problem {
+            return Err(Error::model(
+                dir.join(CARD_FILE),
+                format!(
+                    "problem: the model is {:?}'s, not {problem:?}'s",
+                    columns.problem
+                ),
+            ));
+        }
+        Ok(law)
     }
 }
 

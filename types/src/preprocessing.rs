@@ -4,38 +4,43 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{CONTROL_COLUMNS, INPUTS, OUTPUTS, STATE_COLUMNS};
+use crate::dataset::Columns;
 use crate::error::{Error, Result};
+use crate::mlp::NetworkShape;
 
 /// `input' = (input − input_mean) / input_std`;
 /// `target' = 2 (z − target_min) / (target_max − target_min) − 1` with
-/// `z = (target − target_mean) / target_std`. Standard deviations are population ones.
+/// `z = (target − target_mean) / target_std`. Standard deviations are population ones. One
+/// value per input ([`Columns::inputs`]) and per output ([`Columns::outputs`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Preprocessing {
-    pub input_mean: [f64; INPUTS],
-    pub input_std: [f64; INPUTS],
-    pub target_mean: [f64; OUTPUTS],
-    pub target_std: [f64; OUTPUTS],
-    pub target_min: [f64; OUTPUTS],
-    pub target_max: [f64; OUTPUTS],
+    pub input_mean: Vec<f64>,
+    pub input_std: Vec<f64>,
+    pub target_mean: Vec<f64>,
+    pub target_std: Vec<f64>,
+    pub target_min: Vec<f64>,
+    pub target_max: Vec<f64>,
 }
 
 impl Preprocessing {
-    /// Fits the scalers on `rows` of row-major `inputs` (×5) and `targets` (×2).
-    pub fn fit(inputs: &[f32], targets: &[f32], rows: &[u32]) -> Result<Self> {
+    /// Fits the scalers on `rows` of row-major `inputs` and `targets`, one value per column of
+    /// `columns`' inputs and outputs.
+    pub fn fit(inputs: &[f32], targets: &[f32], rows: &[u32], columns: &Columns) -> Result<Self> {
         if rows.is_empty() {
             return Err(Error::Dataset(
                 "cannot fit scalers on an empty training set".into(),
             ));
         }
-        let (input_mean, input_std) = moments::<INPUTS>(inputs, rows, &STATE_COLUMNS)?;
-        let (target_mean, target_std) = moments::<OUTPUTS>(targets, rows, &CONTROL_COLUMNS)?;
-        let mut target_min = [f64::INFINITY; OUTPUTS];
-        let mut target_max = [f64::NEG_INFINITY; OUTPUTS];
+        let outputs = columns.outputs();
+        let (input_mean, input_std) = moments(inputs, rows, &columns.inputs())?;
+        let (target_mean, target_std) = moments(targets, rows, &outputs)?;
+        let width = outputs.len();
+        let mut target_min = vec![f64::INFINITY; width];
+        let mut target_max = vec![f64::NEG_INFINITY; width];
         for &r in rows {
-            for c in 0..OUTPUTS {
+            for c in 0..width {
                 let z =
-                    (f64::from(targets[r as usize * OUTPUTS + c]) - target_mean[c]) / target_std[c];
+                    (f64::from(targets[r as usize * width + c]) - target_mean[c]) / target_std[c];
                 target_min[c] = target_min[c].min(z);
                 target_max[c] = target_max[c].max(z);
             }
@@ -48,6 +53,29 @@ impl Preprocessing {
             target_min,
             target_max,
         })
+    }
+
+    /// The network shape these scalers are for.
+    pub fn shape(&self) -> NetworkShape {
+        NetworkShape {
+            inputs: self.input_mean.len(),
+            outputs: self.target_mean.len(),
+        }
+    }
+
+    /// Whether every scaler has one value per input or per output of `shape`.
+    pub fn fits(&self, shape: NetworkShape) -> bool {
+        [&self.input_mean, &self.input_std]
+            .iter()
+            .all(|v| v.len() == shape.inputs)
+            && [
+                &self.target_mean,
+                &self.target_std,
+                &self.target_min,
+                &self.target_max,
+            ]
+            .iter()
+            .all(|v| v.len() == shape.outputs)
     }
 
     pub fn scale_input(&self, column: usize, value: f64) -> f64 {
@@ -66,14 +94,15 @@ impl Preprocessing {
         z * self.target_std[column] + self.target_mean[column]
     }
 
-    /// Scales row-major `inputs` (×5) and `targets` (×2) in place.
+    /// Scales row-major `inputs` and `targets` (of [`Preprocessing::shape`]) in place.
     pub fn apply(&self, inputs: &mut [f32], targets: &mut [f32]) {
-        for row in inputs.chunks_exact_mut(INPUTS) {
+        let shape = self.shape();
+        for row in inputs.chunks_exact_mut(shape.inputs) {
             for (c, v) in row.iter_mut().enumerate() {
                 *v = self.scale_input(c, f64::from(*v)) as f32;
             }
         }
-        for row in targets.chunks_exact_mut(OUTPUTS) {
+        for row in targets.chunks_exact_mut(shape.outputs) {
             for (c, v) in row.iter_mut().enumerate() {
                 *v = self.scale_target(c, f64::from(*v)) as f32;
             }
@@ -81,29 +110,27 @@ impl Preprocessing {
     }
 }
 
-fn moments<const N: usize>(
-    values: &[f32],
-    rows: &[u32],
-    names: &[&str; N],
-) -> Result<([f64; N], [f64; N])> {
-    let n = rows.len() as f64;
-    let mut mean = [0.0; N];
+/// Mean and population standard deviation of each of the `names.len()` columns of row-major
+/// `values` over `rows`.
+fn moments(values: &[f32], rows: &[u32], names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (n, width) = (rows.len() as f64, names.len());
+    let mut mean = vec![0.0; width];
     for &r in rows {
         for (c, m) in mean.iter_mut().enumerate() {
-            *m += f64::from(values[r as usize * N + c]);
+            *m += f64::from(values[r as usize * width + c]);
         }
     }
     mean.iter_mut().for_each(|m| *m /= n);
     // Two passes: the buffer is in memory and this avoids the cancellation of sum-of-squares.
-    let mut var = [0.0; N];
+    let mut var = vec![0.0; width];
     for &r in rows {
         for (c, v) in var.iter_mut().enumerate() {
-            let d = f64::from(values[r as usize * N + c]) - mean[c];
+            let d = f64::from(values[r as usize * width + c]) - mean[c];
             *v += d * d;
         }
     }
-    let mut std = [0.0; N];
-    for c in 0..N {
+    let mut std = vec![0.0; width];
+    for c in 0..width {
         std[c] = (var[c] / n).sqrt();
         if std[c] == 0.0 || !std[c].is_finite() {
             return Err(Error::Dataset(format!(
