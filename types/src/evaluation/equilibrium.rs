@@ -17,11 +17,17 @@
 //! there to the mean of the trajectories' final controls. And the stability time at small radii
 //! is set by the slowest mode of the closed loop linearised at x_e: once that mode dominates,
 //! each tenfold smaller ball costs ln 10 / rate more seconds.
+//!
+//! The rest-state equations above are the quadcopter's (its vehicle's `QuadcopterParams`), the
+//! only problem with a fixed target: the others' goals are sampled, so a network has no one
+//! rest state to find. A generic Newton over all nx states would need a nonsingular nx × nx
+//! Jacobian, which the quadcopter's free horizontal position does not give, and would move
+//! the figures Table 1 compares with; so this stays the quadcopter's.
 
 use serde::{Deserialize, Serialize};
 use worker::dynamics::{Control, NX, QuadcopterParams, State, idx};
 
-use super::flight::{FlightSettings, integrate};
+use super::flight::{FlightSettings, Plant, integrate};
 use super::law::ControlLaw;
 use super::optimality::distance;
 use crate::error::{Error, Result};
@@ -80,6 +86,12 @@ pub struct Equilibrium {
     pub slowest_decay_rate: Option<f64>,
 }
 
+/// clip(π(0, x)) of a law of the quadcopter's state.
+fn clipped<L: ControlLaw + ?Sized>(law: &L, params: &QuadcopterParams, x: &State) -> Control {
+    let u = law.control(0.0, x);
+    params.clip_control(&[u[0], u[1]])
+}
+
 /// Central-difference Jacobian of the closed loop f(x, clip(π(x))) at `x` (1/s).
 fn closed_loop_jacobian<L: ControlLaw + ?Sized>(
     law: &L,
@@ -87,7 +99,7 @@ fn closed_loop_jacobian<L: ControlLaw + ?Sized>(
     x: &State,
     h: f64,
 ) -> [[f64; NX]; NX] {
-    let closed = |x: &State| params.f(x, &params.clip_control(&law.control(0.0, x)));
+    let closed = |x: &State| params.f(x, &clipped(law, params, x));
     let mut j = [[0.0; NX]; NX];
     for c in 0..NX {
         let (mut plus, mut minus) = (*x, *x);
@@ -112,7 +124,7 @@ fn slowest_decay_rate(j: &[[f64; NX]; NX]) -> f64 {
 
 /// `[F/m − g, ω]` at `[x, 0, z, 0, 0]`.
 fn residual<L: ControlLaw + ?Sized>(law: &L, params: &QuadcopterParams, p: [f64; 2]) -> [f64; 2] {
-    let u = params.clip_control(&law.control(0.0, &rest(p)));
+    let u = clipped(law, params, &rest(p));
     [u[0] / params.mass - params.gravity, u[1]]
 }
 
@@ -199,17 +211,25 @@ fn newton<L: ControlLaw + ?Sized>(
     ))
 }
 
-/// Finds the equilibrium of `law` nearest (in Newton's sense) the target.
+/// Finds the equilibrium of `law` nearest (in Newton's sense) the target, `plant`'s goal: the
+/// quadcopter's (`plant.problem` is the quadcopter of vehicle `params`).
 pub fn equilibrium<L: ControlLaw + ?Sized>(
     law: &L,
+    plant: Plant<'_>,
     params: &QuadcopterParams,
-    target: &State,
     settings: &EquilibriumSettings,
     flight: &FlightSettings,
 ) -> Result<Equilibrium> {
+    let target: State = plant.goal.try_into().map_err(|_| {
+        Error::Evaluation(format!(
+            "equilibrium: target {:?} is not the quadcopter's {NX} states",
+            plant.goal
+        ))
+    })?;
+    let target = &target;
     let finish = |p: [f64; 2], method, iterations| {
         let state = rest(p);
-        let control = params.clip_control(&law.control(0.0, &state));
+        let control = clipped(law, params, &state);
         let f = params.f(&state, &control);
         let jacobian = closed_loop_jacobian(law, params, &state, settings.fd_step);
         Equilibrium {
@@ -219,7 +239,7 @@ pub fn equilibrium<L: ControlLaw + ?Sized>(
             residual: f.iter().fold(0.0f64, |m, v| m.max(v.abs())),
             method,
             iterations,
-            control_at_target: Some(params.clip_control(&law.control(0.0, target))),
+            control_at_target: Some(clipped(law, params, target)),
             slowest_decay_rate: Some(slowest_decay_rate(&jacobian)),
         }
     };
@@ -229,7 +249,7 @@ pub fn equilibrium<L: ControlLaw + ?Sized>(
         Err(e) => e,
     };
     tracing::debug!(reason = %first, "equilibrium: Newton from the target failed; flying");
-    let settled = integrate(law, params, target, settings.fallback_horizon, flight)?
+    let settled = integrate(law, plant, target, settings.fallback_horizon, flight)?
         .state(settings.fallback_horizon);
     match newton(law, params, [settled[idx::X], settled[idx::Z]], settings) {
         Ok((p, iterations)) => Ok(finish(p, EquilibriumMethod::FlightThenNewton, iterations)),
@@ -248,8 +268,8 @@ mod tests {
     fn finite_difference_jacobian_matches_the_analytic_one() {
         let params = QuadcopterParams::default();
         let m = params.mass;
-        let law = move |_t: f64, s: &State| -> Control {
-            [
+        let law = move |_t: f64, s: &[f64]| -> Vec<f64> {
+            vec![
                 m * params.gravity + 2.0 * s[0].sin() + 3.0 * s[2] * s[2],
                 s[0] * s[2],
             ]
@@ -273,7 +293,7 @@ mod tests {
     fn newton_reports_a_law_without_rest_state() {
         let params = QuadcopterParams::default();
         // Never enough thrust to hover: the residual cannot vanish.
-        let law = |_t: f64, _s: &State| -> Control { [1.0, 0.0] };
+        let law = |_t: f64, _s: &[f64]| -> Vec<f64> { vec![1.0, 0.0] };
         let err = newton(&law, &params, [0.0, 0.0], &EquilibriumSettings::default());
         assert!(err.unwrap_err().contains("singular"));
     }
@@ -287,8 +307,8 @@ mod tests {
         let (m, g, beta) = (params.mass, params.gravity, params.drag);
         // Hover thrust kept away from the bounds; F reacts to z and vz, ω to θ only.
         let (kz, kvz, kth) = (2.0, 3.0, 4.0);
-        let law = move |_t: f64, s: &State| -> Control {
-            [
+        let law = move |_t: f64, s: &[f64]| -> Vec<f64> {
+            vec![
                 m * g - kz * s[idx::Z] - kvz * s[idx::VZ],
                 -kth * s[idx::THETA],
             ]

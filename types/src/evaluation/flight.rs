@@ -1,21 +1,64 @@
-//! Closed-loop flight: ẋ = f(x, clip(π(t, x))) from an initial state, integrated by
-//! ode_solvers' Dopri5 (Dormand–Prince 5(4), adaptive step, 4th-order dense output).
+//! Closed-loop flight: ẋ = f(x, clip(π(t, x ⊕ goal))) from an initial state, integrated by
+//! ode_solvers' Dopri5 (Dormand–Prince 5(4), adaptive step, 4th-order dense output) on a
+//! dynamic-size state, for any problem's `dynamics`; the law sees the goal only where the
+//! problem's goals are sampled.
 //!
-//! The state is augmented with the running costs `∫F² dt` and `∫ω² dt` of the clipped
-//! controls, so the objective of a flight is integrated to the same tolerance as the flight
-//! itself rather than by quadrature of sampled controls.
+//! The state is augmented with the running cost of each clipped control, `∫(uᵢ − rᵢ)² dt`
+//! with the objective's reference rᵢ, so the objective of a flight is integrated to the same
+//! tolerance as the flight itself rather than by quadrature of sampled controls.
 
 use ode_solvers::continuous_output_model::ContinuousOutputModel;
-use ode_solvers::{Dopri5, OutputType, SVector, System};
+use ode_solvers::{DVector, Dopri5, OutputType, System};
 use serde::{Deserialize, Serialize};
-use worker::dynamics::{Control, NX, QuadcopterParams, State};
-use worker::ocp::Objective;
+use worker::problem::{Goal, ObjectiveSpec, Problem};
 
 use super::law::ControlLaw;
 use crate::error::{Error, Result};
 
-/// State, then `∫F² dt`, then `∫ω² dt`.
-type Augmented = SVector<f64, 7>;
+/// The state, then `∫(uᵢ − rᵢ)² dt` per control.
+type Augmented = DVector<f64>;
+
+/// What a flight flies through: a problem's dynamics and control bounds, the objective whose
+/// running cost it integrates, and the goal.
+#[derive(Clone, Copy)]
+pub struct Plant<'a> {
+    pub problem: &'a dyn Problem,
+    pub objective: &'a ObjectiveSpec,
+    /// The goal of this flight (the problem's target where it is fixed).
+    pub goal: &'a [f64],
+    /// Whether the law's input holds the goal after the state (sampled goals).
+    goal_input: bool,
+}
+
+impl<'a> Plant<'a> {
+    pub fn new(problem: &'a dyn Problem, objective: &'a ObjectiveSpec, goal: &'a [f64]) -> Self {
+        Self {
+            problem,
+            objective,
+            goal,
+            goal_input: matches!(problem.spec().goal, Goal::Sampled { .. }),
+        }
+    }
+
+    /// The law's input at state `x`: `x`, then the goal where goals are sampled.
+    pub fn law_input(&self, x: &[f64]) -> Vec<f64> {
+        let goal: &[f64] = if self.goal_input { self.goal } else { &[] };
+        x.iter().chain(goal).copied().collect()
+    }
+
+    /// `u` clipped to the problem's control bounds.
+    pub fn clip(&self, mut u: Vec<f64>) -> Vec<f64> {
+        for (v, c) in u.iter_mut().zip(&self.problem.spec().controls) {
+            *v = v.clamp(c.lower, c.upper);
+        }
+        u
+    }
+
+    /// clip(π(t, x ⊕ goal)).
+    pub fn control<L: ControlLaw + ?Sized>(&self, law: &L, t: f64, x: &[f64]) -> Vec<f64> {
+        self.clip(law.control(t, &self.law_input(x)))
+    }
+}
 
 /// Integrator settings. The defaults, relative tolerance 1e-8 and absolute tolerance 1e-10
 /// (per component, on the state in m, m/s, rad and the cost integrals in N²·s, rad²/s), keep
@@ -44,20 +87,21 @@ impl Default for FlightSettings {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Flight {
     pub t: Vec<f64>,
-    pub x: Vec<State>,
-    /// The clipped controls applied at the sampled states.
-    pub u: Vec<Control>,
+    /// The nx states per sample.
+    pub x: Vec<Vec<f64>>,
+    /// The clipped controls applied at the sampled states, nu per sample.
+    pub u: Vec<Vec<f64>>,
     pub dt: f64,
-    /// `[∫F² dt, ∫ω² dt]` over `[0, t_end]`, of the clipped controls.
-    pub control_integrals: [f64; 2],
+    /// `∫(uᵢ − rᵢ)² dt` per control over `[0, t_end]`, of the clipped controls, with the
+    /// objective's reference rᵢ.
+    pub control_integrals: Vec<f64>,
     /// Accepted integrator steps.
     pub steps: u32,
 }
 
 impl Flight {
-    pub fn final_state(&self) -> State {
-        *self
-            .x
+    pub fn final_state(&self) -> &[f64] {
+        self.x
             .last()
             .expect("a flight has at least its initial point")
     }
@@ -69,38 +113,39 @@ impl Flight {
             .expect("a flight has at least its initial point")
     }
 
-    /// J of `objective` on this flight: QOC `∫(F² + ω²) dt`; TOC `T + α ∫ω² dt` with
-    /// `T = t_end`.
-    pub fn cost(&self, objective: Objective, toc_alpha: f64) -> f64 {
-        let [f2, w2] = self.control_integrals;
-        match objective {
-            Objective::Qoc => f2 + w2,
-            Objective::Toc => self.final_time() + toc_alpha * w2,
-        }
+    /// J of `objective` on this flight: `time_weight · T + Σᵢ wᵢ ∫(uᵢ − rᵢ)² dt` with
+    /// `T = t_end` (the quadcopter's QOC `∫(F² + ω²) dt`, TOC `T + α ∫ω² dt`).
+    pub fn cost(&self, objective: &ObjectiveSpec) -> f64 {
+        let running: f64 = objective
+            .control_weights
+            .iter()
+            .zip(&self.control_integrals)
+            .map(|(w, i)| w * i)
+            .sum();
+        objective.time_weight * self.final_time() + running
     }
 }
 
 struct ClosedLoop<'a, L: ?Sized> {
     law: &'a L,
-    params: &'a QuadcopterParams,
-}
-
-impl<L: ControlLaw + ?Sized> ClosedLoop<'_, L> {
-    fn control(&self, t: f64, x: &State) -> Control {
-        self.params.clip_control(&self.law.control(t, x))
-    }
+    plant: Plant<'a>,
 }
 
 impl<L: ControlLaw + ?Sized> System<f64, Augmented> for ClosedLoop<'_, L> {
     fn system(&self, t: f64, y: &Augmented, dy: &mut Augmented) {
-        let x: State = std::array::from_fn(|i| y[i]);
-        let u = self.control(t, &x);
-        let f = self.params.f(&x, &u);
-        for i in 0..NX {
-            dy[i] = f[i];
+        let nx = self.plant.problem.nx();
+        let x = &y.as_slice()[..nx];
+        let u = self.plant.control(self.law, t, x);
+        let dy = dy.as_mut_slice();
+        self.plant.problem.dynamics(x, &u, &mut dy[..nx]);
+        for ((d, u), r) in dy[nx..]
+            .iter_mut()
+            .zip(&u)
+            .zip(&self.plant.objective.control_reference)
+        {
+            let e = u - r;
+            *d = e * e;
         }
-        dy[5] = u[0] * u[0];
-        dy[6] = u[1] * u[1];
     }
 }
 
@@ -121,9 +166,9 @@ impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
             .expect("t is clamped into the integrated interval")
     }
 
-    pub(crate) fn state(&self, t: f64) -> State {
+    pub(crate) fn state(&self, t: f64) -> Vec<f64> {
         let y = self.augmented(t);
-        std::array::from_fn(|i| y[i])
+        y.as_slice()[..self.closed_loop.plant.problem.nx()].to_vec()
     }
 
     /// Samples the flight on `n` uniform intervals.
@@ -133,10 +178,11 @@ impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
         let mut t = Vec::with_capacity(n + 1);
         let mut x = Vec::with_capacity(n + 1);
         let mut u = Vec::with_capacity(n + 1);
+        let plant = &self.closed_loop.plant;
         for k in 0..=n {
             let tk = if k == n { self.t_end } else { k as f64 * dt };
             let xk = self.state(tk);
-            u.push(self.closed_loop.control(tk, &xk));
+            u.push(plant.control(self.closed_loop.law, tk, &xk));
             t.push(tk);
             x.push(xk);
         }
@@ -146,7 +192,7 @@ impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
             x,
             u,
             dt,
-            control_integrals: [end[5], end[6]],
+            control_integrals: end.as_slice()[plant.problem.nx()..].to_vec(),
             steps: self.steps,
         }
     }
@@ -155,8 +201,8 @@ impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
 /// Integrates the closed loop from `x0` over `[0, t_end]`.
 pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     law: &'a L,
-    params: &'a QuadcopterParams,
-    x0: &State,
+    plant: Plant<'a>,
+    x0: &[f64],
     t_end: f64,
     settings: &FlightSettings,
 ) -> Result<Trajectory<'a, L>> {
@@ -165,21 +211,21 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
             "flight duration {t_end} is not a positive finite number of seconds"
         )));
     }
-    if x0.iter().any(|v| !v.is_finite()) {
+    let (nx, nu) = (plant.problem.nx(), plant.problem.nu());
+    if x0.len() != nx || x0.iter().any(|v| !v.is_finite()) {
         return Err(Error::Evaluation(format!(
-            "initial state {x0:?} is not finite"
+            "initial state {x0:?} is not {nx} finite values of problem {:?}",
+            plant.problem.name()
         )));
     }
-    let mut y0 = Augmented::zeros();
-    for i in 0..NX {
-        y0[i] = x0[i];
-    }
-    let closed_loop = ClosedLoop { law, params };
+    let mut y0 = Augmented::zeros(nx + nu);
+    y0.as_mut_slice()[..nx].copy_from_slice(x0);
+    let closed_loop = ClosedLoop { law, plant };
     // Stiffness detection is off (n_stiff = u32::MAX): a clipped, piecewise-linear feedback
     // can look stiff to Hairer's heuristic at its kinks without being so; the step cap bounds
     // the work instead. The other parameters are Hairer's defaults.
     let mut solver = Dopri5::from_param(
-        ClosedLoop { law, params },
+        ClosedLoop { law, plant },
         0.0,
         t_end,
         t_end,
@@ -215,12 +261,12 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     Ok(trajectory)
 }
 
-/// Flies `law` from `x0` for `t_end` seconds and samples the flight every `dt` (rounded so
-/// that a whole number of intervals ends exactly at `t_end`).
+/// Flies `law` through `plant` from `x0` for `t_end` seconds and samples the flight every
+/// `dt` (rounded so that a whole number of intervals ends exactly at `t_end`).
 pub fn fly<L: ControlLaw + ?Sized>(
     law: &L,
-    params: &QuadcopterParams,
-    x0: &State,
+    plant: Plant<'_>,
+    x0: &[f64],
     t_end: f64,
     dt: f64,
     settings: &FlightSettings,
@@ -228,6 +274,6 @@ pub fn fly<L: ControlLaw + ?Sized>(
     if dt.is_nan() || dt <= 0.0 {
         return Err(Error::setting("dt", format!("{dt} is not positive")));
     }
-    let trajectory = integrate(law, params, x0, t_end, settings)?;
+    let trajectory = integrate(law, plant, x0, t_end, settings)?;
     Ok(trajectory.sample((t_end / dt).round().max(1.0) as usize))
 }

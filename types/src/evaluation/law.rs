@@ -1,28 +1,28 @@
 //! Control laws the evaluation flies: the trained network through a pure-f64 forward pass, or
-//! anything else that maps a state (and, for test fixtures, a time) to a control.
+//! anything else that maps a network input (and, for test fixtures, a time) to the controls.
 
-use worker::dynamics::{Control, State};
-
-use crate::dataset::{INPUTS, OUTPUTS};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::mlp::{Activation, DenseLayer};
 use crate::preprocessing::Preprocessing;
 
-/// u = π(t, x), before clipping: the flight clips to the actuator limits, as the vehicle would.
+/// u = π(t, input), the problem's nu controls before clipping: the flight clips to the
+/// control bounds, as the vehicle would. The input is the network's
+/// ([`crate::dataset::Columns::inputs`]): the state, then the goal where the problem's goals
+/// are sampled.
 ///
 /// A state feedback ignores `t`. Time enters only so that fixtures can replay open-loop
 /// controls (the optimal controls of a solved trajectory) through the same machinery; the
 /// equilibrium and the profiles evaluate laws at `t = 0`.
 pub trait ControlLaw: Sync {
-    fn control(&self, t: f64, x: &State) -> Control;
+    fn control(&self, t: f64, input: &[f64]) -> Vec<f64>;
 }
 
 impl<F> ControlLaw for F
 where
-    F: Fn(f64, &State) -> Control + Sync,
+    F: Fn(f64, &[f64]) -> Vec<f64> + Sync,
 {
-    fn control(&self, t: f64, x: &State) -> Control {
-        self(t, x)
+    fn control(&self, t: f64, input: &[f64]) -> Vec<f64> {
+        self(t, input)
     }
 }
 
@@ -48,13 +48,24 @@ pub struct NetworkLaw {
 }
 
 impl NetworkLaw {
-    /// From exported layers (input layer first, `y = x W + b`, `W` `[inputs, outputs]`).
+    /// From exported layers (input layer first, `y = x W + b`, `W` `[inputs, outputs]`), with
+    /// the scalers of as many inputs and outputs.
     pub fn new(
         layers: &[DenseLayer],
         activation: Activation,
         preprocessing: Preprocessing,
     ) -> Result<Self> {
-        DenseLayer::check_chain(layers)?;
+        let shape = DenseLayer::shape_of(layers);
+        if !preprocessing.fits(shape) {
+            return Err(Error::setting(
+                "preprocessing",
+                format!(
+                    "scalers for {:?} do not fit a {shape:?} network",
+                    preprocessing.shape()
+                ),
+            ));
+        }
+        DenseLayer::check_chain(layers, shape)?;
         let layers: Vec<Layer> = layers
             .iter()
             .map(|l| {
@@ -72,20 +83,30 @@ impl NetworkLaw {
                 }
             })
             .collect();
-        let width = layers.iter().map(|l| l.outputs).max().unwrap_or(OUTPUTS);
+        let width = layers
+            .iter()
+            .map(|l| l.outputs)
+            .max()
+            .unwrap_or(shape.outputs);
         Ok(Self {
             layers,
             activation,
             preprocessing,
-            width: width.max(INPUTS),
+            width: width.max(shape.inputs),
         })
     }
 
-    /// The network's tanh outputs in [−1, 1], before the target scalers are undone.
-    pub fn scaled_output(&self, x: &State) -> [f64; OUTPUTS] {
+    /// Number of inputs the network takes.
+    pub fn inputs(&self) -> usize {
+        self.layers[0].inputs
+    }
+
+    /// The network's tanh outputs in [−1, 1], before the target scalers are undone; `x` holds
+    /// at least [`NetworkLaw::inputs`] values (the first are taken).
+    pub fn scaled_output(&self, x: &[f64]) -> Vec<f64> {
         let mut a = vec![0.0; self.width];
         let mut b = vec![0.0; self.width];
-        for (c, v) in a.iter_mut().take(INPUTS).enumerate() {
+        for (c, v) in a.iter_mut().take(self.inputs()).enumerate() {
             *v = self.preprocessing.scale_input(c, x[c]);
         }
         let last = self.layers.len() - 1;
@@ -105,13 +126,17 @@ impl NetworkLaw {
             }
             std::mem::swap(&mut a, &mut b);
         }
-        [a[0], a[1]]
+        a.truncate(self.layers[last].outputs);
+        a
     }
 
-    /// Controls `[thrust N, pitch rate rad/s]`, unclipped.
-    pub fn forward(&self, x: &State) -> Control {
+    /// The controls in their units, unclipped.
+    pub fn forward(&self, x: &[f64]) -> Vec<f64> {
         let y = self.scaled_output(x);
-        std::array::from_fn(|c| self.preprocessing.unscale_target(c, y[c]))
+        y.iter()
+            .enumerate()
+            .map(|(c, y)| self.preprocessing.unscale_target(c, *y))
+            .collect()
     }
 }
 
@@ -121,8 +146,8 @@ fn softplus(x: f64) -> f64 {
 }
 
 impl ControlLaw for NetworkLaw {
-    fn control(&self, _t: f64, x: &State) -> Control {
-        self.forward(x)
+    fn control(&self, _t: f64, input: &[f64]) -> Vec<f64> {
+        self.forward(input)
     }
 }
 
@@ -130,14 +155,17 @@ impl ControlLaw for NetworkLaw {
 mod tests {
     use super::*;
 
+    const INPUTS: usize = 5;
+    const OUTPUTS: usize = 2;
+
     fn preprocessing() -> Preprocessing {
         Preprocessing {
-            input_mean: [0.3, -0.1, 0.5, 0.2, 0.01],
-            input_std: [5.0, 2.0, 5.0, 2.5, 0.4],
-            target_mean: [4.0, 0.2],
-            target_std: [2.0, 8.0],
-            target_min: [-1.9, -4.0],
-            target_max: [2.6, 4.1],
+            input_mean: vec![0.3, -0.1, 0.5, 0.2, 0.01],
+            input_std: vec![5.0, 2.0, 5.0, 2.5, 0.4],
+            target_mean: vec![4.0, 0.2],
+            target_std: vec![2.0, 8.0],
+            target_min: vec![-1.9, -4.0],
+            target_max: vec![2.6, 4.1],
         }
     }
 
@@ -157,5 +185,26 @@ mod tests {
             bias: vec![0.0; OUTPUTS],
         };
         assert!(NetworkLaw::new(&[l], Activation::Relu, preprocessing()).is_err());
+    }
+
+    #[test]
+    fn scalers_of_another_shape_are_refused() {
+        let dense = |inputs: usize, outputs: usize| DenseLayer {
+            inputs,
+            outputs,
+            weight: vec![0.1; inputs * outputs],
+            bias: vec![0.0; outputs],
+        };
+        let layers = [dense(INPUTS, 4), dense(4, OUTPUTS)];
+        assert!(NetworkLaw::new(&layers, Activation::Relu, preprocessing()).is_ok());
+        // A cart-pole's 8 inputs and 1 output against the quadcopter's scalers.
+        let err = NetworkLaw::new(
+            &[dense(8, 4), dense(4, 1)],
+            Activation::Relu,
+            preprocessing(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("preprocessing"), "{err}");
     }
 }

@@ -1,11 +1,14 @@
 //! Evaluating a trained network the way the paper does (sections "Policy evaluation" and
 //! "Softplus units"): a low MAE does not make a good controller, so the policy is flown.
 //!
-//! [`evaluate`] runs, for one control law on the test trajectories of its dataset:
+//! [`evaluate`] runs, for one control law on the test trajectories of its dataset, of any
+//! registered problem:
 //! - [`optimality`]: Algorithm 1, the relative optimality (j^π − j*) / j*;
-//! - [`equilibrium`]: the closed loop's rest state x_e and its distance from the target;
-//! - [`stability`]: Table 1's stability time per ball radius;
-//! - [`profiles`]: Fig. 7's control profiles and the smoothness of the flown controls.
+//! - [`success`]: GCImOpt's success rate (arrival at the goal within the horizon);
+//! - where the target is fixed (the quadcopter): [`equilibrium`], the closed loop's rest state
+//!   x_e and its distance from the target; [`stability`], Table 1's stability time per ball
+//!   radius; [`profiles`], Fig. 7's control profiles;
+//! - the smoothness of the flown controls ([`profiles::smoothness`]).
 //!
 //! Laws are anything implementing [`law::ControlLaw`]; a trained network becomes one through
 //! [`law::NetworkLaw`]. Every result is `Serialize + Deserialize` for the coordinator.
@@ -16,29 +19,42 @@ pub mod law;
 pub mod optimality;
 pub mod profiles;
 pub mod stability;
+pub mod success;
 
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use worker::dynamics::State;
-use worker::ocp::{Objective, OcpSettings};
+use worker::ocp::OcpSettings;
+use worker::problem::{self, Goal, Problem, Quadcopter};
 
 use crate::error::{Error, Result};
 use equilibrium::{Equilibrium, EquilibriumSettings};
-use flight::FlightSettings;
+use flight::{FlightSettings, Plant};
 use law::ControlLaw;
 use optimality::{Optimality, TestTrajectory};
 use profiles::{ControlProfiles, ProfileSettings, Smoothness};
 use stability::{Stability, StabilitySettings};
+use success::{Success, SuccessSettings};
 
 /// Sampling step of the flown controls for the smoothness figures, s.
 pub const DEFAULT_CONTROL_DT: f64 = 1e-2;
 
+/// Evaluations and inputs stored before problems were data are the quadcopter's.
+fn default_problem() -> String {
+    problem::DEFAULT.to_owned()
+}
+
 /// What an evaluation needs to know of the dataset the law was trained on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvaluationInput {
-    pub objective: Objective,
-    pub target: State,
+    /// The problem's registry name.
+    #[serde(default = "default_problem")]
+    pub problem: String,
+    /// One of the problem's objective names.
+    pub objective: String,
+    /// The fixed target; empty where the problem's goals are sampled (each trajectory has its
+    /// own).
+    pub target: Vec<f64>,
     /// Hermite–Simpson nodes K of the dataset, used for the re-solves.
     pub nodes: usize,
     /// The test trajectories; the evaluation takes the `settings.trajectories` of them with
@@ -64,6 +80,7 @@ pub struct EvaluationSettings {
     pub equilibrium: EquilibriumSettings,
     pub stability: StabilitySettings,
     pub profiles: ProfileSettings,
+    pub success: SuccessSettings,
 }
 
 impl Default for EvaluationSettings {
@@ -77,6 +94,7 @@ impl Default for EvaluationSettings {
             equilibrium: EquilibriumSettings::default(),
             stability: StabilitySettings::default(),
             profiles: ProfileSettings::default(),
+            success: SuccessSettings::default(),
         }
     }
 }
@@ -133,6 +151,9 @@ impl EvaluationSettings {
                 return Err(Error::setting(field, format!("{value} is not positive")));
             }
         }
+        if self.success.samples < 2 {
+            return Err(Error::setting("success.samples", "must be at least 2"));
+        }
         if self.stability.radii.iter().any(|r| r.is_nan() || *r <= 0.0) {
             return Err(Error::setting(
                 "stability.radii",
@@ -161,20 +182,87 @@ pub enum EquilibriumOutcome {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
-    pub objective: Objective,
-    pub target: State,
+    #[serde(default = "default_problem")]
+    pub problem: String,
+    pub objective: String,
+    /// The fixed target; empty where the problem's goals are sampled.
+    pub target: Vec<f64>,
     pub nodes: usize,
     /// Ids of the test trajectories flown, ascending.
     pub trajectory_ids: Vec<i64>,
     pub optimality: Optimality,
+    /// GCImOpt's success rate; `None` in evaluations stored before it was recorded.
+    #[serde(default)]
+    pub success: Option<Success>,
     pub equilibrium: EquilibriumOutcome,
     /// `None` when there is no equilibrium to stabilise at.
     pub stability: Option<Stability>,
-    pub profiles: ControlProfiles,
+    /// Fig. 7's profiles, the quadcopter's; `None` for a problem whose goals are sampled.
+    pub profiles: Option<ControlProfiles>,
     /// Of the controls flown by Algorithm 1's flights (0..t_f); `None` if none flew.
     pub smoothness: Option<Smoothness>,
     pub settings: EvaluationSettings,
     pub seconds: f64,
+}
+
+/// A problem the evaluation flies: the registry's, or one built from settings.
+pub enum ProblemHandle {
+    Registered(&'static dyn Problem),
+    Configured(Box<dyn Problem>),
+}
+
+impl ProblemHandle {
+    pub fn get(&self) -> &dyn Problem {
+        match self {
+            Self::Registered(p) => *p,
+            Self::Configured(p) => p.as_ref(),
+        }
+    }
+}
+
+/// The problem registered as `name`, as `ocp` makes it: the quadcopter's vehicle and objective
+/// weights come from the optimiser settings the evaluation is given (`params`, `toc_alpha`,
+/// as its re-solves have always used), every other problem is the registry's.
+pub fn configured_problem(name: &str, ocp: &OcpSettings) -> Result<ProblemHandle> {
+    if name == problem::DEFAULT {
+        return Ok(ProblemHandle::Configured(Box::new(Quadcopter::new(ocp))));
+    }
+    problem::by_name(name)
+        .map(ProblemHandle::Registered)
+        .map_err(|e| Error::setting("problem", e.to_string()))
+}
+
+/// Checks `input` against its problem: a fixed target has nx values (a dataset may move the
+/// problem's own, as the quadcopter's `target` overrides do), and is empty where goals are
+/// sampled; every start, and every goal where goals are sampled, has nx values.
+fn check_input(problem: &dyn Problem, input: &EvaluationInput) -> Result<()> {
+    let nx = problem.nx();
+    let (target_len, goal_len) = match &problem.spec().goal {
+        Goal::Fixed { .. } => (nx, 0),
+        Goal::Sampled { .. } => (0, nx),
+    };
+    if input.target.len() != target_len {
+        return Err(Error::setting(
+            "target",
+            format!(
+                "{} values, problem {:?} needs {target_len} (none where goals are sampled)",
+                input.target.len(),
+                problem.name()
+            ),
+        ));
+    }
+    for t in &input.trajectories {
+        if t.x0.len() != nx || t.goal.len() != goal_len {
+            return Err(Error::Dataset(format!(
+                "test trajectory {}: x0 has {} values and goal {}, problem {:?} needs {nx} and {goal_len}",
+                t.id,
+                t.x0.len(),
+                t.goal.len(),
+                problem.name()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Evaluates `law` on `input`'s test trajectories.
@@ -188,6 +276,17 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
     if input.nodes < 2 {
         return Err(Error::setting("nodes", "must be at least 2"));
     }
+    let ocp = OcpSettings {
+        nodes: input.nodes,
+        ..settings.ocp
+    };
+    let handle = configured_problem(&input.problem, &ocp)?;
+    let problem = handle.get();
+    let objective = problem
+        .spec()
+        .objective(&input.objective)
+        .map_err(|e| Error::setting("objective", e.to_string()))?;
+    check_input(problem, input)?;
     let mut chosen = input.trajectories.clone();
     chosen.sort_by_key(|t| t.id);
     chosen.dedup_by_key(|t| t.id);
@@ -196,26 +295,78 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         return Err(Error::Dataset("no test trajectories to evaluate on".into()));
     }
     let threads = settings.thread_count();
-    let ocp = OcpSettings {
-        nodes: input.nodes,
-        ..settings.ocp
-    };
-    let params = ocp.params;
+    let plant = Plant::new(problem, objective, &input.target);
 
     let (optimality, flights) = optimality::run(
         law,
-        input.objective,
-        &input.target,
+        plant,
         &chosen,
         &ocp,
         &settings.flight,
         settings.control_dt,
         threads,
     );
+    let success = success::success(
+        law,
+        plant,
+        &chosen,
+        objective.final_time.max,
+        &settings.success,
+        &settings.flight,
+        threads,
+    );
+    let (equilibrium, stability, profiles) =
+        fixed_target(law, plant, &ocp, &chosen, settings, threads);
+    Ok(Evaluation {
+        problem: input.problem.clone(),
+        objective: input.objective.clone(),
+        target: input.target.clone(),
+        nodes: input.nodes,
+        trajectory_ids: chosen.iter().map(|t| t.id).collect(),
+        optimality,
+        success: Some(success),
+        equilibrium,
+        stability,
+        profiles,
+        smoothness: profiles::smoothness(&flights),
+        settings: settings.clone(),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The equilibrium, the stability times about it and Fig. 7's profiles: the quadcopter's,
+/// about its fixed target (module docs of [`equilibrium`] and [`profiles`] say why only its).
+/// Elsewhere the equilibrium is `NotFound` with the reason, and the others are `None`.
+fn fixed_target<L: ControlLaw + ?Sized>(
+    law: &L,
+    plant: Plant<'_>,
+    ocp: &OcpSettings,
+    chosen: &[TestTrajectory],
+    settings: &EvaluationSettings,
+    threads: usize,
+) -> (
+    EquilibriumOutcome,
+    Option<Stability>,
+    Option<ControlProfiles>,
+) {
+    let name = plant.problem.name();
+    let reason = match plant.problem.spec().goal {
+        Goal::Sampled { .. } => Some(format!(
+            "problem {name:?} samples its goals: there is no fixed target to rest at"
+        )),
+        Goal::Fixed { .. } if name != problem::DEFAULT => Some(format!(
+            "the rest-state equations are the quadcopter's, not problem {name:?}'s"
+        )),
+        Goal::Fixed { .. } => None,
+    };
+    if let Some(reason) = reason {
+        return (EquilibriumOutcome::NotFound(reason), None, None);
+    }
+    let params = ocp.params;
     let equilibrium = match equilibrium::equilibrium(
         law,
+        plant,
         &params,
-        &input.target,
         &settings.equilibrium,
         &settings.flight,
     ) {
@@ -224,10 +375,11 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
     };
     let stability = match &equilibrium {
         EquilibriumOutcome::Found(e) => {
-            let initial: Vec<(i64, State)> = chosen.iter().map(|t| (t.id, t.x0)).collect();
+            let initial: Vec<(i64, Vec<f64>)> =
+                chosen.iter().map(|t| (t.id, t.x0.clone())).collect();
             Some(stability::stability(
                 law,
-                &params,
+                plant,
                 &e.state,
                 &initial,
                 &settings.stability,
@@ -237,19 +389,10 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         }
         EquilibriumOutcome::NotFound(_) => None,
     };
-    Ok(Evaluation {
-        objective: input.objective,
-        target: input.target,
-        nodes: input.nodes,
-        trajectory_ids: chosen.iter().map(|t| t.id).collect(),
-        optimality,
-        equilibrium,
-        stability,
-        profiles: profiles::control_profiles(law, &params, &input.target, &settings.profiles),
-        smoothness: profiles::smoothness(&flights),
-        settings: settings.clone(),
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    let target: Option<worker::dynamics::State> = plant.goal.try_into().ok();
+    let profiles =
+        target.map(|target| profiles::control_profiles(law, &params, &target, &settings.profiles));
+    (equilibrium, stability, profiles)
 }
 
 /// `f` over `items` on up to `threads` scoped threads, results in the items' order. Work is

@@ -5,21 +5,25 @@
 //!
 //! The re-solve makes the comparison fair to a policy that misses the target: j* is the best
 //! cost of reaching where the policy actually went. Its final time is free (as in the
-//! dataset), while the flight's is t_f; for TOC a policy that dawdles pays in T.
+//! dataset), while the flight's is t_f; for TOC a policy that dawdles pays in T. The re-solve
+//! is [`worker::ocp::solve_task`] on the problem, so any problem is evaluated the same way.
 
 use serde::{Deserialize, Serialize};
-use worker::dynamics::State;
-use worker::ocp::{Objective, OcpSettings, SolveStatus, solve};
+use worker::ocp::{OcpSettings, SolveStatus, solve_task};
 
-use super::flight::{Flight, FlightSettings, fly};
+use super::flight::{Flight, FlightSettings, Plant, fly};
 use super::law::ControlLaw;
 use super::parallel_map;
 
 /// A test trajectory as the dataset gives it.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TestTrajectory {
     pub id: i64,
-    pub x0: State,
+    pub x0: Vec<f64>,
+    /// The trajectory's goal where the problem's goals are sampled; empty where the target is
+    /// fixed (the evaluation's `target`).
+    #[serde(default)]
+    pub goal: Vec<f64>,
     /// t_f of the optimal trajectory, s.
     pub final_time: f64,
     /// J of the optimal trajectory to the dataset's target (for reference; Algorithm 1
@@ -31,11 +35,14 @@ pub struct TestTrajectory {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryOptimality {
     pub id: i64,
-    pub x0: State,
+    pub x0: Vec<f64>,
+    /// The goal where goals are sampled (empty for a fixed target).
+    #[serde(default)]
+    pub goal: Vec<f64>,
     pub final_time: f64,
     /// x_f, the state the flight reached at t_f.
-    pub reached: State,
-    /// Euclidean distance of x_f from the dataset's target.
+    pub reached: Vec<f64>,
+    /// Euclidean distance of x_f from the goal (the dataset's target where it is fixed).
     pub miss_distance: f64,
     /// j^π, the objective on the flight.
     pub policy_cost: f64,
@@ -55,7 +62,7 @@ pub struct TrajectoryOptimality {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct OptimalityFailure {
     pub id: i64,
-    pub x0: State,
+    pub x0: Vec<f64>,
     /// `flight` or `resolve`.
     pub stage: String,
     /// The re-solve's status when it did not converge.
@@ -115,7 +122,8 @@ pub(crate) fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Optimality {
-    pub objective: Objective,
+    /// The objective's name (`qoc`, `energy`, ...).
+    pub objective: String,
     /// Test trajectories attempted.
     pub trajectories: usize,
     /// Spread of the relative errors (j^π − j*) / j* of the trajectories that flew and
@@ -131,11 +139,11 @@ pub(crate) type Outcome = (
     Option<Flight>,
 );
 
-/// Algorithm 1 on one trajectory; the flight is sampled every `dt`.
+/// Algorithm 1 on one trajectory through `plant` (whose goal is the trajectory's); the flight
+/// is sampled every `dt`.
 pub(crate) fn one<L: ControlLaw + ?Sized>(
     law: &L,
-    objective: Objective,
-    target: &State,
+    plant: Plant<'_>,
     trajectory: &TestTrajectory,
     ocp: &OcpSettings,
     flight_settings: &FlightSettings,
@@ -143,14 +151,14 @@ pub(crate) fn one<L: ControlLaw + ?Sized>(
 ) -> Outcome {
     let fail = |stage: &str, status, reason: String| OptimalityFailure {
         id: trajectory.id,
-        x0: trajectory.x0,
+        x0: trajectory.x0.clone(),
         stage: stage.into(),
         status,
         reason,
     };
     let flight = match fly(
         law,
-        &ocp.params,
+        plant,
         &trajectory.x0,
         trajectory.final_time,
         dt,
@@ -159,9 +167,16 @@ pub(crate) fn one<L: ControlLaw + ?Sized>(
         Ok(flight) => flight,
         Err(e) => return (Err(fail("flight", None, e.to_string())), None),
     };
-    let reached = flight.final_state();
-    let policy_cost = flight.cost(objective, ocp.toc_alpha);
-    let solution = solve(objective, &trajectory.x0, &reached, ocp);
+    let reached = flight.final_state().to_vec();
+    let policy_cost = flight.cost(plant.objective);
+    let solution = solve_task(
+        plant.problem,
+        plant.objective,
+        &trajectory.x0,
+        &reached,
+        ocp.nodes,
+        ocp,
+    );
     let outcome = if !solution.converged() {
         Err(fail(
             "resolve",
@@ -183,10 +198,11 @@ pub(crate) fn one<L: ControlLaw + ?Sized>(
     } else {
         Ok(TrajectoryOptimality {
             id: trajectory.id,
-            x0: trajectory.x0,
+            x0: trajectory.x0.clone(),
+            goal: trajectory.goal.clone(),
             final_time: trajectory.final_time,
+            miss_distance: distance(&reached, plant.goal),
             reached,
-            miss_distance: distance(&reached, target),
             policy_cost,
             optimal_cost: solution.cost,
             optimal_final_time: solution.final_time,
@@ -198,13 +214,21 @@ pub(crate) fn one<L: ControlLaw + ?Sized>(
     (outcome, Some(flight))
 }
 
+/// The goal of `trajectory`: its own where goals are sampled, else the fixed `target`.
+pub(crate) fn goal_of<'a>(trajectory: &'a TestTrajectory, target: &'a [f64]) -> &'a [f64] {
+    if trajectory.goal.is_empty() {
+        target
+    } else {
+        &trajectory.goal
+    }
+}
+
 /// Algorithm 1 over `trajectories` on `threads` threads (each flight and re-solve is
-/// independent).
-#[allow(clippy::too_many_arguments)]
+/// independent). `plant`'s goal is the fixed target, replaced by each trajectory's own where
+/// it has one.
 pub(crate) fn run<L: ControlLaw + ?Sized>(
     law: &L,
-    objective: Objective,
-    target: &State,
+    plant: Plant<'_>,
     trajectories: &[TestTrajectory],
     ocp: &OcpSettings,
     flight_settings: &FlightSettings,
@@ -212,7 +236,8 @@ pub(crate) fn run<L: ControlLaw + ?Sized>(
     threads: usize,
 ) -> (Optimality, Vec<Flight>) {
     let outcomes = parallel_map(trajectories, threads, |t| {
-        one(law, objective, target, t, ocp, flight_settings, dt)
+        let plant = Plant::new(plant.problem, plant.objective, goal_of(t, plant.goal));
+        one(law, plant, t, ocp, flight_settings, dt)
     });
     let mut per_trajectory = Vec::new();
     let mut failures = Vec::new();
@@ -227,7 +252,7 @@ pub(crate) fn run<L: ControlLaw + ?Sized>(
     let errors: Vec<f64> = per_trajectory.iter().map(|r| r.relative_error).collect();
     (
         Optimality {
-            objective,
+            objective: plant.objective.name.to_owned(),
             trajectories: trajectories.len(),
             relative_error: Spread::of(&errors),
             failures,
@@ -238,10 +263,11 @@ pub(crate) fn run<L: ControlLaw + ?Sized>(
 }
 
 /// Algorithm 1 over `trajectories`: the public entry for a law and a list of trajectories.
+/// `plant`'s goal is the fixed target (ignored for trajectories with a goal of their own);
+/// the re-solves use `ocp` with its `nodes`.
 pub fn optimality<L: ControlLaw + ?Sized>(
     law: &L,
-    objective: Objective,
-    target: &State,
+    plant: Plant<'_>,
     trajectories: &[TestTrajectory],
     ocp: &OcpSettings,
     flight_settings: &FlightSettings,
@@ -249,8 +275,7 @@ pub fn optimality<L: ControlLaw + ?Sized>(
 ) -> Optimality {
     run(
         law,
-        objective,
-        target,
+        plant,
         trajectories,
         ocp,
         flight_settings,
@@ -260,7 +285,7 @@ pub fn optimality<L: ControlLaw + ?Sized>(
     .0
 }
 
-pub(crate) fn distance(a: &State, b: &State) -> f64 {
+pub(crate) fn distance(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
         .map(|(a, b)| (a - b).powi(2))

@@ -1,8 +1,12 @@
 //! Control profiles (the paper's Fig. 7) and smoothness figures of the closed-loop control
 //! signal, so that ReLU and softplus networks compare by a number, not only by eye.
+//!
+//! The smoothness is any problem's, per control. The profiles are Fig. 7's, the quadcopter's
+//! thrust against z and pitch rate against x about its fixed target; a problem whose goals
+//! are sampled has no one target to sweep about, so it has none.
 
 use serde::{Deserialize, Serialize};
-use worker::dynamics::{NU, QuadcopterParams, State, idx};
+use worker::dynamics::{QuadcopterParams, State, idx};
 
 use super::flight::Flight;
 use super::law::ControlLaw;
@@ -67,8 +71,8 @@ pub fn control_profiles<L: ControlLaw + ?Sized>(
     }
 }
 
-/// Smoothness of the sampled control signals u_k = u(k·dt) of flights, per control
-/// `[thrust, pitch rate]`, averaged over the flights:
+/// Smoothness of the sampled control signals u_k = u(k·dt) of flights, per control (the
+/// quadcopter's `[thrust, pitch rate]`), averaged over the flights:
 ///
 /// - `total_variation_per_second`: `Σ_k |u_{k+1} − u_k| / T` (N/s, rad/s²), how much the
 ///   signal moves per second of flight;
@@ -80,8 +84,8 @@ pub struct Smoothness {
     pub flights: usize,
     /// Sampling step, s.
     pub dt: f64,
-    pub total_variation_per_second: [f64; NU],
-    pub mean_squared_second_difference: [f64; NU],
+    pub total_variation_per_second: Vec<f64>,
+    pub mean_squared_second_difference: Vec<f64>,
 }
 
 /// Smoothness of one signal: (total variation per second, mean squared second difference).
@@ -102,10 +106,11 @@ pub fn signal_smoothness(u: &[f64], duration: f64) -> (f64, f64) {
 /// `None` for no flights. All flights should share one `dt` (the first one's is reported).
 pub fn smoothness(flights: &[Flight]) -> Option<Smoothness> {
     let first = flights.first()?;
-    let mut tv = [0.0; NU];
-    let mut mssd = [0.0; NU];
+    let nu = first.u.first().map_or(0, Vec::len);
+    let mut tv = vec![0.0; nu];
+    let mut mssd = vec![0.0; nu];
     for flight in flights {
-        for c in 0..NU {
+        for c in 0..nu {
             let signal: Vec<f64> = flight.u.iter().map(|u| u[c]).collect();
             let (a, b) = signal_smoothness(&signal, flight.final_time());
             tv[c] += a / flights.len() as f64;
@@ -143,7 +148,7 @@ mod tests {
     #[test]
     fn profiles_sweep_one_coordinate_about_the_target() {
         let params = QuadcopterParams::default();
-        let law = |_t: f64, s: &State| -> [f64; 2] { [s[2] + 10.0 * s[1], s[0] + 10.0 * s[3]] };
+        let law = |_t: f64, s: &[f64]| -> Vec<f64> { vec![s[2] + 10.0 * s[1], s[0] + 10.0 * s[3]] };
         let target = [1.0, 0.0, 2.0, 0.0, 0.0];
         let p = control_profiles(&law, &params, &target, &ProfileSettings::default());
         assert_eq!(p.offset.len(), 201);

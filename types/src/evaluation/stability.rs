@@ -10,9 +10,8 @@
 //! by the horizon is counted as never entered and left out of the mean.
 
 use serde::{Deserialize, Serialize};
-use worker::dynamics::{QuadcopterParams, State};
 
-use super::flight::{FlightSettings, integrate};
+use super::flight::{FlightSettings, Plant, integrate};
 use super::law::ControlLaw;
 use super::optimality::Spread;
 use super::parallel_map;
@@ -20,7 +19,7 @@ use super::parallel_map;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct StabilitySettings {
-    /// Ball radii, in the state's mixed units (m, m/s, rad).
+    /// Ball radii, in the state's mixed units (the quadcopter's m, m/s, rad).
     pub radii: Vec<f64>,
     /// Flight length, s.
     pub horizon: f64,
@@ -51,13 +50,13 @@ pub struct RadiusStability {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FlightFailure {
     pub id: i64,
-    pub x0: State,
+    pub x0: Vec<f64>,
     pub reason: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Stability {
-    pub equilibrium: State,
+    pub equilibrium: Vec<f64>,
     pub horizon: f64,
     /// Flights attempted.
     pub flights: usize,
@@ -66,7 +65,7 @@ pub struct Stability {
     pub radii: Vec<RadiusStability>,
 }
 
-pub fn chebyshev(a: &State, b: &State) -> f64 {
+pub fn chebyshev(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
         .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
@@ -104,13 +103,13 @@ pub fn first_entry(
 /// Entry times per radius of one flight from `x0`.
 fn entry_times<L: ControlLaw + ?Sized>(
     law: &L,
-    params: &QuadcopterParams,
-    x_e: &State,
-    x0: &State,
+    plant: Plant<'_>,
+    x_e: &[f64],
+    x0: &[f64],
     settings: &StabilitySettings,
     flight: &FlightSettings,
 ) -> crate::Result<Vec<Option<f64>>> {
-    let trajectory = integrate(law, params, x0, settings.horizon, flight)?;
+    let trajectory = integrate(law, plant, x0, settings.horizon, flight)?;
     let n = (settings.horizon / settings.scan_dt).round().max(1.0) as usize;
     let samples: Vec<f64> = (0..=n)
         .map(|k| {
@@ -129,18 +128,19 @@ fn entry_times<L: ControlLaw + ?Sized>(
         .collect())
 }
 
-/// Stability times of `law` about `x_e` from each `(id, x0)`, on `threads` threads.
+/// Stability times of `law` flown through `plant` about `x_e` from each `(id, x0)`, on
+/// `threads` threads.
 pub fn stability<L: ControlLaw + ?Sized>(
     law: &L,
-    params: &QuadcopterParams,
-    x_e: &State,
-    initial: &[(i64, State)],
+    plant: Plant<'_>,
+    x_e: &[f64],
+    initial: &[(i64, Vec<f64>)],
     settings: &StabilitySettings,
     flight: &FlightSettings,
     threads: usize,
 ) -> Stability {
     let results = parallel_map(initial, threads, |(_, x0)| {
-        entry_times(law, params, x_e, x0, settings, flight)
+        entry_times(law, plant, x_e, x0, settings, flight)
     });
     let mut failures = Vec::new();
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); settings.radii.len()];
@@ -155,13 +155,13 @@ pub fn stability<L: ControlLaw + ?Sized>(
             }
             Err(e) => failures.push(FlightFailure {
                 id: *id,
-                x0: *x0,
+                x0: x0.clone(),
                 reason: e.to_string(),
             }),
         }
     }
     Stability {
-        equilibrium: *x_e,
+        equilibrium: x_e.to_vec(),
         horizon: settings.horizon,
         flights: initial.len(),
         failures,
