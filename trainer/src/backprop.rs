@@ -9,8 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::dataset::{INPUTS, OUTPUTS};
-use crate::mlp::{Activation, DenseLayer};
+use crate::mlp::{Activation, DenseLayer, NetworkShape};
 
 /// Work below which a minibatch is not split further: a share costs a thread hand-over
 /// (microseconds, a scheduler slice when the cores are busy with something else), so each
@@ -71,6 +70,15 @@ pub struct CpuStepper {
 }
 
 impl CpuStepper {
+    /// Values per row of a minibatch's inputs and targets: the first layer's inputs, the
+    /// last one's outputs.
+    fn shape(&self) -> NetworkShape {
+        NetworkShape {
+            inputs: self.slots.first().map_or(0, |s| s.inputs),
+            outputs: self.slots.last().map_or(0, |s| s.outputs),
+        }
+    }
+
     /// `layers` input layer first, as [`crate::mlp::Mlp::layers`] gives them.
     pub fn new(layers: Vec<DenseLayer>, activation: Activation, adam_epsilon: f32) -> Self {
         let mut slots = Vec::with_capacity(layers.len());
@@ -116,23 +124,26 @@ impl CpuStepper {
             .collect()
     }
 
-    /// One Adam update on the minibatch `inputs` (rows × 5) → `targets` (rows × 2) for the
-    /// mean squared error over all its values; returns that loss before the update.
+    /// One Adam update on the minibatch `inputs` (rows × the network's inputs) → `targets`
+    /// (rows × its outputs) for the mean squared error over all its values; returns that loss
+    /// before the update.
     pub fn step(&mut self, inputs: &[f32], targets: &[f32], learning_rate: f64) -> f32 {
-        let rows = inputs.len() / INPUTS;
-        debug_assert_eq!(targets.len(), rows * OUTPUTS);
+        let NetworkShape { inputs: n, outputs } = self.shape();
+        let rows = inputs.len() / n;
+        debug_assert_eq!(targets.len(), rows * outputs);
         self.gradient(inputs, targets);
         let squared_error: f64 = self.shares[..self.active]
             .iter()
             .map(|s| s.squared_error)
             .sum();
         self.adam(learning_rate as f32);
-        (squared_error / (rows * OUTPUTS) as f64) as f32
+        (squared_error / (rows * outputs) as f64) as f32
     }
 
     /// Fills each share's gradient (their sum is the minibatch's) and squared error.
     fn gradient(&mut self, inputs: &[f32], targets: &[f32]) {
-        let rows = inputs.len() / INPUTS;
+        let NetworkShape { inputs: n, outputs } = self.shape();
+        let rows = inputs.len() / n;
         // Forward, ∂W and the deltas below: three products per layer.
         let work = 3
             * rows
@@ -153,12 +164,12 @@ impl CpuStepper {
             );
         }
         // The loss is a mean over every value of the whole minibatch.
-        let scale = 2.0 / (rows * OUTPUTS) as f32;
+        let scale = 2.0 / (rows * outputs) as f32;
         let (slots, parameters, activation) = (&self.slots, &self.parameters, self.activation);
         self.shares[..self.active]
             .par_iter_mut()
-            .zip(inputs.par_chunks(rows_per_share * INPUTS))
-            .zip(targets.par_chunks(rows_per_share * OUTPUTS))
+            .zip(inputs.par_chunks(rows_per_share * n))
+            .zip(targets.par_chunks(rows_per_share * outputs))
             .for_each(|((share, x), t)| {
                 share.run(slots, parameters, activation, x, t, scale);
             });
@@ -166,7 +177,7 @@ impl CpuStepper {
 
     fn allocate(&mut self, shares: usize, rows_per_share: usize) {
         let widest = self.slots.iter().map(|s| s.outputs.max(s.inputs)).max();
-        let widest = widest.unwrap_or(OUTPUTS);
+        let widest = widest.unwrap_or(self.shape().outputs);
         self.rows_per_share = rows_per_share;
         self.shares = (0..shares)
             .map(|_| Share {
@@ -229,7 +240,7 @@ impl Share {
         t: &[f32],
         scale: f32,
     ) {
-        let rows = x.len() / INPUTS;
+        let rows = x.len() / slots[0].inputs;
         let last = slots.len() - 1;
         for (l, slot) in slots.iter().enumerate() {
             let (below, here) = self.activations.split_at_mut(l);
@@ -260,9 +271,10 @@ impl Share {
         }
 
         // ∂loss/∂z at the output: scale·(y − t)·(1 − y²) through tanh.
-        let y = &self.activations[last][..rows * OUTPUTS];
+        let outputs = slots[last].outputs;
+        let y = &self.activations[last][..rows * outputs];
         let mut squared_error = 0.0f64;
-        let delta = &mut self.delta[..rows * OUTPUTS];
+        let delta = &mut self.delta[..rows * outputs];
         for ((d, y), t) in delta.iter_mut().zip(y).zip(t) {
             let e = y - t;
             squared_error += f64::from(e * e);
@@ -449,8 +461,11 @@ fn product(out: &mut [f32], (m, n): (usize, usize), lhs: Operand<'_>, rhs: Opera
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mlp::{Mlp, MlpSpec};
+    use crate::mlp::{Mlp, MlpSpec, QUADCOPTER};
     use burn::tensor::Device;
+
+    const INPUTS: usize = QUADCOPTER.inputs;
+    const OUTPUTS: usize = QUADCOPTER.outputs;
 
     fn stepper(units: usize, layers: usize, activation: Activation) -> CpuStepper {
         let spec = MlpSpec {
@@ -458,7 +473,7 @@ mod tests {
             layers,
             activation,
         };
-        let mlp = Mlp::init(&spec, 7, &Device::flex()).unwrap();
+        let mlp = Mlp::init(&spec, QUADCOPTER, 7, &Device::flex()).unwrap();
         CpuStepper::new(mlp.layers(), activation, 1e-7)
     }
 

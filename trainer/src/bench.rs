@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
 use serde::Serialize;
 
-use crate::dataset::{INPUTS, OUTPUTS};
+use crate::dataset::Columns;
 use crate::error::Result;
 use crate::mlp::{Mlp, MlpSpec};
 use crate::preprocessing::Pairs;
@@ -27,7 +27,9 @@ pub struct BenchResult {
     pub samples_per_second: f64,
 }
 
+/// One timed epoch of `spec` sized for `problem`'s network (its inputs and controls).
 pub fn throughput(
+    problem: &str,
     spec: &MlpSpec,
     samples: usize,
     batch_size: usize,
@@ -35,16 +37,20 @@ pub fn throughput(
 ) -> Result<BenchResult> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut uniform = || (rng.next_u32() >> 8) as f32 / (1 << 24) as f32 * 2.0 - 1.0;
-    let inputs: Vec<f32> = (0..samples * INPUTS).map(|_| uniform()).collect();
-    let targets: Vec<f32> = (0..samples * OUTPUTS).map(|_| 0.9 * uniform()).collect();
+    let shape = Columns::for_problem(problem)?.shape();
+    let inputs: Vec<f32> = (0..samples * shape.inputs).map(|_| uniform()).collect();
+    let targets: Vec<f32> = (0..samples * shape.outputs)
+        .map(|_| 0.9 * uniform())
+        .collect();
     let order: Vec<u32> = (0..samples as u32).collect();
     let pairs = Pairs {
         inputs: &inputs,
         targets: &targets,
+        shape,
         rows: &order,
     };
 
-    let mut stepper = Stepper::new(&Mlp::init(spec, 0, device)?, 1e-7, device)?;
+    let mut stepper = Stepper::new(&Mlp::init(spec, shape, 0, device)?, 1e-7, device)?;
     let warmup = &order[..(WARMUP_BATCHES * batch_size).min(samples)];
     stepper.epoch(&pairs, warmup, batch_size, 1e-4, |_, _| {});
 

@@ -10,14 +10,16 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backend::Backend;
 use crate::bench::throughput;
-use crate::dataset::{Dataset, SplitSpec};
+use crate::dataset::{Dataset, Expected, SplitSpec};
 use crate::error::{Result, TrainerError};
 use crate::export;
 use crate::mlp::{Activation, MlpSpec};
 use crate::preprocessing::PreparedDataset;
 use crate::training::{LearningRate, TrainEvent, TrainSettings, train_cell};
+use fleet_types::evaluation::law::NetworkLaw;
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings};
 use fleet_types::lr_finder::LrFinderSettings;
+use worker::problem::{self, Goal};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -49,6 +51,25 @@ pub enum Command {
     LrFind(LrFindArgs),
 }
 
+/// The problem and objective of the shards a command reads.
+#[derive(Debug, Args)]
+pub struct ProblemArgs {
+    /// The problem the shards are of (`worker problems` lists them); every shard's metadata
+    /// must name it (shards without metadata are the quadcopter's).
+    #[arg(long, default_value = problem::DEFAULT)]
+    pub problem: String,
+    /// One of the problem's objectives (qoc, toc, energy, ...); the shards' metadata must
+    /// name it where they name one [default: the shards'].
+    #[arg(long)]
+    pub objective: Option<String>,
+}
+
+impl ProblemArgs {
+    fn expected(&self) -> Expected {
+        Expected::new(&self.problem, self.objective.as_deref())
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
     /// Directory of an exported model (model.safetensors + model.json).
@@ -57,21 +78,23 @@ pub struct EvaluateArgs {
     /// The shards the model was trained on.
     #[arg(long)]
     pub shards: PathBuf,
-    /// Objective of the dataset: qoc or toc.
-    #[arg(long)]
-    pub objective: worker::ocp::Objective,
+    #[command(flatten)]
+    pub problem: ProblemArgs,
     /// N, test trajectories flown (those with the smallest ids).
     #[arg(long, default_value_t = 100)]
     pub trajectories: usize,
     /// Seed of the train / validation / test split: the one the model was trained with.
     #[arg(long, default_value_t = 0)]
     pub split_seed: u64,
-    /// Hermite–Simpson nodes K of the dataset.
-    #[arg(long, default_value_t = 30)]
-    pub nodes: usize,
-    /// Target state of the dataset, `x,vx,z,vz,theta`.
-    #[arg(long, default_value = "0,0,0,0,0")]
-    pub target: String,
+    /// Hermite–Simpson nodes K of the dataset [default: the shards' metadata, else the
+    /// objective's].
+    #[arg(long)]
+    pub nodes: Option<usize>,
+    /// Fixed target of the dataset, one value per state of the problem, comma-separated
+    /// (the quadcopter's `x,vx,z,vz,theta`) [default: the problem's]; none where the
+    /// problem's goals are sampled.
+    #[arg(long)]
+    pub target: Option<String>,
     /// Worker threads (0 = all).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -85,6 +108,8 @@ pub struct TrainArgs {
     /// Directory holding shard-*.points.parquet and shard-*.trajectories.parquet.
     #[arg(long)]
     pub shards: PathBuf,
+    #[command(flatten)]
+    pub problem: ProblemArgs,
     #[command(flatten)]
     pub network: NetworkArgs,
     /// Epoch cap (early stopping usually ends the run first).
@@ -138,6 +163,8 @@ pub struct LrFindArgs {
     #[arg(long)]
     pub shards: PathBuf,
     #[command(flatten)]
+    pub problem: ProblemArgs,
+    #[command(flatten)]
     pub network: NetworkArgs,
     /// Minibatches of the sweep [default: the finder's own].
     #[arg(long)]
@@ -155,6 +182,9 @@ pub struct LrFindArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchArgs {
+    /// The problem whose network shape (inputs and controls) is timed.
+    #[arg(long, default_value = problem::DEFAULT)]
+    pub problem: String,
     /// Samples in the timed epoch of the 100-3 network.
     #[arg(long, default_value_t = 1 << 20)]
     pub small_samples: usize,
@@ -207,7 +237,7 @@ fn train(args: TrainArgs) -> Result<()> {
         seed: args.split_seed,
         ..SplitSpec::default()
     };
-    let dataset = Dataset::from_shards(&args.shards, &split)?;
+    let dataset = Dataset::from_shards(&args.shards, &split, &args.problem.expected())?;
     spinner.finish_and_clear();
     let s = dataset.summary();
     println!(
@@ -228,9 +258,13 @@ fn train(args: TrainArgs) -> Result<()> {
         s.test.trajectories
     );
     let data = PreparedDataset::new(dataset)?;
+    let columns = data.dataset().columns().clone();
     println!(
-        "network {spec}: {} parameters, backend {}",
-        spec.parameters(),
+        "network {spec} of {} ({} → {}): {} parameters, backend {}",
+        columns.problem,
+        columns.inputs().join(", "),
+        columns.outputs().join(", "),
+        spec.parameters(columns.shape()),
         args.backend
     );
 
@@ -290,9 +324,18 @@ fn train(args: TrainArgs) -> Result<()> {
         );
     }
     println!("best epoch {}", trained.best_epoch);
+    let per_control: Vec<String> = columns
+        .controls
+        .iter()
+        .zip(&t.mae_physical)
+        .map(|(name, mae)| format!("{name} {mae:.4} {}", unit_of(&columns.problem, name)))
+        .collect();
     println!(
-        "test MAE ({} pairs): normalised {:.4} | thrust {:.4} N | pitch rate {:.4} rad/s | constant predictor {:.4}",
-        t.pairs, t.mae_normalised, t.mae_physical[0], t.mae_physical[1], t.constant_mae_normalised
+        "test MAE ({} pairs): normalised {:.4} | {} | constant predictor {:.4}",
+        t.pairs,
+        t.mae_normalised,
+        per_control.join(" | "),
+        t.constant_mae_normalised
     );
     let files = export::save(&trained, &out)?;
     println!(
@@ -320,7 +363,8 @@ fn lr_find(args: LrFindArgs) -> Result<()> {
         seed: args.split_seed,
         ..SplitSpec::default()
     };
-    let data = PreparedDataset::new(Dataset::from_shards(&args.shards, &split)?)?;
+    let dataset = Dataset::from_shards(&args.shards, &split, &args.problem.expected())?;
+    let data = PreparedDataset::new(dataset)?;
     let device = args.backend.device()?;
     let bar = ProgressBar::hidden();
     let finding =
@@ -349,27 +393,79 @@ fn lr_find(args: LrFindArgs) -> Result<()> {
     Ok(())
 }
 
-fn parse_target(text: &str) -> Result<[f64; 5]> {
+/// The unit of a problem's control named `name` (empty if neither is known).
+fn unit_of(problem: &str, name: &str) -> &'static str {
+    problem::by_name(problem)
+        .ok()
+        .and_then(|p| p.spec().controls.iter().find(|c| c.name == name))
+        .map_or("", |c| c.unit)
+}
+
+/// The fixed target of `problem`: `text` (one value per state, comma-separated), or the
+/// problem's own without it; empty where the problem's goals are sampled, which takes none.
+fn parse_target(text: Option<&str>, problem: &str) -> Result<Vec<f64>> {
+    let problem =
+        problem::by_name(problem).map_err(|e| TrainerError::setting("problem", e.to_string()))?;
+    let nx = problem.nx();
+    let fixed = match &problem.spec().goal {
+        Goal::Fixed { target } => target,
+        Goal::Sampled { .. } => {
+            return match text {
+                None => Ok(Vec::new()),
+                Some(_) => Err(TrainerError::setting(
+                    "target",
+                    format!(
+                        "problem {:?} samples a goal per trajectory; it has no fixed target",
+                        problem.name()
+                    ),
+                )),
+            };
+        }
+    };
+    let Some(text) = text else {
+        return Ok(fixed.clone());
+    };
     let values: Vec<f64> = text
         .split(',')
         .map(|v| v.trim().parse::<f64>())
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| TrainerError::setting("target", format!("{text:?}: {e}")))?;
-    values.try_into().map_err(|v: Vec<f64>| {
-        TrainerError::setting("target", format!("{} values, expected 5", v.len()))
-    })
+    if values.len() != nx {
+        return Err(TrainerError::setting(
+            "target",
+            format!(
+                "{} values, expected problem {:?}'s {nx}",
+                values.len(),
+                problem.name()
+            ),
+        ));
+    }
+    Ok(values)
 }
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
-    let target = parse_target(&args.target)?;
-    let policy = export::load_safetensors(&args.model, &burn::tensor::Device::flex())?;
-    let law = policy.law()?;
+    let name = &args.problem.problem;
+    let target = parse_target(args.target.as_deref(), name)?;
+    let card = export::load_card(&args.model)?;
+    let law = NetworkLaw::load_for(&args.model, name)?;
     let split = SplitSpec {
         seed: args.split_seed,
         ..SplitSpec::default()
     };
-    let dataset = Dataset::from_shards(&args.shards, &split)?;
-    let input = dataset.evaluation_input(args.objective, target, args.nodes)?;
+    let dataset = Dataset::from_shards(&args.shards, &split, &args.problem.expected())?;
+    let objective = dataset.objective().map(str::to_owned).ok_or_else(|| {
+        TrainerError::setting(
+            "objective",
+            "the shards name none: give the dataset's objective",
+        )
+    })?;
+    let nodes = match args.nodes.or(dataset.nodes()) {
+        Some(nodes) => nodes,
+        None => problem::by_name(name)
+            .and_then(|p| p.spec().objective(&objective).map(|o| o.nodes))
+            .map_err(|e| TrainerError::setting("objective", e.to_string()))?,
+    };
+    let input = dataset.evaluation_input(&objective, target, nodes)?;
     drop(dataset);
     let settings = EvaluationSettings::default()
         .with_trajectories(args.trajectories)
@@ -380,7 +476,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))?;
         println!("{json}");
     } else {
-        print!("{}", summary(&policy.model.spec().to_string(), &evaluation));
+        print!("{}", summary(&card.spec().to_string(), &evaluation));
     }
     Ok(())
 }
@@ -420,6 +516,19 @@ pub fn summary(name: &str, e: &Evaluation) -> String {
             let _ = writeln!(out, "    trajectory {} ({}): {}", f.id, f.stage, f.reason);
         }
     }
+    if let Some(s) = &e.success {
+        let _ = writeln!(
+            out,
+            "success (arrived within {} s, not before {} s): {} of {} = {:.2}% ({} early, {} failed to fly)",
+            s.horizon,
+            s.not_before_s,
+            s.succeeded,
+            s.flights,
+            100.0 * s.rate,
+            s.early,
+            s.failures.len()
+        );
+    }
     match &e.equilibrium {
         EquilibriumOutcome::Found(eq) => {
             let _ = writeln!(
@@ -453,23 +562,30 @@ pub fn summary(name: &str, e: &Evaluation) -> String {
         }
     }
     if let Some(s) = &e.smoothness {
+        let controls = problem::by_name(&e.problem).map_or(Vec::new(), |p| {
+            p.spec().controls.iter().map(|c| (c.name, c.unit)).collect()
+        });
+        let _ = writeln!(out, "smoothness of flown controls (dt {} s):", s.dt);
+        let figures = s
+            .total_variation_per_second
+            .iter()
+            .zip(&s.mean_squared_second_difference);
+        for (c, (tv, mssd)) in figures.enumerate() {
+            let (name, unit) = controls.get(c).copied().unwrap_or(("control", ""));
+            let _ = writeln!(
+                out,
+                "  {name}: total variation {tv:.3} {unit}/s; mean squared 2nd difference {mssd:.3e} ({unit})²"
+            );
+        }
+    }
+    if let Some(p) = &e.profiles {
+        let mid = p.offset.len() / 2;
         let _ = writeln!(
             out,
-            "smoothness of flown controls (dt {} s): total variation {:.3} N/s, {:.3} rad/s²; mean squared 2nd difference {:.3e} N², {:.3e} rad²/s²",
-            s.dt,
-            s.total_variation_per_second[0],
-            s.total_variation_per_second[1],
-            s.mean_squared_second_difference[0],
-            s.mean_squared_second_difference[1]
+            "profiles at the target: thrust {:.4} N (hover {:.4} N), pitch rate {:.4} rad/s",
+            p.thrust_vs_z[mid], p.hover_thrust, p.pitch_rate_vs_x[mid]
         );
     }
-    let p = &e.profiles;
-    let mid = p.offset.len() / 2;
-    let _ = writeln!(
-        out,
-        "profiles at the target: thrust {:.4} N (hover {:.4} N), pitch rate {:.4} rad/s",
-        p.thrust_vs_z[mid], p.hover_thrust, p.pitch_rate_vs_x[mid]
-    );
     out
 }
 
@@ -505,7 +621,7 @@ fn bench(args: BenchArgs) -> Result<()> {
             layers,
             activation,
         };
-        let r = throughput(&spec, samples, args.batch_size, &device)?;
+        let r = throughput(&args.problem, &spec, samples, args.batch_size, &device)?;
         println!(
             "{units}-{layers} {activation}: {:.0} samples/s ({} samples in {:.2} s)",
             r.samples_per_second, r.samples, r.seconds

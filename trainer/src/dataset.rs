@@ -1,5 +1,9 @@
-//! State→control pairs from a directory of sealed shards (schema in docs/CONTRACTS.md), split
-//! by trajectory into train / validation / test.
+//! Input→control pairs from a directory of sealed shards (schema in docs/CONTRACTS.md), split
+//! by trajectory into train / validation / test. The columns are the problem's
+//! ([`Columns`]): its states, then `goal_<state>` where its goals are sampled, as inputs, and
+//! its controls as targets. Every file's `problem` and `objective` metadata must be the job's
+//! ([`Expected`]); a file without `problem` (stored before problems were data) is the
+//! quadcopter's, its objective the job's.
 //!
 //! The pairs live in one flat `f32` buffer sized exactly from the Parquet footers, filled batch
 //! by batch as the files stream in: the paper's 11.8M pairs take about 330 MB and are never
@@ -22,46 +26,175 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainerError};
 pub use fleet_types::dataset::{
-    CONTROL_COLUMNS, ControlSpread, DatasetSummary, INPUTS, OUTPUTS, STATE_COLUMNS, SplitSpec,
-    Subset, SubsetSummary, TargetRange,
+    Columns, ControlSpread, DatasetSummary, SplitSpec, Subset, SubsetSummary, TargetRange,
 };
 use fleet_types::evaluation::EvaluationInput;
 use fleet_types::evaluation::optimality::TestTrajectory;
-use worker::dynamics::State;
-use worker::ocp::Objective;
 
 const POINTS_SUFFIX: &str = ".points.parquet";
 const TRAJECTORIES_SUFFIX: &str = ".trajectories.parquet";
 const CONVERGED: &str = "converged";
 const BATCH_ROWS: usize = 8192;
 
-const POINTS_SCHEMA: [(&str, DataType); 10] = [
-    ("trajectory_id", DataType::Int64),
-    ("point", DataType::Int32),
-    ("t", DataType::Float64),
-    ("x", DataType::Float64),
-    ("vx", DataType::Float64),
-    ("z", DataType::Float64),
-    ("vz", DataType::Float64),
-    ("theta", DataType::Float64),
-    ("thrust", DataType::Float64),
-    ("pitch_rate", DataType::Float64),
-];
+/// The shards' key-value metadata (docs/CONTRACTS.md).
+const PROBLEM_KEY: &str = "problem";
+const OBJECTIVE_KEY: &str = "objective";
+const NODES_KEY: &str = "nodes";
 
-const TRAJECTORIES_SCHEMA: [(&str, DataType); 12] = [
-    ("trajectory_id", DataType::Int64),
-    ("x0_x", DataType::Float64),
-    ("x0_vx", DataType::Float64),
-    ("x0_z", DataType::Float64),
-    ("x0_vz", DataType::Float64),
-    ("x0_theta", DataType::Float64),
-    ("status", DataType::Utf8),
-    ("cost", DataType::Float64),
-    ("final_time", DataType::Float64),
-    ("iterations", DataType::Int32),
-    ("attempts", DataType::Int32),
-    ("solve_ms", DataType::Float64),
-];
+/// The points table's columns: `trajectory_id`, `point`, `t`, the states, the controls, and
+/// the goal where goals are sampled.
+fn points_schema(columns: &Columns) -> Vec<(String, DataType)> {
+    let mut schema = vec![
+        ("trajectory_id".to_owned(), DataType::Int64),
+        ("point".to_owned(), DataType::Int32),
+        ("t".to_owned(), DataType::Float64),
+    ];
+    let floats = columns
+        .states
+        .iter()
+        .chain(&columns.controls)
+        .cloned()
+        .chain(columns.goal_columns());
+    schema.extend(floats.map(|name| (name, DataType::Float64)));
+    schema
+}
+
+/// The trajectories table's columns: `trajectory_id`, `x0_<state>`, `goal_<state>` where goals
+/// are sampled, then the solve's outcome.
+fn trajectories_schema(columns: &Columns) -> Vec<(String, DataType)> {
+    let mut schema = vec![("trajectory_id".to_owned(), DataType::Int64)];
+    let starts = columns
+        .x0_columns()
+        .into_iter()
+        .chain(columns.goal_columns());
+    schema.extend(starts.map(|name| (name, DataType::Float64)));
+    schema.extend(
+        [
+            ("status", DataType::Utf8),
+            ("cost", DataType::Float64),
+            ("final_time", DataType::Float64),
+            ("iterations", DataType::Int32),
+            ("attempts", DataType::Int32),
+            ("solve_ms", DataType::Float64),
+        ]
+        .map(|(name, t)| (name.to_owned(), t)),
+    );
+    schema
+}
+
+/// What a training job says its shards are: the problem and, where the job names one, the
+/// objective.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Expected {
+    /// The problem's registry name.
+    pub problem: String,
+    /// `None`: whatever objective the shards name.
+    pub objective: Option<String>,
+}
+
+impl Expected {
+    pub fn new(problem: &str, objective: Option<&str>) -> Self {
+        Self {
+            problem: problem.to_owned(),
+            objective: objective.map(str::to_owned),
+        }
+    }
+}
+
+/// One file's `problem`, `objective` and `nodes` metadata.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+struct ShardMetadata {
+    problem: Option<String>,
+    objective: Option<String>,
+    nodes: Option<usize>,
+}
+
+impl ShardMetadata {
+    fn of(path: &Path, builder: &ParquetRecordBatchReaderBuilder<File>) -> Result<Self> {
+        let mut meta = Self::default();
+        let pairs = builder.metadata().file_metadata().key_value_metadata();
+        for kv in pairs.into_iter().flatten() {
+            let value = kv.value.clone();
+            match kv.key.as_str() {
+                PROBLEM_KEY => meta.problem = value,
+                OBJECTIVE_KEY => meta.objective = value,
+                NODES_KEY => {
+                    let text = value.unwrap_or_default();
+                    meta.nodes = Some(text.parse().map_err(|_| TrainerError::Shard {
+                        path: path.to_owned(),
+                        reason: format!("metadata `{NODES_KEY}` {text:?} is not a node count"),
+                    })?);
+                }
+                _ => {}
+            }
+        }
+        Ok(meta)
+    }
+}
+
+/// What the shards agree on: the objective and nodes, where any file names them.
+#[derive(Debug, Default)]
+struct Agreement {
+    objective: Option<(String, PathBuf)>,
+    nodes: Option<(usize, PathBuf)>,
+}
+
+impl Agreement {
+    /// Checks `path`'s metadata against the job and the files read before it.
+    fn check(&mut self, path: &Path, meta: ShardMetadata, expected: &Expected) -> Result<()> {
+        let refuse = |reason: String| TrainerError::Shard {
+            path: path.to_owned(),
+            reason,
+        };
+        // Files without `problem` metadata predate it and are the quadcopter's.
+        let problem = meta
+            .problem
+            .unwrap_or_else(|| worker::problem::DEFAULT.to_owned());
+        if problem != expected.problem {
+            return Err(refuse(format!(
+                "metadata `{PROBLEM_KEY}` is {problem:?}, the job's problem is {:?}",
+                expected.problem
+            )));
+        }
+        if let Some(objective) = meta.objective {
+            if let Some(wanted) = &expected.objective
+                && objective != *wanted
+            {
+                return Err(refuse(format!(
+                    "metadata `{OBJECTIVE_KEY}` is {objective:?}, the job's objective is {wanted:?}"
+                )));
+            }
+            agree(&mut self.objective, objective, path, OBJECTIVE_KEY)?;
+        }
+        if let Some(nodes) = meta.nodes {
+            agree(&mut self.nodes, nodes, path, NODES_KEY)?;
+        }
+        Ok(())
+    }
+}
+
+/// Records `value` as the shards' `key`, or refuses one that differs from an earlier file's.
+fn agree<T: PartialEq + std::fmt::Debug>(
+    seen: &mut Option<(T, PathBuf)>,
+    value: T,
+    path: &Path,
+    key: &str,
+) -> Result<()> {
+    match seen {
+        Some((first, first_path)) if *first != value => Err(TrainerError::Shard {
+            path: path.to_owned(),
+            reason: format!(
+                "metadata `{key}` is {value:?}, but {} has {first:?}",
+                first_path.display()
+            ),
+        }),
+        Some(_) => Ok(()),
+        None => {
+            *seen = Some((value, path.to_owned()));
+            Ok(())
+        }
+    }
+}
 
 /// The rows of one trajectory in the pair buffers.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -73,29 +206,38 @@ pub struct TrajectoryRows {
 }
 
 /// What the trajectories table says of one converged trajectory, kept for evaluation
-/// (Algorithm 1 flies from `x0` for `final_time` and compares with `cost`).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// (Algorithm 1 flies from `x0` to `goal` for `final_time` and compares with `cost`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryInfo {
-    pub x0: [f64; INPUTS],
+    pub x0: Vec<f64>,
+    /// The trajectory's goal where goals are sampled; empty for a fixed target.
+    pub goal: Vec<f64>,
     /// J of the dataset's objective.
     pub cost: f64,
     /// T, s.
     pub final_time: f64,
 }
 
-/// All pairs of the converged trajectories: row `r` is `inputs[5r..5r+5]` → `targets[2r..2r+2]`.
+/// All pairs of the converged trajectories: with `n` inputs and `m` outputs
+/// ([`Columns::shape`]), row `r` is `inputs[n r..n (r + 1)]` → `targets[m r..m (r + 1)]`.
 pub struct Dataset {
     inputs: Vec<f32>,
     targets: Vec<f32>,
     trajectories: Vec<TrajectoryRows>,
     info: HashMap<i64, TrajectoryInfo>,
     summary: DatasetSummary,
+    columns: Columns,
+    objective: Option<String>,
+    nodes: Option<usize>,
 }
 
 impl Dataset {
-    /// Reads every sealed shard pair in `dir` (unsealed `*.tmp` files are ignored).
-    pub fn from_shards(dir: &Path, split: &SplitSpec) -> Result<Self> {
+    /// Reads every sealed shard pair in `dir` (unsealed `*.tmp` files are ignored), each of
+    /// `expected`'s problem and objective.
+    pub fn from_shards(dir: &Path, split: &SplitSpec, expected: &Expected) -> Result<Self> {
         split.validate()?;
+        let columns = Columns::for_problem(&expected.problem)?;
+        let shape = columns.shape();
         let shards = list_shards(dir)?;
         if shards.is_empty() {
             return Err(TrainerError::Dataset(format!(
@@ -106,8 +248,12 @@ impl Dataset {
 
         let mut statuses: HashMap<i64, (String, usize)> = HashMap::new();
         let mut info = HashMap::new();
+        let mut agreement = Agreement::default();
         for (index, shard) in shards.iter().enumerate() {
-            for (id, status, row) in read_trajectory_table(&shard.trajectories)? {
+            let table = read_trajectory_table(&shard.trajectories, &columns, |meta| {
+                agreement.check(&shard.trajectories, meta, expected)
+            })?;
+            for (id, status, row) in table {
                 if status == CONVERGED {
                     info.insert(id, row);
                 }
@@ -135,9 +281,15 @@ impl Dataset {
 
         // Footers first, one file open at a time, so the buffers are allocated once and exactly.
         let mut rows = 0usize;
+        let schema = points_schema(&columns);
         for shard in &shards {
             let builder = open(&shard.points)?;
-            verify_schema(&shard.points, builder.schema(), &POINTS_SCHEMA)?;
+            agreement.check(
+                &shard.points,
+                ShardMetadata::of(&shard.points, &builder)?,
+                expected,
+            )?;
+            verify_schema(&shard.points, builder.schema(), &schema)?;
             rows +=
                 usize::try_from(builder.metadata().file_metadata().num_rows()).map_err(|_| {
                     TrainerError::Shard {
@@ -154,8 +306,9 @@ impl Dataset {
         }
 
         let mut sink = PairSink {
-            inputs: Vec::with_capacity(rows * INPUTS),
-            targets: Vec::with_capacity(rows * OUTPUTS),
+            inputs: Vec::with_capacity(rows * shape.inputs),
+            targets: Vec::with_capacity(rows * shape.outputs),
+            columns: &columns,
             trajectories: Vec::with_capacity(subsets.len()),
             subsets: &subsets,
             statuses: &statuses,
@@ -192,8 +345,11 @@ impl Dataset {
                     .iter()
                     .filter(|t| t.subset == Subset::Train && t.len > 0)
                     .map(|t| {
-                        let last = (t.start + t.len - 1) * OUTPUTS;
-                        [0, 1].map(|c| f64::from(targets[last + c]))
+                        let last = (t.start + t.len - 1) * shape.outputs;
+                        targets[last..last + shape.outputs]
+                            .iter()
+                            .map(|v| f64::from(*v))
+                            .collect()
                     }),
             ),
             target_ranges: TargetRange::of(
@@ -206,8 +362,8 @@ impl Dataset {
                         (
                             t.id,
                             point,
-                            &inputs[r * INPUTS..(r + 1) * INPUTS],
-                            &targets[r * OUTPUTS..(r + 1) * OUTPUTS],
+                            &inputs[r * shape.inputs..(r + 1) * shape.inputs],
+                            &targets[r * shape.outputs..(r + 1) * shape.outputs],
                         )
                     }),
             ),
@@ -223,10 +379,31 @@ impl Dataset {
             trajectories,
             info,
             summary,
+            columns,
+            objective: agreement
+                .objective
+                .map(|(o, _)| o)
+                .or_else(|| expected.objective.clone()),
+            nodes: agreement.nodes.map(|(n, _)| n),
         })
     }
 
-    /// x0, cost and final time of a converged trajectory, from its trajectories table.
+    /// The problem's columns the pairs hold.
+    pub fn columns(&self) -> &Columns {
+        &self.columns
+    }
+
+    /// The objective the shards (or, for shards without metadata, the job) name.
+    pub fn objective(&self) -> Option<&str> {
+        self.objective.as_deref()
+    }
+
+    /// The nodes K the shards' metadata names; `None` for shards without it.
+    pub fn nodes(&self) -> Option<usize> {
+        self.nodes
+    }
+
+    /// x0, goal, cost and final time of a converged trajectory, from its trajectories table.
     pub fn trajectory_info(&self, id: i64) -> Option<&TrajectoryInfo> {
         self.info.get(&id)
     }
@@ -271,12 +448,13 @@ impl Dataset {
 }
 
 impl Dataset {
-    /// What the evaluation needs of this dataset: the x0, cost and final time of its test
-    /// trajectories.
+    /// What the evaluation needs of this dataset: the x0, goal, cost and final time of its
+    /// test trajectories, for `objective` towards the fixed `target` (empty where goals are
+    /// sampled) on `nodes` nodes.
     pub fn evaluation_input(
         &self,
-        objective: Objective,
-        target: State,
+        objective: &str,
+        target: Vec<f64>,
         nodes: usize,
     ) -> Result<EvaluationInput> {
         let trajectories = self
@@ -288,14 +466,16 @@ impl Dataset {
                 })?;
                 Ok(TestTrajectory {
                     id,
-                    x0: info.x0,
+                    x0: info.x0.clone(),
+                    goal: info.goal.clone(),
                     final_time: info.final_time,
                     cost: info.cost,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(EvaluationInput {
-            objective,
+            problem: self.columns.problem.clone(),
+            objective: objective.to_owned(),
             target,
             nodes,
             trajectories,
@@ -400,13 +580,13 @@ fn open(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
     })
 }
 
-fn verify_schema(path: &Path, schema: &Schema, expected: &[(&str, DataType)]) -> Result<()> {
+fn verify_schema(path: &Path, schema: &Schema, expected: &[(String, DataType)]) -> Result<()> {
     for (name, data_type) in expected {
         let field = schema
             .field_with_name(name)
             .map_err(|_| TrainerError::Schema {
                 path: path.to_owned(),
-                column: (*name).into(),
+                column: name.clone(),
                 reason: "missing (required by docs/CONTRACTS.md)".into(),
             })?;
         let matches = match data_type {
@@ -419,7 +599,7 @@ fn verify_schema(path: &Path, schema: &Schema, expected: &[(&str, DataType)]) ->
         if !matches {
             return Err(TrainerError::Schema {
                 path: path.to_owned(),
-                column: (*name).into(),
+                column: name.clone(),
                 reason: format!("has type {}, expected {data_type}", field.data_type()),
             });
         }
@@ -431,9 +611,10 @@ fn verify_schema(path: &Path, schema: &Schema, expected: &[(&str, DataType)]) ->
 fn batches(
     path: &Path,
     builder: ParquetRecordBatchReaderBuilder<File>,
-    columns: &[&str],
+    columns: &[String],
 ) -> Result<impl Iterator<Item = Result<RecordBatch>>> {
-    let mask = ProjectionMask::columns(builder.parquet_schema(), columns.iter().copied());
+    let mask =
+        ProjectionMask::columns(builder.parquet_schema(), columns.iter().map(String::as_str));
     let reader = builder
         .with_projection(mask)
         .with_batch_size(BATCH_ROWS)
@@ -484,20 +665,38 @@ fn f64_column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a
         .values())
 }
 
-const X0_COLUMNS: [&str; INPUTS] = ["x0_x", "x0_vx", "x0_z", "x0_vz", "x0_theta"];
+/// The float columns `names` of a batch, in order.
+fn f64_columns<'a>(
+    path: &Path,
+    batch: &'a RecordBatch,
+    names: &[String],
+) -> Result<Vec<&'a [f64]>> {
+    names
+        .iter()
+        .map(|name| f64_column(path, batch, name))
+        .collect()
+}
 
-fn read_trajectory_table(path: &Path) -> Result<Vec<(i64, String, TrajectoryInfo)>> {
+/// The trajectories table at `path` of `columns`' problem, its metadata passed to `check`
+/// before anything else is read.
+fn read_trajectory_table(
+    path: &Path,
+    columns: &Columns,
+    check: impl FnOnce(ShardMetadata) -> Result<()>,
+) -> Result<Vec<(i64, String, TrajectoryInfo)>> {
     let builder = open(path)?;
-    verify_schema(path, builder.schema(), &TRAJECTORIES_SCHEMA)?;
+    check(ShardMetadata::of(path, &builder)?)?;
+    verify_schema(path, builder.schema(), &trajectories_schema(columns))?;
     let mut out = Vec::new();
-    let mut wanted = vec!["trajectory_id", "status", "cost", "final_time"];
-    wanted.extend(X0_COLUMNS);
+    let (x0_names, goal_names) = (columns.x0_columns(), columns.goal_columns());
+    let mut wanted: Vec<String> = ["trajectory_id", "status", "cost", "final_time"]
+        .map(str::to_owned)
+        .to_vec();
+    wanted.extend(x0_names.iter().chain(&goal_names).cloned());
     for batch in batches(path, builder, &wanted)? {
         let batch = batch?;
-        let mut x0 = Vec::with_capacity(INPUTS);
-        for name in X0_COLUMNS {
-            x0.push(f64_column(path, &batch, name)?);
-        }
+        let x0 = f64_columns(path, &batch, &x0_names)?;
+        let goal = f64_columns(path, &batch, &goal_names)?;
         let cost = f64_column(path, &batch, "cost")?;
         let final_time = f64_column(path, &batch, "final_time")?;
         let ids = column(path, &batch, "trajectory_id")?
@@ -512,7 +711,8 @@ fn read_trajectory_table(path: &Path) -> Result<Vec<(i64, String, TrajectoryInfo
         };
         for (row, (id, status)) in ids.values().iter().zip(strings).enumerate() {
             let info = TrajectoryInfo {
-                x0: std::array::from_fn(|c| x0[c][row]),
+                x0: x0.iter().map(|c| c[row]).collect(),
+                goal: goal.iter().map(|c| c[row]).collect(),
                 cost: cost[row],
                 final_time: final_time[row],
             };
@@ -527,6 +727,7 @@ fn read_trajectory_table(path: &Path) -> Result<Vec<(i64, String, TrajectoryInfo
 struct PairSink<'a> {
     inputs: Vec<f32>,
     targets: Vec<f32>,
+    columns: &'a Columns,
     trajectories: Vec<TrajectoryRows>,
     subsets: &'a HashMap<i64, Subset>,
     statuses: &'a HashMap<i64, (String, usize)>,
@@ -536,9 +737,10 @@ struct PairSink<'a> {
 
 impl PairSink<'_> {
     fn read(&mut self, path: &Path, builder: ParquetRecordBatchReaderBuilder<File>) -> Result<()> {
-        let mut wanted = vec!["trajectory_id", "point"];
-        wanted.extend(STATE_COLUMNS);
-        wanted.extend(CONTROL_COLUMNS);
+        let (input_names, output_names) = (self.columns.inputs(), self.columns.outputs());
+        let mut wanted = vec!["trajectory_id".to_owned(), "point".to_owned()];
+        wanted.extend(input_names.iter().chain(&output_names).cloned());
+        let outputs = output_names.len();
         let bad = |reason: String| TrainerError::Shard {
             path: path.to_owned(),
             reason,
@@ -553,14 +755,8 @@ impl PairSink<'_> {
                 .as_primitive_opt::<Int32Type>()
                 .ok_or_else(|| wrong_type(path, "point"))?
                 .values();
-            let mut states = Vec::with_capacity(INPUTS);
-            for name in STATE_COLUMNS {
-                states.push(f64_column(path, &batch, name)?);
-            }
-            let mut controls = Vec::with_capacity(OUTPUTS);
-            for name in CONTROL_COLUMNS {
-                controls.push(f64_column(path, &batch, name)?);
-            }
+            let inputs = f64_columns(path, &batch, &input_names)?;
+            let controls = f64_columns(path, &batch, &output_names)?;
             for row in 0..batch.num_rows() {
                 let (id, point) = (ids[row], points[row]);
                 let current = self.trajectories.last().map(|t| t.id);
@@ -585,7 +781,7 @@ impl PairSink<'_> {
                     }
                     self.trajectories.push(TrajectoryRows {
                         id,
-                        start: self.targets.len() / OUTPUTS,
+                        start: self.targets.len() / outputs,
                         len: 0,
                         subset,
                     });
@@ -598,11 +794,11 @@ impl PairSink<'_> {
                     )));
                 }
                 self.next_point += 1;
-                for (name, values) in STATE_COLUMNS.iter().zip(&states) {
+                for (name, values) in input_names.iter().zip(&inputs) {
                     self.inputs
                         .push(finite(values[row], name, id, point).map_err(&bad)?);
                 }
-                for (name, values) in CONTROL_COLUMNS.iter().zip(&controls) {
+                for (name, values) in output_names.iter().zip(&controls) {
                     self.targets
                         .push(finite(values[row], name, id, point).map_err(&bad)?);
                 }

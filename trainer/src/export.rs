@@ -38,6 +38,7 @@ pub fn save(trained: &TrainedModel, dir: &Path) -> Result<ExportedFiles> {
 
     let card = ModelCard::new(
         &trained.spec,
+        &trained.columns,
         trained.preprocessing.clone(),
         trained.test.clone(),
     );
@@ -56,6 +57,7 @@ pub fn save(trained: &TrainedModel, dir: &Path) -> Result<ExportedFiles> {
 
     let report = TrainingReport {
         spec: trained.spec,
+        columns: Some(trained.columns.clone()),
         settings: trained.settings.clone(),
         dataset: trained.dataset.clone(),
         preprocessing: trained.preprocessing.clone(),
@@ -86,7 +88,8 @@ pub fn load_record(dir: &Path, device: &Device) -> Result<Policy> {
     let card = load_card(dir)?;
     let path = dir.join(RECORD_FILE);
     // The skeleton's values are overwritten by the record, path by path.
-    let model = Mlp::init(&card.spec(), 0, device)?
+    let shape = card.preprocessing.shape();
+    let model = Mlp::init(&card.spec(), shape, 0, device)?
         .try_load_file(&path)
         .map_err(|e| TrainerError::export(&path, e))?;
     Ok(Policy {

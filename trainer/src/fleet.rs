@@ -19,7 +19,7 @@ use tokio::io::AsyncWriteExt;
 use tonic::Code;
 
 use crate::backend::Backend;
-use crate::dataset::{Dataset, SplitSpec};
+use crate::dataset::{Dataset, Expected, SplitSpec};
 use crate::error::{Result, TrainerError};
 use crate::export;
 use crate::mlp::MlpSpec;
@@ -27,6 +27,7 @@ use crate::preprocessing::PreparedDataset;
 use crate::training::{TrainEvent, train_cell};
 use fleet_types::cell::CellSettings;
 use fleet_types::evaluation::evaluate;
+use fleet_types::evaluation::law::NetworkLaw;
 
 #[derive(Debug, Clone, Args)]
 pub struct FleetArgs {
@@ -301,10 +302,11 @@ impl Trainer {
         if let Some(d) = self.datasets.get(&key) {
             return Ok(d.clone());
         }
+        let expected = expected(job)?;
         let dir = self.fetch_shards(job).await?;
         let split = split.clone();
         let prepared = tokio::task::spawn_blocking(move || {
-            PreparedDataset::new(Dataset::from_shards(&dir, &split)?)
+            PreparedDataset::new(Dataset::from_shards(&dir, &split, &expected)?)
         })
         .await
         .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("loading task: {e}"))))??;
@@ -484,15 +486,8 @@ impl Trainer {
         job: &TrainingJob,
         settings: &CellSettings,
     ) -> Result<(), JobError> {
-        let objective = worker::ocp::Objective::try_from(job.objective).map_err(|_| {
-            JobError::Failed(TrainerError::Fleet(format!(
-                "unknown objective {}",
-                job.objective
-            )))
-        })?;
-        let target: worker::dynamics::State = job.target.as_slice().try_into().map_err(|_| {
-            TrainerError::Fleet(format!("target has {} values, not 5", job.target.len()))
-        })?;
+        let Expected { problem, .. } = expected(job)?;
+        let (objective, target) = (job.objective.clone(), job.target.clone());
         let model_dir = self.cache_dir.join(format!(
             "sweep-{:05}-cell-{:05}-model",
             job.sweep_id, job.cell
@@ -519,9 +514,8 @@ impl Trainer {
             model_dir.clone(),
         );
         let evaluation = tokio::task::spawn_blocking(move || -> Result<String> {
-            let policy = export::load_safetensors(&dir, &burn::tensor::Device::flex())?;
-            let law = policy.law()?;
-            let input = data.dataset().evaluation_input(objective, target, nodes)?;
+            let law = NetworkLaw::load_for(&dir, &problem)?;
+            let input = data.dataset().evaluation_input(&objective, target, nodes)?;
             let evaluation = evaluate(&law, &input, &evaluation_settings)?;
             serde_json::to_string(&evaluation)
                 .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))
@@ -540,6 +534,19 @@ impl Trainer {
         tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
         Ok(())
     }
+}
+
+/// The problem and objective a job names, which its shards and model must be of. Both are
+/// required: protocol 2 always sends them (the target is empty where goals are sampled).
+fn expected(job: &TrainingJob) -> Result<Expected, JobError> {
+    for (field, value) in [("problem", &job.problem), ("objective", &job.objective)] {
+        if value.is_empty() {
+            return Err(JobError::Failed(TrainerError::Fleet(format!(
+                "TrainingJob.{field} is empty"
+            ))));
+        }
+    }
+    Ok(Expected::new(&job.problem, Some(&job.objective)))
 }
 
 /// The payload that unwinds an abandoned training (see `Trainer::train`).

@@ -1,6 +1,6 @@
 //! Test-set errors as in the paper's Table 5.
 
-use crate::dataset::{OUTPUTS, Subset};
+use crate::dataset::Subset;
 use crate::mlp::Mlp;
 use crate::preprocessing::{Pairs, PreparedDataset};
 pub use fleet_types::metrics::TestMetrics;
@@ -10,10 +10,11 @@ pub fn test_metrics(model: &Mlp, data: &PreparedDataset) -> TestMetrics {
     let p = data.preprocessing();
     let (inputs, targets) = test.gather(test.rows);
     let predictions = model.predict(&inputs);
-    let mut scaled = [0.0; OUTPUTS];
-    let mut physical = [0.0; OUTPUTS];
+    let outputs = test.shape.outputs;
+    let mut scaled = vec![0.0; outputs];
+    let mut physical = vec![0.0; outputs];
     for (i, (y_hat, y)) in predictions.iter().zip(&targets).enumerate() {
-        let c = i % OUTPUTS;
+        let c = i % outputs;
         let (y_hat, y) = (f64::from(*y_hat), f64::from(*y));
         scaled[c] += (y_hat - y).abs();
         physical[c] += (p.unscale_target(c, y_hat) - p.unscale_target(c, y)).abs();
@@ -26,13 +27,13 @@ pub fn test_metrics(model: &Mlp, data: &PreparedDataset) -> TestMetrics {
     let constant = targets
         .iter()
         .enumerate()
-        .map(|(i, y)| (f64::from(*y) - medians[i % OUTPUTS]).abs())
+        .map(|(i, y)| (f64::from(*y) - medians[i % outputs]).abs())
         .sum::<f64>()
-        / (n * OUTPUTS as f64);
+        / (n * outputs as f64);
 
     TestMetrics {
         pairs: test.len(),
-        mae_normalised: scaled.iter().sum::<f64>() / OUTPUTS as f64,
+        mae_normalised: scaled.iter().sum::<f64>() / outputs as f64,
         mae_scaled: scaled,
         mae_physical: physical,
         constant_mae_normalised: constant,
@@ -52,16 +53,17 @@ pub fn mse(model: &Mlp, pairs: &Pairs<'_>) -> f64 {
             .map(|(a, b)| f64::from(a - b).powi(2))
             .sum::<f64>();
     }
-    sum / (pairs.len() * OUTPUTS) as f64
+    sum / (pairs.len() * pairs.shape.outputs) as f64
 }
 
-fn medians(pairs: &Pairs<'_>) -> [f64; OUTPUTS] {
-    let mut out = [0.0; OUTPUTS];
+fn medians(pairs: &Pairs<'_>) -> Vec<f64> {
+    let outputs = pairs.shape.outputs;
+    let mut out = vec![0.0; outputs];
     for (c, median) in out.iter_mut().enumerate() {
         let mut column: Vec<f32> = pairs
             .rows
             .iter()
-            .map(|r| pairs.targets[*r as usize * OUTPUTS + c])
+            .map(|r| pairs.targets[*r as usize * outputs + c])
             .collect();
         let mid = column.len() / 2;
         let (_, m, _) = column.select_nth_unstable_by(mid, f32::total_cmp);

@@ -1,5 +1,6 @@
-//! The policy network: state (5) → `layers` × `units` hidden (ReLU or softplus) → control (2)
-//! through tanh, with Xavier-uniform weights and zero biases (Keras' defaults, as in the paper).
+//! The policy network: the problem's input (the state, and the goal where goals are sampled)
+//! → `layers` × `units` hidden (ReLU or softplus) → its controls through tanh, with
+//! Xavier-uniform weights and zero biases (Keras' defaults, as in the paper).
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
@@ -8,9 +9,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
 
-use crate::dataset::{INPUTS, OUTPUTS};
 use crate::error::Result;
-pub use fleet_types::mlp::{Activation, DenseLayer, MlpSpec};
+pub use fleet_types::mlp::{Activation, DenseLayer, MlpSpec, NetworkShape};
 
 #[derive(Module, Debug)]
 pub struct Mlp {
@@ -23,11 +23,11 @@ pub struct Mlp {
 impl Mlp {
     /// Xavier-uniform weights drawn from a seeded ChaCha8 stream, so the initial network is a
     /// function of the seed alone (burn's device RNG is shared by every thread of the process).
-    pub fn init(spec: &MlpSpec, seed: u64, device: &Device) -> Result<Self> {
+    pub fn init(spec: &MlpSpec, shape: NetworkShape, seed: u64, device: &Device) -> Result<Self> {
         spec.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let layers = spec
-            .widths()
+            .widths(shape)
             .windows(2)
             .map(|w| {
                 let (inputs, outputs) = (w[0], w[1]);
@@ -52,7 +52,7 @@ impl Mlp {
         activation: Activation,
         device: &Device,
     ) -> Result<Self> {
-        DenseLayer::check_chain(&layers)?;
+        DenseLayer::check_chain(&layers, DenseLayer::shape_of(&layers))?;
         let mut linears: Vec<Linear> = layers
             .into_iter()
             .map(|l| Linear {
@@ -78,6 +78,15 @@ impl Mlp {
         self.activation
     }
 
+    /// Inputs and outputs of the network.
+    pub fn shape(&self) -> NetworkShape {
+        let first = self.hidden.first().unwrap_or(&self.output);
+        NetworkShape {
+            inputs: first.weight.dims()[0],
+            outputs: self.output.weight.dims()[1],
+        }
+    }
+
     pub fn spec(&self) -> MlpSpec {
         MlpSpec {
             units: self.output.weight.dims()[0],
@@ -98,14 +107,16 @@ impl Mlp {
         tanh(self.output.forward(x))
     }
 
-    /// Forward pass over row-major `inputs` (×5) in chunks, on the model's own device.
+    /// Forward pass over row-major `inputs` ([`Mlp::shape`]'s inputs per row) in chunks, on
+    /// the model's own device.
     pub fn predict(&self, inputs: &[f32]) -> Vec<f32> {
         const CHUNK_ROWS: usize = 16_384;
         let device = self.output.weight.val().device();
-        let mut out = Vec::with_capacity(inputs.len() / INPUTS * OUTPUTS);
-        for chunk in inputs.chunks(CHUNK_ROWS * INPUTS) {
+        let NetworkShape { inputs: n, outputs } = self.shape();
+        let mut out = Vec::with_capacity(inputs.len() / n * outputs);
+        for chunk in inputs.chunks(CHUNK_ROWS * n) {
             let x = Tensor::from_data(
-                TensorData::new(chunk.to_vec(), [chunk.len() / INPUTS, INPUTS]),
+                TensorData::new(chunk.to_vec(), [chunk.len() / n, n]),
                 &device,
             );
             let y = self.forward(x).into_data();
@@ -135,6 +146,13 @@ impl Mlp {
     }
 }
 
+/// The quadcopter's network shape (5 states in, 2 controls out), for the unit tests.
+#[cfg(test)]
+pub(crate) const QUADCOPTER: NetworkShape = NetworkShape {
+    inputs: 5,
+    outputs: 2,
+};
+
 /// Uniform in [0, 1) from the top 53 bits.
 fn unit_interval(rng: &mut impl RngCore) -> f64 {
     (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
@@ -151,10 +169,10 @@ mod tests {
             layers: 2,
             activation: Activation::Relu,
         };
-        let mlp = Mlp::init(&spec, 3, &Device::flex()).unwrap();
+        let mlp = Mlp::init(&spec, QUADCOPTER, 3, &Device::flex()).unwrap();
         let layers = mlp.layers();
         assert_eq!(layers.len(), 3);
-        assert_eq!(spec.parameters(), 6 * 64 + 65 * 64 + 65 * 2);
+        assert_eq!(spec.parameters(QUADCOPTER), 6 * 64 + 65 * 64 + 65 * 2);
         for l in &layers {
             let limit = (6.0 / (l.inputs + l.outputs) as f32).sqrt();
             assert!(l.weight.iter().all(|w| w.abs() <= limit));
@@ -166,10 +184,12 @@ mod tests {
             assert!(l.bias.iter().all(|b| *b == 0.0));
         }
         assert_eq!(mlp.spec(), spec);
-        let again = Mlp::init(&spec, 3, &Device::flex()).unwrap();
+        let again = Mlp::init(&spec, QUADCOPTER, 3, &Device::flex()).unwrap();
         assert_eq!(again.layers(), layers);
         assert_ne!(
-            Mlp::init(&spec, 4, &Device::flex()).unwrap().layers(),
+            Mlp::init(&spec, QUADCOPTER, 4, &Device::flex())
+                .unwrap()
+                .layers(),
             layers
         );
     }
@@ -182,7 +202,7 @@ mod tests {
                 layers: 3,
                 activation,
             };
-            let mlp = Mlp::init(&spec, 1, &Device::flex()).unwrap();
+            let mlp = Mlp::init(&spec, QUADCOPTER, 1, &Device::flex()).unwrap();
             let inputs: Vec<f32> = (0..500).map(|i| (i as f32 * 0.37).sin() * 50.0).collect();
             let out = mlp.predict(&inputs);
             assert_eq!(out.len(), 200);
@@ -199,16 +219,16 @@ mod tests {
             activation: Activation::Relu,
         };
         assert!(
-            Mlp::init(&spec, 0, &Device::flex())
+            Mlp::init(&spec, QUADCOPTER, 0, &Device::flex())
                 .unwrap_err()
                 .to_string()
                 .contains("units")
         );
         let wrong = vec![DenseLayer {
-            inputs: INPUTS,
-            outputs: OUTPUTS,
+            inputs: QUADCOPTER.inputs,
+            outputs: QUADCOPTER.outputs,
             weight: vec![0.0; 3],
-            bias: vec![0.0; OUTPUTS],
+            bias: vec![0.0; QUADCOPTER.outputs],
         }];
         assert!(Mlp::from_layers(wrong, Activation::Relu, &Device::flex()).is_err());
     }

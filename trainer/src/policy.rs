@@ -1,6 +1,6 @@
-//! A trained network with its scalers: physical state in, physical control out.
+//! A trained network with its scalers: physical input (the state, and the goal where goals
+//! are sampled) in, physical controls out.
 
-use crate::dataset::{INPUTS, OUTPUTS};
 use crate::error::Result;
 use crate::mlp::Mlp;
 use crate::preprocessing::Preprocessing;
@@ -13,17 +13,27 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Controls `[thrust N, pitch rate rad/s]` for states `[x, vx, z, vz, theta]`.
-    pub fn controls(&self, states: &[[f64; INPUTS]]) -> Vec<[f64; OUTPUTS]> {
+    /// The controls, in the problem's units, for each network input (in the units of its
+    /// columns, as many values as the network takes).
+    pub fn controls(&self, inputs: &[Vec<f64>]) -> Vec<Vec<f64>> {
         let p = &self.preprocessing;
-        let inputs: Vec<f32> = states
+        let scaled: Vec<f32> = inputs
             .iter()
-            .flat_map(|s| (0..INPUTS).map(move |c| p.scale_input(c, s[c]) as f32))
+            .flat_map(|s| {
+                s.iter()
+                    .enumerate()
+                    .map(|(c, v)| p.scale_input(c, *v) as f32)
+            })
             .collect();
         self.model
-            .predict(&inputs)
-            .chunks_exact(OUTPUTS)
-            .map(|u| std::array::from_fn(|c| p.unscale_target(c, f64::from(u[c]))))
+            .predict(&scaled)
+            .chunks_exact(self.model.shape().outputs)
+            .map(|u| {
+                u.iter()
+                    .enumerate()
+                    .map(|(c, v)| p.unscale_target(c, f64::from(*v)))
+                    .collect()
+            })
             .collect()
     }
 
@@ -40,10 +50,13 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mlp::{Activation, MlpSpec};
+    use crate::mlp::{Activation, MlpSpec, QUADCOPTER};
     use burn::tensor::Device;
+    use fleet_types::dataset::Columns;
     use fleet_types::evaluation::law::ControlLaw;
-    use worker::dynamics::State;
+
+    const INPUTS: usize = QUADCOPTER.inputs;
+    const OUTPUTS: usize = QUADCOPTER.outputs;
 
     /// Scalers fitted on a spread of states and controls.
     fn preprocessing() -> Preprocessing {
@@ -54,15 +67,17 @@ mod tests {
         let targets: Vec<f32> = (0..rows * OUTPUTS)
             .map(|i| 4.0 + (0.23 * i as f32).cos() * 3.0)
             .collect();
-        Preprocessing::fit(&inputs, &targets, &(0..rows as u32).collect::<Vec<_>>()).unwrap()
+        let rows: Vec<u32> = (0..rows as u32).collect();
+        let quadcopter = Columns::for_problem("quadcopter").unwrap();
+        Preprocessing::fit(&inputs, &targets, &rows, &quadcopter).unwrap()
     }
 
     #[test]
     fn f64_forward_pass_matches_burn() {
-        let states: Vec<State> = (0..300)
+        let states: Vec<Vec<f64>> = (0..300)
             .map(|i| {
                 let f = i as f64;
-                [
+                vec![
                     10.0 * (0.37 * f).sin(),
                     5.0 * (0.11 * f).cos(),
                     10.0 * (0.23 * f + 1.0).sin(),
@@ -78,7 +93,7 @@ mod tests {
                 activation,
             };
             let policy = Policy {
-                model: Mlp::init(&spec, 5, &Device::flex()).unwrap(),
+                model: Mlp::init(&spec, QUADCOPTER, 5, &Device::flex()).unwrap(),
                 preprocessing: preprocessing(),
             };
             let law = policy.law().unwrap();

@@ -1,8 +1,9 @@
 //! A dataset scaled once for training, with scalers ([`Preprocessing`], which travel with
 //! the model and so live in `fleet_types`) fitted on its training subset.
 
-use crate::dataset::{Dataset, INPUTS, OUTPUTS, Subset};
+use crate::dataset::{Dataset, Subset};
 use crate::error::Result;
+use fleet_types::mlp::NetworkShape;
 pub use fleet_types::preprocessing::Preprocessing;
 
 /// A dataset whose pairs have been transformed in place by scalers fitted on its training
@@ -19,7 +20,12 @@ pub struct PreparedDataset {
 impl PreparedDataset {
     pub fn new(mut dataset: Dataset) -> Result<Self> {
         let train = dataset.rows(Subset::Train);
-        let preprocessing = Preprocessing::fit(dataset.inputs(), dataset.targets(), &train)?;
+        let preprocessing = Preprocessing::fit(
+            dataset.inputs(),
+            dataset.targets(),
+            &train,
+            dataset.columns(),
+        )?;
         let (inputs, targets) = dataset.buffers_mut();
         preprocessing.apply(inputs, targets);
         Ok(Self {
@@ -44,6 +50,7 @@ impl PreparedDataset {
         Pairs {
             inputs: self.dataset.inputs(),
             targets: self.dataset.targets(),
+            shape: self.dataset.columns().shape(),
             rows: match subset {
                 Subset::Train => &self.train,
                 Subset::Validation => &self.validation,
@@ -58,6 +65,8 @@ impl PreparedDataset {
 pub struct Pairs<'a> {
     pub inputs: &'a [f32],
     pub targets: &'a [f32],
+    /// Values per row of `inputs` and of `targets`.
+    pub shape: NetworkShape,
     pub rows: &'a [u32],
 }
 
@@ -72,12 +81,16 @@ impl Pairs<'_> {
 
     /// Copies `rows` into contiguous row-major buffers (inputs, targets).
     pub(crate) fn gather(&self, rows: &[u32]) -> (Vec<f32>, Vec<f32>) {
-        let mut inputs = Vec::with_capacity(rows.len() * INPUTS);
-        let mut targets = Vec::with_capacity(rows.len() * OUTPUTS);
+        let NetworkShape {
+            inputs: n,
+            outputs: m,
+        } = self.shape;
+        let mut inputs = Vec::with_capacity(rows.len() * n);
+        let mut targets = Vec::with_capacity(rows.len() * m);
         for &r in rows {
             let r = r as usize;
-            inputs.extend_from_slice(&self.inputs[r * INPUTS..(r + 1) * INPUTS]);
-            targets.extend_from_slice(&self.targets[r * OUTPUTS..(r + 1) * OUTPUTS]);
+            inputs.extend_from_slice(&self.inputs[r * n..(r + 1) * n]);
+            targets.extend_from_slice(&self.targets[r * m..(r + 1) * m]);
         }
         (inputs, targets)
     }
@@ -86,6 +99,15 @@ impl Pairs<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fleet_types::dataset::Columns;
+
+    /// The quadcopter's 5 states in, 2 controls out.
+    const INPUTS: usize = 5;
+    const OUTPUTS: usize = 2;
+
+    fn quadcopter() -> Columns {
+        Columns::for_problem("quadcopter").unwrap()
+    }
 
     fn sample() -> (Vec<f32>, Vec<f32>) {
         let mut inputs = Vec::new();
@@ -102,7 +124,7 @@ mod tests {
     fn scalers_round_trip_and_hit_the_stated_ranges() {
         let (mut inputs, mut targets) = sample();
         let rows: Vec<u32> = (0..50).collect();
-        let p = Preprocessing::fit(&inputs, &targets, &rows).unwrap();
+        let p = Preprocessing::fit(&inputs, &targets, &rows, &quadcopter()).unwrap();
         let raw_targets = targets.clone();
         p.apply(&mut inputs, &mut targets);
         for c in 0..INPUTS {
@@ -140,8 +162,8 @@ mod tests {
         let (inputs, targets) = sample();
         let first: Vec<u32> = (0..25).collect();
         let all: Vec<u32> = (0..50).collect();
-        let a = Preprocessing::fit(&inputs, &targets, &first).unwrap();
-        let b = Preprocessing::fit(&inputs, &targets, &all).unwrap();
+        let a = Preprocessing::fit(&inputs, &targets, &first, &quadcopter()).unwrap();
+        let b = Preprocessing::fit(&inputs, &targets, &all, &quadcopter()).unwrap();
         assert!((a.input_mean[0] - 12.0).abs() < 1e-12);
         assert!((b.input_mean[0] - 24.5).abs() < 1e-12);
     }
@@ -153,7 +175,7 @@ mod tests {
             row[4] = 0.5;
         }
         let rows: Vec<u32> = (0..50).collect();
-        let err = Preprocessing::fit(&inputs, &targets, &rows)
+        let err = Preprocessing::fit(&inputs, &targets, &rows, &quadcopter())
             .unwrap_err()
             .to_string();
         assert!(err.contains("`theta`"), "{err}");

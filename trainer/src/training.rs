@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 
 use crate::backprop::CpuStepper;
-use crate::dataset::{DatasetSummary, INPUTS, OUTPUTS, Subset, shuffle};
+use crate::dataset::{Columns, DatasetSummary, Subset, shuffle};
 use crate::error::{Result, TrainerError};
 use crate::metrics::{TestMetrics, mse, test_metrics};
 use crate::mlp::{Activation, Mlp, MlpSpec};
@@ -53,6 +53,8 @@ pub enum TrainEvent<'a> {
 #[derive(Debug)]
 pub struct TrainedModel {
     pub spec: MlpSpec,
+    /// The problem's input and output columns the network learnt.
+    pub columns: Columns,
     /// Best-validation parameters, on the plain (non-autodiff) device.
     pub model: Mlp,
     pub preprocessing: Preprocessing,
@@ -180,8 +182,9 @@ impl AutodiffStepper {
     fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
         let (inputs, targets) = pairs.gather(rows);
         let n = rows.len();
-        let x = Tensor::<2>::from_data(TensorData::new(inputs, [n, INPUTS]), &self.device);
-        let y = Tensor::<2>::from_data(TensorData::new(targets, [n, OUTPUTS]), &self.device);
+        let shape = pairs.shape;
+        let x = Tensor::<2>::from_data(TensorData::new(inputs, [n, shape.inputs]), &self.device);
+        let y = Tensor::<2>::from_data(TensorData::new(targets, [n, shape.outputs]), &self.device);
         let model = self
             .model
             .take()
@@ -332,6 +335,7 @@ pub fn train_cell(
     let test = test_metrics(&model, data);
     Ok(TrainedModel {
         spec: *spec,
+        columns: data.dataset().columns().clone(),
         model,
         preprocessing: data.preprocessing().clone(),
         settings: settings.clone(),
@@ -596,7 +600,7 @@ fn initial_network(
     settings.validate()?;
     spec.validate()?;
     let seed = cell_seed(settings.seed, spec);
-    let model = Mlp::init(spec, seed_stream(seed, INIT_STREAM), device)?;
+    let model = Mlp::init(spec, train.shape, seed_stream(seed, INIT_STREAM), device)?;
     Ok((seed, centre_output(model, train, device)?))
 }
 
@@ -613,22 +617,19 @@ fn centre_output(model: Mlp, train: &Pairs<'_>, device: &Device) -> Result<Mlp> 
     if rows.is_empty() {
         return Ok(model);
     }
-    let mut inputs = Vec::with_capacity(rows.len() * INPUTS);
-    for &r in rows {
-        let r = r as usize;
-        inputs.extend_from_slice(&train.inputs[r * INPUTS..(r + 1) * INPUTS]);
-    }
+    let (inputs, _) = train.gather(rows);
     let outputs = model.predict(&inputs);
     let atanh = |y: f64| y.clamp(-0.999_999, 0.999_999).atanh();
-    let mut shift = [0.0f64; OUTPUTS];
-    for o in 0..OUTPUTS {
+    let width = train.shape.outputs;
+    let mut shift = vec![0.0f64; width];
+    for (o, shift) in shift.iter_mut().enumerate() {
         let (mut pre, mut target) = (0.0f64, 0.0f64);
         for (k, &r) in rows.iter().enumerate() {
-            pre += atanh(f64::from(outputs[k * OUTPUTS + o]));
-            target += f64::from(train.targets[r as usize * OUTPUTS + o]);
+            pre += atanh(f64::from(outputs[k * width + o]));
+            target += f64::from(train.targets[r as usize * width + o]);
         }
         let n = rows.len() as f64;
-        shift[o] = atanh(target / n) - pre / n;
+        *shift = atanh(target / n) - pre / n;
     }
     let activation = model.activation();
     let mut layers = model.layers();
@@ -694,6 +695,10 @@ fn seed_stream(seed: u64, stream: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mlp::QUADCOPTER;
+
+    const INPUTS: usize = QUADCOPTER.inputs;
+    const OUTPUTS: usize = QUADCOPTER.outputs;
 
     /// `rows` inputs spread over ±1.5 and their targets, entry `i` of the flat target array
     /// being `target(i)`.
@@ -715,6 +720,7 @@ mod tests {
         let pairs = Pairs {
             inputs: &inputs,
             targets: &targets,
+            shape: QUADCOPTER,
             rows: &order,
         };
         let flex = Device::flex();
@@ -724,7 +730,7 @@ mod tests {
                 layers: 3,
                 activation,
             };
-            let initial = Mlp::init(&spec, 11, &flex).unwrap();
+            let initial = Mlp::init(&spec, QUADCOPTER, 11, &flex).unwrap();
             let before = initial.layers();
             let centred = centre_output(initial, &pairs, &flex).unwrap();
             let after = centred.layers();
@@ -764,6 +770,7 @@ mod tests {
         let pairs = Pairs {
             inputs: &inputs,
             targets: &targets,
+            shape: QUADCOPTER,
             rows: &order,
         };
         for activation in [Activation::Relu, Activation::Softplus] {
@@ -773,7 +780,7 @@ mod tests {
                 activation,
             };
             let flex = Device::flex();
-            let initial = Mlp::init(&spec, 3, &flex).unwrap();
+            let initial = Mlp::init(&spec, QUADCOPTER, 3, &flex).unwrap();
             let mut cpu = Stepper::new(&initial, 1e-7, &flex).unwrap();
             assert!(matches!(cpu.inner, Inner::Cpu(_)));
             let autodiff = flex.clone().autodiff();
