@@ -6,7 +6,7 @@ mod support;
 use std::time::Instant;
 
 use fleet_types::evaluation::equilibrium::{EquilibriumMethod, EquilibriumSettings, equilibrium};
-use fleet_types::evaluation::flight::FlightSettings;
+use fleet_types::evaluation::flight::{FlightSettings, Plant};
 use fleet_types::evaluation::law::ControlLaw;
 use fleet_types::evaluation::optimality::{TestTrajectory, optimality};
 use fleet_types::evaluation::stability::{StabilitySettings, stability};
@@ -14,8 +14,27 @@ use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings
 use trainer::dataset::{Dataset, SplitSpec};
 use worker::dynamics::{Control, QuadcopterParams, State};
 use worker::ocp::{Objective, OcpSettings, Solution, solve};
+use worker::problem::{Problem, Quadcopter};
 
 const TARGET: State = [0.0; 5];
+
+/// The paper's quadcopter, as the evaluation flies it with the default settings.
+fn quadcopter() -> Quadcopter {
+    Quadcopter::new(&OcpSettings::default())
+}
+
+/// Flights of `quadcopter` for `objective` towards the target.
+fn plant<'a>(quadcopter: &'a Quadcopter, objective: Objective) -> Plant<'a> {
+    let objective = quadcopter.spec().objective(&objective.to_string()).unwrap();
+    Plant::new(quadcopter, objective, &TARGET)
+}
+
+/// The quadcopter's state from a law's input.
+fn state(input: &[f64]) -> State {
+    input
+        .try_into()
+        .expect("the quadcopter's law takes its 5 states")
+}
 
 /// Replays a solved trajectory's controls in time: on each Hermite–Simpson interval the
 /// quadratic through the node, midpoint and node controls (the transcription's own control
@@ -35,7 +54,7 @@ impl Replay {
 }
 
 impl ControlLaw for Replay {
-    fn control(&self, t: f64, _x: &State) -> Control {
+    fn control(&self, t: f64, _x: &[f64]) -> Vec<f64> {
         let intervals = (self.t.len() - 1) / 2;
         let h = self.t[self.t.len() - 1] / intervals as f64;
         let i = ((t / h).floor() as usize).min(intervals - 1);
@@ -45,7 +64,9 @@ impl ControlLaw for Replay {
             -4.0 * s * (s - 1.0),
             2.0 * s * (s - 0.5),
         ];
-        std::array::from_fn(|c| (0..3).map(|k| l[k] * self.u[2 * i + k][c]).sum())
+        (0..2)
+            .map(|c| (0..3).map(|k| l[k] * self.u[2 * i + k][c]).sum())
+            .collect()
     }
 }
 
@@ -54,7 +75,8 @@ fn solved(objective: Objective, x0: State) -> (Solution, TestTrajectory) {
     assert!(s.converged(), "{objective} from {x0:?}: {:?}", s.status);
     let t = TestTrajectory {
         id: 0,
-        x0,
+        x0: x0.to_vec(),
+        goal: Vec::new(),
         final_time: s.final_time,
         cost: s.cost,
     };
@@ -64,15 +86,15 @@ fn solved(objective: Objective, x0: State) -> (Solution, TestTrajectory) {
 #[test]
 fn replaying_the_optimal_controls_is_optimal_and_a_bias_is_not() {
     let x0 = [2.0, 0.5, -1.5, 0.0, 0.1];
+    let quadcopter = quadcopter();
     for objective in [Objective::Qoc, Objective::Toc] {
         let (solution, trajectory) = solved(objective, x0);
         let exact = Replay::new(&solution);
         let start = Instant::now();
         let r = optimality(
             &exact,
-            objective,
-            &TARGET,
-            &[trajectory],
+            plant(&quadcopter, objective),
+            std::slice::from_ref(&trajectory),
             &OcpSettings::default(),
             &FlightSettings::default(),
             1,
@@ -104,14 +126,13 @@ fn replaying_the_optimal_controls_is_optimal_and_a_bias_is_not() {
         );
         assert!(e.miss_distance < miss, "{}", e.miss_distance);
 
-        let biased = |t: f64, x: &State| {
+        let biased = |t: f64, x: &[f64]| {
             let u = exact.control(t, x);
-            [u[0] * 1.03, u[1] + 0.3]
+            vec![u[0] * 1.03, u[1] + 0.3]
         };
         let r = optimality(
             &biased,
-            objective,
-            &TARGET,
+            plant(&quadcopter, objective),
             &[trajectory],
             &OcpSettings::default(),
             &FlightSettings::default(),
@@ -137,13 +158,13 @@ fn replaying_the_optimal_controls_is_optimal_and_a_bias_is_not() {
 /// A nonlinear feedback with its rest state at (x, z) = (x_e, z_e):
 /// θ_ref = 0.3 tanh(x_e − x) − 0.2 vx, ω = 4 (θ_ref − θ),
 /// F = m g (1 + 0.5 tanh(z_e − z) − 0.3 vz) / cos θ.
-fn pd_law(params: QuadcopterParams, x_e: f64, z_e: f64) -> impl Fn(f64, &State) -> Control {
-    move |_t, s: &State| {
-        let [x, vx, z, vz, theta] = *s;
+fn pd_law(params: QuadcopterParams, x_e: f64, z_e: f64) -> impl Fn(f64, &[f64]) -> Vec<f64> {
+    move |_t, s: &[f64]| {
+        let [x, vx, z, vz, theta] = state(s);
         let theta_ref = 0.3 * (x_e - x).tanh() - 0.2 * vx;
         let thrust =
             params.mass * params.gravity * (1.0 + 0.5 * (z_e - z).tanh() - 0.3 * vz) / theta.cos();
-        [thrust, 4.0 * (theta_ref - theta)]
+        vec![thrust, 4.0 * (theta_ref - theta)]
     }
 }
 
@@ -151,10 +172,11 @@ fn pd_law(params: QuadcopterParams, x_e: f64, z_e: f64) -> impl Fn(f64, &State) 
 fn equilibrium_of_a_synthetic_law_is_found_by_newton() {
     let params = QuadcopterParams::default();
     let law = pd_law(params, 0.7, -1.3);
+    let quadcopter = quadcopter();
     let e = equilibrium(
         &law,
+        plant(&quadcopter, Objective::Qoc),
         &params,
-        &TARGET,
         &EquilibriumSettings::default(),
         &FlightSettings::default(),
     )
@@ -173,18 +195,19 @@ fn equilibrium_behind_a_saturated_control_is_found_by_flying_first() {
     // Thrust F = m(g + 5 (z_e − z) − 3 vz)/cos θ clips to 0 at the target (z_e = −3 m), where
     // the finite-difference Jacobian has a zero row: Newton cannot start there.
     let params = QuadcopterParams::default();
-    let law = move |_t: f64, s: &State| -> Control {
-        let [x, vx, z, vz, theta] = *s;
+    let law = move |_t: f64, s: &[f64]| -> Vec<f64> {
+        let [x, vx, z, vz, theta] = state(s);
         let theta_ref = 0.3 * (0.4 - x).tanh() - 0.3 * vx;
-        [
+        vec![
             params.mass * (params.gravity + 5.0 * (-3.0 - z) - 3.0 * vz) / theta.cos(),
             5.0 * (theta_ref - theta),
         ]
     };
+    let quadcopter = quadcopter();
     let e = equilibrium(
         &law,
+        plant(&quadcopter, Objective::Qoc),
         &params,
-        &TARGET,
         &EquilibriumSettings::default(),
         &FlightSettings::default(),
     )
@@ -202,21 +225,22 @@ fn stability_time_of_a_linear_loop_matches_the_analytic_one() {
     // distance is e0 (1 + t) e^{−t}, so it enters B_r at the root of (1 + t) e^{−t} = r / e0.
     let params = QuadcopterParams::default();
     let (a, z_e, e0) = (1.0, 0.25, 0.5);
-    let law = move |_t: f64, s: &State| -> Control {
-        [
+    let law = move |_t: f64, s: &[f64]| -> Vec<f64> {
+        vec![
             params.mass * (params.gravity - (2.0 * a - params.drag) * s[3] - a * a * (s[2] - z_e)),
             0.0,
         ]
     };
     let x_e = [0.0, 0.0, z_e, 0.0, 0.0];
     let initial = [
-        (1, [0.0, 0.0, z_e + e0, 0.0, 0.0]),
-        (2, [0.0, 0.0, z_e - e0, 0.0, 0.0]),
+        (1, vec![0.0, 0.0, z_e + e0, 0.0, 0.0]),
+        (2, vec![0.0, 0.0, z_e - e0, 0.0, 0.0]),
     ];
     let settings = StabilitySettings::default();
+    let quadcopter = quadcopter();
     let s = stability(
         &law,
-        &params,
+        plant(&quadcopter, Objective::Qoc),
         &x_e,
         &initial,
         &settings,
@@ -262,7 +286,7 @@ fn stability_time_of_a_linear_loop_matches_the_analytic_one() {
     };
     let s = stability(
         &law,
-        &params,
+        plant(&quadcopter, Objective::Qoc),
         &x_e,
         &initial,
         &short,
@@ -280,19 +304,21 @@ fn stability_time_of_a_linear_loop_matches_the_analytic_one() {
 fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
     let dir = tempfile::tempdir().unwrap();
     let written = support::write_dataset(dir.path(), 40, 2, 0, 7);
-    let dataset = Dataset::from_shards(dir.path(), &SplitSpec::default()).unwrap();
+    let dataset =
+        Dataset::from_shards(dir.path(), &SplitSpec::default(), &support::quadcopter()).unwrap();
     let input = dataset
-        .evaluation_input(Objective::Qoc, TARGET, 30)
+        .evaluation_input("qoc", TARGET.to_vec(), 30)
         .unwrap();
     assert_eq!(input.trajectories.len(), 4);
     for t in &input.trajectories {
         let w = written.iter().find(|w| w.id == t.id).unwrap();
-        assert_eq!(t.x0, std::array::from_fn(|c| w.points[0][c + 1]));
+        assert_eq!(t.x0, w.points[0][1..6]);
+        assert!(t.goal.is_empty(), "the quadcopter's target is fixed");
         assert_eq!((t.final_time, t.cost), (5.8, 30.0));
     }
 
     // The shards' own generating law: a smooth saturated stabilising feedback.
-    let law = |_t: f64, s: &State| support::control(s);
+    let law = |_t: f64, s: &[f64]| support::control(&state(s)).to_vec();
     let settings = EvaluationSettings::default()
         .with_trajectories(3)
         .with_threads(2)
@@ -326,7 +352,10 @@ fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
         stability.radii[0].entered + stability.radii[0].never_entered,
         3
     );
-    let p = &evaluation.profiles;
+    let p = evaluation
+        .profiles
+        .as_ref()
+        .expect("the quadcopter's Fig. 7");
     assert_eq!(p.offset.len(), 201);
     assert_eq!(p.thrust_vs_z.len(), 201);
     assert!((p.thrust_vs_z[100] - p.hover_thrust).abs() < 1e-3);
@@ -377,9 +406,10 @@ fn trained_network_is_evaluated_through_its_export() {
         .unwrap_or(2);
     let shards = tempfile::tempdir().unwrap();
     support::write_dataset(shards.path(), 200, 2, 0, 11);
-    let data =
-        PreparedDataset::new(Dataset::from_shards(shards.path(), &SplitSpec::default()).unwrap())
-            .unwrap();
+    let data = PreparedDataset::new(
+        Dataset::from_shards(shards.path(), &SplitSpec::default(), &support::quadcopter()).unwrap(),
+    )
+    .unwrap();
     let spec = MlpSpec {
         units: 32,
         layers: 2,
@@ -395,7 +425,7 @@ fn trained_network_is_evaluated_through_its_export() {
     trainer::export::save(&trained, model.path()).unwrap();
     let policy = trainer::export::load_safetensors(model.path(), &Device::flex()).unwrap();
     let law = policy.law().unwrap();
-    let probe = [[1.0, -0.5, 2.0, 0.3, 0.1], [0.0; 5]];
+    let probe = [vec![1.0, -0.5, 2.0, 0.3, 0.1], vec![0.0; 5]];
     for (s, u) in probe.iter().zip(policy.controls(&probe)) {
         let v = law.forward(s);
         assert!((v[0] - u[0]).abs() < 1e-4 && (v[1] - u[1]).abs() < 1e-4);
@@ -403,7 +433,7 @@ fn trained_network_is_evaluated_through_its_export() {
 
     let input = data
         .dataset()
-        .evaluation_input(Objective::Qoc, TARGET, 30)
+        .evaluation_input("qoc", TARGET.to_vec(), 30)
         .unwrap();
     let settings = EvaluationSettings::default().with_trajectories(n);
     let start = Instant::now();

@@ -27,7 +27,8 @@ fn split(seed: u64) -> SplitSpec {
 
 fn prepared(dir: &Path, count: usize) -> PreparedDataset {
     support::write_dataset(dir, count, 3, 10, 42);
-    PreparedDataset::new(Dataset::from_shards(dir, &split(1)).unwrap()).unwrap()
+    PreparedDataset::new(Dataset::from_shards(dir, &split(1), &support::quadcopter()).unwrap())
+        .unwrap()
 }
 
 fn spec(units: usize, layers: usize) -> MlpSpec {
@@ -55,7 +56,7 @@ fn train(data: &PreparedDataset, spec: &MlpSpec, settings: &TrainSettings) -> Tr
 fn shards_become_pairs_with_failures_excluded_and_counted() {
     let dir = tempfile::tempdir().unwrap();
     let written = support::write_dataset(dir.path(), 100, 3, 10, 7);
-    let data = Dataset::from_shards(dir.path(), &split(3)).unwrap();
+    let data = Dataset::from_shards(dir.path(), &split(3), &support::quadcopter()).unwrap();
     let s = data.summary();
     assert_eq!((s.shards, s.trajectories, s.converged), (3, 100, 90));
     assert_eq!(s.excluded.get("iteration_limit"), Some(&10));
@@ -93,8 +94,8 @@ fn split_never_shares_a_trajectory_and_ignores_shard_layout() {
     let five = tempfile::tempdir().unwrap();
     support::write_dataset(one.path(), 120, 1, 0, 9);
     support::write_dataset(five.path(), 120, 5, 0, 9);
-    let a = Dataset::from_shards(one.path(), &split(11)).unwrap();
-    let b = Dataset::from_shards(five.path(), &split(11)).unwrap();
+    let a = Dataset::from_shards(one.path(), &split(11), &support::quadcopter()).unwrap();
+    let b = Dataset::from_shards(five.path(), &split(11), &support::quadcopter()).unwrap();
     let sets: Vec<HashSet<i64>> = [Subset::Train, Subset::Validation, Subset::Test]
         .iter()
         .map(|s| a.trajectory_ids(*s).into_iter().collect())
@@ -118,7 +119,7 @@ fn split_never_shares_a_trajectory_and_ignores_shard_layout() {
             assert_eq!(inside, t.subset == subset);
         }
     }
-    let c = Dataset::from_shards(one.path(), &split(12)).unwrap();
+    let c = Dataset::from_shards(one.path(), &split(12), &support::quadcopter()).unwrap();
     assert_ne!(
         a.trajectory_ids(Subset::Test),
         c.trajectory_ids(Subset::Test)
@@ -127,7 +128,7 @@ fn split_never_shares_a_trajectory_and_ignores_shard_layout() {
 
 #[track_caller]
 fn error_of(dir: &Path) -> String {
-    Dataset::from_shards(dir, &SplitSpec::default())
+    Dataset::from_shards(dir, &SplitSpec::default(), &support::quadcopter())
         .unwrap_err()
         .to_string()
 }
@@ -234,7 +235,8 @@ fn malformed_shards_are_refused_with_file_and_reason() {
     )
     .unwrap();
     support::write_shard(lone.path(), 1, &support::trajectories(100, 6, 0, 2));
-    let ok = Dataset::from_shards(lone.path(), &SplitSpec::default()).unwrap();
+    let ok =
+        Dataset::from_shards(lone.path(), &SplitSpec::default(), &support::quadcopter()).unwrap();
     assert_eq!(ok.summary().shards, 1);
 }
 
@@ -353,10 +355,10 @@ fn exports_reload_to_identical_predictions() {
         let out = dir.path().join(format!("model-{spec}"));
         let files = export::save(&trained, &out).unwrap();
 
-        let states: Vec<[f64; 5]> = (0..257)
+        let states: Vec<Vec<f64>> = (0..257)
             .map(|i| {
                 let f = i as f64;
-                [
+                vec![
                     (f * 0.7).sin() * 10.0,
                     (f * 0.3).cos() * 5.0,
                     (f * 1.1).sin() * 10.0,
@@ -460,7 +462,13 @@ fn a_diverged_cell_trains_again_at_a_tenth_of_the_rate() {
     let dir = tempfile::tempdir().unwrap();
     let data = prepared(dir.path(), 60);
     let untrained = mse(
-        &trainer::mlp::Mlp::init(&spec(32, 2), 0, &Device::flex()).unwrap(),
+        &trainer::mlp::Mlp::init(
+            &spec(32, 2),
+            data.dataset().columns().shape(),
+            0,
+            &Device::flex(),
+        )
+        .unwrap(),
         &data.pairs(Subset::Validation),
     );
     let trained = train(&data, &spec(32, 2), &fixed(1.0, 40, 3));
@@ -491,4 +499,239 @@ fn a_diverged_cell_trains_again_at_a_tenth_of_the_rate() {
     assert_eq!(once.tries.len(), 1);
     assert_eq!(once.stop_reason, StopReason::Diverged);
     assert!(once.tries[0].kept);
+}
+
+/// The cart-pole's datasets, whose shards name it in their metadata.
+fn cartpole() -> trainer::dataset::Expected {
+    trainer::dataset::Expected::new("cartpole", Some("energy-time"))
+}
+
+/// A problem whose goals are sampled end to end: the network takes the state and the goal
+/// (4 + 4 inputs) to the one force, trains, exports with its problem named, and is flown
+/// (optimality by Algorithm 1's re-solves, GCImOpt's success rate).
+#[test]
+fn a_cartpole_network_learns_from_state_and_goal_and_is_evaluated() {
+    use fleet_types::evaluation::law::NetworkLaw;
+    use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings, evaluate};
+
+    let dir = tempfile::tempdir().unwrap();
+    let written = support::cartpole_trajectories(80, 5);
+    support::write_cartpole_shard(dir.path(), &written, &support::CARTPOLE_METADATA);
+    let dataset = Dataset::from_shards(dir.path(), &split(2), &cartpole()).unwrap();
+    let columns = dataset.columns().clone();
+    assert_eq!(
+        columns.inputs(),
+        [
+            "x",
+            "x_dot",
+            "theta",
+            "theta_dot",
+            "goal_x",
+            "goal_x_dot",
+            "goal_theta",
+            "goal_theta_dot"
+        ]
+    );
+    assert_eq!(columns.outputs(), ["force"]);
+    assert_eq!((columns.shape().inputs, columns.shape().outputs), (8, 1));
+    assert_eq!(
+        (dataset.objective(), dataset.nodes()),
+        (Some("energy-time"), Some(36))
+    );
+    assert_eq!(dataset.inputs().len(), 80 * 41 * 8);
+    assert_eq!(dataset.targets().len(), 80 * 41);
+    // Row 0 is trajectory 0's start beside its goal, and its force.
+    let first = &written[0];
+    let row: Vec<f64> = dataset.inputs()[..8]
+        .iter()
+        .map(|v| f64::from(*v))
+        .collect();
+    let expected: Vec<f64> = first.points[0][1..5]
+        .iter()
+        .chain(&first.goal)
+        .map(|v| f64::from(*v as f32))
+        .collect();
+    assert_eq!(row, expected);
+    assert_eq!(dataset.targets()[0], first.points[0][5] as f32);
+    let info = dataset.trajectory_info(first.id).unwrap();
+    assert_eq!(info.goal, first.goal);
+    assert_eq!(info.x0, first.points[0][1..5]);
+    assert_eq!(dataset.summary().target_ranges.len(), 1);
+    assert_eq!(dataset.summary().target_ranges[0].min.state.len(), 8);
+
+    let data = PreparedDataset::new(dataset).unwrap();
+    let network = MlpSpec {
+        units: 16,
+        layers: 2,
+        activation: Activation::Softplus,
+    };
+    let trained = train(&data, &network, &fixed(3e-3, 6, 1));
+    eprintln!("cart-pole test metrics {:?}", trained.test);
+    assert_eq!(trained.test.mae_physical.len(), 1);
+    assert!(trained.test.mae_normalised < trained.test.constant_mae_normalised);
+
+    let out = dir.path().join("model");
+    export::save(&trained, &out).unwrap();
+    let card = export::load_card(&out).unwrap();
+    assert_eq!(card.problem, "cartpole");
+    assert_eq!(card.architecture.inputs, columns.inputs());
+    assert_eq!(card.architecture.outputs, ["force"]);
+    let e = NetworkLaw::load_for(&out, "quadcopter")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("problem") && e.contains("cartpole"), "{e}");
+    let law = NetworkLaw::load_for(&out, "cartpole").unwrap();
+
+    let input = data
+        .dataset()
+        .evaluation_input("energy-time", Vec::new(), 36)
+        .unwrap();
+    assert_eq!(input.problem, "cartpole");
+    assert!(input.trajectories.iter().all(|t| t.goal.len() == 4));
+    let settings = EvaluationSettings::default()
+        .with_trajectories(3)
+        .with_threads(2);
+    let evaluation = evaluate(&law, &input, &settings).unwrap();
+    eprintln!(
+        "{}",
+        trainer::cli::summary(&network.to_string(), &evaluation)
+    );
+    let o = &evaluation.optimality;
+    assert_eq!(o.objective, "energy-time");
+    assert_eq!(o.per_trajectory.len() + o.failures.len(), 3);
+    let spread = o.relative_error.as_ref().expect("some re-solves converge");
+    assert!(spread.mean.is_finite(), "{spread:?}");
+    for t in &o.per_trajectory {
+        assert_eq!((t.goal.len(), t.reached.len()), (4, 4));
+        assert!(t.policy_cost.is_finite() && t.optimal_cost > 0.0, "{t:?}");
+    }
+    let success = evaluation.success.as_ref().unwrap();
+    assert_eq!(success.flights, 3);
+    assert!(success.rate.is_finite() && (0.0..=1.0).contains(&success.rate));
+    assert_eq!(
+        (success.horizon, success.not_before_s),
+        (20.0, 0.5),
+        "the objective's longest T, the problem's t_min"
+    );
+    assert!(matches!(
+        evaluation.equilibrium,
+        EquilibriumOutcome::NotFound(_)
+    ));
+    assert!(evaluation.stability.is_none() && evaluation.profiles.is_none());
+    let smooth = evaluation.smoothness.as_ref().unwrap();
+    assert_eq!(smooth.total_variation_per_second.len(), 1);
+    let json = serde_json::to_string(&evaluation).unwrap();
+    let back: Evaluation = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, evaluation);
+}
+
+/// Shards of another problem or objective than the job's are refused naming the file and the
+/// metadata field; so are shards that disagree with each other, and a model card whose
+/// columns are not its problem's.
+#[test]
+fn shards_and_models_of_another_problem_are_refused_naming_the_field() {
+    use trainer::dataset::Expected;
+
+    let error = |dir: &Path, expected: &Expected| {
+        Dataset::from_shards(dir, &SplitSpec::default(), expected)
+            .unwrap_err()
+            .to_string()
+    };
+    let carts = tempfile::tempdir().unwrap();
+    let written = support::cartpole_trajectories(10, 1);
+    support::write_cartpole_shard(carts.path(), &written, &support::CARTPOLE_METADATA);
+    let e = error(carts.path(), &support::quadcopter());
+    assert!(
+        e.contains("shard-00000.trajectories.parquet")
+            && e.contains("metadata `problem` is \"cartpole\"")
+            && e.contains("\"quadcopter\""),
+        "{e}"
+    );
+    let e = error(carts.path(), &Expected::new("cartpole", Some("energy")));
+    assert!(
+        e.contains("metadata `objective`") && e.contains("\"energy\""),
+        "{e}"
+    );
+    let e = error(carts.path(), &Expected::new("pendulum", None));
+    assert!(e.contains("problem") && e.contains("pendulum"), "{e}");
+    // No objective asked for: the shards' is taken.
+    let read = Dataset::from_shards(
+        carts.path(),
+        &SplitSpec::default(),
+        &Expected::new("cartpole", None),
+    )
+    .unwrap();
+    assert_eq!(read.objective(), Some("energy-time"));
+
+    // Stored quadcopter shards (no metadata) are not a cart-pole's.
+    let quads = tempfile::tempdir().unwrap();
+    support::write_dataset(quads.path(), 12, 1, 0, 3);
+    let e = error(quads.path(), &cartpole());
+    assert!(e.contains("metadata `problem` is \"quadcopter\""), "{e}");
+
+    // A goal column missing from a cart-pole shard is named.
+    let mut metadata = support::CARTPOLE_METADATA;
+    let partial = tempfile::tempdir().unwrap();
+    support::write_cartpole_shard(partial.path(), &written, &metadata);
+    let trajectories = partial.path().join("shard-00000.trajectories.parquet");
+    let file = std::fs::File::open(&trajectories).unwrap();
+    let batch = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let keep: Vec<usize> = (0..batch.num_columns())
+        .filter(|&i| batch.schema().field(i).name() != "goal_theta")
+        .collect();
+    support::write_batch_with(&trajectories, &batch.project(&keep).unwrap(), &metadata);
+    let e = error(partial.path(), &cartpole());
+    assert!(e.contains("`goal_theta`") && e.contains("missing"), "{e}");
+
+    // Two shards that disagree on K.
+    let mixed = tempfile::tempdir().unwrap();
+    support::write_cartpole_shard(mixed.path(), &written, &metadata);
+    for kind in ["points", "trajectories"] {
+        std::fs::rename(
+            mixed.path().join(format!("shard-00000.{kind}.parquet")),
+            mixed.path().join(format!("shard-00001.{kind}.parquet")),
+        )
+        .unwrap();
+    }
+    metadata[2] = ("nodes", "51");
+    let later = support::cartpole_trajectories(20, 2);
+    let later: Vec<_> = later
+        .into_iter()
+        .skip(10)
+        .map(|mut t| {
+            t.id += 100;
+            t
+        })
+        .collect();
+    support::write_cartpole_shard(mixed.path(), &later, &metadata);
+    let e = error(mixed.path(), &cartpole());
+    assert!(
+        e.contains("metadata `nodes` is 36") && e.contains("51"),
+        "{e}"
+    );
+
+    // A card relabelled as another problem's no longer reads.
+    let data = PreparedDataset::new(
+        Dataset::from_shards(carts.path(), &SplitSpec::default(), &cartpole()).unwrap(),
+    )
+    .unwrap();
+    let trained = train(&data, &spec(8, 1), &fixed(1e-3, 1, 1));
+    let out = carts.path().join("model");
+    export::save(&trained, &out).unwrap();
+    let card = out.join(export::CARD_FILE);
+    let text = std::fs::read_to_string(&card)
+        .unwrap()
+        .replace("\"problem\": \"cartpole\"", "\"problem\": \"quadcopter\"");
+    std::fs::write(&card, text).unwrap();
+    let e = export::load_card(&out).unwrap_err().to_string();
+    assert!(
+        e.contains("architecture.inputs") && e.contains("quadcopter"),
+        "{e}"
+    );
 }

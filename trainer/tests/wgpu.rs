@@ -8,9 +8,8 @@
 
 use burn::tensor::Device;
 use trainer::backend::Backend;
-use trainer::dataset::{INPUTS, OUTPUTS};
 use trainer::metrics::mse;
-use trainer::mlp::{Activation, Mlp, MlpSpec};
+use trainer::mlp::{Activation, Mlp, MlpSpec, NetworkShape};
 use trainer::preprocessing::Pairs;
 use trainer::training::Stepper;
 
@@ -18,6 +17,13 @@ use trainer::training::Stepper;
 const STEPS: usize = 60;
 const LEARNING_RATE: f64 = 3e-3;
 const BATCH_ROWS: usize = 256;
+/// The quadcopter's network: 5 states in, 2 controls out.
+const INPUTS: usize = 5;
+const OUTPUTS: usize = 2;
+const SHAPE: NetworkShape = NetworkShape {
+    inputs: INPUTS,
+    outputs: OUTPUTS,
+};
 /// Largest difference of any parameter (parameters are O(0.1–1)) after [`STEPS`] steps, or of
 /// any predicted control. Measured on lavapipe (Mesa 22.3, Debian 12): parameters within
 /// 5.4e-7 (ReLU) and 8.9e-8 (softplus), predictions within 2.7e-7 and 6.7e-7, from f32
@@ -68,6 +74,7 @@ fn wgpu_trains_and_predicts_as_flex_does() {
     let train = Pairs {
         inputs: &inputs,
         targets: &targets,
+        shape: SHAPE,
         rows: &order,
     };
     let held_out_rows = 1000;
@@ -76,6 +83,7 @@ fn wgpu_trains_and_predicts_as_flex_does() {
     let held_out = Pairs {
         inputs: &held_inputs,
         targets: &held_targets,
+        shape: SHAPE,
         rows: &held_order,
     };
 
@@ -85,7 +93,7 @@ fn wgpu_trains_and_predicts_as_flex_does() {
             layers: 3,
             activation,
         };
-        let initial = Mlp::init(&spec, 7, &flex).unwrap();
+        let initial = Mlp::init(&spec, SHAPE, 7, &flex).unwrap();
         let on_gpu = Mlp::from_layers(initial.layers(), activation, &gpu).unwrap();
         let mut cpu = Stepper::new(&initial, 1e-7, &flex).unwrap();
         let mut wgpu = Stepper::new(&on_gpu, 1e-7, &gpu).unwrap();
