@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
-use worker::problem::{self, Goal, ProblemSpec};
+use worker::problem::{self, Goal, GoalRange, ProblemSpec};
 
 use crate::error::{Error, Result};
 use crate::mlp::NetworkShape;
@@ -30,16 +30,39 @@ pub struct Columns {
     pub controls: Vec<String>,
     /// Whether the goal follows the state in the input.
     pub goal_inputs: bool,
+    /// The states whose sampled goal is always one value (the cart-pole's velocities: its
+    /// goals are at rest), so their goal inputs are constant by design.
+    #[serde(default)]
+    pub fixed_goals: Vec<usize>,
 }
 
 impl Columns {
     pub fn of(spec: &ProblemSpec) -> Self {
+        let fixed_goals = match &spec.goal {
+            Goal::Fixed { .. } => Vec::new(),
+            Goal::Sampled { components } => components
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| match c {
+                    GoalRange::Interval { lower, upper } => lower == upper,
+                    GoalRange::OneOf { values } => values.len() == 1,
+                })
+                .map(|(i, _)| i)
+                .collect(),
+        };
         Self {
             problem: spec.name.to_owned(),
             states: spec.states.iter().map(|v| v.name.to_owned()).collect(),
             controls: spec.controls.iter().map(|v| v.name.to_owned()).collect(),
             goal_inputs: matches!(spec.goal, Goal::Sampled { .. }),
+            fixed_goals,
         }
+    }
+
+    /// Whether input `c` ([`Columns::inputs`]) is a goal component the problem fixes.
+    pub fn is_fixed_input(&self, c: usize) -> bool {
+        let nx = self.nx();
+        self.goal_inputs && c >= nx && self.fixed_goals.contains(&(c - nx))
     }
 
     /// The columns of the problem registered as `name`; the error names the field `problem`.
@@ -281,5 +304,88 @@ impl SplitSpec {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::preprocessing::Preprocessing;
+
+    #[test]
+    fn columns_come_from_the_problem() {
+        let quadcopter = Columns::for_problem("quadcopter").unwrap();
+        assert_eq!(quadcopter.inputs(), ["x", "vx", "z", "vz", "theta"]);
+        assert_eq!(quadcopter.outputs(), ["thrust", "pitch_rate"]);
+        assert_eq!(quadcopter.x0_columns()[0], "x0_x");
+        assert!(quadcopter.goal_columns().is_empty());
+        let cartpole = Columns::for_problem("cartpole").unwrap();
+        assert_eq!(
+            cartpole.inputs()[3..],
+            [
+                "theta_dot",
+                "goal_x",
+                "goal_x_dot",
+                "goal_theta",
+                "goal_theta_dot"
+            ]
+        );
+        assert_eq!(
+            cartpole.shape(),
+            NetworkShape {
+                inputs: 8,
+                outputs: 1
+            }
+        );
+        // Its goals are at rest: the velocities' goals are one value.
+        assert_eq!(cartpole.fixed_goals, [1, 3]);
+        assert!(cartpole.is_fixed_input(5) && !cartpole.is_fixed_input(1));
+        let quadrotor = Columns::for_problem("quadrotor3d").unwrap();
+        assert_eq!(
+            quadrotor.shape(),
+            NetworkShape {
+                inputs: 24,
+                outputs: 4
+            }
+        );
+        let err = Columns::for_problem("pendulum").unwrap_err().to_string();
+        assert!(
+            err.contains("`problem`") && err.contains("pendulum"),
+            "{err}"
+        );
+    }
+
+    /// A goal component the problem fixes is constant by design and scaled by 1; a state that
+    /// happens to be constant is still refused by name.
+    #[test]
+    fn only_the_problems_fixed_goals_may_be_constant() {
+        let cartpole = Columns::for_problem("cartpole").unwrap();
+        let rows: Vec<u32> = (0..20).collect();
+        let mut inputs = Vec::new();
+        let mut targets = Vec::new();
+        for r in 0..20 {
+            let f = r as f32;
+            inputs.extend([
+                f,
+                0.5 * f,
+                0.1 * f,
+                -f,
+                2.0 - f,
+                0.0,
+                3.0 * (r % 2) as f32,
+                0.0,
+            ]);
+            targets.push(f.sin());
+        }
+        let p = Preprocessing::fit(&inputs, &targets, &rows, &cartpole).unwrap();
+        assert_eq!((p.input_std[5], p.input_mean[5]), (1.0, 0.0));
+        assert_eq!(p.scale_input(5, 0.0), 0.0);
+        for row in inputs.chunks_exact_mut(8) {
+            row[2] = 0.25;
+        }
+        let err = Preprocessing::fit(&inputs, &targets, &rows, &cartpole)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`theta`"), "{err}");
     }
 }

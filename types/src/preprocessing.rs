@@ -32,8 +32,13 @@ impl Preprocessing {
             ));
         }
         let outputs = columns.outputs();
-        let (input_mean, input_std) = moments(inputs, rows, &columns.inputs())?;
-        let (target_mean, target_std) = moments(targets, rows, &outputs)?;
+        let input_names = columns.inputs();
+        let fixed: Vec<bool> = (0..input_names.len())
+            .map(|c| columns.is_fixed_input(c))
+            .collect();
+        let (input_mean, input_std) = moments(inputs, rows, &input_names, &fixed)?;
+        let (target_mean, target_std) =
+            moments(targets, rows, &outputs, &vec![false; outputs.len()])?;
         let width = outputs.len();
         let mut target_min = vec![f64::INFINITY; width];
         let mut target_max = vec![f64::NEG_INFINITY; width];
@@ -111,8 +116,15 @@ impl Preprocessing {
 }
 
 /// Mean and population standard deviation of each of the `names.len()` columns of row-major
-/// `values` over `rows`.
-fn moments(values: &[f32], rows: &[u32], names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
+/// `values` over `rows`. A constant column is refused, unless `fixed` says the problem makes
+/// it so (a goal component of one value, the cart-pole's goal velocities): its standard
+/// deviation is then 1, so it is centred to 0 and carries nothing, as it has nothing to say.
+fn moments(
+    values: &[f32],
+    rows: &[u32],
+    names: &[String],
+    fixed: &[bool],
+) -> Result<(Vec<f64>, Vec<f64>)> {
     let (n, width) = (rows.len() as f64, names.len());
     let mut mean = vec![0.0; width];
     for &r in rows {
@@ -132,7 +144,9 @@ fn moments(values: &[f32], rows: &[u32], names: &[String]) -> Result<(Vec<f64>, 
     let mut std = vec![0.0; width];
     for c in 0..width {
         std[c] = (var[c] / n).sqrt();
-        if std[c] == 0.0 || !std[c].is_finite() {
+        if std[c] == 0.0 && fixed[c] {
+            std[c] = 1.0;
+        } else if std[c] == 0.0 || !std[c].is_finite() {
             return Err(Error::Dataset(format!(
                 "column `{}` is constant ({}) over the training set, so it cannot be standardised",
                 names[c], mean[c]
