@@ -10,6 +10,12 @@ use worker::problem::{self, Goal, GoalRange, ProblemSpec};
 use crate::error::{Error, Result};
 use crate::mlp::NetworkShape;
 
+/// The problem of what was stored before problems were data (model cards, evaluations):
+/// the quadcopter's.
+pub(crate) fn default_problem() -> String {
+    problem::DEFAULT.to_owned()
+}
+
 /// Prefix of the columns that hold a trajectory's goal, one per state (`goal_x`), where the
 /// problem's goals are sampled (docs/CONTRACTS.md, the shard contract).
 pub const GOAL_PREFIX: &str = "goal_";

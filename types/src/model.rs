@@ -16,7 +16,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{Columns, DatasetSummary};
+use crate::dataset::{Columns, DatasetSummary, default_problem};
 use crate::error::{Error, Result};
 use crate::evaluation::law::NetworkLaw;
 use crate::lr_finder::LrFinding;
@@ -75,11 +75,6 @@ pub struct TrainingReport {
     #[serde(default)]
     pub tries: Vec<TrainingTry>,
     pub test: TestMetrics,
-}
-
-/// Cards written before problems were data are the quadcopter's.
-fn default_problem() -> String {
-    worker::problem::DEFAULT.to_owned()
 }
 
 impl ModelCard {

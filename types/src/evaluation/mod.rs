@@ -27,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use worker::ocp::OcpSettings;
 use worker::problem::{self, Goal, Problem, Quadcopter};
 
+use crate::dataset::default_problem;
 use crate::error::{Error, Result};
 use equilibrium::{Equilibrium, EquilibriumSettings};
 use flight::{FlightSettings, Plant};
@@ -38,11 +39,6 @@ use success::{Success, SuccessSettings};
 
 /// Sampling step of the flown controls for the smoothness figures, s.
 pub const DEFAULT_CONTROL_DT: f64 = 1e-2;
-
-/// Evaluations and inputs stored before problems were data are the quadcopter's.
-fn default_problem() -> String {
-    problem::DEFAULT.to_owned()
-}
 
 /// What an evaluation needs to know of the dataset the law was trained on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
