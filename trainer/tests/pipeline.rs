@@ -383,6 +383,15 @@ fn exports_reload_to_identical_predictions() {
 
         // What the Python snippet does, in f64 from the raw files: x Wᵀ + b per layer.
         let card = export::load_card(&out).unwrap();
+        assert_eq!(card.problem, "quadcopter");
+        // A card written before problems were data has no `problem`: the quadcopter's.
+        let mut stored: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&files.card).unwrap()).unwrap();
+        stored.as_object_mut().unwrap().remove("problem").unwrap();
+        let older = dir.path().join(format!("older-{spec}"));
+        std::fs::create_dir_all(&older).unwrap();
+        std::fs::write(older.join(export::CARD_FILE), stored.to_string()).unwrap();
+        assert_eq!(export::load_card(&older).unwrap(), card);
         assert_eq!(card.architecture.activation, activation);
         let bytes = std::fs::read(&files.safetensors).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
