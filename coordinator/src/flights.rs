@@ -1,14 +1,17 @@
-//! A trained cell's policy flown from a chosen initial state next to the optimal trajectory
-//! from the same state, for the dashboard's flight page.
+//! A trained cell's policy flown from a chosen initial state (and, where the problem's goals
+//! are sampled, a chosen goal) next to the optimal trajectory between them, for the
+//! dashboard's flight page. Any registered problem: its dynamics, control bounds and
+//! objective come from `worker::problem`.
 
 use crate::store::Db;
 use crate::{Error, Result};
-use fleet_types::evaluation::flight::{FlightSettings, fly};
+use fleet_types::evaluation::configured_problem;
+use fleet_types::evaluation::flight::{FlightSettings, Plant, fly};
 use fleet_types::evaluation::law::NetworkLaw;
 use serde::Serialize;
 use std::path::Path;
-use worker::dynamics::{NX, State};
-use worker::ocp::{self, OcpSettings, Solution};
+use worker::ocp::{self, OcpSettings};
+use worker::problem::Goal;
 
 /// Samples per second of the flown policy.
 const FLIGHT_SAMPLES_PER_S: f64 = 100.0;
@@ -16,14 +19,18 @@ const FLIGHT_SAMPLES_PER_S: f64 = 100.0;
 #[derive(Debug, Serialize)]
 pub struct Trajectory {
     pub t: Vec<f64>,
-    pub x: Vec<State>,
-    pub u: Vec<[f64; 2]>,
+    /// The problem's nx states per sample.
+    pub x: Vec<Vec<f64>>,
+    /// Its nu controls per sample.
+    pub u: Vec<Vec<f64>>,
 }
 
 #[derive(Debug, Serialize)]
 pub struct Flights {
-    pub x0: State,
-    pub target: State,
+    pub problem: String,
+    pub x0: Vec<f64>,
+    /// The goal flown to: the problem's fixed target, or the one asked for.
+    pub target: Vec<f64>,
     pub objective: String,
     /// The policy flown (clipped controls, Dopri5 at rtol 1e-8) for the optimal trajectory's
     /// final time, or 10 s when the optimiser failed.
@@ -35,25 +42,33 @@ pub struct Flights {
     pub optimal_status: String,
 }
 
-/// `x0` as the query gives it: five comma-separated numbers.
-pub fn parse_x0(raw: Option<&str>) -> Result<State> {
-    let raw = raw.ok_or_else(|| Error::invalid("x0", "missing: give x,vx,z,vz,theta"))?;
+/// A state as the query gives it (`field` is `x0` or `goal`): comma-separated numbers, each
+/// finite and below 1e3 in magnitude; its length is checked against the problem later.
+pub fn parse_state(raw: Option<&str>, field: &'static str) -> Result<Vec<f64>> {
+    let raw = raw.ok_or_else(|| {
+        Error::invalid(field, "missing: give one value per state, comma-separated")
+    })?;
     let values: Vec<f64> = raw
         .split(',')
         .map(|v| v.trim().parse::<f64>())
         .collect::<std::result::Result<_, _>>()
-        .map_err(|e| Error::invalid("x0", format!("{raw:?}: {e}")))?;
-    let x0: State = values
-        .as_slice()
-        .try_into()
-        .map_err(|_| Error::invalid("x0", format!("{} values, not {NX}", values.len())))?;
-    if x0.iter().any(|v| !v.is_finite() || v.abs() > 1e3) {
+        .map_err(|e| Error::invalid(field, format!("{raw:?}: {e}")))?;
+    if values.iter().any(|v| !v.is_finite() || v.abs() > 1e3) {
         return Err(Error::invalid(
-            "x0",
+            field,
             "every value must be finite and below 1e3 in magnitude",
         ));
     }
-    Ok(x0)
+    Ok(values)
+}
+
+/// What a flight is of: the dataset's problem, objective, fixed target (empty where goals are
+/// sampled) and nodes.
+pub struct FlightTask {
+    pub problem: String,
+    pub objective: String,
+    pub target: Vec<f64>,
+    pub nodes: usize,
 }
 
 pub async fn fly_cell(
@@ -62,7 +77,8 @@ pub async fn fly_cell(
     specs: &crate::Coordinator,
     sweep_id: i64,
     cell: i64,
-    x0: State,
+    x0: Vec<f64>,
+    goal: Option<Vec<f64>>,
 ) -> Result<Flights> {
     let dataset_id: Option<i64> =
         sqlx::query_scalar("SELECT dataset_id FROM cells WHERE sweep_id = ? AND idx = ?")
@@ -75,48 +91,109 @@ pub async fn fly_cell(
     // Checks the cell is trained and its files exist.
     crate::sweep::model_file(db, data_dir, sweep_id, cell, fleet_types::model::CARD_FILE).await?;
     let spec = specs.spec(dataset_id).await?;
+    let task = FlightTask {
+        problem: worker::problem::DEFAULT.to_owned(),
+        objective: spec.objective.to_string(),
+        target: spec.target.to_vec(),
+        nodes: spec.nodes as usize,
+    };
     let dir = crate::paths::model_dir(data_dir, sweep_id, cell);
-    let (objective, target, nodes) = (spec.objective, spec.target, spec.nodes as usize);
-    tokio::task::spawn_blocking(move || {
-        let law = NetworkLaw::load(&dir).map_err(|e| Error::Internal(format!("the model: {e}")))?;
-        let settings = OcpSettings {
-            nodes,
-            ..OcpSettings::default()
-        };
-        let solution: Solution = ocp::solve(objective, &x0, &target, &settings);
-        let converged = solution.converged();
-        let horizon = if converged { solution.final_time } else { 10.0 };
-        let flight = fly(
-            &law,
-            &settings.params,
-            &x0,
-            horizon,
-            1.0 / FLIGHT_SAMPLES_PER_S,
-            &FlightSettings::default(),
-        )
-        .map_err(|e| Error::invalid("x0", format!("the policy cannot be flown from it: {e}")))?;
-        Ok(Flights {
-            x0,
-            target,
-            objective: objective.to_string(),
-            policy_cost: flight.cost(objective, settings.toc_alpha),
-            policy: Trajectory {
-                t: flight.t,
-                x: flight.x,
-                u: flight.u,
-            },
-            optimal_cost: converged.then_some(solution.cost),
-            optimal_status: serde_json::to_value(solution.status)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_owned))
-                .unwrap_or_default(),
-            optimal: converged.then_some(Trajectory {
-                t: solution.t,
-                x: solution.x,
-                u: solution.u,
-            }),
-        })
+    tokio::task::spawn_blocking(move || fly_model(&dir, &task, x0, goal))
+        .await
+        .map_err(|e| Error::Internal(format!("flight task: {e}")))?
+}
+
+/// The model in `dir` flown for `task` from `x0` to `goal` (required where the problem's goals
+/// are sampled, refused where its target is fixed), beside the optimum between them.
+pub fn fly_model(
+    dir: &Path,
+    task: &FlightTask,
+    x0: Vec<f64>,
+    goal: Option<Vec<f64>>,
+) -> Result<Flights> {
+    let settings = OcpSettings {
+        nodes: task.nodes,
+        ..OcpSettings::default()
+    };
+    let handle = configured_problem(&task.problem, &settings)
+        .map_err(|e| Error::Internal(format!("the dataset's problem: {e}")))?;
+    let problem = handle.get();
+    let objective = problem
+        .spec()
+        .objective(&task.objective)
+        .map_err(|e| Error::Internal(format!("the dataset's objective: {e}")))?;
+    let nx = problem.nx();
+    if x0.len() != nx {
+        return Err(Error::invalid(
+            "x0",
+            format!(
+                "{} values, not problem {:?}'s {nx} ({})",
+                x0.len(),
+                problem.name(),
+                state_names(problem)
+            ),
+        ));
+    }
+    let goal = match (&problem.spec().goal, goal) {
+        (Goal::Fixed { .. }, None) => task.target.clone(),
+        (Goal::Fixed { .. }, Some(_)) => {
+            return Err(Error::invalid(
+                "goal",
+                format!("problem {:?} has a fixed target", problem.name()),
+            ));
+        }
+        (Goal::Sampled { .. }, Some(goal)) if goal.len() == nx => goal,
+        (Goal::Sampled { .. }, _) => {
+            return Err(Error::invalid(
+                "goal",
+                format!(
+                    "problem {:?} needs a goal of {nx} values ({})",
+                    problem.name(),
+                    state_names(problem)
+                ),
+            ));
+        }
+    };
+    let law = NetworkLaw::load_for(dir, problem.name())
+        .map_err(|e| Error::Internal(format!("the model: {e}")))?;
+    let solution = ocp::solve_task(problem, objective, &x0, &goal, task.nodes, &settings);
+    let converged = solution.converged();
+    let horizon = if converged { solution.final_time } else { 10.0 };
+    let plant = Plant::new(problem, objective, &goal);
+    let flight = fly(
+        &law,
+        plant,
+        &x0,
+        horizon,
+        1.0 / FLIGHT_SAMPLES_PER_S,
+        &FlightSettings::default(),
+    )
+    .map_err(|e| Error::invalid("x0", format!("the policy cannot be flown from it: {e}")))?;
+    Ok(Flights {
+        problem: problem.name().to_owned(),
+        policy_cost: flight.cost(objective),
+        x0,
+        target: goal,
+        objective: objective.name.to_owned(),
+        policy: Trajectory {
+            t: flight.t,
+            x: flight.x,
+            u: flight.u,
+        },
+        optimal_cost: converged.then_some(solution.cost),
+        optimal_status: serde_json::to_value(solution.status)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
+        optimal: converged.then_some(Trajectory {
+            t: solution.t,
+            x: solution.x,
+            u: solution.u,
+        }),
     })
-    .await
-    .map_err(|e| Error::Internal(format!("flight task: {e}")))?
+}
+
+fn state_names(problem: &dyn worker::problem::Problem) -> String {
+    let names: Vec<&str> = problem.spec().states.iter().map(|v| v.name).collect();
+    names.join(",")
 }

@@ -65,11 +65,12 @@ async fn table(
     params(
         ("id" = i64, Path, description = "Sweep id"),
         ("cell" = i64, Path, description = "Cell index"),
-        ("x0" = String, Query, description = "Initial state x,vx,z,vz,theta (m, m/s, m, m/s, rad)"),
+        ("x0" = String, Query, description = "Initial state, one value per state of the dataset's problem in its order and units (the quadcopter's x,vx,z,vz,theta: m, m/s, m, m/s, rad)"),
+        ("goal" = Option<String>, Query, description = "Goal state, the same shape, where the problem's goals are sampled (GET /api/v1/problems); refused for a fixed target"),
     ),
     responses(
-        (status = 200, description = "{x0, target, objective, policy {t, x, u}, policy_cost, optimal, optimal_cost, optimal_status}"),
-        (status = 400, description = "Bad x0", body = ErrorBody),
+        (status = 200, description = "{problem, x0, target, objective, policy {t, x, u}, policy_cost, optimal, optimal_cost, optimal_status}"),
+        (status = 400, description = "Bad x0 or goal", body = ErrorBody),
         (status = 404, description = "No such sweep or cell, or the cell is not trained", body = ErrorBody),
     )
 )]
@@ -80,8 +81,12 @@ async fn flight(
 ) -> Result<impl IntoResponse> {
     let (sweep_id, cell) = (id(&raw_id, "sweep")?, id(&raw_cell, "cell")?);
     crate::sweep::view(&c.db, sweep_id).await?;
-    let x0 = flights::parse_x0(query.get("x0").map(String::as_str))?;
+    let x0 = flights::parse_state(query.get("x0").map(String::as_str), "x0")?;
+    let goal = match query.get("goal") {
+        Some(raw) => Some(flights::parse_state(Some(raw), "goal")?),
+        None => None,
+    };
     Ok(Json(
-        flights::fly_cell(&c.db, &c.config.data_dir, &c, sweep_id, cell, x0).await?,
+        flights::fly_cell(&c.db, &c.config.data_dir, &c, sweep_id, cell, x0, goal).await?,
     ))
 }
