@@ -275,13 +275,17 @@ pub async fn build(db: &Db, sweep_id: i64, kind: Kind) -> Result<Table> {
 }
 
 fn mae(labels: &[String], cells: &[Cell]) -> Table {
+    // One column per control, u1..u_nu, of the problem with the most controls in the sweep
+    // (the quadcopter's two: thrust and pitch rate).
+    let controls = cells
+        .iter()
+        .filter_map(|c| c.test.as_ref().map(|t| t.mae_physical.len()))
+        .max()
+        .unwrap_or(2);
     let mut columns: Vec<String> = ["activation", "units", "layers"].map(String::from).to_vec();
     for l in labels {
-        columns.extend([
-            format!("{l}_normalised"),
-            format!("{l}_u1"),
-            format!("{l}_u2"),
-        ]);
+        columns.push(format!("{l}_normalised"));
+        columns.extend((1..=controls).map(|u| format!("{l}_u{u}")));
     }
     let nets = networks(cells);
     let rows: Vec<Vec<Value>> = nets
@@ -290,11 +294,10 @@ fn mae(labels: &[String], cells: &[Cell]) -> Table {
             let mut row = vec![json!(net.0), json!(net.1), json!(net.2)];
             for l in labels {
                 let t = find(cells, net, l).and_then(|c| c.test.as_ref());
-                row.extend([
-                    number(t.map(|t| t.mae_normalised)),
-                    number(t.map(|t| t.mae_physical[0])),
-                    number(t.map(|t| t.mae_physical[1])),
-                ]);
+                row.push(number(t.map(|t| t.mae_normalised)));
+                row.extend(
+                    (0..controls).map(|u| number(t.and_then(|t| t.mae_physical.get(u).copied()))),
+                );
             }
             row
         })
@@ -306,8 +309,9 @@ fn mae(labels: &[String], cells: &[Cell]) -> Table {
         rows,
         best,
         notes: vec![
-            "normalised: mean absolute error of both controls after preprocessing; u1: thrust, N; \
-             u2: pitch rate, rad/s (the paper's Table 5). Bold: best of its width (units) and activation."
+            "normalised: mean absolute error of the controls after preprocessing; u1, u2, ...: the \
+             problem's controls in its order and units (the quadcopter's u1: thrust, N; u2: pitch \
+             rate, rad/s, the paper's Table 5). Bold: best of its width (units) and activation."
                 .into(),
         ],
     }
@@ -337,9 +341,22 @@ fn best_per_width(
     best
 }
 
+/// Whether the family `label` has GCImOpt's success test: its evaluations are of a problem
+/// whose goals are sampled (an empty fixed target), which has a success rate to report. The
+/// quadcopter's tables keep the paper's columns.
+fn has_success(cells: &[Cell], label: &str) -> bool {
+    cells
+        .iter()
+        .filter(|c| c.dataset == label)
+        .filter_map(|c| c.evaluation.as_ref())
+        .any(|e| e.success.is_some() && e.target.is_empty())
+}
+
 fn optimality(labels: &[String], cells: &[Cell]) -> Table {
     let mut columns: Vec<String> = ["activation", "units", "layers"].map(String::from).to_vec();
+    let mut starts = Vec::with_capacity(labels.len());
     for l in labels {
+        starts.push(columns.len());
         columns.extend([
             format!("{l}_mae"),
             format!("{l}_optimality_pct"),
@@ -348,6 +365,9 @@ fn optimality(labels: &[String], cells: &[Cell]) -> Table {
             format!("{l}_evaluated"),
             format!("{l}_failed"),
         ]);
+        if has_success(cells, l) {
+            columns.push(format!("{l}_success_pct"));
+        }
     }
     let nets = networks(cells);
     let rows: Vec<Vec<Value>> = nets
@@ -368,14 +388,17 @@ fn optimality(labels: &[String], cells: &[Cell]) -> Table {
                     o.map_or(Value::Null, |_| json!(spread.map_or(0, |s| s.count))),
                     o.map_or(Value::Null, |o| json!(o.failures.len())),
                 ]);
+                if has_success(cells, l) {
+                    let success = cell
+                        .and_then(|c| c.evaluation.as_ref())
+                        .and_then(|e| e.success.as_ref());
+                    row.push(number(success.map(|s| 100.0 * s.rate)));
+                }
             }
             row
         })
         .collect();
-    let per_label = 6;
-    let best_columns: Vec<usize> = (0..labels.len())
-        .flat_map(|i| [3 + i * per_label, 4 + i * per_label])
-        .collect();
+    let best_columns: Vec<usize> = starts.iter().flat_map(|&s| [s, s + 1]).collect();
     let mut best = Vec::new();
     for c in best_columns {
         best.extend(best_per_width(&nets, &rows, c..c + 1));
@@ -389,7 +412,9 @@ fn optimality(labels: &[String], cells: &[Cell]) -> Table {
         notes: vec![
             "optimality: (j^π − j*)/j* in %, the paper's Algorithm 1 over the evaluated test \
              trajectories (mean, median, standard deviation); failed: flights or re-solves that \
-             failed, counted and not averaged."
+             failed, counted and not averaged; success_pct (problems whose goals are sampled): \
+             GCImOpt's success rate, flights that arrive at their goal within the objective's \
+             longest final time, not before the problem's t_min."
                 .into(),
         ],
     }
@@ -501,7 +526,8 @@ fn profiles(cells: &[Cell]) -> Table {
                 json!(c.layers),
             ]
         };
-        let p = &e.profiles;
+        // Fig. 7 is the quadcopter's, about its fixed target; other problems have none.
+        let Some(p) = &e.profiles else { continue };
         // Thrust as z varies, then pitch rate as x varies: one control per variable.
         for (variable, state, thrust, pitch_rate) in [
             ("z", 2, Some(&p.thrust_vs_z), None),
@@ -523,18 +549,18 @@ fn profiles(cells: &[Cell]) -> Table {
         }
         if let Some(s) = &e.smoothness {
             for (name, figure) in [
-                ("total_variation_per_second", s.total_variation_per_second),
+                ("total_variation_per_second", &s.total_variation_per_second),
                 (
                     "mean_squared_second_difference",
-                    s.mean_squared_second_difference,
+                    &s.mean_squared_second_difference,
                 ),
             ] {
                 let mut row = head();
                 row.extend([
                     json!("smoothness"),
                     json!(name),
-                    number(Some(figure[0])),
-                    number(Some(figure[1])),
+                    number(figure.first().copied()),
+                    number(figure.get(1).copied()),
                 ]);
                 rows.push(row);
             }
@@ -549,7 +575,8 @@ fn profiles(cells: &[Cell]) -> Table {
             "variable z: thrust (N) of the network as z varies about the target, other states at \
              the target; variable x: pitch rate (rad/s) as x varies (the paper's Fig. 7). \
              variable smoothness: figures of the controls flown in Algorithm 1 — total variation \
-             per second and mean squared second difference — for thrust and pitch rate."
+             per second and mean squared second difference — for thrust and pitch rate. Only the \
+             cells of the quadcopter, whose target is fixed, have these profiles."
                 .into(),
         ],
     }
@@ -658,5 +685,72 @@ mod tests {
             vec![json!(0.5)],
         ];
         assert_eq!(best_per_width(&nets, &rows, 0..1), vec![(1, 0), (3, 0)]);
+    }
+
+    /// A cell evaluated on `problem` (an empty target where its goals are sampled) with a
+    /// success rate of `rate`.
+    fn evaluated(dataset: &str, problem: &str, target: Vec<f64>, rate: f64) -> Cell {
+        use fleet_types::evaluation::optimality::Optimality;
+        use fleet_types::evaluation::success::Success;
+        Cell {
+            idx: 0,
+            dataset: dataset.into(),
+            units: 64,
+            layers: 2,
+            activation: "relu".into(),
+            test: None,
+            evaluation: Some(Evaluation {
+                problem: problem.into(),
+                objective: dataset.into(),
+                target,
+                nodes: 36,
+                trajectory_ids: vec![0],
+                optimality: Optimality {
+                    objective: dataset.into(),
+                    trajectories: 1,
+                    relative_error: None,
+                    failures: Vec::new(),
+                    per_trajectory: Vec::new(),
+                },
+                success: Some(Success {
+                    flights: 4,
+                    succeeded: (4.0 * rate) as usize,
+                    early: 0,
+                    rate,
+                    horizon: 20.0,
+                    not_before_s: 0.5,
+                    arrival_time: None,
+                    failures: Vec::new(),
+                }),
+                equilibrium: EquilibriumOutcome::NotFound("sampled goals".into()),
+                stability: None,
+                profiles: None,
+                smoothness: None,
+                settings: Default::default(),
+                seconds: 0.0,
+            }),
+        }
+    }
+
+    /// A family of a problem with sampled goals gains GCImOpt's success rate; the
+    /// quadcopter's (a fixed target) keeps the paper's columns.
+    #[test]
+    fn the_success_rate_is_a_column_where_goals_are_sampled() {
+        let cells = [
+            evaluated("energy-time", "cartpole", Vec::new(), 0.75),
+            evaluated("qoc", "quadcopter", vec![0.0; 5], 1.0),
+        ];
+        let labels = ["energy-time".to_owned(), "qoc".to_owned()];
+        let t = optimality(&labels, &cells);
+        let success = t
+            .columns
+            .iter()
+            .position(|c| c == "energy-time_success_pct")
+            .expect("the cart-pole's family has a success column");
+        assert!(!t.columns.iter().any(|c| c == "qoc_success_pct"));
+        assert_eq!(t.columns.len(), 3 + 7 + 6);
+        assert_eq!(t.rows[0][success], json!(75.0));
+        // The qoc family's columns follow the success column, in their usual order.
+        assert_eq!(t.columns[success + 1], "qoc_mae");
     }
 }
