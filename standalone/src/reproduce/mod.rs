@@ -631,7 +631,9 @@ fn fill_target_ranges(
             continue;
         }
         let dir = coordinator::paths::dataset_dir(run.data_dir, d.id);
-        let data = trainer::dataset::Dataset::from_shards(&dir, &trained[0].split)?;
+        // The paper's datasets are the quadcopter's; their objective is whatever the shards say.
+        let expected = trainer::dataset::Expected::new(worker::problem::DEFAULT, None);
+        let data = trainer::dataset::Dataset::from_shards(&dir, &trained[0].split, &expected)?;
         d.target_ranges = data.summary().target_ranges.clone();
     }
     Ok(())
@@ -703,7 +705,10 @@ fn network(
         ("mae_u2".into(), report.test.mae_physical[1]),
         (
             report::MAE_BOUNDS.into(),
-            report::normalised_by(report.test.mae_physical, widths),
+            report::normalised_by(
+                [report.test.mae_physical[0], report.test.mae_physical[1]],
+                widths,
+            ),
         ),
     ];
     let mut never_entered = Vec::new();
@@ -719,7 +724,7 @@ fn network(
                 position: [eq.state[idx::X], eq.state[idx::Z]],
                 hover_thrust: QuadcopterParams::default().hover_thrust(),
                 control_at_target: eq.control_at_target,
-                final_control_mean: d.final_control.map(|f| f.mean),
+                final_control_mean: d.final_control.as_ref().map(|f| [f.mean[0], f.mean[1]]),
                 slowest_decay_rate: eq.slowest_decay_rate,
             });
         }

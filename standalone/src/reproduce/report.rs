@@ -5,7 +5,7 @@
 
 use super::paper::{self, PaperTable};
 use crate::{Error, Result};
-use fleet_types::dataset::{STATE_COLUMNS, SplitSpec, TargetRange};
+use fleet_types::dataset::{SplitSpec, TargetRange};
 use fleet_types::training::TrainingTry;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write;
@@ -556,7 +556,7 @@ impl Report {
             "\n## Target ranges and where their extremes come from\n\nThe min–max scaling of each control maps the training pairs' range onto [−1, 1], so the normalised MAE of Table 5 is in units of that range; the control bounds' widths ({} N, {} rad/s) give the normalised MAE that is comparable between datasets. Each end of a range is one pair: its trajectory, grid point and state ({}).\n\n| objective | seed | control | range | min (trajectory, point: state) | max (trajectory, point: state) |\n| --- | --- | --- | --- | --- | --- |",
             significant(self.control_bound_widths[0]),
             significant(self.control_bound_widths[1]),
-            STATE_COLUMNS.join(", ")
+            worker::state_space::STATE_NAMES.join(", ")
         );
         let end = |e: &fleet_types::dataset::TargetExtreme| {
             format!(
