@@ -394,9 +394,16 @@ fn evaluation_of_shards_runs_end_to_end_and_round_trips_through_json() {
     let object = older.as_object_mut().unwrap();
     object.remove("problem").unwrap();
     object.remove("success").unwrap();
-    older["settings"].as_object_mut().unwrap().remove("success").unwrap();
+    older["settings"]
+        .as_object_mut()
+        .unwrap()
+        .remove("success")
+        .unwrap();
     let mut back: Evaluation = serde_json::from_value(older).unwrap();
-    assert_eq!((back.problem.as_str(), &back.success), ("quadcopter", &None));
+    assert_eq!(
+        (back.problem.as_str(), &back.success),
+        ("quadcopter", &None)
+    );
     back.success = evaluation.success.clone();
     assert_eq!(back, evaluation);
 }
