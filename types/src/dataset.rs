@@ -5,15 +5,122 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
+use worker::problem::{self, Goal, GoalRange, ProblemSpec};
 
 use crate::error::{Error, Result};
+use crate::mlp::NetworkShape;
 
-/// Network inputs: the state, in the order of the points table.
-pub const STATE_COLUMNS: [&str; INPUTS] = ["x", "vx", "z", "vz", "theta"];
-/// Network outputs: u1 = thrust (N), u2 = pitch rate (rad/s).
-pub const CONTROL_COLUMNS: [&str; OUTPUTS] = ["thrust", "pitch_rate"];
-pub const INPUTS: usize = 5;
-pub const OUTPUTS: usize = 2;
+/// The problem of what was stored before problems were data (model cards, evaluations):
+/// the quadcopter's.
+pub(crate) fn default_problem() -> String {
+    problem::DEFAULT.to_owned()
+}
+
+/// Prefix of the columns that hold a trajectory's goal, one per state (`goal_x`), where the
+/// problem's goals are sampled (docs/CONTRACTS.md, the shard contract).
+pub const GOAL_PREFIX: &str = "goal_";
+/// Prefix of the trajectories table's initial-state columns (`x0_x`).
+pub const X0_PREFIX: &str = "x0_";
+
+/// The columns a network of one problem learns from, derived from its [`ProblemSpec`]: the
+/// input is the state, then the goal (`goal_<state>`) where the problem's goals are sampled,
+/// since one network then serves every goal; the output is the controls. With a fixed target
+/// the input is the state alone, as for the paper's quadcopter.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Columns {
+    /// The problem's registry name.
+    pub problem: String,
+    /// State names, in the problem's order.
+    pub states: Vec<String>,
+    /// Control names, in the problem's order.
+    pub controls: Vec<String>,
+    /// Whether the goal follows the state in the input.
+    pub goal_inputs: bool,
+    /// The states whose sampled goal is always one value (the cart-pole's velocities: its
+    /// goals are at rest), so their goal inputs are constant by design.
+    #[serde(default)]
+    pub fixed_goals: Vec<usize>,
+}
+
+impl Columns {
+    pub fn of(spec: &ProblemSpec) -> Self {
+        let fixed_goals = match &spec.goal {
+            Goal::Fixed { .. } => Vec::new(),
+            Goal::Sampled { components } => components
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| match c {
+                    GoalRange::Interval { lower, upper } => lower == upper,
+                    GoalRange::OneOf { values } => values.len() == 1,
+                })
+                .map(|(i, _)| i)
+                .collect(),
+        };
+        Self {
+            problem: spec.name.to_owned(),
+            states: spec.states.iter().map(|v| v.name.to_owned()).collect(),
+            controls: spec.controls.iter().map(|v| v.name.to_owned()).collect(),
+            goal_inputs: matches!(spec.goal, Goal::Sampled { .. }),
+            fixed_goals,
+        }
+    }
+
+    /// Whether input `c` ([`Columns::inputs`]) is a goal component the problem fixes.
+    pub fn is_fixed_input(&self, c: usize) -> bool {
+        let nx = self.nx();
+        self.goal_inputs && c >= nx && self.fixed_goals.contains(&(c - nx))
+    }
+
+    /// The columns of the problem registered as `name`; the error names the field `problem`.
+    pub fn for_problem(name: &str) -> Result<Self> {
+        let problem =
+            problem::by_name(name).map_err(|e| Error::setting("problem", e.to_string()))?;
+        Ok(Self::of(problem.spec()))
+    }
+
+    /// Number of states, nx.
+    pub fn nx(&self) -> usize {
+        self.states.len()
+    }
+
+    /// The network's input names: the states, then `goal_<state>` where goals are sampled.
+    pub fn inputs(&self) -> Vec<String> {
+        let goals = self.goal_columns();
+        self.states.iter().cloned().chain(goals).collect()
+    }
+
+    /// `goal_<state>` per state where goals are sampled, else none.
+    pub fn goal_columns(&self) -> Vec<String> {
+        if self.goal_inputs {
+            self.states
+                .iter()
+                .map(|s| format!("{GOAL_PREFIX}{s}"))
+                .collect()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// `x0_<state>` per state: the trajectories table's initial state.
+    pub fn x0_columns(&self) -> Vec<String> {
+        self.states
+            .iter()
+            .map(|s| format!("{X0_PREFIX}{s}"))
+            .collect()
+    }
+
+    /// The network's output names: the controls.
+    pub fn outputs(&self) -> Vec<String> {
+        self.controls.clone()
+    }
+
+    pub fn shape(&self) -> NetworkShape {
+        NetworkShape {
+            inputs: self.states.len() * if self.goal_inputs { 2 } else { 1 },
+            outputs: self.controls.len(),
+        }
+    }
+}
 
 /// How converged trajectories are divided: `test_fraction` of them are held out, then
 /// `validation_fraction` of the rest track training. The default is 80 / 10 / 10 of the
@@ -77,22 +184,23 @@ pub struct DatasetSummary {
 }
 
 /// The smallest and largest value of one control over the training pairs.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TargetRange {
     pub min: TargetExtreme,
     pub max: TargetExtreme,
 }
 
 /// One training pair at an end of a control's range, and where it comes from.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TargetExtreme {
-    /// The control's value (N, rad/s).
+    /// The control's value, in its unit.
     pub value: f64,
     pub trajectory_id: i64,
     /// Grid point of the trajectory, from 0 at its initial state.
     pub point: usize,
-    /// The state of that point ([`STATE_COLUMNS`]).
-    pub state: [f64; INPUTS],
+    /// The network input of that point ([`Columns::inputs`]: the state, then the goal where
+    /// goals are sampled).
+    pub state: Vec<f64>,
 }
 
 impl TargetRange {
@@ -107,10 +215,10 @@ impl TargetRange {
                 value: f64::from(control[c]),
                 trajectory_id,
                 point,
-                state: std::array::from_fn(|i| f64::from(state[i])),
+                state: state.iter().map(|v| f64::from(*v)).collect(),
             };
             if ranges.is_empty() {
-                ranges = (0..OUTPUTS)
+                ranges = (0..control.len())
                     .map(|c| TargetRange {
                         min: extreme(c),
                         max: extreme(c),
@@ -132,27 +240,35 @@ impl TargetRange {
     }
 }
 
-/// Mean and standard deviation of a set of controls (N, rad/s).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// Mean and standard deviation of a set of controls, per control in its unit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ControlSpread {
-    pub mean: [f64; 2],
-    pub std: [f64; 2],
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
 }
 
 impl ControlSpread {
-    /// `None` for no controls.
-    pub fn of(controls: impl Iterator<Item = [f64; 2]>) -> Option<Self> {
-        let (mut n, mut sum, mut sum_sq) = (0usize, [0.0f64; 2], [0.0f64; 2]);
+    /// `None` for no controls; every control vector has the first one's length.
+    pub fn of(controls: impl Iterator<Item = Vec<f64>>) -> Option<Self> {
+        let (mut n, mut sum, mut sum_sq) = (0usize, Vec::<f64>::new(), Vec::<f64>::new());
         for u in controls {
+            if n == 0 {
+                sum = vec![0.0; u.len()];
+                sum_sq = vec![0.0; u.len()];
+            }
             n += 1;
-            for c in 0..2 {
-                sum[c] += u[c];
-                sum_sq[c] += u[c] * u[c];
+            for (c, v) in u.iter().enumerate() {
+                sum[c] += v;
+                sum_sq[c] += v * v;
             }
         }
         (n > 0).then(|| {
-            let mean = sum.map(|s| s / n as f64);
-            let std = [0, 1].map(|c| (sum_sq[c] / n as f64 - mean[c] * mean[c]).max(0.0).sqrt());
+            let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
+            let std = sum_sq
+                .iter()
+                .zip(&mean)
+                .map(|(sq, m)| (sq / n as f64 - m * m).max(0.0).sqrt())
+                .collect();
             Self { mean, std }
         })
     }
@@ -194,5 +310,88 @@ impl SplitSpec {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::preprocessing::Preprocessing;
+
+    #[test]
+    fn columns_come_from_the_problem() {
+        let quadcopter = Columns::for_problem("quadcopter").unwrap();
+        assert_eq!(quadcopter.inputs(), ["x", "vx", "z", "vz", "theta"]);
+        assert_eq!(quadcopter.outputs(), ["thrust", "pitch_rate"]);
+        assert_eq!(quadcopter.x0_columns()[0], "x0_x");
+        assert!(quadcopter.goal_columns().is_empty());
+        let cartpole = Columns::for_problem("cartpole").unwrap();
+        assert_eq!(
+            cartpole.inputs()[3..],
+            [
+                "theta_dot",
+                "goal_x",
+                "goal_x_dot",
+                "goal_theta",
+                "goal_theta_dot"
+            ]
+        );
+        assert_eq!(
+            cartpole.shape(),
+            NetworkShape {
+                inputs: 8,
+                outputs: 1
+            }
+        );
+        // Its goals are at rest: the velocities' goals are one value.
+        assert_eq!(cartpole.fixed_goals, [1, 3]);
+        assert!(cartpole.is_fixed_input(5) && !cartpole.is_fixed_input(1));
+        let quadrotor = Columns::for_problem("quadrotor3d").unwrap();
+        assert_eq!(
+            quadrotor.shape(),
+            NetworkShape {
+                inputs: 24,
+                outputs: 4
+            }
+        );
+        let err = Columns::for_problem("pendulum").unwrap_err().to_string();
+        assert!(
+            err.contains("`problem`") && err.contains("pendulum"),
+            "{err}"
+        );
+    }
+
+    /// A goal component the problem fixes is constant by design and scaled by 1; a state that
+    /// happens to be constant is still refused by name.
+    #[test]
+    fn only_the_problems_fixed_goals_may_be_constant() {
+        let cartpole = Columns::for_problem("cartpole").unwrap();
+        let rows: Vec<u32> = (0..20).collect();
+        let mut inputs = Vec::new();
+        let mut targets = Vec::new();
+        for r in 0..20 {
+            let f = r as f32;
+            inputs.extend([
+                f,
+                0.5 * f,
+                0.1 * f,
+                -f,
+                2.0 - f,
+                0.0,
+                3.0 * (r % 2) as f32,
+                0.0,
+            ]);
+            targets.push(f.sin());
+        }
+        let p = Preprocessing::fit(&inputs, &targets, &rows, &cartpole).unwrap();
+        assert_eq!((p.input_std[5], p.input_mean[5]), (1.0, 0.0));
+        assert_eq!(p.scale_input(5, 0.0), 0.0);
+        for row in inputs.chunks_exact_mut(8) {
+            row[2] = 0.25;
+        }
+        let err = Preprocessing::fit(&inputs, &targets, &rows, &cartpole)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`theta`"), "{err}");
     }
 }
