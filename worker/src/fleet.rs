@@ -8,8 +8,8 @@
 //! hands the rest back and exits.
 
 use crate::WorkerError;
-use crate::dynamics::{NX, State};
-use crate::ocp::{self, Objective, OcpSettings, SolveStatus};
+use crate::ocp::{self, OcpSettings, SolveStatus, TaskSolution};
+use crate::problem::{self, ObjectiveSpec, Problem};
 use clap::Args;
 use fleet_proto::v1::{
     self, FailureReport, JobLease, LeaseRequest, RegisterRequest, ReleaseRequest, SubmitRequest,
@@ -94,10 +94,108 @@ struct Task {
     job_id: u64,
     slot: usize,
     trajectory_id: u64,
-    objective: Objective,
-    x0: State,
-    target: State,
-    nodes: usize,
+    posed: Posed,
+    x0: Vec<f64>,
+    goal: Vec<f64>,
+}
+
+/// What a job asks to be solved, resolved against this worker's registry.
+#[derive(Clone, Copy)]
+pub struct Posed {
+    pub problem: &'static dyn Problem,
+    pub objective: &'static ObjectiveSpec,
+    pub nodes: usize,
+}
+
+/// One trajectory of a job: its id, x0 and goal, each the problem's nx states.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    pub id: u64,
+    pub x0: Vec<f64>,
+    pub goal: Vec<f64>,
+}
+
+/// Resolves a job's problem and objective by name and checks its dimensions: each initial
+/// state's x0 has nx values, and its goal is its own `goal` where the problem's goals are
+/// sampled, or the job's `target` where it has a fixed target (never both). The error names
+/// the field; an unknown problem or objective lists the known names.
+pub fn resolve(job: &v1::Job) -> Result<(Posed, Vec<Trajectory>), WorkerError> {
+    let problem = problem::by_name(&job.problem)?;
+    let objective = problem.spec().objective(&job.objective)?;
+    let nx = problem.nx();
+    let sampled = matches!(problem.spec().goal, problem::Goal::Sampled { .. });
+    let dimension = |field: String, values: &[f64]| {
+        if values.len() == nx {
+            Ok(())
+        } else {
+            Err(invalid(
+                &field,
+                format!(
+                    "{} values, but problem {} has {nx} states",
+                    values.len(),
+                    problem.name()
+                ),
+            ))
+        }
+    };
+    if sampled && !job.target.is_empty() {
+        return Err(invalid(
+            "target",
+            format!(
+                "problem {}'s goals are sampled per trajectory; a job carries no target",
+                problem.name()
+            ),
+        ));
+    }
+    if !sampled {
+        dimension("target".to_owned(), &job.target)?;
+    }
+    let trajectories = job
+        .initial_states
+        .iter()
+        .map(|s| {
+            let id = s.trajectory_id;
+            dimension(format!("initial_states[{id}].x0"), &s.x0)?;
+            let goal = if sampled {
+                dimension(format!("initial_states[{id}].goal"), &s.goal)?;
+                s.goal.clone()
+            } else if s.goal.is_empty() {
+                job.target.clone()
+            } else {
+                return Err(invalid(
+                    &format!("initial_states[{id}].goal"),
+                    format!("problem {} has a fixed target", problem.name()),
+                ));
+            };
+            Ok(Trajectory {
+                id,
+                x0: s.x0.clone(),
+                goal,
+            })
+        })
+        .collect::<Result<_, WorkerError>>()?;
+    let posed = Posed {
+        problem,
+        objective,
+        nodes: job.nodes as usize,
+    };
+    Ok((posed, trajectories))
+}
+
+/// Solves one trajectory of a job as every worker does: the default settings at the job's K.
+pub fn solve(posed: &Posed, x0: &[f64], goal: &[f64]) -> TaskSolution {
+    let settings = OcpSettings {
+        nodes: posed.nodes,
+        ..OcpSettings::default()
+    };
+    ocp::solve_task(
+        posed.problem,
+        posed.objective,
+        x0,
+        goal,
+        posed.nodes,
+        &settings,
+    )
 }
 
 struct Solved {
@@ -284,47 +382,25 @@ impl Worker {
     /// Queues a job's trajectories for the solver threads, or reports it failed if it
     /// cannot be solved as sent.
     async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, WorkerError>> {
-        let objective = match Objective::try_from(job.objective) {
-            Ok(objective) => objective,
-            Err(_) => {
-                return self
-                    .report_failure(
-                        job.job_id,
-                        job.lease_id,
-                        format!("unknown objective {}", job.objective),
-                    )
-                    .await;
+        let (posed, trajectories) = match resolve(&job) {
+            Ok(resolved) => resolved,
+            Err(e) => {
+                let reason = format!("the job cannot be solved as sent: {e}");
+                return self.report_failure(job.job_id, job.lease_id, reason).await;
             }
         };
-        let Ok(target) = State::try_from(job.target.as_slice()) else {
-            return self
-                .report_failure(
-                    job.job_id,
-                    job.lease_id,
-                    format!("target has {} values, not {NX}", job.target.len()),
-                )
-                .await;
-        };
-        let mut tasks = Vec::with_capacity(job.initial_states.len());
-        for (slot, s) in job.initial_states.iter().enumerate() {
-            let Ok(x0) = State::try_from(s.x0.as_slice()) else {
-                let reason = format!(
-                    "x0 of trajectory {} has {} values, not {NX}",
-                    s.trajectory_id,
-                    s.x0.len()
-                );
-                return self.report_failure(job.job_id, job.lease_id, reason).await;
-            };
-            tasks.push(Task {
+        let tasks: Vec<Task> = trajectories
+            .into_iter()
+            .enumerate()
+            .map(|(slot, t)| Task {
                 job_id: job.job_id,
                 slot,
-                trajectory_id: s.trajectory_id,
-                objective,
-                x0,
-                target,
-                nodes: job.nodes as usize,
-            });
-        }
+                trajectory_id: t.id,
+                posed,
+                x0: t.x0,
+                goal: t.goal,
+            })
+            .collect();
         self.in_flight.insert(
             job.job_id,
             InFlight {
@@ -510,14 +586,10 @@ fn solver_thread(
         if abandon.load(Ordering::SeqCst) {
             continue;
         }
-        let settings = OcpSettings {
-            nodes: task.nodes,
-            ..OcpSettings::default()
-        };
-        // `solve` does not panic for finite input; should it anyway, the job is reported
+        // `solve_task` does not panic for finite input; should it anyway, the job is reported
         // failed instead of silently losing a solver thread.
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            ocp::solve(task.objective, &task.x0, &task.target, &settings)
+            solve(&task.posed, &task.x0, &task.goal)
         }));
         let result = match outcome {
             Ok(solution) => Ok(to_result(task.trajectory_id, &solution)),
@@ -536,8 +608,9 @@ fn solver_thread(
     }
 }
 
-/// The wire form of a solution; only a converged one carries its grid.
-pub fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult {
+/// The wire form of a solution, x and u row-major in the problem's order; only a converged
+/// one carries its grid.
+pub fn to_result(trajectory_id: u64, s: &TaskSolution) -> v1::TrajectoryResult {
     let converged = s.status == SolveStatus::Converged;
     let status = match s.status {
         SolveStatus::Converged => v1::SolveStatus::Converged,
@@ -565,5 +638,154 @@ pub fn to_result(trajectory_id: u64, s: &ocp::Solution) -> v1::TrajectoryResult 
         } else {
             Vec::new()
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(
+        problem: &str,
+        objective: &str,
+        target: Vec<f64>,
+        x0: Vec<f64>,
+        goal: Vec<f64>,
+    ) -> v1::Job {
+        v1::Job {
+            problem: problem.to_owned(),
+            objective: objective.to_owned(),
+            nodes: 8,
+            target,
+            initial_states: vec![v1::InitialState {
+                trajectory_id: 3,
+                x0,
+                goal,
+            }],
+            ..v1::Job::default()
+        }
+    }
+
+    fn field_of(job: &v1::Job) -> (String, String) {
+        match resolve(job) {
+            Err(WorkerError::Invalid { field, reason }) => (field, reason),
+            Err(other) => panic!("expected a field error, got {other}"),
+            Ok(_) => panic!("expected a field error, the job resolved"),
+        }
+    }
+
+    #[test]
+    fn a_fixed_target_is_every_trajectorys_goal_and_a_sampled_goal_its_own() {
+        let (posed, t) = resolve(&job(
+            "quadcopter",
+            "toc",
+            vec![0.0; 5],
+            vec![1.0; 5],
+            vec![],
+        ))
+        .unwrap();
+        assert_eq!(
+            (posed.problem.name(), posed.objective.name, posed.nodes),
+            ("quadcopter", "toc", 8)
+        );
+        assert_eq!(
+            t,
+            vec![Trajectory {
+                id: 3,
+                x0: vec![1.0; 5],
+                goal: vec![0.0; 5]
+            }]
+        );
+        let (posed, t) = resolve(&job(
+            "cartpole",
+            "energy-time",
+            vec![],
+            vec![0.5; 4],
+            vec![0.25; 4],
+        ))
+        .unwrap();
+        assert_eq!(posed.problem.name(), "cartpole");
+        assert_eq!(t[0].goal, vec![0.25; 4]);
+    }
+
+    #[test]
+    fn a_job_that_cannot_be_solved_as_sent_names_its_field() {
+        let cases = [
+            (
+                job("rocket", "qoc", vec![0.0; 5], vec![1.0; 5], vec![]),
+                "problem",
+                "quadcopter, cartpole",
+            ),
+            (
+                job("quadcopter", "energy", vec![0.0; 5], vec![1.0; 5], vec![]),
+                "objective",
+                "qoc, toc",
+            ),
+            (
+                job("quadcopter", "qoc", vec![0.0; 4], vec![1.0; 5], vec![]),
+                "target",
+                "5 states",
+            ),
+            (
+                job("quadcopter", "qoc", vec![0.0; 5], vec![1.0; 6], vec![]),
+                "initial_states[3].x0",
+                "6 values",
+            ),
+            (
+                job(
+                    "quadcopter",
+                    "qoc",
+                    vec![0.0; 5],
+                    vec![1.0; 5],
+                    vec![0.0; 5],
+                ),
+                "initial_states[3].goal",
+                "fixed target",
+            ),
+            (
+                job(
+                    "cartpole",
+                    "energy-time",
+                    vec![0.0; 4],
+                    vec![0.5; 4],
+                    vec![0.0; 4],
+                ),
+                "target",
+                "sampled",
+            ),
+            (
+                job("cartpole", "energy-time", vec![], vec![0.5; 4], vec![]),
+                "initial_states[3].goal",
+                "0 values",
+            ),
+        ];
+        for (job, field, says) in cases {
+            let (got, reason) = field_of(&job);
+            assert_eq!(got, field, "{reason}");
+            assert!(reason.contains(says), "{field}: {reason}");
+        }
+    }
+
+    /// The fleet solves the quadcopter through the registry as `ocp::solve` does, so stored
+    /// datasets and new ones agree.
+    #[test]
+    fn the_quadcopter_is_solved_as_ocp_solve_solves_it() {
+        let x0 = [-5.0, 2.0, 0.0, 2.0, 0.0];
+        let (posed, t) =
+            resolve(&job("quadcopter", "qoc", vec![0.0; 5], x0.to_vec(), vec![])).unwrap();
+        let ours = solve(&posed, &t[0].x0, &t[0].goal);
+        let settings = OcpSettings {
+            nodes: 8,
+            ..OcpSettings::default()
+        };
+        let typed = ocp::solve(ocp::Objective::Qoc, &x0, &[0.0; 5], &settings);
+        assert!(ours.converged());
+        assert_eq!((ours.cost, ours.final_time), (typed.cost, typed.final_time));
+        let wire = to_result(3, &ours);
+        assert_eq!(
+            (wire.x.len(), wire.u.len(), wire.t.len()),
+            (5 * 15, 2 * 15, 15)
+        );
+        assert_eq!(wire.x[..5], typed.x[0]);
     }
 }

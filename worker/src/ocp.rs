@@ -62,32 +62,6 @@ impl FromStr for Objective {
     }
 }
 
-/// The fleet protocol's enum, for the jobs the coordinator sends.
-impl From<Objective> for fleet_proto::v1::Objective {
-    fn from(objective: Objective) -> Self {
-        match objective {
-            Objective::Qoc => Self::Qoc,
-            Objective::Toc => Self::Toc,
-        }
-    }
-}
-
-/// A job's `objective` as it comes off the wire: an `i32` that may be unspecified or a
-/// value this build does not know, which no job can be solved for.
-impl TryFrom<i32> for Objective {
-    type Error = crate::WorkerError;
-    fn try_from(wire: i32) -> Result<Self, Self::Error> {
-        match fleet_proto::v1::Objective::try_from(wire) {
-            Ok(fleet_proto::v1::Objective::Qoc) => Ok(Objective::Qoc),
-            Ok(fleet_proto::v1::Objective::Toc) => Ok(Objective::Toc),
-            _ => Err(crate::WorkerError::invalid(
-                "objective",
-                format!("unknown objective {wire}"),
-            )),
-        }
-    }
-}
-
 /// Outcome of one trajectory optimisation, shared with [`SqpStatus`].
 pub type SolveStatus = SqpStatus;
 
