@@ -1,14 +1,13 @@
-//! A dataset: M initial states drawn reproducibly from a seed, solved for one objective,
-//! queued as small jobs and collected into shards.
+//! A dataset: M tasks of a problem (initial states, and goals where they are sampled) drawn
+//! reproducibly from a seed, solved for one objective, queued as small jobs and collected
+//! into shards.
 
 use crate::spec::{self, DatasetSpec};
-use crate::store::{Db, INSERT_CHUNK, now_ms, value_rows};
+use crate::store::{Db, now_ms};
 use crate::{Error, Result};
 use serde::Serialize;
-use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
 use std::collections::HashMap;
-use worker::dynamics::State;
 
 /// The oldest dataset (not cancelled) stored with exactly this spec: specs are stored as
 /// one serialisation of the validated request, so equal requests find each other.
@@ -21,7 +20,7 @@ pub async fn find(db: &Db, spec: &DatasetSpec) -> Result<Option<i64>> {
     .await?)
 }
 
-/// Creates the dataset with its shards, jobs and initial states in one transaction, so a
+/// Creates the dataset with its shards, jobs and tasks in one transaction, so a
 /// failure leaves nothing behind.
 pub async fn create(db: &Db, spec: &DatasetSpec) -> Result<i64> {
     let mut tx = db.write.begin().await?;
@@ -64,30 +63,8 @@ pub async fn create_in(
     }
     crate::shard::create(tx, id, &shard_rows).await?;
     crate::solver_queue::enqueue(tx, id, &job_rows).await?;
-    // The sampler is a stream, so even a million states never sit in memory at once.
-    let mut states = spec
-        .bounds
-        .sampler(spec.seed)
-        .take(spec.trajectories as usize)
-        .enumerate();
-    loop {
-        let chunk: Vec<(usize, State)> = states.by_ref().take(INSERT_CHUNK).collect();
-        if chunk.is_empty() {
-            break;
-        }
-        let sql = format!(
-            "INSERT INTO initial_states (dataset_id, id, x, vx, z, vz, theta) VALUES {}",
-            value_rows(chunk.len(), 7)
-        );
-        let mut q = sqlx::query(AssertSqlSafe(sql));
-        for (i, x0) in &chunk {
-            q = q.bind(id).bind(*i as i64);
-            for v in x0 {
-                q = q.bind(*v);
-            }
-        }
-        q.execute(&mut **tx).await?;
-    }
+    let tasks = spec.tasks()?;
+    crate::store::insert_tasks(tx, id, 0, &tasks, spec.sampled_goals()?).await?;
     Ok(id)
 }
 
@@ -115,6 +92,9 @@ pub struct DatasetView {
     pub state: String,
     /// Queue priority: higher first, oldest first within a priority.
     pub priority: i64,
+    /// The dataset's problem (`GET /api/v1/problems/{name}`), also where its spec leaves
+    /// the default out.
+    pub problem: String,
     /// The validated spec, every default filled in (the request's shape, `priority` aside).
     pub spec: DatasetSpec,
     pub created_at_ms: i64,
@@ -221,10 +201,12 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView
             let (queued, leased) = (count("queued"), count("leased"));
             let eta_seconds =
                 (row.state == "running" && rate > 0.0).then(|| (queued + leased) as f64 / rate);
+            let spec: DatasetSpec = spec::from_stored(&row.spec)?;
             Ok(DatasetView {
                 id: row.id,
                 priority: row.priority,
-                spec: spec::from_stored(&row.spec)?,
+                problem: spec.problem.clone(),
+                spec,
                 created_at_ms: row.created_at,
                 first_done_at_ms: row.first_done_at,
                 finished_at_ms: row.finished_at,

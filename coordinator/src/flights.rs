@@ -76,7 +76,18 @@ pub async fn fly_cell(
     crate::sweep::model_file(db, data_dir, sweep_id, cell, fleet_types::model::CARD_FILE).await?;
     let spec = specs.spec(dataset_id).await?;
     let dir = crate::paths::model_dir(data_dir, sweep_id, cell);
-    let (objective, target, nodes) = (spec.objective, spec.target, spec.nodes as usize);
+    // The evaluation's flight (fleet_types) flies the quadcopter only, until it is generic.
+    let quadcopter_only =
+        || Error::invalid("cell", "flights are flown for quadcopter datasets only");
+    if spec.problem != worker::problem::DEFAULT {
+        return Err(quadcopter_only());
+    }
+    let objective: ocp::Objective = spec.objective.parse()?;
+    let target: State = spec
+        .target()?
+        .and_then(|t| t.try_into().ok())
+        .ok_or_else(quadcopter_only)?;
+    let nodes = spec.nodes() as usize;
     tokio::task::spawn_blocking(move || {
         let law = NetworkLaw::load(&dir).map_err(|e| Error::Internal(format!("the model: {e}")))?;
         let settings = OcpSettings {

@@ -6,7 +6,7 @@
 
 use crate::shard::{self, StagingFiles};
 use crate::spec::DatasetSpec;
-use crate::store::{now_ms, value_rows};
+use crate::store::{StoredTask, now_ms, value_rows};
 use crate::{Coordinator, Error, Result};
 use fleet_proto::v1::{self, SolveStatus};
 use sqlx::AssertSqlSafe;
@@ -14,8 +14,8 @@ use sqlx::{Sqlite, Transaction};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::Arc;
 use tokio::sync::{mpsc, oneshot};
-use worker::dynamics::State;
-use worker::validation::{self, Claim, Problem, Tolerances};
+use worker::problem::{ObjectiveSpec, Problem};
+use worker::validation::{self, Claim, Tolerances};
 
 /// Most submissions folded into one transaction.
 const MAX_BATCH: usize = 256;
@@ -97,17 +97,37 @@ pub fn status_name(status: SolveStatus) -> &'static str {
     }
 }
 
-/// Checks a submission against its job: one result per initial state, and for converged
+/// What a dataset's jobs pose, resolved once per submission: the problem, the objective,
+/// K and the fixed target (`None` where each task has its goal).
+struct Posed {
+    problem: &'static dyn Problem,
+    objective: &'static ObjectiveSpec,
+    nodes: usize,
+    target: Option<Vec<f64>>,
+}
+
+impl Posed {
+    fn of(spec: &DatasetSpec) -> Result<Self> {
+        Ok(Self {
+            problem: spec.problem()?,
+            objective: spec.objective()?,
+            nodes: spec.nodes() as usize,
+            target: spec.target()?,
+        })
+    }
+}
+
+/// Checks a submission against its job: one result per task, and for converged
 /// trajectories a grid that solves the job's problem (see [`worker::validation`]). A
 /// non-converged result carries no grid, and its cost is NaN whatever it says, as the
 /// shards' contract has it. Nothing is stored for a submission that fails.
 fn validate(
-    spec: &DatasetSpec,
+    posed: &Posed,
     first: i64,
-    x0: &[State],
+    tasks: &[StoredTask],
     results: &[v1::TrajectoryResult],
 ) -> Result<Vec<Accepted>> {
-    let count = x0.len() as i64;
+    let count = tasks.len() as i64;
     if results.len() as i64 != count {
         return Err(Error::invalid(
             "results",
@@ -152,11 +172,12 @@ fn validate(
         }
         let converged = status == SolveStatus::Converged;
         let (cost, final_time, grid) = if converged {
-            check_solution(spec, x0[(id - first) as usize], r)?;
+            check_solution(posed, &tasks[(id - first) as usize], r)?;
+            let (nx, nu) = (posed.problem.nx(), posed.problem.nu());
             (
                 r.cost,
                 r.final_time,
-                Some(shard::encode_grid(&r.t, &r.x, &r.u)),
+                Some(shard::encode_grid(&r.t, &r.x, &r.u, nx, nu)),
             )
         } else {
             if !(r.t.is_empty() && r.x.is_empty() && r.u.is_empty()) {
@@ -200,14 +221,47 @@ fn checked_field(check: &str) -> &'static str {
     }
 }
 
+/// The lengths of a converged grid, before anything reads it: 2K−1 values of t, and per
+/// point the problem's nx states in x and nu controls in u.
+fn check_lengths(posed: &Posed, r: &v1::TrajectoryResult) -> Result<()> {
+    let points = 2 * posed.nodes - 1;
+    let (nx, nu) = (posed.problem.nx(), posed.problem.nu());
+    for (field, values, width) in [("t", &r.t, 1), ("x", &r.x, nx), ("u", &r.u, nu)] {
+        if values.len() != points * width {
+            return Err(Error::invalid(
+                format!("results.{field}"),
+                format!(
+                    "trajectory {} has {} values of {field}, but {} has {points} points × {width}",
+                    r.trajectory_id,
+                    values.len(),
+                    posed.problem.name()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// A converged trajectory must solve its job's problem: checked with the worker library's
 /// own transcription, so the coordinator and the solver agree on what a solution is.
-fn check_solution(spec: &DatasetSpec, x0: State, r: &v1::TrajectoryResult) -> Result<()> {
-    let problem = Problem {
-        objective: spec.objective,
-        nodes: spec.nodes as usize,
-        x0,
-        target: spec.target,
+fn check_solution(posed: &Posed, task: &StoredTask, r: &v1::TrajectoryResult) -> Result<()> {
+    check_lengths(posed, r)?;
+    let goal = match (&posed.target, &task.goal) {
+        (Some(target), _) => target.as_slice(),
+        (None, Some(goal)) => goal.as_slice(),
+        (None, None) => {
+            return Err(Error::Internal(format!(
+                "trajectory {} of a problem with sampled goals has no stored goal",
+                task.id
+            )));
+        }
+    };
+    let job = validation::Job {
+        problem: posed.problem,
+        objective: posed.objective,
+        nodes: posed.nodes,
+        x0: &task.x0,
+        goal,
     };
     let claim = Claim {
         t: &r.t,
@@ -216,7 +270,7 @@ fn check_solution(spec: &DatasetSpec, x0: State, r: &v1::TrajectoryResult) -> Re
         final_time: r.final_time,
         cost: Some(r.cost),
     };
-    validation::check(&problem, &claim, &Tolerances::default()).map_err(|e| match e {
+    validation::check(&job, &claim, &Tolerances::default()).map_err(|e| match e {
         worker::WorkerError::Invalid { field, reason } => Error::invalid(
             checked_field(&field),
             format!(
@@ -276,20 +330,9 @@ async fn check(
     if !matches!(state.as_str(), "queued" | "leased") || in_batch.contains(&job_id) {
         return Ok(None);
     }
-    let spec = c.spec(dataset_id).await?;
-    let x0: Vec<(f64, f64, f64, f64, f64)> = sqlx::query_as(
-        "SELECT x, vx, z, vz, theta FROM initial_states WHERE dataset_id = ? AND id >= ? AND id < ? ORDER BY id",
-    )
-    .bind(dataset_id)
-    .bind(first)
-    .bind(first + count)
-    .fetch_all(&c.db.read)
-    .await?;
-    let x0: Vec<State> = x0
-        .into_iter()
-        .map(|(x, vx, z, vz, theta)| [x, vx, z, vz, theta])
-        .collect();
-    let results = validate(&spec, first, &x0, &request.results)?;
+    let posed = Posed::of(&*c.spec(dataset_id).await?)?;
+    let tasks = crate::store::tasks(&c.db.read, dataset_id, first, count).await?;
+    let results = validate(&posed, first, &tasks, &request.results)?;
     Ok(Some(Job {
         id: job_id,
         lease_id: latest,

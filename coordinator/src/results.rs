@@ -9,7 +9,6 @@ use arrow_array::types::{Float64Type, Int64Type};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use worker::dynamics::{NU, NX};
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct TimelinePoint {
@@ -115,18 +114,19 @@ pub struct Failure {
     pub attempts: i64,
     pub solve_ms: Option<f64>,
     pub done_at_ms: i64,
+    /// The trajectory's initial state, in the problem's state order.
     #[sqlx(skip)]
-    pub x0: [f64; NX],
+    pub x0: Vec<f64>,
+    /// Its goal where the problem's goals are sampled (else the dataset's target holds).
+    #[sqlx(skip)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal: Option<Vec<f64>>,
     #[serde(skip)]
-    pub x: f64,
+    #[schema(ignore)]
+    pub task_x0: Vec<u8>,
     #[serde(skip)]
-    pub vx: f64,
-    #[serde(skip)]
-    pub z: f64,
-    #[serde(skip)]
-    pub vz: f64,
-    #[serde(skip)]
-    pub theta: f64,
+    #[schema(ignore)]
+    pub task_goal: Option<Vec<u8>>,
 }
 
 #[derive(Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
@@ -156,17 +156,31 @@ pub struct Sample {
     pub cost: Option<f64>,
     pub final_time: Option<f64>,
     pub t: Vec<f64>,
-    /// Per grid point: x, vx, z, vz, theta.
-    pub x: Vec<[f64; NX]>,
-    /// Per grid point: thrust, pitch rate.
-    pub u: Vec<[f64; NU]>,
+    /// Per grid point, the states in the order of `Samples::states`.
+    pub x: Vec<Vec<f64>>,
+    /// Per grid point, the controls in the order of `Samples::controls`.
+    pub u: Vec<Vec<f64>>,
+    /// The trajectory's goal where the problem's goals are sampled.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal: Option<Vec<f64>>,
+}
+
+/// A state or control of the dataset's problem, for labelling plots.
+#[derive(Debug, Serialize, PartialEq, utoipa::ToSchema)]
+pub struct Axis {
+    pub name: String,
+    pub unit: String,
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct Samples {
     pub dataset_id: i64,
+    pub problem: String,
     pub objective: String,
-    pub target: [f64; NX],
+    pub states: Vec<Axis>,
+    pub controls: Vec<Axis>,
+    /// The fixed target; `null` where each trajectory has its own goal.
+    pub target: Option<Vec<f64>>,
     /// Converged trajectories in sealed shards, from which the sample is drawn.
     pub available: usize,
     pub trajectories: Vec<Sample>,
@@ -180,11 +194,21 @@ fn spread(len: usize, n: usize) -> Vec<usize> {
     (0..n).map(|i| i * len / n + len / (2 * n)).collect()
 }
 
-/// One trajectory's grid: t, x and u per point.
-type Grid = (Vec<f64>, Vec<[f64; NX]>, Vec<[f64; NU]>);
+/// One trajectory's grid: t, x and u per point, and its goal where goals are sampled.
+#[derive(Default)]
+struct Grid {
+    t: Vec<f64>,
+    x: Vec<Vec<f64>>,
+    u: Vec<Vec<f64>>,
+    goal: Option<Vec<f64>>,
+}
 
-/// Reads the grids of `wanted` trajectory ids from one sealed points file.
-fn read_points(path: &std::path::Path, wanted: &[i64]) -> Result<HashMap<i64, Grid>> {
+/// Reads the grids of `wanted` trajectory ids from one sealed points file of `layout`.
+fn read_points(
+    path: &std::path::Path,
+    layout: &shard::Layout,
+    wanted: &[i64],
+) -> Result<HashMap<i64, Grid>> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
     let mut grids: HashMap<i64, Grid> = HashMap::new();
@@ -199,19 +223,33 @@ fn read_points(path: &std::path::Path, wanted: &[i64]) -> Result<HashMap<i64, Gr
         let f64s =
             |name: &str| -> Result<_> { Ok(column(name)?.as_primitive::<Float64Type>().clone()) };
         let t = f64s("t")?;
-        let xs = ["x", "vx", "z", "vz", "theta"].map(f64s);
-        let us = ["thrust", "pitch_rate"].map(f64s);
-        let xs = xs.into_iter().collect::<Result<Vec<_>>>()?;
-        let us = us.into_iter().collect::<Result<Vec<_>>>()?;
+        let xs = layout
+            .states
+            .iter()
+            .map(|n| f64s(n))
+            .collect::<Result<Vec<_>>>()?;
+        let us = layout
+            .controls
+            .iter()
+            .map(|n| f64s(n))
+            .collect::<Result<Vec<_>>>()?;
+        let goals = layout
+            .goal_columns()
+            .iter()
+            .map(|n| f64s(n))
+            .collect::<Result<Vec<_>>>()?;
         for row in 0..batch.num_rows() {
             let id = ids.value(row);
             if !wanted.contains(&id) {
                 continue;
             }
             let grid = grids.entry(id).or_default();
-            grid.0.push(t.value(row));
-            grid.1.push(std::array::from_fn(|k| xs[k].value(row)));
-            grid.2.push(std::array::from_fn(|k| us[k].value(row)));
+            grid.t.push(t.value(row));
+            grid.x.push(xs.iter().map(|c| c.value(row)).collect());
+            grid.u.push(us.iter().map(|c| c.value(row)).collect());
+            if layout.sampled {
+                grid.goal = Some(goals.iter().map(|c| c.value(row)).collect());
+            }
         }
     }
     Ok(grids)
@@ -282,7 +320,7 @@ pub async fn failures(c: &Coordinator, id: i64, limit: i64, offset: i64) -> Resu
     .await?;
     let mut items: Vec<Failure> = sqlx::query_as(
         "SELECT r.trajectory_id, r.status, r.iterations, r.attempts, r.solve_ms, r.done_at AS done_at_ms, \
-         i.x, i.vx, i.z, i.vz, i.theta FROM results r JOIN initial_states i \
+         i.x0 AS task_x0, i.goal AS task_goal FROM results r JOIN tasks i \
          ON i.dataset_id = r.dataset_id AND i.id = r.trajectory_id \
          WHERE r.dataset_id = ? AND r.status <> 'converged' ORDER BY r.trajectory_id LIMIT ? OFFSET ?",
     )
@@ -292,7 +330,9 @@ pub async fn failures(c: &Coordinator, id: i64, limit: i64, offset: i64) -> Resu
     .fetch_all(&c.db.read)
     .await?;
     for f in &mut items {
-        f.x0 = [f.x, f.vx, f.z, f.vz, f.theta];
+        let task =
+            crate::store::StoredTask::decode(f.trajectory_id, &f.task_x0, f.task_goal.as_deref())?;
+        (f.x0, f.goal) = (task.x0, task.goal);
     }
     let retrying_jobs: Vec<RetryingJob> = sqlx::query_as(
         "SELECT id AS job_id, state, first_trajectory, trajectories, attempts, last_error FROM jobs \
@@ -343,10 +383,12 @@ pub async fn samples(c: &Coordinator, id: i64, n: usize) -> Result<Samples> {
     for (index, ids) in by_shard {
         files.push((shard::sealed_file(c, id, index, "points").await?, ids));
     }
+    let problem = spec.problem()?;
+    let layout = shard::Layout::new(problem, &spec.objective, spec.nodes() as usize);
     let mut grids = tokio::task::spawn_blocking(move || {
         let mut all = HashMap::new();
         for (path, ids) in files {
-            all.extend(read_points(&path, &ids)?);
+            all.extend(read_points(&path, &layout, &ids)?);
         }
         Ok::<_, Error>(all)
     })
@@ -355,7 +397,7 @@ pub async fn samples(c: &Coordinator, id: i64, n: usize) -> Result<Samples> {
     let trajectories = picked
         .into_iter()
         .filter_map(|(trajectory_id, cost, final_time)| {
-            let (t, x, u) = grids.remove(&trajectory_id)?;
+            let Grid { t, x, u, goal } = grids.remove(&trajectory_id)?;
             Some(Sample {
                 trajectory_id,
                 cost,
@@ -363,13 +405,25 @@ pub async fn samples(c: &Coordinator, id: i64, n: usize) -> Result<Samples> {
                 t,
                 x,
                 u,
+                goal,
             })
         })
         .collect();
+    let axes = |vars: &[worker::problem::Variable]| {
+        vars.iter()
+            .map(|v| Axis {
+                name: v.name.to_owned(),
+                unit: v.unit.to_owned(),
+            })
+            .collect()
+    };
     Ok(Samples {
         dataset_id: id,
-        objective: spec.objective.to_string(),
-        target: spec.target,
+        problem: spec.problem.clone(),
+        objective: spec.objective.clone(),
+        states: axes(&problem.spec().states),
+        controls: axes(&problem.spec().controls),
+        target: spec.target()?,
         available: available.len(),
         trajectories,
     })

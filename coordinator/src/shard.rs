@@ -10,6 +10,7 @@ use arrow_array::{ArrayRef, Float64Array, Int32Array, Int64Array, RecordBatch, S
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
+use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -17,23 +18,21 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::os::unix::fs::{FileExt, MetadataExt};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, LazyLock};
+use std::sync::Arc;
 use tokio::sync::mpsc;
-use worker::dynamics::{NU, NX};
-
-/// Values per grid point in a staging record: t, the five states, the two controls.
-const POINT_VALUES: usize = 1 + NX + NU;
+use worker::problem::{Goal, Problem};
 
 /// Rows per Parquet row group, which bounds the writer's memory whatever the shard size.
 const ROW_GROUP_ROWS: usize = 64 * 1024;
 
-/// A converged grid as staged: per point, `POINT_VALUES` little-endian f64.
-pub fn encode_grid(t: &[f64], x: &[f64], u: &[f64]) -> Vec<u8> {
-    let mut bytes = Vec::with_capacity(t.len() * POINT_VALUES * 8);
+/// A converged grid as staged: per point t, the nx states and the nu controls, each a
+/// little-endian f64 (`x`, `u` row-major, as the fleet sends them).
+pub fn encode_grid(t: &[f64], x: &[f64], u: &[f64], nx: usize, nu: usize) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(t.len() * (1 + nx + nu) * 8);
     for (j, tj) in t.iter().enumerate() {
         let values = std::iter::once(tj)
-            .chain(&x[NX * j..NX * (j + 1)])
-            .chain(&u[NU * j..NU * (j + 1)]);
+            .chain(&x[nx * j..nx * (j + 1)])
+            .chain(&u[nu * j..nu * (j + 1)]);
         for v in values {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
@@ -156,11 +155,8 @@ pub async fn unsealed_complete(c: &Coordinator) -> Result<Vec<(i64, i64)>> {
 #[derive(sqlx::FromRow)]
 struct Row {
     trajectory_id: i64,
-    x: f64,
-    vx: f64,
-    z: f64,
-    vz: f64,
-    theta: f64,
+    x0: Vec<u8>,
+    goal: Option<Vec<u8>>,
     status: String,
     cost: Option<f64>,
     final_time: Option<f64>,
@@ -170,10 +166,10 @@ struct Row {
     staging_offset: Option<i64>,
 }
 
-impl Row {
-    fn x0(&self, k: usize) -> f64 {
-        [self.x, self.vx, self.z, self.vz, self.theta][k]
-    }
+/// A row's task decoded: x0, and the goal (the fixed target where the problem has one).
+struct Decoded {
+    x0: Vec<f64>,
+    goal: Vec<f64>,
 }
 
 pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
@@ -195,8 +191,8 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
     }
     let spec = c.spec(dataset_id).await?;
     let rows: Vec<Row> = sqlx::query_as(
-        "SELECT r.trajectory_id, i.x, i.vx, i.z, i.vz, i.theta, r.status, r.cost, r.final_time, r.iterations, \
-         r.attempts, r.solve_ms, r.staging_offset FROM results r JOIN initial_states i \
+        "SELECT r.trajectory_id, i.x0, i.goal, r.status, r.cost, r.final_time, r.iterations, \
+         r.attempts, r.solve_ms, r.staging_offset FROM results r JOIN tasks i \
          ON i.dataset_id = r.dataset_id AND i.id = r.trajectory_id \
          WHERE r.dataset_id = ? AND r.trajectory_id >= ? AND r.trajectory_id < ? ORDER BY r.trajectory_id",
     )
@@ -211,10 +207,24 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
             rows.len()
         )));
     }
+    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes() as usize);
+    let target = spec.target()?;
+    let decoded = rows
+        .iter()
+        .map(|r| {
+            let task = crate::store::StoredTask::decode(r.trajectory_id, &r.x0, r.goal.as_deref())?;
+            let goal = task.goal.or_else(|| target.clone()).ok_or_else(|| {
+                Error::Internal(format!(
+                    "trajectory {} of a problem with sampled goals has no stored goal",
+                    r.trajectory_id
+                ))
+            })?;
+            Ok(Decoded { x0: task.x0, goal })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let data_dir = c.config.data_dir.clone();
-    let points = spec.points();
     let written = tokio::task::spawn_blocking(move || {
-        write_shard(&data_dir, dataset_id, index, points, &rows)
+        write_shard(&data_dir, dataset_id, index, &layout, &rows, &decoded)
     })
     .await
     .map_err(|e| Error::Internal(format!("sealing task: {e}")))??;
@@ -273,47 +283,106 @@ struct Written {
     trajectories_bytes: i64,
 }
 
-pub static POINTS_SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
-    let mut fields = vec![
-        Field::new("trajectory_id", DataType::Int64, false),
-        Field::new("point", DataType::Int32, false),
-        Field::new("t", DataType::Float64, false),
-    ];
-    for name in ["x", "vx", "z", "vz", "theta", "thrust", "pitch_rate"] {
-        fields.push(Field::new(name, DataType::Float64, false));
-    }
-    Arc::new(Schema::new(fields))
-});
+/// The columns of a dataset's shards (docs/CONTRACTS.md, "Shards"): the problem's state and
+/// control names in its order, `goal_<state>` columns where its goals are sampled, and the
+/// key-value metadata naming problem, objective and K.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    pub states: Vec<&'static str>,
+    pub controls: Vec<&'static str>,
+    /// Whether each trajectory has its own goal (columns `goal_<state>`).
+    pub sampled: bool,
+    /// Grid points per trajectory, 2K−1.
+    pub points: usize,
+    /// `problem`, `objective`, `nodes`.
+    pub metadata: Vec<(&'static str, String)>,
+}
 
-pub static TRAJECTORIES_SCHEMA: LazyLock<SchemaRef> = LazyLock::new(|| {
-    let mut fields = vec![Field::new("trajectory_id", DataType::Int64, false)];
-    for name in ["x0_x", "x0_vx", "x0_z", "x0_vz", "x0_theta"] {
-        fields.push(Field::new(name, DataType::Float64, false));
+impl Layout {
+    pub fn new(problem: &dyn Problem, objective: &str, nodes: usize) -> Self {
+        let names = |vars: &[worker::problem::Variable]| vars.iter().map(|v| v.name).collect();
+        Self {
+            states: names(&problem.spec().states),
+            controls: names(&problem.spec().controls),
+            sampled: matches!(problem.spec().goal, Goal::Sampled { .. }),
+            points: 2 * nodes - 1,
+            metadata: vec![
+                ("problem", problem.name().to_owned()),
+                ("objective", objective.to_owned()),
+                ("nodes", nodes.to_string()),
+            ],
+        }
     }
-    fields.extend([
-        Field::new("status", DataType::Utf8, false),
-        Field::new("cost", DataType::Float64, false),
-        Field::new("final_time", DataType::Float64, false),
-        Field::new("iterations", DataType::Int32, false),
-        Field::new("attempts", DataType::Int32, false),
-        Field::new("solve_ms", DataType::Float64, false),
-    ]);
-    Arc::new(Schema::new(fields))
-});
 
-fn properties() -> WriterProperties {
-    WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
-        .build()
+    /// Values per grid point in a staging record: t, the states, the controls.
+    fn point_values(&self) -> usize {
+        1 + self.states.len() + self.controls.len()
+    }
+
+    /// `goal_<state>` per state where goals are sampled, none otherwise.
+    pub fn goal_columns(&self) -> Vec<String> {
+        if !self.sampled {
+            return Vec::new();
+        }
+        self.states.iter().map(|s| format!("goal_{s}")).collect()
+    }
+
+    pub fn points_schema(&self) -> SchemaRef {
+        let f64s = self
+            .states
+            .iter()
+            .chain(&self.controls)
+            .map(|s| s.to_string())
+            .chain(self.goal_columns());
+        let mut fields = vec![
+            Field::new("trajectory_id", DataType::Int64, false),
+            Field::new("point", DataType::Int32, false),
+            Field::new("t", DataType::Float64, false),
+        ];
+        fields.extend(f64s.map(|name| Field::new(name, DataType::Float64, false)));
+        Arc::new(Schema::new(fields))
+    }
+
+    pub fn trajectories_schema(&self) -> SchemaRef {
+        let mut fields = vec![Field::new("trajectory_id", DataType::Int64, false)];
+        let f64s = self
+            .states
+            .iter()
+            .map(|s| format!("x0_{s}"))
+            .chain(self.goal_columns());
+        fields.extend(f64s.map(|name| Field::new(name, DataType::Float64, false)));
+        fields.extend([
+            Field::new("status", DataType::Utf8, false),
+            Field::new("cost", DataType::Float64, false),
+            Field::new("final_time", DataType::Float64, false),
+            Field::new("iterations", DataType::Int32, false),
+            Field::new("attempts", DataType::Int32, false),
+            Field::new("solve_ms", DataType::Float64, false),
+        ]);
+        Arc::new(Schema::new(fields))
+    }
+
+    fn properties(&self) -> WriterProperties {
+        let metadata = self
+            .metadata
+            .iter()
+            .map(|(k, v)| KeyValue::new(k.to_string(), v.clone()))
+            .collect();
+        WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
+            .set_key_value_metadata(Some(metadata))
+            .build()
+    }
 }
 
 fn write_shard(
     data_dir: &Path,
     dataset_id: i64,
     index: i64,
-    points: usize,
+    layout: &Layout,
     rows: &[Row],
+    tasks: &[Decoded],
 ) -> Result<Written> {
     let staging_file = paths::staging(data_dir, dataset_id, index);
     let staging = match File::open(&staging_file) {
@@ -326,16 +395,23 @@ fn write_shard(
     let dir = paths::dataset_dir(data_dir, dataset_id);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let points_path = paths::shard(data_dir, dataset_id, index, "points");
-    let points_rows = write_atomically(&points_path, &POINTS_SCHEMA, |writer| {
+    let (points, per_point) = (layout.points, layout.point_values());
+    let goals = if layout.sampled {
+        layout.states.len()
+    } else {
+        0
+    };
+    let schema = layout.points_schema();
+    let points_rows = write_atomically(&points_path, &schema, layout, |writer| {
         let mut written = 0;
         let per_batch = (ROW_GROUP_ROWS / points).max(1);
-        let mut record = vec![0u8; points * POINT_VALUES * 8];
-        for chunk in rows.chunks(per_batch) {
-            let mut columns: Vec<Vec<f64>> = (0..POINT_VALUES)
+        let mut record = vec![0u8; points * per_point * 8];
+        for (chunk, chunk_tasks) in rows.chunks(per_batch).zip(tasks.chunks(per_batch)) {
+            let mut columns: Vec<Vec<f64>> = (0..per_point + goals)
                 .map(|_| Vec::with_capacity(chunk.len() * points))
                 .collect();
             let (mut ids, mut point) = (Vec::new(), Vec::new());
-            for row in chunk {
+            for (row, task) in chunk.iter().zip(chunk_tasks) {
                 let Some(offset) = row.staging_offset else {
                     continue;
                 };
@@ -344,11 +420,15 @@ fn write_shard(
                     .ok_or_else(|| Error::io(&staging_file, std::io::ErrorKind::NotFound.into()))?;
                 file.read_exact_at(&mut record, offset as u64)
                     .map_err(|e| Error::io(&staging_file, e))?;
-                for (j, values) in record.chunks_exact(POINT_VALUES * 8).enumerate() {
+                for (j, values) in record.chunks_exact(per_point * 8).enumerate() {
                     ids.push(row.trajectory_id);
                     point.push(j as i32);
                     for (k, v) in values.chunks_exact(8).enumerate() {
                         columns[k].push(f64::from_le_bytes(v.try_into().expect("8 bytes")));
+                    }
+                    // The trajectory's goal on each of its rows: state ⊕ goal from one file.
+                    for (k, g) in task.goal.iter().take(goals).enumerate() {
+                        columns[per_point + k].push(*g);
                     }
                 }
             }
@@ -365,19 +445,25 @@ fn write_shard(
                     .into_iter()
                     .map(|c| Arc::new(Float64Array::from(c)) as ArrayRef),
             );
-            writer.write(&RecordBatch::try_new(POINTS_SCHEMA.clone(), arrays)?)?;
+            writer.write(&RecordBatch::try_new(schema.clone(), arrays)?)?;
         }
         Ok(written)
     })?;
     let trajectories_path = paths::shard(data_dir, dataset_id, index, "trajectories");
-    write_atomically(&trajectories_path, &TRAJECTORIES_SCHEMA, |writer| {
+    let schema = layout.trajectories_schema();
+    write_atomically(&trajectories_path, &schema, layout, |writer| {
         let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
         let mut arrays: Vec<ArrayRef> = vec![Arc::new(Int64Array::from_iter_values(
             rows.iter().map(|r| r.trajectory_id),
         ))];
-        for k in 0..NX {
+        for k in 0..layout.states.len() {
             arrays.push(Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| r.x0(k)),
+                tasks.iter().map(|t| t.x0[k]),
+            )));
+        }
+        for k in 0..goals {
+            arrays.push(Arc::new(Float64Array::from_iter_values(
+                tasks.iter().map(|t| t.goal[k]),
             )));
         }
         arrays.extend([
@@ -400,7 +486,7 @@ fn write_shard(
                 rows.iter().map(|r| nan(r.solve_ms)),
             )),
         ]);
-        writer.write(&RecordBatch::try_new(TRAJECTORIES_SCHEMA.clone(), arrays)?)?;
+        writer.write(&RecordBatch::try_new(schema.clone(), arrays)?)?;
         Ok(rows.len())
     })?;
     let size = |p: &Path| {
@@ -419,11 +505,12 @@ fn write_shard(
 fn write_atomically(
     path: &Path,
     schema: &SchemaRef,
+    layout: &Layout,
     fill: impl FnOnce(&mut ArrowWriter<&File>) -> Result<usize>,
 ) -> Result<usize> {
     let tmp = path.with_extension("parquet.tmp");
     let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let mut writer = ArrowWriter::try_new(&file, schema.clone(), Some(properties()))?;
+    let mut writer = ArrowWriter::try_new(&file, schema.clone(), Some(layout.properties()))?;
     let rows = fill(&mut writer)?;
     writer.close()?;
     file.sync_all().map_err(|e| Error::io(&tmp, e))?;
@@ -590,10 +677,11 @@ pub async fn restore_staging(
     .bind(first + count)
     .fetch_all(&mut **tx)
     .await?;
-    let points = c.spec(dataset_id).await?.points();
+    let spec = c.spec(dataset_id).await?;
+    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes() as usize);
     let data_dir = c.config.data_dir.clone();
     let offsets =
-        tokio::task::spawn_blocking(move || rebuild_staging(&data_dir, dataset_id, index, points))
+        tokio::task::spawn_blocking(move || rebuild_staging(&data_dir, dataset_id, index, &layout))
             .await
             .map_err(|e| Error::Internal(format!("staging rebuild task: {e}")))??;
     let restored: Vec<i64> = offsets.iter().map(|(id, _)| *id).collect();
@@ -624,8 +712,9 @@ fn rebuild_staging(
     data_dir: &Path,
     dataset_id: i64,
     index: i64,
-    points: usize,
+    layout: &Layout,
 ) -> Result<Vec<(i64, i64)>> {
+    let points = layout.points;
     use arrow_array::cast::AsArray;
     use arrow_array::types::{Float64Type, Int64Type};
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -636,7 +725,7 @@ fn rebuild_staging(
     let tmp = staging.with_extension("staging.tmp");
     let out = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let mut writer = std::io::BufWriter::new(&out);
-    let record_bytes = (POINT_VALUES * 8) as i64;
+    let record_bytes = (layout.point_values() * 8) as i64;
     let mut offsets: Vec<(i64, i64)> = Vec::new();
     let mut seen = 0usize;
     let mut written = 0i64;
@@ -644,8 +733,8 @@ fn rebuild_staging(
     for batch in reader {
         let batch = batch.map_err(|e| bad(e.to_string()))?;
         let ids = batch.column(0).as_primitive::<Int64Type>();
-        // t, the five states, the two controls: the staging record's order.
-        let values: Vec<_> = (2..2 + POINT_VALUES)
+        // t, the states, the controls: the staging record's order (the goal columns follow).
+        let values: Vec<_> = (2..2 + layout.point_values())
             .map(|k| batch.column(k).as_primitive::<Float64Type>())
             .collect();
         for row in 0..batch.num_rows() {

@@ -9,7 +9,6 @@ use crate::{Coordinator, Result};
 use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
-use worker::ocp::Objective;
 
 /// Queues a new dataset's jobs, each `[shard, first trajectory, trajectories]`.
 pub async fn enqueue(
@@ -98,29 +97,22 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     let mut jobs = Vec::with_capacity(leased.len());
     for (job_id, lease_id, dataset_id, first, count) in leased {
         let spec = c.spec(dataset_id).await?;
-        let states: Vec<(i64, f64, f64, f64, f64, f64)> = sqlx::query_as(
-            "SELECT id, x, vx, z, vz, theta FROM initial_states WHERE dataset_id = ? AND id >= ? AND id < ? ORDER BY id",
-        )
-        .bind(dataset_id)
-        .bind(first)
-        .bind(first + count)
-        .fetch_all(&mut *tx)
-        .await?;
+        let tasks = crate::store::tasks(&mut *tx, dataset_id, first, count).await?;
         jobs.push(v1::Job {
             job_id: job_id as u64,
             lease_id: lease_id as u64,
             dataset_id: dataset_id as u64,
-            objective: match spec.objective {
-                Objective::Qoc => v1::Objective::Qoc,
-                Objective::Toc => v1::Objective::Toc,
-            } as i32,
-            nodes: spec.nodes,
-            target: spec.target.to_vec(),
-            initial_states: states
+            problem: spec.problem.clone(),
+            objective: spec.objective.clone(),
+            nodes: spec.nodes(),
+            // Empty where the goals are sampled: each initial state carries its own.
+            target: spec.target()?.unwrap_or_default(),
+            initial_states: tasks
                 .into_iter()
-                .map(|(id, x, vx, z, vz, theta)| v1::InitialState {
-                    trajectory_id: id as u64,
-                    x0: vec![x, vx, z, vz, theta],
+                .map(|t| v1::InitialState {
+                    trajectory_id: t.id as u64,
+                    x0: t.x0,
+                    goal: t.goal.unwrap_or_default(),
                 })
                 .collect(),
             lease_expires_unix_ms: expires,
@@ -504,13 +496,9 @@ mod tests {
         let d = dataset(&c, 1).await;
         let w = register(&c, "host", 1, "").await.unwrap() as u64;
         let job = lease(&c, w, 1).await.unwrap().remove(0);
-        let spec = c.spec(d).await.unwrap();
-        let x0: worker::dynamics::State = job.initial_states[0].x0.clone().try_into().unwrap();
-        let settings = worker::ocp::OcpSettings {
-            nodes: spec.nodes as usize,
-            ..Default::default()
-        };
-        let solution = worker::ocp::solve(spec.objective, &x0, &spec.target, &settings);
+        let (posed, trajectories) = worker::fleet::resolve(&job).unwrap();
+        let t = &trajectories[0];
+        let solution = worker::fleet::solve(&posed, &t.x0, &t.goal);
         let request = v1::SubmitRequest {
             worker_id: w,
             job_id: job.job_id,

@@ -156,9 +156,11 @@ pub async fn lease(
         sweep_id: sweep_id as u64,
         cell: cell as u32,
         dataset_id: dataset_id as u64,
-        objective: v1::Objective::from(dataset.objective) as i32,
-        nodes: dataset.nodes,
-        target: dataset.target.to_vec(),
+        problem: dataset.problem.clone(),
+        objective: dataset.objective.clone(),
+        nodes: dataset.nodes(),
+        // Empty where the goals are sampled: the shards carry each trajectory's.
+        target: dataset.target()?.unwrap_or_default(),
         shards: shards
             .into_iter()
             .map(|(index, points, trajectories, rows)| v1::ShardFile {

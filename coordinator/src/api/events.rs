@@ -46,6 +46,8 @@ pub struct DatasetSnapshot {
     pub state: String,
     /// Queue priority: higher first.
     pub priority: i64,
+    /// The dataset's problem, e.g. `quadcopter`, `cartpole`.
+    pub problem: String,
     pub objective: String,
     pub total: i64,
     pub done: i64,
@@ -83,6 +85,7 @@ pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
             id: v.id,
             state: v.state,
             priority: v.priority,
+            problem: v.problem,
             objective: v.spec.objective.to_string(),
             total: v.progress.total,
             done: v.progress.done,

@@ -576,7 +576,8 @@ mod tests {
             );
         }
         // Every property of the bodies and of what they refer to has a shape: a type, a
-        // reference or alternatives, and an object says what it holds.
+        // reference or alternatives, and an object says what it holds (its properties, or the
+        // schema of its values where its keys are a problem's state names).
         let mut pending = vec!["DatasetRequest".to_owned(), "SweepRequest".to_owned()];
         let mut seen = std::collections::HashSet::new();
         while let Some(name) = pending.pop() {
@@ -592,6 +593,7 @@ mod tests {
                 let shaped = ["$ref", "oneOf", "enum", "items", "properties"]
                     .iter()
                     .any(|k| property.get(k).is_some())
+                    || property["additionalProperties"].is_object()
                     || property["type"].as_str().is_some_and(|t| t != "object");
                 assert!(shaped, "{name}.{field} has no shape: {property}");
             }

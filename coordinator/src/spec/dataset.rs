@@ -1,16 +1,15 @@
-//! The spec of a dataset: M initial states drawn from a seed inside a box, solved for one
-//! objective towards a target, in shards and jobs of a size.
+//! The spec of a dataset: M tasks of a registered problem (an initial state drawn from a seed
+//! inside a box, and the problem's fixed target or a goal drawn from its goal box), solved for
+//! one of its objectives, in shards and jobs of a size.
 
 use super::Spec;
 use crate::{Error, Result};
-use serde::de::{self, MapAccess, Visitor};
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
-use std::fmt;
+use serde::de::{self, Deserializer};
+use serde::{Deserialize, Serialize, Serializer};
+use std::collections::BTreeMap;
 use utoipa::ToSchema;
 use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, Object, ObjectBuilder, Type};
-use worker::dynamics::{NX, State};
-use worker::ocp::Objective;
-use worker::state_space::{STATE_NAMES, StateSpace};
+use worker::problem::{self, Goal, ObjectiveSpec, Problem, StateBox, Task};
 
 pub const MAX_NODES: u64 = 500;
 pub const MAX_SHARD_SIZE: u64 = 50_000;
@@ -19,30 +18,50 @@ const DEFAULT_SHARD_SIZE: u64 = 1_000;
 /// Each job costs a lease and a submission round trip; 8 trajectories amortise them well
 /// (see `coordinator bench-ingest --job-size`) while keeping a lost job cheap to redo.
 const DEFAULT_JOB_SIZE: u64 = 8;
+/// How far a `bounds` override may reach beyond the problem's own box of starts, where a
+/// state has no path bound: every sample, grid and cost then stays a sensible finite number
+/// (the quadcopter's ±10 m become ±1000 m).
+const BOX_REACH: f64 = 100.0;
 
 /// A dataset as `POST /api/v1/datasets` asks for it (`priority` and `preset` aside) and as it
 /// is stored and shown, every default filled in.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetSpec {
-    /// `qoc` (quadratic) or `toc` (time-optimal).
-    pub objective: Objective,
+    /// A registered problem (`GET /api/v1/problems`), default `quadcopter`. Not stored for
+    /// the quadcopter, so the specs stored before problems were named keep their text.
+    #[serde(
+        default = "default_problem",
+        skip_serializing_if = "is_default_problem"
+    )]
+    #[schema(default = "quadcopter")]
+    pub problem: String,
+    /// One of the problem's objectives: the quadcopter's `qoc` (quadratic) or `toc`
+    /// (time-optimal), the cart-pole's `energy-time`, the quadrotors' `energy`.
+    pub objective: String,
     /// M, the number of trajectories, 1..=`--max-trajectories`.
     #[schema(minimum = 1)]
     pub trajectories: u64,
-    /// K, 3..=500; each trajectory has 2K−1 grid points.
-    #[schema(minimum = 3, maximum = 500)]
-    pub nodes: u32,
-    /// Seed of the initial-state sampler.
+    /// K, 3..=500 (default the objective's); each trajectory has 2K−1 grid points.
+    #[serde(default, deserialize_with = "super::present")]
+    #[schema(minimum = 3, maximum = 500, nullable = false)]
+    pub nodes: Option<u32>,
+    /// Seed of the task sampler.
     pub seed: u64,
-    /// Per-state `[lower, upper]` overrides of the paper's box, e.g. `{"z": [-3, 3]}`.
-    #[serde(default = "StateSpace::paper", with = "named_bounds")]
+    /// Per-state `[lower, upper]` overrides of the problem's box of starts, keyed by its
+    /// state names, e.g. `{"z": [-3, 3]}`; every state once validated.
+    #[serde(default)]
     #[schema(schema_with = bounds_schema)]
-    pub bounds: StateSpace,
-    /// Per-state target overrides (default the origin), e.g. `{"x": 1}`.
-    #[serde(default, with = "named_target")]
+    pub bounds: BTreeMap<String, Interval>,
+    /// Per-state overrides of a fixed target (the quadcopter's origin), e.g. `{"x": 1}`;
+    /// every state once validated. Refused for a problem whose goals are sampled.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "super::present"
+    )]
     #[schema(schema_with = target_schema)]
-    pub target: State,
+    pub target: Option<BTreeMap<String, f64>>,
     /// Trajectories per shard, 1..=50000 (default 1000).
     #[serde(default = "default_shard_size")]
     #[schema(minimum = 1, maximum = 50000)]
@@ -54,6 +73,14 @@ pub struct DatasetSpec {
     pub job_size: Option<u64>,
 }
 
+fn default_problem() -> String {
+    problem::DEFAULT.to_owned()
+}
+
+fn is_default_problem(name: &str) -> bool {
+    name == problem::DEFAULT
+}
+
 fn default_shard_size() -> u64 {
     DEFAULT_SHARD_SIZE
 }
@@ -62,33 +89,27 @@ impl Spec for DatasetSpec {
     /// `--max-trajectories`.
     type Limits = u64;
     const STORED: u64 = u64::MAX;
+    const PRESETS: &'static [&'static str] = &crate::preset::DATASETS;
 
     fn preset(name: &str) -> Option<serde_json::Value> {
         crate::preset::dataset(name)
     }
 
     fn validate(&mut self, &max_trajectories: &u64) -> Result<()> {
+        let problem = problem::by_name(&self.problem)?;
+        let objective = problem.spec().objective(&self.objective)?;
         within("trajectories", self.trajectories, 1, max_trajectories)?;
-        within("nodes", self.nodes.into(), 3, MAX_NODES)?;
+        let nodes = self.nodes.unwrap_or(objective.nodes as u32);
+        within("nodes", nodes.into(), 3, MAX_NODES)?;
+        self.nodes = Some(nodes);
         within("shard_size", self.shard_size, 1, MAX_SHARD_SIZE)?;
         // A job never spans two shards, so a larger one could not be made: refused when
         // asked for, and the default shrinks to a small shard.
         let job_size = self.job_size();
         within("job_size", job_size, 1, MAX_JOB_SIZE.min(self.shard_size))?;
         self.job_size = Some(job_size);
-        check_bounds(&self.bounds)?;
-        let (bounds, target) = (&self.bounds, &self.target);
-        if let Some(i) =
-            (0..NX).find(|&i| !(bounds.lower[i] <= target[i] && target[i] <= bounds.upper[i]))
-        {
-            return Err(Error::invalid(
-                format!("target.{}", STATE_NAMES[i]),
-                format!(
-                    "{} lies outside the bounds [{}, {}]",
-                    target[i], bounds.lower[i], bounds.upper[i]
-                ),
-            ));
-        }
+        self.bounds = check_bounds(problem, &self.bounds)?;
+        self.target = check_target(problem, &self.bounds, self.target.as_ref())?;
         Ok(())
     }
 }
@@ -105,9 +126,73 @@ impl DatasetSpec {
             .unwrap_or(DEFAULT_JOB_SIZE.min(self.shard_size))
     }
 
+    /// The problem, from the registry.
+    pub fn problem(&self) -> Result<&'static dyn Problem> {
+        Ok(problem::by_name(&self.problem)?)
+    }
+
+    /// The objective, from the problem's.
+    pub fn objective(&self) -> Result<&'static ObjectiveSpec> {
+        Ok(self.problem()?.spec().objective(&self.objective)?)
+    }
+
+    /// K: as asked, or the objective's (a validated spec always has it filled in).
+    pub fn nodes(&self) -> u32 {
+        self.nodes
+            .or_else(|| self.objective().ok().map(|o| o.nodes as u32))
+            .unwrap_or_default()
+    }
+
     /// Grid points per trajectory, 2K−1.
     pub fn points(&self) -> usize {
-        2 * self.nodes as usize - 1
+        2 * self.nodes() as usize - 1
+    }
+
+    /// Whether each trajectory has a goal of its own, drawn from the problem's goal box.
+    pub fn sampled_goals(&self) -> Result<bool> {
+        Ok(matches!(self.problem()?.spec().goal, Goal::Sampled { .. }))
+    }
+
+    /// The box of starts in the problem's state order: the problem's, with `bounds` over it.
+    pub fn initial_box(&self) -> Result<StateBox> {
+        let problem = self.problem()?;
+        let mut b = problem.spec().initial.clone();
+        for (i, v) in problem.spec().states.iter().enumerate() {
+            if let Some(Interval([lower, upper])) = self.bounds.get(v.name) {
+                (b.lower[i], b.upper[i]) = (*lower, *upper);
+            }
+        }
+        Ok(b)
+    }
+
+    /// The fixed target in the problem's state order, `target` over the problem's; `None`
+    /// where goals are sampled.
+    pub fn target(&self) -> Result<Option<Vec<f64>>> {
+        let problem = self.problem()?;
+        let Goal::Fixed { target } = &problem.spec().goal else {
+            return Ok(None);
+        };
+        let given = self.target.as_ref();
+        Ok(Some(
+            problem
+                .spec()
+                .states
+                .iter()
+                .zip(target)
+                .map(|(v, &t)| given.and_then(|g| g.get(v.name)).copied().unwrap_or(t))
+                .collect(),
+        ))
+    }
+
+    /// The M tasks, drawn as the problem draws them (`ProblemSpec::sample_tasks`) from this
+    /// spec's box and target: the quadcopter's starts are those it has always drawn for a seed.
+    pub fn tasks(&self) -> Result<Vec<Task>> {
+        let mut spec = self.problem()?.spec().clone();
+        spec.initial = self.initial_box()?;
+        if let Some(target) = self.target()? {
+            spec.goal = Goal::Fixed { target };
+        }
+        Ok(spec.sample_tasks(self.seed, self.trajectories as usize))
     }
 }
 
@@ -121,53 +206,127 @@ fn within(field: &str, n: u64, min: u64, max: u64) -> Result<()> {
     Ok(())
 }
 
-fn check_bounds(bounds: &StateSpace) -> Result<()> {
-    let theta_max = worker::dynamics::QuadcopterParams::default().theta_max;
-    // Far beyond the paper's box (±10 m, ±5 m/s), yet every sample, grid and cost stays a
-    // sensible finite number; θ cannot start outside the path constraint |θ| ≤ θmax, or the
-    // problem has no feasible point at t = 0.
-    let limits = [1e3, 1e2, 1e3, 1e2, theta_max];
-    let (lower, upper) = (bounds.lower, bounds.upper);
-    for i in 0..NX {
-        if lower[i] < -limits[i] || upper[i] > limits[i] {
+/// The index of state `name` of `problem`; the error names `field.name` and lists the states.
+fn state_index(problem: &dyn Problem, field: &str, name: &str) -> Result<usize> {
+    let states = &problem.spec().states;
+    states.iter().position(|v| v.name == name).ok_or_else(|| {
+        let known: Vec<&str> = states.iter().map(|v| v.name).collect();
+        Error::invalid(
+            format!("{field}.{name}"),
+            format!(
+                "problem {} has no state {name:?}; its states are {}",
+                problem.name(),
+                known.join(", ")
+            ),
+        )
+    })
+}
+
+/// Every state's `[lower, upper]`: the given ones over the problem's box. Each given one is
+/// finite, ordered, within the state's path bounds (a start outside them has no feasible
+/// point at t = 0) and, where those are open, within [`BOX_REACH`] times the problem's box.
+fn check_bounds(
+    problem: &dyn Problem,
+    given: &BTreeMap<String, Interval>,
+) -> Result<BTreeMap<String, Interval>> {
+    let spec = problem.spec();
+    for (name, &Interval([lower, upper])) in given {
+        let i = state_index(problem, "bounds", name)?;
+        let field = format!("bounds.{name}");
+        let state = &spec.states[i];
+        if !lower.is_finite() || !upper.is_finite() {
+            return Err(Error::invalid(field, "bounds must be finite numbers"));
+        }
+        if lower > upper {
             return Err(Error::invalid(
-                format!("bounds.{}", STATE_NAMES[i]),
+                field,
+                format!("lower {lower} is above upper {upper}"),
+            ));
+        }
+        if lower < state.lower || upper > state.upper {
+            return Err(Error::invalid(
+                field,
                 format!(
-                    "[{}, {}] reaches beyond ±{}{}",
-                    lower[i],
-                    upper[i],
-                    limits[i],
-                    if i == worker::dynamics::idx::THETA {
-                        " rad, the pitch limit of the dynamics"
-                    } else {
-                        ""
-                    }
+                    "[{lower}, {upper}] reaches beyond the state's bounds [{}, {}] {}",
+                    state.lower, state.upper, state.unit
+                ),
+            ));
+        }
+        let (l, u) = (spec.initial.lower[i], spec.initial.upper[i]);
+        let reach = BOX_REACH * l.abs().max(u.abs()).max(1.0);
+        if lower < -reach || upper > reach {
+            return Err(Error::invalid(
+                field,
+                format!(
+                    "[{lower}, {upper}] reaches beyond ±{reach} {}, {BOX_REACH} times the \
+                     problem's box [{l}, {u}]",
+                    state.unit
                 ),
             ));
         }
     }
-    StateSpace::new(lower, upper)?;
-    Ok(())
+    Ok(spec
+        .states
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let own = Interval([spec.initial.lower[i], spec.initial.upper[i]]);
+            (v.name.to_owned(), given.get(v.name).copied().unwrap_or(own))
+        })
+        .collect())
 }
 
-/// A state variable named as a key of `bounds` or `target`. Read inside the key, so that
-/// an unknown name is reported at its own path (`target.spin`).
-struct StateVar(usize);
+/// Every state's target for a fixed-target problem, the given ones over the problem's, each
+/// inside the box of starts; `None` for a problem whose goals are sampled, which refuses any.
+fn check_target(
+    problem: &dyn Problem,
+    bounds: &BTreeMap<String, Interval>,
+    given: Option<&BTreeMap<String, f64>>,
+) -> Result<Option<BTreeMap<String, f64>>> {
+    let spec = problem.spec();
+    let Goal::Fixed { target } = &spec.goal else {
+        if given.is_some() {
+            return Err(Error::invalid(
+                "target",
+                format!(
+                    "problem {}'s goals are sampled from its goal box, one per trajectory; \
+                     it takes no target",
+                    problem.name()
+                ),
+            ));
+        }
+        return Ok(None);
+    };
+    let empty = BTreeMap::new();
+    let given = given.unwrap_or(&empty);
+    for name in given.keys() {
+        state_index(problem, "target", name)?;
+    }
+    let mut full = BTreeMap::new();
+    for (v, &own) in spec.states.iter().zip(target) {
+        let t = given.get(v.name).copied().unwrap_or(own);
+        let Interval([lower, upper]) = bounds[v.name];
+        if !(lower <= t && t <= upper) {
+            return Err(Error::invalid(
+                format!("target.{}", v.name),
+                format!("{t} lies outside the bounds [{lower}, {upper}]"),
+            ));
+        }
+        full.insert(v.name.to_owned(), t);
+    }
+    Ok(Some(full))
+}
 
-impl<'de> Deserialize<'de> for StateVar {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let name = String::deserialize(d)?;
-        STATE_NAMES
-            .iter()
-            .position(|n| *n == name)
-            .map(StateVar)
-            .ok_or_else(|| de::Error::unknown_field(&name, &STATE_NAMES))
+/// `[lower, upper]` of one state, refused as a whole (`bounds.z`) when it is not two
+/// numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Interval(pub [f64; 2]);
+
+impl Serialize for Interval {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.0.serialize(s)
     }
 }
-
-/// `[lower, upper]` of one variable, refused as a whole (`bounds.z`) when it is not two
-/// numbers.
-struct Interval([f64; 2]);
 
 impl<'de> Deserialize<'de> for Interval {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
@@ -178,106 +337,34 @@ impl<'de> Deserialize<'de> for Interval {
     }
 }
 
-/// Reads a map keyed by state variable over `start`, each value set by `set`.
-fn named_map<'de, D, V, T>(
-    d: D,
-    start: T,
-    set: fn(&mut T, usize, V),
-    expecting: &'static str,
-) -> Result<T, D::Error>
-where
-    D: Deserializer<'de>,
-    V: Deserialize<'de>,
-{
-    struct Named<T, V> {
-        start: T,
-        set: fn(&mut T, usize, V),
-        expecting: &'static str,
-    }
-    impl<'de, T, V: Deserialize<'de>> Visitor<'de> for Named<T, V> {
-        type Value = T;
-        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-            write!(f, "{}, keyed by {}", self.expecting, STATE_NAMES.join(", "))
-        }
-        fn visit_map<A: MapAccess<'de>>(mut self, mut map: A) -> Result<T, A::Error> {
-            while let Some(StateVar(i)) = map.next_key()? {
-                (self.set)(&mut self.start, i, map.next_value()?);
-            }
-            Ok(self.start)
-        }
-    }
-    d.deserialize_map(Named {
-        start,
-        set,
-        expecting,
-    })
-}
-
-/// `bounds` as `{"x": [lower, upper], ...}`, the paper's box where a variable is not given.
-mod named_bounds {
-    use super::*;
-
-    pub fn serialize<S: Serializer>(b: &StateSpace, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_map((0..NX).map(|i| (STATE_NAMES[i], [b.lower[i], b.upper[i]])))
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<StateSpace, D::Error> {
-        named_map(
-            d,
-            StateSpace::paper(),
-            |b, i, Interval([lower, upper])| {
-                b.lower[i] = lower;
-                b.upper[i] = upper;
-            },
-            "an object of [lower, upper]",
-        )
-    }
-}
-
-/// `target` as `{"x": 1, ...}`, 0 where a variable is not given.
-mod named_target {
-    use super::*;
-
-    pub fn serialize<S: Serializer>(t: &State, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_map((0..NX).map(|i| (STATE_NAMES[i], t[i])))
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<State, D::Error> {
-        named_map(
-            d,
-            [0.0; NX],
-            |t, i, v: f64| t[i] = v,
-            "an object of numbers",
-        )
-    }
-}
-
-fn named_schema(description: &str, value: impl Fn() -> utoipa::openapi::Schema) -> Object {
-    STATE_NAMES
-        .iter()
-        .fold(ObjectBuilder::new(), |o, name| o.property(*name, value()))
+/// An object keyed by the problem's state names (checked against the named problem when the
+/// spec is validated, so the document cannot list them: they depend on `problem`).
+fn named_schema(description: &str, value: utoipa::openapi::Schema) -> Object {
+    ObjectBuilder::new()
         .description(Some(description))
-        .additional_properties(Some(AdditionalProperties::FreeForm(false)))
+        .additional_properties(Some(AdditionalProperties::RefOr(value.into())))
         .build()
 }
 
 fn bounds_schema() -> Object {
     named_schema(
-        "Per-state `[lower, upper]` overrides of the paper's box, e.g. `{\"z\": [-3, 3]}`.",
-        || {
-            ArrayBuilder::new()
-                .items(ObjectBuilder::new().schema_type(Type::Number))
-                .min_items(Some(2))
-                .max_items(Some(2))
-                .into()
-        },
+        "Per-state `[lower, upper]` overrides of the problem's box of starts, keyed by its \
+         state names (`GET /api/v1/problems`), e.g. `{\"z\": [-3, 3]}`; each within the \
+         state's bounds and, where it has none, within 100 times the problem's box.",
+        ArrayBuilder::new()
+            .items(ObjectBuilder::new().schema_type(Type::Number))
+            .min_items(Some(2))
+            .max_items(Some(2))
+            .into(),
     )
 }
 
 fn target_schema() -> Object {
     named_schema(
-        "Per-state target overrides (default the origin), e.g. `{\"x\": 1}`.",
-        || ObjectBuilder::new().schema_type(Type::Number).into(),
+        "Per-state overrides of a fixed target (the quadcopter's origin), keyed by the \
+         problem's state names, e.g. `{\"x\": 1}`; refused for a problem whose goals are \
+         sampled.",
+        ObjectBuilder::new().schema_type(Type::Number).into(),
     )
 }
 
@@ -300,8 +387,14 @@ mod tests {
     #[test]
     fn defaults_fill_a_minimal_spec_and_round_trip() {
         let spec = parse(r#"{"objective":"qoc","trajectories":10,"nodes":30,"seed":1}"#).unwrap();
-        assert_eq!(spec.bounds, StateSpace::paper());
-        assert_eq!(spec.target, [0.0; NX]);
+        let paper = worker::state_space::StateSpace::paper();
+        let initial = spec.initial_box().unwrap();
+        assert_eq!(
+            (initial.lower, initial.upper),
+            (paper.lower.to_vec(), paper.upper.to_vec())
+        );
+        assert_eq!(spec.target().unwrap(), Some(vec![0.0; 5]));
+        assert_eq!(spec.problem, "quadcopter");
         assert_eq!(
             (spec.shard_size, spec.job_size(), spec.points()),
             (1000, 8, 59)
@@ -423,6 +516,139 @@ mod tests {
             ("{".to_owned(), "body"),
         ] {
             assert_eq!(field_of(&body), field, "{body}");
+        }
+    }
+
+    #[test]
+    fn nodes_default_to_the_objectives() {
+        let spec = parse(r#"{"objective":"toc","trajectories":10,"seed":1}"#).unwrap();
+        assert_eq!(spec.nodes, Some(30));
+        let spec =
+            parse(r#"{"problem":"cartpole","objective":"energy-time","trajectories":10,"seed":1}"#)
+                .unwrap();
+        let own = worker::problem::by_name("cartpole")
+            .unwrap()
+            .spec()
+            .objectives[0]
+            .nodes;
+        assert_eq!(spec.nodes(), own as u32);
+    }
+
+    /// The quadcopter's tasks are the states `StateSpace::sample` has always drawn for a seed
+    /// (stored datasets and the reproduction depend on them), with the box overrides.
+    #[test]
+    fn the_quadcopters_tasks_are_the_state_spaces_samples() {
+        let spec = parse(
+            r#"{"objective":"qoc","trajectories":50,"seed":9,"bounds":{"z":[-3,3]},"target":{"x":1}}"#,
+        )
+        .unwrap();
+        let mut space = worker::state_space::StateSpace::paper();
+        (space.lower[2], space.upper[2]) = (-3.0, 3.0);
+        let tasks = spec.tasks().unwrap();
+        let expected = space.sample(9, 50);
+        assert_eq!(tasks.len(), 50);
+        for (task, x0) in tasks.iter().zip(&expected) {
+            assert_eq!(task.x0, x0.to_vec());
+            assert_eq!(task.goal, vec![1.0, 0.0, 0.0, 0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn a_sampled_goal_problem_draws_its_goals_and_stores_its_name() {
+        let spec = parse(
+            r#"{"problem":"planar-quadrotor","objective":"energy","trajectories":20,"seed":3,"nodes":20}"#,
+        )
+        .unwrap();
+        assert_eq!(spec.target, None);
+        assert_eq!(spec.target().unwrap(), None);
+        let p = worker::problem::by_name("planar-quadrotor").unwrap();
+        let tasks = spec.tasks().unwrap();
+        assert_eq!(tasks, p.spec().sample_tasks(3, 20));
+        assert!(tasks.iter().all(|t| p.spec().goal.contains(&t.goal)));
+        let text = stored(&spec).unwrap();
+        assert!(text.contains(r#""problem":"planar-quadrotor""#), "{text}");
+        assert!(!text.contains("target"), "{text}");
+        let again: DatasetSpec = from_stored(&text).unwrap();
+        assert_eq!(again, spec);
+        // The bounds are keyed by the problem's own states.
+        let names: Vec<&str> = spec.bounds.keys().map(String::as_str).collect();
+        let mut own: Vec<&str> = p.spec().states.iter().map(|v| v.name).collect();
+        own.sort_unstable();
+        assert_eq!(names, own);
+    }
+
+    #[test]
+    fn bad_problems_and_their_fields_are_named() {
+        let cartpole =
+            r#""problem":"cartpole","objective":"energy-time","trajectories":10,"seed":1"#;
+        let states: Vec<&str> = worker::problem::by_name("cartpole")
+            .unwrap()
+            .spec()
+            .states
+            .iter()
+            .map(|v| v.name)
+            .collect();
+        let first = states[0];
+        for (body, field, says) in [
+            (
+                r#"{"problem":"rocket","objective":"qoc","trajectories":10,"seed":1}"#.to_owned(),
+                "problem",
+                "quadcopter, cartpole, planar-quadrotor, quadrotor3d",
+            ),
+            (
+                r#"{"problem":null,"objective":"qoc","trajectories":10,"seed":1}"#.to_owned(),
+                "problem",
+                "",
+            ),
+            (
+                r#"{"problem":"cartpole","objective":"qoc","trajectories":10,"seed":1}"#.to_owned(),
+                "objective",
+                "energy-time",
+            ),
+            (
+                format!(r#"{{{cartpole},"target":{{}}}}"#),
+                "target",
+                "sampled",
+            ),
+            (
+                format!(r#"{{{cartpole},"bounds":{{"spin":[0,1]}}}}"#),
+                "bounds.spin",
+                &states.join(", "),
+            ),
+            (
+                format!(r#"{{{cartpole},"bounds":{{"z":[0,1]}}}}"#),
+                "bounds.z",
+                "no state",
+            ),
+            (
+                format!(r#"{{{cartpole},"bounds":{{"{first}":[-1e9,1]}}}}"#),
+                &format!("bounds.{first}"),
+                "beyond",
+            ),
+            (
+                r#"{"objective":"qoc","trajectories":10,"seed":1,"target":{"spin":1}}"#.to_owned(),
+                "target.spin",
+                "x, vx, z, vz, theta",
+            ),
+            (
+                r#"{"objective":"qoc","trajectories":10,"seed":1,"bounds":{"theta":[-1,0]}}"#
+                    .to_owned(),
+                "bounds.theta",
+                "state's bounds",
+            ),
+            (
+                r#"{"objective":"qoc","trajectories":10,"seed":1,"nodes":null}"#.to_owned(),
+                "nodes",
+                "",
+            ),
+        ] {
+            match parse(&body) {
+                Err(Error::Invalid { field: got, reason }) => {
+                    assert_eq!(got, field, "{body}: {reason}");
+                    assert!(reason.contains(says), "{body}: {reason}");
+                }
+                other => panic!("{body}: expected a field error, got {other:?}"),
+            }
         }
     }
 }

@@ -38,6 +38,8 @@ pub trait Spec: DeserializeOwned + Serialize + ToSchema {
     /// The limits a stored spec is read back under: none, since the settings it was
     /// validated under may have changed since.
     const STORED: Self::Limits;
+    /// The names of its presets, for the error that names an unknown one.
+    const PRESETS: &'static [&'static str];
     /// The fields of a named preset (`preset.rs`), `None` for an unknown name.
     fn preset(name: &str) -> Option<Value>;
     /// Checks ranges and fields against each other, and fills the defaults that depend on
@@ -53,7 +55,8 @@ pub struct Envelope {
     #[serde(default)]
     #[schema(minimum = -1000000, maximum = 1000000)]
     pub priority: i64,
-    /// `demo` or `paper`: the preset's fields, which the others given override.
+    /// A named preset (datasets: `demo`, `paper`, `cartpole-20k`, `planar-quadrotor-20k`,
+    /// `quadrotor3d-20k`; sweeps: `demo`, `paper`): its fields, which the others given override.
     #[serde(default, deserialize_with = "present")]
     #[schema(nullable = false)]
     pub preset: Option<String>,
@@ -89,7 +92,7 @@ impl<S: Spec> Body<S> {
                 .collect(),
         )?;
         if let Some(name) = &envelope.preset {
-            fields = crate::preset::expand(name, S::preset, fields)?;
+            fields = crate::preset::expand(name, S::PRESETS, S::preset, fields)?;
         }
         let priority = check_priority(envelope.priority)?;
         let mut spec: S = typed(fields)?;

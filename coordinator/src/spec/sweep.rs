@@ -213,6 +213,7 @@ impl Spec for SweepSpec {
     /// A sweep's limits are all its own.
     type Limits = ();
     const STORED: () = ();
+    const PRESETS: &'static [&'static str] = &crate::preset::SWEEPS;
 
     fn preset(name: &str) -> Option<serde_json::Value> {
         crate::preset::sweep(name)
