@@ -1,8 +1,9 @@
 //! `standalone`: the whole pipeline on one machine with one command. The
 //! coordinator on its embedded SQLite, solver workers on every core and a CPU trainer, all
 //! in this process (the same fleet code that runs across machines, over loopback gRPC);
-//! it submits a preset's QOC and TOC datasets and its sweep, shows progress, and prints the
-//! paper's tables when the sweep is evaluated.
+//! it submits a preset's datasets (one per objective of the problem: the quadcopter's QOC and
+//! TOC by default) and a sweep over them, shows progress, and prints the paper's tables when
+//! the sweep is evaluated.
 
 use crate::{Error, Result};
 use clap::Args;
@@ -25,9 +26,14 @@ use trainer::backend::Backend;
 pub struct StandaloneArgs {
     #[command(flatten)]
     pub serve: ServeArgs,
-    /// What to run: demo (minutes on a laptop) or paper (the paper's full setup).
+    /// What to run: demo (minutes on a laptop), paper (the paper's full setup), or a
+    /// problem's dataset: cartpole-20k, planar-quadrotor-20k, quadrotor3d-20k.
     #[arg(long, env = "COORDINATOR_PRESET", default_value = "demo")]
     pub preset: String,
+    /// The problem of the datasets (`worker problems`), one dataset per objective of it;
+    /// by default the preset's, or the quadcopter.
+    #[arg(long, env = "COORDINATOR_PROBLEM")]
+    pub problem: Option<String>,
     /// Solver threads of the in-process worker [default: one per core].
     #[arg(long, env = "COORDINATOR_WORKER_THREADS")]
     pub worker_threads: Option<usize>,
@@ -46,24 +52,22 @@ const FLEET_LEAVE: Duration = Duration::from_secs(12);
 const SERVERS_STOP: Duration = Duration::from_secs(5);
 
 pub async fn run(args: StandaloneArgs) -> Result<()> {
-    if !preset::NAMES.contains(&args.preset.as_str()) {
-        return Err(Error::invalid(
-            "preset",
-            format!(
-                "{:?} is not one of {}",
-                args.preset,
-                preset::NAMES.join(", ")
-            ),
-        ));
-    }
+    let plan = Plan::new(&args.preset, args.problem.as_deref())?;
     let local = Local::start(args.serve, args.worker_threads, Backend::Flex).await?;
     let (c, data_dir) = (local.coordinator.clone(), local.data_dir.clone());
     let (dashboard, link, threads) = (local.dashboard.clone(), local.link(), local.threads);
     let pipeline = async move {
-        let (datasets, sweep_id) = resume_or_submit(&c, &data_dir, &args.preset).await?;
+        let (datasets, sweep_id) = resume_or_submit(&c, &data_dir, &plan).await?;
+        let listed: Vec<String> = datasets
+            .iter()
+            .zip(&plan.objectives)
+            .map(|(id, objective)| format!("{id} ({objective})"))
+            .collect();
         println!(
-            "preset {}: datasets {} (QOC) and {} (TOC), sweep {sweep_id}; {threads} solver threads and a CPU trainer in this process",
-            args.preset, datasets[0], datasets[1]
+            "preset {} ({}): datasets {}, sweep {sweep_id}; {threads} solver threads and a CPU trainer in this process",
+            plan.preset,
+            plan.problem,
+            listed.join(", ")
         );
         println!("dashboard: {link}");
         watch(&c, &datasets, &[sweep_id]).await?;
@@ -305,61 +309,123 @@ fn fragment_encode(token: &str) -> String {
         .collect()
 }
 
+/// What a run submits: the preset's datasets of one problem, one per objective (or the one
+/// a problem's preset names), and a sweep over them.
+#[derive(Debug, Clone, PartialEq)]
+struct Plan {
+    preset: String,
+    problem: String,
+    objectives: Vec<String>,
+    /// The sweep preset: the run's own where it is one (demo, paper), else demo's grid.
+    sweep_preset: &'static str,
+}
+
+impl Plan {
+    fn new(name: &str, problem: Option<&str>) -> Result<Self> {
+        let Some(fields) = preset::dataset(name) else {
+            return Err(Error::invalid(
+                "preset",
+                format!("{name:?} is not one of {}", preset::DATASETS.join(", ")),
+            ));
+        };
+        let own = fields["problem"].as_str();
+        if let (Some(own), Some(given)) = (own, problem)
+            && own != given
+        {
+            return Err(Error::invalid(
+                "problem",
+                format!("preset {name} is a dataset of {own}, not {given}"),
+            ));
+        }
+        let problem = own.or(problem).unwrap_or(worker::problem::DEFAULT);
+        let objectives = match fields["objective"].as_str() {
+            Some(objective) => vec![objective.to_owned()],
+            None => worker::problem::by_name(problem)
+                .map_err(coordinator::Error::from)?
+                .spec()
+                .objectives
+                .iter()
+                .map(|o| o.name.to_owned())
+                .collect(),
+        };
+        Ok(Self {
+            preset: name.to_owned(),
+            problem: problem.to_owned(),
+            objectives,
+            sweep_preset: preset::SWEEPS
+                .into_iter()
+                .find(|s| *s == name)
+                .unwrap_or("demo"),
+        })
+    }
+}
+
 /// Where a standalone run records what it submitted, so that a restart on the same data
 /// directory picks the run up instead of submitting it again.
 const RUN_FILE: &str = "standalone.json";
 
-/// The datasets and sweep of this data directory's earlier run of the same preset, or a new
-/// run's.
+/// The datasets and sweep of this data directory's earlier run of the same preset and
+/// problem, or a new run's. A run recorded before problems were named is the quadcopter's.
 async fn resume_or_submit(
     c: &Arc<Coordinator>,
     data_dir: &Path,
-    name: &str,
-) -> Result<([i64; 2], i64)> {
+    plan: &Plan,
+) -> Result<(Vec<i64>, i64)> {
     let path = data_dir.join(RUN_FILE);
     if let Ok(text) = std::fs::read_to_string(&path) {
         let run: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::invalid("data-dir", format!("{}: {e}", path.display())))?;
-        let ids = (
-            run["datasets"][0].as_i64(),
-            run["datasets"][1].as_i64(),
-            run["sweep"].as_i64(),
-        );
-        if run["preset"] == name
-            && let (Some(qoc), Some(toc), Some(sweep_id)) = ids
+        let problem = run["problem"]
+            .as_str()
+            .unwrap_or(worker::problem::DEFAULT);
+        let datasets: Option<Vec<i64>> = run["datasets"]
+            .as_array()
+            .map(|ids| ids.iter().filter_map(|id| id.as_i64()).collect());
+        if run["preset"] == plan.preset.as_str()
+            && problem == plan.problem
+            && let (Some(datasets), Some(sweep_id)) = (datasets, run["sweep"].as_i64())
+            && datasets.len() == plan.objectives.len()
         {
-            return Ok(([qoc, toc], sweep_id));
+            return Ok((datasets, sweep_id));
         }
         return Err(Error::invalid(
             "data-dir",
             format!(
-                "{} holds a run of another preset ({}); use another data directory",
+                "{} holds a run of another preset or problem ({}, {problem}); use another data directory",
                 path.display(),
                 run["preset"]
             ),
         ));
     }
-    let (datasets, sweep_id) = submit(c, name).await?;
-    let run = serde_json::json!({"preset": name, "datasets": datasets, "sweep": sweep_id});
+    let (datasets, sweep_id) = submit(c, plan).await?;
+    let run = serde_json::json!({
+        "preset": plan.preset,
+        "problem": plan.problem,
+        "datasets": datasets,
+        "sweep": sweep_id,
+    });
     let partial = path.with_extension("json.tmp");
     std::fs::write(&partial, run.to_string()).map_err(|e| Error::io(&partial, e))?;
     std::fs::rename(&partial, &path).map_err(|e| Error::io(&path, e))?;
     Ok((datasets, sweep_id))
 }
 
-/// The preset's QOC and TOC datasets and its sweep over both.
-async fn submit(c: &Arc<Coordinator>, name: &str) -> Result<([i64; 2], i64)> {
-    let mut datasets = [0; 2];
-    for (slot, objective) in datasets.iter_mut().zip(["qoc", "toc"]) {
-        let body = format!(r#"{{"preset":"{name}","objective":"{objective}"}}"#);
-        let spec = Body::<DatasetSpec>::parse(body.as_bytes(), &c.config.max_trajectories)?.spec;
-        *slot = dataset::create(&c.db, &spec).await?;
+/// The plan's datasets, one per objective, and its sweep over them all.
+async fn submit(c: &Arc<Coordinator>, plan: &Plan) -> Result<(Vec<i64>, i64)> {
+    let mut datasets = Vec::with_capacity(plan.objectives.len());
+    for objective in &plan.objectives {
+        let body = serde_json::json!({
+            "preset": plan.preset,
+            "problem": plan.problem,
+            "objective": objective,
+        });
+        let spec =
+            Body::<DatasetSpec>::parse(body.to_string().as_bytes(), &c.config.max_trajectories)?
+                .spec;
+        datasets.push(dataset::create(&c.db, &spec).await?);
     }
-    let body = format!(
-        r#"{{"preset":"{name}","datasets":[{},{}]}}"#,
-        datasets[0], datasets[1]
-    );
-    let spec = Body::<SweepSpec>::parse(body.as_bytes(), &())?.spec;
+    let body = serde_json::json!({"preset": plan.sweep_preset, "datasets": datasets});
+    let spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec;
     let sweep_id = sweep::create(&c.db, &spec).await?;
     Ok((datasets, sweep_id))
 }
@@ -438,5 +504,43 @@ pub async fn watch(c: &Arc<Coordinator>, datasets: &[i64], sweeps: &[i64]) -> Re
             return Ok(());
         }
         tokio::time::sleep(REFRESH).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plan_is_one_dataset_per_objective_of_its_problem() {
+        let demo = Plan::new("demo", None).unwrap();
+        assert_eq!(
+            (demo.problem.as_str(), demo.objectives.clone(), demo.sweep_preset),
+            ("quadcopter", vec!["qoc".to_owned(), "toc".to_owned()], "demo")
+        );
+        let cartpole = Plan::new("demo", Some("cartpole")).unwrap();
+        assert_eq!(cartpole.objectives, vec!["energy-time".to_owned()]);
+        let preset = Plan::new("quadrotor3d-20k", None).unwrap();
+        assert_eq!(
+            (preset.problem.as_str(), preset.objectives.len(), preset.sweep_preset),
+            ("quadrotor3d", 1, "demo")
+        );
+        assert_eq!(Plan::new("quadrotor3d-20k", Some("quadrotor3d")).unwrap(), preset);
+    }
+
+    #[test]
+    fn a_plan_that_cannot_be_run_names_its_flag() {
+        for (preset, problem, field) in [
+            ("huge", None, "preset"),
+            ("cartpole-20k", Some("quadcopter"), "problem"),
+            ("demo", Some("rocket"), "problem"),
+        ] {
+            match Plan::new(preset, problem) {
+                Err(Error::Coordinator(coordinator::Error::Invalid { field: got, .. })) => {
+                    assert_eq!(got, field)
+                }
+                other => panic!("{preset} {problem:?}: {other:?}"),
+            }
+        }
     }
 }
