@@ -114,16 +114,17 @@ export class HistogramChart extends Chart {
 }
 
 // x–z paths of the quadcopter with its attitude drawn every few points (the paper's
-// Fig. 2a). paths: [{ label, colour, x: [], z: [], theta: [], dash }]; target: [x, z].
+// Fig. 2a), or any two states of a problem (the axes named by xLabel, yLabel; theta null for
+// no attitude). paths: [{ label, colour, x: [], z: [], theta: [], dash }]; target: [x, z].
 export class PathChart extends Chart {
-  constructor(container, { height = 320, marks = 8 } = {}) {
+  constructor(container, { height = 320, marks = 8, xLabel = 'x (m)', yLabel = 'z (m)' } = {}) {
     const self = { paths: [], target: null, marks };
     const opts = {
       height,
       legend: { show: false },
       cursor: { show: false },
       scales: { x: { time: false }, y: {} },
-      axes: [{ label: 'x (m)', labelSize: 18, size: 36 }, { label: 'z (m)', labelSize: 18, size: 50 }],
+      axes: [{ label: xLabel, labelSize: 18, size: 36 }, { label: yLabel, labelSize: 18, size: 50 }],
       series: [{}, { stroke: 'transparent', points: { show: false } }],
       hooks: { draw: [(u) => drawPaths(u, self)] },
     };

@@ -1,5 +1,6 @@
 // Dataset: live progress, progress over time, solve-time histogram, failures, and a sample
-// of solved trajectories (x–z path with the attitude, controls against time: the paper's Fig. 2).
+// of solved trajectories (x–z path with the attitude, controls against time: the paper's Fig. 2),
+// labelled from the dataset's problem (its state and control names and units).
 
 import { get } from '../api.js';
 import { h, panel, num, sig, duration, badge, progressBar, barLegend, KeyedTable, empty, clear } from '../ui.js';
@@ -24,8 +25,16 @@ export async function mount(root, args, ctx) {
   const id = Number(args[0]);
   const view = await get(`/api/v1/datasets/${id}`);
   const spec = view.spec;
+  const problem = await get(`/api/v1/problems/${view.problem}`);
+  const stateNames = problem.states.map((v) => v.name);
+  // The path is drawn in the plane of x and z where the problem has both (the quadrotors),
+  // else of its first two states; the attitude marks only where the plane is x–z with θ.
+  const at = (name, fallback) => (stateNames.includes(name) ? stateNames.indexOf(name) : fallback);
+  const [ix, iz] = [at('x', 0), at('z', 1)];
+  const itheta = stateNames[ix] === 'x' && stateNames[iz] === 'z' ? stateNames.indexOf('theta') : -1;
+  const axisLabel = (i) => `${problem.states[i].name} (${problem.states[i].unit})`;
 
-  const title = h('h2', {}, `Dataset #${id} · ${String(spec.objective).toUpperCase()} · `);
+  const title = h('h2', {}, `Dataset #${id} · ${view.problem} · ${String(spec.objective).toUpperCase()} · `);
   const stateEl = h('span', { 'data-testid': 'ds-state' });
   title.append(stateEl);
   const cancelBtn = h('button', { class: 'small danger', onclick: () => cancelDataset({ id }) }, 'cancel');
@@ -44,7 +53,7 @@ export async function mount(root, args, ctx) {
   }
   const bar = progressBar();
   const specLine = h('p', { class: 'muted mono' },
-    `M = ${num(spec.trajectories)} · K = ${spec.nodes} (${2 * spec.nodes - 1} points) · seed ${spec.seed} · shard size ${num(spec.shard_size)} · job size ${spec.job_size} · target ${JSON.stringify(spec.target)}`);
+    `M = ${num(spec.trajectories)} · K = ${spec.nodes} (${2 * spec.nodes - 1} points) · seed ${spec.seed} · shard size ${num(spec.shard_size)} · job size ${spec.job_size} · ${spec.target ? `target ${JSON.stringify(spec.target)}` : 'a goal sampled per trajectory'}`);
 
   const timelineBox = h('div');
   const histBox = h('div');
@@ -52,8 +61,8 @@ export async function mount(root, args, ctx) {
   const failuresBox = h('div');
   const samplesNote = h('p', { class: 'hint' });
   const pathBox = h('div');
-  const thrustBox = h('div');
-  const rateBox = h('div');
+  const controlBoxes = problem.controls.map(() => h('div'));
+  const goalNote = spec.target ? 'target in green' : 'each ends at its own goal';
   root.append(
     h('div', { class: 'row' }, title, h('span', { class: 'spacer' }), switcher, priority.el, cancelBtn),
     specLine,
@@ -63,14 +72,14 @@ export async function mount(root, args, ctx) {
       panel('Progress over time', timelineBox),
       panel('Solve time', histBox, histNote)),
     panel('Sample trajectories', samplesNote, h('div', { class: 'grid two' },
-      h('div', {}, h('div', { class: 'chart-title' }, 'x–z path, attitude every few points, target in green'), pathBox),
-      h('div', {}, thrustBox, rateBox))),
+      h('div', {}, h('div', { class: 'chart-title' }, `${stateNames[ix]}–${stateNames[iz]} path${itheta >= 0 ? ', attitude every few points' : ''}, ${goalNote}`), pathBox),
+      h('div', {}, ...controlBoxes))),
     panel('Failures', failuresBox),
   );
 
   const timeline = new LineChart(timelineBox, { height: 220, series: [{ label: 'converged', stroke: '#16a34a' }, { label: 'failed', stroke: '#dc2626' }], x: { label: 'seconds since submission' }, y: { label: 'trajectories' } });
   const hist = new HistogramChart(histBox, { labels: ['converged', 'failed'], x: { label: 'solve time (ms)' }, y: { label: 'trajectories' } });
-  const paths = new PathChart(pathBox, { height: 340 });
+  const paths = new PathChart(pathBox, { height: 340, xLabel: axisLabel(ix), yLabel: axisLabel(iz) });
   ctx.onCleanup(() => { timeline.destroy(); hist.destroy(); paths.destroy(); });
   let controlCharts = null;
   ctx.onCleanup(() => controlCharts && controlCharts.forEach((c) => c.destroy()));
@@ -82,7 +91,7 @@ export async function mount(root, args, ctx) {
     { key: 'iterations', label: 'iterations', num: true, value: (f) => f.iterations },
     { key: 'attempts', label: 'attempts', num: true, value: (f) => f.attempts },
     { key: 'solve_ms', label: 'solve ms', num: true, value: (f) => sig(f.solve_ms, 3) },
-    { key: 'x0', label: 'x0 (x, vx, z, vz, θ)', value: (f) => f.x0.map((v) => v.toFixed(3)).join(', ') },
+    { key: 'x0', label: `x0 (${stateNames.join(', ')})`, value: (f) => f.x0.map((v) => v.toFixed(3)).join(', ') },
   ], { key: (f) => f.trajectory_id, sortable: true, emptyText: 'No failed trajectories.' });
   const retrying = new KeyedTable([
     { key: 'job', label: 'job', num: true, value: (j) => j.job_id },
@@ -154,22 +163,20 @@ export async function mount(root, args, ctx) {
     const colour = (i) => COLOURS[i % COLOURS.length];
     paths.setPaths(trajs.map((t, i) => ({
       label: `#${t.trajectory_id} (J ${sig(t.cost, 3)}, T ${sig(t.final_time, 3)} s)`,
-      colour: colour(i), x: t.x.map((p) => p[0]), z: t.x.map((p) => p[2]), theta: t.x.map((p) => p[4]),
-    })), [r.target[0], r.target[2]]);
+      colour: colour(i), x: t.x.map((p) => p[ix]), z: t.x.map((p) => p[iz]),
+      theta: itheta >= 0 ? t.x.map((p) => p[itheta]) : null,
+    })), r.target ? [r.target[ix], r.target[iz]] : null);
     if (!trajs.length) return;
     if (!controlCharts || controlCharts.n !== trajs.length) {
       if (controlCharts) controlCharts.forEach((c) => c.destroy());
-      clear(thrustBox); clear(rateBox);
+      controlBoxes.forEach(clear);
       const series = trajs.map((t, i) => ({ label: `#${t.trajectory_id}`, stroke: colour(i) }));
-      controlCharts = [
-        new LineChart(thrustBox, { title: 'thrust F (N)', height: 160, series, x: { label: 't (s)' }, y: { label: 'N' }, legend: false }),
-        new LineChart(rateBox, { title: 'pitch rate ω (rad/s)', height: 160, series, x: { label: 't (s)' }, y: { label: 'rad/s' }, legend: false }),
-      ];
+      controlCharts = problem.controls.map((c, k) => new LineChart(controlBoxes[k], {
+        title: `${c.name} (${c.unit})`, height: 160, series, x: { label: 't (s)' }, y: { label: c.unit }, legend: false,
+      }));
       controlCharts.n = trajs.length;
     }
-    const joined = (k) => uPlot.join(trajs.map((t) => [t.t, t.u.map((u) => u[k])]));
-    controlCharts[0].setData(joined(0));
-    controlCharts[1].setData(joined(1));
+    controlCharts.forEach((chart, k) => chart.setData(uPlot.join(trajs.map((t) => [t.t, t.u.map((u) => u[k])]))));
   }
 
   // Views that change only while the dataset runs are refreshed every few seconds until then.
