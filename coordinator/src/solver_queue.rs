@@ -519,4 +519,153 @@ mod tests {
                 .unwrap();
         assert_eq!(converged + failed, 1, "counted once");
     }
+
+    /// The column names and key-value metadata of a sealed shard file.
+    fn layout_of(
+        path: &std::path::Path,
+    ) -> (Vec<String>, std::collections::HashMap<String, String>) {
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+        let file = std::fs::File::open(path).unwrap();
+        let reader = SerializedFileReader::new(file).unwrap();
+        let meta = reader.metadata().file_metadata();
+        let columns = meta
+            .schema_descr()
+            .columns()
+            .iter()
+            .map(|c| c.name().to_owned())
+            .collect();
+        let kv = meta
+            .key_value_metadata()
+            .into_iter()
+            .flatten()
+            .filter_map(|kv| Some((kv.key.clone(), kv.value.clone()?)))
+            .collect();
+        (columns, kv)
+    }
+
+    /// A cart-pole dataset through lease, solve, submission and sealing: the jobs carry each
+    /// task's goal and no target, a grid of the wrong length is refused naming the trajectory
+    /// and field, and the shards have the cart-pole's columns, goals and metadata.
+    #[tokio::test]
+    async fn a_cartpole_dataset_is_sealed_with_its_own_columns_goals_and_metadata() {
+        use arrow_array::cast::AsArray;
+        use arrow_array::types::Float64Type;
+        let dir = tempfile::tempdir().unwrap();
+        let c = coordinator(dir.path(), Duration::from_secs(60)).await;
+        let body = r#"{"problem":"cartpole","objective":"energy-time","trajectories":3,"nodes":12,"seed":7,"job_size":1}"#;
+        let spec = crate::spec::Body::<DatasetSpec>::parse(body.as_bytes(), &1000)
+            .unwrap()
+            .spec;
+        let d = dataset::create(&c.db, &spec).await.unwrap();
+        let w = register(&c, "host", 3, "").await.unwrap() as u64;
+        let jobs = lease(&c, w, 3).await.unwrap();
+        let tasks = worker::problem::by_name("cartpole")
+            .unwrap()
+            .spec()
+            .sample_tasks(7, 3);
+        let mut converged = 0;
+        for job in &jobs {
+            assert_eq!(
+                (job.problem.as_str(), job.objective.as_str()),
+                ("cartpole", "energy-time")
+            );
+            assert!(job.target.is_empty());
+            let s = &job.initial_states[0];
+            let task = &tasks[s.trajectory_id as usize];
+            assert_eq!((&s.x0, &s.goal), (&task.x0, &task.goal));
+            let (posed, trajectories) = worker::fleet::resolve(job).unwrap();
+            let t = &trajectories[0];
+            let result =
+                worker::fleet::to_result(t.id, &worker::fleet::solve(&posed, &t.x0, &t.goal));
+            let request = |result: v1::TrajectoryResult| v1::SubmitRequest {
+                worker_id: w,
+                job_id: job.job_id,
+                lease_id: job.lease_id,
+                results: vec![result],
+            };
+            if result.status == v1::SolveStatus::Converged as i32 {
+                converged += 1;
+                let mut short = result.clone();
+                short.x.pop();
+                match c.ingest.submit(request(short)).await {
+                    Err(crate::Error::Invalid { field, reason }) => {
+                        assert_eq!(field, "results.x");
+                        assert!(reason.contains(&format!("trajectory {}", t.id)), "{reason}");
+                    }
+                    other => panic!("a short grid: {other:?}"),
+                }
+            }
+            assert!(!c.ingest.submit(request(result)).await.unwrap());
+        }
+        let sealed = async {
+            while crate::shard::list(&c, d).await.unwrap().is_empty() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(20), sealed)
+            .await
+            .unwrap();
+        assert!(converged > 0, "a grid was checked and stored");
+        let names = ["x", "x_dot", "theta", "theta_dot"];
+        let goals: Vec<String> = names.iter().map(|n| format!("goal_{n}")).collect();
+        let metadata = [
+            ("problem", "cartpole"),
+            ("objective", "energy-time"),
+            ("nodes", "12"),
+        ];
+        let (columns, kv) = layout_of(&crate::paths::shard(dir.path(), d, 0, "points"));
+        let mut expected: Vec<String> = [
+            "trajectory_id",
+            "point",
+            "t",
+            "x",
+            "x_dot",
+            "theta",
+            "theta_dot",
+            "force",
+        ]
+        .map(String::from)
+        .to_vec();
+        expected.extend(goals.clone());
+        assert_eq!(columns, expected);
+        for (k, v) in metadata {
+            assert_eq!(kv.get(k).map(String::as_str), Some(v), "{k}");
+        }
+        let path = crate::paths::shard(dir.path(), d, 0, "trajectories");
+        let (columns, kv) = layout_of(&path);
+        let mut expected = vec!["trajectory_id".to_owned()];
+        expected.extend(names.iter().map(|n| format!("x0_{n}")));
+        expected.extend(goals.clone());
+        expected.extend(
+            [
+                "status",
+                "cost",
+                "final_time",
+                "iterations",
+                "attempts",
+                "solve_ms",
+            ]
+            .map(String::from),
+        );
+        assert_eq!(columns, expected);
+        for (k, v) in metadata {
+            assert_eq!(kv.get(k).map(String::as_str), Some(v), "{k}");
+        }
+        let file = std::fs::File::open(&path).unwrap();
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .unwrap()
+            .build()
+            .unwrap();
+        for batch in reader {
+            let batch = batch.unwrap();
+            for (k, goal) in goals.iter().enumerate() {
+                let values = batch
+                    .column_by_name(goal)
+                    .unwrap()
+                    .as_primitive::<Float64Type>();
+                let drawn: Vec<f64> = tasks.iter().map(|t| t.goal[k]).collect();
+                assert_eq!(values.values().to_vec(), drawn, "{goal}");
+            }
+        }
+    }
 }

@@ -375,9 +375,7 @@ async fn resume_or_submit(
     if let Ok(text) = std::fs::read_to_string(&path) {
         let run: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::invalid("data-dir", format!("{}: {e}", path.display())))?;
-        let problem = run["problem"]
-            .as_str()
-            .unwrap_or(worker::problem::DEFAULT);
+        let problem = run["problem"].as_str().unwrap_or(worker::problem::DEFAULT);
         let datasets: Option<Vec<i64>> = run["datasets"]
             .as_array()
             .map(|ids| ids.iter().filter_map(|id| id.as_i64()).collect());
@@ -515,17 +513,32 @@ mod tests {
     fn a_plan_is_one_dataset_per_objective_of_its_problem() {
         let demo = Plan::new("demo", None).unwrap();
         assert_eq!(
-            (demo.problem.as_str(), demo.objectives.clone(), demo.sweep_preset),
-            ("quadcopter", vec!["qoc".to_owned(), "toc".to_owned()], "demo")
+            (
+                demo.problem.as_str(),
+                demo.objectives.clone(),
+                demo.sweep_preset
+            ),
+            (
+                "quadcopter",
+                vec!["qoc".to_owned(), "toc".to_owned()],
+                "demo"
+            )
         );
         let cartpole = Plan::new("demo", Some("cartpole")).unwrap();
         assert_eq!(cartpole.objectives, vec!["energy-time".to_owned()]);
         let preset = Plan::new("quadrotor3d-20k", None).unwrap();
         assert_eq!(
-            (preset.problem.as_str(), preset.objectives.len(), preset.sweep_preset),
+            (
+                preset.problem.as_str(),
+                preset.objectives.len(),
+                preset.sweep_preset
+            ),
             ("quadrotor3d", 1, "demo")
         );
-        assert_eq!(Plan::new("quadrotor3d-20k", Some("quadrotor3d")).unwrap(), preset);
+        assert_eq!(
+            Plan::new("quadrotor3d-20k", Some("quadrotor3d")).unwrap(),
+            preset
+        );
     }
 
     #[test]
