@@ -418,23 +418,10 @@ pub async fn lease_jobs(
 /// Genuine results for a job, each trajectory solved as the worker solves it (the coordinator
 /// validates every converged grid against the job, so made-up ones are refused).
 pub fn solve_job(job: &fleet_proto::v1::Job) -> Vec<fleet_proto::v1::TrajectoryResult> {
-    use worker::ocp::{Objective, OcpSettings};
-    let objective = match fleet_proto::v1::Objective::try_from(job.objective) {
-        Ok(fleet_proto::v1::Objective::Toc) => Objective::Toc,
-        _ => Objective::Qoc,
-    };
-    let target: worker::dynamics::State = job.target.as_slice().try_into().expect("5 values");
-    let settings = OcpSettings {
-        nodes: job.nodes as usize,
-        ..OcpSettings::default()
-    };
-    job.initial_states
+    let (posed, trajectories) = worker::fleet::resolve(job).expect("the job names its problem");
+    trajectories
         .iter()
-        .map(|s| {
-            let x0: worker::dynamics::State = s.x0.as_slice().try_into().expect("5 values");
-            let solution = worker::ocp::solve(objective, &x0, &target, &settings);
-            worker::fleet::to_result(s.trajectory_id, &solution)
-        })
+        .map(|t| worker::fleet::to_result(t.id, &worker::fleet::solve(&posed, &t.x0, &t.goal)))
         .collect()
 }
 
@@ -537,7 +524,8 @@ fn assert_schema(
     assert_eq!(actual, expected, "schema of {}", path.display());
 }
 
-fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
+/// A shard column by name, as its declared array type; panics naming it otherwise.
+pub fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
     batch
         .column_by_name(name)
         .unwrap_or_else(|| panic!("column {name}"))

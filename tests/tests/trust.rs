@@ -342,11 +342,13 @@ fn assert_sealed_grids_are_solutions(c: &Coordinator, id: i64, dir: &std::path::
                     .flat_map(|j| [columns[5][j], columns[6][j]])
                     .collect();
                 let t = &t[rows];
-                let problem = worker::validation::Problem {
-                    objective: worker::ocp::Objective::Qoc,
+                let quadcopter = worker::problem::by_name("quadcopter").unwrap();
+                let job = worker::validation::Job {
+                    problem: quadcopter,
+                    objective: quadcopter.spec().objective("qoc").unwrap(),
                     nodes: NODES,
-                    x0: x0[ids[start] as usize],
-                    target: [0.0; NX],
+                    x0: &x0[ids[start] as usize],
+                    goal: &[0.0; NX],
                 };
                 let claim = worker::validation::Claim {
                     t,
@@ -355,7 +357,7 @@ fn assert_sealed_grids_are_solutions(c: &Coordinator, id: i64, dir: &std::path::
                     final_time: t[POINTS - 1],
                     cost: None,
                 };
-                worker::validation::check(&problem, &claim, &Default::default())
+                worker::validation::check(&job, &claim, &Default::default())
                     .unwrap_or_else(|e| panic!("sealed trajectory {}: {e}", ids[start]));
                 grids += 1;
             }
