@@ -49,6 +49,7 @@ fn json_value() -> impl Strategy<Value = Value> {
 /// Objects over the spec's own keys (and a stray one), with values of any shape.
 fn spec() -> impl Strategy<Value = Value> {
     let keys = prop_oneof![
+        Just("problem"),
         Just("objective"),
         Just("trajectories"),
         Just("nodes"),
