@@ -87,7 +87,7 @@ pub async fn fly_cell(
         .target()?
         .and_then(|t| t.try_into().ok())
         .ok_or_else(quadcopter_only)?;
-    let nodes = spec.nodes() as usize;
+    let nodes = spec.nodes as usize;
     tokio::task::spawn_blocking(move || {
         let law = NetworkLaw::load(&dir).map_err(|e| Error::Internal(format!("the model: {e}")))?;
         let settings = OcpSettings {

@@ -111,7 +111,7 @@ impl Posed {
         Ok(Self {
             problem: spec.problem()?,
             objective: spec.objective()?,
-            nodes: spec.nodes() as usize,
+            nodes: spec.nodes as usize,
             target: spec.target()?,
         })
     }

@@ -105,7 +105,7 @@ mod tests {
     fn presets_expand_to_valid_specs_and_fields_override_them() {
         for name in SWEEPS {
             let spec = dataset(&format!(r#"{{"preset":"{name}","objective":"toc"}}"#)).unwrap();
-            assert_eq!(spec.nodes, Some(30));
+            assert_eq!(spec.nodes, 30);
             sweep(&format!(r#"{{"preset":"{name}","datasets":[1,2]}}"#)).unwrap();
         }
         // Each of GCImOpt's problems has its 20,000-trajectory dataset, alone a whole request.
@@ -113,7 +113,7 @@ mod tests {
             let spec = dataset(&format!(r#"{{"preset":"{name}"}}"#)).unwrap();
             assert_eq!(format!("{}-20k", spec.problem), *name);
             assert_eq!(spec.trajectories, 20_000);
-            assert_eq!(spec.nodes(), spec.objective().unwrap().nodes as u32);
+            assert_eq!(spec.nodes, spec.objective().unwrap().nodes as u32);
         }
         let names: Vec<&str> = DATASETS[2..]
             .iter()

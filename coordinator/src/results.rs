@@ -384,7 +384,7 @@ pub async fn samples(c: &Coordinator, id: i64, n: usize) -> Result<Samples> {
         files.push((shard::sealed_file(c, id, index, "points").await?, ids));
     }
     let problem = spec.problem()?;
-    let layout = shard::Layout::new(problem, &spec.objective, spec.nodes() as usize);
+    let layout = shard::Layout::new(problem, &spec.objective, spec.nodes as usize);
     let mut grids = tokio::task::spawn_blocking(move || {
         let mut all = HashMap::new();
         for (path, ids) in files {

@@ -207,7 +207,7 @@ pub async fn seal(c: &Coordinator, dataset_id: i64, index: i64) -> Result<()> {
             rows.len()
         )));
     }
-    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes() as usize);
+    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes as usize);
     let target = spec.target()?;
     let decoded = rows
         .iter()
@@ -678,7 +678,7 @@ pub async fn restore_staging(
     .fetch_all(&mut **tx)
     .await?;
     let spec = c.spec(dataset_id).await?;
-    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes() as usize);
+    let layout = Layout::new(spec.problem()?, &spec.objective, spec.nodes as usize);
     let data_dir = c.config.data_dir.clone();
     let offsets =
         tokio::task::spawn_blocking(move || rebuild_staging(&data_dir, dataset_id, index, &layout))

@@ -104,7 +104,7 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
             dataset_id: dataset_id as u64,
             problem: spec.problem.clone(),
             objective: spec.objective.clone(),
-            nodes: spec.nodes(),
+            nodes: spec.nodes,
             // Empty where the goals are sampled: each initial state carries its own.
             target: spec.target()?.unwrap_or_default(),
             initial_states: tasks

@@ -158,7 +158,7 @@ pub async fn lease(
         dataset_id: dataset_id as u64,
         problem: dataset.problem.clone(),
         objective: dataset.objective.clone(),
-        nodes: dataset.nodes(),
+        nodes: dataset.nodes,
         // Empty where the goals are sampled: the shards carry each trajectory's.
         target: dataset.target()?.unwrap_or_default(),
         shards: shards

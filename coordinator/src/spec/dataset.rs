@@ -42,10 +42,11 @@ pub struct DatasetSpec {
     /// M, the number of trajectories, 1..=`--max-trajectories`.
     #[schema(minimum = 1)]
     pub trajectories: u64,
-    /// K, 3..=500 (default the objective's); each trajectory has 2K−1 grid points.
-    #[serde(default, deserialize_with = "super::present")]
-    #[schema(minimum = 3, maximum = 500, nullable = false)]
-    pub nodes: Option<u32>,
+    /// K, 3..=500 (default the objective's: the quadcopter's 30); each trajectory has 2K−1
+    /// grid points. Always given once validated.
+    #[serde(default, deserialize_with = "given_nodes")]
+    #[schema(minimum = 3, maximum = 500)]
+    pub nodes: u32,
     /// Seed of the task sampler.
     pub seed: u64,
     /// Per-state `[lower, upper]` overrides of the problem's box of starts, keyed by its
@@ -81,6 +82,15 @@ fn is_default_problem(name: &str) -> bool {
     name == problem::DEFAULT
 }
 
+/// `nodes` as given: 0 stands for "not given" until validation fills in the objective's, so
+/// a 0 that is sent is refused here rather than taken for the default.
+fn given_nodes<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    match u32::deserialize(d)? {
+        0 => Err(de::Error::custom(format!("0 is outside 3..={MAX_NODES}"))),
+        n => Ok(n),
+    }
+}
+
 fn default_shard_size() -> u64 {
     DEFAULT_SHARD_SIZE
 }
@@ -99,9 +109,10 @@ impl Spec for DatasetSpec {
         let problem = problem::by_name(&self.problem)?;
         let objective = problem.spec().objective(&self.objective)?;
         within("trajectories", self.trajectories, 1, max_trajectories)?;
-        let nodes = self.nodes.unwrap_or(objective.nodes as u32);
-        within("nodes", nodes.into(), 3, MAX_NODES)?;
-        self.nodes = Some(nodes);
+        if self.nodes == 0 {
+            self.nodes = objective.nodes as u32;
+        }
+        within("nodes", self.nodes.into(), 3, MAX_NODES)?;
         within("shard_size", self.shard_size, 1, MAX_SHARD_SIZE)?;
         // A job never spans two shards, so a larger one could not be made: refused when
         // asked for, and the default shrinks to a small shard.
@@ -136,16 +147,9 @@ impl DatasetSpec {
         Ok(self.problem()?.spec().objective(&self.objective)?)
     }
 
-    /// K: as asked, or the objective's (a validated spec always has it filled in).
-    pub fn nodes(&self) -> u32 {
-        self.nodes
-            .or_else(|| self.objective().ok().map(|o| o.nodes as u32))
-            .unwrap_or_default()
-    }
-
     /// Grid points per trajectory, 2K−1.
     pub fn points(&self) -> usize {
-        2 * self.nodes() as usize - 1
+        2 * self.nodes as usize - 1
     }
 
     /// Whether each trajectory has a goal of its own, drawn from the problem's goal box.
@@ -522,7 +526,7 @@ mod tests {
     #[test]
     fn nodes_default_to_the_objectives() {
         let spec = parse(r#"{"objective":"toc","trajectories":10,"seed":1}"#).unwrap();
-        assert_eq!(spec.nodes, Some(30));
+        assert_eq!(spec.nodes, 30);
         let spec =
             parse(r#"{"problem":"cartpole","objective":"energy-time","trajectories":10,"seed":1}"#)
                 .unwrap();
@@ -531,7 +535,7 @@ mod tests {
             .spec()
             .objectives[0]
             .nodes;
-        assert_eq!(spec.nodes(), own as u32);
+        assert_eq!(spec.nodes, own as u32);
     }
 
     /// The quadcopter's tasks are the states `StateSpace::sample` has always drawn for a seed
@@ -640,6 +644,11 @@ mod tests {
                 r#"{"objective":"qoc","trajectories":10,"seed":1,"nodes":null}"#.to_owned(),
                 "nodes",
                 "",
+            ),
+            (
+                r#"{"objective":"qoc","trajectories":10,"seed":1,"nodes":0}"#.to_owned(),
+                "nodes",
+                "outside",
             ),
         ] {
             match parse(&body) {
