@@ -92,9 +92,9 @@ pub async fn fly_cell(
     crate::sweep::model_file(db, data_dir, sweep_id, cell, fleet_types::model::CARD_FILE).await?;
     let spec = specs.spec(dataset_id).await?;
     let task = FlightTask {
-        problem: worker::problem::DEFAULT.to_owned(),
-        objective: spec.objective.to_string(),
-        target: spec.target.to_vec(),
+        problem: spec.problem.clone(),
+        objective: spec.objective.clone(),
+        target: spec.target()?.unwrap_or_default(),
         nodes: spec.nodes as usize,
     };
     let dir = crate::paths::model_dir(data_dir, sweep_id, cell);

@@ -9,7 +9,6 @@ use crate::{Coordinator, Result};
 use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
-use worker::ocp::Objective;
 
 /// Queues a new dataset's jobs, each `[shard, first trajectory, trajectories]`.
 pub async fn enqueue(
@@ -98,29 +97,22 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     let mut jobs = Vec::with_capacity(leased.len());
     for (job_id, lease_id, dataset_id, first, count) in leased {
         let spec = c.spec(dataset_id).await?;
-        let states: Vec<(i64, f64, f64, f64, f64, f64)> = sqlx::query_as(
-            "SELECT id, x, vx, z, vz, theta FROM initial_states WHERE dataset_id = ? AND id >= ? AND id < ? ORDER BY id",
-        )
-        .bind(dataset_id)
-        .bind(first)
-        .bind(first + count)
-        .fetch_all(&mut *tx)
-        .await?;
+        let tasks = crate::store::tasks(&mut *tx, dataset_id, first, count).await?;
         jobs.push(v1::Job {
             job_id: job_id as u64,
             lease_id: lease_id as u64,
             dataset_id: dataset_id as u64,
-            objective: match spec.objective {
-                Objective::Qoc => v1::Objective::Qoc,
-                Objective::Toc => v1::Objective::Toc,
-            } as i32,
+            problem: spec.problem.clone(),
+            objective: spec.objective.clone(),
             nodes: spec.nodes,
-            target: spec.target.to_vec(),
-            initial_states: states
+            // Empty where the goals are sampled: each initial state carries its own.
+            target: spec.target()?.unwrap_or_default(),
+            initial_states: tasks
                 .into_iter()
-                .map(|(id, x, vx, z, vz, theta)| v1::InitialState {
-                    trajectory_id: id as u64,
-                    x0: vec![x, vx, z, vz, theta],
+                .map(|t| v1::InitialState {
+                    trajectory_id: t.id as u64,
+                    x0: t.x0,
+                    goal: t.goal.unwrap_or_default(),
                 })
                 .collect(),
             lease_expires_unix_ms: expires,
@@ -504,13 +496,9 @@ mod tests {
         let d = dataset(&c, 1).await;
         let w = register(&c, "host", 1, "").await.unwrap() as u64;
         let job = lease(&c, w, 1).await.unwrap().remove(0);
-        let spec = c.spec(d).await.unwrap();
-        let x0: worker::dynamics::State = job.initial_states[0].x0.clone().try_into().unwrap();
-        let settings = worker::ocp::OcpSettings {
-            nodes: spec.nodes as usize,
-            ..Default::default()
-        };
-        let solution = worker::ocp::solve(spec.objective, &x0, &spec.target, &settings);
+        let (posed, trajectories) = worker::fleet::resolve(&job).unwrap();
+        let t = &trajectories[0];
+        let solution = worker::fleet::solve(&posed, &t.x0, &t.goal);
         let request = v1::SubmitRequest {
             worker_id: w,
             job_id: job.job_id,
@@ -530,5 +518,154 @@ mod tests {
                 .await
                 .unwrap();
         assert_eq!(converged + failed, 1, "counted once");
+    }
+
+    /// The column names and key-value metadata of a sealed shard file.
+    fn layout_of(
+        path: &std::path::Path,
+    ) -> (Vec<String>, std::collections::HashMap<String, String>) {
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+        let file = std::fs::File::open(path).unwrap();
+        let reader = SerializedFileReader::new(file).unwrap();
+        let meta = reader.metadata().file_metadata();
+        let columns = meta
+            .schema_descr()
+            .columns()
+            .iter()
+            .map(|c| c.name().to_owned())
+            .collect();
+        let kv = meta
+            .key_value_metadata()
+            .into_iter()
+            .flatten()
+            .filter_map(|kv| Some((kv.key.clone(), kv.value.clone()?)))
+            .collect();
+        (columns, kv)
+    }
+
+    /// A cart-pole dataset through lease, solve, submission and sealing: the jobs carry each
+    /// task's goal and no target, a grid of the wrong length is refused naming the trajectory
+    /// and field, and the shards have the cart-pole's columns, goals and metadata.
+    #[tokio::test]
+    async fn a_cartpole_dataset_is_sealed_with_its_own_columns_goals_and_metadata() {
+        use arrow_array::cast::AsArray;
+        use arrow_array::types::Float64Type;
+        let dir = tempfile::tempdir().unwrap();
+        let c = coordinator(dir.path(), Duration::from_secs(60)).await;
+        let body = r#"{"problem":"cartpole","objective":"energy-time","trajectories":3,"nodes":12,"seed":7,"job_size":1}"#;
+        let spec = crate::spec::Body::<DatasetSpec>::parse(body.as_bytes(), &1000)
+            .unwrap()
+            .spec;
+        let d = dataset::create(&c.db, &spec).await.unwrap();
+        let w = register(&c, "host", 3, "").await.unwrap() as u64;
+        let jobs = lease(&c, w, 3).await.unwrap();
+        let tasks = worker::problem::by_name("cartpole")
+            .unwrap()
+            .spec()
+            .sample_tasks(7, 3);
+        let mut converged = 0;
+        for job in &jobs {
+            assert_eq!(
+                (job.problem.as_str(), job.objective.as_str()),
+                ("cartpole", "energy-time")
+            );
+            assert!(job.target.is_empty());
+            let s = &job.initial_states[0];
+            let task = &tasks[s.trajectory_id as usize];
+            assert_eq!((&s.x0, &s.goal), (&task.x0, &task.goal));
+            let (posed, trajectories) = worker::fleet::resolve(job).unwrap();
+            let t = &trajectories[0];
+            let result =
+                worker::fleet::to_result(t.id, &worker::fleet::solve(&posed, &t.x0, &t.goal));
+            let request = |result: v1::TrajectoryResult| v1::SubmitRequest {
+                worker_id: w,
+                job_id: job.job_id,
+                lease_id: job.lease_id,
+                results: vec![result],
+            };
+            if result.status == v1::SolveStatus::Converged as i32 {
+                converged += 1;
+                let mut short = result.clone();
+                short.x.pop();
+                match c.ingest.submit(request(short)).await {
+                    Err(crate::Error::Invalid { field, reason }) => {
+                        assert_eq!(field, "results.x");
+                        assert!(reason.contains(&format!("trajectory {}", t.id)), "{reason}");
+                    }
+                    other => panic!("a short grid: {other:?}"),
+                }
+            }
+            assert!(!c.ingest.submit(request(result)).await.unwrap());
+        }
+        let sealed = async {
+            while crate::shard::list(&c, d).await.unwrap().is_empty() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(20), sealed)
+            .await
+            .unwrap();
+        assert!(converged > 0, "a grid was checked and stored");
+        let names = ["x", "x_dot", "theta", "theta_dot"];
+        let goals: Vec<String> = names.iter().map(|n| format!("goal_{n}")).collect();
+        let metadata = [
+            ("problem", "cartpole"),
+            ("objective", "energy-time"),
+            ("nodes", "12"),
+        ];
+        let (columns, kv) = layout_of(&crate::paths::shard(dir.path(), d, 0, "points"));
+        let mut expected: Vec<String> = [
+            "trajectory_id",
+            "point",
+            "t",
+            "x",
+            "x_dot",
+            "theta",
+            "theta_dot",
+            "force",
+        ]
+        .map(String::from)
+        .to_vec();
+        expected.extend(goals.clone());
+        assert_eq!(columns, expected);
+        for (k, v) in metadata {
+            assert_eq!(kv.get(k).map(String::as_str), Some(v), "{k}");
+        }
+        let path = crate::paths::shard(dir.path(), d, 0, "trajectories");
+        let (columns, kv) = layout_of(&path);
+        let mut expected = vec!["trajectory_id".to_owned()];
+        expected.extend(names.iter().map(|n| format!("x0_{n}")));
+        expected.extend(goals.clone());
+        expected.extend(
+            [
+                "status",
+                "cost",
+                "final_time",
+                "iterations",
+                "attempts",
+                "solve_ms",
+            ]
+            .map(String::from),
+        );
+        assert_eq!(columns, expected);
+        for (k, v) in metadata {
+            assert_eq!(kv.get(k).map(String::as_str), Some(v), "{k}");
+        }
+        let file = std::fs::File::open(&path).unwrap();
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .unwrap()
+            .build()
+            .unwrap();
+        for batch in reader {
+            let batch = batch.unwrap();
+            for (k, goal) in goals.iter().enumerate() {
+                let values = batch
+                    .column_by_name(goal)
+                    .unwrap()
+                    .as_primitive::<Float64Type>();
+                let drawn: Vec<f64> = tasks.iter().map(|t| t.goal[k]).collect();
+                assert_eq!(values.values().to_vec(), drawn, "{goal}");
+            }
+        }
     }
 }
