@@ -226,7 +226,10 @@ impl Problem for Cartpole {
     /// the straight line is the better start only where the hanging one fails (docs/TUNING.md,
     /// issue 25).
     fn guess_paths(&self, x0: &[f64], goal: &[f64]) -> Vec<Vec<Vec<f64>>> {
-        vec![vec![vec![0.5 * (x0[0] + goal[0]), 0.0, PI, 0.0]], Vec::new()]
+        vec![
+            vec![vec![0.5 * (x0[0] + goal[0]), 0.0, PI, 0.0]],
+            Vec::new(),
+        ]
     }
 
     /// x and θ integrate their rates; both accelerations depend on (θ, θ̇, U) only.

@@ -289,7 +289,12 @@ impl Hessian {
         }
         let diagonal: Vec<usize> = (0..n).map(|i| pattern.position(i, i)).collect();
         let mut filled = vec![false; pattern.nnz()];
-        for &pos in block_map.iter().flatten().map(|(_, pos)| pos).chain(&diagonal) {
+        for &pos in block_map
+            .iter()
+            .flatten()
+            .map(|(_, pos)| pos)
+            .chain(&diagonal)
+        {
             filled[pos] = true;
         }
         let lagrangian = (0..pattern.cols)
@@ -458,7 +463,10 @@ impl Hessian {
     /// The pairs of Jacobian entries in one row, (entry a, entry b, position in P of their
     /// product), as [`Hessian::add_jtj`] adds them.
     pub(super) fn jtj_pairs(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
-        self.jtj.iter().map(|p| p.map(|i| i as usize)).map(|[a, b, pos]| (a, b, pos))
+        self.jtj
+            .iter()
+            .map(|p| p.map(|i| i as usize))
+            .map(|[a, b, pos]| (a, b, pos))
     }
 
     /// dᵀPd.
