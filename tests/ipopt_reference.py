@@ -130,6 +130,25 @@ def dynamics(s, u):
     )
 
 
+def hermite_simpson_defects(s_a, s_m, s_b, f_a, f_m, f_b, h):
+    """Hermite (midpoint) and Simpson defects of one interval from its three points' states
+    and flows; shared by this NLP and its stage form for FATROP (tests/fatrop_reference.py)."""
+    return (s_m - (s_a + s_b) / 2 - h / 8 * (f_a - f_b),
+            s_b - s_a - h / 6 * (f_a + 4 * f_m + f_b))
+
+
+def objectives(big_t, simpson):
+    """J of every stage name from T and `simpson`, which maps an integrand of the control
+    u = [F, omega] to its Simpson quadrature over the horizon."""
+    regularised = big_t + ALPHA * simpson(lambda u: u[1] ** 2)
+    return {
+        "qoc": simpson(lambda u: u[0] ** 2 + u[1] ** 2),
+        "toc1": big_t,
+        "toc1_smoothed": regularised + TOC_SMOOTHING * simpson(lambda u: u[0] ** 2),
+        "toc2": regularised,
+    }
+
+
 class Transcription:
     """Hermite-Simpson NLP for K nodes with x0 and target as parameters p = [x0, target]."""
 
@@ -150,31 +169,19 @@ class Transcription:
         constraints = [states[0] - p[:NX]]
         for k in range(nodes - 1):
             a, m, b = 2 * k, 2 * k + 1, 2 * k + 2
-            constraints.append(
-                states[m] - (states[a] + states[b]) / 2 - h / 8 * (flows[a] - flows[b])
-            )
-            constraints.append(
-                states[b] - states[a] - h / 6 * (flows[a] + 4 * flows[m] + flows[b])
-            )
+            constraints += hermite_simpson_defects(states[a], states[m], states[b],
+                                                   flows[a], flows[m], flows[b], h)
         constraints.append(states[-1] - p[NX:])
         g = ca.vertcat(*constraints)
 
         def simpson(integrand):
+            values = [integrand(u) for u in controls]
             return sum(
-                h / 6 * (integrand[2 * k] + 4 * integrand[2 * k + 1] + integrand[2 * k + 2])
+                h / 6 * (values[2 * k] + 4 * values[2 * k + 1] + values[2 * k + 2])
                 for k in range(nodes - 1)
             )
 
-        omega_sq = [u[1] ** 2 for u in controls]
-        thrust_sq = [u[0] ** 2 for u in controls]
-        control_sq = [u[0] ** 2 + u[1] ** 2 for u in controls]
-        regularised = big_t + ALPHA * simpson(omega_sq)
-        self.costs = {
-            "qoc": simpson(control_sq),
-            "toc1": big_t,
-            "toc1_smoothed": regularised + TOC_SMOOTHING * simpson(thrust_sq),
-            "toc2": regularised,
-        }
+        self.costs = objectives(big_t, simpson)
         self._nlp = {name: {"x": w, "p": p, "f": f, "g": g} for name, f in self.costs.items()}
         self.solvers = {
             name: ca.nlpsol(f"hs_{name}", "ipopt", nlp, IPOPT_OPTIONS) for name, nlp in self._nlp.items()
