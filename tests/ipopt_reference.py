@@ -397,6 +397,20 @@ def cmd_check_example(args):
         and abs(qoc["T"] - EXAMPLE_QOC_T) <= 1e-3
         and abs(toc["T"] - EXAMPLE_TOC_T) <= 1e-3
     )
+    if args.fatrop == "on":
+        peer = fatrop_transcription(tr, args)
+        for name, objective, expected_t in (("QOC", "qoc", EXAMPLE_QOC_T), ("TOC", "toc", EXAMPLE_TOC_T)):
+            for continuation in CONTINUATIONS if objective == "toc" else ["paper"]:
+                r = peer.solve(objective, np.array(EXAMPLE_X0), target, continuation=continuation)
+                reference = qoc if objective == "qoc" else toc
+                print(f"FATROP {name}" + (f" ({continuation})" if objective == "toc" else "")
+                      + f": status {r['status']} (stages {r['stages']}), J = {r['J']:.5f} "
+                      f"(IPOPT {reference['J']:.5f}), T = {r['T']:.5f} s (expected {expected_t}), "
+                      f"{r['iterations']} iterations, {r['solve_ms']:.1f} ms; lifting "
+                      f"{peer.lifting}, jit {args.fatrop_jit}")
+                ok = (ok and r["status"] == "converged"
+                      and abs(r["J"] - reference["J"]) <= 1e-6 * abs(reference["J"])
+                      and abs(r["T"] - expected_t) <= 1e-3)
     if args.nodes == 30:
         print("matches the reference optimum" if ok else "DOES NOT match the reference optimum")
         return 0 if ok else 1
@@ -493,9 +507,10 @@ CONTINUATIONS = ("paper", "smoothed")
 
 
 def ipopt_best(tr, objective, x0, target, guess, continuation="best"):
-    """IPOPT from the guess named, or with --guess best from both, and on TOC with the
-    continuation named or with best both, keeping the fastest run among the converged ones
-    (the peer at its best, case by case)."""
+    """IPOPT (or FATROP: `tr` may be a fatrop_reference.FatropTranscription) from the guess
+    named, or with --guess best from both, and on TOC with the continuation named or with
+    best both, keeping the fastest run among the converged ones (the peer at its best, case
+    by case)."""
     names = list(GUESSES) if guess == "best" else [guess]
     if objective == "qoc":
         continuations = ["paper"]
@@ -508,14 +523,63 @@ def ipopt_best(tr, objective, x0, target, guess, continuation="best"):
     return min(converged or runs, key=lambda r: r["solve_ms"])
 
 
+def fatrop_transcription(tr, args):
+    """FATROP's stage form of `tr` as --fatrop-* name it (tests/fatrop_reference.py)."""
+    import fatrop_reference  # noqa: PLC0415 (imports this module: load it only when needed)
+
+    jit = args.fatrop_jit != "off"
+    options = {} if args.fatrop_mu_init is None else {"mu_init": args.fatrop_mu_init}
+    return fatrop_reference.FatropTranscription(
+        tr, args.fatrop_lifting, bounds=fatrop_reference.BEST_BOUNDS, fatrop=options, jit=jit,
+        jit_flags=args.fatrop_jit.split() if jit else ())
+
+
+def summary_line(name, results, n):
+    """One solver's row of bench's side-by-side table."""
+    ms = [float(r["solve_ms"]) for r in results]
+    it = [r["iterations"] for r in results]
+    conv = sum(r["status"] == "converged" for r in results)
+    return (f"  {name:<8} {conv:>5}/{n:<5} {statistics.median(ms):9.2f} {statistics.mean(ms):9.2f} "
+            f"{percentile(ms, 99):9.2f} {max(ms):9.2f} {statistics.median(it):8.1f} "
+            f"{statistics.mean(it):8.1f}")
+
+
+def j_agreement(name, results, refs, against, tr=None, target=None):
+    """J of `results` against `refs` over the cases both converge on, as the worker's line."""
+    both = [(a, b) for a, b in zip(results, refs)
+            if a["status"] == "converged" and b["status"] == "converged"]
+    if not both:
+        return f"J over both-converged ({name} vs {against}): none"
+    rel = [(a["J"] - b["J"]) / abs(b["J"]) for a, b in both]
+    rel_t = [abs(a["T"] - b["T"]) / abs(b["T"]) for a, b in both]
+    line = (f"J over both-converged ({name} vs {against}, {len(both)}): no worse than {against} "
+            f"(dJ/J <= 1e-6) {sum(d <= 1e-6 for d in rel)}/{len(both)} "
+            f"({100 * sum(d <= 1e-6 for d in rel) / len(both):.1f}%), "
+            f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
+            f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
+            f"dJ/J min {min(rel):.2e} max {max(rel):.2e}")
+    if tr is not None:
+        # The FATROP solution mapped back onto this NLP's decision vector, checked here.
+        defect = max(float(np.max(np.abs(np.array(
+            tr.evaluate(a["w"], np.concatenate([a["x0"], target]))[0])))) for a, _ in both)
+        line += f"; max collocation defect {defect:.1e}"
+    return line
+
+
 def cmd_bench(args):
     worker = find_worker(args.worker)
     tr = Transcription(args.nodes)
     target = np.asarray(args.target, float)
     cases = worker_sample(worker, args.n, args.seed)
-    # Alternate chunks between the two solvers so that load from other processes on
-    # this shared machine falls on both sides alike.
-    rows, refs, compared = [], [], []
+    peer = fatrop_transcription(tr, args) if args.fatrop == "on" else None
+    if peer is not None:
+        # Build (and jit-compile) FATROP's solvers before the timed alternation.
+        for name in (["qoc"] if args.objective == "qoc" else
+                     ["toc1", "toc1_smoothed", "toc2"]):
+            peer.solver(name)
+    # Alternate chunks between the solvers so that load from other processes on
+    # this shared machine falls on all sides alike.
+    rows, refs, compared, fatrops = [], [], [], []
     for start in range(0, args.n, args.chunk):
         chunk = cases[start : start + args.chunk]
         rows += worker_solve(worker, args.objective, chunk, args.nodes, target, args.qp)
@@ -524,6 +588,9 @@ def cmd_bench(args):
                                      target, args.qp)
         refs += [ipopt_best(tr, args.objective, x0, target, args.guess, args.continuation)
                  for x0 in chunk]
+        if peer is not None:
+            fatrops += [dict(ipopt_best(peer, args.objective, x0, target, args.guess,
+                                        args.continuation), x0=x0) for x0 in chunk]
 
     w_ms = [float(r["solve_ms"]) for r in rows]
     r_ms = [r["solve_ms"] for r in refs]
@@ -574,7 +641,38 @@ def cmd_bench(args):
                   f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
                   f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
                   f"dJ/J min {min(rel):.2e} max {max(rel):.2e}; max collocation defect {defect:.1e}")
-    for name, results in (("worker", rows), ("compare", compared), ("ipopt", refs)):
+    if peer is not None:
+        f_ms = [r["solve_ms"] for r in fatrops]
+        f_conv = sum(r["status"] == "converged" for r in fatrops)
+        print(f"FATROP: lifting {peer.lifting}, bounds {'+'.join(peer.bounds) or 'once'}, "
+              f"jit {args.fatrop_jit}, options {peer.options['fatrop']}; built in "
+              f"{peer.build_s:.1f} s (excluded); time = CasADi t_wall_total, as IPOPT's")
+        chosen = {name: sum(r["guess"] == name for r in fatrops) for name in GUESSES}
+        print(f"FATROP's guess: {args.guess} ("
+              + ", ".join(f"{k} {v}" for k, v in chosen.items()) + ")"
+              + ("" if args.objective == "qoc" else
+                 f"; continuation: {args.continuation} (" + ", ".join(
+                     f"{k} {sum(r['continuation'] == k for r in fatrops)}"
+                     for k in CONTINUATIONS) + ")"))
+        print(timing_line("fatrop", f_ms, f_conv, args.n))
+        print(f"time ratio worker/fatrop: median "
+              f"{statistics.median(w_ms) / statistics.median(f_ms):.3f} (target <= 0.5), "
+              f"mean {statistics.mean(w_ms) / statistics.mean(f_ms):.3f}; "
+              f"fatrop/ipopt: median {statistics.median(f_ms) / statistics.median(r_ms):.3f}")
+        f_it = [r["iterations"] for r in fatrops]
+        print(f"iterations (fatrop, all stages): mean {statistics.mean(f_it):.1f}, "
+              f"median {statistics.median(f_it):.1f}")
+        print(j_agreement("fatrop", fatrops, refs, "ipopt", tr, target))
+        print(j_agreement("worker", rows, fatrops, "fatrop"))
+    print(f"side by side (ms; iterations of all stages; n = {args.n}):")
+    print(f"  {'solver':<8} {'converged':>11} {'median':>9} {'mean':>9} {'p99':>9} {'max':>9} "
+          f"{'it med':>8} {'it mean':>8}")
+    for name, results in (("worker", rows), ("compare", compared), ("ipopt", refs),
+                          ("fatrop", fatrops)):
+        if results:
+            print(summary_line(name, results, args.n))
+    for name, results in (("worker", rows), ("compare", compared), ("ipopt", refs),
+                          ("fatrop", fatrops)):
         for i, r in enumerate(results):
             if r["status"] != "converged":
                 print(f"  not converged, {name}: case {i} x0 {np.round(cases[i], 4).tolist()} "
@@ -621,7 +719,8 @@ def main():
                            help="target state x,vx,z,vz,theta (default 0), passed to the worker too")
             p.add_argument("--worker", help="path to the worker binary")
 
-    common(sub.add_parser("check-example", help="solve the paper's example"), False)
+    example = sub.add_parser("check-example", help="solve the paper's example")
+    common(example, False)
     cc = sub.add_parser("crosscheck", help="compare J and T with `worker solve` case by case")
     common(cc, True)
     cc.add_argument("--optimum-tol", type=float, default=1e-4,
@@ -647,6 +746,20 @@ def main():
     bench.add_argument("--qp", choices=["default", "structured", "clarabel"], default="default",
                        help="the worker's QP backend (default: the worker's own per objective)")
     bench.add_argument("--compare", help="a second worker binary, timed in the same alternation")
+    def fatrop_options(p, jit):
+        p.add_argument("--fatrop", choices=["on", "off"], default="on",
+                       help="FATROP as a peer (default on)")
+        p.add_argument("--fatrop-lifting", choices=["separated", "explicit", "condensed"],
+                       default="separated",
+                       help="FATROP's stage form (tests/fatrop_reference.py; default separated)")
+        p.add_argument("--fatrop-jit", default=jit,
+                       help="gcc flags for FATROP's jit-compiled NLP functions, or off for "
+                            f"CasADi's virtual machine (default {jit})")
+        p.add_argument("--fatrop-mu-init", type=float, default=None,
+                       help="FATROP's initial barrier parameter (default FATROP's, 0.1)")
+
+    fatrop_options(bench, "-O1")
+    fatrop_options(example, "off")
     args = parser.parse_args()
     if getattr(args, "n", 1) < 1:
         parser.error(f"--n: must be at least 1, got {args.n}")
