@@ -182,7 +182,8 @@ class FatropTranscription:
         }
         if jit:
             options.update({"jit": True, "compiler": "shell", "jit_cleanup": False,
-                            "jit_options": {"flags": list(jit_flags), "compiler": "gcc"}})
+                            "jit_options": {"flags": list(jit_flags), "compiler": "gcc",
+                                            "cleanup": False}})
         self.options = options
         self._nlp = {name: {"x": z, "p": p, "f": f, "g": g} for name, f in self.costs.items()}
         self._solvers = {}

@@ -30,6 +30,18 @@ counts and J agreement; --compare OLD_WORKER times a second worker binary in the
 alternation (on a loaded machine the ratio moves with the load, so two builds compare only
 inside one run).
 
+bench also times FATROP (issue 26; --fatrop off skips it), the structure-exploiting interior
+point for optimal control in CasADi's wheel, on the same NLP in stage form
+(tests/fatrop_reference.py: the same defects, objectives, bounds, x0/target parameters,
+initial guesses and continuations, at its best case by case as IPOPT); its NLP functions are
+jit-compiled by gcc (--fatrop-jit FLAGS, default -O1; off for the virtual machine), built
+and compiled before the timed alternation (about a minute per objective function on a loaded
+2-core machine, 3 for TOC). Worker, IPOPT and FATROP alternate chunk by chunk; after the
+lines above come FATROP's timing line, the worker/FATROP ratio, FATROP's J against IPOPT's and
+the worker's against FATROP's, and a side-by-side table of median, mean, p99 and max time,
+iterations and convergence. check-example solves the paper's example with FATROP too (both
+TOC continuations; in the virtual machine unless --fatrop-jit is given).
+
 The NLP (paper eq. 2, Tables 2 and 3):
   * state [x, vx, z, vz, theta], control [F, omega],
     xdot = [vx, F/m sin(theta) - beta vx, vz, F/m cos(theta) - g - beta vz, omega].
@@ -59,9 +71,12 @@ IPOPT counts as converged only on Solve_Succeeded (not Solved_To_Acceptable_Leve
 
 Timing: IPOPT's own wall time (CasADi stat t_wall_total, nlpsol construction
 excluded); the worker's figure is the solve_ms it reports per case (ladder
-retries included). bench alternates chunks of cases between the two so that
-load from other processes on a shared machine falls on both alike. Function
-evaluations run in CasADi's SX virtual machine (no JIT code generation).
+retries included); FATROP's is the same CasADi stat, t_wall_total of its nlpsol call
+(FATROP's own time_total excludes the interface's per-call solver set-up).
+bench alternates chunks of cases between the solvers so that load from other processes on
+a shared machine falls on all alike. IPOPT's function evaluations run in CasADi's SX
+virtual machine (no JIT code generation); FATROP's are jit-compiled unless --fatrop-jit off.
+FATROP counts as converged only on its Success flag (not StopAtAcceptablePoint).
 """
 
 import os
@@ -659,6 +674,9 @@ def cmd_bench(args):
               f"{statistics.median(w_ms) / statistics.median(f_ms):.3f} (target <= 0.5), "
               f"mean {statistics.mean(w_ms) / statistics.mean(f_ms):.3f}; "
               f"fatrop/ipopt: median {statistics.median(f_ms) / statistics.median(r_ms):.3f}")
+        own = [r["fatrop_ms"] for r in fatrops]
+        print(f"FATROP's own time_total (without the interface's per-call solver set-up): "
+              f"median {statistics.median(own):.2f} ms, mean {statistics.mean(own):.2f} ms")
         f_it = [r["iterations"] for r in fatrops]
         print(f"iterations (fatrop, all stages): mean {statistics.mean(f_it):.1f}, "
               f"median {statistics.median(f_it):.1f}")
