@@ -18,9 +18,11 @@
 //! in `REGISTRY`. The shared tests below (derivatives against finite differences, boxes inside
 //! the bounds, dimensions, sampling) then cover it without another line.
 //!
-//! The transcription ([`crate::transcription::HermiteSimpson`]) and the solver
-//! ([`crate::ocp::solve_task`]) take any problem; the fleet and the evaluation still use the
-//! quadcopter's [`crate::dynamics`] directly (the next slice of issue 25).
+//! The transcription ([`crate::transcription::HermiteSimpson`]), the solver
+//! ([`crate::ocp::solve_task`]), the fleet's jobs and their validation, the coordinator's datasets
+//! and shards, the trainer and the evaluation take a problem by name; only the paper's own
+//! figures (equilibrium, stability time, Fig. 7's profiles) stay the quadcopter's, as the other
+//! problems sample their goals and have no single rest state.
 
 mod cartpole;
 mod cf2x;
