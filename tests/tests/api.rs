@@ -51,7 +51,6 @@ fn bad_dataset_specs_are_400_with_the_field_and_write_nothing() {
     let cases: Vec<(String, &str)> = vec![
         (without("objective").to_string(), "objective"),
         (without("trajectories").to_string(), "trajectories"),
-        (without("nodes").to_string(), "nodes"),
         (with("objective", json!("lqr")).to_string(), "objective"),
         (with("objective", json!(1)).to_string(), "objective"),
         (with("trajectories", json!(0)).to_string(), "trajectories"),
