@@ -23,7 +23,9 @@
 //!   QP tolerances tighten with the KKT residual: rough early, exact at the end.
 //!
 //! Layout, as Clarabel's solver: `settings`, `hessian` (assembly, inertia correction,
-//! convexification), `qp` (the backends), `merit` (merit function), `solver` (the main loop).
+//! convexification), `qp` (the backends; `qp::structured` one file per concern, its
+//! `factor::StageFactor` shared with the interior point), `merit` (merit function), `solver`
+//! (the main loop, one method per step), `workspace` (what solves keep per thread).
 //! * Termination on scaled KKT residuals ([`SqpSettings`] documents the tolerances).
 
 #[cfg(test)]
@@ -34,6 +36,7 @@ mod merit;
 mod qp;
 mod settings;
 mod solver;
+mod workspace;
 
 #[cfg(test)]
 pub(crate) use derivative_check::assert_derivatives;
@@ -106,7 +109,10 @@ pub enum SqpStatus {
     IterationLimit,
     /// The linearised constraints had no solution within the bounds.
     Infeasible,
-    /// clarabel failed on a QP for a numerical reason.
+    /// A QP, or the interior point's Newton system, failed for a numerical reason. The
+    /// interior point on the NLP also answers a problem it declines (a fixed variable, no
+    /// stage structure) with it: the status is on the wire, and the caller's next rung (the
+    /// SQP) takes either.
     QpFailure,
     /// No step along the search direction decreased the merit function.
     LineSearchFailure,
@@ -130,8 +136,8 @@ pub struct SqpResult {
     pub bound_multipliers: Vec<f64>,
     pub objective: f64,
     pub iterations: usize,
-    /// Interior-point iterations over all QPs (the interior point on the NLP: its
-    /// factorisations).
+    /// Interior-point iterations over all QPs (0 from the interior point on the NLP, which
+    /// solves none).
     pub qp_iterations: usize,
     /// QPs the structured backend failed and clarabel solved instead.
     pub qp_fallbacks: usize,

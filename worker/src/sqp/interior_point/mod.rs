@@ -16,16 +16,22 @@
 //!   ([`InteriorPointSettings::step_radius_initial`]).
 //!
 //! Where the restoration or the factorisation gives up, the status says so and the caller's
-//! next rung (the SQP) takes over. Fixed variables (`l = u`) are declined the same way.
+//! next rung (the SQP) takes over. A problem with fixed variables (`l = u`) or without the
+//! stage structure is declined before the first iteration ([`Declined`]).
+//!
+//! Each iteration of [`solve_inner`] reads as its steps (the methods of `Solver`): the
+//! optimality errors and the termination test, the barrier update, the Newton step, the
+//! step's bounds, the line search (or the restoration), the multipliers' update.
 
 mod filter;
 mod newton;
 mod restoration;
 
 use super::solver::kkt_residuals;
+use super::workspace::StructureKey;
 use super::{Nlp, SqpResult, SqpStatus, norm_1, norm_inf};
 use filter::{Filter, Rejection};
-use newton::NewtonSystem;
+pub(super) use newton::NewtonSystem;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -100,6 +106,18 @@ struct Sides {
 }
 
 impl Sides {
+    fn of(nlp: &dyn Nlp) -> Self {
+        let n = nlp.num_variables();
+        let (mut lo, mut hi) = (vec![0.0; n], vec![0.0; n]);
+        nlp.bounds(&mut lo, &mut hi);
+        Self {
+            lower: (0..n).filter(|&i| lo[i].is_finite()).collect(),
+            upper: (0..n).filter(|&i| hi[i].is_finite()).collect(),
+            lo,
+            hi,
+        }
+    }
+
     fn barrier(&self, z: &[f64], mu: f64) -> f64 {
         let lower: f64 = self.lower.iter().map(|&i| (z[i] - self.lo[i]).ln()).sum();
         let upper: f64 = self.upper.iter().map(|&i| (self.hi[i] - z[i]).ln()).sum();
@@ -285,6 +303,7 @@ struct Accepted {
 }
 
 /// When an inner solve (a restoration) stops early.
+#[derive(Clone, Copy)]
 enum Stop<'a> {
     /// Run to convergence, restoring where the line search fails.
     Never,
@@ -292,26 +311,79 @@ enum Stop<'a> {
     When(&'a dyn Fn(&[f64]) -> bool),
 }
 
+/// Why the interior point declines a problem before its first iteration; the SQP, the
+/// caller's next rung, takes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Declined {
+    /// A variable with `l = u`: the barrier has no interior there.
+    FixedVariable,
+    /// The Hessian's pattern lacks the stage structure the factorisation needs.
+    NoStageStructure,
+}
+
+/// How the iterations ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum End {
+    Converged,
+    IterationLimit,
+    /// No δ_w up to its limit gave the Newton system the right inertia.
+    InertiaUncorrectable,
+    /// The line search found no step and the restoration no point (or was not allowed).
+    LineSearchFailure,
+    /// [`Stop::When`] took the point.
+    Stopped,
+}
+
 enum Outcome {
-    /// The result, and the restorations it took.
-    Finished(SqpResult, usize),
+    Declined(Declined),
+    /// The result, the restorations it took and the factorisations.
+    Finished {
+        result: SqpResult,
+        restorations: usize,
+        factorisations: usize,
+    },
     /// The point at which [`Stop::When`] stopped, and the iterations and factorisations
     /// taken.
     Stopped(Vec<f64>, usize, usize),
 }
 
 /// Solve `nlp` from `z0` (pushed inside the bounds), multipliers from least squares.
+///
+/// The result's `qp_iterations` is 0: the interior point solves no QPs (its factorisations
+/// are in its debug trace). A declined problem comes back unsolved, as a
+/// [`SqpStatus::QpFailure`] at `z0`, for the caller's next rung.
 pub fn solve(nlp: &dyn Nlp, z0: &[f64], settings: &InteriorPointSettings) -> SqpResult {
+    let start = Instant::now();
     match solve_inner(nlp, z0, settings, Stop::Never) {
-        Outcome::Finished(result, restorations) => {
+        Outcome::Finished {
+            result,
+            restorations,
+            factorisations,
+        } => {
             tracing::debug!(
                 status = ?result.status,
                 iterations = result.iterations,
-                factorisations = result.qp_iterations,
+                factorisations,
                 restorations,
                 "interior point"
             );
             result
+        }
+        Outcome::Declined(why) => {
+            tracing::debug!(?why, "interior point declined");
+            let (n, m) = (nlp.num_variables(), nlp.num_constraints());
+            SqpResult {
+                status: SqpStatus::QpFailure,
+                z: z0.to_vec(),
+                lambda: vec![0.0; m],
+                bound_multipliers: vec![0.0; n],
+                objective: f64::NAN,
+                iterations: 0,
+                qp_iterations: 0,
+                qp_fallbacks: 0,
+                residuals: Default::default(),
+                solve_ms: start.elapsed().as_secs_f64() * 1e3,
+            }
         }
         Outcome::Stopped(..) => unreachable!("only a restoration stops early"),
     }
@@ -400,6 +472,27 @@ fn line_search(
     None
 }
 
+/// One solve's state between iterations: the iterate, the Newton system, the barrier
+/// parameter and fraction to the boundary, the filter and the step radius.
+struct Solver<'a> {
+    nlp: &'a dyn Nlp,
+    settings: &'a InteriorPointSettings,
+    sides: Sides,
+    newton: NewtonSystem,
+    iterate: Iterate,
+    step: Step,
+    filter: Filter,
+    mu: f64,
+    tau: f64,
+    radius: f64,
+    iterations: usize,
+    restorations: usize,
+}
+
+/// The steps of every iteration: the optimality errors and the termination test → the
+/// barrier update → the Newton step (factorisation with inertia correction, solve) → the
+/// step's bounds → the filter line search, or the restoration where it fails → the update of
+/// the multipliers.
 fn solve_inner(
     nlp: &dyn Nlp,
     z0: &[f64],
@@ -407,103 +500,149 @@ fn solve_inner(
     stop: Stop<'_>,
 ) -> Outcome {
     let start = Instant::now();
-    let (n, m) = (nlp.num_variables(), nlp.num_constraints());
-    let (mut lo, mut hi) = (vec![0.0; n], vec![0.0; n]);
-    nlp.bounds(&mut lo, &mut hi);
-    let declined = |status| SqpResult {
-        status,
-        z: z0.to_vec(),
-        lambda: vec![0.0; m],
-        bound_multipliers: vec![0.0; n],
-        objective: f64::NAN,
-        iterations: 0,
-        qp_iterations: 0,
-        qp_fallbacks: 0,
-        residuals: Default::default(),
-        solve_ms: start.elapsed().as_secs_f64() * 1e3,
-    };
-    if (0..n).any(|i| lo[i] >= hi[i]) {
-        return Outcome::Finished(declined(SqpStatus::QpFailure), 0);
+    let key = StructureKey::of(nlp);
+    let sides = Sides::of(nlp);
+    if (0..key.n).any(|i| sides.lo[i] >= sides.hi[i]) {
+        return Outcome::Declined(Declined::FixedVariable);
     }
-    let Some(mut newton) = NewtonSystem::take(nlp) else {
-        return Outcome::Finished(declined(SqpStatus::QpFailure), 0);
+    let Some(newton) = NewtonSystem::check_out(&key) else {
+        return Outcome::Declined(Declined::NoStageStructure);
     };
-    let sides = Sides {
-        lower: (0..n).filter(|&i| lo[i].is_finite()).collect(),
-        upper: (0..n).filter(|&i| hi[i].is_finite()).collect(),
-        lo,
-        hi,
-    };
-
-    // The start, pushed inside its bounds as IPOPT's is.
-    let kappa = settings.bound_push;
-    let mut z = z0.to_vec();
-    for (i, z) in z.iter_mut().enumerate() {
-        let (lo, hi) = (sides.lo[i], sides.hi[i]);
-        if lo.is_finite() {
-            *z = z.max(lo + (kappa * lo.abs().max(1.0)).min(kappa * (hi - lo)));
+    let mut solver = Solver::start(nlp, z0, settings, sides, newton);
+    let end = loop {
+        if solver.iterations >= settings.max_iterations {
+            break End::IterationLimit;
         }
-        if hi.is_finite() {
-            *z = z.min(hi - (kappa * hi.abs().max(1.0)).min(kappa * (hi - lo)));
+        let errors = solver.optimality_errors();
+        if solver.converged(&errors) {
+            break End::Converged;
         }
-    }
-    let mut mu = settings.mu_initial;
-    let mut tau = TAU_MIN.max(1.0 - mu);
-    let mut iterate = Iterate {
-        point: evaluate(nlp, &sides, z, mu),
-        y: vec![0.0; m],
-        z_lower: vec![0.0; n],
-        z_upper: vec![0.0; n],
-        grad: vec![0.0; n],
-        jac: vec![0.0; newton.pattern().len()],
-    };
-    iterate.differentiate(nlp);
-    for &i in &sides.lower {
-        iterate.z_lower[i] = 1.0;
-    }
-    for &i in &sides.upper {
-        iterate.z_upper[i] = 1.0;
-    }
-    newton.least_squares_multipliers(
-        &iterate.jac,
-        &iterate.grad,
-        (&iterate.z_lower, &iterate.z_upper),
-        &mut iterate.y,
-    );
-    let mut filter = Filter::new(iterate.point.theta);
-    let mut step = Step::new(n, m);
-    let mut radius = settings.step_radius_initial;
-    let mut status = SqpStatus::IterationLimit;
-    let mut iterations = 0;
-    let mut restorations = 0;
-
-    while iterations < settings.max_iterations {
-        iterate.dual_residual(newton.pattern(), &mut step.dual);
-        let errors = iterate.errors(&sides, &step.dual);
-        let overall = |iterate: &Iterate, mu: f64| {
-            errors
-                .dual
-                .max(errors.primal)
-                .max(iterate.complementarity(&sides, mu) / errors.complementarity_scale)
+        solver.update_barrier(&errors);
+        solver.iterations += 1;
+        let Some(delta_w) = solver.newton_step() else {
+            break End::InertiaUncorrectable;
         };
-        if overall(&iterate, 0.0) <= settings.tol && errors.primal <= settings.tol_feasibility {
-            status = SqpStatus::Converged;
-            break;
+        let (alpha_max, slope) = solver.step_bounds();
+        let Some(accepted) = solver.line_search(alpha_max, slope) else {
+            solver.trace_line_search_failure(slope, alpha_max, delta_w);
+            if matches!(stop, Stop::When(_)) || !solver.restore() {
+                break End::LineSearchFailure;
+            }
+            continue;
+        };
+        solver.accept(accepted, (alpha_max, delta_w), &errors);
+        if let Stop::When(done) = stop
+            && done(&solver.iterate.point.z)
+        {
+            break End::Stopped;
         }
-        // Barrier updates while the current barrier problem is solved.
+        solver.iterate.differentiate(nlp);
+    };
+    solver.finish(key, end, start)
+}
+
+impl<'a> Solver<'a> {
+    /// The start, pushed inside its bounds as IPOPT's is, unit bound multipliers and
+    /// least-squares multipliers of c(z) = 0.
+    fn start(
+        nlp: &'a dyn Nlp,
+        z0: &[f64],
+        settings: &'a InteriorPointSettings,
+        sides: Sides,
+        mut newton: NewtonSystem,
+    ) -> Self {
+        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
+        let kappa = settings.bound_push;
+        let mut z = z0.to_vec();
+        for (i, z) in z.iter_mut().enumerate() {
+            let (lo, hi) = (sides.lo[i], sides.hi[i]);
+            if lo.is_finite() {
+                *z = z.max(lo + (kappa * lo.abs().max(1.0)).min(kappa * (hi - lo)));
+            }
+            if hi.is_finite() {
+                *z = z.min(hi - (kappa * hi.abs().max(1.0)).min(kappa * (hi - lo)));
+            }
+        }
+        let mu = settings.mu_initial;
+        let mut iterate = Iterate {
+            point: evaluate(nlp, &sides, z, mu),
+            y: vec![0.0; m],
+            z_lower: vec![0.0; n],
+            z_upper: vec![0.0; n],
+            grad: vec![0.0; n],
+            jac: vec![0.0; newton.pattern().len()],
+        };
+        iterate.differentiate(nlp);
+        for &i in &sides.lower {
+            iterate.z_lower[i] = 1.0;
+        }
+        for &i in &sides.upper {
+            iterate.z_upper[i] = 1.0;
+        }
+        newton.least_squares_multipliers(
+            &iterate.jac,
+            &iterate.grad,
+            (&iterate.z_lower, &iterate.z_upper),
+            &mut iterate.y,
+        );
+        Self {
+            nlp,
+            settings,
+            filter: Filter::new(iterate.point.theta),
+            step: Step::new(n, m),
+            sides,
+            newton,
+            iterate,
+            mu,
+            tau: TAU_MIN.max(1.0 - mu),
+            radius: settings.step_radius_initial,
+            iterations: 0,
+            restorations: 0,
+        }
+    }
+
+    /// The dual residual (kept in `step.dual` for the Newton step) and IPOPT's scaled errors.
+    fn optimality_errors(&mut self) -> Errors {
+        self.iterate
+            .dual_residual(self.newton.pattern(), &mut self.step.dual);
+        self.iterate.errors(&self.sides, &self.step.dual)
+    }
+
+    /// The scaled optimality error of the barrier problem of `mu` (0: of the NLP).
+    fn overall_error(&self, errors: &Errors, mu: f64) -> f64 {
+        errors
+            .dual
+            .max(errors.primal)
+            .max(self.iterate.complementarity(&self.sides, mu) / errors.complementarity_scale)
+    }
+
+    fn converged(&self, errors: &Errors) -> bool {
+        self.overall_error(errors, 0.0) <= self.settings.tol
+            && errors.primal <= self.settings.tol_feasibility
+    }
+
+    /// Barrier updates while the current barrier problem is solved.
+    fn update_barrier(&mut self, errors: &Errors) {
         loop {
-            let next = (settings.tol / 10.0).max((MU_LINEAR * mu).min(mu.powf(MU_SUPERLINEAR)));
-            if overall(&iterate, mu) > BARRIER_TOL_FACTOR * mu || next >= mu {
+            let mu = self.mu;
+            let next =
+                (self.settings.tol / 10.0).max((MU_LINEAR * mu).min(mu.powf(MU_SUPERLINEAR)));
+            if self.overall_error(errors, mu) > BARRIER_TOL_FACTOR * mu || next >= mu {
                 break;
             }
-            mu = next;
-            tau = TAU_MIN.max(1.0 - mu);
-            filter.clear();
-            iterate.point.phi = iterate.point.f + sides.barrier(&iterate.point.z, mu);
+            self.mu = next;
+            self.tau = TAU_MIN.max(1.0 - next);
+            self.filter.clear();
+            let point = &mut self.iterate.point;
+            point.phi = point.f + self.sides.barrier(&point.z, next);
         }
-        iterations += 1;
+    }
 
-        // The Newton step of the barrier problem.
+    /// The Newton step of the barrier problem, in `step`: Σ, the factorisation with its
+    /// inertia correction, the right-hand side and the refined solve. The δ_w it took, or
+    /// `None` when no δ_w gives the right inertia.
+    fn newton_step(&mut self) -> Option<f64> {
+        let (iterate, step, sides, mu) = (&self.iterate, &mut self.step, &self.sides, self.mu);
         let z = &iterate.point.z;
         step.sigma.fill(0.0);
         for &i in &sides.lower {
@@ -512,106 +651,132 @@ fn solve_inner(
         for &i in &sides.upper {
             step.sigma[i] += iterate.z_upper[i] / (sides.hi[i] - z[i]);
         }
-        let Some(delta_w) = newton.factorise(nlp, z, &iterate.y, &iterate.jac, &step.sigma) else {
-            status = SqpStatus::QpFailure;
-            break;
-        };
+        let delta_w = self
+            .newton
+            .factorise(self.nlp, z, &iterate.y, &iterate.jac, &step.sigma)?;
         step.barrier_grad.copy_from_slice(&iterate.grad);
         sides.add_barrier_gradient(z, mu, &mut step.barrier_grad);
         // −(∇φ_μ + Jᵀy): the dual residual's −(∇f + Jᵀy), less the barrier's gradient.
-        for i in 0..n {
+        for i in 0..z.len() {
             step.rhs_x[i] = -(step.dual[i] + iterate.z_lower[i] - iterate.z_upper[i]);
         }
         sides.add_barrier_gradient(z, -mu, &mut step.rhs_x);
         for (r, c) in step.rhs_y.iter_mut().zip(&iterate.point.c) {
             *r = -c;
         }
-        newton.solve(
+        self.newton.solve(
             &iterate.jac,
             (&step.rhs_x, &step.rhs_y),
             &mut step.dx,
             &mut step.dy,
         );
+        Some(delta_w)
+    }
+
+    /// The largest step along dx (the fraction to the boundary, and the step radius while it
+    /// is below 1, which doubles after every step it did not cut), and the barrier
+    /// objective's slope ∇φ_μᵀdx.
+    fn step_bounds(&mut self) -> (f64, f64) {
+        let step = &self.step;
         let slope: f64 = step
             .barrier_grad
             .iter()
             .zip(&step.dx)
             .map(|(g, d)| g * d)
             .sum();
-        let mut alpha_max = sides.step_to_boundary(z, &step.dx, tau);
-        if radius < 1.0 {
-            let cap = sides.step_to_radius(&step.dx, radius);
+        let mut alpha_max = self
+            .sides
+            .step_to_boundary(&self.iterate.point.z, &step.dx, self.tau);
+        if self.radius < 1.0 {
+            let cap = self.sides.step_to_radius(&step.dx, self.radius);
             if cap < alpha_max {
                 alpha_max = cap;
             } else {
-                radius *= 2.0;
+                self.radius *= 2.0;
             }
         }
+        (alpha_max, slope)
+    }
 
-        let accepted = line_search(
-            nlp,
-            &sides,
-            &mut newton,
-            &iterate,
-            &mut step,
-            &filter,
-            (mu, tau),
+    fn line_search(&mut self, alpha_max: f64, slope: f64) -> Option<Accepted> {
+        line_search(
+            self.nlp,
+            &self.sides,
+            &mut self.newton,
+            &self.iterate,
+            &mut self.step,
+            &self.filter,
+            (self.mu, self.tau),
             alpha_max,
             slope,
+        )
+    }
+
+    fn trace_line_search_failure(&self, slope: f64, alpha_max: f64, delta_w: f64) {
+        tracing::trace!(
+            iterations = self.iterations,
+            mu = self.mu,
+            theta = self.iterate.point.theta,
+            slope,
+            alpha_max,
+            delta_w,
+            "interior point line search failed"
         );
-        let (theta, phi) = (iterate.point.theta, iterate.point.phi);
-        let Some(accepted) = accepted else {
-            tracing::trace!(
-                iterations,
-                mu,
-                theta,
-                slope,
-                alpha_max,
-                delta_w,
-                "interior point line search failed"
-            );
-            if let Stop::When(_) = stop {
-                status = SqpStatus::LineSearchFailure;
-                break;
-            }
-            filter.bar(theta, phi);
-            let acceptable = |z: &[f64]| {
-                let restored = evaluate(nlp, &sides, z.to_vec(), mu);
-                restored.theta <= restoration::REQUIRED_REDUCTION * theta
-                    && filter.admits(restored.theta, restored.phi)
-            };
-            let Some((z, spent, factorised)) = restoration::restore(
-                nlp,
-                &iterate.point.z,
-                &iterate.point.c,
-                mu,
-                settings,
-                &acceptable,
-            ) else {
-                status = SqpStatus::LineSearchFailure;
-                break;
-            };
-            restorations += 1;
-            iterations += spent;
-            newton.factorisations += factorised;
-            iterate.point = evaluate(nlp, &sides, z, mu);
-            iterate.differentiate(nlp);
-            iterate.centre(&sides, mu);
-            newton.least_squares_multipliers(
-                &iterate.jac,
-                &iterate.grad,
-                (&iterate.z_lower, &iterate.z_upper),
-                &mut iterate.y,
-            );
-            continue;
+    }
+
+    /// IPOPT's feasibility restoration from the current point, which the filter then bars;
+    /// false when it finds no acceptable point. The restored point starts afresh: centred
+    /// bound multipliers, least-squares multipliers of c(z) = 0.
+    fn restore(&mut self) -> bool {
+        let (nlp, mu) = (self.nlp, self.mu);
+        let (theta, phi) = (self.iterate.point.theta, self.iterate.point.phi);
+        self.filter.bar(theta, phi);
+        let (sides, filter) = (&self.sides, &self.filter);
+        let acceptable = |z: &[f64]| {
+            let restored = evaluate(nlp, sides, z.to_vec(), mu);
+            restored.theta <= restoration::REQUIRED_REDUCTION * theta
+                && filter.admits(restored.theta, restored.phi)
         };
-        step.bound_multiplier_step(&iterate, &sides, mu);
+        let Some((z, spent, factorised)) = restoration::restore(
+            nlp,
+            &self.iterate.point.z,
+            &self.iterate.point.c,
+            mu,
+            self.settings,
+            &acceptable,
+        ) else {
+            return false;
+        };
+        self.restorations += 1;
+        self.iterations += spent;
+        self.newton.factorisations += factorised;
+        let iterate = &mut self.iterate;
+        iterate.point = evaluate(nlp, &self.sides, z, mu);
+        iterate.differentiate(nlp);
+        iterate.centre(&self.sides, mu);
+        self.newton.least_squares_multipliers(
+            &iterate.jac,
+            &iterate.grad,
+            (&iterate.z_lower, &iterate.z_upper),
+            &mut iterate.y,
+        );
+        true
+    }
+
+    /// Take the accepted point: the filter's update, y along its step, and the bound
+    /// multipliers along theirs (fraction to the boundary), reset into [μ/(κ s), κ μ/s].
+    fn accept(&mut self, accepted: Accepted, (alpha_max, delta_w): (f64, f64), errors: &Errors) {
+        let (sides, mu, tau) = (&self.sides, self.mu, self.tau);
+        let (iterate, step) = (&mut self.iterate, &mut self.step);
+        step.bound_multiplier_step(iterate, sides, mu);
         let alpha_z = multiplier_step(&iterate.z_lower, &step.dz_lower, &sides.lower, tau).min(
             multiplier_step(&iterate.z_upper, &step.dz_upper, &sides.upper, tau),
         );
-        filter.after_step((theta, phi), accepted.armijo, accepted.last_rejection);
+        let (theta, phi) = (iterate.point.theta, iterate.point.phi);
+        self.filter
+            .after_step((theta, phi), accepted.armijo, accepted.last_rejection);
         tracing::trace!(
-            iterations,
+            iterations = self.iterations,
             mu,
             theta,
             phi,
@@ -637,46 +802,55 @@ fn solve_inner(
             iterate.z_upper[i] = (iterate.z_upper[i] + alpha_z * step.dz_upper[i])
                 .clamp(mu / (MULTIPLIER_RESET * s), MULTIPLIER_RESET * mu / s);
         }
-        if let Stop::When(done) = stop
-            && done(&iterate.point.z)
-        {
-            let factorisations = newton.factorisations;
-            newton.give_back();
-            return Outcome::Stopped(iterate.point.z, iterations, factorisations);
-        }
-        iterate.differentiate(nlp);
     }
-    let nu: Vec<f64> = (0..n)
-        .map(|i| iterate.z_upper[i] - iterate.z_lower[i])
-        .collect();
-    let residuals = kkt_residuals(
-        &iterate.grad,
-        newton.pattern(),
-        &iterate.jac,
-        &iterate.point.c,
-        &iterate.y,
-        &nu,
-        &iterate.point.z,
-        &sides.lo,
-        &sides.hi,
-    );
-    let factorisations = newton.factorisations;
-    newton.give_back();
-    Outcome::Finished(
-        SqpResult {
-            status,
-            objective: iterate.point.f,
-            z: iterate.point.z,
-            lambda: iterate.y,
-            bound_multipliers: nu,
-            iterations,
-            qp_iterations: factorisations,
-            qp_fallbacks: 0,
-            residuals,
-            solve_ms: start.elapsed().as_secs_f64() * 1e3,
-        },
-        restorations,
-    )
+
+    /// The result (or the stopped point), the Newton system back to the thread's workspace.
+    fn finish(self, key: StructureKey, end: End, start: Instant) -> Outcome {
+        let factorisations = self.newton.factorisations;
+        let iterate = self.iterate;
+        if end == End::Stopped {
+            self.newton.check_in(key);
+            return Outcome::Stopped(iterate.point.z, self.iterations, factorisations);
+        }
+        let n = iterate.point.z.len();
+        let nu: Vec<f64> = (0..n)
+            .map(|i| iterate.z_upper[i] - iterate.z_lower[i])
+            .collect();
+        let residuals = kkt_residuals(
+            &iterate.grad,
+            self.newton.pattern(),
+            &iterate.jac,
+            &iterate.point.c,
+            &iterate.y,
+            &nu,
+            &iterate.point.z,
+            &self.sides.lo,
+            &self.sides.hi,
+        );
+        self.newton.check_in(key);
+        let status = match end {
+            End::Converged => SqpStatus::Converged,
+            End::IterationLimit => SqpStatus::IterationLimit,
+            End::InertiaUncorrectable => SqpStatus::QpFailure,
+            End::LineSearchFailure | End::Stopped => SqpStatus::LineSearchFailure,
+        };
+        Outcome::Finished {
+            result: SqpResult {
+                status,
+                objective: iterate.point.f,
+                z: iterate.point.z,
+                lambda: iterate.y,
+                bound_multipliers: nu,
+                iterations: self.iterations,
+                qp_iterations: 0,
+                qp_fallbacks: 0,
+                residuals,
+                solve_ms: start.elapsed().as_secs_f64() * 1e3,
+            },
+            restorations: self.restorations,
+            factorisations,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -707,10 +881,13 @@ mod tests {
             step_radius_initial: 1.0,
             ..InteriorPointSettings::default()
         };
-        let Outcome::Finished(ip, restorations) =
-            solve_inner(&nlp, &guess, &ipopt_like, Stop::Never)
+        let Outcome::Finished {
+            result: ip,
+            restorations,
+            ..
+        } = solve_inner(&nlp, &guess, &ipopt_like, Stop::Never)
         else {
-            panic!("only a restoration stops early");
+            panic!("the quadcopter's problem is neither declined nor stopped");
         };
         assert_eq!(ip.status, SqpStatus::Converged, "{:?}", ip.residuals);
         assert!(restorations >= 1, "no restoration: a weak test");

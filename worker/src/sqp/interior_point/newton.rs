@@ -3,10 +3,9 @@
 //! multipliers.
 
 use crate::sqp::hessian::Hessian;
-use crate::sqp::qp::QpMode;
-use crate::sqp::qp::structured::StructuredQp;
-use crate::sqp::{HessianLayout, Nlp, norm_inf};
-use std::cell::RefCell;
+use crate::sqp::qp::structured::kkt::ReducedKkt;
+use crate::sqp::workspace::{self, StructureKey};
+use crate::sqp::{Nlp, norm_inf};
 
 /// Inertia correction (IPOPT's δ_w): the first δ_w, its growth while the factorisation fails
 /// (the first time it is needed, later), its decay from the last iteration's, and limits.
@@ -24,9 +23,8 @@ const REFINEMENT_TOL: f64 = 1e-12;
 
 /// `[W + Σ + δ_w I, Jᵀ; J, 0]` of the current iterate, factorised as its regularisation
 /// `[W + Σ + δ_w I, Jᵀ; J, −δ_c I]`.
-pub(super) struct NewtonSystem {
-    layout: HessianLayout,
-    kkt: StructuredQp,
+pub(in crate::sqp) struct NewtonSystem {
+    kkt: ReducedKkt,
     hessian: Hessian,
     blocks: Vec<Vec<f64>>,
     pattern: Vec<(usize, usize)>,
@@ -42,59 +40,40 @@ pub(super) struct NewtonSystem {
     pub(super) factorisations: usize,
 }
 
-thread_local! {
-    /// The last solve's system: the next solve on the thread takes it over when the
-    /// structure is the same (every transcription of one K has the same), as building the
-    /// Hessian's pattern and the stage layout was a tenth of a TOC solve.
-    static LAST: RefCell<Option<NewtonSystem>> = const { RefCell::new(None) };
-}
-
 impl NewtonSystem {
-    /// The system of `nlp`'s structure, the last solve's on this thread if it has the same;
-    /// `None` when the problem lacks the stage structure.
-    pub(super) fn take(nlp: &dyn Nlp) -> Option<Self> {
-        let (n, m) = (nlp.num_variables(), nlp.num_constraints());
-        let (pattern, layout) = (nlp.jacobian_pattern(), nlp.hessian_layout());
-        let last = LAST.with(|cell| cell.borrow_mut().take());
-        match last {
-            Some(mut system)
-                if system.sigma.len() == n
-                    && system.residual_y.len() == m
-                    && system.pattern == pattern
-                    && system.layout == layout =>
-            {
+    /// The system of the structure `key`, the one the thread's workspace keeps if it has that
+    /// structure; `None` when the problem lacks the stage structure.
+    pub(super) fn check_out(key: &StructureKey) -> Option<Self> {
+        match workspace::check_out_newton(key) {
+            Some(mut system) => {
                 system.delta_w_last = 0.0;
                 system.factorisations = 0;
                 Some(system)
             }
-            _ => Self::new(n, m, pattern, layout),
+            None => Self::new(key),
         }
     }
 
-    /// Leave the system for the thread's next solve.
-    pub(super) fn give_back(self) {
-        LAST.with(|cell| *cell.borrow_mut() = Some(self));
+    /// Leave the system to the thread's next solve of the structure `key`.
+    pub(super) fn check_in(self, key: StructureKey) {
+        workspace::check_in_newton(key, self);
     }
 
-    fn new(
-        n: usize,
-        m: usize,
-        pattern: Vec<(usize, usize)>,
-        layout: HessianLayout,
-    ) -> Option<Self> {
-        let hessian = Hessian::new(n, &layout, &pattern);
-        let kkt = StructuredQp::new(n, m, &hessian, QpMode::Plain)?;
-        let blocks = layout
+    fn new(key: &StructureKey) -> Option<Self> {
+        let (n, m) = (key.n, key.m);
+        let hessian = Hessian::new(n, &key.layout, &key.jac_pattern);
+        let kkt = ReducedKkt::new(n, &hessian, &key.jac_pattern)?;
+        let blocks = key
+            .layout
             .blocks
             .iter()
             .map(|b| vec![0.0; b.len() * b.len()])
             .collect();
         Some(Self {
-            layout,
             kkt,
             hessian,
             blocks,
-            pattern,
+            pattern: key.jac_pattern.clone(),
             sigma: vec![0.0; n],
             residual_x: vec![0.0; n],
             residual_y: vec![0.0; m],
@@ -126,10 +105,7 @@ impl NewtonSystem {
         loop {
             self.hessian.assemble(&self.blocks, jac, 0.0, delta_w);
             self.factorisations += 1;
-            if self
-                .kkt
-                .factorise_newton(&self.hessian, jac, &self.sigma, &self.pattern)
-            {
+            if self.kkt.factorise(&self.hessian, jac, &self.sigma) {
                 break;
             }
             delta_w = if delta_w > 0.0 {
@@ -164,7 +140,7 @@ impl NewtonSystem {
         dx: &mut [f64],
         dy: &mut [f64],
     ) {
-        self.kkt.solve_newton(jac, rhs_x, rhs_y, dx, dy);
+        self.kkt.solve(jac, (rhs_x, rhs_y), dx, dy);
         let scale = norm_inf(rhs_x).max(norm_inf(rhs_y)).max(1.0);
         for _ in 0..REFINEMENT_PASSES {
             let (rx, ry) = (&mut self.residual_x, &mut self.residual_y);
@@ -182,14 +158,10 @@ impl NewtonSystem {
             if norm_inf(rx).max(norm_inf(ry)) <= REFINEMENT_TOL * scale {
                 break;
             }
-            self.kkt
-                .solve_newton(jac, rx, ry, &mut self.correction_x, &mut self.correction_y);
-            dx.iter_mut()
-                .zip(&self.correction_x)
-                .for_each(|(d, c)| *d += c);
-            dy.iter_mut()
-                .zip(&self.correction_y)
-                .for_each(|(d, c)| *d += c);
+            let (cx, cy) = (&mut self.correction_x, &mut self.correction_y);
+            self.kkt.solve(jac, (&rx[..], &ry[..]), cx, cy);
+            dx.iter_mut().zip(cx.iter()).for_each(|(d, c)| *d += c);
+            dy.iter_mut().zip(cy.iter()).for_each(|(d, c)| *d += c);
         }
     }
 
@@ -208,17 +180,13 @@ impl NewtonSystem {
         y.fill(0.0);
         let ones = vec![1.0; n];
         self.factorisations += 1;
-        if !self
-            .kkt
-            .factorise_newton(&self.hessian, jac, &ones, &self.pattern)
-        {
+        if !self.kkt.factorise(&self.hessian, jac, &ones) {
             return;
         }
         let rhs: Vec<f64> = (0..n).map(|i| z_lower[i] - z_upper[i] - grad[i]).collect();
         let (mut w, mut estimate) = (vec![0.0; n], vec![0.0; y.len()]);
         let zeros = vec![0.0; y.len()];
-        self.kkt
-            .solve_newton(jac, &rhs, &zeros, &mut w, &mut estimate);
+        self.kkt.solve(jac, (&rhs, &zeros), &mut w, &mut estimate);
         if norm_inf(&estimate) <= MULTIPLIER_INIT_MAX && estimate.iter().all(|v| v.is_finite()) {
             y.copy_from_slice(&estimate);
         }

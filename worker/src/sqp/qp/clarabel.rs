@@ -1,7 +1,6 @@
 //! The general QP backend: clarabel.
 
-use super::{QpMode, QpSolver, QpStep, Subproblem, penalty_multipliers};
-use crate::sqp::SqpStatus;
+use super::{QpError, QpMode, QpSolver, QpStep, Subproblem, penalty_multipliers};
 use crate::sqp::hessian::{CscPattern, csc_from_entries};
 use crate::sqp::settings::SqpSettings;
 use clarabel::solver::{
@@ -48,17 +47,36 @@ struct QpKey {
     lower_rows: Vec<usize>,
 }
 
-thread_local! {
-    /// clarabel solvers left by finished NLP solves on this thread, by QP structure: the
-    /// next NLP of the same structure (every trajectory of a bench or a dataset) takes one
-    /// over through its data-update API instead of building a new one (a symbolic
-    /// factorisation, ≈ 4.5 M instructions, 5% of a QOC solve).
-    static SOLVER_CACHE: std::cell::RefCell<Vec<(QpKey, DefaultSolver<f64>)>> =
-        const { std::cell::RefCell::new(Vec::new()) };
+/// clarabel solvers left by finished NLP solves, by QP structure: the next NLP of the same
+/// structure (every trajectory of a bench or a dataset) takes one over through its
+/// data-update API instead of building a new one (a symbolic factorisation, ≈ 4.5 M
+/// instructions, 5% of a QOC solve). Part of the thread's [`crate::sqp::workspace`].
+#[derive(Default)]
+pub(in crate::sqp) struct ClarabelSolvers {
+    solvers: Vec<(QpKey, DefaultSolver<f64>)>,
 }
 
 /// Solvers kept per thread (plain, penalty, elastic QPs of one or two problem sizes).
 const SOLVER_CACHE_SIZE: usize = 6;
+
+impl ClarabelSolvers {
+    /// A solver of `qp`'s structure, if one is left.
+    fn take(&mut self, qp: &ClarabelQp) -> Option<DefaultSolver<f64>> {
+        let found = self
+            .solvers
+            .iter()
+            .position(|(key, _)| qp.key_matches(key))?;
+        Some(self.solvers.swap_remove(found).1)
+    }
+
+    /// Keep `solver`, dropping the oldest kept one where the cache is full.
+    fn keep(&mut self, key: QpKey, solver: DefaultSolver<f64>) {
+        if self.solvers.len() >= SOLVER_CACHE_SIZE {
+            self.solvers.remove(0);
+        }
+        self.solvers.push((key, solver));
+    }
+}
 
 impl ClarabelQp {
     fn key_matches(&self, key: &QpKey) -> bool {
@@ -71,49 +89,32 @@ impl ClarabelQp {
             && key.lower_rows == self.lower_rows
     }
 
-    /// A cached solver of this structure, if one is left.
-    fn take_cached_solver(&mut self) {
-        self.solver = SOLVER_CACHE.with(|cache| {
-            let mut cache = cache.borrow_mut();
-            let found = cache.iter().position(|(key, _)| self.key_matches(key))?;
-            Some(cache.swap_remove(found).1)
-        });
-    }
-}
-
-impl Drop for ClarabelQp {
-    fn drop(&mut self) {
-        let Some(solver) = self.solver.take() else {
+    /// Leave the solver, if one was built, to `solvers` for the next QP of this structure.
+    pub(in crate::sqp) fn retire(self, solvers: &mut ClarabelSolvers) {
+        let Some(solver) = self.solver else {
             return;
         };
         let key = QpKey {
             mode: self.mode,
-            p: (
-                std::mem::take(&mut self.p_pattern.colptr),
-                std::mem::take(&mut self.p_pattern.rowval),
-            ),
-            a: (
-                std::mem::take(&mut self.a_pattern.colptr),
-                std::mem::take(&mut self.a_pattern.rowval),
-            ),
-            upper_rows: std::mem::take(&mut self.upper_rows),
-            lower_rows: std::mem::take(&mut self.lower_rows),
+            p: (self.p_pattern.colptr, self.p_pattern.rowval),
+            a: (self.a_pattern.colptr, self.a_pattern.rowval),
+            upper_rows: self.upper_rows,
+            lower_rows: self.lower_rows,
         };
-        // try_with: a thread being torn down has no cache left to fill.
-        let _ = SOLVER_CACHE.try_with(|cache| {
-            let mut cache = cache.borrow_mut();
-            if cache.len() >= SOLVER_CACHE_SIZE {
-                cache.remove(0);
-            }
-            cache.push((key, solver));
-        });
+        solvers.keep(key, solver);
     }
 }
 
 impl ClarabelQp {
     /// The workspace of `qp`'s structure: its Hessian's and Jacobian's patterns, and which
     /// sides of its step box are finite.
-    pub(in crate::sqp) fn new(n: usize, m: usize, qp: &Subproblem<'_>, mode: QpMode) -> Self {
+    pub(in crate::sqp) fn new(
+        n: usize,
+        m: usize,
+        qp: &Subproblem<'_>,
+        mode: QpMode,
+        solvers: &mut ClarabelSolvers,
+    ) -> Self {
         let (hessian, jac_pattern) = (qp.hessian, qp.jac_pattern);
         let (lower, upper) = (qp.lower, qp.upper);
         let elastic = mode == QpMode::Elastic;
@@ -191,13 +192,13 @@ impl ClarabelQp {
             upper_rows,
             lower_rows,
         };
-        workspace.take_cached_solver();
+        workspace.solver = solvers.take(&workspace);
         workspace
     }
 }
 
 impl QpSolver for ClarabelQp {
-    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, SqpStatus> {
+    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, QpError> {
         let (n, m) = (self.n, self.m);
         let tol = qp.tol;
         let penalty = self.mode == QpMode::Penalty;
@@ -237,7 +238,7 @@ impl QpSolver for ClarabelQp {
                     .and_then(|_| solver.update_q(&self.q))
                     .and_then(|_| solver.update_b(&self.b));
                 if updated.is_err() || solver.update_settings(qp_settings(settings, tol)).is_err() {
-                    return Err(SqpStatus::QpFailure);
+                    return Err(QpError::Failed);
                 }
                 solver
             }
@@ -252,7 +253,7 @@ impl QpSolver for ClarabelQp {
                 );
                 match built {
                     Ok(solver) => self.solver.insert(solver),
-                    Err(_) => return Err(SqpStatus::QpFailure),
+                    Err(_) => return Err(QpError::Failed),
                 }
             }
         };
@@ -266,9 +267,9 @@ impl QpSolver for ClarabelQp {
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
-                return Err(SqpStatus::Infeasible);
+                return Err(QpError::Infeasible);
             }
-            _ => return Err(SqpStatus::QpFailure),
+            _ => return Err(QpError::Failed),
         }
         let sol = &solver.solution;
         let mut nu = vec![0.0; n];

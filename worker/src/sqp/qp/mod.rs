@@ -14,7 +14,6 @@
 pub(super) mod clarabel;
 pub(super) mod structured;
 
-use super::SqpStatus;
 use super::hessian::Hessian;
 use super::settings::{QpBackend, SqpSettings};
 
@@ -57,9 +56,23 @@ pub(super) struct QpStep {
     pub iterations: usize,
 }
 
+/// Why a QP backend gave no step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum QpError {
+    /// The linearised constraints have no solution in the step box: clarabel's certificate,
+    /// or a stall taken for one while the trust region is active.
+    Infeasible,
+    /// The structured interior point's primal residual stopped falling: most likely an
+    /// infeasible linearisation, but no proof.
+    Stalled,
+    /// No solution for a numerical reason: the iteration limit, a factorisation that failed,
+    /// diverging iterates, an empty step box, or clarabel's own failure.
+    Failed,
+}
+
 /// A solver of the subproblems of one problem in one [`QpMode`].
 pub(super) trait QpSolver {
-    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, SqpStatus>;
+    fn solve(&mut self, qp: &Subproblem<'_>, settings: &SqpSettings) -> Result<QpStep, QpError>;
 }
 
 /// The penalty QP's multipliers of the linearised constraints, w(Jd + c).
@@ -71,25 +84,50 @@ fn penalty_multipliers(qp: &Subproblem<'_>, d: &[f64]) -> Vec<f64> {
     r.iter().map(|r| qp.weight * r).collect()
 }
 
+/// The structured backend of one mode, as far as it is known.
+pub(super) enum Structured {
+    /// Not built yet: built at the first QP (or definiteness test) of its mode.
+    Untried,
+    /// The problem lacks the stage structure: clarabel solves every QP of the mode.
+    Declined,
+    Ready(Box<structured::StructuredQp>),
+}
+
+impl Structured {
+    /// The solver, built now if untried; `None` where the structure declines it.
+    fn get(
+        &mut self,
+        n: usize,
+        m: usize,
+        hessian: &Hessian,
+        mode: QpMode,
+    ) -> Option<&mut structured::StructuredQp> {
+        if let Structured::Untried = self {
+            *self = match structured::StructuredQp::new(n, m, hessian, mode) {
+                Some(solver) => Structured::Ready(Box::new(solver)),
+                None => Structured::Declined,
+            };
+        }
+        match self {
+            Structured::Ready(solver) => Some(solver),
+            _ => None,
+        }
+    }
+}
+
 /// The backends of one QP mode, each built when first needed.
 pub(super) struct Backends {
     mode: QpMode,
     n: usize,
     m: usize,
-    /// `None` inside: tried and declined by the structure.
-    structured: Option<Option<structured::StructuredQp>>,
+    structured: Structured,
     clarabel: Option<clarabel::ClarabelQp>,
 }
 
 impl Backends {
     /// `structured`: the structured solver of an earlier problem of the same structure, as
-    /// [`Backends::into_structured`] gave it back.
-    pub(super) fn new(
-        mode: QpMode,
-        n: usize,
-        m: usize,
-        structured: Option<Option<structured::StructuredQp>>,
-    ) -> Self {
+    /// [`Backends::retire`] gave it back.
+    pub(super) fn new(mode: QpMode, n: usize, m: usize, structured: Structured) -> Self {
         Self {
             mode,
             n,
@@ -99,7 +137,12 @@ impl Backends {
         }
     }
 
-    pub(super) fn into_structured(self) -> Option<Option<structured::StructuredQp>> {
+    /// The structured solver, for the next problem of this structure, and clarabel's solver
+    /// back to `solvers`.
+    pub(super) fn retire(self, solvers: &mut clarabel::ClarabelSolvers) -> Structured {
+        if let Some(clarabel) = self.clarabel {
+            clarabel.retire(solvers);
+        }
         self.structured
     }
 
@@ -115,42 +158,40 @@ impl Backends {
         }
         let (n, m, mode) = (self.n, self.m, self.mode);
         self.structured
-            .get_or_insert_with(|| structured::StructuredQp::new(n, m, hessian, mode))
-            .as_mut()
+            .get(n, m, hessian, mode)
             .map(|solver| solver.is_positive_definite(hessian))
     }
 
     /// Solve with the backend `settings` chooses; `fallbacks` counts the QPs handed from the
-    /// structured backend to clarabel.
+    /// structured backend to clarabel, whose solvers come from `solvers`. Only
+    /// [`QpError::Infeasible`] and [`QpError::Failed`] come back.
     pub(super) fn solve(
         &mut self,
         qp: &Subproblem<'_>,
         settings: &SqpSettings,
         fallbacks: &mut usize,
-    ) -> Result<QpStep, SqpStatus> {
+        solvers: &mut clarabel::ClarabelSolvers,
+    ) -> Result<QpStep, QpError> {
+        let (n, m, mode) = (self.n, self.m, self.mode);
         let mut spent = None;
-        if settings.qp_backend == QpBackend::Structured && self.mode != QpMode::Elastic {
-            let (n, m, mode) = (self.n, self.m, self.mode);
-            let structured = self
-                .structured
-                .get_or_insert_with(|| structured::StructuredQp::new(n, m, qp.hessian, mode));
-            if let Some(solver) = structured {
-                match solver.solve(qp, settings) {
-                    Err(SqpStatus::Infeasible) if qp.trust_region_active => {
-                        return Err(SqpStatus::Infeasible);
-                    }
-                    Err(_) => {
-                        *fallbacks += 1;
-                        spent = Some(solver.iterations);
-                    }
-                    solved => return solved,
+        if settings.qp_backend == QpBackend::Structured
+            && mode != QpMode::Elastic
+            && let Some(solver) = self.structured.get(n, m, qp.hessian, mode)
+        {
+            match solver.solve(qp, settings) {
+                Err(QpError::Stalled) if qp.trust_region_active => {
+                    return Err(QpError::Infeasible);
                 }
+                Err(_) => {
+                    *fallbacks += 1;
+                    spent = Some(solver.iterations);
+                }
+                solved => return solved,
             }
         }
-        let (n, m, mode) = (self.n, self.m, self.mode);
         let clarabel = self
             .clarabel
-            .get_or_insert_with(|| clarabel::ClarabelQp::new(n, m, qp, mode));
+            .get_or_insert_with(|| clarabel::ClarabelQp::new(n, m, qp, mode, solvers));
         clarabel.solve(qp, settings).map(|mut step| {
             step.iterations += spent.unwrap_or(0);
             step
@@ -282,7 +323,7 @@ mod tests {
                 let mut structured = structured::StructuredQp::new(n, m, &r.hessian, mode)
                     .expect("the transcription has the stage structure");
                 let a = structured.solve(&qp, &settings).expect("structured solve");
-                let b = clarabel::ClarabelQp::new(n, m, &qp, mode)
+                let b = clarabel::ClarabelQp::new(n, m, &qp, mode, &mut Default::default())
                     .solve(&qp, &settings)
                     .expect("clarabel solve");
                 let close = |x: &[f64], y: &[f64], what: &str| {
@@ -315,9 +356,10 @@ mod tests {
                             lower: &lower,
                             ..qp
                         };
-                        let cold = clarabel::ClarabelQp::new(n, m, &moved, mode)
-                            .solve(&moved, &settings)
-                            .expect("clarabel solve");
+                        let cold =
+                            clarabel::ClarabelQp::new(n, m, &moved, mode, &mut Default::default())
+                                .solve(&moved, &settings)
+                                .expect("clarabel solve");
                         let hot = structured.solve(&moved, &settings).expect("moved solve");
                         close(&hot.d, &cold.d, "moved d");
                         close(&hot.nu, &cold.nu, "moved nu");

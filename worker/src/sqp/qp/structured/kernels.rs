@@ -1,0 +1,219 @@
+//! The dense kernels of the stage factorisation: Cholesky factors of the stage blocks, their
+//! triangular solves, and the block products of the recursion, each compiled for the
+//! transcription's stage sizes.
+
+/// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused),
+/// with the reciprocals of its diagonal on the diagonal: every use of a pivot divides by it,
+/// and the divisions were a third of the factorisation's time.
+#[inline(always)]
+fn cholesky_sized(a: &mut [f64], n: usize) -> bool {
+    for i in 0..n {
+        let (above, rest) = a.split_at_mut(i * n);
+        let row = &mut rest[..n];
+        // Two entries of the row at a time: their dot products share the row's loads.
+        let mut j = 0;
+        while j + 2 <= i {
+            let l0 = &above[j * n..j * n + j + 1];
+            let l1 = &above[(j + 1) * n..(j + 1) * n + j + 2];
+            let (s0, s1) = dot2(&row[..j], &l0[..j], &l1[..j]);
+            let v0 = (row[j] - s0) * l0[j];
+            row[j] = v0;
+            row[j + 1] = (row[j + 1] - s1 - v0 * l1[j]) * l1[j + 1];
+            j += 2;
+        }
+        if j < i {
+            let other = &above[j * n..j * n + j + 1];
+            let sum = row[j] - dot(&row[..j], &other[..j]);
+            row[j] = sum * other[j];
+        }
+        let sum = row[i] - dot(&row[..i], &row[..i]);
+        if !(sum > 0.0 && sum.is_finite()) {
+            return false;
+        }
+        row[i] = sum.sqrt().recip();
+    }
+    true
+}
+
+/// `v ← L⁻¹ v` for the lower factor `l` of [`cholesky`] (row-major, leading dimension n),
+/// where the first `from` entries of v are zero (and stay so).
+#[inline(always)]
+fn forward_sized(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+    for i in from..n {
+        let row = &l[i * n..i * n + i + 1];
+        v[i] = (v[i] - dot(&row[from..i], &v[from..i])) * row[i];
+    }
+}
+
+/// `v ← L⁻ᵀ v`, by rows of L: once x_i is known, its terms leave the equations above it.
+#[inline(always)]
+fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
+    for i in (0..n).rev() {
+        let row = &l[i * n..i * n + i + 1];
+        let x = v[i] * row[i];
+        v[i] = x;
+        for (vk, lk) in v[..i].iter_mut().zip(&row[..i]) {
+            *vk -= lk * x;
+        }
+    }
+}
+
+/// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
+#[inline(always)]
+fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    // Two rows at a time: they share the factor's loads and their substitutions interleave.
+    let mut r = 0;
+    while r + 2 <= rows {
+        let (x0, x1) = x[r * n..(r + 2) * n].split_at_mut(n);
+        for i in from..n {
+            let row = &l[i * n..i * n + i + 1];
+            let (s0, s1) = dot2(&row[from..i], &x0[from..i], &x1[from..i]);
+            x0[i] = (x0[i] - s0) * row[i];
+            x1[i] = (x1[i] - s1) * row[i];
+        }
+        r += 2;
+    }
+    if r < rows {
+        forward_sized(l, n, &mut x[r * n..(r + 1) * n], from);
+    }
+}
+
+/// `T −= A Bᵀ` for row-major `A` (t_rows × inner) and `B` (cols × inner) whose first `from`
+/// columns are zero, T having t_rows rows of `T.len() / t_rows` columns; only the lower
+/// triangle when `lower`.
+#[inline(always)]
+fn subtract_products_sized(
+    t: &mut [f64],
+    t_rows: usize,
+    (a, b): (&[f64], &[f64]),
+    inner: usize,
+    from: usize,
+    lower: bool,
+) {
+    if t_rows == 0 || inner == 0 {
+        return;
+    }
+    let cols = t.len() / t_rows;
+    for i in 0..t_rows {
+        let ai = &a[i * inner + from..(i + 1) * inner];
+        let last = if lower { i + 1 } else { cols };
+        for (j, tij) in t[i * cols..i * cols + last].iter_mut().enumerate() {
+            *tij -= dot(ai, &b[j * inner + from..(j + 1) * inner]);
+        }
+    }
+}
+
+/// The transcription's stages are 14 wide (a midpoint and an end point, 7 each) after a
+/// first one of 7, and the next stage's coupling skips the midpoint: the kernels are
+/// compiled for these sizes as constants, so that their loops unroll.
+pub(super) fn cholesky(a: &mut [f64], n: usize) -> bool {
+    match n {
+        14 => cholesky_sized(a, 14),
+        7 => cholesky_sized(a, 7),
+        _ => cholesky_sized(a, n),
+    }
+}
+
+pub(super) fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
+    match (n, from) {
+        (14, 0) => forward_sized(l, 14, v, 0),
+        (7, 0) => forward_sized(l, 7, v, 0),
+        _ => forward_sized(l, n, v, from),
+    }
+}
+
+pub(super) fn backward(l: &[f64], n: usize, v: &mut [f64]) {
+    match n {
+        14 => backward_sized(l, 14, v),
+        7 => backward_sized(l, 7, v),
+        _ => backward_sized(l, n, v),
+    }
+}
+
+pub(super) fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
+    match (n, from) {
+        (14, 7) => solve_rows_sized(l, 14, x, rows, 7),
+        (14, 0) => solve_rows_sized(l, 14, x, rows, 0),
+        (7, 0) => solve_rows_sized(l, 7, x, rows, 0),
+        _ => solve_rows_sized(l, n, x, rows, from),
+    }
+}
+
+pub(super) fn subtract_products(
+    t: &mut [f64],
+    t_rows: usize,
+    (a, b): (&[f64], &[f64]),
+    inner: usize,
+    from: usize,
+    lower: bool,
+) {
+    match (inner, from) {
+        (14, 7) => subtract_products_sized(t, t_rows, (a, b), 14, 7, lower),
+        (14, 0) => subtract_products_sized(t, t_rows, (a, b), 14, 0, lower),
+        (7, 0) => subtract_products_sized(t, t_rows, (a, b), 7, 0, lower),
+        _ => subtract_products_sized(t, t_rows, (a, b), inner, from, lower),
+    }
+}
+
+/// `y −= A x` for row-major A (y.len() × cols).
+pub(super) fn multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+    for (i, yi) in y.iter_mut().enumerate() {
+        *yi -= a[i * cols..(i + 1) * cols]
+            .iter()
+            .zip(x)
+            .map(|(a, x)| a * x)
+            .sum::<f64>();
+    }
+}
+
+/// `y −= Aᵀ x` for row-major A (x.len() × cols), cols = y.len().
+pub(super) fn transpose_multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+    for (r, xr) in x.iter().enumerate() {
+        for (yi, a) in y.iter_mut().zip(&a[r * cols..(r + 1) * cols]) {
+            *yi -= a * xr;
+        }
+    }
+}
+
+/// `(a·b0, a·b1)` over the length of `a`, two partial sums each.
+#[inline(always)]
+fn dot2(a: &[f64], b0: &[f64], b1: &[f64]) -> (f64, f64) {
+    let n = a.len();
+    let (b0, b1) = (&b0[..n], &b1[..n]);
+    let (mut s0, mut s1, mut t0, mut t1) = (0.0, 0.0, 0.0, 0.0);
+    let mut k = 0;
+    while k + 2 <= n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+        t0 += a[k + 1] * b0[k + 1];
+        t1 += a[k + 1] * b1[k + 1];
+        k += 2;
+    }
+    if k < n {
+        s0 += a[k] * b0[k];
+        s1 += a[k] * b1[k];
+    }
+    (s0 + t0, s1 + t1)
+}
+
+/// Four partial sums: the dense kernels' dot products are 7 to 14 long, and one running sum
+/// serialises them on the adder's latency.
+#[inline(always)]
+pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    let mut s = [0.0; 4];
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
