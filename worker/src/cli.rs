@@ -11,6 +11,90 @@ use std::io::Write;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 
+/// NLP method of the first try (`--method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// The interior point on the NLP; the SQP's ladder follows a failure.
+    InteriorPoint,
+    /// The SQP and its ladder.
+    Sqp,
+}
+
+impl Method {
+    /// The name `--method` and [`BenchReport::method`] give it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::InteriorPoint => "interior-point",
+            Method::Sqp => "sqp",
+        }
+    }
+
+    /// The default settings on `nodes` nodes with this method first.
+    pub fn settings(self, nodes: usize) -> OcpSettings {
+        OcpSettings {
+            nodes,
+            interior_point: (self == Method::InteriorPoint)
+                .then(crate::sqp::InteriorPointSettings::default),
+            ..OcpSettings::default()
+        }
+    }
+}
+
+/// `worker bench --method`: one method, or both one after the other on the same cases.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchMethods {
+    Both,
+    InteriorPoint,
+    Sqp,
+}
+
+impl BenchMethods {
+    pub fn methods(self) -> Vec<Method> {
+        match self {
+            BenchMethods::Both => vec![Method::InteriorPoint, Method::Sqp],
+            BenchMethods::InteriorPoint => vec![Method::InteriorPoint],
+            BenchMethods::Sqp => vec![Method::Sqp],
+        }
+    }
+}
+
+/// `worker solve --qp`: the SQP's QP backend, or the settings' own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SolveBackend {
+    Default,
+    Structured,
+    Clarabel,
+}
+
+impl SolveBackend {
+    /// The backend chosen, `None` for the settings' own.
+    pub fn backend(self) -> Option<QpBackend> {
+        match self {
+            SolveBackend::Default => None,
+            SolveBackend::Structured => Some(QpBackend::Structured),
+            SolveBackend::Clarabel => Some(QpBackend::Clarabel),
+        }
+    }
+}
+
+/// `worker bench --qp`: one QP backend, or both one after the other on the same cases.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchBackends {
+    Both,
+    Structured,
+    Clarabel,
+}
+
+impl BenchBackends {
+    pub fn backends(self) -> Vec<QpBackend> {
+        match self {
+            BenchBackends::Both => vec![QpBackend::Structured, QpBackend::Clarabel],
+            BenchBackends::Structured => vec![QpBackend::Structured],
+            BenchBackends::Clarabel => vec![QpBackend::Clarabel],
+        }
+    }
+}
+
 /// Parse a state given as comma-separated numbers in `problem`'s state order; `field` names
 /// the flag in errors.
 pub fn parse_state(
@@ -279,8 +363,8 @@ pub struct BenchReport {
     pub max_ms: f64,
     /// NLP iterations (interior-point Newton steps and SQP iterations), per trajectory.
     pub mean_iterations: f64,
-    /// The SQP's QP interior-point iterations and the interior point's factorisations, per
-    /// trajectory.
+    /// The SQP's QP interior-point iterations per trajectory (the interior point on the NLP
+    /// solves no QPs).
     pub mean_qp_iterations: f64,
     /// QPs per trajectory that the structured backend failed and clarabel solved.
     pub mean_qp_fallbacks: f64,
@@ -382,7 +466,7 @@ impl std::fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "per trajectory: {:.1} NLP iterations, {:.1} QP iterations or Newton factorisations, {:.2} QPs handed to clarabel",
+            "per trajectory: {:.1} NLP iterations, {:.1} QP iterations, {:.2} QPs handed to clarabel",
             self.mean_iterations, self.mean_qp_iterations, self.mean_qp_fallbacks
         )?;
         if !self.failed.is_empty() {

@@ -1,10 +1,8 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::io::Write;
-use worker::cli::{self, CaseResult};
-use worker::ocp::OcpSettings;
+use worker::cli::{self, BenchBackends, BenchMethods, CaseResult, Method, SolveBackend};
 use worker::problem::{ObjectiveSpec, Problem};
-use worker::sqp::{InteriorPointSettings, QpBackend};
 
 /// Trajectory optimiser for the registered problems (the default: the 2-D quadcopter of Tailor
 /// & Izzo), and the solver fleet's worker.
@@ -51,12 +49,12 @@ enum Command {
         threads: usize,
         /// QP backend of every SQP iteration (the interior point on the NLP factorises its own
         /// Newton systems); default: the settings' own.
-        #[arg(long, default_value = "default", value_parser = ["default", "structured", "clarabel"])]
-        qp: String,
+        #[arg(long, value_enum, default_value_t = SolveBackend::Default)]
+        qp: SolveBackend,
         /// NLP method of the first try: the SQP, or the interior point on the NLP (the SQP's
         /// ladder follows a failure).
-        #[arg(long, default_value = "interior-point", value_parser = ["interior-point", "sqp"])]
-        method: String,
+        #[arg(long, value_enum, default_value_t = Method::InteriorPoint)]
+        method: Method,
     },
     /// Solve N tasks drawn from the problem's start (and goal) boxes on one thread and print
     /// convergence and timing.
@@ -70,12 +68,12 @@ enum Command {
         /// The SQP's QP backend: structured, clarabel, or both (one after the other, same
         /// cases). The interior point, whose QP backend serves only its fallback ladder, runs
         /// once, with the structured one where both are asked for.
-        #[arg(long, default_value = "both", value_parser = ["both", "structured", "clarabel"])]
-        qp: String,
+        #[arg(long, value_enum, default_value_t = BenchBackends::Both)]
+        qp: BenchBackends,
         /// NLP method of the first try: the interior point on the NLP (the SQP's ladder
         /// follows a failure), the SQP, or both (one after the other, same cases).
-        #[arg(long, default_value = "both", value_parser = ["both", "interior-point", "sqp"])]
-        method: String,
+        #[arg(long, value_enum, default_value_t = BenchMethods::Both)]
+        method: BenchMethods,
         #[arg(long)]
         json: bool,
     },
@@ -130,23 +128,6 @@ impl TaskArgs {
     }
 }
 
-/// A `--qp` value that clap has already checked.
-fn backend(name: &str) -> QpBackend {
-    if name == "clarabel" {
-        QpBackend::Clarabel
-    } else {
-        QpBackend::Structured
-    }
-}
-
-fn settings(nodes: usize, method: &str) -> OcpSettings {
-    OcpSettings {
-        nodes,
-        interior_point: (method == "interior-point").then(InteriorPointSettings::default),
-        ..OcpSettings::default()
-    }
-}
-
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
@@ -173,9 +154,9 @@ fn main() -> anyhow::Result<()> {
             method,
         } => {
             let (problem, objective, nodes) = task.resolve()?;
-            let settings = match qp.as_str() {
-                "default" => settings(nodes, &method),
-                one => settings(nodes, &method).with_qp_backend(backend(one)),
+            let settings = match qp.backend() {
+                None => method.settings(nodes),
+                Some(backend) => method.settings(nodes).with_qp_backend(backend),
             };
             let default_target = cli::default_target(problem, target.as_deref())?;
             if x0.is_some() && default_target.is_none() {
@@ -219,23 +200,17 @@ fn main() -> anyhow::Result<()> {
             json,
         } => {
             let (problem, objective, nodes) = task.resolve()?;
-            let backends = match qp.as_str() {
-                "both" => vec![QpBackend::Structured, QpBackend::Clarabel],
-                one => vec![backend(one)],
-            };
-            let methods = match method.as_str() {
-                "both" => vec!["interior-point", "sqp"],
-                one => vec![one],
-            };
+            let backends = qp.backends();
+            let methods = method.methods();
             let runs = methods.iter().flat_map(|&method| {
                 let backends = match method {
-                    "interior-point" => &backends[..1],
-                    _ => &backends[..],
+                    Method::InteriorPoint => &backends[..1],
+                    Method::Sqp => &backends[..],
                 };
                 backends.iter().map(move |&backend| (method, backend))
             });
             for (method, backend) in runs {
-                let settings = settings(nodes, method);
+                let settings = method.settings(nodes);
                 let report = cli::bench(problem, objective, n, seed, nodes, &settings, backend);
                 if json {
                     println!("{}", serde_json::to_string(&report)?);
