@@ -408,70 +408,6 @@ fn along(z: &[f64], d: &[f64], alpha: f64) -> Vec<f64> {
     z.iter().zip(d).map(|(z, d)| z + alpha * d).collect()
 }
 
-/// The backtracking filter line search along `step.dx` from α_max, with a second-order
-/// correction of the first trial; `None` below the shortest step worth trying.
-#[allow(clippy::too_many_arguments)]
-fn line_search(
-    nlp: &dyn Nlp,
-    sides: &Sides,
-    newton: &mut NewtonSystem,
-    iterate: &Iterate,
-    step: &mut Step,
-    filter: &Filter,
-    (mu, tau): (f64, f64),
-    alpha_max: f64,
-    slope: f64,
-) -> Option<Accepted> {
-    let current = &iterate.point;
-    let test = filter.test(current, slope);
-    let alpha_min = test.alpha_min();
-    let mut alpha = alpha_max;
-    let mut last_rejection = None;
-    let mut first = true;
-    while alpha >= alpha_min {
-        let trial = evaluate(nlp, sides, along(&current.z, &step.dx, alpha), mu);
-        match test.check(&trial, alpha) {
-            Ok(armijo) => {
-                return Some(Accepted {
-                    trial,
-                    alpha,
-                    armijo,
-                    last_rejection,
-                });
-            }
-            Err(why) => last_rejection = Some(why),
-        }
-        if first && trial.theta >= current.theta {
-            // Second-order correction: the same system with the constraints' curvature along
-            // the step, c_soc = α c(z) + c(z + α d).
-            for ((r, c), ct) in step.rhs_y.iter_mut().zip(&current.c).zip(&trial.c) {
-                *r = -(alpha * c + ct);
-            }
-            newton.solve(
-                &iterate.jac,
-                (&step.rhs_x, &step.rhs_y),
-                &mut step.soc_dx,
-                &mut step.soc_dy,
-            );
-            let alpha_soc = sides.step_to_boundary(&current.z, &step.soc_dx, tau);
-            let soc = evaluate(nlp, sides, along(&current.z, &step.soc_dx, alpha_soc), mu);
-            if let Ok(armijo) = test.check(&soc, alpha) {
-                std::mem::swap(&mut step.dx, &mut step.soc_dx);
-                std::mem::swap(&mut step.dy, &mut step.soc_dy);
-                return Some(Accepted {
-                    trial: soc,
-                    alpha: alpha_soc,
-                    armijo,
-                    last_rejection,
-                });
-            }
-        }
-        first = false;
-        alpha *= 0.5;
-    }
-    None
-}
-
 /// One solve's state between iterations: the iterate, the Newton system, the barrier
 /// parameter and fraction to the boundary, the filter and the step radius.
 struct Solver<'a> {
@@ -698,18 +634,59 @@ impl<'a> Solver<'a> {
         (alpha_max, slope)
     }
 
+    /// The backtracking filter line search along `step.dx` from α_max, with a second-order
+    /// correction of the first trial; `None` below the shortest step worth trying.
     fn line_search(&mut self, alpha_max: f64, slope: f64) -> Option<Accepted> {
-        line_search(
-            self.nlp,
-            &self.sides,
-            &mut self.newton,
-            &self.iterate,
-            &mut self.step,
-            &self.filter,
-            (self.mu, self.tau),
-            alpha_max,
-            slope,
-        )
+        let (nlp, sides, iterate, filter) = (self.nlp, &self.sides, &self.iterate, &self.filter);
+        let (newton, step, mu, tau) = (&mut self.newton, &mut self.step, self.mu, self.tau);
+        let current = &iterate.point;
+        let test = filter.test(current, slope);
+        let alpha_min = test.alpha_min();
+        let mut alpha = alpha_max;
+        let mut last_rejection = None;
+        let mut first = true;
+        while alpha >= alpha_min {
+            let trial = evaluate(nlp, sides, along(&current.z, &step.dx, alpha), mu);
+            match test.check(&trial, alpha) {
+                Ok(armijo) => {
+                    return Some(Accepted {
+                        trial,
+                        alpha,
+                        armijo,
+                        last_rejection,
+                    });
+                }
+                Err(why) => last_rejection = Some(why),
+            }
+            if first && trial.theta >= current.theta {
+                // Second-order correction: the same system with the constraints' curvature along
+                // the step, c_soc = α c(z) + c(z + α d).
+                for ((r, c), ct) in step.rhs_y.iter_mut().zip(&current.c).zip(&trial.c) {
+                    *r = -(alpha * c + ct);
+                }
+                newton.solve(
+                    &iterate.jac,
+                    (&step.rhs_x, &step.rhs_y),
+                    &mut step.soc_dx,
+                    &mut step.soc_dy,
+                );
+                let alpha_soc = sides.step_to_boundary(&current.z, &step.soc_dx, tau);
+                let soc = evaluate(nlp, sides, along(&current.z, &step.soc_dx, alpha_soc), mu);
+                if let Ok(armijo) = test.check(&soc, alpha) {
+                    std::mem::swap(&mut step.dx, &mut step.soc_dx);
+                    std::mem::swap(&mut step.dy, &mut step.soc_dy);
+                    return Some(Accepted {
+                        trial: soc,
+                        alpha: alpha_soc,
+                        armijo,
+                        last_rejection,
+                    });
+                }
+            }
+            first = false;
+            alpha *= 0.5;
+        }
+        None
     }
 
     fn trace_line_search_failure(&self, slope: f64, alpha_max: f64, delta_w: f64) {
