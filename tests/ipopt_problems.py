@@ -18,7 +18,8 @@ T = the middle of the final-time bounds (GCImOpt's guess) and at the worker's ow
 it differs (3 s towards an upright pole, 2.2 s towards a hanging one, 2 s and 1.5 s for the
 quadrotors), and for the cart-pole each also through the hanging pole. The worker's time is
 its solve_ms (every guess and rung it tried); IPOPT's is t_wall_total of the converged run it
-is credited with.
+is credited with, and its J that of the same run; the report also sets the worker's J
+against the lowest J that any of IPOPT's starts reached.
 """
 
 import os
@@ -165,8 +166,9 @@ class Transcription:
         return [self.guess(x0, goal, u, via, t0) for u in controls for via in paths for t0 in times]
 
     def solve(self, x0, goal):
-        """The fastest converged run over the starts (all failed: the last one's status)."""
-        best, last = None, None
+        """The fastest converged run over the starts (all failed: the last one's status), with
+        the lowest J any converged start reached (`J_lowest`)."""
+        best, last, lowest = None, None, math.inf
         for w0 in self.starts(x0, goal):
             sol = self.solver(x0=w0, p=np.concatenate([x0, goal]), lbx=self.lbw, ubx=self.ubw,
                               lbg=0.0, ubg=0.0)
@@ -175,9 +177,11 @@ class Transcription:
                    "T": float(np.array(sol["x"]).ravel()[-1]),
                    "ms": 1e3 * stats["t_wall_total"], "iterations": stats["iter_count"]}
             last = run
-            if run["status"] == "Solve_Succeeded" and (best is None or run["ms"] < best["ms"]):
-                best = run
-        return best or last
+            if run["status"] == "Solve_Succeeded":
+                lowest = min(lowest, run["J"])
+                if best is None or run["ms"] < best["ms"]:
+                    best = run
+        return {**(best or last), "J_lowest": lowest}
 
 
 def worker_json(worker, args):
@@ -232,6 +236,9 @@ def report(args, ours, theirs):
           f"both (lower on {lower})")
     for k, jw, ji in worse[:10]:
         print(f"  worse: case {k}: worker J {jw:.6f}, IPOPT J {ji:.6f}")
+    worse_lowest = sum(w["J"] > i["J_lowest"] * (1 + 1e-6) + 1e-9 for _, w, i in both)
+    print(f"J no worse than the lowest of IPOPT's starts (1e-6) on {len(both) - worse_lowest}/"
+          f"{len(both)}")
 
 
 def main():

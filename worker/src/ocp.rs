@@ -18,7 +18,7 @@
 //! problem may declare one.
 
 use crate::dynamics::{QuadcopterParams, State};
-use crate::problem::{ObjectiveSpec, Problem, Quadcopter};
+use crate::problem::{ObjectiveSpec, Problem, Quadcopter, TimeHold};
 use crate::sqp::{
     self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
     SqpSettings, SqpStatus, interior_point,
@@ -473,7 +473,8 @@ pub fn solve_task(
     to_task_solution(&ocp, &result, effort, start)
 }
 
-/// The interior point from `guess` (the first try: the straight line), through the
+/// The interior point from `guess` (the first try: the straight line), through the stage that
+/// holds T near its guess where the problem asks for one ([`Problem::time_hold`]), and the
 /// continuation's smoothed stage where the objective has one.
 fn interior_point_first(
     ocp: &Ocp,
@@ -481,6 +482,15 @@ fn interior_point_first(
     ip: &InteriorPointSettings,
     effort: &mut Effort,
 ) -> SqpResult {
+    let held = ocp
+        .nlp
+        .problem()
+        .time_hold()
+        .and_then(|hold| hold_time(ocp, guess, hold, ip, effort));
+    let (guess, ip) = match &held {
+        Some(z) => (z.as_slice(), &freed_time(ip)),
+        None => (guess, ip),
+    };
     let result = match &ocp.smoothed {
         None => interior_point::solve(&ocp.nlp, guess, ip),
         Some(stage1) => {
@@ -500,6 +510,62 @@ fn interior_point_first(
     effort.qp_iterations += result.qp_iterations;
     tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point");
     result
+}
+
+/// The held stage's tolerances: it only has to bring the iterate near a feasible trajectory
+/// of about the right duration, which the final stage then polishes (scaled NLP error, and
+/// c(z) in the constraints' units).
+const HELD_TOLERANCE: f64 = 1e-2;
+const HELD_FEASIBILITY: f64 = 1e-4;
+/// The first barrier parameter once T is freed: the held stage's iterate is near an optimum,
+/// and a barrier of 0.1 would push it back off its active bounds (23.1 NLP iterations per
+/// cart-pole task against 24.3 with μ₀ = 0.1 on 300 tasks, T held within 1.3 of its guess;
+/// docs/TUNING.md, issue 25).
+const FREED_MU_INITIAL: f64 = 1e-5;
+
+/// The objective's NLP with T held near the guess's T (and inside the objective's own
+/// bounds), solved loosely from `guess`; its iterate where it converged.
+fn hold_time(
+    ocp: &Ocp,
+    guess: &[f64],
+    hold: TimeHold,
+    ip: &InteriorPointSettings,
+    effort: &mut Effort,
+) -> Option<Vec<f64>> {
+    let nlp = &ocp.nlp;
+    let t0 = guess[nlp.time_index()];
+    let bounds = ocp.objective.final_time;
+    let held = HermiteSimpson::new(
+        nlp.problem(),
+        nlp.nodes,
+        &nlp.x0,
+        &nlp.target,
+        CostWeights::of(ocp.objective),
+        FinalTimeBounds {
+            min: (t0 / hold.shorter).max(bounds.min),
+            max: (t0 * hold.longer).min(bounds.max),
+        },
+    );
+    let loose = InteriorPointSettings {
+        tol: HELD_TOLERANCE,
+        tol_feasibility: HELD_FEASIBILITY,
+        ..*ip
+    };
+    let result = interior_point::solve(&held, guess, &loose);
+    tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point, T held");
+    effort.iterations += result.iterations;
+    effort.qp_iterations += result.qp_iterations;
+    (result.status == SqpStatus::Converged).then_some(result.z)
+}
+
+/// The interior point's settings from the held stage's iterate: a small first barrier, and
+/// no step radius (the iterate is no poor guess).
+fn freed_time(ip: &InteriorPointSettings) -> InteriorPointSettings {
+    InteriorPointSettings {
+        mu_initial: FREED_MU_INITIAL,
+        step_radius_initial: 1.0,
+        ..*ip
+    }
 }
 
 /// One rung of the SQP's ladder; `None` where it has nothing to try and a later rung answers.

@@ -108,3 +108,28 @@ fn the_quadcopter_by_name_is_the_papers() {
         assert_eq!(generic.iterations, typed.iterations, "{name}");
     }
 }
+
+/// Cart-pole tasks of seed 0 whose first try failed before the final time was held near its
+/// guess: from a start near the hanging pole the first Newton steps drove T to its 0.5 s bound,
+/// and the iterates crawled along the force bounds until the line search gave up (the SQP's
+/// ladder solved them). Held first, each converges at the first try.
+#[test]
+fn the_cartpoles_first_try_holds_the_final_time_near_its_guess() {
+    let settings = OcpSettings::default();
+    let p = worker::problem::by_name("cartpole").unwrap();
+    let objective = &p.spec().objectives[0];
+    let tasks = p.spec().sample_tasks(0, 1000);
+    for id in [96, 143, 247, 351, 858] {
+        let task = &tasks[id];
+        let s = solve_task(
+            p,
+            objective,
+            &task.x0,
+            &task.goal,
+            objective.nodes,
+            &settings,
+        );
+        assert!(s.converged(), "task {id}: {:?}", s.status);
+        assert_eq!(s.attempts, 1, "task {id}: {} attempts", s.attempts);
+    }
+}

@@ -14,8 +14,8 @@
 
 use super::dual::{self, Dynamics, Scalar};
 use super::{
-    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup,
-    Variable,
+    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, TimeHold,
+    ToleranceGroup, Variable,
 };
 use crate::transcription::FinalTimeBounds;
 use std::f64::consts::{PI, TAU};
@@ -218,6 +218,19 @@ impl Problem for Cartpole {
     /// none did (docs/TUNING.md, issue 25).
     fn time_guess(&self, _x0: &[f64], goal: &[f64], _: &FinalTimeBounds) -> f64 {
         if upright(goal[2]) { 3.0 } else { 2.2 }
+    }
+
+    /// T held in [T₀/2, 1.3 T₀] first. On 1,000 tasks of seed 0 the first try converged on
+    /// 97.1 % without the hold (32.6 NLP iterations per task; the failures start near the
+    /// hanging pole and drove T to 0.5 s), 100 % with [T₀/1.3, 1.3 T₀] (24.0) and 99.9 % with
+    /// this window (27.5; seed 1: 99.8 %). The narrow window ends in a slower swing more often:
+    /// J no worse than the lowest of IPOPT's four starts on 866 of 986 tasks, against 909 with
+    /// this one and 904 unheld (docs/TUNING.md, issue 25).
+    fn time_hold(&self) -> Option<TimeHold> {
+        Some(TimeHold {
+            shorter: 2.0,
+            longer: 1.3,
+        })
     }
 
     /// A path through the pole hanging at rest halfway between the start's and the goal's cart

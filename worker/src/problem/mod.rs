@@ -42,6 +42,16 @@ use rand_core::SeedableRng;
 use serde::Serialize;
 use std::sync::LazyLock;
 
+/// The final-time window of the first try's held stage ([`Problem::time_hold`]): factors on
+/// the guess T₀, each at least 1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeHold {
+    /// T ≥ T₀ / shorter.
+    pub shorter: f64,
+    /// T ≤ T₀ · longer.
+    pub longer: f64,
+}
+
 /// A system the pipeline can learn to control: its description ([`ProblemSpec`]) and its
 /// dynamics with first and second derivatives.
 ///
@@ -106,6 +116,17 @@ pub trait Problem: Send + Sync {
     /// better (the 3-D quadrotor drops the step radius).
     fn interior_point(&self, settings: InteriorPointSettings) -> InteriorPointSettings {
         settings
+    }
+
+    /// How far from its guess T₀ the first try holds the final time before freeing it: the
+    /// interior point first solves, loosely, the NLP with T ∈ [T₀ / shorter, T₀ · longer],
+    /// then the NLP itself from there (`ocp`). Default: not held. From a guess that is nearly
+    /// at rest the first Newton steps see T as free to shrink, drive it to its lower bound,
+    /// and the iterates then crawl along the control bounds of a too-short manoeuvre; held,
+    /// T moves only once the trajectory is near feasible. The hold also picks the basin the
+    /// final stage ends in, so its sides are measured per problem.
+    fn time_hold(&self) -> Option<TimeHold> {
+        None
     }
 
     fn name(&self) -> &'static str {

@@ -15,8 +15,8 @@
 use super::cf2x::{ARM, GRAVITY, IYY, MASS, thrust_bounds};
 use super::dual::{self, Dynamics, Scalar};
 use super::{
-    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup,
-    Variable,
+    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, TimeHold,
+    ToleranceGroup, Variable,
 };
 use crate::transcription::FinalTimeBounds;
 use std::f64::consts::{PI, SQRT_2};
@@ -125,6 +125,16 @@ impl Dynamics<NX, N> for PlanarQuadrotor {
 impl Problem for PlanarQuadrotor {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
+    }
+
+    /// T held within 1.3 of its guess first: on 1,000 tasks of seed 0, 100 % first try at
+    /// 39.2 NLP iterations per task, against 99.9 % at 61.1 unheld, and on 300 the slowest
+    /// solve 65 ms rather than 4.8 s (docs/TUNING.md, issue 25).
+    fn time_hold(&self) -> Option<TimeHold> {
+        Some(TimeHold {
+            shorter: 1.3,
+            longer: 1.3,
+        })
     }
 
     /// 2.0 s, about the optimal T's median (2.04 s over 300 tasks; 10 % below 1.29 s, 10 % above

@@ -19,8 +19,8 @@
 use super::cf2x::{ARM, GAMMA, GRAVITY, IXX, IYY, IZZ, MASS, thrust_bounds};
 use super::dual::{self, Dynamics, Scalar};
 use super::{
-    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup,
-    Variable,
+    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, TimeHold,
+    ToleranceGroup, Variable,
 };
 use crate::sqp::interior_point::InteriorPointSettings;
 use crate::transcription::FinalTimeBounds;
@@ -237,6 +237,15 @@ fn torque_rows() -> [[f64; 4]; 3] {
 impl Problem for Quadrotor3d {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
+    }
+
+    /// T held within 1.3 of its guess first: on 1,000 tasks of seed 0, 100 % first try at
+    /// 24.4 NLP iterations per task, against 100 % at 25.5 unheld (docs/TUNING.md, issue 25).
+    fn time_hold(&self) -> Option<TimeHold> {
+        Some(TimeHold {
+            shorter: 1.3,
+            longer: 1.3,
+        })
     }
 
     /// 1.5 s, about the optimal T's median (1.34 s over 100 tasks; 10 % below 0.98 s, 10 % above
