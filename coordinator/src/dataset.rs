@@ -63,8 +63,18 @@ pub async fn create_in(
     }
     crate::shard::create(tx, id, &shard_rows).await?;
     crate::solver_queue::enqueue(tx, id, &job_rows).await?;
-    let tasks = spec.tasks()?;
-    crate::store::insert_tasks(tx, id, 0, &tasks, spec.sampled_goals()?).await?;
+    // In batches, so that a dataset's tasks are never all in memory at once.
+    let sampled = spec.sampled_goals()?;
+    let mut tasks = spec.tasks()?;
+    let mut first = 0;
+    loop {
+        let batch: Vec<_> = tasks.by_ref().take(TASK_BATCH).collect();
+        if batch.is_empty() {
+            break;
+        }
+        crate::store::insert_tasks(tx, id, first, &batch, sampled).await?;
+        first += batch.len();
+    }
     Ok(id)
 }
 
@@ -104,6 +114,9 @@ pub struct DatasetView {
 }
 
 const RATE_WINDOW_MS: i64 = 60_000;
+
+/// Tasks drawn and inserted at a time when a dataset is created: about 1 MB of them.
+const TASK_BATCH: usize = 10_000;
 
 #[derive(sqlx::FromRow)]
 struct DatasetRow {

@@ -7,9 +7,10 @@ use crate::{Error, Result};
 use serde::de::{self, Deserializer};
 use serde::{Deserialize, Serialize, Serializer};
 use std::collections::BTreeMap;
+use std::iter::Take;
 use utoipa::ToSchema;
 use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, Object, ObjectBuilder, Type};
-use worker::problem::{self, Goal, ObjectiveSpec, Problem, StateBox, Task};
+use worker::problem::{self, Goal, ObjectiveSpec, Problem, StateBox, Tasks};
 
 pub const MAX_NODES: u64 = 500;
 pub const MAX_SHARD_SIZE: u64 = 50_000;
@@ -188,15 +189,16 @@ impl DatasetSpec {
         ))
     }
 
-    /// The M tasks, drawn as the problem draws them (`ProblemSpec::sample_tasks`) from this
-    /// spec's box and target: the quadcopter's starts are those it has always drawn for a seed.
-    pub fn tasks(&self) -> Result<Vec<Task>> {
+    /// The M tasks, drawn one at a time as the problem draws them (`ProblemSpec::tasks`) from
+    /// this spec's box and target: the quadcopter's starts are those it has always drawn for a
+    /// seed.
+    pub fn tasks(&self) -> Result<Take<Tasks>> {
         let mut spec = self.problem()?.spec().clone();
         spec.initial = self.initial_box()?;
         if let Some(target) = self.target()? {
             spec.goal = Goal::Fixed { target };
         }
-        Ok(spec.sample_tasks(self.seed, self.trajectories as usize))
+        Ok(spec.tasks(self.seed).take(self.trajectories as usize))
     }
 }
 
@@ -548,7 +550,7 @@ mod tests {
         .unwrap();
         let mut space = worker::state_space::StateSpace::paper();
         (space.lower[2], space.upper[2]) = (-3.0, 3.0);
-        let tasks = spec.tasks().unwrap();
+        let tasks: Vec<_> = spec.tasks().unwrap().collect();
         let expected = space.sample(9, 50);
         assert_eq!(tasks.len(), 50);
         for (task, x0) in tasks.iter().zip(&expected) {
@@ -566,7 +568,7 @@ mod tests {
         assert_eq!(spec.target, None);
         assert_eq!(spec.target().unwrap(), None);
         let p = worker::problem::by_name("planar-quadrotor").unwrap();
-        let tasks = spec.tasks().unwrap();
+        let tasks: Vec<_> = spec.tasks().unwrap().collect();
         assert_eq!(tasks, p.spec().sample_tasks(3, 20));
         assert!(tasks.iter().all(|t| p.spec().goal.contains(&t.goal)));
         let text = stored(&spec).unwrap();

@@ -360,41 +360,62 @@ pub struct Task {
     pub goal: Vec<f64>,
 }
 
-impl ProblemSpec {
-    /// The first `count` tasks of one ChaCha8 stream seeded by `seed`: per task the nx
-    /// components of x0, then one draw per sampled goal component. With a fixed goal the starts
-    /// are [`crate::state_space::StateSpace::sampler`]'s, so the quadcopter's datasets keep
-    /// their states.
-    pub fn sample_tasks(&self, seed: u64, count: usize) -> Vec<Task> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+/// The endless stream of one seed's tasks ([`ProblemSpec::tasks`]): per task the nx
+/// components of x0, then one draw per sampled goal component, from one ChaCha8 stream.
+pub struct Tasks {
+    initial: StateBox,
+    goal: Goal,
+    rng: ChaCha8Rng,
+}
+
+impl Iterator for Tasks {
+    type Item = Task;
+
+    fn next(&mut self) -> Option<Task> {
+        let rng = &mut self.rng;
         let (lower, upper) = (&self.initial.lower, &self.initial.upper);
-        (0..count)
-            .map(|_| {
-                let x0 = lower
-                    .iter()
-                    .zip(upper)
-                    .map(|(l, u)| l + (u - l) * unit_uniform(&mut rng))
-                    .collect();
-                let goal = match &self.goal {
-                    Goal::Fixed { target } => target.clone(),
-                    Goal::Sampled { components } => components
-                        .iter()
-                        .map(|c| match c {
-                            GoalRange::Interval { lower, upper } => {
-                                lower + (upper - lower) * unit_uniform(&mut rng)
-                            }
-                            GoalRange::OneOf { values } => {
-                                // floor(n·U) is uniform over the n indices; min guards
-                                // against n·U rounding up to n.
-                                let i = (unit_uniform(&mut rng) * values.len() as f64) as usize;
-                                values[i.min(values.len() - 1)]
-                            }
-                        })
-                        .collect(),
-                };
-                Task { x0, goal }
-            })
-            .collect()
+        let x0 = lower
+            .iter()
+            .zip(upper)
+            .map(|(l, u)| l + (u - l) * unit_uniform(rng))
+            .collect();
+        let goal = match &self.goal {
+            Goal::Fixed { target } => target.clone(),
+            Goal::Sampled { components } => components
+                .iter()
+                .map(|c| match c {
+                    GoalRange::Interval { lower, upper } => {
+                        lower + (upper - lower) * unit_uniform(rng)
+                    }
+                    GoalRange::OneOf { values } => {
+                        // floor(n·U) is uniform over the n indices; min guards against n·U
+                        // rounding up to n.
+                        let i = (unit_uniform(rng) * values.len() as f64) as usize;
+                        values[i.min(values.len() - 1)]
+                    }
+                })
+                .collect(),
+        };
+        Some(Task { x0, goal })
+    }
+}
+
+impl ProblemSpec {
+    /// The tasks of `seed`, drawn one at a time, so that a dataset of any size is stored
+    /// without holding its tasks. With a fixed goal the starts are
+    /// [`crate::state_space::StateSpace::sampler`]'s, so the quadcopter's datasets keep their
+    /// states.
+    pub fn tasks(&self, seed: u64) -> Tasks {
+        Tasks {
+            initial: self.initial.clone(),
+            goal: self.goal.clone(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// The first `count` of [`ProblemSpec::tasks`].
+    pub fn sample_tasks(&self, seed: u64, count: usize) -> Vec<Task> {
+        self.tasks(seed).take(count).collect()
     }
 
     /// The objective called `name`; the error names the field `objective` and lists this
