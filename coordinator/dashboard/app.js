@@ -65,11 +65,21 @@ async function route() {
   }
 }
 
+// The data directory short of space stops the whole fleet's intake: said on every page.
+function showStorage(storage) {
+  const banner = document.getElementById('storage-banner');
+  banner.hidden = !(storage && storage.short);
+  if (banner.hidden) return;
+  const refused = storage.results_refused ? ` · ${storage.results_refused} submissions refused so far` : '';
+  banner.textContent = `Disk full: ${storage.message}${refused}`;
+}
+
 function start() {
   const live = document.getElementById('live');
   connect(
     (snap) => {
       latest = snap;
+      showStorage(snap.storage);
       fleet.recordFleet(snap);
       for (const fn of listeners) {
         try { fn(snap); } catch (e) { reportError(e); }

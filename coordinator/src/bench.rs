@@ -58,6 +58,7 @@ pub async fn run(args: BenchArgs) -> Result<()> {
         poll_interval: Duration::from_secs(1),
         max_attempts: 3,
         max_trajectories: u64::MAX,
+        reserve_bytes: 0,
     };
     let mut served = crate::InProcess::start(config, std::future::pending()).await?;
     let (c, addresses) = (served.coordinator.clone(), served.addresses);

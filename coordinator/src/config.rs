@@ -54,6 +54,11 @@ pub struct ServeArgs {
         default_value_t = 1_000_000
     )]
     pub max_trajectories: u64,
+    /// Free space (MiB) the data directory keeps: below it results are refused (workers keep
+    /// them and retry) and no jobs are leased, until space is freed. It is the room that
+    /// sealing complete shards and the queue's own bookkeeping still need.
+    #[arg(long, env = "COORDINATOR_RESERVE_MB", default_value_t = 64.0)]
+    pub reserve_mb: f64,
 }
 
 /// Validated settings.
@@ -69,6 +74,8 @@ pub struct Config {
     pub poll_interval: Duration,
     pub max_attempts: u32,
     pub max_trajectories: u64,
+    /// Free bytes below which the data directory is short (see `crate::storage`).
+    pub reserve_bytes: u64,
 }
 
 impl ServeArgs {
@@ -95,6 +102,12 @@ impl ServeArgs {
             return Err(crate::Error::invalid(
                 "poll-interval-ms",
                 "must be at least 1",
+            ));
+        }
+        if !(self.reserve_mb.is_finite() && self.reserve_mb >= 0.0) {
+            return Err(crate::Error::invalid(
+                "reserve-mb",
+                format!("{} is not a size in MiB (0 or more)", self.reserve_mb),
             ));
         }
         let worker_timeout = seconds("worker-timeout-s", self.worker_timeout_s)?;
@@ -130,6 +143,7 @@ impl ServeArgs {
             poll_interval,
             max_attempts: self.max_attempts,
             max_trajectories: self.max_trajectories,
+            reserve_bytes: (self.reserve_mb * 1024.0 * 1024.0) as u64,
         })
     }
 }

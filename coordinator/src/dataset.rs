@@ -101,6 +101,20 @@ pub struct DatasetView {
     pub first_done_at_ms: Option<i64>,
     pub finished_at_ms: Option<i64>,
     pub progress: Progress,
+    /// The data directory's free space while the dataset runs: `short` while its results
+    /// are refused for want of space. Absent for a finished dataset.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub storage: Option<crate::storage::StorageView>,
+}
+
+impl DatasetView {
+    /// The view with the coordinator's storage state, where the dataset is still running.
+    pub fn with_storage(mut self, storage: &crate::storage::Storage) -> Self {
+        if self.state == "running" {
+            self.storage = Some(storage.view());
+        }
+        self
+    }
 }
 
 const RATE_WINDOW_MS: i64 = 60_000;
@@ -222,6 +236,7 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<DatasetView
                     shards_total: row.shards,
                     shards_sealed: sealed.get(&row.id).copied().unwrap_or(0),
                 },
+                storage: None,
                 state: row.state,
             })
         })

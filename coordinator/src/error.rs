@@ -46,6 +46,21 @@ pub enum Error {
     Internal(String),
     #[error("the coordinator is shutting down")]
     ShuttingDown,
+    /// The data directory is short of space: results are refused, nothing of them is stored,
+    /// and the submitter should keep them and retry (docs/CONTRACTS.md, "Faults").
+    #[error(
+        "the data directory {data_dir} is short of space ({} free, reserve {}{}): results are \
+         refused until space is freed; keep them and retry",
+        crate::storage::mib(*free_bytes),
+        crate::storage::mib(*reserve_bytes),
+        cause.as_ref().map_or(String::new(), |c| format!("; a write failed: {c}"))
+    )]
+    StorageFull {
+        data_dir: String,
+        free_bytes: u64,
+        reserve_bytes: u64,
+        cause: Option<String>,
+    },
 }
 
 // `?` on the libraries' errors, without `#[from]`: that would also make them the source.
@@ -90,6 +105,30 @@ impl Error {
         }
     }
 
+    /// Whether this failed for want of space: ENOSPC or EDQUOT from a file, `SQLITE_FULL`
+    /// from the database, either inside a Parquet write, or a refusal already.
+    pub fn is_storage_full(&self) -> bool {
+        fn io_full(e: &std::io::Error) -> bool {
+            e.kind() == std::io::ErrorKind::StorageFull
+                || e.kind() == std::io::ErrorKind::QuotaExceeded
+                || matches!(e.raw_os_error(), Some(28 | 122))
+        }
+        match self {
+            Error::StorageFull { .. } => true,
+            Error::Io { cause, .. } => io_full(cause),
+            // SQLITE_FULL (13) and its extended codes, which keep 13 in the low byte.
+            Error::Db(sqlx::Error::Database(e)) => e
+                .code()
+                .and_then(|c| c.parse::<i64>().ok())
+                .is_some_and(|c| c & 0xff == 13),
+            Error::Db(sqlx::Error::Io(e)) => io_full(e),
+            Error::Parquet(parquet::errors::ParquetError::External(e)) => {
+                e.downcast_ref::<std::io::Error>().is_some_and(io_full)
+            }
+            _ => false,
+        }
+    }
+
     fn field(&self) -> Option<&str> {
         match self {
             Error::Invalid { field, .. }
@@ -101,6 +140,9 @@ impl Error {
     }
 
     fn status(&self) -> StatusCode {
+        if self.is_storage_full() {
+            return StatusCode::INSUFFICIENT_STORAGE;
+        }
         match self {
             Error::Invalid { .. } => StatusCode::BAD_REQUEST,
             Error::NotFound(_) => StatusCode::NOT_FOUND,
@@ -151,6 +193,11 @@ impl IntoResponse for Error {
 impl From<Error> for tonic::Status {
     fn from(e: Error) -> Self {
         let message = e.to_string();
+        // Whatever write found the disk full (a heartbeat's, a registration's), the peer
+        // should wait and retry, not take it for a bug.
+        if e.is_storage_full() {
+            return tonic::Status::resource_exhausted(message);
+        }
         match e {
             Error::Invalid { .. } => tonic::Status::invalid_argument(message),
             Error::NotFound(_) => tonic::Status::not_found(message),

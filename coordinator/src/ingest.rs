@@ -366,6 +366,8 @@ async fn commit_batch(
             (Some(Ok(true)), _) => Ok(true),
             (Some(Err(e)), _) => Err(e),
             (_, Ok(())) => Ok(false),
+            // Each submitter hears why, and that it should keep its results and retry.
+            (_, Err(e)) if e.is_storage_full() => Err(c.storage.refusal()),
             (_, Err(e)) => Err(Error::Internal(format!("results not stored: {e}"))),
         };
         // A submitter that hung up no longer needs the answer.
@@ -417,6 +419,22 @@ async fn record(
     if jobs.is_empty() {
         return Ok((staging, Vec::new()));
     }
+    // Below the reserve nothing is staged: the workers keep their results and retry.
+    if let Err(e) = c.storage.check() {
+        c.storage.count_refused(jobs.len());
+        return Err((staging, e));
+    }
+    let submitted = jobs.len();
+    let short_of_space = |e: Error| {
+        if e.is_storage_full() {
+            tracing::error!(error = %e, "a write found the data directory full; results are refused until space is freed");
+            c.storage.note_full(&e);
+            c.storage.count_refused(submitted);
+            c.storage.refusal()
+        } else {
+            e
+        }
+    };
     let data_dir = c.config.data_dir.clone();
     let staged = tokio::task::spawn_blocking(move || {
         let mut staging = staging;
@@ -426,7 +444,10 @@ async fn record(
     .await;
     let (mut staging, jobs) = match staged {
         Ok((staging, Ok(jobs))) => (staging, jobs),
-        Ok((staging, Err(e))) => return Err((staging, e)),
+        Ok((mut staging, Err(e))) => {
+            staging.rollback();
+            return Err((staging, short_of_space(e)));
+        }
         Err(e) => {
             return Err((
                 StagingFiles::default(),
@@ -434,25 +455,32 @@ async fn record(
             ));
         }
     };
-    let mut tx = match c.db.write.begin().await {
-        Ok(tx) => tx,
-        Err(e) => return Err((staging, e.into())),
+    let recorded = async {
+        let mut tx = c.db.write.begin().await?;
+        let jobs = still_open(&mut tx, jobs, outcomes).await?;
+        let completed = store(&mut tx, &jobs).await?;
+        Ok::<_, Error>((tx, completed))
+    }
+    .await;
+    let (tx, completed) = match recorded {
+        Ok(recorded) => recorded,
+        // Nothing points at the batch's bytes: the transaction rolls back as it drops.
+        Err(e) => {
+            staging.rollback();
+            return Err((staging, short_of_space(e)));
+        }
     };
-    let jobs = match still_open(&mut tx, jobs, outcomes).await {
-        Ok(jobs) => jobs,
-        Err(e) => return Err((staging, e)),
-    };
-    match store(&mut tx, &jobs).await {
-        Ok(completed) => match tx.commit().await {
-            Ok(()) => {
-                for &(dataset_id, shard) in &completed {
-                    staging.close(dataset_id, shard);
-                }
-                Ok((staging, completed))
+    // A failed commit is not known to have rolled back everywhere, so the bytes stay
+    // (unreferenced at worst).
+    staging.settle();
+    match tx.commit().await {
+        Ok(()) => {
+            for &(dataset_id, shard) in &completed {
+                staging.close(dataset_id, shard);
             }
-            Err(e) => Err((staging, e.into())),
-        },
-        Err(e) => Err((staging, e)),
+            Ok((staging, completed))
+        }
+        Err(e) => Err((staging, short_of_space(e.into()))),
     }
 }
 

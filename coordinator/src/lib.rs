@@ -23,6 +23,7 @@ pub mod results;
 pub mod shard;
 pub mod solver_queue;
 pub mod spec;
+pub mod storage;
 pub mod store;
 pub mod sweep;
 pub mod tables;
@@ -47,6 +48,8 @@ pub struct Coordinator {
     pub started_at_ms: i64,
     /// Specs never change after creation, so they are cached on first use.
     specs: RwLock<HashMap<i64, Arc<DatasetSpec>>>,
+    /// The data directory's free space, against the reserve.
+    pub storage: storage::Storage,
     ingest: ingest::Ingest,
     sealer: shard::Sealer,
 }
@@ -59,6 +62,7 @@ impl Coordinator {
         let db = Db::open(&paths::database(&config.data_dir)).await?;
         let (ingest, ingest_rx) = ingest::Ingest::channel();
         let (sealer, sealer_rx) = shard::Sealer::channel();
+        let storage = storage::Storage::new(&config.data_dir, config.reserve_bytes);
         let c = Arc::new(Self {
             db,
             auth: auth::Auth::new(config.token.clone(), config.auth_reads)
@@ -66,6 +70,7 @@ impl Coordinator {
             config,
             started_at_ms: store::now_ms(),
             specs: RwLock::default(),
+            storage,
             ingest,
             sealer,
         });

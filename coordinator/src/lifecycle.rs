@@ -219,6 +219,21 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
     let now = now_ms();
     // Workers get a full timeout after a coordinator restart to find it again.
     let silent_since = now - c.config.worker_timeout.as_millis() as i64;
+    // While the data directory is short of space the lease clock stands still: a holder
+    // waiting to hand in its results must not cost its job an attempt. Once there is room,
+    // the leases get the time back.
+    let short = c.storage.refresh();
+    let pause = c.storage.take_pause();
+    if pause > 0 {
+        if let Err(e) = solver_queue::extend_leases(&c.db, pause).await {
+            c.storage.untake_pause(pause);
+            return Err(e);
+        }
+        tracing::info!(
+            pause_ms = pause,
+            "leases extended by the time the data directory was short"
+        );
+    }
     let mut tx = c.db.write.begin().await?;
     let after_grace = c.started_at_ms < silent_since;
     let mut training_released = 0;
@@ -226,7 +241,11 @@ pub async fn sweep(c: &Coordinator) -> Result<()> {
         WORKERS.lose_silent(&mut tx, silent_since).await?;
         training_released = TRAINERS.lose_silent(&mut tx, silent_since).await?;
     }
-    let expired = WORKERS.expired(&mut tx, now).await?;
+    let expired = if short {
+        Vec::new()
+    } else {
+        WORKERS.expired(&mut tx, now).await?
+    };
     let mut completed = Vec::new();
     if !expired.is_empty() {
         tracing::warn!(jobs = expired.len(), "leases expired");

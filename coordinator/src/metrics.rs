@@ -96,6 +96,32 @@ pub async fn render(c: &Coordinator) -> Result<String> {
         "Submissions refused because a result failed validation, by worker id.",
         &bad_samples,
     );
+    let storage = c.storage.view();
+    let bytes = |b: u64| i64::try_from(b).unwrap_or(i64::MAX);
+    family(
+        "fleet_storage_free_bytes",
+        "gauge",
+        "Free bytes in the data directory, at the last look.",
+        &[("", bytes(storage.free_bytes))],
+    );
+    family(
+        "fleet_storage_reserve_bytes",
+        "gauge",
+        "Free bytes below which results are refused (--reserve-mb).",
+        &[("", bytes(storage.reserve_bytes))],
+    );
+    family(
+        "fleet_storage_short",
+        "gauge",
+        "1 while results are refused for want of space in the data directory.",
+        &[("", i64::from(storage.short))],
+    );
+    family(
+        "fleet_results_refused_storage_total",
+        "counter",
+        "Submissions refused for want of space since the coordinator started (workers retry them).",
+        &[("", bytes(storage.results_refused))],
+    );
     family(
         "fleet_shards_sealed",
         "gauge",

@@ -45,6 +45,10 @@ pub fn encode_grid(t: &[f64], x: &[f64], u: &[f64], nx: usize, nu: usize) -> Vec
 pub struct StagingFiles {
     open: HashMap<(i64, i64), (File, u64)>,
     dirty: Vec<(i64, i64)>,
+    /// Each file the current batch appended to, and its length before the batch: a batch
+    /// that is not recorded (the disk filled, the commit failed) is cut off again, so its
+    /// bytes neither take space nor shift the offsets of the next.
+    marks: HashMap<(i64, i64), (PathBuf, u64)>,
 }
 
 /// Enough open files for the shards a queue drained in order keeps in flight.
@@ -89,8 +93,11 @@ impl StagingFiles {
             self.open.insert(key, (file, len));
         }
         let (file, len) = self.open.get_mut(&key).expect("inserted above");
-        file.write_all(record)
-            .map_err(|e| Error::io(paths::staging(data_dir, dataset_id, index), e))?;
+        let path = paths::staging(data_dir, dataset_id, index);
+        self.marks
+            .entry(key)
+            .or_insert_with(|| (path.clone(), *len));
+        file.write_all(record).map_err(|e| Error::io(&path, e))?;
         let offset = *len;
         *len += record.len() as u64;
         if !self.dirty.contains(&key) {
@@ -101,12 +108,36 @@ impl StagingFiles {
 
     pub fn sync(&mut self) -> Result<()> {
         for key in self.dirty.drain(..) {
-            if let Some((file, _)) = self.open.get(&key) {
-                file.sync_data()
-                    .map_err(|e| Error::Internal(format!("fsync of staging file {key:?}: {e}")))?;
+            if let (Some((file, _)), Some((path, _))) = (self.open.get(&key), self.marks.get(&key))
+            {
+                file.sync_data().map_err(|e| Error::io(path, e))?;
             }
         }
         Ok(())
+    }
+
+    /// The batch's records are referenced by a commit now: they stay.
+    pub fn settle(&mut self) {
+        self.marks.clear();
+    }
+
+    /// Cuts every file the batch appended to back to its length before it (a record half
+    /// written when the disk filled included), and forgets the open files, so the next
+    /// batch reopens them at their true length. Nothing committed points past the marks.
+    pub fn rollback(&mut self) {
+        self.dirty.clear();
+        for (key, (path, len)) in self.marks.drain() {
+            self.open.remove(&key);
+            let cut = OpenOptions::new()
+                .write(true)
+                .open(&path)
+                .and_then(|f| f.set_len(len));
+            if let Err(e) = cut
+                && e.kind() != std::io::ErrorKind::NotFound
+            {
+                tracing::warn!(path = %path.display(), error = %e, "could not cut an unrecorded batch off a staging file; its bytes stay unreferenced");
+            }
+        }
     }
 
     pub fn close(&mut self, dataset_id: i64, index: i64) {
@@ -132,10 +163,49 @@ impl Sealer {
     }
 }
 
+/// How long a shard whose sealing failed (a full disk, most likely) waits for another try.
+const SEAL_RETRY: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Seals shards as they complete. A shard whose sealing fails is tried again every
+/// [`SEAL_RETRY`] until it succeeds, so that a disk that filled and was freed again needs no
+/// restart; each try starts from the database and the staging file, which a failure leaves
+/// as they were.
 pub async fn run_sealer(c: Arc<Coordinator>, mut rx: mpsc::UnboundedReceiver<(i64, i64)>) {
-    while let Some((dataset_id, index)) = rx.recv().await {
-        if let Err(e) = seal(&c, dataset_id, index).await {
-            tracing::error!(dataset_id, index, error = %e, "sealing a shard failed; it is retried at the next start");
+    use std::collections::BTreeSet;
+    // Waiting for another try, and (to log each once, not once a second) failing still.
+    let (mut waiting, mut failing) = (BTreeSet::new(), BTreeSet::new());
+    loop {
+        let shards: Vec<(i64, i64)> = tokio::select! {
+            next = rx.recv() => match next {
+                Some(shard) => vec![shard],
+                None => return,
+            },
+            _ = tokio::time::sleep(SEAL_RETRY), if !waiting.is_empty() => {
+                std::mem::take(&mut waiting).into_iter().collect()
+            }
+        };
+        for shard in shards {
+            let (dataset_id, index) = shard;
+            match seal(&c, dataset_id, index).await {
+                Ok(()) => {
+                    if failing.remove(&shard) {
+                        tracing::info!(
+                            dataset_id,
+                            index,
+                            "a shard that failed to seal is sealed now"
+                        );
+                    }
+                }
+                Err(e) => {
+                    if e.is_storage_full() {
+                        c.storage.note_full(&e);
+                    }
+                    if failing.insert(shard) {
+                        tracing::error!(dataset_id, index, error = %e, "sealing a shard failed; it is tried again every second");
+                    }
+                    waiting.insert(shard);
+                }
+            }
         }
     }
 }
@@ -451,7 +521,7 @@ fn write_shard(
     })?;
     let trajectories_path = paths::shard(data_dir, dataset_id, index, "trajectories");
     let schema = layout.trajectories_schema();
-    write_atomically(&trajectories_path, &schema, layout, |writer| {
+    let trajectories = write_atomically(&trajectories_path, &schema, layout, |writer| {
         let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
         let mut arrays: Vec<ArrayRef> = vec![Arc::new(Int64Array::from_iter_values(
             rows.iter().map(|r| r.trajectory_id),
@@ -488,7 +558,13 @@ fn write_shard(
         ]);
         writer.write(&RecordBatch::try_new(schema.clone(), arrays)?)?;
         Ok(rows.len())
-    })?;
+    });
+    if let Err(e) = trajectories {
+        // The shard is not sealed, so its points file alone is never served: it only takes
+        // space, which a failure of this kind is likely short of.
+        let _ = std::fs::remove_file(&points_path);
+        return Err(e);
+    }
     let size = |p: &Path| {
         std::fs::metadata(p)
             .map(|m| m.len() as i64)
@@ -501,7 +577,8 @@ fn write_shard(
     })
 }
 
-/// Writes `path` through `*.tmp`, fsync and rename, so readers only ever see whole files.
+/// Writes `path` through `*.tmp`, fsync and rename, so readers only ever see whole files;
+/// a failed write (a full disk) removes its `*.tmp`, leaving nothing half written.
 fn write_atomically(
     path: &Path,
     schema: &SchemaRef,
@@ -509,11 +586,21 @@ fn write_atomically(
     fill: impl FnOnce(&mut ArrowWriter<&File>) -> Result<usize>,
 ) -> Result<usize> {
     let tmp = path.with_extension("parquet.tmp");
-    let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let mut writer = ArrowWriter::try_new(&file, schema.clone(), Some(layout.properties()))?;
-    let rows = fill(&mut writer)?;
-    writer.close()?;
-    file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    let written = (|| {
+        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let mut writer = ArrowWriter::try_new(&file, schema.clone(), Some(layout.properties()))?;
+        let rows = fill(&mut writer)?;
+        writer.close()?;
+        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        Ok(rows)
+    })();
+    let rows = match written {
+        Ok(rows) => rows,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
     let dir = path
         .parent()
@@ -785,4 +872,30 @@ pub async fn count_down(
     .fetch_one(&mut **tx)
     .await?;
     Ok(remaining == 0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batch_rolled_back_leaves_the_staging_file_as_it_was_and_offsets_follow_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = paths::staging(dir.path(), 1, 0);
+        let mut staging = StagingFiles::default();
+        assert_eq!(staging.append(dir.path(), 1, 0, &[1; 16]).unwrap(), 0);
+        staging.sync().unwrap();
+        staging.settle();
+        // A batch that is not recorded: its bytes are cut off again.
+        assert_eq!(staging.append(dir.path(), 1, 0, &[2; 16]).unwrap(), 16);
+        assert_eq!(staging.append(dir.path(), 1, 0, &[3; 16]).unwrap(), 32);
+        staging.rollback();
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), 16);
+        // The next batch goes where the rolled back one began.
+        assert_eq!(staging.append(dir.path(), 1, 0, &[4; 16]).unwrap(), 16);
+        staging.sync().unwrap();
+        staging.settle();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(bytes, [[1u8; 16], [4; 16]].concat());
+    }
 }

@@ -10,6 +10,15 @@ use fleet_proto::v1;
 use sqlx::AssertSqlSafe;
 use sqlx::{Sqlite, Transaction};
 
+/// Gives every open lease `ms` more: the time the coordinator could not take results.
+pub async fn extend_leases(db: &crate::store::Db, ms: i64) -> Result<()> {
+    sqlx::query("UPDATE jobs SET lease_expires_at = lease_expires_at + ? WHERE state = 'leased'")
+        .bind(ms)
+        .execute(&db.write)
+        .await?;
+    Ok(())
+}
+
 /// Queues a new dataset's jobs, each `[shard, first trajectory, trajectories]`.
 pub async fn enqueue(
     tx: &mut Transaction<'_, Sqlite>,
@@ -68,7 +77,13 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     .fetch_one(&mut *tx)
     .await?;
     let room = (threads + 1 - held).clamp(0, MAX_JOBS_PER_LEASE.into()) as u32;
-    let wanted = max_jobs.min(room) as usize;
+    // A data directory short of space takes no results, so it hands out no work that would
+    // only wait for it (the poll still counts as the heartbeat).
+    let wanted = if c.storage.is_short() {
+        0
+    } else {
+        max_jobs.min(room) as usize
+    };
     let picked = if wanted == 0 {
         Vec::new()
     } else {
@@ -366,6 +381,7 @@ mod tests {
             poll_interval: Duration::from_millis(100),
             max_attempts: 2,
             max_trajectories: 1000,
+            reserve_bytes: 0,
         })
         .await
         .unwrap()

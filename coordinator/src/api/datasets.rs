@@ -62,17 +62,24 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
     let body = DatasetRequest::parse(&body, &c.config.max_trajectories)?;
-    let mut fresh = match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?)
-        .await?
-    {
-        Claim::Replayed(id) => return Ok(super::creation(true, dataset::view(&c.db, id).await?)),
-        Claim::Fresh(fresh) => fresh,
-    };
+    let mut fresh =
+        match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?).await? {
+            Claim::Replayed(id) => {
+                return Ok(super::creation(
+                    true,
+                    dataset::view(&c.db, id).await?.with_storage(&c.storage),
+                ));
+            }
+            Claim::Fresh(fresh) => fresh,
+        };
     let Body { spec, priority } = body;
     let id = dataset::create_in(&mut fresh.tx, &spec, priority).await?;
     fresh.commit(id).await?;
     tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, priority, "dataset created");
-    Ok(super::creation(false, dataset::view(&c.db, id).await?))
+    Ok(super::creation(
+        false,
+        dataset::view(&c.db, id).await?.with_storage(&c.storage),
+    ))
 }
 
 /// Lists datasets, oldest first, a page at a time.
@@ -95,6 +102,10 @@ async fn list(
     OriginalUri(uri): OriginalUri,
 ) -> Result<Response> {
     let (total, items) = dataset::list_page(&c.db, page.limit, page.offset).await?;
+    let items: Vec<_> = items
+        .into_iter()
+        .map(|v| v.with_storage(&c.storage))
+        .collect();
     Ok(page.respond(&uri, total, items))
 }
 
@@ -110,7 +121,11 @@ async fn list(
     )
 )]
 async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
-    Ok(Json(dataset::view(&c.db, id(&raw, "dataset")?).await?))
+    Ok(Json(
+        dataset::view(&c.db, id(&raw, "dataset")?)
+            .await?
+            .with_storage(&c.storage),
+    ))
 }
 
 /// Stops handing out the dataset's jobs; sealed shards stay available.
@@ -129,7 +144,9 @@ async fn show(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl
 async fn cancel(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
     let id = id(&raw, "dataset")?;
     lifecycle::cancel(&c.db, Cancellable::Dataset, id).await?;
-    Ok(Json(dataset::view(&c.db, id).await?))
+    Ok(Json(
+        dataset::view(&c.db, id).await?.with_storage(&c.storage),
+    ))
 }
 
 /// Re-queues the jobs that ran out of attempts (their trajectories recorded `job_failed`).
@@ -180,7 +197,9 @@ async fn set_priority(
     let id = id(&raw, "dataset")?;
     let priority = super::parse_priority_request(&body)?;
     lifecycle::set_priority(&c.db, Cancellable::Dataset, id, priority).await?;
-    Ok(Json(dataset::view(&c.db, id).await?))
+    Ok(Json(
+        dataset::view(&c.db, id).await?.with_storage(&c.storage),
+    ))
 }
 
 /// The dataset's sealed shards with their download links.

@@ -75,6 +75,8 @@ pub struct Snapshot {
     pub at_ms: i64,
     pub datasets: Vec<DatasetSnapshot>,
     pub workers: FleetSnapshot,
+    /// The data directory's free space; `short` while results are refused for want of it.
+    pub storage: crate::storage::StorageView,
 }
 
 pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
@@ -110,12 +112,15 @@ pub async fn snapshot(c: &crate::Coordinator) -> Result<Snapshot> {
             left: count("left").map_or(0, |r| r.1),
             threads: count("alive").map_or(0, |r| r.2),
         },
+        storage: c.storage.view(),
     })
 }
 
-/// Whether two snapshots differ in anything but their time stamp.
+/// Whether two snapshots differ in anything but their time stamp and the free space, which
+/// moves with every write (an outage's start and end, and its refusals, do count).
 fn changed(a: &Snapshot, b: &Snapshot) -> bool {
-    a.datasets != b.datasets || a.workers != b.workers
+    let outage = |s: &Snapshot| (s.storage.short, s.storage.results_refused);
+    a.datasets != b.datasets || a.workers != b.workers || outage(a) != outage(b)
 }
 
 fn event(s: &Snapshot) -> String {
@@ -211,6 +216,7 @@ mod tests {
             poll_interval: Duration::from_secs(1),
             max_attempts: 3,
             max_trajectories: 1000,
+            reserve_bytes: 0,
         }
     }
 
