@@ -65,7 +65,14 @@ pub fn run_until(args: FleetArgs, stop: Option<watch::Receiver<bool>>) -> Result
             }
             fleet_proto::ConnectError::Invalid(field, reason) => invalid(field, reason),
         })?;
-    let endpoint = endpoint.timeout(Duration::from_secs(60));
+    // HTTP/2 pings find a connection whose path went dead (a partition: no reset ever comes)
+    // within KEEP_ALIVE twice over, failing the calls on it instead of leaving them to the
+    // minute-long call timeout; the channel then connects afresh.
+    let endpoint = endpoint
+        .timeout(Duration::from_secs(60))
+        .http2_keep_alive_interval(KEEP_ALIVE)
+        .keep_alive_timeout(KEEP_ALIVE)
+        .keep_alive_while_idle(true);
     let host = args.host.unwrap_or_else(fleet_proto::host_name);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -83,6 +90,10 @@ pub fn run_until(args: FleetArgs, stop: Option<watch::Receiver<bool>>) -> Result
     runtime.shutdown_background();
     result
 }
+
+/// How often an idle connection to the coordinator is pinged, and how long a ping may go
+/// unanswered before the connection counts as dead.
+const KEEP_ALIVE: Duration = Duration::from_secs(5);
 
 /// How long each goodbye call (submitting what is finished, handing back the rest) may take
 /// at shutdown: a coordinator that is gone or hung must not keep the worker from exiting.
@@ -242,6 +253,10 @@ struct Worker {
     in_flight: HashMap<u64, InFlight>,
     /// Finished jobs whose submission has not gone through yet.
     unsent: Vec<Outgoing>,
+    /// While the coordinator refuses results for want of space (`RESOURCE_EXHAUSTED`), the
+    /// next try at handing them in; no new work is asked for meanwhile.
+    deferred_until: Option<tokio::time::Instant>,
+    storage_backoff: Backoff,
     stop: watch::Receiver<bool>,
 }
 
@@ -267,6 +282,8 @@ impl Worker {
             abandon,
             in_flight: HashMap::new(),
             unsent: Vec::new(),
+            deferred_until: None,
+            storage_backoff: Backoff::default(),
             stop,
         }
     }
@@ -347,6 +364,10 @@ impl Worker {
                     }
                 }
                 _ = tick.tick() => {
+                    // Results the coordinator had no room for are tried again first.
+                    if let Err(end) = self.flush_unsent().await {
+                        return end;
+                    }
                     let before = poll_interval;
                     if let Err(end) = self.poll(&mut poll_interval).await {
                         return end;
@@ -362,7 +383,12 @@ impl Worker {
     /// Leases enough jobs to keep every thread busy with one job queued behind, or just
     /// sends the heartbeat when there is no room.
     async fn poll(&mut self, poll_interval: &mut Duration) -> Result<(), Result<End, WorkerError>> {
-        let want = (self.threads + 1).saturating_sub(self.in_flight.len());
+        // Work solved now could not be handed in either: only the heartbeat, then.
+        let want = if self.deferred_until.is_some() {
+            0
+        } else {
+            (self.threads + 1).saturating_sub(self.in_flight.len())
+        };
         let reply = self
             .client
             .lease(LeaseRequest {
@@ -468,8 +494,16 @@ impl Worker {
         }
     }
 
-    /// Sends finished jobs. With the coordinator unreachable they stay for the next session.
+    /// Sends finished jobs. With the coordinator unreachable they stay for the next session;
+    /// refused for want of space, they stay and are tried again with backoff, the session
+    /// (and so the heartbeat, and the leases) going on meanwhile.
     async fn flush_unsent(&mut self) -> Result<(), Result<End, WorkerError>> {
+        if self
+            .deferred_until
+            .is_some_and(|at| tokio::time::Instant::now() < at)
+        {
+            return Ok(());
+        }
         // Each stays listed until it went through, so a call cut short (shutdown) loses nothing.
         while let Some(outgoing) = self.unsent.last().cloned() {
             let sent = match &outgoing {
@@ -478,7 +512,25 @@ impl Worker {
                     let mut request = request.clone();
                     request.worker_id = self.worker_id;
                     match self.client.submit(request).await {
-                        Ok(_) => Ok(()),
+                        Ok(_) => {
+                            if self.deferred_until.take().is_some() {
+                                tracing::info!("the coordinator takes results again");
+                            }
+                            self.storage_backoff.reset();
+                            Ok(())
+                        }
+                        Err(status) if status.code() == Code::ResourceExhausted => {
+                            let delay = self.storage_backoff.next_delay();
+                            if self.deferred_until.is_none() {
+                                tracing::warn!(
+                                    jobs = self.unsent.len(),
+                                    reason = status.message(),
+                                    "the coordinator has no room for results; keeping them to retry"
+                                );
+                            }
+                            self.deferred_until = Some(tokio::time::Instant::now() + delay);
+                            return Ok(());
+                        }
                         Err(status) if status.code() == Code::InvalidArgument => {
                             // The coordinator rejects what we computed: a failed attempt.
                             let reason = format!("submission rejected: {}", status.message());
@@ -517,6 +569,8 @@ impl Worker {
     async fn leave(mut self) -> Result<(), WorkerError> {
         tracing::info!("shutting down: finishing or handing back leases");
         self.abandon.store(true, Ordering::SeqCst);
+        // One last try at results that were waiting for room at the coordinator.
+        self.deferred_until = None;
         while let Ok(solved) = self.solved.try_recv() {
             if let Some(outgoing) = self.record(solved) {
                 self.unsent.push(outgoing);
