@@ -12,6 +12,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex, OnceLock, mpsc};
 use std::time::{Duration, Instant};
 
+pub mod faults;
+
 /// Paths of the freshly built binaries, built once per test process.
 pub struct Binaries {
     pub coordinator: PathBuf,
@@ -148,6 +150,27 @@ pub struct Coordinator {
     pub token: Option<String>,
     log: Arc<Mutex<VecDeque<String>>>,
     extra: Vec<String>,
+    /// Where it runs: a network namespace (`ip netns exec`), the address it listens on, and
+    /// the host the test reaches it by.
+    place: Place,
+}
+
+/// Where a coordinator runs and is reached: loopback by default.
+#[derive(Debug, Clone)]
+pub struct Place {
+    pub netns: Option<String>,
+    pub bind: String,
+    pub reach: String,
+}
+
+impl Default for Place {
+    fn default() -> Self {
+        Self {
+            netns: None,
+            bind: "127.0.0.1".into(),
+            reach: "127.0.0.1".into(),
+        }
+    }
 }
 
 /// Lease and liveness timings short enough for tests to see expiries in seconds.
@@ -164,6 +187,11 @@ impl Coordinator {
     /// Starts `coordinator serve` on loopback ports the kernel picks (port 0, read back from
     /// its log, so parallel tests never race for a "free" port) and waits until it listens.
     pub fn start(data_dir: &Path, token: Option<&str>, extra: &[&str]) -> Self {
+        Self::start_at(Place::default(), data_dir, token, extra)
+    }
+
+    /// [`Coordinator::start`] at a [`Place`]: in a network namespace, listening on `bind`.
+    pub fn start_at(place: Place, data_dir: &Path, token: Option<&str>, extra: &[&str]) -> Self {
         let mut c = Self {
             process: Process(Command::new("true").spawn().expect("true runs")),
             http: String::new(),
@@ -172,6 +200,7 @@ impl Coordinator {
             token: token.map(str::to_owned),
             log: Arc::default(),
             extra: extra.iter().map(|s| s.to_string()).collect(),
+            place,
         };
         c.restart();
         c
@@ -204,14 +233,22 @@ impl Coordinator {
     /// first (SIGKILL), so the new one finds its ports free.
     pub fn restart(&mut self) {
         self.process.kill9();
-        // The addresses of the first start; before it (empty URLs) the kernel picks ports.
+        // The ports of the first start; before it (empty URLs) the kernel picks them.
+        let bind = &self.place.bind;
         let address = |url: &str| {
-            url.strip_prefix("http://")
-                .unwrap_or("127.0.0.1:0")
-                .to_owned()
+            let port = url.rsplit_once(':').map_or("0", |(_, port)| port);
+            format!("{bind}:{port}")
         };
         let (http, grpc) = (address(&self.http), address(&self.grpc));
-        let mut command = Command::new(&binaries().coordinator);
+        let mut command = match &self.place.netns {
+            Some(netns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", netns])
+                    .arg(&binaries().coordinator);
+                c
+            }
+            None => Command::new(&binaries().coordinator),
+        };
         command
             .arg("serve")
             .arg("--data-dir")
@@ -254,8 +291,12 @@ impl Coordinator {
         });
         match addresses.recv_timeout(Duration::from_secs(60)) {
             Ok((http, grpc)) => {
-                self.http = format!("http://{http}");
-                self.grpc = format!("http://{grpc}");
+                let reach = |addr: &str| {
+                    let port = addr.rsplit_once(':').map_or("", |(_, port)| port);
+                    format!("http://{}:{port}", self.place.reach)
+                };
+                self.http = reach(&http);
+                self.grpc = reach(&grpc);
             }
             Err(e) => {
                 let status = self.process.0.try_wait();
@@ -395,6 +436,61 @@ impl Coordinator {
             command.arg("--token-file").arg(path);
         }
         Process(command.spawn().expect("the worker starts"))
+    }
+
+    /// A worker in network namespace `netns` that reaches the coordinator's gRPC port at
+    /// `host`, named `name` (its host name in the fleet views).
+    pub fn spawn_worker_in(&self, netns: &str, host: &str, name: &str, threads: usize) -> Process {
+        let port = self.grpc.rsplit_once(':').map_or("", |(_, port)| port);
+        let mut command = Command::new("ip");
+        command
+            .args(["netns", "exec", netns])
+            .arg(&binaries().worker)
+            .arg("--coordinator")
+            .arg(format!("http://{host}:{port}"))
+            .arg("--threads")
+            .arg(threads.to_string())
+            .arg("--host")
+            .arg(name)
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::null());
+        if let Some(path) = self.token_file() {
+            command.arg("--token-file").arg(path);
+        }
+        Process(command.spawn().expect("the worker starts"))
+    }
+
+    /// The value of one sample of `/metrics` (`name` with its labels), if it is there.
+    pub fn metric(&self, name: &str) -> Option<f64> {
+        let text = self
+            .request("GET", "/metrics", None, self.token.as_deref())
+            .1;
+        let text = text.as_str()?.to_owned();
+        text.lines()
+            .find_map(|line| line.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+    }
+
+    /// The first `snapshot` of the dashboard's event stream (`GET /api/v1/events`).
+    pub fn first_snapshot(&self) -> Value {
+        let mut r = ureq::get(&format!("{}/api/v1/events", self.http));
+        if let Some(t) = &self.token {
+            r = r.header("Authorization", &format!("Bearer {t}"));
+        }
+        let body = r.call().expect("the event stream opens").into_body();
+        let reader = std::io::BufReader::new(body.into_reader());
+        for line in reader.lines() {
+            let line = line.expect("the event stream reads");
+            if let Some(data) = line.strip_prefix("data: ") {
+                return serde_json::from_str(data).expect("a snapshot is JSON");
+            }
+        }
+        panic!("the event stream ended before a snapshot")
+    }
+
+    /// One SQL query's rows on the coordinator's database, read-only, through the `sqlite3`
+    /// shell (WAL lets it read beside the running coordinator), `|`-separated.
+    pub fn sql(&self, query: &str) -> String {
+        faults::sqlite(&self.data_dir.join("coordinator.db"), query)
     }
 }
 
