@@ -51,8 +51,8 @@ pub enum Error {
     #[error(
         "the data directory {data_dir} is short of space ({} free, reserve {}{}): results are \
          refused until space is freed; keep them and retry",
-        crate::storage::mib(*free_bytes),
-        crate::storage::mib(*reserve_bytes),
+        mib(*free_bytes),
+        mib(*reserve_bytes),
         cause.as_ref().map_or(String::new(), |c| format!("; a write failed: {c}"))
     )]
     StorageFull {
@@ -82,6 +82,11 @@ from_cause!(
 );
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Bytes in MiB with two decimals, for messages.
+pub fn mib(bytes: u64) -> String {
+    format!("{:.2} MiB", bytes as f64 / (1024.0 * 1024.0))
+}
 
 impl Error {
     pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {

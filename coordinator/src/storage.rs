@@ -9,6 +9,7 @@
 //! shards already complete and committing the queue's own bookkeeping still need. Once the
 //! free space is back above the reserve, everything resumes by itself.
 
+use crate::error::mib;
 use crate::store::now_ms;
 use crate::{Error, Result};
 use serde::Serialize;
@@ -200,11 +201,6 @@ fn short_message(data_dir: &Path, free: u64, reserve: u64) -> String {
         mib(free),
         mib(reserve)
     )
-}
-
-/// Bytes in MiB with two decimals, for messages.
-pub fn mib(bytes: u64) -> String {
-    format!("{:.2} MiB", bytes as f64 / (1024.0 * 1024.0))
 }
 
 #[cfg(test)]

@@ -11,6 +11,7 @@ const LAYERS: &[&str] = &[
     "error",
     "paths",
     "store",
+    "storage",
     "auth",
     "config",
     "metrics",

@@ -424,18 +424,7 @@ impl Coordinator {
     }
 
     pub fn spawn_worker(&self, threads: usize) -> Process {
-        let mut command = Command::new(&binaries().worker);
-        command
-            .arg("--coordinator")
-            .arg(&self.grpc)
-            .arg("--threads")
-            .arg(threads.to_string())
-            .env("RUST_LOG", "error")
-            .stdout(Stdio::null());
-        if let Some(path) = self.token_file() {
-            command.arg("--token-file").arg(path);
-        }
-        Process(command.spawn().expect("the worker starts"))
+        self.worker(Command::new(&binaries().worker), &self.grpc, threads)
     }
 
     /// A worker in network namespace `netns` that reaches the coordinator's gRPC port at
@@ -446,12 +435,17 @@ impl Coordinator {
         command
             .args(["netns", "exec", netns])
             .arg(&binaries().worker)
+            .args(["--host", name]);
+        self.worker(command, &format!("http://{host}:{port}"), threads)
+    }
+
+    /// Starts `command` (the worker binary, maybe behind a prefix) talking to `coordinator`.
+    fn worker(&self, mut command: Command, coordinator: &str, threads: usize) -> Process {
+        command
             .arg("--coordinator")
-            .arg(format!("http://{host}:{port}"))
+            .arg(coordinator)
             .arg("--threads")
             .arg(threads.to_string())
-            .arg("--host")
-            .arg(name)
             .env("RUST_LOG", "error")
             .stdout(Stdio::null());
         if let Some(path) = self.token_file() {

@@ -236,13 +236,17 @@ fn coordinator_in(net: &Net, data: &std::path::Path, timings: &[&str]) -> Coordi
     Coordinator::start_at(place, data, Some(TOKEN), timings)
 }
 
-fn worker_state(c: &Coordinator, host: &str) -> String {
-    c.get("/api/v1/workers")
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|w| w["host"] == host)
-        .map_or("absent".into(), |w| w["state"].as_str().unwrap().to_owned())
+/// Waits until the fleet view (`GET /api/v1/workers`, the dashboard's fleet page) shows the
+/// worker named `host` in `state`.
+fn wait_for_state(c: &Coordinator, host: &str, state: &str, timeout: Duration) {
+    let what = format!("worker {host} to be {state}");
+    wait_until(timeout, &what, || {
+        c.get("/api/v1/workers")
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w["host"] == host && w["state"] == state)
+    });
 }
 
 #[test]
@@ -269,11 +273,7 @@ fn a_worker_host_cut_off_past_its_lease_comes_back_and_nothing_is_lost_or_duplic
     let id = c.create_dataset(&spec(trajectories, nodes, 60));
     let _steady = c.spawn_worker_in(&net.hosts[1], &net.hub_seen_from(1), "steady", 1);
     let mut cut = c.spawn_worker_in(&net.hosts[0], &net.hub_seen_from(0), "cut-off", 1);
-    wait_until(
-        Duration::from_secs(60),
-        "the cut-off worker to work",
-        || worker_state(&c, "cut-off") == "alive",
-    );
+    wait_for_state(&c, "cut-off", "alive", Duration::from_secs(60));
     let cut_id: i64 = c
         .sql("SELECT id FROM workers WHERE host = 'cut-off'")
         .parse()
@@ -290,11 +290,7 @@ fn a_worker_host_cut_off_past_its_lease_comes_back_and_nothing_is_lost_or_duplic
     ));
     net.set_link(0, false);
     let cut_at = Instant::now();
-    wait_until(
-        Duration::from_secs(20),
-        "the cut-off worker to be lost",
-        || worker_state(&c, "cut-off") == "lost",
-    );
+    wait_for_state(&c, "cut-off", "lost", Duration::from_secs(20));
     let lost_after = cut_at.elapsed();
     assert!(c.first_snapshot()["workers"]["lost"].as_i64() >= Some(1));
     // Its jobs went to the steady worker: each was leased again, under a newer lease (or
@@ -319,11 +315,7 @@ fn a_worker_host_cut_off_past_its_lease_comes_back_and_nothing_is_lost_or_duplic
     }
     net.set_link(0, true);
     let restored_at = Instant::now();
-    wait_until(
-        Duration::from_secs(60),
-        "the cut-off worker to be back",
-        || worker_state(&c, "cut-off") == "alive",
-    );
+    wait_for_state(&c, "cut-off", "alive", Duration::from_secs(60));
     let back_after = restored_at.elapsed();
     wait_completed(&c, id, Duration::from_secs(180));
     verify_dataset(&c, id, SEED, trajectories, nodes);
