@@ -562,6 +562,8 @@ impl Worker {
             sent?;
             self.unsent.pop();
         }
+        // Everything went through (or was settled otherwise): new work may be asked for.
+        self.deferred_until = None;
         Ok(())
     }
 
