@@ -33,12 +33,6 @@ fn metric(c: &Coordinator, name: &str) -> f64 {
         .unwrap_or_else(|| panic!("/metrics has no {name}"))
 }
 
-fn wait_completed(c: &Coordinator, id: i64, timeout: Duration) {
-    wait_until(timeout, "the dataset to complete", || {
-        c.progress(id)["state"] == "completed"
-    });
-}
-
 /// Every worker's recorded trajectories together: each trajectory is credited once, to the
 /// worker whose submission stored it.
 fn credited(c: &Coordinator) -> u64 {
@@ -48,6 +42,25 @@ fn credited(c: &Coordinator) -> u64 {
         .iter()
         .map(|w| w["trajectories_done"].as_u64().unwrap_or(0))
         .sum()
+}
+
+/// Waits for the dataset to complete, then checks every trajectory is in its shards exactly
+/// once and credited to exactly one worker.
+fn completed_exactly_once(
+    c: &Coordinator,
+    id: i64,
+    (trajectories, nodes): (usize, usize),
+    timeout: Duration,
+) {
+    wait_until(timeout, "the dataset to complete", || {
+        c.progress(id)["state"] == "completed"
+    });
+    verify_dataset(c, id, SEED, trajectories, nodes);
+    assert_eq!(
+        credited(c),
+        trajectories as u64,
+        "each trajectory stored once"
+    );
 }
 
 /// Every shard the API lists downloads and reads as whole Parquet files.
@@ -180,16 +193,9 @@ fn the_disk_fills_and_is_freed(reserve_mb: &str) {
             || c.progress(id)["state"] == "completed"
     });
     let resumed = freed_at.elapsed();
-    wait_completed(&c, id, Duration::from_secs(180));
+    completed_exactly_once(&c, id, (trajectories, nodes), Duration::from_secs(180));
     let completed = freed_at.elapsed();
     assert_eq!(metric(&c, "fleet_storage_short"), 0.0);
-
-    verify_dataset(&c, id, SEED, trajectories, nodes);
-    assert_eq!(
-        credited(&c),
-        trajectories as u64,
-        "each trajectory stored once"
-    );
     integrity(&c);
     let leftovers: Vec<_> = std::fs::read_dir(data.join(format!("datasets/{id}")))
         .unwrap()
@@ -317,13 +323,7 @@ fn a_worker_host_cut_off_past_its_lease_comes_back_and_nothing_is_lost_or_duplic
     let restored_at = Instant::now();
     wait_for_state(&c, "cut-off", "alive", Duration::from_secs(60));
     let back_after = restored_at.elapsed();
-    wait_completed(&c, id, Duration::from_secs(180));
-    verify_dataset(&c, id, SEED, trajectories, nodes);
-    assert_eq!(
-        credited(&c),
-        trajectories as u64,
-        "each trajectory stored once"
-    );
+    completed_exactly_once(&c, id, (trajectories, nodes), Duration::from_secs(180));
     // The late results were taken only where nobody had leased the job since: every job
     // the cut-off worker is credited with went to it in the job's latest lease.
     let stray = c.sql(&format!(
@@ -370,13 +370,7 @@ fn generate_over(qdisc: Option<&[&str]>, trajectories: usize, nodes: usize) -> f
     );
     let id = c.create_dataset(&spec(trajectories, nodes, 60));
     let _worker = c.spawn_worker_in(&net.hosts[0], &net.hub_seen_from(0), "far", 2);
-    wait_completed(&c, id, Duration::from_secs(240));
-    verify_dataset(&c, id, SEED, trajectories, nodes);
-    assert_eq!(
-        credited(&c),
-        trajectories as u64,
-        "each trajectory stored once"
-    );
+    completed_exactly_once(&c, id, (trajectories, nodes), Duration::from_secs(240));
     trajectories as f64 / generation_seconds(&c, id)
 }
 
