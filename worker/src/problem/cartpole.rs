@@ -273,7 +273,17 @@ impl Problem for Cartpole {
             }
         }
     }
+
+    fn input_features(&self) -> Option<super::InputFeatures> {
+        Some(INPUT_FEATURES)
+    }
 }
+
+/// GCImOpt's input features (`experiments/cartpole.py`): the cart's x relative to the goal; θ as sin, cos.
+const INPUT_FEATURES: super::InputFeatures = super::InputFeatures {
+    goal_relative: &[0],
+    angles: &[2],
+};
 
 #[cfg(test)]
 mod tests {

@@ -121,6 +121,25 @@ pub trait Problem: Send + Sync {
     fn nu(&self) -> usize {
         self.spec().controls.len()
     }
+
+    /// GCImOpt's input features for a goal-conditioned network of this problem, offered as
+    /// an option to training. Default: none declared (the network takes state and goal as
+    /// they are).
+    fn input_features(&self) -> Option<InputFeatures> {
+        None
+    }
+}
+
+/// Which states a goal-conditioned network sees through GCImOpt's features (its
+/// `transform_state_goal`): each position as the goal's minus the state's (the policy is then
+/// the same wherever the task is), each angle as its sine and cosine (continuous across
+/// ±π), and every other state and goal component as it is. Indices into the state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InputFeatures {
+    /// Positions, fed as `goal − state` only.
+    pub goal_relative: &'static [usize],
+    /// Angles, fed as `sin`, `cos` of the state's and of the goal's.
+    pub angles: &'static [usize],
 }
 
 /// Everything about a problem that is data. Serialised as `worker problems --json` prints it

@@ -199,7 +199,17 @@ impl Problem for PlanarQuadrotor {
             out[t * N + THETA] = cross;
         }
     }
+
+    fn input_features(&self) -> Option<super::InputFeatures> {
+        Some(INPUT_FEATURES)
+    }
 }
+
+/// GCImOpt's input features (`experiments/drone2d.py`): x and z relative to the goal; θ as sin, cos.
+const INPUT_FEATURES: super::InputFeatures = super::InputFeatures {
+    goal_relative: &[0, 2],
+    angles: &[4],
+};
 
 /// Columns of θ and the thrusts in `[x, u]`.
 const THETA: usize = 4;

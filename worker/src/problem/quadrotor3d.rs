@@ -396,7 +396,17 @@ impl Problem for Quadrotor3d {
         add(P, R, -psi[10] * (IXX - IZZ) / IYY);
         add(P, Q, -psi[11] * (IYY - IXX) / IZZ);
     }
+
+    fn input_features(&self) -> Option<super::InputFeatures> {
+        Some(INPUT_FEATURES)
+    }
 }
+
+/// GCImOpt's input features (`experiments/drone3d.py`): x, y, z relative to the goal; φ, θ, ψ as sin, cos.
+const INPUT_FEATURES: super::InputFeatures = super::InputFeatures {
+    goal_relative: &[0, 2, 4],
+    angles: &[6, 7, 8],
+};
 
 #[cfg(test)]
 mod tests {
