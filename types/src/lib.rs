@@ -10,6 +10,7 @@ pub mod cell;
 pub mod dataset;
 pub mod error;
 pub mod evaluation;
+pub mod features;
 pub mod lr_finder;
 pub mod metrics;
 pub mod mlp;

@@ -136,7 +136,7 @@ impl ModelCard {
                 ));
             }
         }
-        if !self.preprocessing.fits(columns.shape()) {
+        if !self.preprocessing.takes(columns.shape()) {
             return Err(Error::model(
                 path,
                 format!(

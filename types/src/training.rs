@@ -40,6 +40,15 @@ pub struct TrainSettings {
     /// same initial weights at a tenth of the previous try's initial rate.
     #[serde(default = "default_divergence_retries")]
     pub divergence_retries: usize,
+    /// GCImOpt's intermediate-goal relabelling: each training node is paired with every later
+    /// node's state as its goal, N(N+1)/2 pairs for a trajectory of N intervals, drawn batch
+    /// by batch; validation and test keep each trajectory's own goal. Needs sampled goals.
+    #[serde(default)]
+    pub goal_relabelling: bool,
+    /// GCImOpt's input features, as the problem declares them
+    /// ([`crate::features::FeatureMap`]); the model card records them.
+    #[serde(default)]
+    pub input_features: bool,
 }
 
 fn default_divergence_retries() -> usize {
@@ -63,6 +72,8 @@ impl Default for TrainSettings {
             adam_epsilon: 1e-7,
             seed: 0,
             divergence_retries: default_divergence_retries(),
+            goal_relabelling: false,
+            input_features: false,
         }
     }
 }

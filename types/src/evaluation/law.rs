@@ -96,9 +96,10 @@ impl NetworkLaw {
         })
     }
 
-    /// Number of inputs the network takes.
+    /// Number of raw inputs the law takes (the state, then the goal where goals are sampled),
+    /// whatever features the network sees them through.
     pub fn inputs(&self) -> usize {
-        self.layers[0].inputs
+        self.preprocessing.raw_inputs()
     }
 
     /// The network's tanh outputs in [−1, 1], before the target scalers are undone; `x` holds
@@ -106,9 +107,8 @@ impl NetworkLaw {
     pub fn scaled_output(&self, x: &[f64]) -> Vec<f64> {
         let mut a = vec![0.0; self.width];
         let mut b = vec![0.0; self.width];
-        for (c, v) in a.iter_mut().take(self.inputs()).enumerate() {
-            *v = self.preprocessing.scale_input(c, x[c]);
-        }
+        self.preprocessing
+            .scale_inputs(x, &mut a[..self.layers[0].inputs]);
         let last = self.layers.len() - 1;
         for (k, layer) in self.layers.iter().enumerate() {
             let input = &a[..layer.inputs];
@@ -166,6 +166,7 @@ mod tests {
             target_std: vec![2.0, 8.0],
             target_min: vec![-1.9, -4.0],
             target_max: vec![2.6, 4.1],
+            features: None,
         }
     }
 
