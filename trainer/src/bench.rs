@@ -43,20 +43,18 @@ pub fn throughput(
         .map(|_| 0.9 * uniform())
         .collect();
     let order: Vec<u32> = (0..samples as u32).collect();
-    let pairs = Pairs {
-        inputs: &inputs,
-        targets: &targets,
-        shape,
-        rows: &order,
-    };
+    let pairs = Pairs::scaled(&inputs, &targets, shape, &order);
 
     let mut stepper = Stepper::new(&Mlp::init(spec, shape, 0, device)?, 1e-7, device)?;
     let warmup = &order[..(WARMUP_BATCHES * batch_size).min(samples)];
-    stepper.epoch(&pairs, warmup, batch_size, 1e-4, |_, _| {});
+    let batches =
+        |rows: &[u32]| -> Vec<Vec<u32>> { rows.chunks(batch_size).map(<[u32]>::to_vec).collect() };
+    stepper.epoch(&pairs, batches(warmup).into_iter(), 1e-4, |_, _| {});
 
-    let started = Instant::now();
     // `epoch` reads its mean loss back at the end, so the device has finished when it returns.
-    stepper.epoch(&pairs, &order, batch_size, 1e-4, |_, _| {});
+    let epoch = batches(&order);
+    let started = Instant::now();
+    stepper.epoch(&pairs, epoch.into_iter(), 1e-4, |_, _| {});
     let seconds = started.elapsed().as_secs_f64();
     Ok(BenchResult {
         spec: *spec,

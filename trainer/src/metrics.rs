@@ -40,7 +40,8 @@ pub fn test_metrics(model: &Mlp, data: &PreparedDataset) -> TestMetrics {
     }
 }
 
-/// Mean squared error (the training loss) of `model` on `pairs`, computed in chunks.
+/// Mean squared error (the training loss) of `model` on the rows of `pairs` (each with its
+/// trajectory's goal), computed in chunks.
 pub fn mse(model: &Mlp, pairs: &Pairs<'_>) -> f64 {
     const CHUNK_ROWS: usize = 16_384;
     let mut sum = 0.0;
@@ -53,7 +54,7 @@ pub fn mse(model: &Mlp, pairs: &Pairs<'_>) -> f64 {
             .map(|(a, b)| f64::from(a - b).powi(2))
             .sum::<f64>();
     }
-    sum / (pairs.len() * pairs.shape.outputs) as f64
+    sum / (pairs.rows.len() * pairs.shape.outputs) as f64
 }
 
 fn medians(pairs: &Pairs<'_>) -> Vec<f64> {

@@ -17,12 +17,12 @@ impl Policy {
     /// columns, as many values as the network takes).
     pub fn controls(&self, inputs: &[Vec<f64>]) -> Vec<Vec<f64>> {
         let p = &self.preprocessing;
+        let mut row = vec![0.0; p.shape().inputs];
         let scaled: Vec<f32> = inputs
             .iter()
             .flat_map(|s| {
-                s.iter()
-                    .enumerate()
-                    .map(|(c, v)| p.scale_input(c, *v) as f32)
+                p.scale_inputs(s, &mut row);
+                row.iter().map(|v| *v as f32).collect::<Vec<_>>()
             })
             .collect();
         self.model

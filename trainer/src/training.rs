@@ -11,11 +11,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 
 use crate::backprop::CpuStepper;
-use crate::dataset::{Columns, DatasetSummary, Subset, shuffle};
+use crate::dataset::{Columns, DatasetSummary, Subset};
 use crate::error::{Result, TrainerError};
 use crate::metrics::{TestMetrics, mse, test_metrics};
 use crate::mlp::{Activation, Mlp, MlpSpec};
-use crate::preprocessing::{Pairs, PreparedDataset, Preprocessing};
+use crate::preprocessing::{PairOptions, Pairs, PreparedDataset, Preprocessing};
 use fleet_types::lr_finder::{LrFinderSettings, LrFinding, LrSweep};
 pub use fleet_types::training::{
     EpochMetrics, LearningRate, StopReason, TrainSettings, TrainingTry,
@@ -180,7 +180,7 @@ struct AutodiffStepper {
 impl AutodiffStepper {
     /// One step, its loss left on the device so that an epoch synchronises once.
     fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> Tensor<1> {
-        let (inputs, targets) = pairs.gather(rows);
+        let (inputs, targets) = pairs.gather_batch(rows);
         let n = rows.len();
         let shape = pairs.shape;
         let x = Tensor::<2>::from_data(TensorData::new(inputs, [n, shape.inputs]), &self.device);
@@ -223,33 +223,34 @@ impl Stepper {
         })
     }
 
-    /// One Adam update on `rows` of `pairs`; returns the minibatch loss.
+    /// One Adam update on the batch `rows` of `pairs` ([`Pairs::epoch`]'s indices); returns
+    /// the minibatch loss.
     pub fn step(&mut self, pairs: &Pairs<'_>, rows: &[u32], learning_rate: f64) -> f32 {
         match &mut self.inner {
             Inner::Cpu(cpu) => {
-                let (inputs, targets) = pairs.gather(rows);
+                let (inputs, targets) = pairs.gather_batch(rows);
                 cpu.step(&inputs, &targets, learning_rate)
             }
             Inner::Autodiff(a) => a.step(pairs, rows, learning_rate).into_scalar::<f32>(),
         }
     }
 
-    /// One pass over `order` in minibatches of `batch_size`; returns the mean minibatch loss.
+    /// One pass over the minibatches `order` (of [`Pairs::epoch`]); returns the mean
+    /// minibatch loss.
     pub fn epoch(
         &mut self,
         pairs: &Pairs<'_>,
-        order: &[u32],
-        batch_size: usize,
+        order: impl ExactSizeIterator<Item = Vec<u32>>,
         learning_rate: f64,
         mut on_batch: impl FnMut(usize, usize),
     ) -> f64 {
-        let batches = order.len().div_ceil(batch_size);
+        let batches = order.len();
         if let Inner::Autodiff(a) = &mut self.inner {
             // The losses stay on the device until the end: reading each back would wait
             // for every step.
             let mut sum: Option<Tensor<1>> = None;
-            for (i, rows) in order.chunks(batch_size).enumerate() {
-                let loss = a.step(pairs, rows, learning_rate);
+            for (i, rows) in order.enumerate() {
+                let loss = a.step(pairs, &rows, learning_rate);
                 sum = Some(match sum {
                     Some(s) => s + loss,
                     None => loss,
@@ -261,8 +262,8 @@ impl Stepper {
             });
         }
         let mut sum = 0.0f64;
-        for (i, rows) in order.chunks(batch_size).enumerate() {
-            sum += f64::from(self.step(pairs, rows, learning_rate));
+        for (i, rows) in order.enumerate() {
+            sum += f64::from(self.step(pairs, &rows, learning_rate));
             on_batch(i + 1, batches);
         }
         sum / batches as f64
@@ -295,6 +296,13 @@ pub fn train_cell(
     device: &Device,
     mut on_event: impl FnMut(TrainEvent<'_>),
 ) -> Result<TrainedModel> {
+    if data.options() != PairOptions::of(settings) {
+        return Err(TrainerError::Dataset(format!(
+            "the dataset was prepared with {:?}, the settings ask for {:?}",
+            data.options(),
+            PairOptions::of(settings)
+        )));
+    }
     let train = data.pairs(Subset::Train);
     let (seed, initial) = initial_network(spec, settings, &train, device)?;
     let (lr_finder, initial_learning_rate) =
@@ -452,7 +460,7 @@ impl CellRun<'_> {
         let mut stepper = Stepper::new(self.initial, settings.adam_epsilon, self.device)?;
         let mut plateau = Plateau::new(learning_rate, settings);
         let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(self.seed, SHUFFLE_STREAM));
-        let mut order = train.rows.to_vec();
+        let mut order = Vec::new();
         let mut t = Try {
             learning_rate,
             history: Vec::new(),
@@ -463,11 +471,9 @@ impl CellRun<'_> {
         let mut rate = learning_rate;
         for epoch in 1..=settings.max_epochs {
             let started = Instant::now();
-            shuffle(&mut order, &mut rng);
             let train_loss = stepper.epoch(
                 &train,
-                &order,
-                settings.batch_size,
+                train.epoch(&mut order, &mut rng, settings.batch_size),
                 rate,
                 |batch, batches| {
                     on_event(TrainEvent::Batch {
@@ -652,12 +658,11 @@ fn sweep_rates(
     let mut sweep = LrSweep::new(finder.clone())?;
     let mut stepper = Stepper::new(model, settings.adam_epsilon, device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed_stream(seed, LR_FINDER_STREAM));
-    let mut order = train.rows.to_vec();
+    let mut order = Vec::new();
     let mut step = 0;
     'sweep: loop {
-        shuffle(&mut order, &mut rng);
-        for rows in order.chunks(settings.batch_size) {
-            let loss = stepper.step(train, rows, sweep.lr(step));
+        for rows in train.epoch(&mut order, &mut rng, settings.batch_size) {
+            let loss = stepper.step(train, &rows, sweep.lr(step));
             step += 1;
             on_event(TrainEvent::LrFinderStep {
                 step,
@@ -717,12 +722,7 @@ mod tests {
             [0.3, -0.2][i % 2] + 0.4 * (i as f32 * 0.377).cos()
         });
         let order: Vec<u32> = (0..rows as u32).collect();
-        let pairs = Pairs {
-            inputs: &inputs,
-            targets: &targets,
-            shape: QUADCOPTER,
-            rows: &order,
-        };
+        let pairs = Pairs::scaled(&inputs, &targets, QUADCOPTER, &order);
         let flex = Device::flex();
         for activation in [Activation::Relu, Activation::Softplus] {
             let spec = MlpSpec {
@@ -767,12 +767,7 @@ mod tests {
         let rows = 300;
         let (inputs, targets) = synthetic(rows, |i| (i as f32 * 0.377).cos() * 0.8);
         let order: Vec<u32> = (0..rows as u32).rev().collect();
-        let pairs = Pairs {
-            inputs: &inputs,
-            targets: &targets,
-            shape: QUADCOPTER,
-            rows: &order,
-        };
+        let pairs = Pairs::scaled(&inputs, &targets, QUADCOPTER, &order);
         for activation in [Activation::Relu, Activation::Softplus] {
             let spec = MlpSpec {
                 units: 24,

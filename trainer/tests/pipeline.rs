@@ -744,3 +744,95 @@ fn shards_and_models_of_another_problem_are_refused_naming_the_field() {
         "{e}"
     );
 }
+
+/// GCImOpt's options end to end on a cart-pole shard: the training subset is relabelled
+/// (N(N+1)/2 pairs of each trajectory of N intervals, counted exactly), validation and test
+/// keep each trajectory's goal, the network sees the problem's features, and model.json
+/// records them so that the exported law applies them: the law of the reloaded files gives
+/// the trainer's own predictions.
+#[test]
+fn relabelled_pairs_and_features_train_and_travel_with_the_model() {
+    use fleet_types::evaluation::law::{ControlLaw, NetworkLaw};
+    use trainer::preprocessing::PairOptions;
+
+    let dir = tempfile::tempdir().unwrap();
+    let written = support::cartpole_trajectories(60, 3);
+    support::write_cartpole_shard(dir.path(), &written, &support::CARTPOLE_METADATA);
+    let read = || Dataset::from_shards(dir.path(), &split(4), &cartpole()).unwrap();
+    let dataset = read();
+    let train_trajectories = dataset.summary().train.trajectories;
+    let validation_rows = dataset.rows(Subset::Validation);
+    let options = PairOptions {
+        relabel: true,
+        features: true,
+    };
+    let data = PreparedDataset::with_options(dataset, options).unwrap();
+    // 41 points: 40 intervals, 40·41/2 pairs a trajectory.
+    let relabelled = data.pairs(Subset::Train);
+    assert_eq!(relabelled.len(), train_trajectories * 820);
+    let validation = data.pairs(Subset::Validation);
+    assert_eq!(validation.len(), validation_rows.len());
+    // x relative, ẋ, θ̇, sin θ, cos θ, then the goal's ẋ, θ̇, sin θ, cos θ.
+    assert_eq!(relabelled.shape.inputs, 9);
+    let features = data.preprocessing().features.clone().expect("features");
+    assert_eq!(features.names[0], "goal_minus_x");
+    // Relabelled goals move: the goal's ẋ is no longer the fixed 0 and is scaled as data.
+    assert!(data.preprocessing().input_std[5] != 1.0);
+
+    let settings = TrainSettings {
+        goal_relabelling: true,
+        input_features: true,
+        batch_size: 256,
+        ..fixed(3e-3, 3, 1)
+    };
+    let err = train_cell(
+        &PreparedDataset::new(read()).unwrap(),
+        &spec(8, 1),
+        &settings,
+        &Device::flex(),
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("prepared with"), "{err}");
+    let network = MlpSpec {
+        units: 16,
+        layers: 2,
+        activation: Activation::Softplus,
+    };
+    let trained = train(&data, &network, &settings);
+    assert!(trained.settings.goal_relabelling && trained.settings.input_features);
+    assert!(trained.test.mae_normalised < trained.test.constant_mae_normalised);
+
+    let out = dir.path().join("model");
+    export::save(&trained, &out).unwrap();
+    let card = export::load_card(&out).unwrap();
+    assert_eq!(card.preprocessing.features.as_ref(), Some(&features));
+    assert_eq!(
+        card.architecture.inputs.len(),
+        8,
+        "the law takes state and goal"
+    );
+    let law = NetworkLaw::load_for(&out, "cartpole").unwrap();
+    assert_eq!(law.inputs(), 8);
+    let inputs: Vec<Vec<f64>> = written[..5]
+        .iter()
+        .map(|t| t.points[3][1..5].iter().chain(&t.goal).copied().collect())
+        .collect();
+    let policy = export::load_record(&out, &Device::flex()).unwrap();
+    for (input, u) in inputs.iter().zip(policy.controls(&inputs)) {
+        let flown = law.control(0.0, input);
+        assert!(
+            (flown[0] - u[0]).abs() < 1e-4 * u[0].abs().max(1.0),
+            "{flown:?} {u:?}"
+        );
+    }
+    // A card whose feature map was edited no longer loads.
+    let path = out.join(export::CARD_FILE);
+    let mut stored: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    stored["preprocessing"]["features"]["angles"] = serde_json::json!([2, 2]);
+    std::fs::write(&path, stored.to_string()).unwrap();
+    let err = export::load_card(&out).unwrap_err().to_string();
+    assert!(err.contains("preprocessing"), "{err}");
+}

@@ -71,21 +71,11 @@ fn wgpu_trains_and_predicts_as_flex_does() {
     let rows = 2048;
     let (inputs, targets) = synthetic(rows, 0.0);
     let order: Vec<u32> = (0..rows as u32).collect();
-    let train = Pairs {
-        inputs: &inputs,
-        targets: &targets,
-        shape: SHAPE,
-        rows: &order,
-    };
+    let train = Pairs::scaled(&inputs, &targets, SHAPE, &order);
     let held_out_rows = 1000;
     let (held_inputs, held_targets) = synthetic(held_out_rows, 0.5);
     let held_order: Vec<u32> = (0..held_out_rows as u32).collect();
-    let held_out = Pairs {
-        inputs: &held_inputs,
-        targets: &held_targets,
-        shape: SHAPE,
-        rows: &held_order,
-    };
+    let held_out = Pairs::scaled(&held_inputs, &held_targets, SHAPE, &held_order);
 
     for activation in [Activation::Relu, Activation::Softplus] {
         let spec = MlpSpec {
