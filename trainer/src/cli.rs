@@ -10,12 +10,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backend::Backend;
 use crate::bench::throughput;
-use crate::dataset::{Dataset, Expected, SplitSpec};
+use crate::dataset::{Dataset, Expected, SplitSpec, Subset};
 use crate::error::{Result, TrainerError};
 use crate::export;
 use crate::mlp::{Activation, MlpSpec};
-use crate::preprocessing::PreparedDataset;
+use crate::preprocessing::{PairOptions, PreparedDataset};
 use crate::training::{LearningRate, TrainEvent, TrainSettings, train_cell};
+use fleet_types::evaluation::gcimopt::{self, ProtocolReport, ProtocolSettings};
 use fleet_types::evaluation::law::NetworkLaw;
 use fleet_types::evaluation::{EquilibriumOutcome, Evaluation, EvaluationSettings};
 use fleet_types::lr_finder::LrFinderSettings;
@@ -43,7 +44,8 @@ pub enum Command {
     /// Train one network on a directory of sealed shards and export it.
     Train(TrainArgs),
     /// Fly an exported model on its dataset's test trajectories: relative optimality
-    /// (Algorithm 1), equilibrium, stability time, control profiles and smoothness.
+    /// (Algorithm 1), equilibrium, stability time, control profiles and smoothness; or, with
+    /// `--protocol gcimopt`, on GCImOpt's fresh tasks against their reference optima.
     Evaluate(EvaluateArgs),
     /// Print training throughput (samples/s) for the 100-3 (ReLU and softplus) and 1000-10 networks.
     Bench(BenchArgs),
@@ -75,11 +77,17 @@ pub struct EvaluateArgs {
     /// Directory of an exported model (model.safetensors + model.json).
     #[arg(long)]
     pub model: PathBuf,
-    /// The shards the model was trained on.
+    /// The shards the model was trained on (the paper's protocol only).
     #[arg(long)]
-    pub shards: PathBuf,
+    pub shards: Option<PathBuf>,
     #[command(flatten)]
     pub problem: ProblemArgs,
+    /// paper: the dataset's test trajectories (Algorithm 1 and the paper's figures);
+    /// gcimopt: GCImOpt's protocol on tasks drawn from the problem's boxes.
+    #[arg(long, default_value = "paper")]
+    pub protocol: Protocol,
+    #[command(flatten)]
+    pub gcimopt: GcimoptArgs,
     /// N, test trajectories flown (those with the smallest ids).
     #[arg(long, default_value_t = 100)]
     pub trajectories: usize,
@@ -101,6 +109,33 @@ pub struct EvaluateArgs {
     /// Print the whole evaluation as JSON instead of a summary.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Which evaluation `trainer evaluate` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Protocol {
+    Paper,
+    Gcimopt,
+}
+
+/// GCImOpt's protocol ([`ProtocolSettings`]; its defaults are GCImOpt's).
+#[derive(Debug, Args)]
+pub struct GcimoptArgs {
+    /// Tasks drawn from the problem's start and goal boxes.
+    #[arg(long, default_value_t = ProtocolSettings::default().tasks)]
+    pub tasks: usize,
+    /// Seed of the tasks.
+    #[arg(long, default_value_t = ProtocolSettings::default().seed)]
+    pub task_seed: u64,
+    /// Intervals of each task's reference optimum.
+    #[arg(long, default_value_t = ProtocolSettings::default().intervals)]
+    pub intervals: usize,
+    /// Longest integrator step (Dop853 under error control), s.
+    #[arg(long, default_value_t = ProtocolSettings::default().step)]
+    pub step: f64,
+    /// Saved times on which arrival is checked.
+    #[arg(long, default_value_t = ProtocolSettings::default().samples)]
+    pub samples: usize,
 }
 
 #[derive(Debug, Args)]
@@ -133,6 +168,14 @@ pub struct TrainArgs {
     /// flex (CPU) or wgpu (GPU; needs a build with `--features wgpu`).
     #[arg(long, default_value = "flex")]
     pub backend: Backend,
+    /// GCImOpt's intermediate-goal relabelling: every training node paired with each later
+    /// node's state as its goal, drawn batch by batch (needs sampled goals).
+    #[arg(long)]
+    pub relabel: bool,
+    /// GCImOpt's input features as the problem declares them (goal-relative positions,
+    /// sin/cos of angles); model.json records them.
+    #[arg(long)]
+    pub features: bool,
 }
 
 /// The network of `train` and `lr-find`.
@@ -222,6 +265,8 @@ fn train(args: TrainArgs) -> Result<()> {
             None => LearningRate::Find(LrFinderSettings::default()),
         },
         seed: args.seed,
+        goal_relabelling: args.relabel,
+        input_features: args.features,
         ..TrainSettings::default()
     };
     settings.validate()?;
@@ -257,14 +302,24 @@ fn train(args: TrainArgs) -> Result<()> {
         s.test.pairs,
         s.test.trajectories
     );
-    let data = PreparedDataset::new(dataset)?;
+    let data = PreparedDataset::with_options(dataset, PairOptions::of(&settings))?;
     let columns = data.dataset().columns().clone();
+    let train_pairs = data.pairs(Subset::Train);
+    if settings.goal_relabelling {
+        println!(
+            "relabelled training pairs: {} (drawn batch by batch)",
+            train_pairs.len()
+        );
+    }
+    let inputs = match &data.preprocessing().features {
+        Some(f) => format!("{} as {}", columns.inputs().join(", "), f.names.join(", ")),
+        None => columns.inputs().join(", "),
+    };
     println!(
-        "network {spec} of {} ({} → {}): {} parameters, backend {}",
+        "network {spec} of {} ({inputs} → {}): {} parameters, backend {}",
         columns.problem,
-        columns.inputs().join(", "),
         columns.outputs().join(", "),
-        spec.parameters(columns.shape()),
+        spec.parameters(train_pairs.shape),
         args.backend
     );
 
@@ -448,11 +503,20 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     let target = parse_target(args.target.as_deref(), name)?;
     let card = export::load_card(&args.model)?;
     let law = NetworkLaw::load_for(&args.model, name)?;
+    if args.protocol == Protocol::Gcimopt {
+        return evaluate_gcimopt(&args, &law, &card.spec().to_string());
+    }
+    let shards = args.shards.as_ref().ok_or_else(|| {
+        TrainerError::setting(
+            "shards",
+            "the paper's protocol flies the dataset's test trajectories: give its shards",
+        )
+    })?;
     let split = SplitSpec {
         seed: args.split_seed,
         ..SplitSpec::default()
     };
-    let dataset = Dataset::from_shards(&args.shards, &split, &args.problem.expected())?;
+    let dataset = Dataset::from_shards(shards, &split, &args.problem.expected())?;
     let objective = dataset.objective().map(str::to_owned).ok_or_else(|| {
         TrainerError::setting(
             "objective",
@@ -479,6 +543,99 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         print!("{}", summary(&card.spec().to_string(), &evaluation));
     }
     Ok(())
+}
+
+/// `trainer evaluate --protocol gcimopt`: the objective is `--objective`, else the problem's
+/// only one.
+fn evaluate_gcimopt(args: &EvaluateArgs, law: &NetworkLaw, name: &str) -> Result<()> {
+    let problem_name = &args.problem.problem;
+    let objectives = &problem::by_name(problem_name)
+        .map_err(|e| TrainerError::setting("problem", e.to_string()))?
+        .spec()
+        .objectives;
+    let objective = match (&args.problem.objective, objectives.as_slice()) {
+        (Some(o), _) => o.clone(),
+        (None, [only]) => only.name.to_owned(),
+        (None, _) => {
+            return Err(TrainerError::setting(
+                "objective",
+                format!("problem {problem_name:?} has several objectives: name one"),
+            ));
+        }
+    };
+    let settings = ProtocolSettings {
+        tasks: args.gcimopt.tasks,
+        seed: args.gcimopt.task_seed,
+        intervals: args.gcimopt.intervals,
+        step: args.gcimopt.step,
+        samples: args.gcimopt.samples,
+        threads: args.threads,
+        ..ProtocolSettings::default()
+    };
+    let report = gcimopt::evaluate(law, problem_name, &objective, &settings)?;
+    if args.json {
+        let json = serde_json::to_string_pretty(&report)
+            .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))?;
+        println!("{json}");
+    } else {
+        print!("{}", gcimopt_summary(name, &report));
+    }
+    Ok(())
+}
+
+/// The human-readable report of `trainer evaluate --protocol gcimopt`.
+pub fn gcimopt_summary(name: &str, r: &ProtocolReport) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let s = &r.settings;
+    let _ = writeln!(
+        out,
+        "{name} on GCImOpt's protocol: {} {} tasks of {} (seed {}), references at {} intervals, flights to {} s (steps ≤ {} s, {} saved times) ({:.1} s)",
+        s.tasks,
+        r.problem,
+        r.objective,
+        s.seed,
+        s.intervals,
+        r.horizon,
+        s.step,
+        s.samples,
+        r.seconds
+    );
+    let _ = writeln!(
+        out,
+        "success: {} of {} ({:.2} %), first arrival at or after {} s; {} arrived earlier; {} flights failed",
+        r.succeeded,
+        s.tasks,
+        100.0 * r.success_rate,
+        r.not_before_s,
+        r.early,
+        r.flight_failures
+    );
+    match &r.cost_error_percent {
+        Some(c) => {
+            let _ = writeln!(
+                out,
+                "cost error 100 (J − J*)/J* over {} successes: mean {:.2} %, median {:.2} %, p95 {:.2} %, min {:.2} %",
+                c.count,
+                c.mean,
+                c.median,
+                c.percentiles
+                    .iter()
+                    .find(|p| p.0 == 95.0)
+                    .map_or(f64::NAN, |p| p.1),
+                c.min
+            );
+        }
+        None => {
+            let _ = writeln!(out, "cost error: no successful task with a reference");
+        }
+    }
+    let _ = writeln!(
+        out,
+        "references not converged: {}; policy {:.2} µs per evaluation, solver {:.1} ms per task ({:.0}× faster)",
+        r.reference_failures, r.law_us, r.solve_ms, r.speedup
+    );
+    out
 }
 
 /// The human-readable report of `trainer evaluate`.

@@ -126,9 +126,10 @@ impl Flight {
     }
 }
 
-struct ClosedLoop<'a, L: ?Sized> {
-    law: &'a L,
-    plant: Plant<'a>,
+/// The augmented closed loop: ẋ = f(x, clip(π(t, x ⊕ goal))), then the running costs.
+pub(crate) struct ClosedLoop<'a, L: ?Sized> {
+    pub(crate) law: &'a L,
+    pub(crate) plant: Plant<'a>,
 }
 
 impl<L: ControlLaw + ?Sized> System<f64, Augmented> for ClosedLoop<'_, L> {

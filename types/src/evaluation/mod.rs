@@ -10,11 +10,15 @@
 //!   radius; [`profiles`], Fig. 7's control profiles;
 //! - the smoothness of the flown controls ([`profiles::smoothness`]).
 //!
+//! [`gcimopt::evaluate`] is GCImOpt's own protocol instead: fresh tasks from the problem's
+//! boxes, each against its reference optimum.
+//!
 //! Laws are anything implementing [`law::ControlLaw`]; a trained network becomes one through
 //! [`law::NetworkLaw`]. Every result is `Serialize + Deserialize` for the coordinator.
 
 pub mod equilibrium;
 pub mod flight;
+pub mod gcimopt;
 pub mod law;
 pub mod optimality;
 pub mod profiles;
