@@ -635,6 +635,23 @@ pub fn gcimopt_summary(name: &str, r: &ProtocolReport) -> String {
         "references not converged: {}; policy {:.2} µs per evaluation, solver {:.1} ms per task ({:.0}× faster)",
         r.reference_failures, r.law_us, r.solve_ms, r.speedup
     );
+    // The row of the report table beside GCImOpt's (docs/reproduce/gcimopt-20k).
+    let _ = writeln!(
+        out,
+        "\n| problem | network | tasks | success | cost error mean / median | policy | solver | speedup |\n|---|---|---|---|---|---|---|---|\n| {} | {name} | {} | {:.2} % | {} | {:.2} µs | {:.1} ms | {:.0}× |",
+        r.problem,
+        s.tasks,
+        100.0 * r.success_rate,
+        r.cost_error_percent
+            .as_ref()
+            .map_or("–".into(), |c| format!(
+                "{:.2} % / {:.2} %",
+                c.mean, c.median
+            )),
+        r.law_us,
+        r.solve_ms,
+        r.speedup
+    );
     out
 }
 

@@ -28,7 +28,7 @@ use worker::problem::{Goal, ObjectiveSpec, Problem};
 use super::flight::{ClosedLoop, Plant};
 use super::law::ControlLaw;
 use super::optimality::Spread;
-use super::{configured_problem, parallel_map};
+use super::{configured_problem, parallel_map, thread_count};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -89,14 +89,6 @@ impl ProtocolSettings {
             }
         }
         Ok(())
-    }
-
-    fn thread_count(&self) -> usize {
-        if self.threads == 0 {
-            std::thread::available_parallelism().map_or(1, usize::from)
-        } else {
-            self.threads
-        }
     }
 }
 
@@ -338,7 +330,7 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         .objective(objective)
         .map_err(|e| Error::setting("objective", e.to_string()))?;
     let tasks = spec.sample_tasks(settings.seed, settings.tasks);
-    let outcomes = parallel_map(&tasks, settings.thread_count(), |t| {
+    let outcomes = parallel_map(&tasks, thread_count(settings.threads), |t| {
         task(law, problem, objective, (&t.x0, &t.goal), &ocp, settings)
     });
     let inputs: Vec<Vec<f64>> = tasks

@@ -164,11 +164,16 @@ impl EvaluationSettings {
     }
 
     fn thread_count(&self) -> usize {
-        if self.threads == 0 {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        } else {
-            self.threads
-        }
+        thread_count(self.threads)
+    }
+}
+
+/// `threads`, or every core for 0.
+pub(crate) fn thread_count(threads: usize) -> usize {
+    if threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        threads
     }
 }
 
