@@ -10,11 +10,15 @@
 //!   radius; [`profiles`], Fig. 7's control profiles;
 //! - the smoothness of the flown controls ([`profiles::smoothness`]).
 //!
+//! [`gcimopt::evaluate`] is GCImOpt's own protocol instead: fresh tasks from the problem's
+//! boxes, each against its reference optimum.
+//!
 //! Laws are anything implementing [`law::ControlLaw`]; a trained network becomes one through
 //! [`law::NetworkLaw`]. Every result is `Serialize + Deserialize` for the coordinator.
 
 pub mod equilibrium;
 pub mod flight;
+pub mod gcimopt;
 pub mod law;
 pub mod optimality;
 pub mod profiles;
@@ -160,11 +164,16 @@ impl EvaluationSettings {
     }
 
     fn thread_count(&self) -> usize {
-        if self.threads == 0 {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        } else {
-            self.threads
-        }
+        thread_count(self.threads)
+    }
+}
+
+/// `threads`, or every core for 0.
+pub(crate) fn thread_count(threads: usize) -> usize {
+    if threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        threads
     }
 }
 
