@@ -211,6 +211,38 @@ impl Net {
     }
 }
 
+impl Net {
+    /// Drops each packet host i receives, and each the hub receives from it, with probability
+    /// `percent` / 100: the kernel's `statistic` match through `iptables-legacy`, for kernels
+    /// without netem's `loss`. The rules go with the namespaces. Returns the error where
+    /// iptables or the match is missing.
+    pub fn lose(&self, i: usize, percent: u32) -> Result<(), String> {
+        let probability = format!("{}", f64::from(percent) / 100.0);
+        let link = Self::hub_link(i);
+        for (ns, dev) in [(&self.hosts[i], "eth0"), (&self.hub, link.as_str())] {
+            let output = Command::new("ip")
+                .args([
+                    "netns",
+                    "exec",
+                    ns,
+                    "iptables-legacy",
+                    "-A",
+                    "INPUT",
+                    "-i",
+                    dev,
+                ])
+                .args(["-m", "statistic", "--mode", "random", "--probability"])
+                .args([probability.as_str(), "-j", "DROP"])
+                .output()
+                .map_err(|e| e.to_string())?;
+            if !output.status.success() {
+                return Err(String::from_utf8_lossy(&output.stderr).trim().to_owned());
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Drop for Net {
     fn drop(&mut self) {
         // Deleting a namespace deletes its interfaces, and so the veth peers outside it.
