@@ -362,13 +362,53 @@ async function sweepFixture(context, addr, optimal, datasetId) {
   await page.click('main form button[type=submit]');
   await page.waitForFunction(() => /policy flies/.test(document.body.textContent), null, { timeout: 8000 });
   await page.waitForFunction(() => /Dashed: ReLU/.test(document.body.textContent), null, { timeout: 8000 });
+  // The quadcopter's fixed target: one input per state, named from the problem, and no goal.
+  assert.deepEqual(await page.$$eval('main form input[type=number]', (els) => els.map((e) => e.dataset.name)), ['x', 'vx', 'z', 'vz', 'theta']);
+  assert.equal(await page.$('[data-testid=flight-goal]'), null);
   await sleep(500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'flight.png'), fullPage: true });
+  await goalFlight(context, page);
 
   await page.click('nav a[data-page=fleet]');
   await page.waitForFunction(() => document.querySelectorAll('tr.stale').length >= 1, null, { timeout: 8000 });
   await page.screenshot({ path: path.join(ARTIFACTS, 'fleet-with-trainers.png'), fullPage: true });
   assert.ok(requests > 10, 'the fixture was used');
+}
+
+// A cell of a cart-pole dataset (goals sampled; the real /api/v1/problems/cartpole labels it):
+// the flight page asks for a goal beside the start and sends both.
+async function goalFlight(context, page) {
+  const goal = [1.5, 0, 3.141592653589793, 0];
+  const x0 = [-0.5, 0.2, 0.3, 0];
+  const ts = Array.from({ length: 21 }, (_, i) => i * 0.1);
+  const along = (t) => x0.map((v, k) => v + (goal[k] - v) * (t / 2));
+  const trajectory = { t: ts, x: ts.map(along), u: ts.map((t) => [Math.cos(3 * t)]) };
+  let asked = null;
+  await context.route(/\/api\/v1\/(sweeps\/2|datasets\/9001)(\/|\?|$)/, async (route) => {
+    const url = new URL(route.request().url());
+    const p = url.pathname;
+    const json = (body) => route.fulfill({ status: 200, contentType: 'application/json', body: JSON.stringify(body) });
+    if (p === '/api/v1/sweeps/2/cells') return json([{ cell: 0, state: 'done', dataset_id: 9001, objective: 'energy-time', units: 128, layers: 3, activation: 'softplus', test: null }]);
+    if (p === '/api/v1/datasets/9001') return json({ id: 9001, problem: 'cartpole', state: 'done', spec: { problem: 'cartpole', objective: 'energy-time', trajectories: 1, nodes: 36, target: null } });
+    if (p === '/api/v1/datasets/9001/samples') return json({ dataset_id: 9001, problem: 'cartpole', objective: 'energy-time', target: null, available: 1, trajectories: [{ trajectory_id: 0, cost: 1.2, final_time: 2, ...trajectory, goal }] });
+    if (p === '/api/v1/sweeps/2/cells/0/flights') {
+      asked = { x0: url.searchParams.get('x0'), goal: url.searchParams.get('goal') };
+      return json({ problem: 'cartpole', x0, target: goal, objective: 'energy-time', policy: trajectory, policy_cost: 1.3, optimal: trajectory, optimal_cost: 1.2, optimal_status: 'converged' });
+    }
+    return route.fulfill({ status: 404, contentType: 'application/json', body: JSON.stringify({ error: `${p} not found`, field: null }) });
+  });
+  await page.evaluate(() => { location.hash = '#/flight/2/0'; });
+  await page.waitForSelector('[data-testid=flight-goal]', { state: 'attached', timeout: 8000 });
+  assert.deepEqual(await page.$$eval('main form input[type=number]', (els) => els.map((e) => e.dataset.name)),
+    ['x', 'x_dot', 'theta', 'theta_dot', 'goal_x', 'goal_x_dot', 'goal_theta', 'goal_theta_dot']);
+  await page.waitForFunction(() => /policy flies/.test(document.body.textContent), null, { timeout: 8000 });
+  // The start and goal were filled from the dataset's trajectory and sent as they were shown.
+  assert.deepEqual(asked.x0.split(',').map(Number), x0.map((v) => Number(v.toFixed(4))));
+  assert.deepEqual(asked.goal.split(',').map(Number), goal.map((v) => Number(v.toFixed(4))));
+  assert.ok(/force \(N\)/.test(await page.textContent('main')), 'the control chart is labelled from the problem');
+  assert.ok(!/Dashed: ReLU/.test(await page.textContent('main')), 'no profiles about a target where goals are sampled');
+  await page.screenshot({ path: path.join(ARTIFACTS, 'flight-goal.png'), fullPage: true });
+  log('flight page: the cart-pole cell asks for a goal and flies start → goal');
 }
 
 const watchdog = setTimeout(() => { console.error('browser test: timed out after 6 minutes'); cleanup(); process.exit(1); }, 360000);

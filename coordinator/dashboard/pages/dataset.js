@@ -5,6 +5,7 @@
 import { get } from '../api.js';
 import { h, panel, num, sig, duration, badge, progressBar, barLegend, KeyedTable, empty, clear } from '../ui.js';
 import { LineChart, HistogramChart, PathChart, COLOURS } from '../charts.js';
+import { pathPlane, axisLabel } from '../problem.js';
 import { compactDataset, cancelDataset, rerunFailed, priorityControl } from './overview.js';
 
 const uPlot = window.uPlot;
@@ -27,12 +28,7 @@ export async function mount(root, args, ctx) {
   const spec = view.spec;
   const problem = await get(`/api/v1/problems/${view.problem}`);
   const stateNames = problem.states.map((v) => v.name);
-  // The path is drawn in the plane of x and z where the problem has both (the quadrotors),
-  // else of its first two states; the attitude marks only where the plane is x–z with θ.
-  const at = (name, fallback) => (stateNames.includes(name) ? stateNames.indexOf(name) : fallback);
-  const [ix, iz] = [at('x', 0), at('z', 1)];
-  const itheta = stateNames[ix] === 'x' && stateNames[iz] === 'z' ? stateNames.indexOf('theta') : -1;
-  const axisLabel = (i) => `${problem.states[i].name} (${problem.states[i].unit})`;
+  const { ix, iz, itheta } = pathPlane(problem);
 
   const title = h('h2', {}, `Dataset #${id} · ${view.problem} · ${String(spec.objective).toUpperCase()} · `);
   const stateEl = h('span', { 'data-testid': 'ds-state' });
@@ -79,7 +75,7 @@ export async function mount(root, args, ctx) {
 
   const timeline = new LineChart(timelineBox, { height: 220, series: [{ label: 'converged', stroke: '#16a34a' }, { label: 'failed', stroke: '#dc2626' }], x: { label: 'seconds since submission' }, y: { label: 'trajectories' } });
   const hist = new HistogramChart(histBox, { labels: ['converged', 'failed'], x: { label: 'solve time (ms)' }, y: { label: 'trajectories' } });
-  const paths = new PathChart(pathBox, { height: 340, xLabel: axisLabel(ix), yLabel: axisLabel(iz) });
+  const paths = new PathChart(pathBox, { height: 340, xLabel: axisLabel(problem.states[ix]), yLabel: axisLabel(problem.states[iz]) });
   ctx.onCleanup(() => { timeline.destroy(); hist.destroy(); paths.destroy(); });
   let controlCharts = null;
   ctx.onCleanup(() => controlCharts && controlCharts.forEach((c) => c.destroy()));

@@ -1,15 +1,15 @@
-// Flight: a trained cell flown from an initial state against the optimal trajectory from
-// the same state, and the ReLU-vs-softplus control profiles (the paper's Fig. 7).
+// Flight: a trained cell flown from an initial state (and, where the dataset's problem samples
+// its goals, to a chosen goal) against the optimal trajectory between them, labelled and drawn
+// from the problem (GET /api/v1/problems/{name}); for a fixed-target problem, the
+// ReLU-vs-softplus control profiles about the target (the paper's Fig. 7).
 
 import { get, getOptional } from '../api.js';
 import { h, panel, sig, empty, clear, field, reportError } from '../ui.js';
 import { LineChart, PathChart, COLOURS } from '../charts.js';
+import { pathPlane, axisLabel, goalsSampled, boxState, boxGoal } from '../problem.js';
 import { chooseSweep } from './sweep.js';
 
 const uPlot = window.uPlot;
-const NAMES = ['x', 'vx', 'z', 'vz', 'theta'];
-// The paper's example initial state (Fig. 2).
-const EXAMPLE = [-5, 2, 0, 2, 0];
 
 // Finds, in a {columns, rows} profiles table, the series "thrust against z" and "pitch rate
 // against x" per network. Returns null when the table has another shape.
@@ -60,68 +60,90 @@ export async function mount(root, args, ctx) {
     return;
   }
   const wanted = args[1] !== undefined ? Number(args[1]) : null;
-  const cellSelect = h('select', {}, ...cells.map((c) => h('option', { value: c.cell, selected: c.cell === wanted },
+  const cell = cells.find((c) => c.cell === wanted) || cells[0];
+  // The form, the plane and the charts are the cell's dataset's problem's: choosing a cell of
+  // another dataset mounts the page again for it.
+  const cellSelect = h('select', { onchange: (e) => (location.hash = `#/flight/${id}/${e.target.value}`) }, ...cells.map((c) => h('option', { value: c.cell, selected: c.cell === cell.cell },
     `cell ${c.cell}: ${c.objective} ${c.units}×${c.layers} ${c.activation}${c.test ? ` · MAE ${sig(c.test.mae_normalised, 3)}` : ''}`)));
-  const inputs = NAMES.map((n, i) => h('input', { type: 'number', step: 'any', value: EXAMPLE[i], 'data-name': n, style: { width: '80px' } }));
+  const view = await get(`/api/v1/datasets/${cell.dataset_id}`);
+  const problem = await get(`/api/v1/problems/${view.problem}`);
+  const sampled = goalsSampled(problem);
+  const { ix, iz, itheta } = pathPlane(problem);
+  const numberInputs = (prefix, values) => problem.states.map((v, i) => h('input', { type: 'number', step: 'any', value: values[i], 'data-name': `${prefix}${v.name}`, style: { width: '80px' } }));
+  const inputs = numberInputs('', boxState(problem));
+  const goalInputs = sampled ? numberInputs('goal_', boxGoal(problem)) : [];
   const status = h('span', { class: 'hint' });
+  const values = (els) => els.map((i) => Number(i.value));
   const fly = async () => {
-    const c = cells.find((x) => x.cell === Number(cellSelect.value));
-    const x0 = inputs.map((i) => Number(i.value));
-    history.replaceState(null, '', `#/flight/${id}/${c.cell}`);
+    history.replaceState(null, '', `#/flight/${id}/${cell.cell}`);
     status.textContent = 'flying…';
     try {
-      const r = await get(`/api/v1/sweeps/${id}/cells/${c.cell}/flights?x0=${x0.join(',')}`);
-      show(r, c);
+      const goal = sampled ? `&goal=${values(goalInputs).join(',')}` : '';
+      const r = await get(`/api/v1/sweeps/${id}/cells/${cell.cell}/flights?x0=${values(inputs).join(',')}${goal}`);
+      show(r);
       status.textContent = '';
     } catch (e) {
       status.textContent = '';
       reportError(e);
     }
   };
-  const fromDataset = async () => {
-    const c = cells.find((x) => x.cell === Number(cellSelect.value));
+  // A start (and its goal) from one of the dataset's solved trajectories: the `index`th, or
+  // one at random.
+  const fromDataset = async (andFly, index) => {
     try {
-      const s = await get(`/api/v1/datasets/${c.dataset_id}/samples?n=32`);
-      if (!s.trajectories.length) return reportError(new Error('That dataset has no sealed trajectory to start from.'));
-      const t = s.trajectories[Math.floor(Math.random() * s.trajectories.length)];
+      const s = await get(`/api/v1/datasets/${cell.dataset_id}/samples?n=32`);
+      // The page's own first fill keeps the box's values quietly; a click is told why not.
+      if (!s.trajectories.length) return andFly && reportError(new Error('That dataset has no sealed trajectory to start from.'));
+      const t = s.trajectories[index ?? Math.floor(Math.random() * s.trajectories.length)];
       t.x[0].forEach((v, i) => (inputs[i].value = v.toFixed(4)));
-      await fly();
+      if (sampled && t.goal) t.goal.forEach((v, i) => (goalInputs[i].value = v.toFixed(4)));
+      if (andFly) await fly();
     } catch (e) { reportError(e); }
   };
   const pathBox = h('div');
-  const thrustBox = h('div');
-  const rateBox = h('div');
+  const controlBoxes = problem.controls.map(() => h('div'));
   const summary = h('p', { class: 'hint' });
+  const unitsNote = h('p', { class: 'hint' }, `${view.problem}: ${problem.states.map(axisLabel).join(', ')} → ${problem.controls.map(axisLabel).join(', ')}`);
+  const form = h('form', { class: 'inline', onsubmit: (e) => { e.preventDefault(); fly(); } },
+    field('cell', cellSelect), ...inputs.map((inp, i) => field(problem.states[i].name, inp)));
+  // The goal's fields start a line of their own in the wrapping form.
+  const goalFields = sampled ? [h('div', { 'data-testid': 'flight-goal', style: { flexBasis: '100%', height: 0 } }), ...goalInputs.map((inp, i) => field(`goal ${problem.states[i].name}`, inp))] : [];
+  form.append(...goalFields,
+    h('button', { type: 'submit' }, 'Fly'), h('button', { type: 'button', class: 'secondary', onclick: () => fromDataset(true) }, 'State from the dataset'), status);
   root.append(
-    panel('Initial state', h('form', { class: 'inline', onsubmit: (e) => { e.preventDefault(); fly(); } },
-      field('cell', cellSelect), ...inputs.map((inp, i) => field(NAMES[i], inp)),
-      h('button', { type: 'submit' }, 'Fly'), h('button', { type: 'button', class: 'secondary', onclick: fromDataset }, 'State from the dataset'), status)),
+    panel(sampled ? 'Initial state and goal' : 'Initial state', unitsNote, form),
     h('div', { class: 'grid two' },
-      panel('Policy against optimal: x–z path', pathBox, summary),
-      panel('Controls', thrustBox, rateBox)),
+      panel(`Policy against optimal: ${problem.states[ix].name}–${problem.states[iz].name} path`, pathBox, summary),
+      panel('Controls', ...controlBoxes)),
   );
-  const path = new PathChart(pathBox, { height: 340 });
+  const path = new PathChart(pathBox, { height: 340, xLabel: axisLabel(problem.states[ix]), yLabel: axisLabel(problem.states[iz]) });
   const series = [{ label: 'policy', stroke: '#2563eb' }, { label: 'optimal', stroke: '#111827', dash: [5, 4] }];
-  const thrust = new LineChart(thrustBox, { title: 'thrust F (N)', height: 160, series, x: { label: 't (s)' }, y: { label: 'N' } });
-  const rate = new LineChart(rateBox, { title: 'pitch rate ω (rad/s)', height: 160, series, x: { label: 't (s)' }, y: { label: 'rad/s' } });
-  ctx.onCleanup(() => { path.destroy(); thrust.destroy(); rate.destroy(); });
+  const controlCharts = problem.controls.map((c, k) => new LineChart(controlBoxes[k], { title: axisLabel(c), height: 160, series, x: { label: 't (s)' }, y: { label: c.unit } }));
+  ctx.onCleanup(() => { path.destroy(); controlCharts.forEach((c) => c.destroy()); });
 
-  function show(r, c) {
+  function show(r) {
+    const line = (p, label, colour, dash) => ({ label, colour, dash, x: p.x.map((s) => s[ix]), z: p.x.map((s) => s[iz]), theta: itheta >= 0 ? p.x.map((s) => s[itheta]) : null });
     const lines = [];
-    if (r.policy) lines.push({ label: `policy (cell ${c.cell} ${c.activation})`, colour: '#2563eb', x: r.policy.x.map((p) => p[0]), z: r.policy.x.map((p) => p[2]), theta: r.policy.x.map((p) => p[4]) });
-    if (r.optimal) lines.push({ label: 'optimal', colour: '#111827', dash: [5, 4], x: r.optimal.x.map((p) => p[0]), z: r.optimal.x.map((p) => p[2]), theta: r.optimal.x.map((p) => p[4]) });
-    path.setPaths(lines, [0, 0]);
+    if (r.policy) lines.push(line(r.policy, `policy (cell ${cell.cell} ${cell.activation})`, '#2563eb'));
+    if (r.optimal) lines.push(line(r.optimal, 'optimal', '#111827', [5, 4]));
+    path.setPaths(lines, r.target ? [r.target[ix], r.target[iz]] : null);
     const parts = [r.policy, r.optimal].filter(Boolean);
-    const joined = (k) => uPlot.join(parts.map((p) => [p.t, p.u.map((u) => u[k])]));
     const pad = (d) => (parts.length === 2 ? d : [...d, d[0].map(() => null)]);
-    thrust.setData(pad(joined(0)));
-    rate.setData(pad(joined(1)));
+    controlCharts.forEach((chart, k) => chart.setData(pad(uPlot.join(parts.map((p) => [p.t, p.u.map((u) => u[k])])))));
     const end = (p) => (p ? p.x[p.x.length - 1] : null);
     const fmt = (s) => (s ? `(${s.map((v) => sig(v, 3)).join(', ')})` : '–');
-    summary.textContent = `policy flies ${sig(r.policy?.t.at(-1), 3)} s to ${fmt(end(r.policy))}; optimal T = ${sig(r.optimal?.t.at(-1), 3)} s`;
+    const cost = (j) => (Number.isFinite(j) ? `, J ${sig(j, 4)}` : '');
+    summary.textContent = `policy flies ${sig(r.policy?.t.at(-1), 3)} s to ${fmt(end(r.policy))}${cost(r.policy_cost)}; optimal T = ${sig(r.optimal?.t.at(-1), 3)} s${cost(r.optimal_cost)}${r.target ? `; goal ${fmt(r.target)}` : ''}`;
   }
+  await fromDataset(false, 0);
+  // Profiles about one target mean nothing where every trajectory has its own goal.
+  if (!sampled) await profilesPanel(root, id, ctx);
+  clear(status);
+  if (wanted !== null) fly();
+}
 
-  // ---- ReLU vs softplus profiles ----
+// The ReLU-vs-softplus control profiles about the target (the paper's Fig. 7).
+async function profilesPanel(root, id, ctx) {
   const profThrust = h('div');
   const profPitch = h('div');
   const profNote = h('p', { class: 'hint' });
@@ -142,6 +164,4 @@ export async function mount(root, args, ctx) {
     chart(profPitch, 'pitch rate as x varies (other states 0)', s.pitch, 'x (m)');
     profNote.textContent = 'Dashed: ReLU; solid: softplus.';
   }
-  clear(status);
-  if (wanted !== null) fly();
 }

@@ -28,6 +28,7 @@ static ASSETS: &[(&str, &[u8])] = assets![
     "events.js",
     "ui.js",
     "charts.js",
+    "problem.js",
     "pages/overview.js",
     "pages/fleet.js",
     "pages/dataset.js",
