@@ -156,20 +156,25 @@ class Transcription:
         return np.clip(w, self.lbw, self.ubw)
 
     def starts(self, x0, goal):
+        """(label, w0) per start: the straight line or the hanging path, each at the middle of
+        the T bounds and at the worker's guess, with each control."""
         name = self.spec["name"]
         lows = [c["lower"] for c in self.spec["controls"]]
         highs = [c["upper"] for c in self.spec["controls"]]
         zero = np.clip(np.zeros(self.nu), lows, highs)
-        controls = [zero] + ([np.full(self.nu, HOVER[name])] if name in HOVER else [])
-        paths = [()] + ([[[0.5 * (x0[0] + goal[0]), 0.0, math.pi, 0.0]]] if name == "cartpole" else [])
-        times = [None] + ([TIME_GUESS[name](goal)] if name in TIME_GUESS else [])
-        return [self.guess(x0, goal, u, via, t0) for u in controls for via in paths for t0 in times]
+        controls = [("u=0", zero)] + ([("hover", np.full(self.nu, HOVER[name]))] if name in HOVER else [])
+        paths = [("straight", ())] + ([("hanging", [[0.5 * (x0[0] + goal[0]), 0.0, math.pi, 0.0]])]
+                                      if name == "cartpole" else [])
+        times = [("T mid", None)] + ([("T guess", TIME_GUESS[name](goal))] if name in TIME_GUESS else [])
+        return [(f"{p}, {t}, {c}", self.guess(x0, goal, u, via, t0))
+                for c, u in controls for p, via in paths for t, t0 in times]
 
     def solve(self, x0, goal):
         """The fastest converged run over the starts (all failed: the last one's status), with
-        the lowest J any converged start reached (`J_lowest`)."""
-        best, last, lowest = None, None, math.inf
-        for w0 in self.starts(x0, goal):
+        the lowest J any converged start reached (`J_lowest`) and each start's J (`J_starts`,
+        None where it failed)."""
+        best, last, lowest, by_start = None, None, math.inf, {}
+        for label, w0 in self.starts(x0, goal):
             sol = self.solver(x0=w0, p=np.concatenate([x0, goal]), lbx=self.lbw, ubx=self.ubw,
                               lbg=0.0, ubg=0.0)
             stats = self.solver.stats()
@@ -177,11 +182,12 @@ class Transcription:
                    "T": float(np.array(sol["x"]).ravel()[-1]),
                    "ms": 1e3 * stats["t_wall_total"], "iterations": stats["iter_count"]}
             last = run
+            by_start[label] = run["J"] if run["status"] == "Solve_Succeeded" else None
             if run["status"] == "Solve_Succeeded":
                 lowest = min(lowest, run["J"])
                 if best is None or run["ms"] < best["ms"]:
                     best = run
-        return {**(best or last), "J_lowest": lowest}
+        return {**(best or last), "J_lowest": lowest, "J_starts": by_start}
 
 
 def worker_json(worker, args):
@@ -239,6 +245,14 @@ def report(args, ours, theirs):
     worse_lowest = sum(w["J"] > i["J_lowest"] * (1 + 1e-6) + 1e-9 for _, w, i in both)
     print(f"J no worse than the lowest of IPOPT's starts (1e-6) on {len(both) - worse_lowest}/"
           f"{len(both)}")
+    # Whether a worse J is the worker's path from a start or a start it did not try.
+    for label in theirs[0]["J_starts"]:
+        pairs = [(w["J"], i["J_starts"][label]) for w, i, a in zip(ours, theirs, ok_w)
+                 if a and i["J_starts"].get(label) is not None]
+        worse_s = sum(jw > js * (1 + 1e-6) + 1e-9 for jw, js in pairs)
+        lower_s = sum(jw < js * (1 - 1e-6) for jw, js in pairs)
+        print(f"  against IPOPT from {label}: converged {len(pairs)}, worker worse on {worse_s}, "
+              f"the same on {len(pairs) - worse_s - lower_s}, lower on {lower_s}")
 
 
 def main():
