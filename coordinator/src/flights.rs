@@ -5,7 +5,6 @@
 
 use crate::store::Db;
 use crate::{Error, Result};
-use fleet_types::evaluation::configured_problem;
 use fleet_types::evaluation::flight::{FlightSettings, Plant, fly};
 use fleet_types::evaluation::law::NetworkLaw;
 use serde::Serialize;
@@ -115,9 +114,8 @@ pub fn fly_model(
         nodes: task.nodes,
         ..OcpSettings::default()
     };
-    let handle = configured_problem(&task.problem, &settings)
+    let problem = worker::problem::by_name(&task.problem)
         .map_err(|e| Error::Internal(format!("the dataset's problem: {e}")))?;
-    let problem = handle.get();
     let objective = problem
         .spec()
         .objective(&task.objective)

@@ -18,9 +18,9 @@ use worker::problem::{Problem, Quadcopter};
 
 const TARGET: State = [0.0; 5];
 
-/// The paper's quadcopter, as the evaluation flies it with the default settings.
+/// The paper's quadcopter, as the evaluation flies it.
 fn quadcopter() -> Quadcopter {
-    Quadcopter::new(&OcpSettings::default())
+    Quadcopter::paper()
 }
 
 /// Flights of `quadcopter` for `objective` towards the target.

@@ -9,9 +9,10 @@
 use std::str::FromStr;
 use worker::dynamics::NX;
 use worker::ocp::{self, Objective, OcpSettings};
+use worker::problem::{ObjectiveSpec, Problem, Quadcopter, QuadcopterConfig};
 use worker::sqp::{InteriorPointSettings, QpBackend, SqpSettings};
 use worker::state_space::StateSpace;
-use worker::transcription::HermiteSimpson;
+use worker::transcription::{CostWeights, HermiteSimpson};
 
 fn env<T: FromStr>(name: &str, default: T) -> T {
     std::env::var(name)
@@ -93,15 +94,23 @@ fn main() {
                 ..ip
             }),
         toc_start_from_qoc: env("LAB_TOC_QOC", false),
-        toc_thrust_smoothing: env("LAB_SMOOTH", defaults.toc_thrust_smoothing),
         ..defaults
     };
+    let paper = QuadcopterConfig::default();
+    let quadcopter = Quadcopter::new(&QuadcopterConfig {
+        toc_thrust_smoothing: env("LAB_SMOOTH", paper.toc_thrust_smoothing),
+        ..paper
+    });
+    let spec = quadcopter
+        .spec()
+        .objective(&objective.to_string())
+        .expect("the quadcopter has both objectives");
     let settings = match backend {
         Some(backend) => settings.with_qp_backend(backend),
         None => settings,
     };
     if let Ok(file) = std::env::var("LAB_STARTS") {
-        restart_at(&file, objective, &settings);
+        restart_at(&file, &quadcopter, spec, &settings);
         return;
     }
     let reference: Option<Vec<Reference>> = std::env::var("LAB_REFERENCE")
@@ -118,7 +127,7 @@ fn main() {
     let mut per_case = Vec::new();
     let (mut no_worse, mut better, mut worse) = (0, 0, Vec::new());
     for (i, x0) in states.iter().enumerate() {
-        let s = ocp::solve(objective, x0, &[0.0; NX], &settings);
+        let s = ocp::solve_task(&quadcopter, spec, x0, &[0.0; NX], settings.nodes, &settings);
         if let Some(r) = reference.as_ref().map(|cases| &cases[i]) {
             let rel = (s.cost - r.j) / r.j.abs();
             if s.converged() && r.status == "converged" {
@@ -193,11 +202,11 @@ struct Dumped {
 /// The final stage started at IPOPT's solution (no trust region, as the warm final stage): a
 /// local optimum of the worker's NLP keeps the worker there. With LAB_FROM_STAGE1, from
 /// IPOPT's stage-1 solution instead: whether stage 1's solution picks stage 2's optimum.
-fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
+fn restart_at(file: &str, quadcopter: &Quadcopter, spec: &ObjectiveSpec, settings: &OcpSettings) {
     let cases: Vec<Dumped> = serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
-    let sqp_settings = match objective {
-        Objective::Qoc => settings.sqp,
-        Objective::Toc => settings.toc_final,
+    let sqp_settings = match spec.continuation {
+        None => settings.sqp,
+        Some(_) => settings.toc_final,
     };
     let warm = SqpSettings {
         trust_radius_initial: 1.0,
@@ -205,14 +214,13 @@ fn restart_at(file: &str, objective: Objective, settings: &OcpSettings) {
     };
     let (mut stays, mut worse_own, mut converged) = (0, 0, 0);
     for (i, case) in cases.iter().enumerate() {
-        let quadcopter = worker::problem::Quadcopter::new(settings);
         let nlp = HermiteSimpson::new(
-            &quadcopter,
+            quadcopter,
             settings.nodes,
             &case.x0,
             &[0.0; NX],
-            ocp::cost_weights(objective, settings),
-            settings.final_time,
+            CostWeights::of(spec),
+            spec.final_time,
         );
         let start = if env("LAB_FROM_STAGE1", false) {
             &case.w_stage1

@@ -17,8 +17,8 @@
 //! continuation is the quadcopter's objective's data ([`ObjectiveSpec::continuation`]), so any
 //! problem may declare one.
 
-use crate::dynamics::{QuadcopterParams, State};
-use crate::problem::{ObjectiveSpec, Problem, Quadcopter, TimeHold};
+use crate::dynamics::State;
+use crate::problem::{self, ObjectiveSpec, Problem, TimeHold};
 use crate::sqp::{
     self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
     SqpSettings, SqpStatus, interior_point,
@@ -68,21 +68,14 @@ pub type SolveStatus = SqpStatus;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct OcpSettings {
-    /// Hermite–Simpson nodes K (2K−1 grid points). The paper: 30.
+    /// Hermite–Simpson nodes K (2K−1 grid points) of [`solve`]'s quadcopter. The paper: 30.
     pub nodes: usize,
-    pub params: QuadcopterParams,
-    /// Weight α of `∫ω²` in the regularised time-optimal objective. The paper: 0.1.
-    pub toc_alpha: f64,
-    pub final_time: FinalTimeBounds,
     /// Settings of QOC's solves.
     pub sqp: SqpSettings,
     /// Settings of TOC's final stage (stage 2).
     pub toc_final: SqpSettings,
     /// Settings of TOC's stage 1, the smoothed problem solved from the straight line.
     pub toc_stage1: SqpSettings,
-    /// Weight ε of `∫F²` in TOC's stage 1, s/N². Large enough that thrust switches are smooth
-    /// over a few grid points, small enough that stage 1's switches lie where stage 2's do.
-    pub toc_thrust_smoothing: f64,
     /// First try with the interior point on the NLP ([`interior_point`]), before the SQP's
     /// ladder; `None`: the SQP only. These settings serve the solves from the straight line
     /// (QOC, and TOC's stage 1).
@@ -103,9 +96,6 @@ impl Default for OcpSettings {
     fn default() -> Self {
         Self {
             nodes: 30,
-            params: QuadcopterParams::default(),
-            toc_alpha: 0.1,
-            final_time: FinalTimeBounds::default(),
             sqp: SqpSettings::default(),
             // TOC's end game needs some δ every iteration (bang-bang thrust has no
             // curvature), so δ follows its need closely; QOC keeps 2 and 3 (docs/TUNING.md).
@@ -122,7 +112,6 @@ impl Default for OcpSettings {
                 .trust_radius_initial(1.0)
                 .build()
                 .expect("valid by construction"),
-            toc_thrust_smoothing: 1e-3,
             interior_point: Some(InteriorPointSettings::default()),
             toc_final_interior_point: InteriorPointSettings {
                 step_radius_initial: 1.0,
@@ -310,22 +299,6 @@ const LADDER: [Rung; 7] = [
         qp_backend: Some(QpBackend::Clarabel),
     },
 ];
-
-/// The cost weights of the quadcopter's objectives' final stages.
-pub fn cost_weights(objective: Objective, settings: &OcpSettings) -> CostWeights {
-    match objective {
-        Objective::Qoc => CostWeights {
-            time: 0.0,
-            control_sq: vec![1.0, 1.0],
-            control_reference: vec![0.0, 0.0],
-        },
-        Objective::Toc => CostWeights {
-            time: 1.0,
-            control_sq: vec![0.0, settings.toc_alpha],
-            control_reference: vec![0.0, 0.0],
-        },
-    }
-}
 
 /// One task of a problem as the ladder solves it: the objective's NLP, its continuation's
 /// smoothed first stage, and the objective that can warm-start it.
@@ -633,12 +606,12 @@ fn climb(ocp: &Ocp, rung: &Rung, more_follow: bool, effort: &mut Effort) -> Opti
 
 /// Solve the quadcopter's optimal control problem from `x0` to `target`.
 pub fn solve(objective: Objective, x0: &State, target: &State, settings: &OcpSettings) -> Solution {
-    let quadcopter = Quadcopter::new(settings);
+    let quadcopter = problem::by_name(problem::DEFAULT).expect("the quadcopter is registered");
     let spec = quadcopter
         .spec()
         .objective(&objective.to_string())
         .expect("the quadcopter has both objectives");
-    let s = solve_task(&quadcopter, spec, x0, target, settings.nodes, settings);
+    let s = solve_task(quadcopter, spec, x0, target, settings.nodes, settings);
     let state = |x: &[f64]| -> State { x.try_into().expect("the quadcopter has 5 states") };
     Solution {
         objective,

@@ -4,14 +4,15 @@
 use ode_solvers::{Dopri5, System, Vector5};
 use worker::dynamics::{NX, QuadcopterParams, State};
 use worker::ocp::{self, Objective, OcpSettings, Solution};
+use worker::problem::ObjectiveSpec;
 use worker::sqp::{self, InteriorPointSettings, Nlp, SqpSettings, SqpStatus};
 use worker::state_space::StateSpace;
-use worker::transcription::HermiteSimpson;
+use worker::transcription::{CostWeights, HermiteSimpson};
 
 const PAPER_X0: State = [-5.0, 2.0, 0.0, 2.0, 0.0];
 const ORIGIN: State = [0.0; NX];
 
-/// The paper's quadcopter, as [`settings`] make it.
+/// The paper's quadcopter, the registered one.
 fn quadcopter() -> &'static dyn worker::problem::Problem {
     worker::problem::by_name("quadcopter").unwrap()
 }
@@ -43,15 +44,23 @@ fn solve_with_nodes(objective: Objective, x0: &State, nodes: usize) -> Solution 
     )
 }
 
+/// The quadcopter's objective of that name.
+fn spec(objective: Objective) -> &'static ObjectiveSpec {
+    quadcopter()
+        .spec()
+        .objective(&objective.to_string())
+        .unwrap()
+}
+
 fn nlp_for(objective: Objective, x0: &State, target: &State) -> HermiteSimpson<'static> {
-    let s = settings();
+    let o = spec(objective);
     HermiteSimpson::new(
         quadcopter(),
-        s.nodes,
+        settings().nodes,
         x0,
         target,
-        ocp::cost_weights(objective, &s),
-        s.final_time,
+        CostWeights::of(o),
+        o.final_time,
     )
 }
 
@@ -125,10 +134,8 @@ fn converged_solutions_satisfy_kkt_defects_and_bounds() {
                 assert!((0.0..=p.thrust_max).contains(&u[0]));
                 assert!(u[1].abs() <= p.omega_max);
             }
-            assert!(
-                s.final_time >= settings().final_time.min
-                    && s.final_time <= settings().final_time.max
-            );
+            let bounds = spec(objective).final_time;
+            assert!(s.final_time >= bounds.min && s.final_time <= bounds.max);
         }
     }
 }
@@ -252,21 +259,18 @@ fn time_optimal_thrust_is_bang_bang() {
 /// units of the running cost L there.
 fn boundary_hamiltonians(objective: Objective, s: &Solution, nodes: usize) -> [f64; 2] {
     let params = QuadcopterParams::default();
-    let c = OcpSettings {
-        nodes,
-        ..settings()
-    };
+    let o = spec(objective);
+    let w = CostWeights::of(o);
     let nlp = HermiteSimpson::new(
         quadcopter(),
         nodes,
         &s.x0,
         &s.target,
-        ocp::cost_weights(objective, &c),
-        c.final_time,
+        w.clone(),
+        o.final_time,
     );
     let z = decision_vector(&nlp, s);
     let (first, last) = nlp.boundary_rows();
-    let w = ocp::cost_weights(objective, &c);
     let end = nlp.points() - 1;
     [(0, first, -1.0), (end, last, 1.0)].map(|(point, row, sign)| {
         let x: State = nlp.state(&z, point).try_into().unwrap();

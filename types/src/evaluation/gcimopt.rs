@@ -28,7 +28,7 @@ use worker::problem::{Goal, ObjectiveSpec, Problem};
 use super::flight::{ClosedLoop, Plant};
 use super::law::ControlLaw;
 use super::optimality::Spread;
-use super::{configured_problem, parallel_map, thread_count};
+use super::{parallel_map, thread_count};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -314,8 +314,8 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         nodes: settings.intervals + 1,
         ..OcpSettings::default()
     };
-    let handle = configured_problem(problem, &ocp)?;
-    let problem = handle.get();
+    let problem =
+        worker::problem::by_name(problem).map_err(|e| Error::setting("problem", e.to_string()))?;
     let spec = problem.spec();
     if !matches!(spec.goal, Goal::Sampled { .. }) {
         return Err(Error::setting(

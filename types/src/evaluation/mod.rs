@@ -210,33 +210,6 @@ pub struct Evaluation {
     pub seconds: f64,
 }
 
-/// A problem the evaluation flies: the registry's, or one built from settings.
-pub enum ProblemHandle {
-    Registered(&'static dyn Problem),
-    Configured(Box<dyn Problem>),
-}
-
-impl ProblemHandle {
-    pub fn get(&self) -> &dyn Problem {
-        match self {
-            Self::Registered(p) => *p,
-            Self::Configured(p) => p.as_ref(),
-        }
-    }
-}
-
-/// The problem registered as `name`, as `ocp` makes it: the quadcopter's vehicle and objective
-/// weights come from the optimiser settings the evaluation is given (`params`, `toc_alpha`,
-/// as its re-solves have always used), every other problem is the registry's.
-pub fn configured_problem(name: &str, ocp: &OcpSettings) -> Result<ProblemHandle> {
-    if name == problem::DEFAULT {
-        return Ok(ProblemHandle::Configured(Box::new(Quadcopter::new(ocp))));
-    }
-    problem::by_name(name)
-        .map(ProblemHandle::Registered)
-        .map_err(|e| Error::setting("problem", e.to_string()))
-}
-
 /// Checks `input` against its problem: a fixed target has nx values (a dataset may move the
 /// problem's own, as the quadcopter's `target` overrides do), and is empty where goals are
 /// sampled; every start, and every goal where goals are sampled, has nx values.
@@ -285,8 +258,8 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         nodes: input.nodes,
         ..settings.ocp
     };
-    let handle = configured_problem(&input.problem, &ocp)?;
-    let problem = handle.get();
+    let problem =
+        problem::by_name(&input.problem).map_err(|e| Error::setting("problem", e.to_string()))?;
     let objective = problem
         .spec()
         .objective(&input.objective)
@@ -320,8 +293,7 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
         &settings.flight,
         threads,
     );
-    let (equilibrium, stability, profiles) =
-        fixed_target(law, plant, &ocp, &chosen, settings, threads);
+    let (equilibrium, stability, profiles) = fixed_target(law, plant, &chosen, settings, threads);
     Ok(Evaluation {
         problem: input.problem.clone(),
         objective: input.objective.clone(),
@@ -345,7 +317,6 @@ pub fn evaluate<L: ControlLaw + ?Sized>(
 fn fixed_target<L: ControlLaw + ?Sized>(
     law: &L,
     plant: Plant<'_>,
-    ocp: &OcpSettings,
     chosen: &[TestTrajectory],
     settings: &EvaluationSettings,
     threads: usize,
@@ -367,7 +338,8 @@ fn fixed_target<L: ControlLaw + ?Sized>(
     if let Some(reason) = reason {
         return (EquilibriumOutcome::NotFound(reason), None, None);
     }
-    let params = ocp.params;
+    // The registered quadcopter's vehicle, Table 2's.
+    let params = *Quadcopter::paper().params();
     let equilibrium = match equilibrium::equilibrium(
         law,
         plant,

@@ -31,7 +31,7 @@ mod planar_quadrotor;
 mod quadcopter;
 mod quadrotor3d;
 
-pub use quadcopter::Quadcopter;
+pub use quadcopter::{Quadcopter, QuadcopterConfig};
 
 use crate::error::WorkerError;
 use crate::sqp::interior_point::InteriorPointSettings;

@@ -1,15 +1,43 @@
 //! `quadcopter`: the paper's 2-D quadcopter, an adapter over [`crate::dynamics`] (eq. 2,
-//! Table 2), [`crate::state_space`] (Table 3) and [`crate::ocp`] (QOC, TOC with α = 0.1). Every
-//! number is read from those modules, so the problem cannot drift from the figures they give;
-//! the derivatives are their hand-written ones.
+//! Table 2) and [`crate::state_space`] (Table 3), with the paper's objectives (QOC, TOC with
+//! α = 0.1). Every number of the vehicle and the box is read from those modules, so the problem
+//! cannot drift from the figures they give; the derivatives are their hand-written ones.
 
 use super::{
     Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup, Variable,
 };
 use crate::dynamics::{Control, DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State, idx};
-use crate::ocp::{Objective, OcpSettings, cost_weights};
+use crate::ocp::Objective;
 use crate::state_space::{STATE_NAMES, StateSpace};
 use crate::transcription::FinalTimeBounds;
+
+/// What makes the quadcopter the paper's: the vehicle, the grid, the final-time bounds, TOC's
+/// α and the thrust smoothing of TOC's continuation. The registered problem is the default.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QuadcopterConfig {
+    pub params: QuadcopterParams,
+    /// Hermite–Simpson nodes K (2K−1 grid points). The paper: 30.
+    pub nodes: usize,
+    pub final_time: FinalTimeBounds,
+    /// Weight α of `∫ω²` in the regularised time-optimal objective, s³/rad². The paper: 0.1.
+    pub toc_alpha: f64,
+    /// Weight ε of `∫F²` in TOC's first stage (the smoothed problem), s/N². Large enough that
+    /// thrust switches are smooth over a few grid points, small enough that the first stage's
+    /// switches lie where the final stage's do (docs/TUNING.md, issue 14, fifth pass).
+    pub toc_thrust_smoothing: f64,
+}
+
+impl Default for QuadcopterConfig {
+    fn default() -> Self {
+        Self {
+            params: QuadcopterParams::default(),
+            nodes: 30,
+            final_time: FinalTimeBounds::default(),
+            toc_alpha: 0.1,
+            toc_thrust_smoothing: 1e-3,
+        }
+    }
+}
 
 pub struct Quadcopter {
     params: QuadcopterParams,
@@ -17,16 +45,20 @@ pub struct Quadcopter {
 }
 
 impl Quadcopter {
-    /// Table 2's vehicle, Table 3's box, the origin as the target, and [`OcpSettings`]'s
-    /// defaults for the objectives (nodes, final-time bounds, α).
-    pub(super) fn paper() -> Self {
-        Self::new(&OcpSettings::default())
+    /// Table 2's vehicle, Table 3's box, the origin as the target, and the paper's objectives:
+    /// the registered `quadcopter`.
+    pub fn paper() -> Self {
+        Self::new(&QuadcopterConfig::default())
     }
 
-    /// The quadcopter as `settings` make it: their vehicle (`params`), nodes, final-time
-    /// bounds, TOC's α and its continuation's thrust smoothing ε.
-    pub fn new(settings: &OcpSettings) -> Self {
-        let params = settings.params;
+    /// Its vehicle: Table 2's for the registered problem.
+    pub fn params(&self) -> &QuadcopterParams {
+        &self.params
+    }
+
+    /// The quadcopter as `config` makes it.
+    pub fn new(config: &QuadcopterConfig) -> Self {
+        let params = config.params;
         let units = ["m", "m/s", "m", "m/s", "rad"];
         let states = (0..NX)
             .map(|i| {
@@ -47,7 +79,11 @@ impl Quadcopter {
             Variable::new("pitch_rate", "rad/s", -params.omega_max, params.omega_max),
         ];
         let objective = |objective: Objective, formula| {
-            let w = cost_weights(objective, settings);
+            // QOC: ∫(F² + ω²) dt; TOC: T + α∫ω² dt.
+            let (time_weight, control_weights) = match objective {
+                Objective::Qoc => (0.0, vec![1.0, 1.0]),
+                Objective::Toc => (1.0, vec![0.0, config.toc_alpha]),
+            };
             let toc = objective == Objective::Toc;
             ObjectiveSpec {
                 name: match objective {
@@ -55,13 +91,13 @@ impl Quadcopter {
                     Objective::Toc => "toc",
                 },
                 formula,
-                control_weights: w.control_sq.clone(),
-                control_reference: w.control_reference.clone(),
-                time_weight: w.time,
-                final_time: settings.final_time,
-                nodes: settings.nodes,
                 // TOC from the straight line: first `T + ε ∫F² + α ∫ω²` (module ocp's doc).
-                continuation: toc.then(|| vec![settings.toc_thrust_smoothing, w.control_sq[1]]),
+                continuation: toc.then(|| vec![config.toc_thrust_smoothing, control_weights[1]]),
+                control_weights,
+                control_reference: vec![0.0, 0.0],
+                time_weight,
+                final_time: config.final_time,
+                nodes: config.nodes,
                 warm_start_from: toc.then_some("qoc"),
             }
         };
@@ -207,26 +243,32 @@ mod tests {
         assert!(f.iter().all(|v| v.abs() < 1e-12), "{f:?}");
     }
 
-    /// The objectives are ocp.rs's: weights, final-time bounds, nodes, names.
+    /// The objectives are the paper's: QOC ∫(F² + ω²) dt and TOC T + 0.1 ∫ω² dt on 30 nodes
+    /// and the default final-time bounds, named as `Objective` parses them, TOC continued
+    /// through the smoothed ε = 1e-3 problem from QOC's optimum.
     #[test]
-    fn objectives_are_the_ocp_modules() {
-        let settings = OcpSettings::default();
+    fn objectives_are_the_papers() {
         let spec = problem().spec();
         assert_eq!(spec.objectives.len(), 2);
         for (o, objective) in spec.objectives.iter().zip([Objective::Qoc, Objective::Toc]) {
-            let w = cost_weights(objective, &settings);
             assert_eq!(o.name, objective.to_string());
             assert_eq!(o.name.parse::<Objective>().unwrap(), objective);
-            assert_eq!(o.control_weights, w.control_sq);
             assert_eq!(o.control_reference, [0.0, 0.0]);
-            assert_eq!(o.time_weight, w.time);
             assert_eq!(o.final_time, FinalTimeBounds::default());
-            assert_eq!(o.final_time, settings.final_time);
-            assert_eq!(o.nodes, settings.nodes);
+            assert_eq!(o.nodes, 30);
         }
-        assert_eq!(spec.objectives[0].control_weights, [1.0, 1.0]);
-        assert_eq!(spec.objectives[1].control_weights, [0.0, 0.1]);
-        assert_eq!(spec.objectives[1].time_weight, 1.0);
+        let [qoc, toc] = [&spec.objectives[0], &spec.objectives[1]];
+        assert_eq!(
+            (qoc.control_weights.as_slice(), qoc.time_weight),
+            (&[1.0, 1.0][..], 0.0)
+        );
+        assert_eq!(
+            (toc.control_weights.as_slice(), toc.time_weight),
+            (&[0.0, 0.1][..], 1.0)
+        );
+        assert_eq!(qoc.continuation, None);
+        assert_eq!(toc.continuation, Some(vec![1e-3, 0.1]));
+        assert_eq!(toc.warm_start_from, Some("qoc"));
     }
 
     /// Table 2's bounds as the transcription applies them, Table 3's box, the origin.

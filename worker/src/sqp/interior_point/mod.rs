@@ -833,9 +833,10 @@ impl<'a> Solver<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ocp::{Objective, OcpSettings, cost_weights, initial_guess};
+    use crate::ocp::{OcpSettings, initial_guess};
+    use crate::problem;
     use crate::state_space::StateSpace;
-    use crate::transcription::HermiteSimpson;
+    use crate::transcription::{CostWeights, HermiteSimpson};
 
     #[test]
     fn restoration_rescues_a_stalled_line_search_and_reaches_the_sqps_optimum() {
@@ -844,14 +845,15 @@ mod tests {
         // takes no step.
         let x0 = StateSpace::paper().sample(0, 11)[10];
         let settings = OcpSettings::default();
-        let quadcopter = crate::problem::Quadcopter::new(&settings);
+        let quadcopter = problem::by_name(problem::DEFAULT).unwrap();
+        let qoc = quadcopter.spec().objective("qoc").unwrap();
         let nlp = HermiteSimpson::new(
-            &quadcopter,
+            quadcopter,
             settings.nodes,
             &x0,
             &[0.0; 5],
-            cost_weights(Objective::Qoc, &settings),
-            settings.final_time,
+            CostWeights::of(qoc),
+            qoc.final_time,
         );
         let guess = initial_guess(&nlp, 1.0);
         let ipopt_like = InteriorPointSettings {
