@@ -172,6 +172,20 @@ impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
         y.as_slice()[..self.closed_loop.plant.problem.nx()].to_vec()
     }
 
+    /// J of `objective` over `[0, t]`: `time_weight · t` plus the weighted running costs
+    /// integrated so far.
+    pub(crate) fn cost_until(&self, t: f64, objective: &ObjectiveSpec) -> f64 {
+        let y = self.augmented(t);
+        let running = &y.as_slice()[self.closed_loop.plant.problem.nx()..];
+        let weighted: f64 = objective
+            .control_weights
+            .iter()
+            .zip(running)
+            .map(|(w, i)| w * i)
+            .sum();
+        objective.time_weight * t.clamp(0.0, self.t_end) + weighted
+    }
+
     /// Samples the flight on `n` uniform intervals.
     pub(crate) fn sample(&self, n: usize) -> Flight {
         let n = n.max(1);

@@ -10,12 +10,16 @@
 //!   radius; [`profiles`], Fig. 7's control profiles;
 //! - the smoothness of the flown controls ([`profiles::smoothness`]).
 //!
+//! [`aggregation::pick`] flies a law from fresh starts and picks the visited states that an
+//! on-policy aggregation round solves from.
+//!
 //! [`gcimopt::evaluate`] is GCImOpt's own protocol instead: fresh tasks from the problem's
 //! boxes, each against its reference optimum.
 //!
 //! Laws are anything implementing [`law::ControlLaw`]; a trained network becomes one through
 //! [`law::NetworkLaw`]. Every result is `Serialize + Deserialize` for the coordinator.
 
+pub mod aggregation;
 pub mod equilibrium;
 pub mod flight;
 pub mod gcimopt;
