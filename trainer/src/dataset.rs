@@ -235,15 +235,28 @@ impl Dataset {
     /// Reads every sealed shard pair in `dir` (unsealed `*.tmp` files are ignored), each of
     /// `expected`'s problem and objective.
     pub fn from_shards(dir: &Path, split: &SplitSpec, expected: &Expected) -> Result<Self> {
+        Self::from_lineage(&[dir.to_owned()], split, expected)
+    }
+
+    /// [`Dataset::from_shards`] over the datasets of an on-policy aggregation, the first the
+    /// sweep's own and the others the rounds' additions. The first is split as ever; the
+    /// others' trajectories only train and validate (`validation_fraction` of them), so the
+    /// test set, and with it the evaluation, is the same in every round. Trajectory `id` of
+    /// dataset `k` is `k · 2⁴⁰ + id` (the first's ids are unchanged).
+    pub fn from_lineage(dirs: &[PathBuf], split: &SplitSpec, expected: &Expected) -> Result<Self> {
         split.validate()?;
         let columns = Columns::for_problem(&expected.problem)?;
         let shape = columns.shape();
-        let shards = list_shards(dir)?;
-        if shards.is_empty() {
-            return Err(TrainerError::Dataset(format!(
-                "{}: no sealed shards (*{POINTS_SUFFIX} with *{TRAJECTORIES_SUFFIX})",
-                dir.display()
-            )));
+        let mut shards = Vec::new();
+        for (k, dir) in dirs.iter().enumerate() {
+            let listed = list_shards(dir, (k as i64) << LINEAGE_ID_BITS)?;
+            if listed.is_empty() {
+                return Err(TrainerError::Dataset(format!(
+                    "{}: no sealed shards (*{POINTS_SUFFIX} with *{TRAJECTORIES_SUFFIX})",
+                    dir.display()
+                )));
+            }
+            shards.extend(listed);
         }
 
         let mut statuses: HashMap<i64, (String, usize)> = HashMap::new();
@@ -254,6 +267,7 @@ impl Dataset {
                 agreement.check(&shard.trajectories, meta, expected)
             })?;
             for (id, status, row) in table {
+                let id = id + shard.offset;
                 if status == CONVERGED {
                     info.insert(id, row);
                 }
@@ -277,7 +291,11 @@ impl Dataset {
                 *excluded.entry(status.clone()).or_insert(0) += 1;
             }
         }
-        let subsets = assign(split, converged)?;
+        let (own, added): (Vec<i64>, Vec<i64>) = converged
+            .into_iter()
+            .partition(|id| *id >> LINEAGE_ID_BITS == 0);
+        let mut subsets = assign(split, own)?;
+        subsets.extend(assign_added(split, added));
 
         // Footers first, one file open at a time, so the buffers are allocated once and exactly.
         let mut rows = 0usize;
@@ -316,7 +334,7 @@ impl Dataset {
             next_point: 0,
         };
         for shard in &shards {
-            sink.read(&shard.points, open(&shard.points)?)?;
+            sink.read(&shard.points, shard.offset, open(&shard.points)?)?;
         }
         let PairSink {
             inputs,
@@ -438,6 +456,27 @@ impl Dataset {
         rows
     }
 
+    /// At most `max` states (the first nx inputs of a row) of a subset, evenly spaced over
+    /// its rows: what on-policy aggregation measures drift from.
+    pub fn state_sample(&self, subset: Subset, max: usize) -> Vec<Vec<f64>> {
+        let (rows, width, nx) = (
+            self.rows(subset),
+            self.columns.shape().inputs,
+            self.columns.nx(),
+        );
+        let step = rows.len().div_ceil(max.max(1)).max(1);
+        rows.iter()
+            .step_by(step)
+            .map(|&r| {
+                let start = r as usize * width;
+                self.inputs[start..start + nx]
+                    .iter()
+                    .map(|v| f64::from(*v))
+                    .collect()
+            })
+            .collect()
+    }
+
     pub fn trajectory_ids(&self, subset: Subset) -> Vec<i64> {
         self.trajectories
             .iter()
@@ -522,6 +561,29 @@ fn assign(split: &SplitSpec, mut ids: Vec<i64>) -> Result<HashMap<i64, Subset>> 
         .collect())
 }
 
+/// Bits of a trajectory id below the index of its dataset in a lineage
+/// ([`Dataset::from_lineage`]): a dataset holds far fewer than 2⁴⁰ trajectories.
+pub const LINEAGE_ID_BITS: u32 = 40;
+
+/// The subsets of an aggregation round's trajectories: `validation_fraction` of them (by the
+/// split's seed, whatever order they are listed in) validate, the rest train, none test.
+fn assign_added(split: &SplitSpec, mut ids: Vec<i64>) -> HashMap<i64, Subset> {
+    ids.sort_unstable();
+    shuffle(&mut ids, &mut ChaCha8Rng::seed_from_u64(split.seed));
+    let validation = (ids.len() as f64 * split.validation_fraction).round() as usize;
+    ids.iter()
+        .enumerate()
+        .map(|(i, id)| {
+            let subset = if i < validation {
+                Subset::Validation
+            } else {
+                Subset::Train
+            };
+            (*id, subset)
+        })
+        .collect()
+}
+
 /// Fisher–Yates with a multiply-shift bound: the bias is below n / 2^64 and, unlike rejection
 /// sampling, the stream consumed is the same on every platform.
 pub(crate) fn shuffle<T>(items: &mut [T], rng: &mut impl RngCore) {
@@ -534,9 +596,11 @@ pub(crate) fn shuffle<T>(items: &mut [T], rng: &mut impl RngCore) {
 struct ShardFiles {
     points: PathBuf,
     trajectories: PathBuf,
+    /// Added to the file's trajectory ids (see [`Dataset::from_lineage`]).
+    offset: i64,
 }
 
-fn list_shards(dir: &Path) -> Result<Vec<ShardFiles>> {
+fn list_shards(dir: &Path, offset: i64) -> Result<Vec<ShardFiles>> {
     let entries = std::fs::read_dir(dir).map_err(|e| TrainerError::io(dir, e))?;
     let mut names = Vec::new();
     for entry in entries {
@@ -559,6 +623,7 @@ fn list_shards(dir: &Path) -> Result<Vec<ShardFiles>> {
             shards.push(ShardFiles {
                 points: dir.join(name),
                 trajectories: dir.join(trajectories),
+                offset,
             });
         } else if let Some(stem) = name.strip_suffix(TRAJECTORIES_SUFFIX)
             && !names.contains(&format!("{stem}{POINTS_SUFFIX}"))
@@ -736,7 +801,12 @@ struct PairSink<'a> {
 }
 
 impl PairSink<'_> {
-    fn read(&mut self, path: &Path, builder: ParquetRecordBatchReaderBuilder<File>) -> Result<()> {
+    fn read(
+        &mut self,
+        path: &Path,
+        offset: i64,
+        builder: ParquetRecordBatchReaderBuilder<File>,
+    ) -> Result<()> {
         let (input_names, output_names) = (self.columns.inputs(), self.columns.outputs());
         let mut wanted = vec!["trajectory_id".to_owned(), "point".to_owned()];
         wanted.extend(input_names.iter().chain(&output_names).cloned());
@@ -758,7 +828,7 @@ impl PairSink<'_> {
             let inputs = f64_columns(path, &batch, &input_names)?;
             let controls = f64_columns(path, &batch, &output_names)?;
             for row in 0..batch.num_rows() {
-                let (id, point) = (ids[row], points[row]);
+                let (id, point) = (ids[row] + offset, points[row]);
                 let current = self.trajectories.last().map(|t| t.id);
                 if current != Some(id) {
                     if let Some(done) = current {
@@ -856,6 +926,20 @@ mod tests {
         };
         let err = bad.validate().unwrap_err().to_string();
         assert!(err.contains("test_fraction"), "{err}");
+    }
+
+    #[test]
+    fn an_aggregation_rounds_trajectories_never_test() {
+        let spec = SplitSpec::default();
+        let ids: Vec<i64> = (0..90).map(|i| (1 << LINEAGE_ID_BITS) + i).collect();
+        let a = assign_added(&spec, ids.clone());
+        let count = |s| a.values().filter(|v| **v == s).count();
+        assert_eq!(count(Subset::Test), 0);
+        assert_eq!(count(Subset::Validation), 10);
+        assert_eq!(count(Subset::Train), 80);
+        let mut reversed = ids;
+        reversed.reverse();
+        assert_eq!(a, assign_added(&spec, reversed));
     }
 
     #[test]

@@ -103,6 +103,18 @@ pub fn run_until(args: FleetArgs, stop: Option<tokio::sync::watch::Receiver<bool
     result
 }
 
+/// A job's dataset, prepared for training, with a sample of its raw training states (what
+/// on-policy aggregation's drift is measured from, before scaling rewrites the buffers).
+#[derive(Clone)]
+struct Loaded {
+    prepared: Arc<PreparedDataset>,
+    states: Arc<Vec<Vec<f64>>>,
+}
+
+/// Training states kept for the drift measure: enough to cover the data, few enough that
+/// the nearest-state search over every candidate stays within seconds.
+const DRIFT_STATES: usize = 20_000;
+
 struct Trainer {
     client: TrainingClient,
     host: String,
@@ -110,8 +122,9 @@ struct Trainer {
     device: burn::tensor::Device,
     cache_dir: PathBuf,
     trainer_id: u64,
-    /// Loaded datasets by (dataset, split), so the cells of one dataset share one load.
-    datasets: HashMap<(u64, String), Arc<PreparedDataset>>,
+    /// Loaded datasets by (datasets of the lineage, split), so the cells of one dataset
+    /// share one load.
+    datasets: HashMap<(Vec<u64>, String), Loaded>,
     /// The lease being worked on, handed back when the trainer leaves.
     current: Option<v1::JobLease>,
     /// Set by SIGTERM or ctrl-c (or the host process), whenever it comes.
@@ -289,43 +302,56 @@ impl Trainer {
         }
     }
 
-    /// The dataset of a job, fetched and loaded once per (dataset, split).
-    async fn dataset(
-        &mut self,
-        job: &TrainingJob,
-        split: &SplitSpec,
-    ) -> Result<Arc<PreparedDataset>, JobError> {
+    /// The dataset of a job, fetched and loaded once per (datasets, split): the job's own,
+    /// after those of the earlier aggregation rounds where it has a lineage.
+    async fn dataset(&mut self, job: &TrainingJob, split: &SplitSpec) -> Result<Loaded, JobError> {
+        let mut parts: Vec<(u64, &[v1::ShardFile])> = job
+            .lineage
+            .iter()
+            .map(|l| (l.dataset_id, l.shards.as_slice()))
+            .collect();
+        parts.push((job.dataset_id, &job.shards));
         let key = (
-            job.dataset_id,
+            parts.iter().map(|(id, _)| *id).collect::<Vec<_>>(),
             serde_json::to_string(split).unwrap_or_default(),
         );
         if let Some(d) = self.datasets.get(&key) {
             return Ok(d.clone());
         }
         let expected = expected(job)?;
-        let dir = self.fetch_shards(job).await?;
+        let mut dirs = Vec::with_capacity(parts.len());
+        for (dataset_id, shards) in parts {
+            dirs.push(self.fetch_shards(dataset_id, shards).await?);
+        }
         let split = split.clone();
-        let prepared = tokio::task::spawn_blocking(move || {
-            PreparedDataset::new(Dataset::from_shards(&dir, &split, &expected)?)
+        let (prepared, states) = tokio::task::spawn_blocking(move || -> Result<_> {
+            let dataset = Dataset::from_lineage(&dirs, &split, &expected)?;
+            let states = dataset.state_sample(crate::dataset::Subset::Train, DRIFT_STATES);
+            Ok((PreparedDataset::new(dataset)?, states))
         })
         .await
         .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("loading task: {e}"))))??;
-        let prepared = Arc::new(prepared);
+        let loaded = Loaded {
+            prepared: Arc::new(prepared),
+            states: Arc::new(states),
+        };
         // One dataset at a time in memory: cells arrive grouped by dataset.
         self.datasets.clear();
-        self.datasets.insert(key, prepared.clone());
-        Ok(prepared)
+        self.datasets.insert(key, loaded.clone());
+        Ok(loaded)
     }
 
-    /// Downloads the shards a job names that the cache lacks (or holds at another size).
-    async fn fetch_shards(&mut self, job: &TrainingJob) -> Result<PathBuf, JobError> {
-        let dir = self
-            .cache_dir
-            .join(format!("dataset-{:05}", job.dataset_id));
+    /// Downloads the shards of a dataset that the cache lacks (or holds at another size).
+    async fn fetch_shards(
+        &mut self,
+        dataset_id: u64,
+        shards: &[v1::ShardFile],
+    ) -> Result<PathBuf, JobError> {
+        let dir = self.cache_dir.join(format!("dataset-{dataset_id:05}"));
         tokio::fs::create_dir_all(&dir)
             .await
             .map_err(|e| TrainerError::io(&dir, e))?;
-        for shard in &job.shards {
+        for shard in shards {
             for (kind, bytes) in [
                 ("points", shard.points_bytes),
                 ("trajectories", shard.trajectories_bytes),
@@ -340,7 +366,7 @@ impl Trainer {
                 let stream = self
                     .client
                     .fetch_shard(v1::ShardRequest {
-                        dataset_id: job.dataset_id,
+                        dataset_id,
                         index: shard.index,
                         kind: kind.into(),
                     })
@@ -366,7 +392,7 @@ impl Trainer {
             activation: job.activation.parse()?,
         };
         spec.validate()?;
-        let data = self.dataset(job, &settings.split).await?;
+        let data = self.dataset(job, &settings.split).await?.prepared;
         let out = self.cache_dir.join(format!(
             "sweep-{:05}-cell-{:05}-lease-{}",
             job.sweep_id, job.cell, job.lease_id
@@ -507,18 +533,26 @@ impl Trainer {
                 .into_inner();
             download(stream, &model_dir.join(name)).await?;
         }
-        let data = self.dataset(job, &settings.split).await?;
+        let Loaded { prepared, states } = self.dataset(job, &settings.split).await?;
         let (evaluation_settings, nodes, dir) = (
             settings.evaluation.clone(),
             job.nodes as usize,
             model_dir.clone(),
         );
-        let evaluation = tokio::task::spawn_blocking(move || -> Result<String> {
+        let pick = job.pick.clone();
+        let (evaluation, picked) = tokio::task::spawn_blocking(move || -> Result<_> {
             let law = NetworkLaw::load_for(&dir, &problem)?;
-            let input = data.dataset().evaluation_input(&objective, target, nodes)?;
+            let input = prepared
+                .dataset()
+                .evaluation_input(&objective, target, nodes)?;
             let evaluation = evaluate(&law, &input, &evaluation_settings)?;
-            serde_json::to_string(&evaluation)
-                .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))
+            let picked = match pick {
+                Some(pick) => pick_states(&law, &input, &evaluation_settings, &pick, &states)?,
+                None => Vec::new(),
+            };
+            let json = serde_json::to_string(&evaluation)
+                .map_err(|e| TrainerError::Evaluation(format!("serialising the result: {e}")))?;
+            Ok((json, picked))
         })
         .await
         .map_err(|e| JobError::Failed(TrainerError::Fleet(format!("evaluation task: {e}"))))??;
@@ -528,12 +562,69 @@ impl Trainer {
                 job_id: job.job_id,
                 lease_id: job.lease_id,
                 evaluation_json: evaluation,
+                picked,
             })
             .await?;
         let _ = tokio::fs::remove_dir_all(&model_dir).await;
         tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
         Ok(())
     }
+}
+
+/// On-policy aggregation's next starts: `pick`'s fresh starts flown by `law` through the
+/// evaluation's problem and objective, and the visited states picked from them.
+fn pick_states(
+    law: &NetworkLaw,
+    input: &fleet_types::evaluation::EvaluationInput,
+    settings: &fleet_types::evaluation::EvaluationSettings,
+    pick: &v1::AggregationPick,
+    states: &[Vec<f64>],
+) -> Result<Vec<v1::InitialState>> {
+    use fleet_types::evaluation::aggregation::{self, PickSettings, Start};
+    let ocp = worker::ocp::OcpSettings {
+        nodes: input.nodes,
+        ..settings.ocp
+    };
+    let handle = fleet_types::evaluation::configured_problem(&input.problem, &ocp)?;
+    let problem = handle.get();
+    let objective = problem
+        .spec()
+        .objective(&input.objective)
+        .map_err(|e| invalid("objective", e.to_string()))?;
+    let starts: Vec<Start> = pick
+        .starts
+        .iter()
+        .map(|s| Start {
+            x0: s.x0.clone(),
+            goal: s.goal.clone(),
+        })
+        .collect();
+    let mut pick_settings = PickSettings::new(pick.pick.parse()?, pick.count as usize, pick.seed);
+    pick_settings.flight = settings.flight;
+    pick_settings.threads = settings.threads;
+    let picked = aggregation::pick(
+        law,
+        problem,
+        objective,
+        &input.target,
+        &starts,
+        states,
+        &pick_settings,
+    )?;
+    tracing::info!(
+        pick = %pick.pick,
+        flights = starts.len(),
+        picked = picked.len(),
+        "states picked for the next aggregation round"
+    );
+    Ok(picked
+        .into_iter()
+        .map(|p| v1::InitialState {
+            trajectory_id: p.start as u64,
+            x0: p.x0,
+            goal: p.goal,
+        })
+        .collect())
 }
 
 /// The problem and objective a job names, which its shards and model must be of. Both are
