@@ -36,6 +36,17 @@ pub async fn create_in(
     spec: &DatasetSpec,
     priority: i64,
 ) -> Result<i64> {
+    create_with_tasks_in(tx, spec, priority, spec.tasks()?).await
+}
+
+/// [`create_in`] with the spec's M tasks given (an aggregation round's picks) instead of
+/// drawn from its seed; they are stored in batches as they come.
+pub async fn create_with_tasks_in(
+    tx: &mut Transaction<'_, Sqlite>,
+    spec: &DatasetSpec,
+    priority: i64,
+    mut tasks: impl Iterator<Item = worker::problem::Task>,
+) -> Result<i64> {
     let id: i64 = sqlx::query_scalar(
         "INSERT INTO datasets (spec, trajectories, shards, state, created_at, priority) \
          VALUES (?, ?, ?, 'running', ?, ?) RETURNING id",
@@ -65,7 +76,6 @@ pub async fn create_in(
     crate::solver_queue::enqueue(tx, id, &job_rows).await?;
     // In batches, so that a dataset's tasks are never all in memory at once.
     let sampled = spec.sampled_goals()?;
-    let mut tasks = spec.tasks()?;
     let mut first = 0;
     loop {
         let batch: Vec<_> = tasks.by_ref().take(TASK_BATCH).collect();
@@ -74,6 +84,12 @@ pub async fn create_in(
         }
         crate::store::insert_tasks(tx, id, first, &batch, sampled).await?;
         first += batch.len();
+    }
+    if first as u64 != spec.trajectories {
+        return Err(Error::Internal(format!(
+            "dataset of {} trajectories given {first} tasks",
+            spec.trajectories
+        )));
     }
     Ok(id)
 }

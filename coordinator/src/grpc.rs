@@ -1,6 +1,6 @@
 //! The gRPC services: `Fleet` for solver workers, `Training` for trainers.
 
-use crate::{Coordinator, Error, lease, shard, solver_queue, training_queue};
+use crate::{Coordinator, Error, aggregation, lease, shard, solver_queue, training_queue};
 use fleet_proto::PROTOCOL_VERSION;
 use fleet_proto::v1::fleet_server::Fleet;
 use fleet_proto::v1::training_server::Training;
@@ -224,7 +224,7 @@ impl Training for TrainingService {
         request: Request<TrainingLeaseRequest>,
     ) -> Result<Response<TrainingLeaseResponse>, Status> {
         let r = request.into_inner();
-        let job = training_queue::lease(&self.coordinator, r.trainer_id, r.want_job).await?;
+        let job = aggregation::lease(&self.coordinator, r.trainer_id, r.want_job).await?;
         Ok(Response::new(TrainingLeaseResponse {
             job,
             poll_interval_ms: self.poll_interval_ms(),
@@ -362,7 +362,7 @@ impl Training for TrainingService {
         &self,
         request: Request<EvaluationResult>,
     ) -> Result<Response<CompleteAck>, Status> {
-        training_queue::complete_evaluation(&self.coordinator, &request.into_inner()).await?;
+        aggregation::complete_evaluation(&self.coordinator, &request.into_inner()).await?;
         Ok(Response::new(CompleteAck { duplicate: false }))
     }
 

@@ -3,6 +3,7 @@
 //! gRPC for workers and trainers). Workers and trainers are stateless; all state lives here
 //! and survives restarts.
 
+pub mod aggregation;
 pub mod api;
 pub mod auth;
 pub mod bench;

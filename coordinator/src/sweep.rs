@@ -103,6 +103,43 @@ pub async fn create_in(
     Ok(id)
 }
 
+/// Adds cell `idx` of `spec`'s network on `dataset_id` to a sweep, its training queued (an
+/// aggregation round's; its training job waits for the dataset to complete).
+pub async fn add_cell(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    sweep_id: i64,
+    idx: i64,
+    dataset_id: i64,
+    spec: &fleet_types::mlp::MlpSpec,
+) -> Result<()> {
+    sqlx::query(
+        "INSERT INTO cells (sweep_id, idx, dataset_id, units, layers, activation) VALUES (?, ?, ?, ?, ?, ?)",
+    )
+    .bind(sweep_id)
+    .bind(idx)
+    .bind(dataset_id)
+    .bind(spec.units as i64)
+    .bind(spec.layers as i64)
+    .bind(spec.activation.to_string())
+    .execute(&mut **tx)
+    .await?;
+    crate::training_queue::enqueue_training(tx, sweep_id, idx, 1).await
+}
+
+/// A sweep's stored spec and queue priority.
+pub async fn spec_of<'e, E>(e: E, sweep_id: i64) -> Result<(SweepSpec, i64)>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
+{
+    let row: Option<(String, i64)> =
+        sqlx::query_as("SELECT spec, priority FROM sweeps WHERE id = ?")
+            .bind(sweep_id)
+            .fetch_optional(e)
+            .await?;
+    let (text, priority) = row.ok_or_else(|| Error::NotFound(format!("sweep {sweep_id}")))?;
+    Ok((spec::from_stored(&text)?, priority))
+}
+
 #[derive(Debug, Clone, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
 pub struct CellCounts {
     pub total: i64,
@@ -139,6 +176,10 @@ pub struct SweepView {
     pub datasets: Vec<i64>,
     pub grid: Grid,
     pub training: Training,
+    /// Its on-policy aggregation (rounds, solves per round, pick); absent for a plain sweep.
+    /// Each round's dataset and evaluation: `GET /api/v1/sweeps/{id}/rounds`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aggregation: Option<crate::spec::sweep::Aggregation>,
     pub cells: CellCounts,
     /// Lowest test MAE so far, per dataset and activation.
     pub best: Vec<BestCell>,
@@ -254,6 +295,7 @@ async fn views_between(db: &Db, first: i64, last: i64) -> Result<Vec<SweepView>>
                 datasets: spec.datasets,
                 grid: spec.grid,
                 training: spec.training,
+                aggregation: spec.aggregation,
                 cells: counts.remove(&row.id).unwrap_or_default(),
                 best: best.remove(&row.id).unwrap_or_default(),
             })

@@ -127,13 +127,7 @@ pub async fn lease(
         .bind(cell)
         .fetch_one(&mut *tx)
         .await?;
-    let shards: Vec<(i64, i64, i64, i64)> = sqlx::query_as(
-        "SELECT idx, points_bytes, trajectories_bytes, points_rows FROM shards \
-         WHERE dataset_id = ? AND sealed_at IS NOT NULL ORDER BY idx",
-    )
-    .bind(dataset_id)
-    .fetch_all(&mut *tx)
-    .await?;
+    let shards = shard_files(&mut *tx, dataset_id).await?;
     tx.commit().await?;
     let dataset = c.spec(dataset_id).await?;
     let settings = crate::spec::from_stored::<crate::spec::SweepSpec>(&sweep_spec)?.settings();
@@ -161,22 +155,40 @@ pub async fn lease(
         nodes: dataset.nodes,
         // Empty where the goals are sampled: the shards carry each trajectory's.
         target: dataset.target()?.unwrap_or_default(),
-        shards: shards
-            .into_iter()
-            .map(|(index, points, trajectories, rows)| v1::ShardFile {
-                index: index as u32,
-                points_bytes: points as u64,
-                trajectories_bytes: trajectories as u64,
-                points_rows: rows as u64,
-            })
-            .collect(),
+        shards,
         units: units as u32,
         layers: layers as u32,
         activation,
         settings_json: serde_json::to_string(&settings)
             .map_err(|e| Error::Internal(format!("cell settings: {e}")))?,
         lease_expires_unix_ms: expires,
+        // An aggregation sweep's (`aggregation::lease`).
+        lineage: Vec::new(),
+        pick: None,
     }))
+}
+
+/// The sealed shards of a dataset, as a training job names them.
+pub async fn shard_files<'e, E>(e: E, dataset_id: i64) -> Result<Vec<v1::ShardFile>>
+where
+    E: sqlx::Executor<'e, Database = Sqlite>,
+{
+    let shards: Vec<(i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT idx, points_bytes, trajectories_bytes, points_rows FROM shards \
+         WHERE dataset_id = ? AND sealed_at IS NOT NULL ORDER BY idx",
+    )
+    .bind(dataset_id)
+    .fetch_all(e)
+    .await?;
+    Ok(shards
+        .into_iter()
+        .map(|(index, points, trajectories, rows)| v1::ShardFile {
+            index: index as u32,
+            points_bytes: points as u64,
+            trajectories_bytes: trajectories as u64,
+            points_rows: rows as u64,
+        })
+        .collect())
 }
 
 /// The job a current lease names: (sweep, cell, kind).
@@ -447,14 +459,18 @@ pub async fn queue_evaluation(
     Ok(())
 }
 
-pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> Result<()> {
+/// Stores an evaluation result in the caller's transaction and marks its job done (the
+/// caller, `aggregation::complete_evaluation`, then finishes the sweep if nothing is left).
+pub async fn record_evaluation(
+    tx: &mut Transaction<'_, Sqlite>,
+    r: &v1::EvaluationResult,
+) -> Result<LeasedJob> {
     let evaluation: serde_json::Value = serde_json::from_str(&r.evaluation_json)
         .map_err(|e| Error::invalid("evaluation_json", format!("not JSON: {e}")))?;
     if !evaluation.is_object() {
         return Err(Error::invalid("evaluation_json", "expected a JSON object"));
     }
-    let mut tx = c.db.write.begin().await?;
-    let job = current_lease(&mut tx, r.trainer_id, r.job_id, r.lease_id).await?;
+    let job = current_lease(tx, r.trainer_id, r.job_id, r.lease_id).await?;
     if job.kind != "evaluate" {
         return Err(Error::invalid("job_id", "not an evaluation job"));
     }
@@ -464,13 +480,11 @@ pub async fn complete_evaluation(c: &Coordinator, r: &v1::EvaluationResult) -> R
         .bind(now)
         .bind(job.sweep_id)
         .bind(job.cell)
-        .execute(&mut *tx)
+        .execute(&mut **tx)
         .await?;
-    mark_done(&mut tx, r.job_id, now).await?;
-    finish_sweep_if_done(&mut tx, job.sweep_id).await?;
-    tx.commit().await?;
+    mark_done(tx, r.job_id, now).await?;
     tracing::info!(sweep_id = job.sweep_id, cell = job.cell, "cell evaluated");
-    Ok(())
+    Ok(job)
 }
 
 /// A failure report counts against the job's attempts.

@@ -24,6 +24,7 @@ const LAYERS: &[&str] = &[
     "idempotency",
     "dataset",
     "sweep",
+    "aggregation",
     "ingest",
     "results",
     "lifecycle",

@@ -423,7 +423,8 @@ async fn submit(c: &Arc<Coordinator>, plan: &Plan) -> Result<(Vec<i64>, i64)> {
         datasets.push(dataset::create(&c.db, &spec).await?);
     }
     let body = serde_json::json!({"preset": plan.sweep_preset, "datasets": datasets});
-    let spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec;
+    let spec =
+        Body::<SweepSpec>::parse(body.to_string().as_bytes(), &c.config.max_trajectories)?.spec;
     let sweep_id = sweep::create(&c.db, &spec).await?;
     Ok((datasets, sweep_id))
 }

@@ -291,6 +291,22 @@ async function sweepFixture(context, addr, optimal, datasetId) {
     const t = cells.find((c) => c.objective === 'toc' && c.activation === a && c.units === u && c.layers === l);
     maeTable.rows.push([u, l, a, q.test?.mae_normalised ?? null, q.test?.mae_thrust ?? null, q.test?.mae_pitch_rate ?? null, t.test?.mae_normalised ?? null, t.test?.mae_thrust ?? null, t.test?.mae_pitch_rate ?? null]);
   }
+  const aggregationCells = [0, 1, 2].map((i) => ({
+    cell: i, dataset_id: datasetId + i, objective: 'qoc', units: 100, layers: 3, activation: 'relu', state: i < 2 ? 'done' : 'queued',
+    epochs: i < 2 ? 40 : 0, best_epoch: i < 2 ? 35 : null, best_validation_loss: i < 2 ? 0.003 : null,
+    test: i < 2 ? { mae_normalised: 0.03 - 0.01 * i, mae_thrust: 0.2, mae_pitch_rate: 0.3, constant_mae_normalised: 0.42 } : null,
+  }));
+  const aggregationSweep = {
+    ...sweep(), id: 2, name: 'dagger', datasets: [datasetId], grid: { units: [100], layers: [3], activations: ['relu'] },
+    aggregation: { rounds: 2, solves_per_round: 200, flights_per_round: 800, pick: 'failure' },
+    cells: { total: 3, queued: 1, running: 0, done: 2, failed: 0 }, best: [],
+  };
+  const rounds = aggregationCells.map((c, i) => ({
+    round: i, cell: i, dataset_id: c.dataset_id, parent_dataset_id: i ? c.dataset_id - 1 : null, solves: i ? 200 : 1000,
+    converged: i ? 198 : 1000, total_solves: 1000 + 200 * i, dataset_state: 'completed', training_state: c.state,
+    trained_on: c.state === 'done' ? 800 + 180 * i : null, test_mae_normalised: c.test?.mae_normalised ?? null,
+    evaluation: c.state === 'done' ? { flights: 100, failed: 2 - i, optimality_mean_pct: 1.5 - i, optimality_median_pct: 0.9, success_rate: 0.97, balls: [{ radius: 1e-3, share: 0.9 + 0.05 * i }] } : null,
+  }));
   let requests = 0;
   await context.route(/\/api\/v1\/(sweeps|trainers)(\/|\?|$)/, async (route) => {
     requests += 1;
@@ -312,6 +328,12 @@ async function sweepFixture(context, addr, optimal, datasetId) {
       return json(maeTable);
     }
     if (p === '/api/v1/sweeps/1/tables/profiles') return json({ columns: ['cell', 'activation', 'variable', 'value', 'thrust', 'pitch_rate'], rows: profileRows });
+    // An aggregation sweep, reached by its address only (not listed, so that the pages that
+    // pick a sweep keep picking sweep 1).
+    if (p === '/api/v1/sweeps/2') return json(aggregationSweep);
+    if (p === '/api/v1/sweeps/2/cells') return json(aggregationCells);
+    if (p === '/api/v1/sweeps/2/rounds') return json(rounds);
+    if ((m = p.match(/^\/api\/v1\/sweeps\/2\/cells\/(\d+)$/))) return json({ ...aggregationCells[Number(m[1])], history: [], evaluation: null });
     return route.fulfill({ status: 404, contentType: 'application/json', body: JSON.stringify({ error: `${p} not found`, field: null }) });
   });
 
@@ -368,6 +390,18 @@ async function sweepFixture(context, addr, optimal, datasetId) {
   await page.click('nav a[data-page=fleet]');
   await page.waitForFunction(() => document.querySelectorAll('tr.stale').length >= 1, null, { timeout: 8000 });
   await page.screenshot({ path: path.join(ARTIFACTS, 'fleet-with-trainers.png'), fullPage: true });
+
+  // An aggregation sweep's page has its rounds table, one row per round, updated in place.
+  await page.goto(`${addr.http}/#/sweep/2`);
+  const roundRow = (r, col) => `section.panel tr[data-key="${r}"] td[data-col=${col}]`;
+  await page.waitForSelector(roundRow(1, 'ball'), { timeout: 8000 });
+  assert.equal(await page.textContent(roundRow(1, 'ball')), '95 %');
+  assert.equal(await page.textContent(roundRow(1, 'dataset')), `#${datasetId + 1} (#${datasetId})`);
+  assert.equal(await page.textContent(roundRow(2, 'optimality')), '–');
+  Object.assign(rounds[2], { training_state: 'done', trained_on: 1160, evaluation: { flights: 100, failed: 0, optimality_mean_pct: 0.25, optimality_median_pct: 0.2, success_rate: 1, balls: [{ radius: 1e-3, share: 1 }] } });
+  await page.waitForFunction((s) => document.querySelector(s).textContent === '0.25 %', roundRow(2, 'optimality'), { timeout: 8000 });
+  await page.screenshot({ path: path.join(ARTIFACTS, 'sweep-aggregation.png'), fullPage: true });
+  log('aggregation sweep page: rounds table updated in place');
   assert.ok(requests > 10, 'the fixture was used');
 }
 

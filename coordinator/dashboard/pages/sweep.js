@@ -1,6 +1,8 @@
 // Sweep: units × layers heatmaps of the test MAE per objective and activation, the cells
 // table (best-not-last metrics), live loss curves of running cells, and a cell's detail
-// with its learning-rate finder curve. Built once; every poll only updates what changed.
+// with its learning-rate finder curve; for an on-policy aggregation sweep, its rounds
+// (dataset added, trajectories so far, the evaluation after each). Built once; every poll
+// only updates what changed.
 
 import { get, getOptional, post } from '../api.js';
 import { h, panel, num, sig, badge, progressBar, barLegend, KeyedTable, empty, clear, toast, reportError, when } from '../ui.js';
@@ -154,6 +156,27 @@ export async function mount(root, args, ctx) {
   const runningNote = h('p', { class: 'hint' });
   const detailBox = h('div');
 
+  const pct = (v) => (Number.isFinite(v) ? `${sig(v, 3)} %` : '–');
+  const share = (v) => (Number.isFinite(v) ? `${sig(100 * v, 3)} %` : '–');
+  const ball = (r, radius) => r.evaluation?.balls?.find((b) => b.radius === radius)?.share;
+  const rounds = new KeyedTable([
+    { key: 'round', label: 'round', num: true, value: (r) => r.round },
+    { key: 'dataset', label: 'dataset (parent)', value: (r) => `#${r.dataset_id}${r.parent_dataset_id != null ? ` (#${r.parent_dataset_id})` : ''}` },
+    { key: 'solves', label: 'solves', num: true, value: (r) => `${r.converged}/${r.solves}` },
+    { key: 'total', label: 'trajectories so far', num: true, value: (r) => r.total_solves },
+    { key: 'dataset_state', label: 'solving', value: (r) => r.dataset_state },
+    { key: 'training', label: 'training', value: (r) => r.training_state },
+    { key: 'trained_on', label: 'trained on', num: true, value: (r) => r.trained_on ?? '–' },
+    { key: 'mae', label: 'test MAE', num: true, value: (r) => sig(r.test_mae_normalised, 3) },
+    { key: 'optimality', label: 'optimality mean', num: true, value: (r) => pct(r.evaluation?.optimality_mean_pct) },
+    { key: 'median', label: 'median', num: true, value: (r) => pct(r.evaluation?.optimality_median_pct) },
+    { key: 'failed', label: 'failed flights', num: true, value: (r) => (r.evaluation ? `${r.evaluation.failed}/${r.evaluation.flights}` : '–') },
+    { key: 'success', label: 'success', num: true, value: (r) => share(r.evaluation?.success_rate) },
+    { key: 'ball', label: 'in 1e-3 ball', num: true, value: (r) => share(ball(r, 1e-3)) },
+  ], { key: (r) => r.round, onClick: (r) => select(r.cell), emptyText: 'No round yet.' });
+  const roundsPanel = panel('Aggregation rounds', h('p', { class: 'hint' }), h('div', { class: 'scroll' }, rounds.el));
+  roundsPanel.style.display = first.aggregation ? '' : 'none';
+
   const table = new KeyedTable([
     { key: 'cell', label: 'cell', num: true, value: (c) => c.cell },
     { key: 'objective', label: 'objective', value: (c) => `${c.objective} (#${c.dataset_id})` },
@@ -173,6 +196,7 @@ export async function mount(root, args, ctx) {
     h('div', { class: 'row' }, h('h2', {}, `Sweep #${id} · ${first.name} · `, stateEl), h('span', { class: 'spacer' }),
       h('a', { class: 'button secondary', href: `#/tables/${id}` }, 'Tables'), h('a', { class: 'button secondary', href: `#/flight/${id}` }, 'Flight'), priority.el, rerunBtn, cancelBtn),
     h('div', { class: 'panel' }, bar, h('div', { style: { height: '6px' } }), barLegend(), counts, bestBox),
+    roundsPanel,
     panel('Heatmap', h('div', { class: 'row' }, h('label', {}, 'metric', metricSelect), h('span', { class: 'hint' }, 'Darker is better (log colour scale); the best cell of each map is underlined; click a cell for its curves.')), h('div', { style: { height: '8px' } }), heatBox),
     panel('Running cells: live loss curves', runningNote, runningBox),
     panel('Cell', detailBox),
@@ -187,6 +211,10 @@ export async function mount(root, args, ctx) {
     rerunBtn.style.display = c.failed > 0 && s.state !== 'cancelled' ? '' : 'none';
     bar.set({ total: c.total, done: c.done, failed: c.failed, running: c.running });
     counts.textContent = `${c.done} done · ${c.running} running · ${c.queued} queued · ${c.failed} failed of ${c.total} cells · datasets ${s.datasets.map((d) => `#${d}`).join(', ')} · grid units ${JSON.stringify(s.grid.units)} × layers ${JSON.stringify(s.grid.layers)} × ${JSON.stringify(s.grid.activations)} · created ${when(s.created_at)}`;
+    const a = s.aggregation;
+    if (a) {
+      roundsPanel.querySelector('.hint').textContent = `${a.rounds} rounds after the first of ${a.solves_per_round} solves each, picked by ${a.pick} from ${a.flights_per_round} flights a round; click a round for its cell.`;
+    }
     bestBox.replaceChildren(...(s.best || []).map((b) => h('span', { class: 'badge done', style: { marginRight: '8px', cursor: 'pointer' }, onclick: () => select(b.cell) },
       `best ${b.objective} ${b.activation}: ${b.units}×${b.layers} MAE ${sig(b.test_mae_normalised, 3)}`)));
   };
@@ -295,8 +323,10 @@ export async function mount(root, args, ctx) {
   };
 
   ctx.every(3000, async () => {
-    const [s, list] = await Promise.all([getOptional(`/api/v1/sweeps/${id}`), getOptional(`/api/v1/sweeps/${id}/cells`)]);
+    const [s, list, roundList] = await Promise.all([getOptional(`/api/v1/sweeps/${id}`), getOptional(`/api/v1/sweeps/${id}/cells`),
+      first.aggregation ? getOptional(`/api/v1/sweeps/${id}/rounds`) : null]);
     if (s) showSweep(s);
+    if (roundList) rounds.update(roundList);
     cells = (list && (Array.isArray(list) ? list : list.items)) || [];
     heat.build(s ? s.grid : first.grid, cells);
     heat.update(cells, metric, selected);

@@ -62,6 +62,7 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
     let body = DatasetRequest::parse(&body, &c.config.max_trajectories)?;
+    body.spec.check_request()?;
     let mut fresh =
         match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?).await? {
             Claim::Replayed(id) => {

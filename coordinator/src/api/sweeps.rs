@@ -3,6 +3,7 @@
 
 use super::datasets::id;
 use super::{AppState, Page};
+use crate::aggregation::{self, RoundView};
 use crate::error::ErrorBody;
 use crate::idempotency::{self, Claim};
 use crate::lifecycle::{self, Cancellable, Rerun};
@@ -25,6 +26,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(rerun_failed))
         .routes(routes!(set_priority))
         .routes(routes!(cells))
+        .routes(routes!(rounds))
         .routes(routes!(cell))
         .routes(routes!(model))
 }
@@ -49,7 +51,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 )]
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
-    let body = SweepRequest::parse(&body, &())?;
+    let body = SweepRequest::parse(&body, &c.config.max_trajectories)?;
     let mut fresh = match idempotency::claim(&c.db.write, "sweeps", key, body.canonical()?).await? {
         Claim::Replayed(id) => return Ok(super::creation(true, sweep::view(&c.db, id).await?)),
         Claim::Fresh(fresh) => fresh,
@@ -163,6 +165,24 @@ async fn set_priority(
     let priority = super::parse_priority_request(&body)?;
     lifecycle::set_priority(&c.db, Cancellable::Sweep, id, priority).await?;
     Ok(Json(sweep::view(&c.db, id).await?))
+}
+
+/// The rounds of an on-policy aggregation sweep so far: each round's dataset (its parent,
+/// solves, converged), the training of its cell and the evaluation after it. Empty for a
+/// plain sweep.
+#[utoipa::path(
+    get,
+    path = "/{id}/rounds",
+    tag = "sweeps",
+    params(("id" = i64, Path, description = "Sweep id")),
+    responses(
+        (status = 200, description = "The rounds, in order", body = [RoundView]),
+        (status = 404, description = "No such sweep", body = ErrorBody),
+    ),
+)]
+async fn rounds(State(c): State<AppState>, Path(raw): Path<String>) -> Result<impl IntoResponse> {
+    let id = id(&raw, "sweep")?;
+    Ok(Json(aggregation::rounds(&c.db, id).await?))
 }
 
 /// The sweep's cells by index, a page at a time.

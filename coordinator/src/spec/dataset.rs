@@ -73,6 +73,27 @@ pub struct DatasetSpec {
     #[serde(default, deserialize_with = "super::present")]
     #[schema(minimum = 1, maximum = 1000, nullable = false)]
     pub job_size: Option<u64>,
+    /// Set by the coordinator, never by a request: the on-policy aggregation round that
+    /// added this dataset. Its tasks are the states that round picked, not draws from `seed`.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "super::present"
+    )]
+    #[schema(read_only, nullable = false)]
+    pub lineage: Option<Lineage>,
+}
+
+/// Where an aggregation round's dataset comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Lineage {
+    /// The aggregation sweep.
+    pub sweep: i64,
+    /// Its round, from 1 (round 0 trains on the sweep's own dataset).
+    pub round: u32,
+    /// The previous round's dataset (round 1's is the sweep's own).
+    pub parent: i64,
 }
 
 fn default_problem() -> String {
@@ -127,6 +148,17 @@ impl Spec for DatasetSpec {
 }
 
 impl DatasetSpec {
+    /// Refuses what only the coordinator may set (`lineage`) in a request's spec.
+    pub fn check_request(&self) -> Result<()> {
+        if self.lineage.is_some() {
+            return Err(Error::invalid(
+                "lineage",
+                "set by the coordinator for the datasets an aggregation sweep adds; a request cannot give it",
+            ));
+        }
+        Ok(())
+    }
+
     pub fn shards(&self) -> u64 {
         self.trajectories.div_ceil(self.shard_size)
     }
@@ -193,6 +225,12 @@ impl DatasetSpec {
     /// this spec's box and target: the quadcopter's starts are those it has always drawn for a
     /// seed.
     pub fn tasks(&self) -> Result<Take<Tasks>> {
+        if let Some(l) = self.lineage {
+            return Err(Error::Internal(format!(
+                "the tasks of aggregation round {} of sweep {} are its picks, not a seed's draws",
+                l.round, l.sweep
+            )));
+        }
         let mut spec = self.problem()?.spec().clone();
         spec.initial = self.initial_box()?;
         if let Some(target) = self.target()? {
@@ -515,6 +553,7 @@ mod tests {
                 "job_size",
             ),
             (format!(r#"{{{base},"colour":1}}"#), "colour"),
+            (format!(r#"{{{base},"lineage":3}}"#), "lineage"),
             (format!(r#"{{{base},"priority":"soon"}}"#), "priority"),
             (format!(r#"{{{base},"preset":null}}"#), "preset"),
             (format!(r#"{{{base},"preset":"huge"}}"#), "preset"),

@@ -6,6 +6,7 @@ use crate::{Error, Result};
 use fleet_types::cell::CellSettings;
 use fleet_types::dataset::SplitSpec;
 use fleet_types::evaluation::EvaluationSettings;
+use fleet_types::evaluation::aggregation::Pick;
 use fleet_types::lr_finder::LrFinderSettings;
 use fleet_types::mlp::{Activation, MlpSpec};
 use fleet_types::training::{LearningRate, TrainSettings};
@@ -41,7 +42,48 @@ pub struct SweepSpec {
     /// How each trained cell is evaluated (default the paper's protocol).
     #[serde(default)]
     pub evaluation: Evaluation,
+    /// On-policy aggregation (DAgger): after each round's network is trained and evaluated,
+    /// it is flown from fresh starts, the visited states it did worst at are solved by the
+    /// fleet, and the next round trains on every round's trajectories. Needs one dataset and
+    /// one network; each round is a cell (cell r is round r). Absent: a plain sweep.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "super::present"
+    )]
+    #[schema(nullable = false)]
+    pub aggregation: Option<Aggregation>,
 }
+
+/// The rounds of an on-policy aggregation sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Aggregation {
+    /// Rounds after the first training, 1..=50: the sweep trains rounds + 1 networks.
+    #[schema(minimum = 1, maximum = 50)]
+    pub rounds: u32,
+    /// Trajectories solved per round, 1..=`--max-trajectories` (at most one state per
+    /// flight).
+    #[schema(minimum = 1)]
+    pub solves_per_round: u64,
+    /// Fresh starts flown per round, at least `solves_per_round` and at most 100000
+    /// (default 4 × `solves_per_round`, at most 100000).
+    #[serde(default, deserialize_with = "super::present")]
+    #[schema(minimum = 1, maximum = 100000, nullable = false)]
+    pub flights_per_round: Option<u64>,
+    /// Which visited states are solved: `drift` (farthest from the training data),
+    /// `failure` (on the flights that failed or ended farthest from the goal, the default)
+    /// or `cost` (on the costliest flights).
+    #[serde(default = "default_pick")]
+    pub pick: Pick,
+}
+
+fn default_pick() -> Pick {
+    Pick::Failure
+}
+
+pub const MAX_ROUNDS: u32 = 50;
+pub const MAX_FLIGHTS: u64 = 100_000;
 
 /// The networks of a sweep: every combination of these, per dataset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -210,16 +252,16 @@ impl Evaluation {
 }
 
 impl Spec for SweepSpec {
-    /// A sweep's limits are all its own.
-    type Limits = ();
-    const STORED: () = ();
+    /// `--max-trajectories`, the most an aggregation round may solve.
+    type Limits = u64;
+    const STORED: u64 = u64::MAX;
     const PRESETS: &'static [&'static str] = &crate::preset::SWEEPS;
 
     fn preset(name: &str) -> Option<serde_json::Value> {
         crate::preset::sweep(name)
     }
 
-    fn validate(&mut self, (): &()) -> Result<()> {
+    fn validate(&mut self, &max_trajectories: &u64) -> Result<()> {
         if self.name.len() > MAX_NAME_LEN {
             return Err(Error::invalid(
                 "name",
@@ -272,7 +314,66 @@ impl Spec for SweepSpec {
                 ),
             ));
         }
+        if let Some(a) = &mut self.aggregation {
+            a.validate(max_trajectories, self.datasets.len(), cells)?;
+        }
         Ok(())
+    }
+}
+
+impl Aggregation {
+    /// Checks the rounds against `--max-trajectories` and the sweep's shape, and fills in the
+    /// flights.
+    fn validate(&mut self, max_trajectories: u64, datasets: usize, cells: usize) -> Result<()> {
+        if datasets != 1 {
+            return Err(Error::invalid(
+                "datasets",
+                format!("an aggregation sweep grows one dataset, got {datasets}"),
+            ));
+        }
+        if cells != 1 {
+            return Err(Error::invalid(
+                "grid",
+                format!("an aggregation sweep trains one network per round, the grid has {cells}"),
+            ));
+        }
+        if !(1..=MAX_ROUNDS).contains(&self.rounds) {
+            return Err(Error::invalid(
+                "aggregation.rounds",
+                format!(
+                    "expected an integer in 1..={MAX_ROUNDS}, got {}",
+                    self.rounds
+                ),
+            ));
+        }
+        if !(1..=max_trajectories).contains(&self.solves_per_round) {
+            return Err(Error::invalid(
+                "aggregation.solves_per_round",
+                format!(
+                    "expected an integer in 1..={max_trajectories} (--max-trajectories), got {}",
+                    self.solves_per_round
+                ),
+            ));
+        }
+        let flights = self
+            .flights_per_round
+            .unwrap_or((4 * self.solves_per_round).min(MAX_FLIGHTS));
+        if !(self.solves_per_round..=MAX_FLIGHTS).contains(&flights) {
+            return Err(Error::invalid(
+                "aggregation.flights_per_round",
+                format!(
+                    "expected an integer in {}..={MAX_FLIGHTS} (at least solves_per_round), got {flights}",
+                    self.solves_per_round
+                ),
+            ));
+        }
+        self.flights_per_round = Some(flights);
+        Ok(())
+    }
+
+    /// Fresh starts flown per round (filled in once validated).
+    pub fn flights(&self) -> u64 {
+        self.flights_per_round.unwrap_or(self.solves_per_round)
     }
 }
 
@@ -342,7 +443,7 @@ mod tests {
     use crate::spec::{Body, from_stored, stored};
 
     fn parse(body: &str) -> Result<SweepSpec> {
-        Body::<SweepSpec>::parse(body.as_bytes(), &()).map(|b| b.spec)
+        Body::<SweepSpec>::parse(body.as_bytes(), &1000).map(|b| b.spec)
     }
 
     fn field_of(body: &str) -> String {
@@ -405,6 +506,32 @@ mod tests {
         ] {
             assert_eq!(stored(&parse(body).unwrap()).unwrap(), text, "{body}");
         }
+    }
+
+    const ONE: &str = r#""grid":{"units":[8],"layers":[1],"activations":["relu"]}"#;
+
+    fn agg(grid: &str, aggregation: &str) -> String {
+        format!(r#"{{"datasets":[1],{grid},"aggregation":{aggregation}}}"#)
+    }
+
+    #[test]
+    fn an_aggregation_fills_its_flights_and_round_trips() {
+        let spec = parse(&agg(
+            ONE,
+            r#"{"rounds":5,"solves_per_round":200,"pick":"drift"}"#,
+        ))
+        .unwrap();
+        let a = spec.aggregation.clone().unwrap();
+        assert_eq!((a.rounds, a.flights(), a.pick), (5, 800, Pick::Drift));
+        let text = stored(&spec).unwrap();
+        assert!(
+            text.contains(r#""aggregation":{"flights_per_round":800,"pick":"drift","rounds":5,"solves_per_round":200}"#),
+            "{text}"
+        );
+        let again: SweepSpec = from_stored(&text).unwrap();
+        assert_eq!(again, spec);
+        let default = parse(&agg(ONE, r#"{"rounds":1,"solves_per_round":30000}"#));
+        assert!(default.is_err(), "beyond --max-trajectories");
     }
 
     #[test]
@@ -475,6 +602,33 @@ mod tests {
                 "evaluation.trajectories",
             ),
             (format!(r#"{{"datasets":[1],{GRID},"colour":1}}"#), "colour"),
+            (agg(ONE, r#"{"rounds":0,"solves_per_round":5}"#), "aggregation.rounds"),
+            (agg(ONE, r#"{"rounds":51,"solves_per_round":5}"#), "aggregation.rounds"),
+            (
+                agg(ONE, r#"{"rounds":2,"solves_per_round":0}"#),
+                "aggregation.solves_per_round",
+            ),
+            (
+                agg(ONE, r#"{"rounds":2,"solves_per_round":1001}"#),
+                "aggregation.solves_per_round",
+            ),
+            (
+                agg(ONE, r#"{"rounds":2,"solves_per_round":5,"flights_per_round":4}"#),
+                "aggregation.flights_per_round",
+            ),
+            (
+                agg(ONE, r#"{"rounds":2,"solves_per_round":5,"pick":"worst"}"#),
+                "aggregation.pick",
+            ),
+            (agg(ONE, r#"{"rounds":2}"#), "aggregation.solves_per_round"),
+            (agg(ONE, "null"), "aggregation"),
+            (agg(GRID, r#"{"rounds":2,"solves_per_round":5}"#), "grid"),
+            (
+                format!(
+                    r#"{{"datasets":[1,2],{ONE},"aggregation":{{"rounds":2,"solves_per_round":5}}}}"#
+                ),
+                "datasets",
+            ),
             ("[1]".to_owned(), "body"),
         ] {
             assert_eq!(field_of(&body), field, "{body}");

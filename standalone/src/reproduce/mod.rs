@@ -492,7 +492,7 @@ fn sweep_spec(
             "grid": {"units": [net.units], "layers": [net.layers], "activations": [net.activation.to_string()]},
             "evaluation": {"trajectories": evaluation_trajectories},
     });
-    let mut spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &())?.spec;
+    let mut spec = Body::<SweepSpec>::parse(body.to_string().as_bytes(), &u64::MAX)?.spec;
     spec.training.seed += u64::from(seed);
     Ok(spec)
 }
