@@ -98,7 +98,7 @@ mod tests {
     }
 
     fn sweep(body: &str) -> crate::Result<SweepSpec> {
-        Body::parse(body.as_bytes(), &()).map(|b| b.spec)
+        Body::parse(body.as_bytes(), &u64::MAX).map(|b| b.spec)
     }
 
     #[test]
