@@ -380,6 +380,14 @@ mod tests {
         let data = vec![starts[0].x0.clone()];
         let settings = PickSettings::new(Pick::Drift, 1, 0);
         let picked = pick_states(problem, objective, &[0.0; 5], &starts, &data, &settings);
+        let flight = candidates(
+            &drifting,
+            Plant::new(problem, objective, &[0.0; 5]),
+            &starts[0],
+            objective.final_time.max,
+            &settings,
+        )
+        .unwrap();
         // The state picked is the candidate farthest from the one training state, by the
         // distance scaled by the box of starts (x, z: 20 m; vx, vz: 10 m/s; θ: its range).
         let b = &problem.spec().initial;
