@@ -80,13 +80,10 @@ async fn round_datasets(db: &Db, sweep_id: i64, round: u32) -> Result<Vec<i64>> 
     .await?)
 }
 
-/// The seed of round `round`'s fresh starts (and of the picker's choices): SplitMix64 of the
-/// dataset's seed and the round, so no round flies the dataset's own starts.
+/// The seed of round `round`'s fresh starts (and of the picker's choices): the dataset's seed
+/// mixed with the round, so no round flies the dataset's own starts.
 pub fn round_seed(seed: u64, round: u32) -> u64 {
-    let mut z = seed ^ (u64::from(round) + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    fleet_types::evaluation::aggregation::mix(seed, u64::from(round))
 }
 
 /// `count` starts from `base`'s boxes (and its target or goal box) with `seed`, as a

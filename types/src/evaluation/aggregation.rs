@@ -288,14 +288,18 @@ fn nearest(x: &[f64], data: &[Vec<f64>], scale: &[f64]) -> f64 {
         .sqrt()
 }
 
-/// A uniform index below `n` from `seed` and `stream` (SplitMix64's finaliser, the same on
-/// every platform).
-fn draw(seed: u64, stream: u64, n: usize) -> usize {
+/// A seed of its own for each `stream` of `seed` (SplitMix64's finaliser, the same on every
+/// platform): neighbouring streams give unrelated values.
+pub fn mix(seed: u64, stream: u64) -> u64 {
     let mut z = seed ^ stream.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^= z >> 31;
-    ((z as u128 * n as u128) >> 64) as usize
+    z ^ (z >> 31)
+}
+
+/// A uniform index below `n` from `seed` and `stream` (multiply-shift of [`mix`]).
+fn draw(seed: u64, stream: u64, n: usize) -> usize {
+    ((mix(seed, stream) as u128 * n as u128) >> 64) as usize
 }
 
 #[cfg(test)]
