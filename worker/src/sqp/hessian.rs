@@ -209,7 +209,10 @@ pub(super) struct Hessian {
     /// u32, as the list is long (every pair of entries of every row: 147,000 on the
     /// quadcopter's K = 30) and is streamed once per factorisation.
     jtj: Vec<[u32; 3]>,
-    diagonal: Vec<usize>,
+    pub(super) diagonal: Vec<usize>,
+    /// The diagonal's values in the last [`Hessian::assemble`] before its uniform and held
+    /// terms, so that [`Hessian::reassemble_diagonal`] can replace the uniform one.
+    diagonal_sums: Vec<f64>,
     /// The entries (row, column, position) that the blocks or the diagonal may fill, in
     /// storage order: the whole pattern less the JᵀJ-only entries, which stay zero while
     /// ρ = 0 (the interior point's Newton systems), so that [`Hessian::multiply`] skips them.
@@ -338,6 +341,7 @@ impl Hessian {
             pattern,
             block_map,
             jtj,
+            diagonal_sums: vec![0.0; n],
             diagonal,
             lagrangian,
             values,
@@ -399,8 +403,16 @@ impl Hessian {
 
     /// P = Σ blocks + ρJᵀJ + diagonal·I + diag(held).
     pub(super) fn assemble(&mut self, blocks: &[Vec<f64>], jac: &[f64], rho: f64, diagonal: f64) {
+        // While ρ stays 0 the JᵀJ-only entries stay zero, and only the entries the blocks and
+        // the diagonal fill need clearing (a fifth of P's on the quadcopter).
+        if self.rho == 0.0 && rho == 0.0 {
+            for &(_, _, pos) in &self.lagrangian {
+                self.values[pos as usize] = 0.0;
+            }
+        } else {
+            self.values.fill(0.0);
+        }
         self.rho = rho;
-        self.values.fill(0.0);
         for (block, map) in blocks.iter().zip(&self.block_map) {
             for &(e, pos) in map {
                 self.values[pos] += block[e];
@@ -410,8 +422,28 @@ impl Hessian {
         if rho != 0.0 {
             self.add_jtj_to_values(jac, rho);
         }
-        for (&pos, held) in self.diagonal.iter().zip(&self.held) {
+        for ((&pos, held), sum) in self
+            .diagonal
+            .iter()
+            .zip(&self.held)
+            .zip(&mut self.diagonal_sums)
+        {
+            *sum = self.values[pos];
             self.values[pos] += diagonal + held;
+        }
+    }
+
+    /// P as [`Hessian::assemble`] would give it with the uniform term `diagonal` instead of
+    /// the last one (the same sums, so the same bits), rewriting only the diagonal: an
+    /// inertia correction changes nothing else.
+    pub(super) fn reassemble_diagonal(&mut self, diagonal: f64) {
+        for ((&pos, held), sum) in self
+            .diagonal
+            .iter()
+            .zip(&self.held)
+            .zip(&self.diagonal_sums)
+        {
+            self.values[pos] = sum + (diagonal + held);
         }
     }
 

@@ -102,12 +102,10 @@ impl NewtonSystem {
         nlp.hessian_values(z, 1.0, y, &mut self.blocks);
         self.sigma.copy_from_slice(sigma);
         let mut delta_w = 0.0;
-        loop {
-            self.hessian.assemble(&self.blocks, jac, 0.0, delta_w);
-            self.factorisations += 1;
-            if self.kkt.factorise(&self.hessian, jac, &self.sigma) {
-                break;
-            }
+        self.hessian.assemble(&self.blocks, jac, 0.0, delta_w);
+        let mut factorised = self.kkt.factorise(&self.hessian, jac, &self.sigma);
+        self.factorisations += 1;
+        while !factorised {
             delta_w = if delta_w > 0.0 {
                 delta_w
                     * if self.delta_w_last == 0.0 {
@@ -123,6 +121,12 @@ impl NewtonSystem {
             if delta_w > DELTA_W_MAX {
                 return None;
             }
+            // Only the diagonal moves with δ_w: the Hessian and Φ keep everything else.
+            self.hessian.reassemble_diagonal(delta_w);
+            factorised = self
+                .kkt
+                .refactorise_diagonal(&self.hessian, jac, &self.sigma);
+            self.factorisations += 1;
         }
         if delta_w > 0.0 {
             self.delta_w_last = delta_w;

@@ -23,6 +23,11 @@ pub(in crate::sqp) struct StageFactor {
     /// The Hessian's JᵀJ pairs with their stage slots: (entry a, entry b, slot), so that
     /// [`StageFactor::load_base`] streams one compact list.
     jtj: Vec<[u32; 3]>,
+    /// The pairs of `jtj` whose slot is on the diagonal, in the same order, and for each
+    /// variable the Hessian's diagonal entry with its slot: what
+    /// [`StageFactor::reload_diagonal`] rewrites.
+    jtj_diagonal: Vec<[u32; 3]>,
+    hessian_diagonal: Vec<[u32; 2]>,
     /// Factor positions of the diagonal, in `layout.order`.
     diagonal: Vec<usize>,
     /// The Hessian's values with the JᵀJ term of its user, and Φ without Σ.
@@ -52,9 +57,31 @@ impl StageFactor {
         let diagonal = (0..n)
             .map(|p| layout.position(p, p, &stage_of))
             .collect::<Option<Vec<usize>>>()?;
-        let jtj = hessian
+        debug_assert!(
+            {
+                let mut slots = map.clone();
+                slots.sort_unstable();
+                slots.windows(2).all(|w| w[0] != w[1])
+            },
+            "every entry of P has a slot of its own"
+        );
+        let jtj: Vec<[u32; 3]> = hessian
             .jtj_pairs()
             .map(|(a, b, pos)| [a, b, map[pos]].map(|i| i as u32))
+            .collect();
+        let hessian_diagonal: Vec<[u32; 2]> = hessian
+            .diagonal
+            .iter()
+            .map(|&pos| [pos, map[pos]].map(|i| i as u32))
+            .collect();
+        let mut on_diagonal = vec![false; layout.len];
+        for &[_, slot] in &hessian_diagonal {
+            on_diagonal[slot as usize] = true;
+        }
+        let jtj_diagonal = jtj
+            .iter()
+            .copied()
+            .filter(|&[_, _, slot]| on_diagonal[slot as usize])
             .collect();
         layout.lead = layout.stages.iter().map(|&(_, b)| b).collect();
         for (r, c) in hessian.pattern_entries() {
@@ -76,6 +103,8 @@ impl StageFactor {
             layout,
             map,
             jtj,
+            jtj_diagonal,
+            hessian_diagonal,
             diagonal,
             base: vec![0.0; storage],
             factor: vec![0.0; storage],
@@ -84,10 +113,14 @@ impl StageFactor {
     }
 
     /// `base` = the Hessian's values in their stage slots, zero elsewhere.
+    ///
+    /// Only the slots of `map` are ever written (the JᵀJ pairs lie on P's pattern too), so
+    /// the others keep the zeros they were made with and need no clearing: the factor's
+    /// storage is three to four times P's entries, and its memset was 8 % of a solve.
+    /// `0.0 + v`, as the sum onto a cleared slot was: a −0 entry reads +0.
     pub(in crate::sqp) fn scatter(&mut self, hessian: &Hessian) {
-        self.base.fill(0.0);
         for (&pos, v) in self.map.iter().zip(&hessian.values) {
-            self.base[pos] += v;
+            self.base[pos] = 0.0 + v;
         }
     }
 
@@ -98,6 +131,23 @@ impl StageFactor {
     pub(in crate::sqp) fn load_base(&mut self, hessian: &Hessian, jac: &[f64], jtj_weight: f64) {
         self.scatter(hessian);
         for &[a, b, slot] in &self.jtj {
+            self.base[slot as usize] += jtj_weight * jac[a as usize] * jac[b as usize];
+        }
+    }
+
+    /// [`StageFactor::load_base`] after a change of the Hessian's diagonal alone
+    /// ([`Hessian::reassemble_diagonal`]): only the diagonal slots are rebuilt, by the same
+    /// sums in the same order, so `base` is bitwise what a full load would give.
+    pub(in crate::sqp) fn reload_diagonal(
+        &mut self,
+        hessian: &Hessian,
+        jac: &[f64],
+        jtj_weight: f64,
+    ) {
+        for &[pos, slot] in &self.hessian_diagonal {
+            self.base[slot as usize] = 0.0 + hessian.values[pos as usize];
+        }
+        for &[a, b, slot] in &self.jtj_diagonal {
             self.base[slot as usize] += jtj_weight * jac[a as usize] * jac[b as usize];
         }
     }

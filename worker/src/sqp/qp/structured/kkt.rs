@@ -101,6 +101,19 @@ impl ReducedKkt {
         self.factor.factorise(sigma)
     }
 
+    /// [`ReducedKkt::factorise`] again after the Hessian's diagonal alone changed (an
+    /// inertia correction): Φ's other entries are kept from the last load.
+    pub(in crate::sqp) fn refactorise_diagonal(
+        &mut self,
+        hessian: &Hessian,
+        jac: &[f64],
+        sigma: &[f64],
+    ) -> bool {
+        self.factor
+            .reload_diagonal(hessian, jac, 1.0 / DUAL_REGULARIZATION);
+        self.factor.factorise(sigma)
+    }
+
     /// `(dx, dy)` of the last factorised system for `(rhs_x, rhs_y)`.
     pub(in crate::sqp) fn solve(
         &mut self,
