@@ -103,40 +103,78 @@ fn subtract_products_sized(
     }
 }
 
-/// The transcription's stages are 14 wide (a midpoint and an end point, 7 each) after a
-/// first one of 7, and the next stage's coupling skips the midpoint: the kernels are
-/// compiled for these sizes as constants, so that their loops unroll.
+/// `$body` with `$n` (and `$from`) bound to constants where they are a Hermite–Simpson
+/// stage's: a grid point's `s` variables (the first stage) or a midpoint and an end point,
+/// `2s`, whose coupling to the next stage skips the midpoint (`from = s`). The registered
+/// problems' `s` are 5 (cart-pole), 7 (quadcopter), 8 (planar quadrotor) and 16 (3-D
+/// quadrotor); with the sizes constant the kernels' loops unroll (with only the quadcopter's
+/// sizes constant, the planar quadrotor's whole solve ran 1.17 times the instructions).
+macro_rules! stage_sized {
+    ($n:expr, $from:expr, |$size:ident, $skip:ident| $body:expr) => {
+        match ($n, $from) {
+            (5, 0) => {
+                let ($size, $skip) = (5, 0);
+                $body
+            }
+            (7, 0) => {
+                let ($size, $skip) = (7, 0);
+                $body
+            }
+            (8, 0) => {
+                let ($size, $skip) = (8, 0);
+                $body
+            }
+            (10, 0) => {
+                let ($size, $skip) = (10, 0);
+                $body
+            }
+            (10, 5) => {
+                let ($size, $skip) = (10, 5);
+                $body
+            }
+            (14, 0) => {
+                let ($size, $skip) = (14, 0);
+                $body
+            }
+            (14, 7) => {
+                let ($size, $skip) = (14, 7);
+                $body
+            }
+            (16, 0) => {
+                let ($size, $skip) = (16, 0);
+                $body
+            }
+            (16, 8) => {
+                let ($size, $skip) = (16, 8);
+                $body
+            }
+            (32, 0) => {
+                let ($size, $skip) = (32, 0);
+                $body
+            }
+            (32, 16) => {
+                let ($size, $skip) = (32, 16);
+                $body
+            }
+            ($size, $skip) => $body,
+        }
+    };
+}
+
 pub(super) fn cholesky(a: &mut [f64], n: usize) -> bool {
-    match n {
-        14 => cholesky_sized(a, 14),
-        7 => cholesky_sized(a, 7),
-        _ => cholesky_sized(a, n),
-    }
+    stage_sized!(n, 0, |n, _from| cholesky_sized(a, n))
 }
 
 pub(super) fn forward(l: &[f64], n: usize, v: &mut [f64], from: usize) {
-    match (n, from) {
-        (14, 0) => forward_sized(l, 14, v, 0),
-        (7, 0) => forward_sized(l, 7, v, 0),
-        _ => forward_sized(l, n, v, from),
-    }
+    stage_sized!(n, from, |n, from| forward_sized(l, n, v, from))
 }
 
 pub(super) fn backward(l: &[f64], n: usize, v: &mut [f64]) {
-    match n {
-        14 => backward_sized(l, 14, v),
-        7 => backward_sized(l, 7, v),
-        _ => backward_sized(l, n, v),
-    }
+    stage_sized!(n, 0, |n, _from| backward_sized(l, n, v))
 }
 
 pub(super) fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
-    match (n, from) {
-        (14, 7) => solve_rows_sized(l, 14, x, rows, 7),
-        (14, 0) => solve_rows_sized(l, 14, x, rows, 0),
-        (7, 0) => solve_rows_sized(l, 7, x, rows, 0),
-        _ => solve_rows_sized(l, n, x, rows, from),
-    }
+    stage_sized!(n, from, |n, from| solve_rows_sized(l, n, x, rows, from))
 }
 
 pub(super) fn subtract_products(
@@ -147,12 +185,14 @@ pub(super) fn subtract_products(
     from: usize,
     lower: bool,
 ) {
-    match (inner, from) {
-        (14, 7) => subtract_products_sized(t, t_rows, (a, b), 14, 7, lower),
-        (14, 0) => subtract_products_sized(t, t_rows, (a, b), 14, 0, lower),
-        (7, 0) => subtract_products_sized(t, t_rows, (a, b), 7, 0, lower),
-        _ => subtract_products_sized(t, t_rows, (a, b), inner, from, lower),
-    }
+    stage_sized!(inner, from, |inner, from| subtract_products_sized(
+        t,
+        t_rows,
+        (a, b),
+        inner,
+        from,
+        lower
+    ))
 }
 
 /// `y −= A x` for row-major A (y.len() × cols).
