@@ -249,12 +249,12 @@ impl StageFactor {
                 let (prev, pb) = l.stages[k - 1];
                 let c = &f[l.next[k - 1]..l.next[k - 1] + b * pb];
                 let (done, rest) = v.split_at_mut(first);
-                multiply_subtract(&mut rest[..b], c, &done[prev..prev + pb], pb);
+                multiply_subtract(&mut rest[..b], c, &done[prev..prev + pb], pb, l.lead[k - 1]);
             }
             forward(&f[l.diag[k]..], b, &mut v[first..first + b], 0);
             let e = &f[l.edge[k]..l.edge[k] + nb * b];
             let (head, border) = v.split_at_mut(border_at);
-            multiply_subtract(border, e, &head[first..first + b], b);
+            multiply_subtract(border, e, &head[first..first + b], b, 0);
         }
         let corner = &f[l.corner..l.corner + nb * nb];
         forward(corner, nb, &mut v[border_at..], 0);
@@ -264,10 +264,10 @@ impl StageFactor {
             let (head, tail) = v.split_at_mut(first + b);
             let own = &mut head[first..];
             let e = &f[l.edge[k]..l.edge[k] + nb * b];
-            transpose_multiply_subtract(own, e, &tail[tail.len() - nb..], b);
+            transpose_multiply_subtract(own, e, &tail[tail.len() - nb..], b, 0);
             if let Some(&(_, b1)) = l.stages.get(k + 1) {
                 let c = &f[l.next[k]..l.next[k] + b1 * b];
-                transpose_multiply_subtract(own, c, &tail[..b1], b);
+                transpose_multiply_subtract(own, c, &tail[..b1], b, l.lead[k]);
             }
             backward(&f[l.diag[k]..], b, own);
         }

@@ -195,21 +195,32 @@ pub(super) fn subtract_products(
     ))
 }
 
-/// `y −= A x` for row-major A (y.len() × cols).
-pub(super) fn multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+/// `y −= A x` for row-major A (y.len() × cols) whose first `from` columns are zero (the
+/// coupling's midpoint columns): their products would add only zeros ahead of the sums.
+pub(super) fn multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize, from: usize) {
     for (i, yi) in y.iter_mut().enumerate() {
-        *yi -= a[i * cols..(i + 1) * cols]
+        *yi -= a[i * cols + from..(i + 1) * cols]
             .iter()
-            .zip(x)
+            .zip(&x[from..])
             .map(|(a, x)| a * x)
             .sum::<f64>();
     }
 }
 
-/// `y −= Aᵀ x` for row-major A (x.len() × cols), cols = y.len().
-pub(super) fn transpose_multiply_subtract(y: &mut [f64], a: &[f64], x: &[f64], cols: usize) {
+/// `y −= Aᵀ x` for row-major A (x.len() × cols), cols = y.len(), whose first `from`
+/// columns are zero: those entries of y would lose only zeros.
+pub(super) fn transpose_multiply_subtract(
+    y: &mut [f64],
+    a: &[f64],
+    x: &[f64],
+    cols: usize,
+    from: usize,
+) {
     for (r, xr) in x.iter().enumerate() {
-        for (yi, a) in y.iter_mut().zip(&a[r * cols..(r + 1) * cols]) {
+        for (yi, a) in y[from..]
+            .iter_mut()
+            .zip(&a[r * cols + from..(r + 1) * cols])
+        {
             *yi -= a * xr;
         }
     }
