@@ -3,7 +3,7 @@
 //! multipliers.
 
 use crate::sqp::hessian::Hessian;
-use crate::sqp::qp::structured::kkt::ReducedKkt;
+use crate::sqp::qp::structured::kkt::{ReducedKkt, Reload};
 use crate::sqp::workspace::{self, StructureKey};
 use crate::sqp::{Nlp, norm_inf};
 
@@ -103,21 +103,12 @@ impl NewtonSystem {
         self.sigma.copy_from_slice(sigma);
         let mut delta_w = 0.0;
         self.hessian.assemble(&self.blocks, jac, 0.0, delta_w);
-        let mut factorised = self.kkt.factorise(&self.hessian, jac, &self.sigma);
+        let mut factorised = self
+            .kkt
+            .factorise(&self.hessian, jac, &self.sigma, Reload::All);
         self.factorisations += 1;
         while !factorised {
-            delta_w = if delta_w > 0.0 {
-                delta_w
-                    * if self.delta_w_last == 0.0 {
-                        DELTA_W_GROWTH_FIRST
-                    } else {
-                        DELTA_W_GROWTH
-                    }
-            } else if self.delta_w_last == 0.0 {
-                DELTA_W_FIRST
-            } else {
-                (DELTA_W_DECAY * self.delta_w_last).max(DELTA_W_MIN)
-            };
+            delta_w = self.next_delta_w(delta_w);
             if delta_w > DELTA_W_MAX {
                 return None;
             }
@@ -125,13 +116,30 @@ impl NewtonSystem {
             self.hessian.reassemble_diagonal(delta_w);
             factorised = self
                 .kkt
-                .refactorise_diagonal(&self.hessian, jac, &self.sigma);
+                .factorise(&self.hessian, jac, &self.sigma, Reload::Diagonal);
             self.factorisations += 1;
         }
         if delta_w > 0.0 {
             self.delta_w_last = delta_w;
         }
         Some(delta_w)
+    }
+
+    /// The δ_w to try after `delta_w` failed: IPOPT's first value, or a third of the last
+    /// iteration's, then growth while it fails (faster the first time one is needed).
+    fn next_delta_w(&self, delta_w: f64) -> f64 {
+        if delta_w > 0.0 {
+            delta_w
+                * if self.delta_w_last == 0.0 {
+                    DELTA_W_GROWTH_FIRST
+                } else {
+                    DELTA_W_GROWTH
+                }
+        } else if self.delta_w_last == 0.0 {
+            DELTA_W_FIRST
+        } else {
+            (DELTA_W_DECAY * self.delta_w_last).max(DELTA_W_MIN)
+        }
     }
 
     /// Solve the last factorised system for `(rhs_x, rhs_y)`, refined against the exact one:
@@ -184,7 +192,7 @@ impl NewtonSystem {
         y.fill(0.0);
         let ones = vec![1.0; n];
         self.factorisations += 1;
-        if !self.kkt.factorise(&self.hessian, jac, &ones) {
+        if !self.kkt.factorise(&self.hessian, jac, &ones, Reload::All) {
             return;
         }
         let rhs: Vec<f64> = (0..n).map(|i| z_lower[i] - z_upper[i] - grad[i]).collect();

@@ -62,6 +62,16 @@ impl JacobianIndex {
     }
 }
 
+/// What a factorisation of [`ReducedKkt`] reloads from the Hessian and the Jacobian.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(in crate::sqp) enum Reload {
+    /// Everything: a new Hessian or Jacobian.
+    All,
+    /// Φ's diagonal alone, after an inertia correction changed only the Hessian's
+    /// ([`Hessian::reassemble_diagonal`]); the rest of Φ is kept from the last load.
+    Diagonal,
+}
+
 /// The reduced system of a Newton system with equality rows: Φ's factor, the Jacobian's
 /// index and the push's vector. The NLP's interior point solves its systems with it; the QP's
 /// fuses the push into its residuals and uses the parts.
@@ -90,27 +100,19 @@ impl ReducedKkt {
 
     /// Φ = H + JᵀJ/δ + diag(σ + ε), factorised; false when not positive definite, which is
     /// when the system's inertia is not (n, m, 0): Φ is the Schur complement of its −δI block.
+    /// `reload` says what changed in the Hessian since the last load.
     pub(in crate::sqp) fn factorise(
         &mut self,
         hessian: &Hessian,
         jac: &[f64],
         sigma: &[f64],
+        reload: Reload,
     ) -> bool {
-        self.factor
-            .load_base(hessian, jac, 1.0 / DUAL_REGULARIZATION);
-        self.factor.factorise(sigma)
-    }
-
-    /// [`ReducedKkt::factorise`] again after the Hessian's diagonal alone changed (an
-    /// inertia correction): Φ's other entries are kept from the last load.
-    pub(in crate::sqp) fn refactorise_diagonal(
-        &mut self,
-        hessian: &Hessian,
-        jac: &[f64],
-        sigma: &[f64],
-    ) -> bool {
-        self.factor
-            .reload_diagonal(hessian, jac, 1.0 / DUAL_REGULARIZATION);
+        let weight = 1.0 / DUAL_REGULARIZATION;
+        match reload {
+            Reload::All => self.factor.load_base(hessian, jac, weight),
+            Reload::Diagonal => self.factor.reload_diagonal(hessian, jac, weight),
+        }
         self.factor.factorise(sigma)
     }
 
