@@ -581,12 +581,8 @@ fn pick_states(
     states: &[Vec<f64>],
 ) -> Result<Vec<v1::InitialState>> {
     use fleet_types::evaluation::aggregation::{self, PickSettings, Start};
-    let ocp = worker::ocp::OcpSettings {
-        nodes: input.nodes,
-        ..settings.ocp
-    };
-    let handle = fleet_types::evaluation::configured_problem(&input.problem, &ocp)?;
-    let problem = handle.get();
+    let problem =
+        worker::problem::by_name(&input.problem).map_err(|e| invalid("problem", e.to_string()))?;
     let objective = problem
         .spec()
         .objective(&input.objective)
