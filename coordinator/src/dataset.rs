@@ -2,6 +2,7 @@
 //! reproducibly from a seed, solved for one objective, queued as small jobs and collected
 //! into shards.
 
+use crate::spec::dataset::WarmStartDigests;
 use crate::spec::{self, DatasetSpec};
 use crate::store::{Db, now_ms};
 use crate::{Error, Result};
@@ -76,6 +77,23 @@ pub async fn create_in(
         first += batch.len();
     }
     Ok(id)
+}
+
+/// Records the digests of dataset `id`'s warm-start model, which its leased jobs carry.
+pub async fn set_warm_start(
+    tx: &mut Transaction<'_, Sqlite>,
+    id: i64,
+    digests: &WarmStartDigests,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE datasets SET warm_start_card_sha256 = ?, warm_start_weights_sha256 = ? WHERE id = ?",
+    )
+    .bind(&digests.card_sha256)
+    .bind(&digests.weights_sha256)
+    .bind(id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq, utoipa::ToSchema)]

@@ -113,6 +113,10 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
     for (job_id, lease_id, dataset_id, first, count) in leased {
         let spec = c.spec(dataset_id).await?;
         let tasks = crate::store::tasks(&mut *tx, dataset_id, first, count).await?;
+        let warm_start = match spec.warm_start_model {
+            None => None,
+            Some(model) => Some(warm_start(&mut tx, dataset_id, model).await?),
+        };
         jobs.push(v1::Job {
             job_id: job_id as u64,
             lease_id: lease_id as u64,
@@ -131,10 +135,32 @@ pub async fn lease(c: &Coordinator, worker_id: u64, max_jobs: u32) -> Result<Vec
                 })
                 .collect(),
             lease_expires_unix_ms: expires,
+            warm_start,
         });
     }
     tx.commit().await?;
     Ok(jobs)
+}
+
+/// The warm-start model of dataset `dataset_id`'s jobs, with the digests recorded when it
+/// was created (empty where none were: the worker then refuses the model, naming them).
+async fn warm_start(
+    tx: &mut Transaction<'_, Sqlite>,
+    dataset_id: i64,
+    model: crate::spec::dataset::ModelRef,
+) -> Result<v1::WarmStartModel> {
+    let (card, weights): (Option<String>, Option<String>) = sqlx::query_as(
+        "SELECT warm_start_card_sha256, warm_start_weights_sha256 FROM datasets WHERE id = ?",
+    )
+    .bind(dataset_id)
+    .fetch_one(&mut **tx)
+    .await?;
+    Ok(v1::WarmStartModel {
+        sweep_id: model.sweep,
+        cell: model.cell,
+        card_sha256: card.unwrap_or_default(),
+        weights_sha256: weights.unwrap_or_default(),
+    })
 }
 
 /// The ids of up to `wanted` queued jobs in queue order: datasets by priority (higher

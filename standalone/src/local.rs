@@ -247,6 +247,8 @@ fn spawn_fleet(
         threads: Some(threads),
         token_file: token_file.clone(),
         host: Some("standalone".into()),
+        // Beside the trainer's cache: models a warm-started dataset names.
+        model_cache: cache_dir.join("worker-models"),
     };
     let worker_stop = stop.clone();
     let worker = std::thread::spawn(move || {

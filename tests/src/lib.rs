@@ -427,6 +427,13 @@ impl Coordinator {
         self.worker(Command::new(&binaries().worker), &self.grpc, threads)
     }
 
+    /// A worker that keeps the models it warm-starts from in `cache`.
+    pub fn spawn_worker_caching(&self, threads: usize, cache: &Path) -> Process {
+        let mut command = Command::new(&binaries().worker);
+        command.arg("--model-cache").arg(cache);
+        self.worker(command, &self.grpc, threads)
+    }
+
     /// A worker in network namespace `netns` that reaches the coordinator's gRPC port at
     /// `host`, named `name` (its host name in the fleet views).
     pub fn spawn_worker_in(&self, netns: &str, host: &str, name: &str, threads: usize) -> Process {

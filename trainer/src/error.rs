@@ -47,6 +47,9 @@ pub enum TrainerError {
     Evaluation(String),
     #[error("{path}: model export: {reason}")]
     Export { path: PathBuf, reason: String },
+    /// What the worker's policy code refused (the law, its scalers, features or files).
+    #[error(transparent)]
+    Policy(worker::WorkerError),
 }
 
 pub type Result<T, E = TrainerError> = std::result::Result<T, E>;
@@ -86,6 +89,16 @@ impl From<fleet_types::Error> for TrainerError {
             E::Diverged(reason) => Self::Diverged(reason),
             E::Evaluation(reason) => Self::Evaluation(reason),
             E::Model { path, reason } => Self::Export { path, reason },
+            E::Policy(e) => e.into(),
+        }
+    }
+}
+
+impl From<worker::WorkerError> for TrainerError {
+    fn from(e: worker::WorkerError) -> Self {
+        match e {
+            worker::WorkerError::Model { path, reason } => Self::Export { path, reason },
+            other => Self::Policy(other),
         }
     }
 }

@@ -78,8 +78,8 @@ pub fn load_safetensors(dir: &Path, device: &Device) -> Result<Policy> {
     let card = load_card(dir)?;
     let layers = load_layers(dir, &card)?;
     Ok(Policy {
-        model: Mlp::from_layers(layers, card.architecture.activation, device)?,
-        preprocessing: card.preprocessing,
+        model: Mlp::from_layers(layers, card.policy.architecture.activation, device)?,
+        preprocessing: card.policy.preprocessing,
     })
 }
 
@@ -88,13 +88,13 @@ pub fn load_record(dir: &Path, device: &Device) -> Result<Policy> {
     let card = load_card(dir)?;
     let path = dir.join(RECORD_FILE);
     // The skeleton's values are overwritten by the record, path by path.
-    let shape = card.preprocessing.shape();
+    let shape = card.policy.preprocessing.shape();
     let model = Mlp::init(&card.spec(), shape, 0, device)?
         .try_load_file(&path)
         .map_err(|e| TrainerError::export(&path, e))?;
     Ok(Policy {
         model,
-        preprocessing: card.preprocessing,
+        preprocessing: card.policy.preprocessing,
     })
 }
 

@@ -363,7 +363,7 @@ impl Trainer {
         let spec = MlpSpec {
             units: job.units as usize,
             layers: job.layers as usize,
-            activation: job.activation.parse()?,
+            activation: job.activation.parse().map_err(TrainerError::from)?,
         };
         spec.validate()?;
         let data = self.dataset(job, &settings.split).await?;

@@ -69,7 +69,7 @@ mod tests {
             .collect();
         let rows: Vec<u32> = (0..rows as u32).collect();
         let quadcopter = Columns::for_problem("quadcopter").unwrap();
-        Preprocessing::fit(&inputs, &targets, &rows, &quadcopter).unwrap()
+        fleet_types::preprocessing::fit(&inputs, &targets, &rows, &quadcopter).unwrap()
     }
 
     #[test]

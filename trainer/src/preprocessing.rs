@@ -12,7 +12,6 @@ use rand_core::{RngCore, SeedableRng};
 
 use crate::dataset::{Dataset, Subset, TrajectoryRows, shuffle};
 use crate::error::{Result, TrainerError};
-use fleet_types::features::FeatureMap;
 use fleet_types::mlp::NetworkShape;
 pub use fleet_types::preprocessing::Preprocessing;
 use fleet_types::training::TrainSettings;
@@ -126,7 +125,7 @@ impl PreparedDataset {
         let train = dataset.rows(Subset::Train);
         let columns = dataset.columns().clone();
         let preprocessing =
-            Preprocessing::fit(dataset.inputs(), dataset.targets(), &train, &columns)?;
+            fleet_types::preprocessing::fit(dataset.inputs(), dataset.targets(), &train, &columns)?;
         let relabelling = if options.relabel {
             if !columns.goal_inputs {
                 return Err(TrainerError::Dataset(format!(
@@ -159,14 +158,17 @@ impl PreparedDataset {
         }
         data.preprocessing.apply_targets(targets);
         let features = if options.features {
-            Some(FeatureMap::for_columns(&columns)?)
+            Some(fleet_types::features::for_columns(&columns)?)
         } else {
             None
         };
         let sample = data.scaler_sample();
-        data.preprocessing = data
-            .preprocessing
-            .refit_inputs(features, &sample, &columns)?;
+        data.preprocessing = fleet_types::preprocessing::refit_inputs(
+            data.preprocessing,
+            features,
+            &sample,
+            &columns,
+        )?;
         Ok(data)
     }
 
@@ -482,7 +484,7 @@ mod tests {
     fn scalers_round_trip_and_hit_the_stated_ranges() {
         let (mut inputs, mut targets) = sample();
         let rows: Vec<u32> = (0..50).collect();
-        let p = Preprocessing::fit(&inputs, &targets, &rows, &quadcopter()).unwrap();
+        let p = fleet_types::preprocessing::fit(&inputs, &targets, &rows, &quadcopter()).unwrap();
         let raw_targets = targets.clone();
         p.apply(&mut inputs, &mut targets);
         for c in 0..INPUTS {
@@ -520,8 +522,8 @@ mod tests {
         let (inputs, targets) = sample();
         let first: Vec<u32> = (0..25).collect();
         let all: Vec<u32> = (0..50).collect();
-        let a = Preprocessing::fit(&inputs, &targets, &first, &quadcopter()).unwrap();
-        let b = Preprocessing::fit(&inputs, &targets, &all, &quadcopter()).unwrap();
+        let a = fleet_types::preprocessing::fit(&inputs, &targets, &first, &quadcopter()).unwrap();
+        let b = fleet_types::preprocessing::fit(&inputs, &targets, &all, &quadcopter()).unwrap();
         assert!((a.input_mean[0] - 12.0).abs() < 1e-12);
         assert!((b.input_mean[0] - 24.5).abs() < 1e-12);
     }
@@ -533,7 +535,7 @@ mod tests {
             row[4] = 0.5;
         }
         let rows: Vec<u32> = (0..50).collect();
-        let err = Preprocessing::fit(&inputs, &targets, &rows, &quadcopter())
+        let err = fleet_types::preprocessing::fit(&inputs, &targets, &rows, &quadcopter())
             .unwrap_err()
             .to_string();
         assert!(err.contains("`theta`"), "{err}");

@@ -383,7 +383,7 @@ fn exports_reload_to_identical_predictions() {
 
         // What the Python snippet does, in f64 from the raw files: x Wᵀ + b per layer.
         let card = export::load_card(&out).unwrap();
-        assert_eq!(card.problem, "quadcopter");
+        assert_eq!(card.policy.problem, "quadcopter");
         // A card written before problems were data has no `problem`: the quadcopter's.
         let mut stored: serde_json::Value =
             serde_json::from_slice(&std::fs::read(&files.card).unwrap()).unwrap();
@@ -392,10 +392,10 @@ fn exports_reload_to_identical_predictions() {
         std::fs::create_dir_all(&older).unwrap();
         std::fs::write(older.join(export::CARD_FILE), stored.to_string()).unwrap();
         assert_eq!(export::load_card(&older).unwrap(), card);
-        assert_eq!(card.architecture.activation, activation);
+        assert_eq!(card.policy.architecture.activation, activation);
         let bytes = std::fs::read(&files.safetensors).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let p = &card.preprocessing;
+        let p = &card.policy.preprocessing;
         for (s, u) in states.iter().zip(&original).take(20) {
             let mut h: Vec<f64> = (0..5)
                 .map(|c| (s[c] - p.input_mean[c]) / p.input_std[c])
@@ -582,9 +582,9 @@ fn a_cartpole_network_learns_from_state_and_goal_and_is_evaluated() {
     let out = dir.path().join("model");
     export::save(&trained, &out).unwrap();
     let card = export::load_card(&out).unwrap();
-    assert_eq!(card.problem, "cartpole");
-    assert_eq!(card.architecture.inputs, columns.inputs());
-    assert_eq!(card.architecture.outputs, ["force"]);
+    assert_eq!(card.policy.problem, "cartpole");
+    assert_eq!(card.policy.architecture.inputs, columns.inputs());
+    assert_eq!(card.policy.architecture.outputs, ["force"]);
     let e = NetworkLaw::load_for(&out, "quadcopter")
         .unwrap_err()
         .to_string();
@@ -807,9 +807,9 @@ fn relabelled_pairs_and_features_train_and_travel_with_the_model() {
     let out = dir.path().join("model");
     export::save(&trained, &out).unwrap();
     let card = export::load_card(&out).unwrap();
-    assert_eq!(card.preprocessing.features.as_ref(), Some(&features));
+    assert_eq!(card.policy.preprocessing.features.as_ref(), Some(&features));
     assert_eq!(
-        card.architecture.inputs.len(),
+        card.policy.architecture.inputs.len(),
         8,
         "the law takes state and goal"
     );

@@ -316,7 +316,6 @@ impl SplitSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::preprocessing::Preprocessing;
 
     #[test]
     fn columns_come_from_the_problem() {
@@ -383,13 +382,13 @@ mod tests {
             ]);
             targets.push(f.sin());
         }
-        let p = Preprocessing::fit(&inputs, &targets, &rows, &cartpole).unwrap();
+        let p = crate::preprocessing::fit(&inputs, &targets, &rows, &cartpole).unwrap();
         assert_eq!((p.input_std[5], p.input_mean[5]), (1.0, 0.0));
         assert_eq!(p.scale_input(5, 0.0), 0.0);
         for row in inputs.chunks_exact_mut(8) {
             row[2] = 0.25;
         }
-        let err = Preprocessing::fit(&inputs, &targets, &rows, &cartpole)
+        let err = crate::preprocessing::fit(&inputs, &targets, &rows, &cartpole)
             .unwrap_err()
             .to_string();
         assert!(err.contains("`theta`"), "{err}");

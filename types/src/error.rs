@@ -19,6 +19,19 @@ pub enum Error {
     Evaluation(String),
     #[error("{path}: model: {reason}")]
     Model { path: PathBuf, reason: String },
+    /// What the worker's policy code refused (the law, its scalers, features or files).
+    #[error(transparent)]
+    Policy(worker::WorkerError),
+}
+
+/// A model file the worker's reader refuses keeps its kind; the rest say what they are.
+impl From<worker::WorkerError> for Error {
+    fn from(e: worker::WorkerError) -> Self {
+        match e {
+            worker::WorkerError::Model { path, reason } => Self::Model { path, reason },
+            other => Self::Policy(other),
+        }
+    }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -3,6 +3,7 @@
 
 use crate::WorkerError;
 use crate::ocp::{self, OcpSettings, TaskSolution};
+use crate::policy::WarmStart;
 use crate::problem::{self, Goal, ObjectiveSpec, Problem, Task};
 use crate::sqp::QpBackend;
 use serde::Serialize;
@@ -288,8 +289,10 @@ impl<'a> CaseResult<'a> {
     }
 }
 
-/// Solve every task on `threads` threads and hand each solution to `emit` in input order,
-/// as soon as it and all before it are done (so memory stays bounded by the threads' lag).
+/// Solve every task on `threads` threads, from `policy`'s rollout where one is given
+/// ([`ocp::solve_task_from`]), and hand each solution to `emit` in input order, as soon as it
+/// and all before it are done (so memory stays bounded by the threads' lag).
+#[allow(clippy::too_many_arguments)]
 pub fn solve_cases(
     problem: &dyn Problem,
     objective: &ObjectiveSpec,
@@ -297,6 +300,7 @@ pub fn solve_cases(
     nodes: usize,
     settings: &OcpSettings,
     threads: usize,
+    policy: Option<&WarmStart>,
     mut emit: impl FnMut(usize, &TaskSolution) -> Result<(), WorkerError>,
 ) -> Result<(), WorkerError> {
     let next = AtomicUsize::new(0);
@@ -312,7 +316,12 @@ pub fn solve_cases(
                         break;
                     }
                     let Task { x0, goal } = &tasks[i];
-                    let s = ocp::solve_task(problem, objective, x0, goal, nodes, settings);
+                    let s = match policy {
+                        Some(p) => {
+                            ocp::solve_task_from(p, problem, objective, x0, goal, nodes, settings)
+                        }
+                        None => ocp::solve_task(problem, objective, x0, goal, nodes, settings),
+                    };
                     if tx.send((i, s)).is_err() {
                         break;
                     }
@@ -406,14 +415,7 @@ pub fn bench(
         }
     }
     let elapsed = started.elapsed().as_secs_f64();
-    ms.sort_by(f64::total_cmp);
-    let quantile = |q: f64| {
-        if ms.is_empty() {
-            f64::NAN
-        } else {
-            ms[((ms.len() - 1) as f64 * q).round() as usize]
-        }
-    };
+    let quantile = |q: f64| quantile(&ms, q);
     let n_f = n.max(1) as f64;
     BenchReport {
         problem: problem.name(),
@@ -471,6 +473,207 @@ impl std::fmt::Display for BenchReport {
         )?;
         if !self.failed.is_empty() {
             writeln!(f, "not converged after the ladder: tasks {:?}", self.failed)?;
+        }
+        Ok(())
+    }
+}
+
+/// One side of `worker bench --warm-start`: the solves from one kind of first point.
+#[derive(Debug, Clone, Serialize)]
+pub struct WarmBenchSide {
+    /// Fraction converged (after every fallback).
+    pub converged: f64,
+    pub median_iterations: f64,
+    pub mean_iterations: f64,
+    pub median_ms: f64,
+    pub mean_ms: f64,
+    pub p90_ms: f64,
+}
+
+impl WarmBenchSide {
+    fn of(solutions: &[TaskSolution]) -> Self {
+        let n = solutions.len().max(1) as f64;
+        let iterations: Vec<f64> = solutions.iter().map(|s| s.iterations as f64).collect();
+        let ms: Vec<f64> = solutions.iter().map(|s| s.solve_ms).collect();
+        Self {
+            converged: solutions.iter().filter(|s| s.converged()).count() as f64 / n,
+            median_iterations: quantile(&iterations, 0.5),
+            mean_iterations: iterations.iter().sum::<f64>() / n,
+            median_ms: quantile(&ms, 0.5),
+            mean_ms: ms.iter().sum::<f64>() / n,
+            p90_ms: quantile(&ms, 0.9),
+        }
+    }
+}
+
+/// The `q`-quantile of `values` (nearest rank), NaN for none.
+fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    if sorted.is_empty() {
+        f64::NAN
+    } else {
+        sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+    }
+}
+
+/// Statistics of `worker bench --warm-start`: the same tasks solved from the straight line
+/// and from the policy's rollout, alternately per task on this thread.
+#[derive(Debug, Clone, Serialize)]
+pub struct WarmBenchReport {
+    pub problem: &'static str,
+    pub objective: &'static str,
+    pub method: &'static str,
+    pub qp_backend: QpBackend,
+    pub n: usize,
+    pub seed: u64,
+    pub nodes: usize,
+    /// The model directory the policy was read from.
+    pub model: String,
+    pub straight_line: WarmBenchSide,
+    pub warm_start: WarmBenchSide,
+    /// Tasks that both sides solved.
+    pub both_converged: usize,
+    /// Of those, the tasks whose J agree to a relative 1e-6.
+    pub same_optimum: usize,
+    /// The largest relative difference of J over the tasks both sides solved.
+    pub max_relative_dj: f64,
+    /// Warm-started tasks whose solve from the rollout failed and that the straight line's
+    /// tries then solved (or not).
+    pub fell_back: usize,
+    /// The tasks (index among the `n` of `seed`) whose two J differ by more than 1e-6.
+    pub other_optimum: Vec<usize>,
+    /// Of those, the tasks where the warm start found the lower J.
+    pub lower_from_warm_start: usize,
+}
+
+/// `worker bench --warm-start`: the first `n` tasks of `seed` ([`bench`]'s) each solved from
+/// the straight line and from `policy`'s rollout, the order of the two alternating per task,
+/// so that neither side gains from a warmer cache or a quieter machine.
+#[allow(clippy::too_many_arguments)]
+pub fn bench_warm(
+    problem: &dyn Problem,
+    objective: &ObjectiveSpec,
+    n: usize,
+    seed: u64,
+    nodes: usize,
+    settings: &OcpSettings,
+    backend: QpBackend,
+    policy: (&WarmStart, &str),
+) -> WarmBenchReport {
+    let settings = settings.with_qp_backend(backend);
+    let (policy, model) = policy;
+    let tasks = problem.spec().sample_tasks(seed, n);
+    let (mut straight, mut warm) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for (i, task) in tasks.iter().enumerate() {
+        let cold = || ocp::solve_task(problem, objective, &task.x0, &task.goal, nodes, &settings);
+        let hot = || {
+            ocp::solve_task_from(
+                policy, problem, objective, &task.x0, &task.goal, nodes, &settings,
+            )
+        };
+        if i % 2 == 0 {
+            straight.push(cold());
+            warm.push(hot());
+        } else {
+            warm.push(hot());
+            straight.push(cold());
+        }
+    }
+    let mut report = WarmBenchReport {
+        problem: problem.name(),
+        objective: objective.name,
+        method: if settings.interior_point.is_some() {
+            "interior-point"
+        } else {
+            "sqp"
+        },
+        qp_backend: backend,
+        n,
+        seed,
+        nodes,
+        model: model.to_owned(),
+        straight_line: WarmBenchSide::of(&straight),
+        warm_start: WarmBenchSide::of(&warm),
+        both_converged: 0,
+        same_optimum: 0,
+        max_relative_dj: 0.0,
+        fell_back: warm.iter().filter(|s| s.attempts > 1).count(),
+        other_optimum: Vec::new(),
+        lower_from_warm_start: 0,
+    };
+    for (i, (a, b)) in straight.iter().zip(&warm).enumerate() {
+        if !(a.converged() && b.converged()) {
+            continue;
+        }
+        report.both_converged += 1;
+        let dj = (a.cost - b.cost).abs() / a.cost.abs().max(f64::MIN_POSITIVE);
+        report.max_relative_dj = report.max_relative_dj.max(dj);
+        if dj <= SAME_OPTIMUM {
+            report.same_optimum += 1;
+        } else {
+            report.other_optimum.push(i);
+            report.lower_from_warm_start += usize::from(b.cost < a.cost);
+        }
+    }
+    report
+}
+
+/// Two optima are the same where their J agree to this relative difference.
+pub const SAME_OPTIMUM: f64 = 1e-6;
+
+impl std::fmt::Display for WarmBenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "problem {}  objective {}  method {}  QP backend {:?}  n {}  seed {}  K {}  policy {}",
+            self.problem,
+            self.objective,
+            self.method,
+            self.qp_backend,
+            self.n,
+            self.seed,
+            self.nodes,
+            self.model
+        )?;
+        writeln!(
+            f,
+            "                 converged  iterations median / mean   ms median / mean / p90"
+        )?;
+        for (name, side) in [
+            ("straight line", &self.straight_line),
+            ("warm start", &self.warm_start),
+        ] {
+            writeln!(
+                f,
+                "{name:16} {:8.1}%  {:10.1} / {:<8.2} {:10.2} / {:.2} / {:.2}",
+                100.0 * side.converged,
+                side.median_iterations,
+                side.mean_iterations,
+                side.median_ms,
+                side.mean_ms,
+                side.p90_ms
+            )?;
+        }
+        let (s, w) = (&self.straight_line, &self.warm_start);
+        writeln!(
+            f,
+            "ratios (straight / warm): median iterations {:.2}×, median time {:.2}×, mean time {:.2}×",
+            s.median_iterations / w.median_iterations,
+            s.median_ms / w.median_ms,
+            s.mean_ms / w.mean_ms
+        )?;
+        writeln!(
+            f,
+            "same optimum (|ΔJ|/J ≤ 1e-6): {} of {} solved both ways (max |ΔJ|/J {:.1e}); {} warm starts fell back",
+            self.same_optimum, self.both_converged, self.max_relative_dj, self.fell_back
+        )?;
+        if !self.other_optimum.is_empty() {
+            writeln!(
+                f,
+                "another optimum ({} of them lower from the warm start): tasks {:?}",
+                self.lower_from_warm_start, self.other_optimum
+            )?;
         }
         Ok(())
     }

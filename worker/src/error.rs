@@ -1,5 +1,6 @@
 //! The worker crate's one error type.
 
+use std::path::PathBuf;
 use thiserror::Error;
 
 /// Underlying errors are part of the one-line message (`cause`), not a separate source that
@@ -14,6 +15,9 @@ pub enum WorkerError {
     /// The coordinator refused this worker for good (wrong token, protocol mismatch).
     #[error("the coordinator refused this worker: {0}")]
     Refused(String),
+    /// A model file that does not read as a policy: names the file and what is wrong.
+    #[error("{}: model: {reason}", path.display())]
+    Model { path: PathBuf, reason: String },
     #[error("{path}: not valid JSON for {expected}: {cause}")]
     Json {
         path: String,
@@ -27,6 +31,13 @@ impl WorkerError {
         Self::Invalid {
             field: field.into(),
             reason: reason.into(),
+        }
+    }
+
+    pub fn model(path: impl Into<PathBuf>, reason: impl ToString) -> Self {
+        Self::Model {
+            path: path.into(),
+            reason: reason.to_string(),
         }
     }
 

@@ -9,6 +9,7 @@ pub mod dynamics;
 pub mod error;
 pub mod fleet;
 pub mod ocp;
+pub mod policy;
 pub mod problem;
 pub mod sqp;
 pub mod state_space;

@@ -2,6 +2,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::io::Write;
 use worker::cli::{self, BenchBackends, BenchMethods, CaseResult, Method, SolveBackend};
+use worker::policy::WarmStart;
 use worker::problem::{ObjectiveSpec, Problem};
 
 /// Trajectory optimiser for the registered problems (the default: the 2-D quadcopter of Tailor
@@ -55,6 +56,8 @@ enum Command {
         /// ladder follows a failure).
         #[arg(long, value_enum, default_value_t = Method::InteriorPoint)]
         method: Method,
+        #[command(flatten)]
+        warm: WarmStartArg,
     },
     /// Solve N tasks drawn from the problem's start (and goal) boxes on one thread and print
     /// convergence and timing.
@@ -76,6 +79,10 @@ enum Command {
         method: BenchMethods,
         #[arg(long)]
         json: bool,
+        /// With a policy: each task solved both from the straight line and from the policy's
+        /// rollout, alternately, and the two reported side by side.
+        #[command(flatten)]
+        warm: WarmStartArg,
     },
     /// List the problems (states, controls, objectives, final-time bounds).
     Problems {
@@ -109,6 +116,25 @@ struct TaskArgs {
     /// quadcopter's 30).
     #[arg(long)]
     nodes: Option<usize>,
+}
+
+/// `--warm-start MODEL_DIR`.
+#[derive(clap::Args)]
+struct WarmStartArg {
+    /// A trained model's directory (model.json + model.safetensors, as `trainer train`
+    /// writes it or the coordinator serves it) of the same problem: each NLP starts from the
+    /// policy's closed-loop rollout, the straight line's tries following a failure.
+    #[arg(long = "warm-start", value_name = "MODEL_DIR")]
+    dir: Option<std::path::PathBuf>,
+}
+
+impl WarmStartArg {
+    fn load(&self, problem: &dyn Problem) -> anyhow::Result<Option<WarmStart>> {
+        self.dir
+            .as_deref()
+            .map(|dir| WarmStart::load(dir, problem).context("invalid --warm-start"))
+            .transpose()
+    }
 }
 
 impl TaskArgs {
@@ -152,8 +178,10 @@ fn main() -> anyhow::Result<()> {
             threads,
             qp,
             method,
+            warm,
         } => {
             let (problem, objective, nodes) = task.resolve()?;
+            let policy = warm.load(problem)?;
             let settings = match qp.backend() {
                 None => method.settings(nodes),
                 Some(backend) => method.settings(nodes).with_qp_backend(backend),
@@ -188,7 +216,16 @@ fn main() -> anyhow::Result<()> {
                 };
                 written.map_err(|e| worker::WorkerError::io("stdout", e))
             };
-            cli::solve_cases(problem, objective, &tasks, nodes, &settings, threads, emit)?;
+            cli::solve_cases(
+                problem,
+                objective,
+                &tasks,
+                nodes,
+                &settings,
+                threads,
+                policy.as_ref(),
+                emit,
+            )?;
             out.flush().context("writing stdout")?;
         }
         Command::Bench {
@@ -198,8 +235,10 @@ fn main() -> anyhow::Result<()> {
             qp,
             method,
             json,
+            warm,
         } => {
             let (problem, objective, nodes) = task.resolve()?;
+            let policy = warm.load(problem)?;
             let backends = qp.backends();
             let methods = method.methods();
             let runs = methods.iter().flat_map(|&method| {
@@ -211,11 +250,31 @@ fn main() -> anyhow::Result<()> {
             });
             for (method, backend) in runs {
                 let settings = method.settings(nodes);
-                let report = cli::bench(problem, objective, n, seed, nodes, &settings, backend);
+                let (text, json_line) = match (&policy, &warm.dir) {
+                    (Some(p), Some(dir)) => {
+                        let model = dir.display().to_string();
+                        let report = cli::bench_warm(
+                            problem,
+                            objective,
+                            n,
+                            seed,
+                            nodes,
+                            &settings,
+                            backend,
+                            (p, &model),
+                        );
+                        (report.to_string(), serde_json::to_string(&report)?)
+                    }
+                    _ => {
+                        let report =
+                            cli::bench(problem, objective, n, seed, nodes, &settings, backend);
+                        (report.to_string(), serde_json::to_string(&report)?)
+                    }
+                };
                 if json {
-                    println!("{}", serde_json::to_string(&report)?);
+                    println!("{json_line}");
                 } else {
-                    print!("{report}");
+                    print!("{text}");
                 }
             }
         }

@@ -18,6 +18,7 @@
 //! problem may declare one.
 
 use crate::dynamics::{QuadcopterParams, State};
+use crate::policy::WarmStart;
 use crate::problem::{ObjectiveSpec, Problem, Quadcopter, TimeHold};
 use crate::sqp::{
     self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
@@ -424,30 +425,58 @@ pub fn solve_task(
     nodes: usize,
     settings: &OcpSettings,
 ) -> TaskSolution {
-    let start = Instant::now();
     let ocp = Ocp::new(problem, objective, x0, goal, nodes, settings);
+    solve_ocp(&ocp, None)
+}
+
+/// [`solve_task`] started from `policy`'s closed-loop rollout ([`WarmStart::guess`]): the
+/// interior point from the rollout as from a near-solution ([`freed_time`]), then, where
+/// that fails, every try [`solve_task`] makes from the straight line, so a warm start cannot
+/// converge less often. TOC's continuation is skipped: the rollout starts its final stage.
+pub fn solve_task_from(
+    policy: &WarmStart,
+    problem: &dyn Problem,
+    objective: &ObjectiveSpec,
+    x0: &[f64],
+    goal: &[f64],
+    nodes: usize,
+    settings: &OcpSettings,
+) -> TaskSolution {
+    let ocp = Ocp::new(problem, objective, x0, goal, nodes, settings);
+    solve_ocp(&ocp, Some(policy))
+}
+
+fn solve_ocp(ocp: &Ocp, policy: Option<&WarmStart>) -> TaskSolution {
+    let start = Instant::now();
     if let Some(result) = outside_the_bounds(&ocp.nlp) {
         let effort = Effort {
             attempts: 1,
             ..Effort::default()
         };
-        return to_task_solution(&ocp, &result, effort, start);
+        return to_task_solution(ocp, &result, effort, start);
     }
     let mut effort = Effort::default();
+    if let Some(result) = policy.and_then(|p| policy_first(ocp, p, &mut effort))
+        && result.status == SqpStatus::Converged
+    {
+        return to_task_solution(ocp, &result, effort, start);
+    }
+    let (settings, problem) = (ocp.settings, ocp.nlp.problem());
+    let (x0, goal) = (ocp.nlp.x0.as_slice(), ocp.nlp.target.as_slice());
     let mut rungs = ocp.rungs();
     let mut last = None;
     if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {
         let mut paths = problem.guess_paths(x0, goal).into_iter();
         let first = paths.next().unwrap_or_default();
         let mut result =
-            interior_point_first(&ocp, &guess_through(&ocp.nlp, &first, 1.0), ip, &mut effort);
+            interior_point_first(ocp, &guess_through(&ocp.nlp, &first, 1.0), ip, &mut effort);
         if settings.retry_ladder {
             for via in paths {
                 if result.status == SqpStatus::Converged {
                     break;
                 }
                 let guess = guess_through(&ocp.nlp, &via, 1.0);
-                result = interior_point_first(&ocp, &guess, ip, &mut effort);
+                result = interior_point_first(ocp, &guess, ip, &mut effort);
             }
         }
         if result.status == SqpStatus::Converged || !settings.retry_ladder {
@@ -457,7 +486,7 @@ pub fn solve_task(
     }
     let last_rung = rungs.len().saturating_sub(1);
     for (i, &rung) in rungs.iter().enumerate() {
-        let Some(result) = climb(&ocp, rung, i < last_rung, &mut effort) else {
+        let Some(result) = climb(ocp, rung, i < last_rung, &mut effort) else {
             continue;
         };
         effort.attempts += 1;
@@ -470,7 +499,27 @@ pub fn solve_task(
         }
     }
     let result = last.expect("the ladder has at least one rung");
-    to_task_solution(&ocp, &result, effort, start)
+    to_task_solution(ocp, &result, effort, start)
+}
+
+/// The interior point from `policy`'s rollout on the objective's own NLP, as from the held
+/// stage's iterate ([`freed_time`]); `None` where the rollout gives no finite guess. With
+/// the SQP first (`interior_point: None`) the interior point's defaults serve.
+fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<SqpResult> {
+    let guess = policy.guess(&ocp.nlp)?;
+    let problem = ocp.nlp.problem();
+    let ip = problem.interior_point(ocp.settings.interior_point.unwrap_or_default());
+    let warm = InteriorPointSettings {
+        mu_initial: WARM_MU_INITIAL,
+        bound_push: WARM_BOUND_PUSH,
+        ..freed_time(&ip)
+    };
+    let result = interior_point::solve(&ocp.nlp, &guess, &warm);
+    tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point, from the policy");
+    effort.attempts += 1;
+    effort.iterations += result.iterations;
+    effort.qp_iterations += result.qp_iterations;
+    Some(result)
 }
 
 /// The interior point from `guess` (the first try: the straight line), through the stage that
@@ -522,6 +571,15 @@ const HELD_FEASIBILITY: f64 = 1e-4;
 /// cart-pole task against 24.3 with μ₀ = 0.1 on 300 tasks, T held within 1.3 of its guess;
 /// docs/TUNING.md, issue 25).
 const FREED_MU_INITIAL: f64 = 1e-5;
+
+/// The first barrier parameter from a policy's rollout: the final one (the tolerance's
+/// tenth), so that the one barrier problem solved is the NLP's own, as IPOPT's warm starts
+/// do; and how little the rollout is pushed off its bounds (a control the policy holds at
+/// its bound stays there). With [`FREED_MU_INITIAL`]'s 1e-5 and the default push of 1e-2
+/// the interior point takes 13 iterations even from the optimum itself, with these 2
+/// (docs/TUNING.md, issue 28).
+const WARM_MU_INITIAL: f64 = 1e-9;
+const WARM_BOUND_PUSH: f64 = 1e-8;
 
 /// The objective's NLP with T held near the guess's T (and inside the objective's own
 /// bounds), solved loosely from `guess`; its iterate where it converged.

@@ -62,6 +62,10 @@ pub(super) fn id(raw: &str, what: &str) -> Result<i64> {
 async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> Result<Response> {
     let key = super::idempotency_key(&headers)?;
     let body = DatasetRequest::parse(&body, &c.config.max_trajectories)?;
+    let warm_start = body
+        .spec
+        .warm_start_digests(&c.db, &c.config.data_dir)
+        .await?;
     let mut fresh =
         match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?).await? {
             Claim::Replayed(id) => {
@@ -74,6 +78,9 @@ async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> R
         };
     let Body { spec, priority } = body;
     let id = dataset::create_in(&mut fresh.tx, &spec, priority).await?;
+    if let Some(digests) = &warm_start {
+        dataset::set_warm_start(&mut fresh.tx, id, digests).await?;
+    }
     fresh.commit(id).await?;
     tracing::info!(id, trajectories = spec.trajectories, objective = %spec.objective, priority, "dataset created");
     Ok(super::creation(

@@ -73,6 +73,32 @@ pub struct DatasetSpec {
     #[serde(default, deserialize_with = "super::present")]
     #[schema(minimum = 1, maximum = 1000, nullable = false)]
     pub job_size: Option<u64>,
+    /// A trained cell of this problem whose policy starts every solve (its closed-loop
+    /// rollout; the straight line where that fails), e.g. `{"sweep": 3, "cell": 0}`. The
+    /// optima and their validation are the same; only the solver's work differs.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "super::present"
+    )]
+    #[schema(nullable = false)]
+    pub warm_start_model: Option<ModelRef>,
+}
+
+/// A finished cell's model: the sweep's id and the cell's index in its grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ModelRef {
+    pub sweep: u64,
+    pub cell: u32,
+}
+
+/// What a leased job of a warm-started dataset carries: the model and its files' digests,
+/// taken when the dataset was created.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WarmStartDigests {
+    pub card_sha256: String,
+    pub weights_sha256: String,
 }
 
 fn default_problem() -> String {
@@ -127,6 +153,51 @@ impl Spec for DatasetSpec {
 }
 
 impl DatasetSpec {
+    /// Checks `warm_start_model` against the store, where given: the cell is trained and its
+    /// model is this problem's. Its files' digests, for the jobs; errors name the field.
+    pub async fn warm_start_digests(
+        &self,
+        db: &crate::store::Db,
+        data_dir: &std::path::Path,
+    ) -> Result<Option<WarmStartDigests>> {
+        const FIELD: &str = "warm_start_model";
+        let Some(model) = self.warm_start_model else {
+            return Ok(None);
+        };
+        let (sweep, cell) = (model.sweep as i64, i64::from(model.cell));
+        let mut paths = Vec::new();
+        for name in worker::policy::POLICY_FILES {
+            let path = crate::sweep::model_file(db, data_dir, sweep, cell, name)
+                .await
+                .map_err(|e| Error::invalid(FIELD, e.to_string()))?;
+            paths.push(path);
+        }
+        let dir = paths[0].parent().unwrap_or(data_dir).to_owned();
+        let problem = self.problem.clone();
+        tokio::task::spawn_blocking(move || {
+            let card = worker::policy::load_card(&dir)
+                .map_err(|e| Error::invalid(FIELD, e.to_string()))?;
+            if card.problem != problem {
+                return Err(Error::invalid(
+                    FIELD,
+                    format!(
+                        "cell {cell} of sweep {sweep} is a policy of problem {:?}, not {problem:?}",
+                        card.problem
+                    ),
+                ));
+            }
+            let digest = |path: &std::path::PathBuf| {
+                worker::policy::file_sha256(path).map_err(|e| Error::io(path, e))
+            };
+            Ok(Some(WarmStartDigests {
+                card_sha256: digest(&paths[0])?,
+                weights_sha256: digest(&paths[1])?,
+            }))
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("checking the warm-start model: {e}")))?
+    }
+
     pub fn shards(&self) -> u64 {
         self.trajectories.div_ceil(self.shard_size)
     }

@@ -7,8 +7,11 @@
 //! keeps solved jobs to submit later; on SIGTERM or ctrl-c it submits what is finished,
 //! hands the rest back and exits.
 
+pub mod models;
+
 use crate::WorkerError;
 use crate::ocp::{self, OcpSettings, SolveStatus, TaskSolution};
+use crate::policy::WarmStart;
 use crate::problem::{self, ObjectiveSpec, Problem};
 use clap::Args;
 use fleet_proto::v1::{
@@ -38,6 +41,10 @@ pub struct FleetArgs {
     /// Name reported to the coordinator; by default this machine's host name.
     #[arg(long, env = "WORKER_HOST")]
     pub host: Option<String>,
+    /// Where the models that jobs are warm-started from are kept, one directory per model
+    /// (checked against the job's digests before each first use).
+    #[arg(long, env = "WORKER_MODEL_CACHE", default_value = "./worker-models")]
+    pub model_cache: PathBuf,
 }
 
 fn invalid(field: &str, reason: impl std::fmt::Display) -> WorkerError {
@@ -81,9 +88,14 @@ pub fn run_until(args: FleetArgs, stop: Option<watch::Receiver<bool>>) -> Result
         .map_err(|e| WorkerError::io("tokio runtime", e))?;
     let result = runtime.block_on(async move {
         // Lazily connected: the channel reconnects by itself whenever a call finds it down.
-        let client = fleet_proto::client(endpoint.connect_lazy(), bearer);
+        let channel = endpoint.connect_lazy();
+        let client = fleet_proto::client(channel.clone(), bearer.clone());
+        let models = models::ModelStore::new(
+            fleet_proto::training_client(channel, bearer),
+            args.model_cache,
+        );
         let stop = stop.unwrap_or_else(fleet_proto::shutdown_flag);
-        Worker::new(client, host, threads, stop).run().await
+        Worker::new(client, models, host, threads, stop).run().await
     });
     // Solver threads are plain threads and stop by themselves; nothing on the runtime is
     // worth waiting for once the worker has left.
@@ -111,11 +123,13 @@ struct Task {
 }
 
 /// What a job asks to be solved, resolved against this worker's registry.
-#[derive(Clone, Copy)]
+#[derive(Clone)]
 pub struct Posed {
     pub problem: &'static dyn Problem,
     pub objective: &'static ObjectiveSpec,
     pub nodes: usize,
+    /// The policy whose rollout starts each NLP, where the job names one.
+    pub policy: Option<Arc<WarmStart>>,
 }
 
 /// One trajectory of a job: its id, x0 and goal, each the problem's nx states.
@@ -189,24 +203,25 @@ pub fn resolve(job: &v1::Job) -> Result<(Posed, Vec<Trajectory>), WorkerError> {
         problem,
         objective,
         nodes: job.nodes as usize,
+        policy: None,
     };
     Ok((posed, trajectories))
 }
 
-/// Solves one trajectory of a job as every worker does: the default settings at the job's K.
+/// Solves one trajectory of a job as every worker does: the default settings at the job's K,
+/// from the job's policy where it names one ([`ocp::solve_task_from`]).
 pub fn solve(posed: &Posed, x0: &[f64], goal: &[f64]) -> TaskSolution {
     let settings = OcpSettings {
         nodes: posed.nodes,
         ..OcpSettings::default()
     };
-    ocp::solve_task(
-        posed.problem,
-        posed.objective,
-        x0,
-        goal,
-        posed.nodes,
-        &settings,
-    )
+    let (problem, objective, nodes) = (posed.problem, posed.objective, posed.nodes);
+    match &posed.policy {
+        Some(policy) => {
+            ocp::solve_task_from(policy, problem, objective, x0, goal, nodes, &settings)
+        }
+        None => ocp::solve_task(problem, objective, x0, goal, nodes, &settings),
+    }
 }
 
 struct Solved {
@@ -241,6 +256,8 @@ enum End {
 
 struct Worker {
     client: FleetClient,
+    /// The policies jobs are warm-started from, fetched once per model.
+    models: models::ModelStore,
     host: String,
     /// Sent with every registration, so the coordinator gives this process its id back.
     instance: String,
@@ -261,7 +278,13 @@ struct Worker {
 }
 
 impl Worker {
-    fn new(client: FleetClient, host: String, threads: usize, stop: watch::Receiver<bool>) -> Self {
+    fn new(
+        client: FleetClient,
+        models: models::ModelStore,
+        host: String,
+        threads: usize,
+        stop: watch::Receiver<bool>,
+    ) -> Self {
         let (tasks, task_rx) = std_mpsc::channel::<Task>();
         let (solved_tx, solved) = mpsc::unbounded_channel();
         let abandon = Arc::new(AtomicBool::new(false));
@@ -273,6 +296,7 @@ impl Worker {
         }
         Self {
             client,
+            models,
             host,
             instance: fleet_proto::instance_id(),
             threads,
@@ -408,13 +432,22 @@ impl Worker {
     /// Queues a job's trajectories for the solver threads, or reports it failed if it
     /// cannot be solved as sent.
     async fn start(&mut self, job: v1::Job) -> Result<(), Result<End, WorkerError>> {
-        let (posed, trajectories) = match resolve(&job) {
+        let (mut posed, trajectories) = match resolve(&job) {
             Ok(resolved) => resolved,
             Err(e) => {
                 let reason = format!("the job cannot be solved as sent: {e}");
                 return self.report_failure(job.job_id, job.lease_id, reason).await;
             }
         };
+        if let Some(model) = &job.warm_start {
+            match self.models.policy(model, posed.problem).await {
+                Ok(policy) => posed.policy = Some(policy),
+                Err(e) => {
+                    let reason = format!("the job's warm-start model cannot be used: {e}");
+                    return self.report_failure(job.job_id, job.lease_id, reason).await;
+                }
+            }
+        }
         let tasks: Vec<Task> = trajectories
             .into_iter()
             .enumerate()
@@ -422,7 +455,7 @@ impl Worker {
                 job_id: job.job_id,
                 slot,
                 trajectory_id: t.id,
-                posed,
+                posed: posed.clone(),
                 x0: t.x0,
                 goal: t.goal,
             })
