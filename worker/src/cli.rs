@@ -316,12 +316,8 @@ pub fn solve_cases(
                         break;
                     }
                     let Task { x0, goal } = &tasks[i];
-                    let s = match policy {
-                        Some(p) => {
-                            ocp::solve_task_from(p, problem, objective, x0, goal, nodes, settings)
-                        }
-                        None => ocp::solve_task(problem, objective, x0, goal, nodes, settings),
-                    };
+                    let s =
+                        ocp::solve_task_from(policy, problem, objective, x0, goal, nodes, settings);
                     if tx.send((i, s)).is_err() {
                         break;
                     }
@@ -383,6 +379,15 @@ pub struct BenchReport {
     pub failed: Vec<usize>,
 }
 
+/// The first try's NLP method of `settings`, as [`Method::name`] gives it.
+fn method_name(settings: &OcpSettings) -> &'static str {
+    if settings.interior_point.is_some() {
+        Method::InteriorPoint.name()
+    } else {
+        Method::Sqp.name()
+    }
+}
+
 /// Solve the first `n` tasks of `seed` ([`problem::ProblemSpec::sample_tasks`]; the
 /// quadcopter's are its datasets' states) one after another on this thread, every QP solved
 /// by `backend`.
@@ -420,11 +425,7 @@ pub fn bench(
     BenchReport {
         problem: problem.name(),
         objective: objective.name,
-        method: if settings.interior_point.is_some() {
-            "interior-point"
-        } else {
-            "sqp"
-        },
+        method: method_name(&settings),
         qp_backend: backend,
         n,
         seed,
@@ -569,7 +570,13 @@ pub fn bench_warm(
         let cold = || ocp::solve_task(problem, objective, &task.x0, &task.goal, nodes, &settings);
         let hot = || {
             ocp::solve_task_from(
-                policy, problem, objective, &task.x0, &task.goal, nodes, &settings,
+                Some(policy),
+                problem,
+                objective,
+                &task.x0,
+                &task.goal,
+                nodes,
+                &settings,
             )
         };
         if i % 2 == 0 {
@@ -583,11 +590,7 @@ pub fn bench_warm(
     let mut report = WarmBenchReport {
         problem: problem.name(),
         objective: objective.name,
-        method: if settings.interior_point.is_some() {
-            "interior-point"
-        } else {
-            "sqp"
-        },
+        method: method_name(&settings),
         qp_backend: backend,
         n,
         seed,

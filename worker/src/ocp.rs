@@ -425,16 +425,16 @@ pub fn solve_task(
     nodes: usize,
     settings: &OcpSettings,
 ) -> TaskSolution {
-    let ocp = Ocp::new(problem, objective, x0, goal, nodes, settings);
-    solve_ocp(&ocp, None)
+    solve_task_from(None, problem, objective, x0, goal, nodes, settings)
 }
 
-/// [`solve_task`] started from `policy`'s closed-loop rollout ([`WarmStart::guess`]): the
-/// interior point from the rollout as from a near-solution ([`freed_time`]), then, where
-/// that fails, every try [`solve_task`] makes from the straight line, so a warm start cannot
-/// converge less often. TOC's continuation is skipped: the rollout starts its final stage.
+/// [`solve_task`] started from `policy`'s closed-loop rollout ([`WarmStart::guess`]) where
+/// one is given: the interior point from the rollout as from a near-solution
+/// ([`freed_time`]), then, where that fails, every try [`solve_task`] makes from the
+/// straight line, so a warm start cannot converge less often. TOC's continuation is skipped:
+/// the rollout starts its final stage.
 pub fn solve_task_from(
-    policy: &WarmStart,
+    policy: Option<&WarmStart>,
     problem: &dyn Problem,
     objective: &ObjectiveSpec,
     x0: &[f64],
@@ -442,12 +442,8 @@ pub fn solve_task_from(
     nodes: usize,
     settings: &OcpSettings,
 ) -> TaskSolution {
-    let ocp = Ocp::new(problem, objective, x0, goal, nodes, settings);
-    solve_ocp(&ocp, Some(policy))
-}
-
-fn solve_ocp(ocp: &Ocp, policy: Option<&WarmStart>) -> TaskSolution {
     let start = Instant::now();
+    let ocp = &Ocp::new(problem, objective, x0, goal, nodes, settings);
     if let Some(result) = outside_the_bounds(&ocp.nlp) {
         let effort = Effort {
             attempts: 1,
@@ -461,8 +457,6 @@ fn solve_ocp(ocp: &Ocp, policy: Option<&WarmStart>) -> TaskSolution {
     {
         return to_task_solution(ocp, &result, effort, start);
     }
-    let (settings, problem) = (ocp.settings, ocp.nlp.problem());
-    let (x0, goal) = (ocp.nlp.x0.as_slice(), ocp.nlp.target.as_slice());
     let mut rungs = ocp.rungs();
     let mut last = None;
     if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {

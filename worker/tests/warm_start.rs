@@ -10,9 +10,9 @@ use worker::problem::{self, Problem};
 use worker::sqp::Nlp;
 use worker::transcription::{CostWeights, HermiteSimpson};
 
-/// A 5 → 4 → 2 network for the quadcopter whose hidden layer is `w`-weighted and whose
-/// output is `tanh(bias)`, scaled to the controls as `tanh(bias) + mean`.
-fn quadcopter_law(w: f32, bias: [f32; 2]) -> (Vec<DenseLayer>, Preprocessing) {
+/// A 5 → 4 → 2 network for the quadcopter whose layers are `w`-weighted, with output biases
+/// `bias`: with `w = 0` its controls are `tanh(bias) + [thrust, 0]`.
+fn quadcopter_law(w: f32, bias: [f32; 2], thrust: f64) -> (Vec<DenseLayer>, Preprocessing) {
     let layers = vec![
         DenseLayer {
             inputs: 5,
@@ -30,7 +30,7 @@ fn quadcopter_law(w: f32, bias: [f32; 2]) -> (Vec<DenseLayer>, Preprocessing) {
     let preprocessing = Preprocessing {
         input_mean: vec![0.0; 5],
         input_std: vec![1.0; 5],
-        target_mean: vec![10.0, 0.0],
+        target_mean: vec![thrust, 0.0],
         target_std: vec![1.0, 1.0],
         target_min: vec![-1.0, -1.0],
         target_max: vec![1.0, 1.0],
@@ -43,8 +43,8 @@ fn quadcopter() -> &'static dyn Problem {
     problem::by_name("quadcopter").unwrap()
 }
 
-fn policy(w: f32, bias: [f32; 2]) -> WarmStart {
-    let (layers, preprocessing) = quadcopter_law(w, bias);
+fn policy(w: f32, bias: [f32; 2], thrust: f64) -> WarmStart {
+    let (layers, preprocessing) = quadcopter_law(w, bias, thrust);
     let law = NetworkLaw::new(&layers, Activation::Relu, preprocessing).unwrap();
     WarmStart::new(law, quadcopter()).unwrap()
 }
@@ -53,7 +53,7 @@ fn policy(w: f32, bias: [f32; 2]) -> WarmStart {
 fn a_model_on_disk_reads_back_as_the_law_it_was_made_from() {
     let dir = std::env::temp_dir().join(format!("worker-warm-start-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (layers, preprocessing) = quadcopter_law(0.3, [0.2, -0.1]);
+    let (layers, preprocessing) = quadcopter_law(0.3, [0.2, -0.1], 4.0);
     let weights = dir.join(policy::SAFETENSORS_FILE);
     std::fs::write(
         &weights,
@@ -72,7 +72,7 @@ fn a_model_on_disk_reads_back_as_the_law_it_was_made_from() {
     std::fs::write(dir.join(policy::CARD_FILE), card.to_string()).unwrap();
     // No `problem`: a card written before problems were data is the quadcopter's.
     let loaded = WarmStart::load(&dir, quadcopter()).unwrap();
-    let made = policy(0.3, [0.2, -0.1]);
+    let made = policy(0.3, [0.2, -0.1], 4.0);
     let x = [1.0, -0.5, 2.0, 0.3, 0.1];
     assert_eq!(
         loaded.control(quadcopter(), &x, &[0.0; 5]),
@@ -102,8 +102,8 @@ fn the_rollout_is_the_nlps_first_point_with_clipped_controls_ending_on_the_goal(
         CostWeights::of(objective),
         objective.final_time,
     );
-    // tanh(3) + 10 N of thrust: clipped to the thrust bound; tanh(0.5) rad/s of pitch rate.
-    let policy = policy(0.0, [3.0, 0.5]);
+    // tanh(3) + 10 N of thrust: clipped to the 9.1 N bound; tanh(0.5) rad/s of pitch rate.
+    let policy = policy(0.0, [3.0, 0.5], 10.0);
     let guess = policy.guess(&nlp).unwrap();
     assert_eq!(guess.len(), nlp.num_variables());
     let t_final = guess[nlp.time_index()];
@@ -120,7 +120,9 @@ fn the_rollout_is_the_nlps_first_point_with_clipped_controls_ending_on_the_goal(
     }
     let thrust_max = problem.spec().controls[0].upper;
     for j in 0..nlp.points() {
-        assert_eq!(nlp.control(&guess, j), [thrust_max, 0.5f64.tanh()]);
+        let u = nlp.control(&guess, j);
+        assert_eq!(u[0], thrust_max);
+        assert!((u[1] - 0.5f64.tanh()).abs() < 1e-15, "{u:?}");
     }
     // Between its ends the guess is the flight, bent linearly onto the goal.
     let miss: Vec<f64> = rollout.state_at(t_final).iter().map(|v| -v).collect();
@@ -142,15 +144,21 @@ fn a_warm_start_reaches_the_straight_lines_optimum_and_falls_back_where_it_must(
     let nodes = 12;
     let goal = [0.0; 5];
     let tasks = problem.spec().sample_tasks(3, 3);
-    // A policy that pitches back towards level and holds about hover thrust, and one whose
-    // outputs are not numbers, so that its rollout gives no guess at all.
-    let steering = policy(0.05, [-0.2, 0.0]);
-    let broken = policy(0.0, [f32::NAN, 0.0]);
+    // A policy near hover thrust (m g = 3.8 N) that steers a little with the state, and one
+    // whose outputs are not numbers, so that its rollout gives no guess at all.
+    let steering = policy(0.05, [-0.2, 0.0], 4.0);
+    let broken = policy(0.0, [f32::NAN, 0.0], 4.0);
     for task in &tasks {
         let cold = ocp::solve_task(problem, objective, &task.x0, &goal, nodes, &settings);
         assert!(cold.converged());
         let warm = ocp::solve_task_from(
-            &steering, problem, objective, &task.x0, &goal, nodes, &settings,
+            Some(&steering),
+            problem,
+            objective,
+            &task.x0,
+            &goal,
+            nodes,
+            &settings,
         );
         assert!(warm.converged(), "{:?}", task.x0);
         assert!(
@@ -160,7 +168,13 @@ fn a_warm_start_reaches_the_straight_lines_optimum_and_falls_back_where_it_must(
             cold.cost
         );
         let fallen = ocp::solve_task_from(
-            &broken, problem, objective, &task.x0, &goal, nodes, &settings,
+            Some(&broken),
+            problem,
+            objective,
+            &task.x0,
+            &goal,
+            nodes,
+            &settings,
         );
         assert_eq!(
             (

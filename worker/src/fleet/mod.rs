@@ -215,13 +215,15 @@ pub fn solve(posed: &Posed, x0: &[f64], goal: &[f64]) -> TaskSolution {
         nodes: posed.nodes,
         ..OcpSettings::default()
     };
-    let (problem, objective, nodes) = (posed.problem, posed.objective, posed.nodes);
-    match &posed.policy {
-        Some(policy) => {
-            ocp::solve_task_from(policy, problem, objective, x0, goal, nodes, &settings)
-        }
-        None => ocp::solve_task(problem, objective, x0, goal, nodes, &settings),
-    }
+    ocp::solve_task_from(
+        posed.policy.as_deref(),
+        posed.problem,
+        posed.objective,
+        x0,
+        goal,
+        posed.nodes,
+        &settings,
+    )
 }
 
 struct Solved {
