@@ -389,7 +389,7 @@ impl Trainer {
         let spec = MlpSpec {
             units: job.units as usize,
             layers: job.layers as usize,
-            activation: job.activation.parse()?,
+            activation: job.activation.parse().map_err(TrainerError::from)?,
         };
         spec.validate()?;
         let data = self.dataset(job, &settings.split).await?.prepared;
