@@ -8,7 +8,7 @@
 //! state bounds, which an optimal trajectory can start from, and within a quarter of its box
 //! of starts' width of that box ([`BOX_REACH`]). Flights are ranked by the pick:
 //! - [`Pick::Failure`]: flights that never arrived first, then by how far from the goal each
-//!   ended (the largest tolerance-scaled distance of [`Arrival`]'s groups);
+//!   ended (the largest tolerance-scaled distance of [`Arrival`](worker::problem::Arrival)'s groups);
 //! - [`Pick::Cost`]: by the flight's cost up to its arrival (or the whole flight), highest
 //!   first;
 //! - [`Pick::Drift`]: by the largest distance of a candidate from the training data (the
@@ -19,7 +19,7 @@
 //! the start's index, the same on every machine).
 
 use serde::{Deserialize, Serialize};
-use worker::problem::{Arrival, ObjectiveSpec, Problem};
+use worker::problem::{ObjectiveSpec, Problem};
 
 use super::flight::{FlightSettings, Plant, integrate};
 use super::law::ControlLaw;
@@ -246,21 +246,11 @@ fn candidates<L: ControlLaw + ?Sized>(
     Some(Candidates {
         states,
         arrived: arrival.is_some(),
-        final_distance: scaled_distance(&spec.arrival, &trajectory.state(horizon), plant.goal),
+        final_distance: spec
+            .arrival
+            .scaled_distance(&trajectory.state(horizon), plant.goal),
         cost: trajectory.cost_until(end, plant.objective),
     })
-}
-
-/// The largest of the arrival groups' distances from the goal, each over its tolerance.
-fn scaled_distance(arrival: &Arrival, x: &[f64], goal: &[f64]) -> f64 {
-    arrival
-        .groups
-        .iter()
-        .map(|g| {
-            let squared: f64 = g.states.iter().map(|&i| (x[i] - goal[i]).powi(2)).sum();
-            squared.sqrt() / g.tolerance
-        })
-        .fold(0.0, f64::max)
 }
 
 /// Per state, the width of the problem's box of starts (1 where it is empty), so that

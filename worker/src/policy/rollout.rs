@@ -110,21 +110,6 @@ impl WarmStart {
     }
 }
 
-/// How far `x` is from `goal`: the largest of the arrival's tolerance groups' distances, each
-/// in its tolerances (at most 1 where the flight has arrived).
-fn distance(problem: &dyn Problem, x: &[f64], goal: &[f64]) -> f64 {
-    problem
-        .spec()
-        .arrival
-        .groups
-        .iter()
-        .map(|g| {
-            let squared: f64 = g.states.iter().map(|&i| (x[i] - goal[i]).powi(2)).sum();
-            squared.sqrt() / g.tolerance
-        })
-        .fold(0.0, f64::max)
-}
-
 fn sampled(problem: &dyn Problem) -> bool {
     matches!(problem.spec().goal, Goal::Sampled { .. })
 }
@@ -186,12 +171,13 @@ impl Rollout {
     }
 
     /// The final time of the guess: the flight's first arrival where it arrived, else the
-    /// time it came closest to the goal ([`distance`]), and at least `t_min`.
+    /// time it came closest to the goal (the arrival test's
+    /// [`scaled_distance`](crate::problem::Arrival::scaled_distance)), and at least `t_min`.
     pub fn final_time(&self, problem: &dyn Problem, goal: &[f64], t_min: f64) -> f64 {
         let closest = self
             .x
             .iter()
-            .map(|x| distance(problem, x, goal))
+            .map(|x| problem.spec().arrival.scaled_distance(x, goal))
             .enumerate()
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map_or(0, |(k, _)| k);

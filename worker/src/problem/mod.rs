@@ -365,9 +365,27 @@ impl Arrival {
     /// Whether `x` is within every group's tolerance of `goal` (raw differences: angles are
     /// not wrapped, as in GCImOpt).
     pub fn arrived(&self, x: &[f64], goal: &[f64]) -> bool {
-        self.groups.iter().all(|g| {
+        self.group_distances(x, goal)
+            .all(|(d, tolerance)| d <= tolerance)
+    }
+
+    /// The largest of the groups' distances from `goal`, each over its tolerance: at most 1
+    /// where `x` has arrived, and a measure of how far off it is where it has not.
+    pub fn scaled_distance(&self, x: &[f64], goal: &[f64]) -> f64 {
+        self.group_distances(x, goal)
+            .map(|(d, tolerance)| d / tolerance)
+            .fold(0.0, f64::max)
+    }
+
+    /// Per group, the Euclidean distance of its states from the goal's, and its tolerance.
+    fn group_distances<'a>(
+        &'a self,
+        x: &'a [f64],
+        goal: &'a [f64],
+    ) -> impl Iterator<Item = (f64, f64)> + 'a {
+        self.groups.iter().map(|g| {
             let squared: f64 = g.states.iter().map(|&i| (x[i] - goal[i]).powi(2)).sum();
-            squared.sqrt() <= g.tolerance
+            (squared.sqrt(), g.tolerance)
         })
     }
 }
