@@ -1,6 +1,7 @@
 //! A sweep: one or more finished datasets × a grid of networks (units × layers ×
 //! activation), each cell trained by a trainer and then evaluated.
 
+use crate::spec::dataset::{DatasetSpec, WarmStartDigests};
 use crate::spec::sweep::{Grid, Training};
 use crate::spec::{self, SweepSpec};
 use crate::store::{Db, now_ms, value_rows};
@@ -577,4 +578,50 @@ pub async fn model_file(
         ))),
         None => Err(Error::NotFound(format!("cell {cell} of sweep {sweep_id}"))),
     }
+}
+
+/// Checks a dataset spec's `warm_start_model` against the store, where given: the cell is
+/// trained and its model is the spec's problem's. Its files' digests, for the jobs; errors name
+/// the field.
+pub async fn warm_start_digests(
+    db: &Db,
+    data_dir: &std::path::Path,
+    spec: &DatasetSpec,
+) -> Result<Option<WarmStartDigests>> {
+    const FIELD: &str = "warm_start_model";
+    let Some(model) = spec.warm_start_model else {
+        return Ok(None);
+    };
+    let (sweep, cell) = (model.sweep as i64, i64::from(model.cell));
+    let mut paths = Vec::new();
+    for name in worker::policy::POLICY_FILES {
+        let path = model_file(db, data_dir, sweep, cell, name)
+            .await
+            .map_err(|e| Error::invalid(FIELD, e.to_string()))?;
+        paths.push(path);
+    }
+    let dir = paths[0].parent().unwrap_or(data_dir).to_owned();
+    let problem = spec.problem.clone();
+    tokio::task::spawn_blocking(move || {
+        let card =
+            worker::policy::load_card(&dir).map_err(|e| Error::invalid(FIELD, e.to_string()))?;
+        if card.problem != problem {
+            return Err(Error::invalid(
+                FIELD,
+                format!(
+                    "cell {cell} of sweep {sweep} is a policy of problem {:?}, not {problem:?}",
+                    card.problem
+                ),
+            ));
+        }
+        let digest = |path: &std::path::PathBuf| {
+            worker::policy::file_sha256(path).map_err(|e| Error::io(path, e))
+        };
+        Ok(Some(WarmStartDigests {
+            card_sha256: digest(&paths[0])?,
+            weights_sha256: digest(&paths[1])?,
+        }))
+    })
+    .await
+    .map_err(|e| Error::Internal(format!("checking the warm-start model: {e}")))?
 }

@@ -8,7 +8,7 @@ use crate::idempotency::{self, Claim};
 use crate::lifecycle::{self, Cancellable, Rerun};
 use crate::shard::ShardView;
 use crate::spec::{Body, DatasetRequest};
-use crate::{Error, Result, shard};
+use crate::{Error, Result, shard, sweep};
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::{OriginalUri, Path, State};
@@ -63,10 +63,7 @@ async fn create(State(c): State<AppState>, headers: HeaderMap, body: Bytes) -> R
     let key = super::idempotency_key(&headers)?;
     let body = DatasetRequest::parse(&body, &c.config.max_trajectories)?;
     body.spec.check_request()?;
-    let warm_start = body
-        .spec
-        .warm_start_digests(&c.db, &c.config.data_dir)
-        .await?;
+    let warm_start = sweep::warm_start_digests(&c.db, &c.config.data_dir, &body.spec).await?;
     let mut fresh =
         match idempotency::claim(&c.db.write, "datasets", key, body.canonical()?).await? {
             Claim::Replayed(id) => {

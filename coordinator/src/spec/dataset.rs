@@ -185,51 +185,6 @@ impl DatasetSpec {
         Ok(())
     }
 
-    /// Checks `warm_start_model` against the store, where given: the cell is trained and its
-    /// model is this problem's. Its files' digests, for the jobs; errors name the field.
-    pub async fn warm_start_digests(
-        &self,
-        db: &crate::store::Db,
-        data_dir: &std::path::Path,
-    ) -> Result<Option<WarmStartDigests>> {
-        const FIELD: &str = "warm_start_model";
-        let Some(model) = self.warm_start_model else {
-            return Ok(None);
-        };
-        let (sweep, cell) = (model.sweep as i64, i64::from(model.cell));
-        let mut paths = Vec::new();
-        for name in worker::policy::POLICY_FILES {
-            let path = crate::sweep::model_file(db, data_dir, sweep, cell, name)
-                .await
-                .map_err(|e| Error::invalid(FIELD, e.to_string()))?;
-            paths.push(path);
-        }
-        let dir = paths[0].parent().unwrap_or(data_dir).to_owned();
-        let problem = self.problem.clone();
-        tokio::task::spawn_blocking(move || {
-            let card = worker::policy::load_card(&dir)
-                .map_err(|e| Error::invalid(FIELD, e.to_string()))?;
-            if card.problem != problem {
-                return Err(Error::invalid(
-                    FIELD,
-                    format!(
-                        "cell {cell} of sweep {sweep} is a policy of problem {:?}, not {problem:?}",
-                        card.problem
-                    ),
-                ));
-            }
-            let digest = |path: &std::path::PathBuf| {
-                worker::policy::file_sha256(path).map_err(|e| Error::io(path, e))
-            };
-            Ok(Some(WarmStartDigests {
-                card_sha256: digest(&paths[0])?,
-                weights_sha256: digest(&paths[1])?,
-            }))
-        })
-        .await
-        .map_err(|e| Error::Internal(format!("checking the warm-start model: {e}")))?
-    }
-
     pub fn shards(&self) -> u64 {
         self.trajectories.div_ceil(self.shard_size)
     }
