@@ -130,8 +130,9 @@ pub fn load_card(dir: &Path) -> Result<ModelCard> {
     let path = dir.join(CARD_FILE);
     let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
     let card: ModelCard = serde_json::from_slice(&text).map_err(|e| Error::model(&path, e))?;
-    card.policy.check(&path)?;
+    // The columns first: a card of another problem is best told by its names.
     card.columns(&path)?;
+    card.policy.check(&path)?;
     Ok(card)
 }
 
