@@ -409,7 +409,8 @@ async function sweepFixture(context, addr, optimal, datasetId) {
   assert.ok(requests > 10, 'the fixture was used');
 }
 
-// A cell of a cart-pole dataset (goals sampled; the real /api/v1/problems/cartpole labels it):
+// A cell of a cart-pole dataset (goals sampled; the real /api/v1/problems/cartpole labels it),
+// in a sweep (7) of its own beside the fixture's sweeps 1 and 2:
 // the flight page asks for a goal beside the start and sends both.
 async function goalFlight(context, page) {
   const goal = [1.5, 0, 3.141592653589793, 0];
@@ -418,20 +419,20 @@ async function goalFlight(context, page) {
   const along = (t) => x0.map((v, k) => v + (goal[k] - v) * (t / 2));
   const trajectory = { t: ts, x: ts.map(along), u: ts.map((t) => [Math.cos(3 * t)]) };
   let asked = null;
-  await context.route(/\/api\/v1\/(sweeps\/2|datasets\/9001)(\/|\?|$)/, async (route) => {
+  await context.route(/\/api\/v1\/(sweeps\/7|datasets\/9001)(\/|\?|$)/, async (route) => {
     const url = new URL(route.request().url());
     const p = url.pathname;
     const json = (body) => route.fulfill({ status: 200, contentType: 'application/json', body: JSON.stringify(body) });
-    if (p === '/api/v1/sweeps/2/cells') return json([{ cell: 0, state: 'done', dataset_id: 9001, objective: 'energy-time', units: 128, layers: 3, activation: 'softplus', test: null }]);
+    if (p === '/api/v1/sweeps/7/cells') return json([{ cell: 0, state: 'done', dataset_id: 9001, objective: 'energy-time', units: 128, layers: 3, activation: 'softplus', test: null }]);
     if (p === '/api/v1/datasets/9001') return json({ id: 9001, problem: 'cartpole', state: 'done', spec: { problem: 'cartpole', objective: 'energy-time', trajectories: 1, nodes: 36, target: null } });
     if (p === '/api/v1/datasets/9001/samples') return json({ dataset_id: 9001, problem: 'cartpole', objective: 'energy-time', target: null, available: 1, trajectories: [{ trajectory_id: 0, cost: 1.2, final_time: 2, ...trajectory, goal }] });
-    if (p === '/api/v1/sweeps/2/cells/0/flights') {
+    if (p === '/api/v1/sweeps/7/cells/0/flights') {
       asked = { x0: url.searchParams.get('x0'), goal: url.searchParams.get('goal') };
       return json({ problem: 'cartpole', x0, target: goal, objective: 'energy-time', policy: trajectory, policy_cost: 1.3, optimal: trajectory, optimal_cost: 1.2, optimal_status: 'converged' });
     }
     return route.fulfill({ status: 404, contentType: 'application/json', body: JSON.stringify({ error: `${p} not found`, field: null }) });
   });
-  await page.evaluate(() => { location.hash = '#/flight/2/0'; });
+  await page.evaluate(() => { location.hash = '#/flight/7/0'; });
   await page.waitForSelector('[data-testid=flight-goal]', { state: 'attached', timeout: 8000 });
   assert.deepEqual(await page.$$eval('main form input[type=number]', (els) => els.map((e) => e.dataset.name)),
     ['x', 'x_dot', 'theta', 'theta_dot', 'goal_x', 'goal_x_dot', 'goal_theta', 'goal_theta_dot']);
