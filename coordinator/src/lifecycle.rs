@@ -6,6 +6,7 @@ use crate::lease::{TRAINERS, WORKERS};
 use crate::store::{Db, now_ms};
 use crate::{Coordinator, Error, Result, shard, solver_queue, training_queue};
 use serde::Serialize;
+use sqlx::{Sqlite, Transaction};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -44,7 +45,9 @@ pub async fn set_priority(db: &Db, what: Cancellable, id: i64, priority: i64) ->
 }
 
 /// Cancels a dataset or sweep and its queued and leased jobs in one transaction: unknown is
-/// a 404, completed a 409, already cancelled changes nothing. Finished work stays.
+/// a 404, completed a 409, already cancelled changes nothing. Finished work stays. A sweep
+/// takes with it the datasets its aggregation rounds created that are still solving: nobody
+/// else trains on them, and their solves would otherwise run on for a sweep that is gone.
 pub async fn cancel(db: &Db, what: Cancellable, id: i64) -> Result<()> {
     let (noun, table) = what.names();
     let mut tx = db.write.begin().await?;
@@ -62,22 +65,53 @@ pub async fn cancel(db: &Db, what: Cancellable, id: i64) -> Result<()> {
         Some("cancelled") => return Ok(()),
         Some(_) => {}
     }
+    mark_cancelled(&mut tx, what, id).await?;
+    match what {
+        Cancellable::Dataset => cancel_dataset_jobs(&mut tx, id).await?,
+        Cancellable::Sweep => {
+            TRAINERS.cancel_open(&mut tx, id).await?;
+            for dataset in running_round_datasets(&mut tx, id).await? {
+                mark_cancelled(&mut tx, Cancellable::Dataset, dataset).await?;
+                cancel_dataset_jobs(&mut tx, dataset).await?;
+            }
+        }
+    }
+    tx.commit().await?;
+    Ok(())
+}
+
+async fn mark_cancelled(
+    tx: &mut Transaction<'_, Sqlite>,
+    what: Cancellable,
+    id: i64,
+) -> Result<()> {
+    let (_, table) = what.names();
     sqlx::query(sqlx::AssertSqlSafe(format!(
         "UPDATE {table} SET state = 'cancelled', finished_at = ? WHERE id = ?"
     )))
     .bind(now_ms())
     .bind(id)
-    .execute(&mut *tx)
+    .execute(&mut **tx)
     .await?;
-    match what {
-        Cancellable::Dataset => {
-            WORKERS.cancel_open(&mut tx, id).await?;
-            training_queue::cancel_waiting_on(&mut tx, id).await?;
-        }
-        Cancellable::Sweep => TRAINERS.cancel_open(&mut tx, id).await?,
-    }
-    tx.commit().await?;
     Ok(())
+}
+
+/// A cancelled dataset's queued and leased solves, and the cells that wait for it.
+async fn cancel_dataset_jobs(tx: &mut Transaction<'_, Sqlite>, dataset: i64) -> Result<()> {
+    WORKERS.cancel_open(tx, dataset).await?;
+    training_queue::cancel_waiting_on(tx, dataset).await
+}
+
+/// The datasets that `sweep`'s aggregation rounds created (their spec's `lineage.sweep`)
+/// and that are still solving.
+async fn running_round_datasets(tx: &mut Transaction<'_, Sqlite>, sweep: i64) -> Result<Vec<i64>> {
+    Ok(sqlx::query_scalar(
+        "SELECT id FROM datasets WHERE state = 'running' \
+         AND json_extract(spec, '$.lineage.sweep') = ? ORDER BY id",
+    )
+    .bind(sweep)
+    .fetch_all(&mut **tx)
+    .await?)
 }
 
 /// A rerun's precondition: the dataset or sweep exists (404) and was not cancelled (409).

@@ -117,3 +117,56 @@ fn an_aggregation_sweep_grows_its_dataset_round_by_round() {
             .all(|id| id.as_i64().unwrap() < 40)
     );
 }
+
+/// Cancelling an aggregation sweep cancels the round dataset it created that is still
+/// solving (no worker runs by then), and leaves the sweep's own, completed dataset as it was.
+#[test]
+fn cancelling_an_aggregation_sweep_cancels_its_solving_round() {
+    let dir = temp_dir();
+    let c = Coordinator::start(&dir.path().join("data"), Some(TOKEN), &FAST_TIMINGS);
+    let dataset = c.create_dataset(&json!({
+        "objective": "qoc", "trajectories": 20, "nodes": 8, "seed": 6,
+        "shard_size": 20, "job_size": 4,
+    }));
+    let mut worker = c.spawn_worker(1);
+    wait_until(Duration::from_secs(300), "the base dataset", || {
+        c.progress(dataset)["state"] == "completed"
+    });
+    worker.terminate(Duration::from_secs(10));
+
+    let sweep = c.create_sweep(&json!({
+        "name": "dagger-cancelled", "datasets": [dataset],
+        "grid": {"units": [8], "layers": [1], "activations": ["relu"]},
+        "training": {"max_epochs": 5, "batch_size": 64, "learning_rate": 0.01},
+        "evaluation": {"trajectories": 3, "horizon_s": 5},
+        "aggregation": {"rounds": 2, "solves_per_round": 10, "flights_per_round": 20, "pick": "cost"},
+    }));
+    let _trainer = c.spawn_trainer(&dir.path().join("cache"));
+    let rounds = || c.get(&format!("/api/v1/sweeps/{sweep}/rounds"));
+    wait_until(Duration::from_secs(300), "round 1's dataset", || {
+        rounds().as_array().is_some_and(|r| r.len() == 2)
+    });
+    let child = rounds()[1]["dataset_id"]
+        .as_i64()
+        .expect("round 1's dataset");
+    assert_eq!(c.progress(child)["state"], "running");
+
+    let (status, view) = c.request(
+        "POST",
+        &format!("/api/v1/sweeps/{sweep}/cancel"),
+        None,
+        Some(TOKEN),
+    );
+    assert_eq!(status, 200, "{view}");
+    assert_eq!(view["state"], "cancelled", "{view}");
+    assert_eq!(c.progress(child)["state"], "cancelled");
+    assert_eq!(c.progress(dataset)["state"], "completed");
+    let open: i64 = c
+        .sql(&format!(
+            "SELECT COUNT(*) FROM jobs WHERE dataset_id = {child} AND state IN ('queued', 'leased')"
+        ))
+        .trim()
+        .parse()
+        .unwrap();
+    assert_eq!(open, 0, "round 1's solves are cancelled");
+}
