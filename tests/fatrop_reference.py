@@ -234,11 +234,11 @@ class FatropTranscription:
             self.structure = {key: stats[key] for key in ("N", "nx", "nu", "ng")}
         return np.array(sol["x"]).ravel(), float(sol["f"]), stats
 
-    def solve(self, objective, x0, target, fixed_t=None, continuation="paper"):
+    def solve(self, objective, x0, target, guess="distance", continuation="paper"):
         """As Transcription.solve: the same guess, stages and continuations; w is the
         solution on the IPOPT decision vector."""
         p = np.concatenate([x0, target])
-        z = self.pack(self.tr.initial_guess(x0, target, fixed_t))
+        z = self.pack(self.tr.initial_guess(x0, target, guess))
         stage1 = "toc1" if continuation == "paper" else "toc1_smoothed"
         stages = ["qoc"] if objective == "qoc" else [stage1, "toc2"]
         total_s, cpu_s, fatrop_s, iterations, stage_status, stage_w = 0.0, 0.0, 0.0, 0, [], []

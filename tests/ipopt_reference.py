@@ -21,10 +21,11 @@ target/release/worker, else target/debug/worker, or given with --worker PATH):
     tests/.venv/bin/python tests/ipopt_reference.py bench --n 200 --seed 2 --objective toc
     tests/.venv/bin/python tests/ipopt_reference.py reference --n 200 --seed 0 --objective toc --out F
 
-bench gives IPOPT its best start by default (--guess best): each case is solved from both
-final-time guesses, the distance-based one and a fixed T = 3 s, and the faster converged run
-counts (its time alone, not the two together); on TOC each start also runs both
-continuations, the paper's and the worker's smoothed one (--continuation best), so four runs
+bench gives IPOPT its best start by default (--guess best): each case is solved from three
+starts, the straight line with the distance-based T and with a fixed T = 3 s, and the worker's
+own first guess (the flat outputs' path, flat_guess below), and the fastest converged run
+counts (its time alone, not the three together); on TOC each start also runs both
+continuations, the paper's and the worker's smoothed one (--continuation best), so six runs
 compete. It prints the worker/IPOPT ratio of the median times next to both solvers' iteration
 counts and J agreement; --compare OLD_WORKER times a second worker binary in the same
 alternation (on a loaded machine the ratio moves with the load, so two builds compare only
@@ -61,7 +62,7 @@ The NLP (paper eq. 2, Tables 2 and 3):
     start). The TOC figures are stage 2's J and T; its time is the sum of both stages.
   * Initial guess: states linear from x0 to target over the points, F = m g,
     omega = 0, T0 = 1 + 0.15 |pos0 - pos_f| + 0.1 |vel0 - vel_f|, clamped into the
-    bounds.
+    bounds; or the worker's flat-output guess at the same T0 (flat_guess).
 
 crosscheck also re-evaluates each worker trajectory in this transcription (its
 collocation, boundary and time-grid residuals and its J), and restarts IPOPT at each
@@ -164,6 +165,38 @@ def objectives(big_t, simpson):
     }
 
 
+def flat_guess(x0, target, times):
+    """The worker's first guess (worker::problem::Quadcopter::flat_guess), written afresh: the
+    position (x, z) as the cubic from x0's position and velocity to the target's over
+    T = times[-1]; the thrust and pitch its acceleration needs under eq. 2 (F sin theta =
+    m (ax + beta vx), F cos theta = m (az + g + beta vz)); the pitch bent by (1 - s)^2 and
+    s^2 terms to start at x0's and end at the target's, omega its slope between neighbouring
+    times; each clipped to its bounds."""
+    big_t = times[-1]
+    s = times / big_t
+
+    def cubic(p0, v0, p1, v1):
+        m0, m1 = v0 * big_t, v1 * big_t
+        pos = (2 * s**3 - 3 * s**2 + 1) * p0 + (s**3 - 2 * s**2 + s) * m0 \
+            + (3 * s**2 - 2 * s**3) * p1 + (s**3 - s**2) * m1
+        vel = ((6 * s**2 - 6 * s) * (p0 - p1) + (3 * s**2 - 4 * s + 1) * m0
+               + (3 * s**2 - 2 * s) * m1) / big_t
+        acc = ((12 * s - 6) * (p0 - p1) + (6 * s - 4) * m0 + (6 * s - 2) * m1) / big_t**2
+        return pos, vel, acc
+
+    x, vx, ax = cubic(x0[0], x0[1], target[0], target[1])
+    z, vz, az = cubic(x0[2], x0[3], target[2], target[3])
+    fx, fz = MASS * (ax + BETA * vx), MASS * (az + GRAVITY + BETA * vz)
+    pitch = np.arctan2(fx, fz)
+    theta = pitch + (x0[4] - pitch[0]) * (1 - s) ** 2 + (target[4] - pitch[-1]) * s**2
+    theta = np.clip(theta, -THETA_MAX, THETA_MAX)
+    thrust = np.clip(np.hypot(fx, fz), 0.0, F_MAX)
+    ahead, behind = np.append(np.arange(1, len(s)), len(s) - 1), np.insert(np.arange(len(s) - 1), 0, 0)
+    omega = (theta[ahead] - theta[behind]) / (times[ahead] - times[behind])
+    omega = np.clip(omega, -OMEGA_MAX, OMEGA_MAX)
+    return np.column_stack([x, vx, z, vz, theta]), np.column_stack([thrust, omega])
+
+
 class Transcription:
     """Hermite-Simpson NLP for K nodes with x0 and target as parameters p = [x0, target]."""
 
@@ -218,19 +251,24 @@ class Transcription:
         lower[-1], upper[-1] = T_MIN, T_MAX
         self.lbw, self.ubw = lower, upper
 
-    def initial_guess(self, x0, target, fixed_t=None):
-        """The straight line; T from the distance, or `fixed_t` seconds when given."""
+    def initial_guess(self, x0, target, guess="distance"):
+        """The start named in GUESSES: the straight line with T from the distance ("distance")
+        or 3 s ("fixed-3s"), or the worker's flat-output guess at the distance T ("flat")."""
         x0, target = np.asarray(x0, float), np.asarray(target, float)
-        w = np.empty(self.nw)
-        for j in range(self.points):
-            frac = j / (self.points - 1)
-            base = NW_POINT * j
-            w[base : base + NX] = x0 + frac * (target - x0)
-            w[base + 5] = MASS * GRAVITY
-            w[base + 6] = 0.0
         dpos = math.hypot(x0[0] - target[0], x0[2] - target[2])
         dvel = math.hypot(x0[1] - target[1], x0[3] - target[3])
-        w[-1] = 1.0 + 0.15 * dpos + 0.1 * dvel if fixed_t is None else fixed_t
+        big_t = 3.0 if guess == "fixed-3s" else 1.0 + 0.15 * dpos + 0.1 * dvel
+        w = np.empty(self.nw)
+        if guess == "flat":
+            states, controls = flat_guess(x0, target, np.linspace(0.0, big_t, self.points))
+        for j in range(self.points):
+            base = NW_POINT * j
+            if guess == "flat":
+                w[base : base + NX], w[base + NX : base + NW_POINT] = states[j], controls[j]
+            else:
+                w[base : base + NX] = x0 + j / (self.points - 1) * (target - x0)
+                w[base + 5], w[base + 6] = MASS * GRAVITY, 0.0
+        w[-1] = big_t
         return np.clip(w, self.lbw, self.ubw)
 
     def pack(self, x, u, big_t):
@@ -269,11 +307,11 @@ class Transcription:
         return {"status": "converged" if status == "Solve_Succeeded" else status, "J": cost,
                 "iterations": stats["iter_count"]}
 
-    def solve(self, objective, x0, target, fixed_t=None, continuation="paper"):
+    def solve(self, objective, x0, target, guess="distance", continuation="paper"):
         """TOC's continuation: "paper" (stage 1 J = T) or "smoothed" (stage 1 the regularised
         J plus TOC_SMOOTHING int F^2, as the worker's)."""
         p = np.concatenate([x0, target])
-        w0 = self.initial_guess(x0, target, fixed_t)
+        w0 = self.initial_guess(x0, target, guess)
         stage1 = "toc1" if continuation == "paper" else "toc1_smoothed"
         stages = ["qoc"] if objective == "qoc" else [stage1, "toc2"]
         total_s, iterations, stage_status = 0.0, 0, []
@@ -511,9 +549,10 @@ def timing_line(name, times, converged, n):
             f"max {max(times):8.2f} ms")
 
 
-# The final-time guesses IPOPT is given in bench: the distance-based one (as the worker's)
-# and a fixed 3 s (issue 14: about 15 instead of 43 iterations on QOC).
-GUESSES = {"distance": None, "fixed-3s": 3.0}
+# The starts IPOPT is given in bench: the straight line with the distance-based final time
+# and with a fixed 3 s (issue 14: about 15 instead of 43 iterations on QOC), and the worker's
+# own first guess, the flat outputs' path (issue 26).
+GUESSES = ("distance", "fixed-3s", "flat")
 
 
 # TOC's continuations IPOPT is given in bench: the paper's (stage 1 J = T) and the worker's
@@ -523,7 +562,7 @@ CONTINUATIONS = ("paper", "smoothed")
 
 def ipopt_best(tr, objective, x0, target, guess, continuation="best"):
     """IPOPT (or FATROP: `tr` may be a fatrop_reference.FatropTranscription) from the guess
-    named, or with --guess best from both, and on TOC with the continuation named or with
+    named, or with --guess best from each, and on TOC with the continuation named or with
     best both, keeping the fastest run among the converged ones (the peer at its best, case
     by case)."""
     names = list(GUESSES) if guess == "best" else [guess]
@@ -531,11 +570,30 @@ def ipopt_best(tr, objective, x0, target, guess, continuation="best"):
         continuations = ["paper"]
     else:
         continuations = list(CONTINUATIONS) if continuation == "best" else [continuation]
-    runs = [dict(tr.solve(objective, x0, target, GUESSES[name], cont), guess=name,
+    runs = [dict(tr.solve(objective, x0, target, name, cont), guess=name,
                  continuation=cont)
             for name in names for cont in continuations]
     converged = [r for r in runs if r["status"] == "converged"]
-    return min(converged or runs, key=lambda r: r["solve_ms"])
+    fastest = min(converged or runs, key=lambda r: r["solve_ms"])
+    # The lowest J any of its runs reached: on TOC the continuations end in different local
+    # optima, and issue 26 measures the worker against the better one.
+    straight = [r for r in converged if r["guess"] != "flat"]
+    return dict(fastest, lowest_J=min((r["J"] for r in converged), default=None), runs=len(runs),
+                straight_ms=min((r["solve_ms"] for r in straight), default=None))
+
+
+def lowest_line(name, results, refs, against):
+    """J of `results` against the lowest J of `against`'s runs, case by case."""
+    pairs = [(a["J"], b["lowest_J"]) for a, b in zip(results, refs)
+             if a["status"] == "converged" and b.get("lowest_J") is not None]
+    if not pairs:
+        return f"J against {against}'s lowest ({name}): none"
+    rel = [(a - b) / abs(b) for a, b in pairs]
+    runs = max(r["runs"] for r in refs)
+    return (f"J against {against}'s lowest over its {runs} runs per case ({name}, {len(pairs)}): "
+            f"no worse (dJ/J <= 1e-6) {sum(d <= 1e-6 for d in rel)}/{len(pairs)} "
+            f"({100 * sum(d <= 1e-6 for d in rel) / len(pairs):.1f}%), lower (dJ/J < -1e-6) "
+            f"{sum(d < -1e-6 for d in rel)}; dJ/J max {max(rel):.2e}")
 
 
 def fatrop_transcription(tr, args):
@@ -626,6 +684,13 @@ def cmd_bench(args):
     print(timing_line("ipopt", r_ms, r_conv, args.n))
     print(f"time ratio worker/ipopt: median {statistics.median(w_ms) / statistics.median(r_ms):.3f} "
           f"(target <= 0.333), p90 {percentile(w_ms, 90) / percentile(r_ms, 90):.3f}")
+    straight = [r["straight_ms"] for r in refs if r.get("straight_ms") is not None]
+    if args.guess == "best" and straight:
+        # IPOPT as issue 26's targets first measured it: its faster straight-line start alone.
+        print(f"ipopt from the straight line only (its faster of distance and fixed-3s, "
+              f"{len(straight)} converged): median {statistics.median(straight):.2f} ms, "
+              f"mean {statistics.mean(straight):.2f} ms; worker/ipopt median "
+              f"{statistics.median(w_ms) / statistics.median(straight):.3f}")
     if args.compare:
         # A second worker binary (an older build, say) timed in the same alternation: ratios of
         # two builds are comparable only inside one run on a loaded machine.
@@ -656,6 +721,7 @@ def cmd_bench(args):
                   f"|dJ|/J <= 1e-6 {sum(abs(d) <= 1e-6 for d in rel)}/{len(both)}, "
                   f"|dT|/T <= 1e-6 {sum(d <= 1e-6 for d in rel_t)}/{len(both)}; "
                   f"dJ/J min {min(rel):.2e} max {max(rel):.2e}; max collocation defect {defect:.1e}")
+        print(lowest_line(name, results, refs, "ipopt"))
     if peer is not None:
         f_ms = [r["solve_ms"] for r in fatrops]
         f_conv = sum(r["status"] == "converged" for r in fatrops)
@@ -682,6 +748,7 @@ def cmd_bench(args):
               f"median {statistics.median(f_it):.1f}")
         print(j_agreement("fatrop", fatrops, refs, "ipopt", tr, target))
         print(j_agreement("worker", rows, fatrops, "fatrop"))
+        print(lowest_line("worker", rows, fatrops, "fatrop"))
     print(f"side by side (ms; iterations of all stages; n = {args.n}):")
     print(f"  {'solver':<8} {'converged':>11} {'median':>9} {'mean':>9} {'p99':>9} {'max':>9} "
           f"{'it med':>8} {'it mean':>8}")
@@ -752,8 +819,9 @@ def main():
     for p in (bench, reference):
         common(p, True)
         p.add_argument("--guess", choices=["best", *GUESSES], default="best",
-                       help="IPOPT's final-time guess: distance-based, a fixed 3 s, or best "
-                            "(both, keeping the faster converged run case by case; default)")
+                       help="IPOPT's start: the straight line with the distance-based T or a "
+                            "fixed 3 s, the worker's flat-output guess, or best (all three, "
+                            "keeping the fastest converged run case by case; default)")
         p.add_argument("--continuation", choices=["best", *CONTINUATIONS], default="best",
                        help="TOC's continuation for IPOPT: paper (stage 1 J = T), smoothed (the "
                             "worker's stage 1), or best: both, the faster run case by case "

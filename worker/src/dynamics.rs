@@ -92,6 +92,20 @@ impl QuadcopterParams {
         self.mass * self.gravity
     }
 
+    /// The thrust F (N) and pitch θ (rad) that give acceleration `(ax, az)` (m/s²) at velocity
+    /// `(vx, vz)` (m/s): eq. 2's translational rows solved for them, `F sin θ = m (ax + β vx)`
+    /// and `F cos θ = m (az + g + β vz)`. The position (x, z) is a flat output of the vehicle,
+    /// so a path of it fixes F and θ everywhere, unclipped.
+    pub fn thrust_and_pitch_for(
+        &self,
+        velocity: (f64, f64),
+        acceleration: (f64, f64),
+    ) -> (f64, f64) {
+        let fx = self.mass * (acceleration.0 + self.drag * velocity.0);
+        let fz = self.mass * (acceleration.1 + self.gravity + self.drag * velocity.1);
+        (fx.hypot(fz), fx.atan2(fz))
+    }
+
     /// Clip a control to the actuator limits, as the physical vehicle would.
     pub fn clip_control(&self, u: &Control) -> Control {
         [
@@ -164,6 +178,26 @@ mod tests {
 
     fn split(v: &[f64; NXU]) -> (State, Control) {
         ([v[0], v[1], v[2], v[3], v[4]], [v[5], v[6]])
+    }
+
+    /// The thrust and pitch found for an acceleration give that acceleration back through f.
+    #[test]
+    fn thrust_and_pitch_for_inverts_the_translational_dynamics() {
+        let p = QuadcopterParams::default();
+        for (v, a) in [
+            ((1.3, -0.7), (2.0, -4.5)),
+            ((-3.0, 2.5), (-6.0, 8.0)),
+            ((0.0, 0.0), (0.0, 0.0)),
+        ] {
+            let (thrust, pitch) = p.thrust_and_pitch_for(v, a);
+            let dx = p.f(&[0.4, v.0, -1.0, v.1, pitch], &[thrust, 0.0]);
+            assert!(
+                (dx[idx::VX] - a.0).abs() < 1e-12 && (dx[idx::VZ] - a.1).abs() < 1e-12,
+                "{dx:?}"
+            );
+        }
+        let (hover, level) = p.thrust_and_pitch_for((0.0, 0.0), (0.0, 0.0));
+        assert!((hover - p.hover_thrust()).abs() < 1e-12 && level == 0.0);
     }
 
     #[test]

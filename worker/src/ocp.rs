@@ -243,6 +243,26 @@ fn guess_through(nlp: &HermiteSimpson, via: &[Vec<f64>], time_scale: f64) -> Vec
     nlp.pack(&x, &vec![problem.nominal_control(); points], t0)
 }
 
+/// The interior point's starts, in the order its first try takes them: the problem's shaped
+/// guess where it has one, then its guess paths (by default the straight line alone).
+fn first_guesses<'n>(nlp: &'n HermiteSimpson) -> impl Iterator<Item = Vec<f64>> + 'n {
+    let mut paths = nlp.problem().guess_paths(&nlp.x0, &nlp.target);
+    if paths.is_empty() {
+        paths.push(Vec::new());
+    }
+    shaped_guess(nlp)
+        .into_iter()
+        .chain(paths.into_iter().map(|via| guess_through(nlp, &via, 1.0)))
+}
+
+/// [`Problem::shaped_guess`] on the grid of the problem's final-time guess.
+fn shaped_guess(nlp: &HermiteSimpson) -> Option<Vec<f64>> {
+    let problem = nlp.problem();
+    let t0 = problem.time_guess(&nlp.x0, &nlp.target, &nlp.final_time);
+    let guess = problem.shaped_guess(&nlp.x0, &nlp.target, &nlp.grid(t0))?;
+    Some(nlp.pack(&guess.states, &guess.controls, t0))
+}
+
 /// Where a rung of the retry ladder starts from.
 #[derive(Debug, Clone, Copy)]
 enum Start {
@@ -433,16 +453,14 @@ pub fn solve_task_from(
     let mut rungs = ocp.rungs();
     let mut last = None;
     if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {
-        let mut paths = problem.guess_paths(x0, goal).into_iter();
-        let first = paths.next().unwrap_or_default();
-        let mut result =
-            interior_point_first(ocp, &guess_through(&ocp.nlp, &first, 1.0), ip, &mut effort);
+        let mut guesses = first_guesses(&ocp.nlp);
+        let first = guesses.next().expect("a guess path at least");
+        let mut result = interior_point_first(ocp, &first, ip, &mut effort);
         if settings.retry_ladder {
-            for via in paths {
+            for guess in guesses {
                 if result.status == SqpStatus::Converged {
                     break;
                 }
-                let guess = guess_through(&ocp.nlp, &via, 1.0);
                 result = interior_point_first(ocp, &guess, ip, &mut effort);
             }
         }

@@ -52,6 +52,13 @@ pub struct TimeHold {
     pub longer: f64,
 }
 
+/// A first guess on the grid ([`Problem::shaped_guess`]): one state and one control per time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShapedGuess {
+    pub states: Vec<Vec<f64>>,
+    pub controls: Vec<Vec<f64>>,
+}
+
 /// A system the pipeline can learn to control: its description ([`ProblemSpec`]) and its
 /// dynamics with first and second derivatives.
 ///
@@ -109,6 +116,14 @@ pub trait Problem: Send + Sync {
     /// straight line alone.
     fn guess_paths(&self, _x0: &[f64], _goal: &[f64]) -> Vec<Vec<Vec<f64>>> {
         vec![Vec::new()]
+    }
+
+    /// A first guess that follows the problem's own dynamics, where it has one: the states and
+    /// controls at each of `times` (ascending from 0 to the guess's final time) from `x0` to
+    /// `goal`, inside the state and control bounds. Where it is given, the first try starts
+    /// there and [`Problem::guess_paths`] follow a failure. Default: none.
+    fn shaped_guess(&self, _x0: &[f64], _goal: &[f64], _times: &[f64]) -> Option<ShapedGuess> {
+        None
     }
 
     /// The interior point's settings for this problem's first try, from the caller's. Default:

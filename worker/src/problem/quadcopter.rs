@@ -4,7 +4,8 @@
 //! cannot drift from the figures they give; the derivatives are their hand-written ones.
 
 use super::{
-    Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, StateBox, ToleranceGroup, Variable,
+    Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, ShapedGuess, StateBox, ToleranceGroup,
+    Variable,
 };
 use crate::dynamics::{Control, DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State, idx};
 use crate::ocp::Objective;
@@ -54,6 +55,64 @@ impl Quadcopter {
     /// Its vehicle: Table 2's for the registered problem.
     pub fn params(&self) -> &QuadcopterParams {
         &self.params
+    }
+
+    /// A guess that flies: the position (x, z), a flat output of eq. 2, as the cubic from
+    /// x₀'s position and velocity to the goal's over the last of `times`; the thrust and pitch
+    /// its acceleration needs ([`QuadcopterParams::thrust_and_pitch_for`]); the pitch bent by
+    /// (1 − s)² and s² terms to start at x₀'s and end at the goal's, and ω its slope
+    /// between neighbouring times. Each is clipped to its bounds, so only where a bound cuts
+    /// the path do the dynamics' defects differ from the collocation's own. The straight line
+    /// moves the position and velocity independently, so a start flying away from the goal
+    /// has a guess whose velocity contradicts its path, and the interior point takes up to
+    /// 180 iterations to undo it.
+    pub fn flat_guess(&self, x0: &[f64], goal: &[f64], times: &[f64]) -> Option<ShapedGuess> {
+        let p = &self.params;
+        let t_final = *times.last()?;
+        if !(t_final > 0.0 && times.len() >= 2) {
+            return None;
+        }
+        let path = |s: f64| {
+            let [x, vx, ax] = cubic(
+                x0[idx::X],
+                x0[idx::VX],
+                goal[idx::X],
+                goal[idx::VX],
+                t_final,
+                s,
+            );
+            let [z, vz, az] = cubic(
+                x0[idx::Z],
+                x0[idx::VZ],
+                goal[idx::Z],
+                goal[idx::VZ],
+                t_final,
+                s,
+            );
+            let (thrust, pitch) = p.thrust_and_pitch_for((vx, vz), (ax, az));
+            ([x, vx, z, vz], thrust, pitch)
+        };
+        let (pitch_start, pitch_end) = (path(0.0).2, path(1.0).2);
+        let mut states = Vec::with_capacity(times.len());
+        let mut thrusts = Vec::with_capacity(times.len());
+        for &t in times {
+            let s = t / t_final;
+            let ([x, vx, z, vz], thrust, pitch) = path(s);
+            let bend = (x0[idx::THETA] - pitch_start) * (1.0 - s).powi(2)
+                + (goal[idx::THETA] - pitch_end) * s * s;
+            let theta = (pitch + bend).clamp(-p.theta_max, p.theta_max);
+            states.push(vec![x, vx, z, vz, theta]);
+            thrusts.push(thrust.clamp(0.0, p.thrust_max));
+        }
+        let last = times.len() - 1;
+        let controls = (0..=last)
+            .map(|j| {
+                let (a, b) = (j.saturating_sub(1), (j + 1).min(last));
+                let omega = (states[b][idx::THETA] - states[a][idx::THETA]) / (times[b] - times[a]);
+                vec![thrusts[j], omega.clamp(-p.omega_max, p.omega_max)]
+            })
+            .collect();
+        Some(ShapedGuess { states, controls })
     }
 
     /// The quadcopter as `config` makes it.
@@ -142,6 +201,22 @@ fn split(x: &[f64], u: &[f64]) -> (State, Control) {
     )
 }
 
+/// The cubic in s = t / T ∈ [0, 1] from position p₀ at velocity v₀ to p₁ at v₁ over T =
+/// `t_final` s: its position, velocity and acceleration at s (Hermite's basis).
+fn cubic(p0: f64, v0: f64, p1: f64, v1: f64, t_final: f64, s: f64) -> [f64; 3] {
+    let (s2, s3) = (s * s, s * s * s);
+    let (m0, m1) = (v0 * t_final, v1 * t_final);
+    let position = (2.0 * s3 - 3.0 * s2 + 1.0) * p0
+        + (s3 - 2.0 * s2 + s) * m0
+        + (3.0 * s2 - 2.0 * s3) * p1
+        + (s3 - s2) * m1;
+    let slope = (6.0 * s2 - 6.0 * s) * (p0 - p1)
+        + (3.0 * s2 - 4.0 * s + 1.0) * m0
+        + (3.0 * s2 - 2.0 * s) * m1;
+    let curvature = (12.0 * s - 6.0) * (p0 - p1) + (6.0 * s - 4.0) * m0 + (6.0 * s - 2.0) * m1;
+    [position, slope / t_final, curvature / (t_final * t_final)]
+}
+
 impl Problem for Quadcopter {
     fn spec(&self) -> &ProblemSpec {
         &self.spec
@@ -178,6 +253,14 @@ impl Problem for Quadcopter {
     fn time_guess(&self, x0: &[f64], goal: &[f64], _: &FinalTimeBounds) -> f64 {
         let distance = |a: usize, b: usize| (goal[a] - x0[a]).hypot(goal[b] - x0[b]);
         1.0 + 0.15 * distance(idx::X, idx::Z) + 0.1 * distance(idx::VX, idx::VZ)
+    }
+
+    /// The flat outputs' guess ([`Quadcopter::flat_guess`]). From it the interior point's
+    /// first try converged on 1,000 of 1,000 QOC and TOC tasks of seed 0 (the straight line:
+    /// 996 each), in 11.0 NLP iterations per QOC task (16.1; none above 30, against 41 tasks)
+    /// and 37.7 per TOC task (42.3), to the same optima (docs/TUNING.md, issue 26).
+    fn shaped_guess(&self, x0: &[f64], goal: &[f64], times: &[f64]) -> Option<ShapedGuess> {
+        self.flat_guess(x0, goal, times)
     }
 
     fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]) {
@@ -306,5 +389,73 @@ mod tests {
             assert_eq!(t.x0, x);
             assert_eq!(t.goal, [0.0; NX]);
         }
+    }
+
+    /// The flat guess starts at x₀ and ends at the goal, stays inside every bound, moves the
+    /// position as its velocity says, and hovers where there is nowhere to go.
+    #[test]
+    fn the_flat_guess_flies_from_start_to_goal_within_the_bounds() {
+        use crate::sqp::Nlp;
+        use crate::transcription::{CostWeights, HermiteSimpson};
+        let q = Quadcopter::paper();
+        let p = q.params();
+        let spec = q.spec();
+        let objective = &spec.objectives[0];
+        for task in spec.sample_tasks(7, 50) {
+            let nlp = HermiteSimpson::new(
+                &q,
+                30,
+                &task.x0,
+                &task.goal,
+                CostWeights::of(objective),
+                objective.final_time,
+            );
+            let t_final = q.time_guess(&task.x0, &task.goal, &objective.final_time);
+            let times = nlp.grid(t_final);
+            let guess = q.flat_guess(&task.x0, &task.goal, &times).expect("a guess");
+            assert!(
+                close_to(&guess.states[0], &task.x0),
+                "{:?}",
+                guess.states[0]
+            );
+            assert!(close_to(guess.states.last().unwrap(), &task.goal));
+            for (x, u) in guess.states.iter().zip(&guess.controls) {
+                assert!(x[idx::THETA].abs() <= p.theta_max, "{x:?}");
+                assert!(
+                    (0.0..=p.thrust_max).contains(&u[0]) && u[1].abs() <= p.omega_max,
+                    "{u:?}"
+                );
+            }
+            // The position is a cubic and the velocity its derivative, which Hermite–Simpson
+            // integrates exactly: the position rows' defects vanish (the straight line's do
+            // not where the start moves).
+            let position_defects = |z: &[f64]| {
+                let mut c = vec![0.0; nlp.num_constraints()];
+                nlp.constraints(z, &mut c);
+                c.chunks_exact(NX)
+                    .map(|rows| rows[idx::X].abs().max(rows[idx::Z].abs()))
+                    .fold(0.0, f64::max)
+            };
+            let flat = nlp.pack(&guess.states, &guess.controls, t_final);
+            assert!(
+                position_defects(&flat) < 1e-12,
+                "{}",
+                position_defects(&flat)
+            );
+            let straight = crate::ocp::initial_guess(&nlp, 1.0);
+            assert!(position_defects(&straight) > 1e-3);
+        }
+        let rest = [1.0, 0.0, -2.0, 0.0, 0.0];
+        let hover = q
+            .flat_guess(&rest, &rest, &[0.0, 0.5, 1.0])
+            .expect("a guess");
+        for (x, u) in hover.states.iter().zip(&hover.controls) {
+            assert!(close_to(x, &rest) && (u[0] - p.hover_thrust()).abs() < 1e-12 && u[1] == 0.0);
+        }
+        assert_eq!(q.flat_guess(&rest, &rest, &[0.0]), None);
+    }
+
+    fn close_to(a: &[f64], b: &[f64]) -> bool {
+        a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-12)
     }
 }
