@@ -255,12 +255,31 @@ fn first_guesses<'n>(nlp: &'n HermiteSimpson) -> impl Iterator<Item = Vec<f64>> 
         .chain(paths.into_iter().map(|via| guess_through(nlp, &via, 1.0)))
 }
 
-/// [`Problem::shaped_guess`] on the grid of the problem's final-time guess.
+/// [`Problem::shaped_guess`] on the grid of each of [`Problem::shaped_guess_times`] (inside
+/// the final-time bounds): the one whose ‖c(z)‖₁ is least, where there are several.
 fn shaped_guess(nlp: &HermiteSimpson) -> Option<Vec<f64>> {
     let problem = nlp.problem();
-    let t0 = problem.time_guess(&nlp.x0, &nlp.target, &nlp.final_time);
-    let guess = problem.shaped_guess(&nlp.x0, &nlp.target, &nlp.grid(t0))?;
-    Some(nlp.pack(&guess.states, &guess.controls, t0))
+    let bounds = nlp.final_time;
+    let times = problem.shaped_guess_times(&nlp.x0, &nlp.target, &bounds);
+    let at = |t: f64| {
+        let t = t.clamp(bounds.min, bounds.max);
+        let guess = problem.shaped_guess(&nlp.x0, &nlp.target, &nlp.grid(t))?;
+        Some(nlp.pack(&guess.states, &guess.controls, t))
+    };
+    if let [t] = times[..] {
+        return at(t);
+    }
+    let mut c = vec![0.0; nlp.num_constraints()];
+    let mut violation = |z: &[f64]| {
+        nlp.constraints(z, &mut c);
+        c.iter().map(|v| v.abs()).sum::<f64>()
+    };
+    times
+        .into_iter()
+        .filter_map(at)
+        .map(|z| (violation(&z), z))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, z)| z)
 }
 
 /// Where a rung of the retry ladder starts from.

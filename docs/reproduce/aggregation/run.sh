@@ -18,10 +18,15 @@ bin=${BIN:-${CARGO_TARGET_DIR:-target}/release}
 units=${UNITS:-100} layers=${LAYERS:-3} epochs=${EPOCHS:-60} flights=${FLIGHTS:-100} seed=${SEED:-1}
 mkdir -p "$out"
 work=$(mktemp -d)
-trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$work"' EXIT
+trap 'for j in $(jobs -p); do pkill -P "$j" 2>/dev/null; done; kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
 
+if curl -sf "http://127.0.0.1:18580/api/v1/problems" >/dev/null; then
+  echo "a coordinator already answers on 127.0.0.1:18580; stop it first" >&2
+  exit 1
+fi
 /usr/bin/time -v -o "$out/coordinator.time" "$bin/coordinator" serve --data-dir "$work/data" \
   --http-addr 127.0.0.1:18580 --grpc-addr 127.0.0.1:18581 >"$work/coordinator.log" 2>&1 &
+coordinator=$!
 api=http://127.0.0.1:18580/api/v1
 until curl -sf "$api/problems" >/dev/null; do sleep 0.2; done
 /usr/bin/time -v -o "$out/worker.time" "$bin/worker" --coordinator http://127.0.0.1:18581 \
@@ -58,9 +63,11 @@ for ((c = 0; c < cells; c++)); do
   curl -sf "$api/sweeps/$dagger_sweep/cells/$c" | jq '{test, evaluation}' >"$out/dagger-cell-$c.json"
 done
 curl -sf "$api/datasets" | jq '[.[] | {id, spec, progress: {total: .progress.total, done: .progress.done, failed: .progress.failed}}]' >"$out/datasets.json"
-kill -INT "$worker" "$trainer" 2>/dev/null || true
+# GNU time ignores SIGINT while it waits, so the signal goes to the process it runs.
+pkill -INT -P "$worker" 2>/dev/null || true
+pkill -INT -P "$trainer" 2>/dev/null || true
 wait "$worker" "$trainer" 2>/dev/null || true
-kill -INT %1 2>/dev/null || true
+pkill -INT -P "$coordinator" 2>/dev/null || true
 wait 2>/dev/null || true
 cp "$work/trainer.log" "$out/trainer.log"
 echo "done: $out"

@@ -27,6 +27,7 @@
 mod cartpole;
 mod cf2x;
 mod dual;
+mod flat;
 mod planar_quadrotor;
 mod quadcopter;
 mod quadrotor3d;
@@ -124,6 +125,18 @@ pub trait Problem: Send + Sync {
     /// there and [`Problem::guess_paths`] follow a failure. Default: none.
     fn shaped_guess(&self, _x0: &[f64], _goal: &[f64], _times: &[f64]) -> Option<ShapedGuess> {
         None
+    }
+
+    /// The final times, s, that the shaped guess is tried at: the one whose guess breaks the
+    /// collocation's constraints least (‖c(z)‖₁) starts the first try. Default: the time guess
+    /// alone.
+    fn shaped_guess_times(
+        &self,
+        x0: &[f64],
+        goal: &[f64],
+        final_time: &FinalTimeBounds,
+    ) -> Vec<f64> {
+        vec![self.time_guess(x0, goal, final_time)]
     }
 
     /// The interior point's settings for this problem's first try, from the caller's. Default:
@@ -805,6 +818,66 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Every problem's shaped guess, where it has one, starts at the task's start, ends at its
+    /// goal, has one state and control per time, and stays inside every bound.
+    #[test]
+    fn every_shaped_guess_flies_from_start_to_goal_within_the_bounds() {
+        use crate::transcription::{CostWeights, HermiteSimpson};
+        let mut shaped = 0;
+        for p in registry() {
+            let spec = p.spec();
+            let objective = &spec.objectives[0];
+            for task in spec.sample_tasks(7, 50) {
+                let bounds = &objective.final_time;
+                let nlp = HermiteSimpson::new(
+                    p,
+                    objective.nodes,
+                    &task.x0,
+                    &task.goal,
+                    CostWeights::of(objective),
+                    *bounds,
+                );
+                for t_final in p.shaped_guess_times(&task.x0, &task.goal, bounds) {
+                    let times = nlp.grid(t_final);
+                    let Some(guess) = p.shaped_guess(&task.x0, &task.goal, &times) else {
+                        continue;
+                    };
+                    shaped += 1;
+                    let near =
+                        |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-12);
+                    let name = spec.name;
+                    assert_eq!(
+                        (guess.states.len(), guess.controls.len()),
+                        (times.len(), times.len())
+                    );
+                    assert!(
+                        near(&guess.states[0], &task.x0),
+                        "{name}: {:?}",
+                        guess.states[0]
+                    );
+                    assert!(near(guess.states.last().unwrap(), &task.goal), "{name}");
+                    for (x, u) in guess.states.iter().zip(&guess.controls) {
+                        assert!(
+                            spec.states
+                                .iter()
+                                .zip(x)
+                                .all(|(b, v)| b.lower <= *v && *v <= b.upper),
+                            "{name}: {x:?}"
+                        );
+                        assert!(
+                            spec.controls
+                                .iter()
+                                .zip(u)
+                                .all(|(b, v)| b.lower <= *v && *v <= b.upper),
+                            "{name}: {u:?}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(shaped > 0, "no problem has a shaped guess");
     }
 
     #[test]

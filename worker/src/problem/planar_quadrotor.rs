@@ -15,8 +15,8 @@
 use super::cf2x::{ARM, GRAVITY, IYY, MASS, thrust_bounds};
 use super::dual::{self, Dynamics, Scalar};
 use super::{
-    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, StateBox, TimeHold,
-    ToleranceGroup, Variable,
+    Arrival, Goal, GoalRange, ObjectiveSpec, Problem, ProblemSpec, ShapedGuess, StateBox,
+    ToleranceGroup, Variable, flat,
 };
 use crate::transcription::FinalTimeBounds;
 use std::f64::consts::{PI, SQRT_2};
@@ -106,6 +106,64 @@ impl PlanarQuadrotor {
     }
 }
 
+impl PlanarQuadrotor {
+    /// The quadcopter's flat guess ([`super::Quadcopter::flat_guess`]) on this vehicle: the
+    /// position's cubic, the total thrust and the pitch its acceleration needs, the pitch
+    /// bent onto the start's and the goal's, its rate and the rate's slope by neighbouring
+    /// times, and the two sides' thrusts splitting the total so that their difference gives
+    /// that angular acceleration; each clipped to its bounds.
+    fn flat_guess(&self, x0: &[f64], goal: &[f64], times: &[f64]) -> Option<ShapedGuess> {
+        let t_final = *times.last()?;
+        if !(t_final > 0.0 && times.len() >= 2) {
+            return None;
+        }
+        let path = |t: f64| {
+            let s = t / t_final;
+            let [x, vx, ax] = flat::cubic(x0[0], x0[1], goal[0], goal[1], t_final, s);
+            let [z, vz, az] = flat::cubic(x0[2], x0[3], goal[2], goal[3], t_final, s);
+            (
+                [x, vx, z, vz],
+                MASS * ax.hypot(az + GRAVITY),
+                ax.atan2(az + GRAVITY),
+            )
+        };
+        let flown: Vec<_> = times.iter().map(|&t| path(t)).collect();
+        let bounded = |i: usize, v: f64| {
+            let state = &self.spec.states[i];
+            v.clamp(state.lower, state.upper)
+        };
+        let pitch: Vec<f64> = flown.iter().map(|f| f.2).collect();
+        let theta: Vec<f64> = flat::bent(&pitch, times, x0[4], goal[4])
+            .into_iter()
+            .map(|v| bounded(4, v))
+            .collect();
+        let mut rate: Vec<f64> = flat::slopes(&theta, times)
+            .into_iter()
+            .map(|v| bounded(5, v))
+            .collect();
+        let last = rate.len() - 1;
+        (rate[0], rate[last]) = (x0[5], goal[5]);
+        let [low, high] = thrust_bounds(2.0);
+        let controls = flown
+            .iter()
+            .zip(flat::slopes(&rate, times))
+            .map(|((_, thrust, _), acceleration)| {
+                let difference = acceleration * IYY * SQRT_2 / ARM;
+                vec![
+                    ((thrust - difference) / 2.0).clamp(low, high),
+                    ((thrust + difference) / 2.0).clamp(low, high),
+                ]
+            })
+            .collect();
+        let states = flown
+            .iter()
+            .zip(theta.iter().zip(&rate))
+            .map(|(([x, vx, z, vz], _, _), (theta, rate))| vec![*x, *vx, *z, *vz, *theta, *rate])
+            .collect();
+        Some(ShapedGuess { states, controls })
+    }
+}
+
 impl Dynamics<NX, N> for PlanarQuadrotor {
     fn rhs<D: Scalar>(&self, v: &[D; N]) -> [D; NX] {
         let [_, x_dot, _, z_dot, theta, theta_dot, t1, t2] = *v;
@@ -127,14 +185,19 @@ impl Problem for PlanarQuadrotor {
         &self.spec
     }
 
-    /// T held within 1.3 of its guess first: on 1,000 tasks of seed 0, 100 % first try at
-    /// 39.2 NLP iterations per task, against 99.9 % at 61.1 unheld, and on 300 the slowest
-    /// solve 65 ms rather than 4.8 s (docs/TUNING.md, issue 25).
-    fn time_hold(&self) -> Option<TimeHold> {
-        Some(TimeHold {
-            shorter: 1.3,
-            longer: 1.3,
-        })
+    /// The flat outputs' guess ([`PlanarQuadrotor::flat_guess`]).
+    fn shaped_guess(&self, x0: &[f64], goal: &[f64], times: &[f64]) -> Option<ShapedGuess> {
+        self.flat_guess(x0, goal, times)
+    }
+
+    /// 1 to 4 s in steps of 0.25 s, around the time guess: the flat path's thrusts and pitch
+    /// rate are clipped most where its T is far off, and the least clipped one starts closest
+    /// to the optimum. On 1,000 tasks of seed 0, 28.7 NLP iterations per task from it against
+    /// 33.0 from the flat path at 2 s, and 39.2 from the straight line with T held within 1.3 of
+    /// 2 s, which the flat path does not need (100 % first try either way; docs/TUNING.md,
+    /// issue 26).
+    fn shaped_guess_times(&self, _x0: &[f64], _goal: &[f64], _: &FinalTimeBounds) -> Vec<f64> {
+        (0..=12).map(|k| 1.0 + 0.25 * f64::from(k)).collect()
     }
 
     /// 2.0 s, about the optimal T's median (2.04 s over 300 tasks; 10 % below 1.29 s, 10 % above
@@ -230,6 +293,39 @@ const T2: usize = 7;
 mod tests {
     use super::*;
     use crate::problem::by_name;
+
+    /// The flat path's position rows meet the collocation exactly (the cubic and its
+    /// derivative), at every time the first try tries.
+    #[test]
+    fn the_flat_guess_moves_the_position_as_its_velocity_says() {
+        use crate::sqp::Nlp;
+        use crate::transcription::{CostWeights, HermiteSimpson};
+        let p = PlanarQuadrotor::safe_control_gym();
+        let objective = &p.spec.objectives[0];
+        for task in p.spec.sample_tasks(3, 20) {
+            let bounds = objective.final_time;
+            let nlp = HermiteSimpson::new(
+                &p,
+                41,
+                &task.x0,
+                &task.goal,
+                CostWeights::of(objective),
+                bounds,
+            );
+            for t_final in p.shaped_guess_times(&task.x0, &task.goal, &bounds) {
+                let guess = p
+                    .flat_guess(&task.x0, &task.goal, &nlp.grid(t_final))
+                    .expect("a guess");
+                let mut c = vec![0.0; nlp.num_constraints()];
+                nlp.constraints(&nlp.pack(&guess.states, &guess.controls, t_final), &mut c);
+                let worst = c
+                    .chunks_exact(NX)
+                    .map(|r| r[0].abs().max(r[2].abs()))
+                    .fold(0.0, f64::max);
+                assert!(worst < 1e-12, "{worst}");
+            }
+        }
+    }
 
     fn f(x: [f64; 6], u: [f64; 2]) -> [f64; 6] {
         let mut out = [f64::NAN; 6];

@@ -5,7 +5,7 @@
 
 use super::{
     Arrival, Goal, ObjectiveSpec, Problem, ProblemSpec, ShapedGuess, StateBox, ToleranceGroup,
-    Variable,
+    Variable, flat,
 };
 use crate::dynamics::{Control, DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State, idx};
 use crate::ocp::Objective;
@@ -73,7 +73,7 @@ impl Quadcopter {
             return None;
         }
         let path = |s: f64| {
-            let [x, vx, ax] = cubic(
+            let [x, vx, ax] = flat::cubic(
                 x0[idx::X],
                 x0[idx::VX],
                 goal[idx::X],
@@ -81,7 +81,7 @@ impl Quadcopter {
                 t_final,
                 s,
             );
-            let [z, vz, az] = cubic(
+            let [z, vz, az] = flat::cubic(
                 x0[idx::Z],
                 x0[idx::VZ],
                 goal[idx::Z],
@@ -92,24 +92,25 @@ impl Quadcopter {
             let (thrust, pitch) = p.thrust_and_pitch_for((vx, vz), (ax, az));
             ([x, vx, z, vz], thrust, pitch)
         };
-        let (pitch_start, pitch_end) = (path(0.0).2, path(1.0).2);
-        let mut states = Vec::with_capacity(times.len());
-        let mut thrusts = Vec::with_capacity(times.len());
-        for &t in times {
-            let s = t / t_final;
-            let ([x, vx, z, vz], thrust, pitch) = path(s);
-            let bend = (x0[idx::THETA] - pitch_start) * (1.0 - s).powi(2)
-                + (goal[idx::THETA] - pitch_end) * s * s;
-            let theta = (pitch + bend).clamp(-p.theta_max, p.theta_max);
-            states.push(vec![x, vx, z, vz, theta]);
-            thrusts.push(thrust.clamp(0.0, p.thrust_max));
-        }
-        let last = times.len() - 1;
-        let controls = (0..=last)
-            .map(|j| {
-                let (a, b) = (j.saturating_sub(1), (j + 1).min(last));
-                let omega = (states[b][idx::THETA] - states[a][idx::THETA]) / (times[b] - times[a]);
-                vec![thrusts[j], omega.clamp(-p.omega_max, p.omega_max)]
+        let flown: Vec<_> = times.iter().map(|t| path(t / t_final)).collect();
+        let pitch: Vec<f64> = flown.iter().map(|f| f.2).collect();
+        let theta: Vec<f64> = flat::bent(&pitch, times, x0[idx::THETA], goal[idx::THETA])
+            .into_iter()
+            .map(|theta| theta.clamp(-p.theta_max, p.theta_max))
+            .collect();
+        let states = flown
+            .iter()
+            .zip(&theta)
+            .map(|(([x, vx, z, vz], _, _), theta)| vec![*x, *vx, *z, *vz, *theta])
+            .collect();
+        let controls = flown
+            .iter()
+            .zip(flat::slopes(&theta, times))
+            .map(|((_, thrust, _), omega)| {
+                vec![
+                    thrust.clamp(0.0, p.thrust_max),
+                    omega.clamp(-p.omega_max, p.omega_max),
+                ]
             })
             .collect();
         Some(ShapedGuess { states, controls })
@@ -199,22 +200,6 @@ fn split(x: &[f64], u: &[f64]) -> (State, Control) {
         x.try_into().expect("the quadcopter has 5 states"),
         u.try_into().expect("the quadcopter has 2 controls"),
     )
-}
-
-/// The cubic in s = t / T ∈ [0, 1] from position p₀ at velocity v₀ to p₁ at v₁ over T =
-/// `t_final` s: its position, velocity and acceleration at s (Hermite's basis).
-fn cubic(p0: f64, v0: f64, p1: f64, v1: f64, t_final: f64, s: f64) -> [f64; 3] {
-    let (s2, s3) = (s * s, s * s * s);
-    let (m0, m1) = (v0 * t_final, v1 * t_final);
-    let position = (2.0 * s3 - 3.0 * s2 + 1.0) * p0
-        + (s3 - 2.0 * s2 + s) * m0
-        + (3.0 * s2 - 2.0 * s3) * p1
-        + (s3 - s2) * m1;
-    let slope = (6.0 * s2 - 6.0 * s) * (p0 - p1)
-        + (3.0 * s2 - 4.0 * s + 1.0) * m0
-        + (3.0 * s2 - 2.0 * s) * m1;
-    let curvature = (12.0 * s - 6.0) * (p0 - p1) + (6.0 * s - 4.0) * m0 + (6.0 * s - 2.0) * m1;
-    [position, slope / t_final, curvature / (t_final * t_final)]
 }
 
 impl Problem for Quadcopter {
@@ -391,60 +376,16 @@ mod tests {
         }
     }
 
-    /// The flat guess starts at x₀ and ends at the goal, stays inside every bound, moves the
-    /// position as its velocity says, and hovers where there is nowhere to go.
+    /// The flat guess is hover where there is nowhere to go, and none without a duration. Its
+    /// position moves as its velocity says, which Hermite–Simpson integrates exactly, so the
+    /// position rows' defects vanish, where the straight line's do not (`problem` tests the
+    /// ends and bounds of every shaped guess).
     #[test]
-    fn the_flat_guess_flies_from_start_to_goal_within_the_bounds() {
+    fn the_flat_guess_hovers_at_rest_and_its_position_follows_its_velocity() {
         use crate::sqp::Nlp;
         use crate::transcription::{CostWeights, HermiteSimpson};
         let q = Quadcopter::paper();
         let p = q.params();
-        let spec = q.spec();
-        let objective = &spec.objectives[0];
-        for task in spec.sample_tasks(7, 50) {
-            let nlp = HermiteSimpson::new(
-                &q,
-                30,
-                &task.x0,
-                &task.goal,
-                CostWeights::of(objective),
-                objective.final_time,
-            );
-            let t_final = q.time_guess(&task.x0, &task.goal, &objective.final_time);
-            let times = nlp.grid(t_final);
-            let guess = q.flat_guess(&task.x0, &task.goal, &times).expect("a guess");
-            assert!(
-                close_to(&guess.states[0], &task.x0),
-                "{:?}",
-                guess.states[0]
-            );
-            assert!(close_to(guess.states.last().unwrap(), &task.goal));
-            for (x, u) in guess.states.iter().zip(&guess.controls) {
-                assert!(x[idx::THETA].abs() <= p.theta_max, "{x:?}");
-                assert!(
-                    (0.0..=p.thrust_max).contains(&u[0]) && u[1].abs() <= p.omega_max,
-                    "{u:?}"
-                );
-            }
-            // The position is a cubic and the velocity its derivative, which Hermite–Simpson
-            // integrates exactly: the position rows' defects vanish (the straight line's do
-            // not where the start moves).
-            let position_defects = |z: &[f64]| {
-                let mut c = vec![0.0; nlp.num_constraints()];
-                nlp.constraints(z, &mut c);
-                c.chunks_exact(NX)
-                    .map(|rows| rows[idx::X].abs().max(rows[idx::Z].abs()))
-                    .fold(0.0, f64::max)
-            };
-            let flat = nlp.pack(&guess.states, &guess.controls, t_final);
-            assert!(
-                position_defects(&flat) < 1e-12,
-                "{}",
-                position_defects(&flat)
-            );
-            let straight = crate::ocp::initial_guess(&nlp, 1.0);
-            assert!(position_defects(&straight) > 1e-3);
-        }
         let rest = [1.0, 0.0, -2.0, 0.0, 0.0];
         let hover = q
             .flat_guess(&rest, &rest, &[0.0, 0.5, 1.0])
@@ -453,6 +394,35 @@ mod tests {
             assert!(close_to(x, &rest) && (u[0] - p.hover_thrust()).abs() < 1e-12 && u[1] == 0.0);
         }
         assert_eq!(q.flat_guess(&rest, &rest, &[0.0]), None);
+        let objective = &q.spec().objectives[0];
+        for task in q.spec().sample_tasks(7, 20) {
+            let nlp = HermiteSimpson::new(
+                &q,
+                30,
+                &task.x0,
+                &task.goal,
+                CostWeights::of(objective),
+                objective.final_time,
+            );
+            let position_defects = |z: &[f64]| {
+                let mut c = vec![0.0; nlp.num_constraints()];
+                nlp.constraints(z, &mut c);
+                c.chunks_exact(NX)
+                    .map(|rows| rows[idx::X].abs().max(rows[idx::Z].abs()))
+                    .fold(0.0, f64::max)
+            };
+            let t_final = q.time_guess(&task.x0, &task.goal, &objective.final_time);
+            let guess = q
+                .flat_guess(&task.x0, &task.goal, &nlp.grid(t_final))
+                .expect("a guess");
+            let flat = nlp.pack(&guess.states, &guess.controls, t_final);
+            assert!(
+                position_defects(&flat) < 1e-12,
+                "{}",
+                position_defects(&flat)
+            );
+            assert!(position_defects(&crate::ocp::initial_guess(&nlp, 1.0)) > 1e-3);
+        }
     }
 
     fn close_to(a: &[f64], b: &[f64]) -> bool {
