@@ -518,8 +518,9 @@ fn quantile(values: &[f64], q: f64) -> f64 {
     }
 }
 
-/// Statistics of `worker bench --warm-start`: the same tasks solved from the straight line
-/// and from the policy's rollout, alternately per task on this thread.
+/// Statistics of `worker bench --warm-start`: the same tasks solved cold (from the problem's
+/// own first guess: its shaped guess where it has one, else the straight line) and from the
+/// policy's rollout, alternately per task on this thread.
 #[derive(Debug, Clone, Serialize)]
 pub struct WarmBenchReport {
     pub problem: &'static str,
@@ -531,7 +532,7 @@ pub struct WarmBenchReport {
     pub nodes: usize,
     /// The model directory the policy was read from.
     pub model: String,
-    pub straight_line: WarmBenchSide,
+    pub cold: WarmBenchSide,
     pub warm_start: WarmBenchSide,
     /// Tasks that both sides solved.
     pub both_converged: usize,
@@ -539,8 +540,8 @@ pub struct WarmBenchReport {
     pub same_optimum: usize,
     /// The largest relative difference of J over the tasks both sides solved.
     pub max_relative_dj: f64,
-    /// Warm-started tasks whose solve from the rollout failed and that the straight line's
-    /// tries then solved (or not).
+    /// Warm-started tasks whose solve from the rollout failed and that the cold start's tries
+    /// then solved (or not).
     pub fell_back: usize,
     /// The tasks (index among the `n` of `seed`) whose two J differ by more than 1e-6.
     pub other_optimum: Vec<usize>,
@@ -548,8 +549,8 @@ pub struct WarmBenchReport {
     pub lower_from_warm_start: usize,
 }
 
-/// `worker bench --warm-start`: the first `n` tasks of `seed` ([`bench`]'s) each solved from
-/// the straight line and from `policy`'s rollout, the order of the two alternating per task,
+/// `worker bench --warm-start`: the first `n` tasks of `seed` ([`bench`]'s) each solved cold
+/// and from `policy`'s rollout, the order of the two alternating per task,
 /// so that neither side gains from a warmer cache or a quieter machine.
 #[allow(clippy::too_many_arguments)]
 pub fn bench_warm(
@@ -565,7 +566,7 @@ pub fn bench_warm(
     let settings = settings.with_qp_backend(backend);
     let (policy, model) = policy;
     let tasks = problem.spec().sample_tasks(seed, n);
-    let (mut straight, mut warm) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut cold_runs, mut warm) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for (i, task) in tasks.iter().enumerate() {
         let cold = || ocp::solve_task(problem, objective, &task.x0, &task.goal, nodes, &settings);
         let hot = || {
@@ -580,11 +581,11 @@ pub fn bench_warm(
             )
         };
         if i % 2 == 0 {
-            straight.push(cold());
+            cold_runs.push(cold());
             warm.push(hot());
         } else {
             warm.push(hot());
-            straight.push(cold());
+            cold_runs.push(cold());
         }
     }
     let mut report = WarmBenchReport {
@@ -596,7 +597,7 @@ pub fn bench_warm(
         seed,
         nodes,
         model: model.to_owned(),
-        straight_line: WarmBenchSide::of(&straight),
+        cold: WarmBenchSide::of(&cold_runs),
         warm_start: WarmBenchSide::of(&warm),
         both_converged: 0,
         same_optimum: 0,
@@ -605,7 +606,7 @@ pub fn bench_warm(
         other_optimum: Vec::new(),
         lower_from_warm_start: 0,
     };
-    for (i, (a, b)) in straight.iter().zip(&warm).enumerate() {
+    for (i, (a, b)) in cold_runs.iter().zip(&warm).enumerate() {
         if !(a.converged() && b.converged()) {
             continue;
         }
@@ -643,10 +644,7 @@ impl std::fmt::Display for WarmBenchReport {
             f,
             "                 converged  iterations median / mean   ms median / mean / p90"
         )?;
-        for (name, side) in [
-            ("straight line", &self.straight_line),
-            ("warm start", &self.warm_start),
-        ] {
+        for (name, side) in [("cold start", &self.cold), ("warm start", &self.warm_start)] {
             writeln!(
                 f,
                 "{name:16} {:8.1}%  {:10.1} / {:<8.2} {:10.2} / {:.2} / {:.2}",
@@ -658,10 +656,10 @@ impl std::fmt::Display for WarmBenchReport {
                 side.p90_ms
             )?;
         }
-        let (s, w) = (&self.straight_line, &self.warm_start);
+        let (s, w) = (&self.cold, &self.warm_start);
         writeln!(
             f,
-            "ratios (straight / warm): median iterations {:.2}×, median time {:.2}×, mean time {:.2}×",
+            "ratios (cold / warm): median iterations {:.2}×, median time {:.2}×, mean time {:.2}×",
             s.median_iterations / w.median_iterations,
             s.median_ms / w.median_ms,
             s.mean_ms / w.mean_ms

@@ -79,8 +79,8 @@ enum Command {
         method: BenchMethods,
         #[arg(long)]
         json: bool,
-        /// With a policy: each task solved both from the straight line and from the policy's
-        /// rollout, alternately, and the two reported side by side.
+        /// With a policy: each task solved both cold (from the problem's own first guess) and
+        /// from the policy's rollout, alternately, and the two reported side by side.
         #[command(flatten)]
         warm: WarmStartArg,
     },
@@ -123,7 +123,7 @@ struct TaskArgs {
 struct WarmStartArg {
     /// A trained model's directory (model.json + model.safetensors, as `trainer train`
     /// writes it or the coordinator serves it) of the same problem: each NLP starts from the
-    /// policy's closed-loop rollout, the straight line's tries following a failure.
+    /// policy's closed-loop rollout, the cold start's tries following a failure.
     #[arg(long = "warm-start", value_name = "MODEL_DIR")]
     dir: Option<std::path::PathBuf>,
 }

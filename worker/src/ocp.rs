@@ -10,7 +10,8 @@
 //!   fifth pass).
 //!
 //! Any problem's objective is transcribed by [`HermiteSimpson`] and solved first by the
-//! interior point on the NLP ([`interior_point`]) from a straight line; a failed first try
+//! interior point on the NLP ([`interior_point`]) from the problem's shaped guess where it has
+//! one ([`Problem::shaped_guess`]), else a straight line; a failed first try
 //! climbs the SQP's ladder of other initial guesses ([`crate::sqp`]); a failure after the ladder
 //! is returned with its status, never a panic. [`solve_task`] solves a [`Problem`]'s task;
 //! [`solve`] is the quadcopter's, typed by its [`Objective`] and giving its [`Solution`]. TOC's
@@ -442,8 +443,8 @@ pub fn solve_task(
 
 /// [`solve_task`] started from `policy`'s closed-loop rollout ([`WarmStart::guess`]) where
 /// one is given: the interior point from the rollout as from a near-solution
-/// ([`freed_time`]), then, where that fails, every try [`solve_task`] makes from the
-/// straight line, so a warm start cannot converge less often. TOC's continuation is skipped:
+/// ([`freed_time`]), then, where that fails, every try [`solve_task`] makes cold, so a warm
+/// start cannot converge less often. TOC's continuation is skipped:
 /// the rollout starts its final stage.
 pub fn solve_task_from(
     policy: Option<&WarmStart>,
@@ -526,7 +527,7 @@ fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<Sq
     Some(result)
 }
 
-/// The interior point from `guess` (the first try: the straight line), through the stage that
+/// The interior point from `guess` (one of [`first_guesses`]), through the stage that
 /// holds T near its guess where the problem asks for one ([`Problem::time_hold`]), and the
 /// continuation's smoothed stage where the objective has one.
 fn interior_point_first(
