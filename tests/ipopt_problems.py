@@ -16,7 +16,9 @@ may use, case by case, and counts the fastest converged one: the straight line w
 worker's control (hover for the quadrotors) and with GCImOpt's u = 0 clipped into the box, at
 T = the middle of the final-time bounds (GCImOpt's guess) and at the worker's own guess where
 it differs (3 s towards an upright pole, 2.2 s towards a hanging one, 2 s and 1.5 s for the
-quadrotors), and for the cart-pole each also through the hanging pole. The worker's time is
+quadrotors), and for the cart-pole each also through the hanging pole; for the planar
+quadrotor also the worker's own first guess, its flat path at the least clipped T
+(planar_flat_guess, written afresh). The worker's time is
 its solve_ms (every guess and rung it tried); IPOPT's is t_wall_total of the converged run it
 is credited with, and its J that of the same run; the report also sets the worker's J
 against the lowest J that any of IPOPT's starts reached.
@@ -103,6 +105,48 @@ def bound(v, default):
     return default if v is None else v
 
 
+def planar_flat_guess(x0, goal, times, thrust_bounds, rate_bound):
+    """The worker's first guess for the planar quadrotor (PlanarQuadrotor::flat_guess), written
+    afresh: the position (x, z) as the cubic from x0's position and velocity to the goal's over
+    T = times[-1]; the total thrust and pitch its acceleration needs; the pitch bent by
+    (1 - s)^2 and s^2 terms onto x0's and the goal's; its rate (ends: x0's and the goal's) and
+    the rate's slope by neighbouring times, the two thrusts split so that their difference
+    gives that angular acceleration; each clipped to its bounds. (states, controls)."""
+    big_t = times[-1]
+    s = times / big_t
+
+    def cubic(p0, v0, p1, v1):
+        m0, m1 = v0 * big_t, v1 * big_t
+        pos = (2 * s**3 - 3 * s**2 + 1) * p0 + (s**3 - 2 * s**2 + s) * m0 \
+            + (3 * s**2 - 2 * s**3) * p1 + (s**3 - s**2) * m1
+        vel = ((6 * s**2 - 6 * s) * (p0 - p1) + (3 * s**2 - 4 * s + 1) * m0
+               + (3 * s**2 - 2 * s) * m1) / big_t
+        acc = ((12 * s - 6) * (p0 - p1) + (6 * s - 4) * m0 + (6 * s - 2) * m1) / big_t**2
+        return pos, vel, acc
+
+    def slopes(v):
+        ahead = np.append(np.arange(1, len(v)), len(v) - 1)
+        behind = np.insert(np.arange(len(v) - 1), 0, 0)
+        return (v[ahead] - v[behind]) / (times[ahead] - times[behind])
+
+    x, vx, ax = cubic(x0[0], x0[1], goal[0], goal[1])
+    z, vz, az = cubic(x0[2], x0[3], goal[2], goal[3])
+    thrust, pitch = CF_MASS * np.hypot(ax, az + CF_G), np.arctan2(ax, az + CF_G)
+    theta = np.clip(pitch + ((x0[4] - pitch[0]) * (1 - s) ** 2 + (goal[4] - pitch[-1]) * s**2),
+                    -math.pi, math.pi)
+    rate = np.clip(slopes(theta), -rate_bound, rate_bound)
+    rate[0], rate[-1] = x0[5], goal[5]
+    difference = slopes(rate) * CF_IYY * math.sqrt(2.0) / CF_ARM
+    low, high = thrust_bounds
+    controls = np.column_stack([np.clip((thrust - difference) / 2, low, high),
+                                np.clip((thrust + difference) / 2, low, high)])
+    return np.column_stack([x, vx, z, vz, theta, rate]), controls
+
+
+# The final times the worker tries its planar flat guess at (Problem::shaped_guess_times).
+PLANAR_FLAT_TIMES = [1.0 + 0.25 * k for k in range(13)]
+
+
 class Transcription:
     """Hermite-Simpson, separated form, as worker::transcription: p = [x0, goal]."""
 
@@ -134,6 +178,7 @@ class Transcription:
         )
         self.solver = ca.nlpsol("hs", "ipopt", {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)},
                                 IPOPT_OPTIONS)
+        self.constraints = ca.Function("g", [w, p], [ca.vertcat(*g)])
         variables = spec["states"] + spec["controls"]
         lower = [bound(v["lower"], -np.inf) for v in variables] * self.points
         upper = [bound(v["upper"], np.inf) for v in variables] * self.points
@@ -166,8 +211,28 @@ class Transcription:
         paths = [("straight", ())] + ([("hanging", [[0.5 * (x0[0] + goal[0]), 0.0, math.pi, 0.0]])]
                                       if name == "cartpole" else [])
         times = [("T mid", None)] + ([("T guess", TIME_GUESS[name](goal))] if name in TIME_GUESS else [])
-        return [(f"{p}, {t}, {c}", self.guess(x0, goal, u, via, t0))
-                for c, u in controls for p, via in paths for t, t0 in times]
+        starts = [(f"{p}, {t}, {c}", self.guess(x0, goal, u, via, t0))
+                  for c, u in controls for p, via in paths for t, t0 in times]
+        if name == "planar-quadrotor":
+            starts.append(("flat path, least clipped T", self.planar_flat(x0, goal)))
+        return starts
+
+    def planar_flat(self, x0, goal):
+        """The worker's planar first guess: its flat path at each of PLANAR_FLAT_TIMES, the one
+        whose constraints' 1-norm is least."""
+        controls = self.spec["controls"]
+        bounds = (controls[0]["lower"], controls[0]["upper"])
+        rate_bound = self.spec["states"][5]["upper"]
+        p = np.concatenate([x0, goal])
+        best = None
+        for t in PLANAR_FLAT_TIMES:
+            states, us = planar_flat_guess(np.asarray(x0), np.asarray(goal),
+                                           np.linspace(0.0, t, self.points), bounds, rate_bound)
+            w = np.concatenate([np.hstack([states, us]).ravel(), [t]])
+            violation = float(np.sum(np.abs(np.array(self.constraints(w, p)))))
+            if best is None or violation < best[0]:
+                best = (violation, w)
+        return np.clip(best[1], self.lbw, self.ubw)
 
     def solve(self, x0, goal):
         """The fastest converged run over the starts (all failed: the last one's status), with
