@@ -96,6 +96,18 @@ pub struct PickSettings {
     pub threads: usize,
 }
 
+/// The picking flights' integrator: they only have to say where the policy goes, not what it
+/// costs to the evaluation's precision, and one flight must not hold up a round. A planar
+/// quadrotor's network whose clipped thrusts switch within steps kept the evaluation's
+/// tolerances (1e-8, up to a million steps per flight) busy for over 25 minutes on 1,000
+/// flights (docs/reproduce/aggregation/planar-quadrotor-energy-3000); a flight that needs more
+/// than these steps is not a candidate.
+const PICK_FLIGHT: FlightSettings = FlightSettings {
+    rtol: 1e-6,
+    atol: 1e-8,
+    max_steps: 20_000,
+};
+
 impl PickSettings {
     pub fn new(pick: Pick, count: usize, seed: u64) -> Self {
         Self {
@@ -103,7 +115,7 @@ impl PickSettings {
             count,
             seed,
             samples: 20,
-            flight: FlightSettings::default(),
+            flight: PICK_FLIGHT,
             threads: 0,
         }
     }
