@@ -39,7 +39,7 @@ import tempfile  # noqa: E402
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipopt_reference import IPOPT_OPTIONS, find_worker  # noqa: E402
+from ipopt_reference import IPOPT_OPTIONS, find_worker, hermite_cubic, neighbour_slopes  # noqa: E402
 
 
 def cartpole(s, u):
@@ -114,29 +114,14 @@ def planar_flat_guess(x0, goal, times, thrust_bounds, rate_bound):
     gives that angular acceleration; each clipped to its bounds. (states, controls)."""
     big_t = times[-1]
     s = times / big_t
-
-    def cubic(p0, v0, p1, v1):
-        m0, m1 = v0 * big_t, v1 * big_t
-        pos = (2 * s**3 - 3 * s**2 + 1) * p0 + (s**3 - 2 * s**2 + s) * m0 \
-            + (3 * s**2 - 2 * s**3) * p1 + (s**3 - s**2) * m1
-        vel = ((6 * s**2 - 6 * s) * (p0 - p1) + (3 * s**2 - 4 * s + 1) * m0
-               + (3 * s**2 - 2 * s) * m1) / big_t
-        acc = ((12 * s - 6) * (p0 - p1) + (6 * s - 4) * m0 + (6 * s - 2) * m1) / big_t**2
-        return pos, vel, acc
-
-    def slopes(v):
-        ahead = np.append(np.arange(1, len(v)), len(v) - 1)
-        behind = np.insert(np.arange(len(v) - 1), 0, 0)
-        return (v[ahead] - v[behind]) / (times[ahead] - times[behind])
-
-    x, vx, ax = cubic(x0[0], x0[1], goal[0], goal[1])
-    z, vz, az = cubic(x0[2], x0[3], goal[2], goal[3])
+    x, vx, ax = hermite_cubic(s, big_t, x0[0], x0[1], goal[0], goal[1])
+    z, vz, az = hermite_cubic(s, big_t, x0[2], x0[3], goal[2], goal[3])
     thrust, pitch = CF_MASS * np.hypot(ax, az + CF_G), np.arctan2(ax, az + CF_G)
     theta = np.clip(pitch + ((x0[4] - pitch[0]) * (1 - s) ** 2 + (goal[4] - pitch[-1]) * s**2),
                     -math.pi, math.pi)
-    rate = np.clip(slopes(theta), -rate_bound, rate_bound)
+    rate = np.clip(neighbour_slopes(theta, times), -rate_bound, rate_bound)
     rate[0], rate[-1] = x0[5], goal[5]
-    difference = slopes(rate) * CF_IYY * math.sqrt(2.0) / CF_ARM
+    difference = neighbour_slopes(rate, times) * CF_IYY * math.sqrt(2.0) / CF_ARM
     low, high = thrust_bounds
     controls = np.column_stack([np.clip((thrust - difference) / 2, low, high),
                                 np.clip((thrust + difference) / 2, low, high)])

@@ -165,6 +165,26 @@ def objectives(big_t, simpson):
     }
 
 
+def hermite_cubic(s, big_t, p0, v0, p1, v1):
+    """The cubic in s = t / T from position p0 at velocity v0 to p1 at v1 over T = big_t: its
+    position, velocity and acceleration at s (worker::problem::flat::cubic)."""
+    m0, m1 = v0 * big_t, v1 * big_t
+    pos = (2 * s**3 - 3 * s**2 + 1) * p0 + (s**3 - 2 * s**2 + s) * m0 \
+        + (3 * s**2 - 2 * s**3) * p1 + (s**3 - s**2) * m1
+    vel = ((6 * s**2 - 6 * s) * (p0 - p1) + (3 * s**2 - 4 * s + 1) * m0
+           + (3 * s**2 - 2 * s) * m1) / big_t
+    acc = ((12 * s - 6) * (p0 - p1) + (6 * s - 4) * m0 + (6 * s - 2) * m1) / big_t**2
+    return pos, vel, acc
+
+
+def neighbour_slopes(values, times):
+    """Each value's slope between its neighbouring times, one-sided at the ends
+    (worker::problem::flat::slopes)."""
+    ahead = np.append(np.arange(1, len(values)), len(values) - 1)
+    behind = np.insert(np.arange(len(values) - 1), 0, 0)
+    return (values[ahead] - values[behind]) / (times[ahead] - times[behind])
+
+
 def flat_guess(x0, target, times):
     """The worker's first guess (worker::problem::Quadcopter::flat_guess), written afresh: the
     position (x, z) as the cubic from x0's position and velocity to the target's over
@@ -174,26 +194,14 @@ def flat_guess(x0, target, times):
     times; each clipped to its bounds."""
     big_t = times[-1]
     s = times / big_t
-
-    def cubic(p0, v0, p1, v1):
-        m0, m1 = v0 * big_t, v1 * big_t
-        pos = (2 * s**3 - 3 * s**2 + 1) * p0 + (s**3 - 2 * s**2 + s) * m0 \
-            + (3 * s**2 - 2 * s**3) * p1 + (s**3 - s**2) * m1
-        vel = ((6 * s**2 - 6 * s) * (p0 - p1) + (3 * s**2 - 4 * s + 1) * m0
-               + (3 * s**2 - 2 * s) * m1) / big_t
-        acc = ((12 * s - 6) * (p0 - p1) + (6 * s - 4) * m0 + (6 * s - 2) * m1) / big_t**2
-        return pos, vel, acc
-
-    x, vx, ax = cubic(x0[0], x0[1], target[0], target[1])
-    z, vz, az = cubic(x0[2], x0[3], target[2], target[3])
+    x, vx, ax = hermite_cubic(s, big_t, x0[0], x0[1], target[0], target[1])
+    z, vz, az = hermite_cubic(s, big_t, x0[2], x0[3], target[2], target[3])
     fx, fz = MASS * (ax + BETA * vx), MASS * (az + GRAVITY + BETA * vz)
     pitch = np.arctan2(fx, fz)
     theta = pitch + (x0[4] - pitch[0]) * (1 - s) ** 2 + (target[4] - pitch[-1]) * s**2
     theta = np.clip(theta, -THETA_MAX, THETA_MAX)
     thrust = np.clip(np.hypot(fx, fz), 0.0, F_MAX)
-    ahead, behind = np.append(np.arange(1, len(s)), len(s) - 1), np.insert(np.arange(len(s) - 1), 0, 0)
-    omega = (theta[ahead] - theta[behind]) / (times[ahead] - times[behind])
-    omega = np.clip(omega, -OMEGA_MAX, OMEGA_MAX)
+    omega = np.clip(neighbour_slopes(theta, times), -OMEGA_MAX, OMEGA_MAX)
     return np.column_stack([x, vx, z, vz, theta]), np.column_stack([thrust, omega])
 
 
