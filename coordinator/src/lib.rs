@@ -168,7 +168,11 @@ pub async fn serve(
         .add_service(service)
         .add_service(training)
         .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(grpc),
+            // An accepted socket keeps Nagle's algorithm unless told otherwise (the builder's
+            // `tcp_nodelay` does not reach a listener of our own), and Nagle against the
+            // worker's delayed ACK held each lease and submit for 40 ms: a QOC dataset
+            // ran at 143 trajectories/s on two threads that solve 1,300.
+            tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true)),
             stopped(stop_rx.clone()),
         );
     let http_server =
