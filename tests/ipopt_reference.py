@@ -783,7 +783,8 @@ def cmd_reference(args):
     refs = [ipopt_best(tr, args.objective, x0, target, args.guess, args.continuation)
             for x0 in cases]
     with open(args.out, "w") as f:
-        json.dump([{"x0": x0.tolist(), "J": r["J"], "T": r["T"], "status": r["status"]}
+        json.dump([{"x0": x0.tolist(), "J": r["J"], "T": r["T"], "status": r["status"],
+                    "lowest_J": r["lowest_J"]}
                    for x0, r in zip(cases, refs)], f)
     converged = sum(r["status"] == "converged" for r in refs)
     print(f"reference {args.objective}: n = {args.n}, seed = {args.seed}, IPOPT converged "

@@ -575,7 +575,7 @@ impl<'a> Solver<'a> {
     }
 
     /// The Newton step of the barrier problem, in `step`: Σ, the factorisation with its
-    /// inertia correction, the right-hand side and the refined solve. The δ_w it took, or
+    /// inertia correction, the right-hand side and the solve. The δ_w it took, or
     /// `None` when no δ_w gives the right inertia.
     fn newton_step(&mut self) -> Option<f64> {
         let (iterate, step, sides, mu) = (&self.iterate, &mut self.step, &self.sides, self.mu);

@@ -1,6 +1,5 @@
 //! The interior point's Newton systems on the structured backend's stage factorisation:
-//! inertia correction, refinement against the unregularised system, and least-squares
-//! multipliers.
+//! inertia correction, the regularised solve, and least-squares multipliers.
 
 use crate::sqp::hessian::Hessian;
 use crate::sqp::qp::structured::kkt::{ReducedKkt, Reload};
@@ -17,9 +16,6 @@ const DELTA_W_MIN: f64 = 1e-20;
 const DELTA_W_MAX: f64 = 1e40;
 /// Least-squares multipliers larger than this are dropped for zeros.
 const MULTIPLIER_INIT_MAX: f64 = 1e3;
-/// Refinement passes of a Newton solve, and the relative residual at which they stop.
-const REFINEMENT_PASSES: usize = 3;
-const REFINEMENT_TOL: f64 = 1e-12;
 
 /// `[W + Σ + δ_w I, Jᵀ; J, 0]` of the current iterate, factorised as its regularisation
 /// `[W + Σ + δ_w I, Jᵀ; J, −δ_c I]`.
@@ -29,12 +25,6 @@ pub(in crate::sqp) struct NewtonSystem {
     blocks: Vec<Vec<f64>>,
     pattern: Vec<(usize, usize)>,
     sigma: Vec<f64>,
-    /// Work vectors of the refinement.
-    residual_x: Vec<f64>,
-    residual_y: Vec<f64>,
-    correction_x: Vec<f64>,
-    correction_y: Vec<f64>,
-    product: Vec<f64>,
     /// δ_w of the last iteration that needed one; 0 while none has.
     delta_w_last: f64,
     pub(super) factorisations: usize,
@@ -60,7 +50,7 @@ impl NewtonSystem {
     }
 
     fn new(key: &StructureKey) -> Option<Self> {
-        let (n, m) = (key.n, key.m);
+        let n = key.n;
         let hessian = Hessian::new(n, &key.layout, &key.jac_pattern);
         let kkt = ReducedKkt::new(n, &hessian, &key.jac_pattern)?;
         let blocks = key
@@ -75,11 +65,6 @@ impl NewtonSystem {
             blocks,
             pattern: key.jac_pattern.clone(),
             sigma: vec![0.0; n],
-            residual_x: vec![0.0; n],
-            residual_y: vec![0.0; m],
-            correction_x: vec![0.0; n],
-            correction_y: vec![0.0; m],
-            product: vec![0.0; n],
             delta_w_last: 0.0,
             factorisations: 0,
         })
@@ -142,39 +127,20 @@ impl NewtonSystem {
         }
     }
 
-    /// Solve the last factorised system for `(rhs_x, rhs_y)`, refined against the exact one:
-    /// the regularisation's error, δ_c times the multipliers' step, is as large as the
-    /// step's own components along the constraints' null space.
+    /// Solve the last factorised system for `(rhs_x, rhs_y)`: the regularised system's
+    /// solution, whose error against the exact one is δ_c times the multipliers' step (and
+    /// rounding that 1/δ_c amplifies). The interior point takes these steps as they are:
+    /// refined against the exact system (up to three passes, to 1e-12 of the right-hand
+    /// side), every registered problem took the same iterations to the same optima, and the
+    /// refinement was a fifth of the quadcopter's instructions (docs/TUNING.md, issue 26).
     pub(super) fn solve(
         &mut self,
         jac: &[f64],
-        (rhs_x, rhs_y): (&[f64], &[f64]),
+        rhs: (&[f64], &[f64]),
         dx: &mut [f64],
         dy: &mut [f64],
     ) {
-        self.kkt.solve(jac, (rhs_x, rhs_y), dx, dy);
-        let scale = norm_inf(rhs_x).max(norm_inf(rhs_y)).max(1.0);
-        for _ in 0..REFINEMENT_PASSES {
-            let (rx, ry) = (&mut self.residual_x, &mut self.residual_y);
-            rx.copy_from_slice(rhs_x);
-            ry.copy_from_slice(rhs_y);
-            self.product.fill(0.0);
-            self.hessian.multiply(dx, &mut self.product);
-            for i in 0..rx.len() {
-                rx[i] -= self.product[i] + self.sigma[i] * dx[i];
-            }
-            for (&(row, col), v) in self.pattern.iter().zip(jac) {
-                rx[col] -= v * dy[row];
-                ry[row] -= v * dx[col];
-            }
-            if norm_inf(rx).max(norm_inf(ry)) <= REFINEMENT_TOL * scale {
-                break;
-            }
-            let (cx, cy) = (&mut self.correction_x, &mut self.correction_y);
-            self.kkt.solve(jac, (&rx[..], &ry[..]), cx, cy);
-            dx.iter_mut().zip(cx.iter()).for_each(|(d, c)| *d += c);
-            dy.iter_mut().zip(cy.iter()).for_each(|(d, c)| *d += c);
-        }
+        self.kkt.solve(jac, rhs, dx, dy);
     }
 
     /// Least-squares multipliers of c(z) = 0 at the gradient `grad` and the bound
