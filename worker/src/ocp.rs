@@ -22,8 +22,8 @@ use crate::dynamics::State;
 use crate::policy::WarmStart;
 use crate::problem::{self, ObjectiveSpec, Problem, TimeHold};
 use crate::sqp::{
-    self, Convexification, InteriorPointSettings, KktResiduals, Nlp, QpBackend, SqpResult,
-    SqpSettings, SqpStatus, interior_point,
+    self, Convexification, Declined, InteriorPointSettings, KktResiduals, Nlp, QpBackend,
+    SqpResult, SqpSettings, SqpStatus, interior_point,
 };
 use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
 use serde::{Deserialize, Serialize};
@@ -473,21 +473,17 @@ pub fn solve_task_from(
     let mut rungs = ocp.rungs();
     let mut last = None;
     if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {
-        let mut guesses = first_guesses(&ocp.nlp);
-        let first = guesses.next().expect("a guess path at least");
-        let mut result = interior_point_first(ocp, &first, ip, &mut effort);
-        if settings.retry_ladder {
-            for guess in guesses {
-                if result.status == SqpStatus::Converged {
-                    break;
+        match interior_point_tries(ocp, ip, settings.retry_ladder, &mut effort) {
+            Ok(result) => {
+                if result.status == SqpStatus::Converged || !settings.retry_ladder {
+                    rungs.clear();
                 }
-                result = interior_point_first(ocp, &guess, ip, &mut effort);
+                last = Some(result);
+            }
+            Err(declined) => {
+                tracing::debug!(%declined, "interior point declined; the SQP's ladder takes the task");
             }
         }
-        if result.status == SqpStatus::Converged || !settings.retry_ladder {
-            rungs.clear();
-        }
-        last = Some(result);
     }
     let last_rung = rungs.len().saturating_sub(1);
     for (i, &rung) in rungs.iter().enumerate() {
@@ -508,7 +504,7 @@ pub fn solve_task_from(
 }
 
 /// The interior point from `policy`'s rollout on the objective's own NLP, as from the held
-/// stage's iterate ([`freed_time`]); `None` where the rollout gives no finite guess. With
+/// stage's iterate ([`freed_time`]); `None` where the rollout gives no finite guess or the interior point declines the problem. With
 /// the SQP first (`interior_point: None`) the interior point's defaults serve.
 fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<SqpResult> {
     let guess = policy.guess(&ocp.nlp)?;
@@ -519,12 +515,35 @@ fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<Sq
         bound_push: WARM_BOUND_PUSH,
         ..freed_time(&ip)
     };
-    let result = interior_point::solve(&ocp.nlp, &guess, &warm);
+    let result = interior_point::solve(&ocp.nlp, &guess, &warm).ok()?;
     tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point, from the policy");
     effort.attempts += 1;
     effort.iterations += result.iterations;
     effort.qp_iterations += result.qp_iterations;
     Some(result)
+}
+
+/// The interior point from the first of [`first_guesses`], then (with `retry`) from each
+/// next one until one converges; the last result, or why the interior point declines the
+/// problem.
+fn interior_point_tries(
+    ocp: &Ocp,
+    ip: &InteriorPointSettings,
+    retry: bool,
+    effort: &mut Effort,
+) -> Result<SqpResult, Declined> {
+    let mut guesses = first_guesses(&ocp.nlp);
+    let first = guesses.next().expect("a guess path at least");
+    let mut result = interior_point_first(ocp, &first, ip, effort)?;
+    if retry {
+        for guess in guesses {
+            if result.status == SqpStatus::Converged {
+                break;
+            }
+            result = interior_point_first(ocp, &guess, ip, effort)?;
+        }
+    }
+    Ok(result)
 }
 
 /// The interior point from `guess` (one of [`first_guesses`]), through the stage that
@@ -535,7 +554,7 @@ fn interior_point_first(
     guess: &[f64],
     ip: &InteriorPointSettings,
     effort: &mut Effort,
-) -> SqpResult {
+) -> Result<SqpResult, Declined> {
     let held = ocp
         .nlp
         .problem()
@@ -546,14 +565,14 @@ fn interior_point_first(
         None => (guess, ip),
     };
     let result = match &ocp.smoothed {
-        None => interior_point::solve(&ocp.nlp, guess, ip),
+        None => interior_point::solve(&ocp.nlp, guess, ip)?,
         Some(stage1) => {
-            let first = interior_point::solve(stage1, guess, ip);
+            let first = interior_point::solve(stage1, guess, ip)?;
             tracing::debug!(status = ?first.status, iterations = first.iterations, "interior point, stage 1");
             effort.iterations += first.iterations;
             effort.qp_iterations += first.qp_iterations;
             if first.status == SqpStatus::Converged {
-                interior_point::solve(&ocp.nlp, &first.z, &ocp.settings.toc_final_interior_point)
+                interior_point::solve(&ocp.nlp, &first.z, &ocp.settings.toc_final_interior_point)?
             } else {
                 first
             }
@@ -563,7 +582,7 @@ fn interior_point_first(
     effort.iterations += result.iterations;
     effort.qp_iterations += result.qp_iterations;
     tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point");
-    result
+    Ok(result)
 }
 
 /// The held stage's tolerances: it only has to bring the iterate near a feasible trajectory
@@ -614,7 +633,7 @@ fn hold_time(
         tol_feasibility: HELD_FEASIBILITY,
         ..*ip
     };
-    let result = interior_point::solve(&held, guess, &loose);
+    let result = interior_point::solve(&held, guess, &loose).ok()?;
     tracing::debug!(status = ?result.status, iterations = result.iterations, "interior point, T held");
     effort.iterations += result.iterations;
     effort.qp_iterations += result.qp_iterations;

@@ -41,7 +41,7 @@ mod workspace;
 #[cfg(test)]
 pub(crate) use derivative_check::assert_derivatives;
 pub use hessian::convexify;
-pub use interior_point::InteriorPointSettings;
+pub use interior_point::{Declined, InteriorPointSettings};
 pub use settings::{Convexification, QpBackend, SqpSettings, SqpSettingsBuilder};
 pub use solver::{solve, solve_warm};
 
@@ -109,10 +109,7 @@ pub enum SqpStatus {
     IterationLimit,
     /// The linearised constraints had no solution within the bounds.
     Infeasible,
-    /// A QP, or the interior point's Newton system, failed for a numerical reason. The
-    /// interior point on the NLP also answers a problem it declines (a fixed variable, no
-    /// stage structure) with it: the status is on the wire, and the caller's next rung (the
-    /// SQP) takes either.
+    /// A QP, or the interior point's Newton system, failed for a numerical reason.
     QpFailure,
     /// No step along the search direction decreased the merit function.
     LineSearchFailure,
@@ -150,8 +147,12 @@ mod tests {
     use super::*;
 
     /// A banana valley cut by a circle: min (z0 − 3)² + 10 (z1 − z0²)² s.t. z0² + z1² = 4,
-    /// 0 ≤ z0 ≤ 10. Its Lagrangian Hessian is indefinite away from the solution.
-    struct Circle;
+    /// 0 ≤ z0 ≤ z0_max (10). Its Lagrangian Hessian is indefinite away from the solution.
+    struct Circle {
+        z0_max: f64,
+    }
+
+    const CIRCLE: Circle = Circle { z0_max: 10.0 };
 
     impl Nlp for Circle {
         fn num_variables(&self) -> usize {
@@ -162,7 +163,7 @@ mod tests {
         }
         fn bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
             lower.copy_from_slice(&[0.0, f64::NEG_INFINITY]);
-            upper.copy_from_slice(&[10.0, f64::INFINITY]);
+            upper.copy_from_slice(&[self.z0_max, f64::INFINITY]);
         }
         fn objective(&self, z: &[f64]) -> f64 {
             // Rosenbrock-like valley: nonconvex Lagrangian along the circle.
@@ -198,27 +199,41 @@ mod tests {
 
     #[test]
     fn converges_on_a_small_nonconvex_problem_from_a_poor_start() {
-        let result = solve(&Circle, &[4.0, -3.0], &SqpSettings::default());
+        let result = solve(&CIRCLE, &[4.0, -3.0], &SqpSettings::default());
         assert_eq!(result.status, SqpStatus::Converged, "{result:?}");
         let z = &result.z;
         assert!((z[0] * z[0] + z[1] * z[1] - 4.0).abs() < 1e-9);
         assert!(result.residuals.stationarity < 1e-6);
         // Stationarity of the Lagrangian holds with the reported multiplier.
         let mut g = [0.0; 2];
-        Circle.gradient(z, &mut g);
+        CIRCLE.gradient(z, &mut g);
         let l = result.lambda[0];
         assert!((g[0] + 2.0 * z[0] * l + result.bound_multipliers[0]).abs() < 1e-5);
         assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-5);
     }
 
     #[test]
+    fn the_interior_point_declines_a_fixed_variable_which_the_sqp_solves() {
+        let pinned = Circle { z0_max: 0.0 };
+        let declined = interior_point::solve(&pinned, &[0.0, -3.0], &Default::default());
+        assert_eq!(declined, Err(Declined::FixedVariable));
+        let sqp = solve(&pinned, &[0.0, -3.0], &SqpSettings::default());
+        assert_eq!(sqp.status, SqpStatus::Converged, "{sqp:?}");
+        assert!(
+            sqp.z[0].abs() < 1e-12 && (sqp.z[1].abs() - 2.0).abs() < 1e-9,
+            "{sqp:?}"
+        );
+    }
+
+    #[test]
     fn the_interior_point_reaches_a_local_minimum_of_the_small_nonconvex_problem() {
-        let ip = interior_point::solve(&Circle, &[4.0, -3.0], &InteriorPointSettings::default());
+        let ip = interior_point::solve(&CIRCLE, &[4.0, -3.0], &InteriorPointSettings::default())
+            .expect("the circle has the stage structure");
         assert_eq!(ip.status, SqpStatus::Converged, "{ip:?}");
         let z = &ip.z;
         assert!((z[0] * z[0] + z[1] * z[1] - 4.0).abs() < 1e-9, "{ip:?}");
         let mut g = [0.0; 2];
-        Circle.gradient(z, &mut g);
+        CIRCLE.gradient(z, &mut g);
         let l = ip.lambda[0];
         assert!((g[0] + 2.0 * z[0] * l + ip.bound_multipliers[0]).abs() < 1e-6);
         assert!((g[1] + 2.0 * z[1] * l).abs() < 1e-6);
@@ -227,7 +242,7 @@ mod tests {
         for step in [-1e-3, 1e-3] {
             let near = [2.0 * (angle + step).cos(), 2.0 * (angle + step).sin()];
             if near[0] >= 0.0 {
-                assert!(Circle.objective(&near) >= ip.objective - 1e-9, "{ip:?}");
+                assert!(CIRCLE.objective(&near) >= ip.objective - 1e-9, "{ip:?}");
             }
         }
     }

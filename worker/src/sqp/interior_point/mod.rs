@@ -311,13 +311,15 @@ enum Stop<'a> {
     When(&'a dyn Fn(&[f64]) -> bool),
 }
 
-/// Why the interior point declines a problem before its first iteration; the SQP, the
-/// caller's next rung, takes it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Declined {
+/// Why the interior point declines a problem before its first iteration: not a failed solve
+/// but a problem outside its method, which the caller's SQP takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Declined {
     /// A variable with `l = u`: the barrier has no interior there.
+    #[error("a variable is fixed (l = u): the barrier has no interior")]
     FixedVariable,
     /// The Hessian's pattern lacks the stage structure the factorisation needs.
+    #[error("the Hessian's pattern lacks the stage structure")]
     NoStageStructure,
 }
 
@@ -347,13 +349,16 @@ enum Outcome {
     Stopped(Vec<f64>, usize, usize),
 }
 
-/// Solve `nlp` from `z0` (pushed inside the bounds), multipliers from least squares.
+/// Solve `nlp` from `z0` (pushed inside the bounds), multipliers from least squares; a
+/// problem outside the method comes back as the reason it was [`Declined`].
 ///
 /// The result's `qp_iterations` is 0: the interior point solves no QPs (its factorisations
-/// are in its debug trace). A declined problem comes back unsolved, as a
-/// [`SqpStatus::QpFailure`] at `z0`, for the caller's next rung.
-pub fn solve(nlp: &dyn Nlp, z0: &[f64], settings: &InteriorPointSettings) -> SqpResult {
-    let start = Instant::now();
+/// are in its debug trace).
+pub fn solve(
+    nlp: &dyn Nlp,
+    z0: &[f64],
+    settings: &InteriorPointSettings,
+) -> Result<SqpResult, Declined> {
     match solve_inner(nlp, z0, settings, Stop::Never) {
         Outcome::Finished {
             result,
@@ -367,24 +372,9 @@ pub fn solve(nlp: &dyn Nlp, z0: &[f64], settings: &InteriorPointSettings) -> Sqp
                 restorations,
                 "interior point"
             );
-            result
+            Ok(result)
         }
-        Outcome::Declined(why) => {
-            tracing::debug!(?why, "interior point declined");
-            let (n, m) = (nlp.num_variables(), nlp.num_constraints());
-            SqpResult {
-                status: SqpStatus::QpFailure,
-                z: z0.to_vec(),
-                lambda: vec![0.0; m],
-                bound_multipliers: vec![0.0; n],
-                objective: f64::NAN,
-                iterations: 0,
-                qp_iterations: 0,
-                qp_fallbacks: 0,
-                residuals: Default::default(),
-                solve_ms: start.elapsed().as_secs_f64() * 1e3,
-            }
-        }
+        Outcome::Declined(why) => Err(why),
         Outcome::Stopped(..) => unreachable!("only a restoration stops early"),
     }
 }
