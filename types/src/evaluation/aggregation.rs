@@ -98,15 +98,17 @@ pub struct PickSettings {
 
 /// The picking flights' integrator: they only have to say where the policy goes, not what it
 /// costs to the evaluation's precision, and one flight must not hold up a round. A planar
-/// quadrotor's network whose clipped thrusts switch within steps kept the evaluation's
-/// tolerances (1e-8, up to a million steps per flight) busy for over 25 minutes on 1,000
-/// flights (docs/reproduce/aggregation/planar-quadrotor-energy-3000); a flight that needs more
-/// than these steps is not a candidate.
-const PICK_FLIGHT: FlightSettings = FlightSettings {
-    rtol: 1e-6,
-    atol: 1e-8,
-    max_steps: 20_000,
-};
+/// quadrotor's network whose clipped thrusts switch within steps kept adaptive steps (at the
+/// evaluation's 1e-8, and at 1e-6 with at most 20,000 steps) busy for minutes to over 25 on
+/// 1,000 flights (docs/reproduce/aggregation/planar-quadrotor-energy-3000). So RK4 at the
+/// fixed step the warm start's rollout flies the same policies at: a flight's work is its
+/// horizon over the step, whatever the law does.
+fn pick_flight() -> FlightSettings {
+    FlightSettings {
+        fixed_step_s: Some(worker::policy::rollout::STEP_S),
+        ..FlightSettings::default()
+    }
+}
 
 impl PickSettings {
     pub fn new(pick: Pick, count: usize, seed: u64) -> Self {
@@ -115,7 +117,7 @@ impl PickSettings {
             count,
             seed,
             samples: 20,
-            flight: PICK_FLIGHT,
+            flight: pick_flight(),
             threads: 0,
         }
     }

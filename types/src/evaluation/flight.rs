@@ -1,7 +1,9 @@
 //! Closed-loop flight: ẋ = f(x, clip(π(t, x ⊕ goal))) from an initial state, integrated by
 //! ode_solvers' Dopri5 (Dormand–Prince 5(4), adaptive step, 4th-order dense output) on a
 //! dynamic-size state, for any problem's `dynamics`; the law sees the goal only where the
-//! problem's goals are sampled.
+//! problem's goals are sampled. Where only where the policy goes matters (the aggregation's
+//! picking), the classical RK4 at a fixed step serves instead
+//! ([`FlightSettings::fixed_step_s`]), its output cubic Hermite between the steps.
 //!
 //! The state is augmented with the running cost of each clipped control, `∫(uᵢ − rᵢ)² dt`
 //! with the objective's reference rᵢ, so the objective of a flight is integrated to the same
@@ -71,6 +73,12 @@ pub struct FlightSettings {
     pub atol: f64,
     /// Cap on integrator steps per flight; an exhausted cap fails the flight.
     pub max_steps: u32,
+    /// The longest step of the classical RK4 at a fixed step, s, instead of Dopri5's error
+    /// control (which then leaves `rtol`, `atol` and `max_steps` unused); the steps are
+    /// equal and end exactly at the flight's end. `None` (the default): adaptive. A fixed
+    /// step bounds a flight's work where a law's clipped controls switch within steps and
+    /// the adaptive step collapses.
+    pub fixed_step_s: Option<f64>,
 }
 
 impl Default for FlightSettings {
@@ -79,6 +87,7 @@ impl Default for FlightSettings {
             rtol: 1e-8,
             atol: 1e-10,
             max_steps: 1_000_000,
+            fixed_step_s: None,
         }
     }
 }
@@ -150,10 +159,42 @@ impl<L: ControlLaw + ?Sized> System<f64, Augmented> for ClosedLoop<'_, L> {
     }
 }
 
-/// An integrated flight: the integrator's continuous (dense) output over `[0, t_end]`.
+/// An integrator's continuous output over `[0, t_end]`.
+enum Output {
+    /// Dopri5's dense output.
+    Dense(ContinuousOutputModel<f64, Augmented>),
+    /// RK4's states and their derivatives every `step` s from 0.
+    Steps {
+        step: f64,
+        y: Vec<Augmented>,
+        dy: Vec<Augmented>,
+    },
+}
+
+impl Output {
+    /// The augmented state at `t`, inside the integrated interval.
+    fn evaluate(&self, t: f64) -> Augmented {
+        match self {
+            Output::Dense(model) => model
+                .evaluate(t)
+                .expect("t is clamped into the integrated interval"),
+            Output::Steps { step, y, dy } => {
+                // Cubic Hermite on the step's end states and derivatives: third order,
+                // as the steps themselves are fourth.
+                let k = ((t / step).floor() as usize).min(y.len() - 2);
+                let s = (t / step - k as f64).clamp(0.0, 1.0);
+                let (h00, h10) = ((1.0 + 2.0 * s) * (1.0 - s).powi(2), s * (1.0 - s).powi(2));
+                let (h01, h11) = (s * s * (3.0 - 2.0 * s), s * s * (s - 1.0));
+                &y[k] * h00 + &dy[k] * (h10 * step) + &y[k + 1] * h01 + &dy[k + 1] * (h11 * step)
+            }
+        }
+    }
+}
+
+/// An integrated flight: the integrator's continuous output over `[0, t_end]`.
 pub(crate) struct Trajectory<'a, L: ?Sized> {
     closed_loop: ClosedLoop<'a, L>,
-    model: ContinuousOutputModel<f64, Augmented>,
+    output: Output,
     t_end: f64,
     steps: u32,
 }
@@ -161,10 +202,7 @@ pub(crate) struct Trajectory<'a, L: ?Sized> {
 impl<L: ControlLaw + ?Sized> Trajectory<'_, L> {
     /// The augmented state at `t ∈ [0, t_end]`.
     fn augmented(&self, t: f64) -> Augmented {
-        let t = t.clamp(0.0, self.t_end);
-        self.model
-            .evaluate(t)
-            .expect("t is clamped into the integrated interval")
+        self.output.evaluate(t.clamp(0.0, self.t_end))
     }
 
     pub(crate) fn state(&self, t: f64) -> Vec<f64> {
@@ -236,6 +274,74 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     let mut y0 = Augmented::zeros(nx + nu);
     y0.as_mut_slice()[..nx].copy_from_slice(x0);
     let closed_loop = ClosedLoop { law, plant };
+    let (output, steps) = match settings.fixed_step_s {
+        Some(step) => {
+            if !(step > 0.0 && step.is_finite()) {
+                return Err(Error::setting(
+                    "fixed_step_s",
+                    format!("{step} is not a positive finite number of seconds"),
+                ));
+            }
+            rk4(&closed_loop, y0, t_end, step)
+        }
+        None => dopri5(law, plant, y0, t_end, settings)?,
+    };
+    let trajectory = Trajectory {
+        closed_loop,
+        output,
+        t_end,
+        steps,
+    };
+    let end = trajectory.augmented(t_end);
+    if end.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Evaluation(format!(
+            "flight from {x0:?} left the finite numbers (the law returned NaN or ∞?)"
+        )));
+    }
+    Ok(trajectory)
+}
+
+/// The closed loop from `y0` over `[0, t_end]` by the classical RK4 in equal steps of at
+/// most `max_step` s; the output and the number of steps.
+fn rk4<L: ControlLaw + ?Sized>(
+    closed_loop: &ClosedLoop<'_, L>,
+    y0: Augmented,
+    t_end: f64,
+    max_step: f64,
+) -> (Output, u32) {
+    let n = (t_end / max_step).ceil().max(1.0) as usize;
+    let h = t_end / n as f64;
+    let f = |t: f64, y: &Augmented| {
+        let mut d = Augmented::zeros(y.len());
+        closed_loop.system(t, y, &mut d);
+        d
+    };
+    let (mut y, mut dy) = (Vec::with_capacity(n + 1), Vec::with_capacity(n + 1));
+    y.push(y0);
+    for k in 0..n {
+        let (t, yk) = (k as f64 * h, &y[k]);
+        let k1 = f(t, yk);
+        let k2 = f(t + h / 2.0, &(yk + &k1 * (h / 2.0)));
+        let k3 = f(t + h / 2.0, &(yk + &k2 * (h / 2.0)));
+        let k4 = f(t + h, &(yk + &k3 * h));
+        let next = yk + (&k1 + &k2 * 2.0 + &k3 * 2.0 + &k4) * (h / 6.0);
+        dy.push(k1);
+        y.push(next);
+    }
+    dy.push(f(t_end, &y[n]));
+    (Output::Steps { step: h, y, dy }, n as u32)
+}
+
+/// The closed loop from `y0` over `[0, t_end]` by Dopri5 to `settings`' tolerances; the
+/// output and the accepted steps.
+fn dopri5<L: ControlLaw + ?Sized>(
+    law: &L,
+    plant: Plant<'_>,
+    y0: Augmented,
+    t_end: f64,
+    settings: &FlightSettings,
+) -> Result<(Output, u32)> {
+    let x0 = y0.as_slice()[..plant.problem.nx()].to_vec();
     // Stiffness detection is off (n_stiff = u32::MAX): a clipped, piecewise-linear feedback
     // can look stiff to Hairer's heuristic at its kinks without being so; the step cap bounds
     // the work instead. The other parameters are Hairer's defaults.
@@ -261,19 +367,7 @@ pub(crate) fn integrate<'a, L: ControlLaw + ?Sized>(
     let stats = solver
         .integrate_with_continuous_output_model(&mut model)
         .map_err(|e| Error::Evaluation(format!("flight from {x0:?}: {e}")))?;
-    let trajectory = Trajectory {
-        closed_loop,
-        model,
-        t_end,
-        steps: stats.accepted_steps,
-    };
-    let end = trajectory.augmented(t_end);
-    if end.iter().any(|v| !v.is_finite()) {
-        return Err(Error::Evaluation(format!(
-            "flight from {x0:?} left the finite numbers (the law returned NaN or ∞?)"
-        )));
-    }
-    Ok(trajectory)
+    Ok((Output::Dense(model), stats.accepted_steps))
 }
 
 /// Flies `law` through `plant` from `x0` for `t_end` seconds and samples the flight every
@@ -291,4 +385,72 @@ pub fn fly<L: ControlLaw + ?Sized>(
     }
     let trajectory = integrate(law, plant, x0, t_end, settings)?;
     Ok(trajectory.sample((t_end / dt).round().max(1.0) as usize))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use worker::problem::by_name;
+
+    /// A smooth feedback on the quadcopter (thrust about its weight, the pitch damped) that
+    /// stays inside the control bounds from the start below.
+    fn hover(_: f64, x: &[f64]) -> Vec<f64> {
+        vec![3.82 - 0.3 * x[2] - 0.5 * x[3], -x[4]]
+    }
+
+    const X0: [f64; 5] = [1.0, 0.0, 1.0, 0.0, 0.3];
+
+    #[test]
+    fn the_fixed_step_flight_follows_the_adaptive_one_at_fourth_order() {
+        let problem = by_name("quadcopter").unwrap();
+        let objective = problem.spec().objective("qoc").unwrap();
+        let plant = Plant::new(problem, objective, &[0.0; 5]);
+        let t_end = 3.0;
+        let adaptive = integrate(&hover, plant, &X0, t_end, &FlightSettings::default()).unwrap();
+        let error_at = |step: f64| {
+            let settings = FlightSettings {
+                fixed_step_s: Some(step),
+                ..FlightSettings::default()
+            };
+            let fixed = integrate(&hover, plant, &X0, t_end, &settings).unwrap();
+            assert_eq!(fixed.steps, (t_end / step).ceil() as u32);
+            // Between the steps as well as on them (0.7 s is no multiple of either step).
+            let state = [0.7, 1.5, t_end]
+                .iter()
+                .flat_map(|&t| {
+                    let (a, b) = (adaptive.state(t), fixed.state(t));
+                    a.into_iter().zip(b).map(|(a, b)| (a - b).abs())
+                })
+                .fold(0.0, f64::max);
+            let cost =
+                (adaptive.cost_until(t_end, objective) - fixed.cost_until(t_end, objective)).abs();
+            state.max(cost)
+        };
+        let (fine, coarse) = (error_at(0.01), error_at(0.04));
+        assert!(fine < 1e-6, "RK4 at 0.01 s is off by {fine:e}");
+        assert!(coarse < 1e-4, "RK4 at 0.04 s is off by {coarse:e}");
+        // Halving and halving again the step: the error falls by about 2⁴ each time, down to
+        // where the interpolation's third order sets in.
+        assert!(
+            coarse / fine > 30.0,
+            "{coarse:e} at 0.04 s against {fine:e} at 0.01 s"
+        );
+    }
+
+    #[test]
+    fn a_fixed_step_that_is_not_positive_is_refused_by_name() {
+        let problem = by_name("quadcopter").unwrap();
+        let objective = problem.spec().objective("qoc").unwrap();
+        let plant = Plant::new(problem, objective, &[0.0; 5]);
+        for step in [0.0, -0.01, f64::NAN, f64::INFINITY] {
+            let settings = FlightSettings {
+                fixed_step_s: Some(step),
+                ..FlightSettings::default()
+            };
+            let Err(e) = integrate(&hover, plant, &X0, 1.0, &settings) else {
+                panic!("a step of {step} was taken");
+            };
+            assert!(e.to_string().contains("fixed_step_s"), "{e}");
+        }
+    }
 }
