@@ -595,8 +595,10 @@ fn pick_states(
             goal: s.goal.clone(),
         })
         .collect();
+    // The picking flights keep their own integrator (PickSettings::new's fixed step), not the
+    // evaluation's tolerances: they only say where the policy goes, and at the evaluation's
+    // 1e-8 a round's picking ran for over 25 minutes.
     let mut pick_settings = PickSettings::new(pick.pick.parse()?, pick.count as usize, pick.seed);
-    pick_settings.flight = settings.flight;
     pick_settings.threads = settings.threads;
     let picked = aggregation::pick(
         law,
