@@ -10,8 +10,9 @@
 //
 // Environment: CARGO_TARGET_DIR (where the binaries are; default <repo>/target),
 // COORDINATOR_BIN / WORKER_BIN (explicit binaries), CHROMIUM (default /usr/bin/chromium),
-// TRAJECTORIES (default 800: one solver thread must take long enough for the page to show
-// several counts on the way; 200 QOC trajectories now take about 2 s).
+// TRAJECTORIES (default 3000: one solver thread must take long enough for the page to show
+// several counts on the way; since the coordinator's gRPC sockets set TCP_NODELAY, 800 QOC
+// trajectories of the debug build take about 4 s, and the page showed only two counts).
 
 import { chromium } from 'playwright-core';
 import { spawn } from 'node:child_process';
@@ -27,7 +28,7 @@ const ROOT = path.resolve(HERE, '../..');
 const TARGET = process.env.CARGO_TARGET_DIR || path.join(ROOT, 'target');
 const ARTIFACTS = path.join(HERE, 'artifacts');
 const CHROMIUM = process.env.CHROMIUM || '/usr/bin/chromium';
-const TRAJECTORIES = Number(process.env.TRAJECTORIES || 800);
+const TRAJECTORIES = Number(process.env.TRAJECTORIES || 3000);
 const started = Date.now();
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 const log = (...a) => console.log(`[${((Date.now() - started) / 1000).toFixed(1).padStart(6)} s]`, ...a);
@@ -182,8 +183,9 @@ async function main() {
   const samples = (await api(`/api/v1/datasets/${id}/samples?n=8`)).json;
   assert.equal(samples.trajectories.length, Math.min(8, finalApi.progress.done));
   assert.ok(samples.trajectories.every((t) => t.t.length === 59 && t.x.length === 59 && t.u.length === 59), 'samples have 2K-1 = 59 points');
-  await page.waitForFunction(() => /8 of \d+ converged/.test(document.body.textContent), null, { timeout: 8000 });
-  await page.waitForFunction((n) => new RegExp(`${n} solves`).test(document.body.textContent), TRAJECTORIES, { timeout: 8000 });
+  await page.waitForFunction(() => /8 of [\d,]+ converged/.test(document.body.textContent), null, { timeout: 8000 });
+  // The histogram's count is formatted as the page formats numbers (ui.js `num`: en-GB, 3,000).
+  await page.waitForFunction((n) => document.body.textContent.includes(`${n} solves`), TRAJECTORIES.toLocaleString('en-GB'), { timeout: 8000 });
   await sleep(500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'dataset.png'), fullPage: true });
 
@@ -213,7 +215,8 @@ async function main() {
   const workers = (await api('/api/v1/workers')).json;
   assert.equal(await page.textContent(`tr[data-key="${workers[0].id}"] td[data-col=host]`), 'browser-test');
   assert.equal(await page.textContent(`tr[data-key="${workers[0].id}"] td[data-col=threads]`), '1');
-  assert.equal(await page.textContent(`tr[data-key="${workers[0].id}"] td[data-col=done]`), String(workers[0].trajectories_done));
+  // The fleet table formats its counts (3,000).
+  assert.equal(await page.textContent(`tr[data-key="${workers[0].id}"] td[data-col=done]`), workers[0].trajectories_done.toLocaleString('en-GB'));
   await sleep(2500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'fleet.png'), fullPage: true });
 
