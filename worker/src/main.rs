@@ -155,6 +155,33 @@ impl TaskArgs {
 }
 
 fn main() -> anyhow::Result<()> {
+    // A reader that stops early (`worker solve ... | head`) closes the pipe: the output it
+    // wanted is out, so that ends the run quietly, as it would any Unix tool.
+    match run() {
+        Err(e) if closed_pipe(&e) => Ok(()),
+        other => other,
+    }
+}
+
+/// Whether `e` is a write to a pipe whose reader has gone.
+fn closed_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|cause| {
+        let io = match cause.downcast_ref::<worker::WorkerError>() {
+            Some(worker::WorkerError::Io { cause, .. }) => Some(cause),
+            _ => cause.downcast_ref::<std::io::Error>(),
+        };
+        io.is_some_and(|io| {
+            // serde_json's writes come back as `io::Error::other(serde_json::Error)`.
+            let wrapped = io
+                .get_ref()
+                .and_then(|inner| inner.downcast_ref::<serde_json::Error>())
+                .and_then(serde_json::Error::io_error_kind);
+            wrapped.unwrap_or(io.kind()) == std::io::ErrorKind::BrokenPipe
+        })
+    })
+}
+
+fn run() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
