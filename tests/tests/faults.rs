@@ -292,11 +292,19 @@ fn a_worker_host_cut_off_past_its_lease_comes_back_and_nothing_is_lost_or_duplic
         "the worker to hold a lease",
         || c.sql(&held) != "0",
     );
+    net.set_link(0, false);
+    let cut_at = Instant::now();
+    // The leases it holds once cut off, after a moment for a request already received to be
+    // answered: read before the cut, a job could still be handed in between the read and
+    // the cut (two jobs of 4 trajectories take the debug worker a few tens of ms).
+    std::thread::sleep(Duration::from_millis(300));
     let leases_at_cut = c.sql(&format!(
         "SELECT id || ':' || lease_id FROM jobs WHERE state = 'leased' AND worker_id = {cut_id}"
     ));
-    net.set_link(0, false);
-    let cut_at = Instant::now();
+    assert!(
+        !leases_at_cut.is_empty(),
+        "the cut-off worker held no lease at the cut"
+    );
     wait_for_state(&c, "cut-off", "lost", Duration::from_secs(20));
     let lost_after = cut_at.elapsed();
     assert!(c.first_snapshot()["workers"]["lost"].as_i64() >= Some(1));
