@@ -16,6 +16,7 @@ use worker::problem::{Goal, ObjectiveSpec, Problem};
 
 use super::law::ControlLaw;
 use crate::error::{Error, Result};
+use worker::policy::rollout::rk4_step;
 
 /// The state, then `∫(uᵢ − rᵢ)² dt` per control.
 type Augmented = DVector<f64>;
@@ -179,8 +180,8 @@ impl Output {
                 .evaluate(t)
                 .expect("t is clamped into the integrated interval"),
             Output::Steps { step, y, dy } => {
-                // Cubic Hermite on the step's end states and derivatives: third order,
-                // as the steps themselves are fourth.
+                // Cubic Hermite on the step's end states and derivatives: fourth order,
+                // as the steps themselves are.
                 let k = ((t / step).floor() as usize).min(y.len() - 2);
                 let s = (t / step - k as f64).clamp(0.0, 1.0);
                 let (h00, h10) = ((1.0 + 2.0 * s) * (1.0 - s).powi(2), s * (1.0 - s).powi(2));
@@ -311,24 +312,21 @@ fn rk4<L: ControlLaw + ?Sized>(
 ) -> (Output, u32) {
     let n = (t_end / max_step).ceil().max(1.0) as usize;
     let h = t_end / n as f64;
-    let f = |t: f64, y: &Augmented| {
+    let f = |t: f64, y: &[f64]| {
         let mut d = Augmented::zeros(y.len());
-        closed_loop.system(t, y, &mut d);
-        d
+        closed_loop.system(t, &Augmented::from_column_slice(y), &mut d);
+        d.as_slice().to_vec()
     };
     let (mut y, mut dy) = (Vec::with_capacity(n + 1), Vec::with_capacity(n + 1));
     y.push(y0);
     for k in 0..n {
-        let (t, yk) = (k as f64 * h, &y[k]);
+        let (t, yk) = (k as f64 * h, y[k].as_slice());
         let k1 = f(t, yk);
-        let k2 = f(t + h / 2.0, &(yk + &k1 * (h / 2.0)));
-        let k3 = f(t + h / 2.0, &(yk + &k2 * (h / 2.0)));
-        let k4 = f(t + h, &(yk + &k3 * h));
-        let next = yk + (&k1 + &k2 * 2.0 + &k3 * 2.0 + &k4) * (h / 6.0);
-        dy.push(k1);
-        y.push(next);
+        let next = rk4_step(&f, t, yk, &k1, h);
+        dy.push(Augmented::from_vec(k1));
+        y.push(Augmented::from_vec(next));
     }
-    dy.push(f(t_end, &y[n]));
+    dy.push(Augmented::from_vec(f(t_end, y[n].as_slice())));
     (Output::Steps { step: h, y, dy }, n as u32)
 }
 
@@ -430,7 +428,7 @@ mod tests {
         assert!(fine < 1e-6, "RK4 at 0.01 s is off by {fine:e}");
         assert!(coarse < 1e-4, "RK4 at 0.04 s is off by {coarse:e}");
         // Halving and halving again the step: the error falls by about 2⁴ each time, down to
-        // where the interpolation's third order sets in.
+        // the adaptive reference's own error.
         assert!(
             coarse / fine > 30.0,
             "{coarse:e} at 0.04 s against {fine:e} at 0.01 s"

@@ -110,6 +110,25 @@ impl WarmStart {
     }
 }
 
+/// One classical RK4 step of ẋ = f(t, x) from `x` at `t` over `h` s, given `k1 = f(t, x)`
+/// (which a caller that keeps the derivative along the steps has computed already).
+pub fn rk4_step(
+    f: &impl Fn(f64, &[f64]) -> Vec<f64>,
+    t: f64,
+    x: &[f64],
+    k1: &[f64],
+    h: f64,
+) -> Vec<f64> {
+    let axpy =
+        |k: &[f64], h: f64| -> Vec<f64> { x.iter().zip(k).map(|(x, k)| x + h * k).collect() };
+    let k2 = f(t + h / 2.0, &axpy(k1, h / 2.0));
+    let k3 = f(t + h / 2.0, &axpy(&k2, h / 2.0));
+    let k4 = f(t + h, &axpy(&k3, h));
+    (0..x.len())
+        .map(|i| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]))
+        .collect()
+}
+
 fn sampled(problem: &dyn Problem) -> bool {
     matches!(problem.spec().goal, Goal::Sampled { .. })
 }
@@ -134,14 +153,11 @@ impl Rollout {
         let arrival = &problem.spec().arrival;
         let steps = (horizon / STEP_S).ceil() as usize;
         let nx = problem.nx();
-        let f = |x: &[f64]| {
+        let f = |_: f64, x: &[f64]| {
             let u = policy.control(problem, x, goal);
             let mut dx = vec![0.0; nx];
             problem.dynamics(x, &u, &mut dx);
             dx
-        };
-        let axpy = |x: &[f64], k: &[f64], h: f64| -> Vec<f64> {
-            x.iter().zip(k).map(|(x, k)| x + h * k).collect()
         };
         let mut states = vec![x0.to_vec()];
         for step in 0..steps {
@@ -150,13 +166,7 @@ impl Rollout {
             if t >= arrival.not_before_s && arrival.arrived(x, goal) {
                 break;
             }
-            let k1 = f(x);
-            let k2 = f(&axpy(x, &k1, STEP_S / 2.0));
-            let k3 = f(&axpy(x, &k2, STEP_S / 2.0));
-            let k4 = f(&axpy(x, &k3, STEP_S));
-            let next: Vec<f64> = (0..nx)
-                .map(|i| x[i] + STEP_S / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]))
-                .collect();
+            let next = rk4_step(&f, t, x, &f(t, x), STEP_S);
             if next.iter().any(|v| !v.is_finite()) {
                 break;
             }
