@@ -504,8 +504,9 @@ pub fn solve_task_from(
 }
 
 /// The interior point from `policy`'s rollout on the objective's own NLP, as from the held
-/// stage's iterate ([`freed_time`]); `None` where the rollout gives no finite guess or the interior point declines the problem. With
-/// the SQP first (`interior_point: None`) the interior point's defaults serve.
+/// stage's iterate ([`freed_time`]); `None` where the rollout gives no finite guess or the
+/// interior point declines the problem. With the SQP first (`interior_point: None`) the
+/// interior point's defaults serve.
 fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<SqpResult> {
     let guess = policy.guess(&ocp.nlp)?;
     let problem = ocp.nlp.problem();
