@@ -5,33 +5,55 @@
 /// Lower Cholesky factor of the dense row-major `n × n` block, in place (upper part unused),
 /// with the reciprocals of its diagonal on the diagonal: every use of a pivot divides by it,
 /// and the divisions were a third of the factorisation's time.
+///
+/// Column by column, two at a time: once rows j and j + 1 are final, the entries of every
+/// row below in those columns are independent of each other, so their dot products overlap.
+/// Row by row, each entry waited on the one before it, and the kernel ran at half the
+/// solver's instructions per cycle. Every entry is the same sum in the same order as row by
+/// row (pairs of columns share their loads, a row's last odd column alone).
 #[inline(always)]
 fn cholesky_sized(a: &mut [f64], n: usize) -> bool {
-    for i in 0..n {
-        let (above, rest) = a.split_at_mut(i * n);
+    let mut j = 0;
+    while j < n {
+        if !pivot(a, n, j) {
+            return false;
+        }
+        if j + 1 == n {
+            break;
+        }
+        let (above, rest) = a.split_at_mut((j + 1) * n);
+        let other = &above[j * n..j * n + j + 1];
         let row = &mut rest[..n];
-        // Two entries of the row at a time: their dot products share the row's loads.
-        let mut j = 0;
-        while j + 2 <= i {
+        let sum = row[j] - dot(&row[..j], &other[..j]);
+        row[j] = sum * other[j];
+        if !pivot(a, n, j + 1) {
+            return false;
+        }
+        for i in j + 2..n {
+            let (above, rest) = a.split_at_mut(i * n);
+            let row = &mut rest[..n];
             let l0 = &above[j * n..j * n + j + 1];
             let l1 = &above[(j + 1) * n..(j + 1) * n + j + 2];
             let (s0, s1) = dot2(&row[..j], &l0[..j], &l1[..j]);
             let v0 = (row[j] - s0) * l0[j];
             row[j] = v0;
             row[j + 1] = (row[j + 1] - s1 - v0 * l1[j]) * l1[j + 1];
-            j += 2;
         }
-        if j < i {
-            let other = &above[j * n..j * n + j + 1];
-            let sum = row[j] - dot(&row[..j], &other[..j]);
-            row[j] = sum * other[j];
-        }
-        let sum = row[i] - dot(&row[..i], &row[..i]);
-        if !(sum > 0.0 && sum.is_finite()) {
-            return false;
-        }
-        row[i] = sum.sqrt().recip();
+        j += 2;
     }
+    true
+}
+
+/// Row i's pivot, its entries left of the diagonal final: the reciprocal of its square
+/// root, or false where Φ is not positive definite.
+#[inline(always)]
+fn pivot(a: &mut [f64], n: usize, i: usize) -> bool {
+    let row = &mut a[i * n..i * n + i + 1];
+    let sum = row[i] - dot(&row[..i], &row[..i]);
+    if !(sum > 0.0 && sum.is_finite()) {
+        return false;
+    }
+    row[i] = sum.sqrt().recip();
     true
 }
 
@@ -59,22 +81,26 @@ fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
 }
 
 /// `X ← X L⁻ᵀ` for the `rows × n` row-major X whose first `from` columns are zero.
+///
+/// Column by column across all rows: the rows' substitutions are independent, so the column's
+/// entries overlap where one row's entries waited on each other. Two rows at a time share the
+/// factor's loads; each entry is the sum of [`forward`], in its order.
 #[inline(always)]
 fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
-    // Two rows at a time: they share the factor's loads and their substitutions interleave.
-    let mut r = 0;
-    while r + 2 <= rows {
-        let (x0, x1) = x[r * n..(r + 2) * n].split_at_mut(n);
-        for i in from..n {
-            let row = &l[i * n..i * n + i + 1];
+    let x = &mut x[..rows * n];
+    for i in from..n {
+        let row = &l[i * n..i * n + i + 1];
+        let mut pairs = x.chunks_exact_mut(2 * n);
+        for pair in &mut pairs {
+            let (x0, x1) = pair.split_at_mut(n);
             let (s0, s1) = dot2(&row[from..i], &x0[from..i], &x1[from..i]);
             x0[i] = (x0[i] - s0) * row[i];
             x1[i] = (x1[i] - s1) * row[i];
         }
-        r += 2;
-    }
-    if r < rows {
-        forward_sized(l, n, &mut x[r * n..(r + 1) * n], from);
+        let last = pairs.into_remainder();
+        if !last.is_empty() {
+            last[i] = (last[i] - dot(&row[from..i], &last[from..i])) * row[i];
+        }
     }
 }
 
@@ -177,6 +203,7 @@ pub(super) fn solve_rows(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: 
     stage_sized!(n, from, |n, from| solve_rows_sized(l, n, x, rows, from))
 }
 
+/// [`subtract_products_sized`]; `scratch` holds at least `(inner − from) × cols` entries.
 pub(super) fn subtract_products(
     t: &mut [f64],
     t_rows: usize,
