@@ -28,6 +28,9 @@ pub(in crate::sqp) struct StageFactor {
     /// [`StageFactor::reload_diagonal`] rewrites.
     jtj_diagonal: Vec<[u32; 3]>,
     hessian_diagonal: Vec<[u32; 2]>,
+    /// One past the largest Jacobian entry `jtj` names: the Jacobian a load is given must
+    /// reach it.
+    jac_reach: usize,
     /// Factor positions of the diagonal, in `layout.order`.
     diagonal: Vec<usize>,
     /// The Hessian's values with the JᵀJ term of its user, and Φ without Σ.
@@ -78,6 +81,12 @@ impl StageFactor {
         for &[_, slot] in &hessian_diagonal {
             on_diagonal[slot as usize] = true;
         }
+        let jac_reach = jtj
+            .iter()
+            .map(|&[a, b, _]| a.max(b) as usize + 1)
+            .max()
+            .unwrap_or(0);
+        debug_assert!(jtj.iter().all(|&[_, _, slot]| (slot as usize) < layout.len));
         let jtj_diagonal = jtj
             .iter()
             .copied()
@@ -105,6 +114,7 @@ impl StageFactor {
             jtj,
             jtj_diagonal,
             hessian_diagonal,
+            jac_reach,
             diagonal,
             base: vec![0.0; storage],
             factor: vec![0.0; storage],
@@ -128,10 +138,25 @@ impl StageFactor {
     ///
     /// Every entry of P has a slot of its own (`map` is one-to-one), so the sums are P's entry
     /// then its JᵀJ terms in order, as if P and JᵀJ were added first.
+    ///
+    /// The pairs are the longest loop of an iteration (one to two per Jacobian entry), and
+    /// its three bounds checks were a third of its instructions: they are made once, here,
+    /// against what `new` found the list to reach.
     pub(in crate::sqp) fn load_base(&mut self, hessian: &Hessian, jac: &[f64], jtj_weight: f64) {
         self.scatter(hessian);
+        assert!(
+            jac.len() >= self.jac_reach,
+            "a Jacobian of the pattern's length"
+        );
+        let base = self.base.as_mut_slice();
         for &[a, b, slot] in &self.jtj {
-            self.base[slot as usize] += jtj_weight * jac[a as usize] * jac[b as usize];
+            // SAFETY: `a, b < jac_reach ≤ jac.len()` (asserted above), and every slot is a
+            // position of the layout, which `base` holds whole (`new`: `map` comes from
+            // `Layout::position`, and `base` has `layout.len` entries, never resized).
+            unsafe {
+                *base.get_unchecked_mut(slot as usize) +=
+                    jtj_weight * jac.get_unchecked(a as usize) * jac.get_unchecked(b as usize);
+            }
         }
     }
 
