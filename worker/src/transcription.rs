@@ -362,16 +362,24 @@ impl Nlp for HermiteSimpson<'_> {
         let intervals = self.intervals() as f64;
         let h = z[self.time_index()] / intervals;
         let f = self.dynamics_at_points(z);
-        let mut jac = vec![0.0; 3 * nx * nxu];
+        let block = nx * nxu;
+        let mut jac = vec![0.0; 3 * block];
         let mut v = 0;
         for k in 0..self.intervals() {
             let pts = Self::interval_points(k);
-            for (i, &p) in pts.iter().enumerate() {
-                self.jacobian_at(z, p, &mut jac[i * nx * nxu..(i + 1) * nx * nxu]);
+            // An interval's first point is the last one's end: its Jacobian is carried over.
+            let first = if k == 0 {
+                0
+            } else {
+                jac.copy_within(2 * block.., 0);
+                1
+            };
+            for (i, &p) in pts.iter().enumerate().skip(first) {
+                self.jacobian_at(z, p, &mut jac[i * block..(i + 1) * block]);
             }
             for coef in &DEFECT_BLOCKS {
                 for (i, &(a, b)) in coef.iter().enumerate() {
-                    let jac = &jac[i * nx * nxu..(i + 1) * nx * nxu];
+                    let jac = &jac[i * block..(i + 1) * block];
                     for &(r, c) in &self.block_pattern {
                         let identity = if r == c { a } else { 0.0 };
                         values[v] = identity + b * h * jac[r * nxu + c];
