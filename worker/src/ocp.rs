@@ -472,8 +472,9 @@ pub fn solve_task_from(
     }
     let mut rungs = ocp.rungs();
     let mut last = None;
-    if let Some(ip) = &settings.interior_point.map(|ip| problem.interior_point(ip)) {
-        match interior_point_tries(ocp, ip, settings.retry_ladder, &mut effort) {
+    if let Some(caller) = &settings.interior_point {
+        let own = problem.interior_point(*caller);
+        match interior_point_tries(ocp, (&own, caller), settings.retry_ladder, &mut effort) {
             Ok(result) => {
                 if result.status == SqpStatus::Converged || !settings.retry_ladder {
                     rungs.clear();
@@ -524,25 +525,28 @@ fn policy_first(ocp: &Ocp, policy: &WarmStart, effort: &mut Effort) -> Option<Sq
     Some(result)
 }
 
-/// The interior point from the first of [`first_guesses`], then (with `retry`) from each
-/// next one until one converges; the last result, or why the interior point declines the
-/// problem.
+/// The interior point from the first of [`first_guesses`] with the problem's `own` settings
+/// ([`Problem::interior_point`]), then (with `retry`) from the same guess with the `caller`'s
+/// where they differ, then from each next guess with the problem's, until one converges; the
+/// last result, or why the interior point declines the problem. A problem's own settings are
+/// tuned for the common task (the quadcopter's bolder step radius); the caller's are the
+/// cautious ones that the rare task they fail still needs.
 fn interior_point_tries(
     ocp: &Ocp,
-    ip: &InteriorPointSettings,
+    (own, caller): (&InteriorPointSettings, &InteriorPointSettings),
     retry: bool,
     effort: &mut Effort,
 ) -> Result<SqpResult, Declined> {
     let mut guesses = first_guesses(&ocp.nlp);
     let first = guesses.next().expect("a guess path at least");
-    let mut result = interior_point_first(ocp, &first, ip, effort)?;
-    if retry {
-        for guess in guesses {
-            if result.status == SqpStatus::Converged {
-                break;
-            }
-            result = interior_point_first(ocp, &guess, ip, effort)?;
-        }
+    let mut result = interior_point_first(ocp, &first, own, effort)?;
+    if retry && result.status != SqpStatus::Converged && own != caller {
+        result = interior_point_first(ocp, &first, caller, effort)?;
+    }
+    // The next guess is built only once the last try has failed: most tasks never need it.
+    while retry && result.status != SqpStatus::Converged {
+        let Some(guess) = guesses.next() else { break };
+        result = interior_point_first(ocp, &guess, own, effort)?;
     }
     Ok(result)
 }

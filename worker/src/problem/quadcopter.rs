@@ -9,6 +9,7 @@ use super::{
 };
 use crate::dynamics::{Control, DEFECT_BLOCK_PATTERN, NX, NXU, QuadcopterParams, State, idx};
 use crate::ocp::Objective;
+use crate::sqp::interior_point::InteriorPointSettings;
 use crate::state_space::{STATE_NAMES, StateSpace};
 use crate::transcription::FinalTimeBounds;
 
@@ -246,6 +247,18 @@ impl Problem for Quadcopter {
     /// and 37.7 per TOC task (42.3), to the same optima (docs/TUNING.md, issue 26).
     fn shaped_guess(&self, x0: &[f64], goal: &[f64], times: &[f64]) -> Option<ShapedGuess> {
         self.flat_guess(x0, goal, times)
+    }
+
+    /// Twice the caller's step radius (0.2 of each range by default): the flat guess already
+    /// flies, and the default's 0.1 held back its first steps. On 1,000 tasks each of seeds
+    /// 0–4, 10.2–10.5 NLP iterations per QOC task against 10.9–11.0 (median 10 against 11),
+    /// TOC 34.8 against 37.2, to the same optima; one task in 5,000 fails the first try, and the
+    /// caller's radius then takes it from the same guess (`ocp`; docs/TUNING.md, issue 26).
+    fn interior_point(&self, settings: InteriorPointSettings) -> InteriorPointSettings {
+        InteriorPointSettings {
+            step_radius_initial: 2.0 * settings.step_radius_initial,
+            ..settings
+        }
     }
 
     fn contracted_hessian(&self, x: &[f64], u: &[f64], psi: &[f64], out: &mut [f64]) {
