@@ -141,7 +141,8 @@ pub trait Problem: Send + Sync {
 
     /// The interior point's settings for this problem's first try, from the caller's. Default:
     /// as given. A problem overrides a setting where its own measurements show another works
-    /// better (the 3-D quadrotor drops the step radius).
+    /// better (the 3-D quadrotor drops the step radius, the quadcopter doubles it); where a
+    /// first try with them fails, the caller's take the same guess before the next one.
     fn interior_point(&self, settings: InteriorPointSettings) -> InteriorPointSettings {
         settings
     }

@@ -84,7 +84,7 @@ fn backward_sized(l: &[f64], n: usize, v: &mut [f64]) {
 ///
 /// Column by column across all rows: the rows' substitutions are independent, so the column's
 /// entries overlap where one row's entries waited on each other. Two rows at a time share the
-/// factor's loads; each entry is the sum of [`forward`], in its order.
+/// factor's loads; each entry is the same sum, in the same order, as row by row.
 #[inline(always)]
 fn solve_rows_sized(l: &[f64], n: usize, x: &mut [f64], rows: usize, from: usize) {
     let x = &mut x[..rows * n];
@@ -294,4 +294,106 @@ pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
         }
     }
     (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Entries in [-1, 1) from a fixed linear congruential sequence.
+    fn entries(len: usize, seed: u64) -> Vec<f64> {
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..len)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+            })
+            .collect()
+    }
+
+    /// M Mᵀ + n I, row-major: positive definite.
+    fn positive_definite(n: usize, seed: u64) -> Vec<f64> {
+        let m = entries(n * n, seed);
+        let mut a = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                a[i * n + j] = (0..n).map(|k| m[i * n + k] * m[j * n + k]).sum::<f64>()
+                    + if i == j { n as f64 } else { 0.0 };
+            }
+        }
+        a
+    }
+
+    /// The textbook factor, row by row, with its true diagonal.
+    fn reference_cholesky(a: &[f64], n: usize) -> Vec<f64> {
+        let mut l = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..=i {
+                let sum = a[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
+                l[i * n + j] = if i == j {
+                    sum.sqrt()
+                } else {
+                    sum / l[j * n + j]
+                };
+            }
+        }
+        l
+    }
+
+    #[test]
+    fn the_column_ordered_factor_and_row_solves_match_the_textbook_at_every_size() {
+        for n in 1..=17 {
+            let a = positive_definite(n, n as u64);
+            let l = reference_cholesky(&a, n);
+            let mut f = a.clone();
+            assert!(cholesky(&mut f, n), "n = {n}: positive definite");
+            for i in 0..n {
+                for j in 0..=i {
+                    let got = if i == j {
+                        f[i * n + i].recip()
+                    } else {
+                        f[i * n + j]
+                    };
+                    assert!(
+                        (got - l[i * n + j]).abs() <= 1e-12 * n as f64,
+                        "n = {n}: L[{i}][{j}]"
+                    );
+                }
+            }
+            for rows in 1..=5 {
+                for from in [0, n / 2] {
+                    let mut x = entries(rows * n, (n * 31 + rows) as u64);
+                    for r in 0..rows {
+                        x[r * n..r * n + from].fill(0.0);
+                    }
+                    let b = x.clone();
+                    solve_rows(&f, n, &mut x, rows, from);
+                    // X Lᵀ gives back B.
+                    for r in 0..rows {
+                        for c in 0..n {
+                            let back: f64 = (0..=c).map(|k| x[r * n + k] * l[c * n + k]).sum();
+                            assert!(
+                                (back - b[r * n + c]).abs() <= 1e-12,
+                                "n = {n}, rows = {rows}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_block_that_is_not_positive_definite_is_refused_at_any_size() {
+        for n in 1..=9 {
+            let mut a = positive_definite(n, 7 + n as u64);
+            // The last pivot negative: definiteness fails only at the end.
+            a[n * n - 1] = -1.0;
+            assert!(!cholesky(&mut a, n), "n = {n}");
+        }
+    }
 }
