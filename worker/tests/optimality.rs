@@ -472,3 +472,54 @@ fn a_failed_interior_point_is_answered_by_the_sqps_ladder() {
         assert_same_cost(&s, &full, &format!("{objective}, after the ladder"));
     }
 }
+
+/// Seed 2's task 716: the quadcopter's bolder first step (twice the caller's step radius)
+/// ends in a line-search failure there, and the caller's radius from the same guess converges,
+/// before any other guess or the SQP's ladder, to the optimum that radius reaches alone.
+#[test]
+fn a_first_try_the_problems_own_settings_fail_is_retried_with_the_callers_from_the_same_guess() {
+    let x0: State = [
+        -0.31039778513081195,
+        3.311247865855675,
+        -0.22741232479722484,
+        1.238941282419482,
+        0.6631295761576614,
+    ];
+    let solve = |caller: InteriorPointSettings, retry_ladder: bool| {
+        ocp::solve_task(
+            quadcopter(),
+            spec(Objective::Qoc),
+            &x0,
+            &ORIGIN,
+            settings().nodes,
+            &OcpSettings {
+                interior_point: Some(caller),
+                retry_ladder,
+                ..settings()
+            },
+        )
+    };
+    let default = InteriorPointSettings::default();
+    let own_alone = solve(default, false);
+    assert_ne!(
+        own_alone.status,
+        ocp::SolveStatus::Converged,
+        "the bolder step alone fails"
+    );
+    let retried = solve(default, true);
+    assert_eq!(retried.status, ocp::SolveStatus::Converged);
+    assert_eq!(
+        retried.attempts, 2,
+        "the own settings' try, then the caller's"
+    );
+    // Half the caller's radius: the quadcopter's own first try is then the default radius.
+    let cautious = solve(
+        InteriorPointSettings {
+            step_radius_initial: default.step_radius_initial / 2.0,
+            ..default
+        },
+        false,
+    );
+    assert_eq!(cautious.status, ocp::SolveStatus::Converged);
+    assert!((retried.cost - cautious.cost).abs() <= 1e-9 * cautious.cost);
+}
