@@ -86,7 +86,11 @@ impl StageFactor {
             .map(|&[a, b, _]| a.max(b) as usize + 1)
             .max()
             .unwrap_or(0);
-        debug_assert!(jtj.iter().all(|&[_, _, slot]| (slot as usize) < layout.len));
+        // What load_base's unchecked loop rests on, checked once per structure.
+        assert!(
+            jtj.iter().all(|&[_, _, slot]| (slot as usize) < layout.len),
+            "every JᵀJ slot inside the factor's storage"
+        );
         let jtj_diagonal = jtj
             .iter()
             .copied()
@@ -150,9 +154,8 @@ impl StageFactor {
         );
         let base = self.base.as_mut_slice();
         for &[a, b, slot] in &self.jtj {
-            // SAFETY: `a, b < jac_reach ≤ jac.len()` (asserted above), and every slot is a
-            // position of the layout, which `base` holds whole (`new`: `map` comes from
-            // `Layout::position`, and `base` has `layout.len` entries, never resized).
+            // SAFETY: `a, b < jac_reach ≤ jac.len()` (asserted above), and every slot is below
+            // `layout.len` (asserted in `new`), the length of `base`, which is never resized.
             unsafe {
                 *base.get_unchecked_mut(slot as usize) +=
                     jtj_weight * jac.get_unchecked(a as usize) * jac.get_unchecked(b as usize);
