@@ -200,7 +200,7 @@ impl Backends {
 }
 
 #[cfg(test)]
-mod tests {
+pub(in crate::sqp) mod tests {
     use super::*;
     use crate::sqp::Nlp;
     use crate::transcription::{CostWeights, FinalTimeBounds, HermiteSimpson};
@@ -208,7 +208,7 @@ mod tests {
     use rand_core::{RngCore, SeedableRng};
 
     /// A uniform draw in [lo, hi).
-    fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+    pub(in crate::sqp) fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 

@@ -299,20 +299,14 @@ pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sqp::qp::tests::uniform;
+    use rand_chacha::ChaCha8Rng;
+    use rand_core::SeedableRng;
 
-    /// Entries in [-1, 1) from a fixed linear congruential sequence.
+    /// Entries in [-1, 1), drawn as the QP tests draw theirs.
     fn entries(len: usize, seed: u64) -> Vec<f64> {
-        let mut state = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..len)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (state >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-            })
-            .collect()
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..len).map(|_| uniform(&mut rng, -1.0, 1.0)).collect()
     }
 
     /// M Mᵀ + n I, row-major: positive definite.
